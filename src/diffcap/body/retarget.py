@@ -1,0 +1,267 @@
+"""Retargeting a BVH skeleton onto SMPL-24 through joint-name maps.
+
+Each SMPL joint is *anchored* on a source joint (or on a point part-way along a source bone,
+or, when the source lacks it, on a default offset) and takes its orientation from that source
+joint. A per-joint constant correction ``T_j`` makes the SMPL local frames follow SMPL's own
+convention (T-pose = identity, facing +Z, left = +X): it is fitted on a reference frame so that
+each bone's direction matches the SMPL template's and the body's forward axis stays forward.
+Because the correction is constant and the rest offsets are measured in the same frames,
+forward kinematics of the result reproduces the source joint positions exactly wherever the
+source chain between two anchors is rigid.
+
+Adding a skeleton: call :func:`register_joint_map` with a dict from every SMPL joint name to a
+source joint name, to ``(driver, other, fraction)`` for the point ``fraction`` of the way from
+source joint ``driver`` to source joint ``other`` that turns with ``driver``, or to ``None`` for a joint the source lacks (it is then
+placed at the SMPL template offset, scaled to the subject, and marked invalid). Or pass the
+same dict as JSON with ``diffcap synth --joint-map FILE``.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from typing import Union
+
+import torch
+
+from diffcap.body.skeleton import (
+    JOINT_INDEX,
+    JOINT_NAMES,
+    NUM_JOINTS,
+    PARENTS,
+    SMPL_NEUTRAL_OFFSETS,
+    Skeleton,
+    children_of,
+    global_to_local,
+)
+from diffcap.io.errors import InputError
+
+Anchor = Union[str, tuple[str, str, float], None]
+JointMap = dict[str, Anchor]
+
+
+def _sided(template: dict[str, Anchor], left: str, right: str) -> JointMap:
+    """Expand ``{side}`` in a template into the left and right SMPL joints."""
+    out: JointMap = {}
+    for k, v in template.items():
+        if "{side}" not in k:
+            out[k] = v
+            continue
+        for smpl_side, src_side in (("left", left), ("right", right)):
+            def fill(s: str) -> str:
+                return s.replace("{S}", src_side)
+            if isinstance(v, tuple):
+                vv: Anchor = (fill(v[0]), fill(v[1]), v[2])
+            elif isinstance(v, str):
+                vv = fill(v)
+            else:
+                vv = None
+            out[k.replace("{side}", smpl_side)] = vv
+    return out
+
+
+JOINT_MAPS: dict[str, JointMap] = {
+    # Bandai-Namco Research Motiondataset 1 and 2.
+    "bandai": _sided({
+        "pelvis": "Hips", "spine1": "Spine", "spine2": "Chest", "spine3": ("Chest", "Neck", 0.5),
+        "neck": "Neck", "head": "Head",
+        "{side}_hip": "UpperLeg_{S}", "{side}_knee": "LowerLeg_{S}", "{side}_ankle": "Foot_{S}",
+        "{side}_foot": "Toes_{S}", "{side}_collar": "Shoulder_{S}", "{side}_shoulder": "UpperArm_{S}",
+        "{side}_elbow": "LowerArm_{S}", "{side}_wrist": "Hand_{S}", "{side}_hand": None,
+    }, "L", "R"),
+    # CMU converted onto the iClone CC_Base rig (the shared cmu-iclone set).
+    "cc_base": _sided({
+        "pelvis": "CC_Base_Pelvis", "spine1": "CC_Base_Waist", "spine2": "CC_Base_Spine01",
+        "spine3": "CC_Base_Spine02", "head": "CC_Base_Head",
+        # The neck sits at NeckTwist01 but turns with NeckTwist02, which carries the head.
+        "neck": ("CC_Base_NeckTwist02", "CC_Base_NeckTwist01", 1.0),
+        "{side}_hip": "CC_Base_{S}_Thigh", "{side}_knee": "CC_Base_{S}_Calf",
+        "{side}_ankle": "CC_Base_{S}_Foot", "{side}_foot": "CC_Base_{S}_ToeBase",
+        "{side}_collar": "CC_Base_{S}_Clavicle", "{side}_shoulder": "CC_Base_{S}_Upperarm",
+        "{side}_elbow": "CC_Base_{S}_Forearm", "{side}_wrist": "CC_Base_{S}_Hand",
+        "{side}_hand": "CC_Base_{S}_Mid1",
+    }, "L", "R"),
+    # The usual CMU BVH conversion (MotionBuilder naming).
+    "cmu_motionbuilder": _sided({
+        "pelvis": "Hips", "spine1": "Spine", "spine2": "Spine1", "spine3": ("Spine1", "Neck", 0.5),
+        "neck": "Neck", "head": "Head",
+        "{side}_hip": "{S}UpLeg", "{side}_knee": "{S}Leg", "{side}_ankle": "{S}Foot",
+        "{side}_foot": "{S}ToeBase", "{side}_collar": "{S}Shoulder", "{side}_shoulder": "{S}Arm",
+        "{side}_elbow": "{S}ForeArm", "{side}_wrist": "{S}Hand", "{side}_hand": "{S}HandIndex1",
+    }, "Left", "Right"),
+    # Mixamo (the "mixamorig:" namespace is stripped before matching).
+    "mixamo": _sided({
+        "pelvis": "Hips", "spine1": "Spine", "spine2": "Spine1", "spine3": "Spine2",
+        "neck": "Neck", "head": "Head",
+        "{side}_hip": "{S}UpLeg", "{side}_knee": "{S}Leg", "{side}_ankle": "{S}Foot",
+        "{side}_foot": "{S}ToeBase", "{side}_collar": "{S}Shoulder", "{side}_shoulder": "{S}Arm",
+        "{side}_elbow": "{S}ForeArm", "{side}_wrist": "{S}Hand", "{side}_hand": "{S}HandMiddle1",
+    }, "Left", "Right"),
+    # Ubisoft LAFAN1.
+    "lafan1": _sided({
+        "pelvis": "Hips", "spine1": "Spine", "spine2": "Spine1", "spine3": "Spine2",
+        "neck": "Neck", "head": "Head",
+        "{side}_hip": "{S}UpLeg", "{side}_knee": "{S}Leg", "{side}_ankle": "{S}Foot",
+        "{side}_foot": "{S}Toe", "{side}_collar": "{S}Shoulder", "{side}_shoulder": "{S}Arm",
+        "{side}_elbow": "{S}ForeArm", "{side}_wrist": "{S}Hand", "{side}_hand": None,
+    }, "Left", "Right"),
+}  # fmt: skip
+
+
+def register_joint_map(name: str, mapping: JointMap) -> None:
+    """Add a skeleton naming; ``mapping`` must name every SMPL-24 joint (see module docstring)."""
+    missing = [j for j in JOINT_NAMES if j not in mapping]
+    if missing:
+        raise ValueError(f"joint map {name!r} lacks SMPL joints {missing}")
+    JOINT_MAPS[name] = {k: (tuple(v) if isinstance(v, list) else v) for k, v in mapping.items()}
+
+
+def strip_namespace(name: str) -> str:
+    return re.sub(r"^.*[:|]", "", name)
+
+
+def _anchor_names(a: Anchor) -> list[str]:
+    if a is None:
+        return []
+    return [a] if isinstance(a, str) else [a[0], a[1]]
+
+
+def detect_joint_map(source_names: list[str], where: str = "<bvh>") -> str:
+    """The first registered map whose source joints all exist in the file."""
+    have = {strip_namespace(n) for n in source_names}
+    best, best_missing = None, None
+    for key, mp in JOINT_MAPS.items():
+        missing = sorted({n for a in mp.values() for n in _anchor_names(a)} - have)
+        if not missing:
+            return key
+        if best_missing is None or len(missing) < len(best_missing):
+            best, best_missing = key, missing
+    raise InputError(
+        where,
+        f"skeleton matches no known joint map (closest {best!r} lacks {best_missing}); "
+        "give one with --joint-map (see diffcap.body.retarget)",
+    )
+
+
+#: Y-up conversions: rotation taking the source's up axis onto +Y (right-handed).
+UP_TO_Y = {
+    "y": torch.eye(3, dtype=torch.float64),
+    "z": torch.tensor([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]], dtype=torch.float64),
+}
+
+
+@dataclass
+class Retargeted:
+    local_rot: torch.Tensor  # (F, 24, 3, 3) world-frame root, float64
+    trans: torch.Tensor  # (F, 3) metres, world
+    skeleton: Skeleton
+    joint_valid: torch.Tensor  # (24,) bool
+    source_joints: torch.Tensor  # (F, 24, 3) anchor positions from the source FK, metres, world
+    map_name: str
+
+
+def _frame_from(v1: torch.Tensor, v2: torch.Tensor) -> torch.Tensor:
+    """Orthonormal frame (columns) with first axis along v1, second in the v1-v2 plane."""
+    e1 = v1 / v1.norm()
+    e2 = v2 - (v2 @ e1) * e1
+    if e2.norm() < 1e-6:
+        raise ValueError("degenerate reference directions")
+    e2 = e2 / e2.norm()
+    return torch.stack([e1, e2, torch.linalg.cross(e1, e2)], dim=-1)
+
+
+def retarget(
+    names: list[str],
+    glob_rot: torch.Tensor,
+    glob_pos: torch.Tensor,
+    *,
+    joint_map: str | None = None,
+    scale: float = 0.01,
+    up: str = "y",
+    where: str = "<bvh>",
+    ref_frame: int = 0,
+) -> Retargeted:
+    """Map a source skeleton's global rotations (F, J, 3, 3) and positions (F, J, 3) onto SMPL-24.
+
+    ``scale`` converts the source unit to metres (0.01 for centimetres); ``up`` is the source's
+    up axis ("y" or "z"). Returns SMPL-24 local rotations, pelvis translation, the subject's rest
+    offsets (metres) and which joints the source really has.
+    """
+    names = [strip_namespace(n) for n in names]
+    key = joint_map or detect_joint_map(names, where)
+    mp = JOINT_MAPS[key]
+    C = UP_TO_Y[up].to(glob_rot)
+    R_src = C @ glob_rot
+    P_src = scale * (glob_pos @ C.T)
+    F = R_src.shape[0]
+    idx = {n: i for i, n in enumerate(names)}
+
+    drivers = torch.zeros(NUM_JOINTS, dtype=torch.long)
+    pos = torch.zeros(F, NUM_JOINTS, 3, dtype=R_src.dtype)
+    valid = torch.ones(NUM_JOINTS, dtype=torch.bool)
+    for j, jn in enumerate(JOINT_NAMES):
+        a = mp[jn]
+        if a is None:
+            valid[j] = False
+            drivers[j] = -1
+        elif isinstance(a, str):
+            drivers[j] = idx[a]
+            pos[:, j] = P_src[:, idx[a]]
+        else:
+            drivers[j] = idx[a[0]]
+            pos[:, j] = (1 - a[2]) * P_src[:, idx[a[0]]] + a[2] * P_src[:, idx[a[1]]]
+    # A joint the source lacks inherits its parent's driver (it moves rigidly with the parent).
+    for j in range(NUM_JOINTS):
+        if drivers[j] < 0:
+            drivers[j] = drivers[PARENTS[j]]
+
+    tmpl = torch.tensor(SMPL_NEUTRAL_OFFSETS, dtype=R_src.dtype)
+    kids = children_of()
+    main_child = {j: (kids[j][0] if kids[j] else None) for j in range(NUM_JOINTS)}
+    main_child[0], main_child[9] = 3, 12  # pelvis -> spine1, spine3 -> neck
+
+    r = ref_frame
+    lateral = pos[r, JOINT_INDEX["left_hip"]] - pos[r, JOINT_INDEX["right_hip"]]
+    lateral = lateral - lateral[1] * torch.tensor([0.0, 1, 0], dtype=R_src.dtype)
+    up_w = torch.tensor([0.0, 1, 0], dtype=R_src.dtype)
+    forward = torch.linalg.cross(lateral, up_w)
+    if forward.norm() < 1e-6:
+        raise InputError(where, "cannot find the body's facing in the reference frame")
+    forward, lateral = forward / forward.norm(), lateral / lateral.norm()
+    ez, ex = torch.tensor([0.0, 0, 1], dtype=R_src.dtype), torch.tensor([1.0, 0, 0], dtype=R_src.dtype)
+
+    T = torch.zeros(NUM_JOINTS, 3, 3, dtype=R_src.dtype)
+    for j in range(NUM_JOINTS):
+        c = main_child[j]
+        if c is not None and valid[c]:
+            w1, c1 = pos[r, c] - pos[r, j], tmpl[c]
+        else:
+            w1, c1 = pos[r, j] - pos[r, PARENTS[j]], tmpl[j]
+        if w1.norm() < 1e-4:  # zero-length source bone: use the parent's bone
+            w1, c1 = pos[r, j] - pos[r, PARENTS[j]], tmpl[j]
+        c1 = c1 / c1.norm()
+        w2, c2 = (lateral, ex) if abs(float(c1[2])) > 0.7 else (forward, ez)
+        Rb = R_src[r, drivers[j]]
+        F_src = _frame_from(Rb.T @ w1, Rb.T @ w2)
+        F_can = _frame_from(c1, c2)
+        T[j] = F_can @ F_src.T
+
+    R_smpl = R_src[:, drivers] @ T.transpose(-1, -2)[None]
+    offsets = torch.zeros(NUM_JOINTS, 3, dtype=R_src.dtype)
+    for j in range(1, NUM_JOINTS):
+        p = PARENTS[j]
+        if valid[j]:
+            offsets[j] = R_smpl[r, p].T @ (pos[r, j] - pos[r, p])
+        else:
+            # Scale the template offset to the subject by its parent bone's length.
+            ratio = offsets[p].norm() / tmpl[p].norm().clamp_min(1e-6)
+            offsets[j] = tmpl[j] * ratio
+            pos[:, j] = pos[:, p] + (R_smpl[:, p] @ offsets[j])
+    return Retargeted(
+        local_rot=global_to_local(R_smpl),
+        trans=pos[:, 0].clone(),
+        skeleton=Skeleton(offsets.float()),
+        joint_valid=valid,
+        source_joints=pos,
+        map_name=key,
+    )

@@ -1,0 +1,1 @@
+"""Motion sequences, Recordings (the stable capture input format), windows and shards."""

@@ -1,0 +1,75 @@
+"""BVH file -> :class:`MotionSequence` on SMPL-24 at 60 fps (units and up axis detected)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from diffcap.body.retarget import JOINT_MAPS, detect_joint_map, retarget, strip_namespace
+from diffcap.data.motion import TARGET_FPS, MotionSequence
+from diffcap.io.bvh import read_bvh
+from diffcap.io.errors import InputError
+
+UNIT_TO_METRES = {"m": 1.0, "cm": 0.01, "mm": 0.001, "inch": 0.0254}
+
+
+def detect_up_and_unit(names: list[str], glob_pos: torch.Tensor, map_name: str) -> tuple[str, float]:
+    """Up axis ("y"/"z") from head-above-ankles, unit from the body's height (assumes an adult)."""
+    mp = JOINT_MAPS[map_name]
+    idx = {strip_namespace(n): i for i, n in enumerate(names)}
+
+    def at(j: str) -> torch.Tensor:
+        a = mp[j]
+        return glob_pos[:, idx[a if isinstance(a, str) else a[0]]]
+
+    v = (at("head") - 0.5 * (at("left_ankle") + at("right_ankle"))).mean(0)
+    axis = int(v.abs().argmax())
+    if axis == 0 or v[axis] < 0:
+        raise ValueError(f"head is not above the ankles along +Y or +Z (mean head-ankle {v.tolist()})")
+    height = float(v[axis])  # roughly 1.3-1.6 m for an adult, head joint to ankle
+    if height > 300:
+        unit = 0.001
+    elif height > 20:
+        unit = 0.01
+    elif height > 10:
+        unit = 0.0254
+    else:
+        unit = 1.0
+    return ("y" if axis == 1 else "z"), unit
+
+
+def load_bvh(
+    path: str | Path,
+    *,
+    joint_map: str | None = None,
+    unit: str = "auto",
+    up: str = "auto",
+    fps: float = TARGET_FPS,
+) -> MotionSequence:
+    """Read a BVH file and retarget it onto SMPL-24 (world Y up, metres), resampled to ``fps``."""
+    bvh = read_bvh(path)
+    glob_rot, glob_pos = bvh.global_transforms()
+    key = joint_map or detect_joint_map(bvh.names, str(path))
+    try:
+        up_d, scale_d = detect_up_and_unit(bvh.names, glob_pos, key)
+        scale = scale_d if unit == "auto" else UNIT_TO_METRES[unit]
+        up_axis = up_d if up == "auto" else up.lower()
+        rt = retarget(
+            bvh.names, glob_rot, glob_pos, joint_map=key, scale=scale, up=up_axis, where=str(path)
+        )
+    except (KeyError, ValueError) as e:
+        if isinstance(e, InputError):
+            raise
+        raise InputError(path, f"cannot retarget onto SMPL-24: {e}") from e
+    seq = MotionSequence(
+        local_rot=rt.local_rot.float(),
+        trans=rt.trans.float(),
+        skeleton=rt.skeleton,
+        fps=1.0 / bvh.frame_time,
+        name=Path(path).stem,
+        joint_valid=rt.joint_valid,
+        meta={"source": str(path), "format": "bvh", "joint_map": key, "unit_scale": scale,
+              "up": up_axis, "source_fps": 1.0 / bvh.frame_time},
+    )
+    return seq.resample(fps)

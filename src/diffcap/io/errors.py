@@ -1,0 +1,14 @@
+"""One error type for bad input files, always naming the file and the problem."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class InputError(ValueError):
+    """A user-supplied file or stream is malformed; the message names where and what."""
+
+    def __init__(self, where: str | Path, problem: str):
+        self.where = str(where)
+        self.problem = problem
+        super().__init__(f"{where}: {problem}")
