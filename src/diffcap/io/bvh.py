@@ -171,6 +171,8 @@ def parse_bvh(text: str, path: str | Path = "<memory>") -> BvhMotion:
 
     lines = motion.strip().split("\n", 2)
     try:
+        if not (lines[0].strip().startswith("Frames:") and lines[1].strip().startswith("Frame Time:")):
+            raise ValueError
         n_frames = int(lines[0].split(":")[1])
         frame_time = float(lines[1].split(":")[1])
     except (IndexError, ValueError) as e:

@@ -1,0 +1,180 @@
+"""The Recording: DiffCap's one capture input format (``.npz``, format version 1).
+
+Real and synthetic recordings share it. 60 fps; world frame Y up, metres, gravity -Y. See
+``docs/recording-format.md`` (and DESIGN.md's stable interface 1) for the key table. Loading
+validates every key and raises one :class:`~diffcap.io.errors.InputError` naming the file, the
+key and the problem; saving is atomic (a temp file renamed into place).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import zipfile
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+
+from diffcap.io.errors import InputError
+
+FORMAT = "diffcap-recording"
+VERSION = 1
+NUM_IMUS = 6
+NUM_KPTS = 33
+IMU_ORDER = ("left_forearm", "right_forearm", "left_lower_leg", "right_lower_leg", "head", "pelvis")
+
+
+@dataclass
+class Recording:
+    """Sensor streams of one take (N frames at ``fps``), optionally with ground truth.
+
+    imu_ori: (N, 6, 3, 3) calibrated bone orientation of each sensor's segment, world frame.
+    imu_acc: (N, 6, 3) free acceleration (gravity removed), world frame, m/s².
+    imu_valid: (N, 6) False where a sensor dropped out (its values are then ignored, may be NaN).
+    kp2d: (N, 33, 3) MediaPipe Pose order: pixel x, pixel y, confidence in [0, 1].
+    K: (3, 3) intrinsics (pixels); image_size: [width, height] pixels.
+    cam_R, cam_t: world -> camera extrinsics, X_cam = cam_R @ X_world + cam_t (metres).
+    gt_*: optional ground truth (SMPL-24 local rotations, world pelvis position, world joints).
+    """
+
+    imu_ori: np.ndarray
+    imu_acc: np.ndarray
+    imu_valid: np.ndarray
+    kp2d: np.ndarray
+    K: np.ndarray
+    image_size: np.ndarray
+    cam_R: np.ndarray
+    cam_t: np.ndarray
+    fps: float = 60.0
+    gt_local_rot: np.ndarray | None = None
+    gt_trans: np.ndarray | None = None
+    gt_joints: np.ndarray | None = None
+    rest_offsets: np.ndarray | None = None
+    joint_valid: np.ndarray | None = None
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.imu_ori.shape[0])
+
+    @property
+    def has_ground_truth(self) -> bool:
+        return self.gt_local_rot is not None and self.gt_trans is not None
+
+    def validate(self, where: str | Path = "<recording>") -> "Recording":
+        """Check shapes, dtypes, finiteness and ranges; raise :class:`InputError` on the first problem."""
+        n = self.num_frames
+        if n == 0:
+            raise InputError(where, "recording has no frames")
+        expect = {
+            "imu_ori": (n, NUM_IMUS, 3, 3),
+            "imu_acc": (n, NUM_IMUS, 3),
+            "imu_valid": (n, NUM_IMUS),
+            "kp2d": (n, NUM_KPTS, 3),
+            "K": (3, 3),
+            "image_size": (2,),
+            "cam_R": (3, 3),
+            "cam_t": (3,),
+            "gt_local_rot": (n, 24, 3, 3),
+            "gt_trans": (n, 3),
+            "gt_joints": (n, 24, 3),
+            "rest_offsets": (24, 3),
+            "joint_valid": (24,),
+        }
+        for key, shape in expect.items():
+            v = getattr(self, key)
+            if v is None:
+                continue
+            if tuple(v.shape) != shape:
+                raise InputError(where, f"key '{key}' has shape {tuple(v.shape)}, expected {shape}")
+            if key in ("imu_valid", "joint_valid"):
+                if v.dtype != np.bool_:
+                    raise InputError(where, f"key '{key}' must be bool, got {v.dtype}")
+                continue
+            if not np.issubdtype(v.dtype, np.number):
+                raise InputError(where, f"key '{key}' must be numeric, got {v.dtype}")
+            if key in ("imu_ori", "imu_acc"):
+                bad = ~np.isfinite(v).reshape(n, NUM_IMUS, -1).all(-1) & self.imu_valid
+                if bad.any():
+                    f, s = np.argwhere(bad)[0]
+                    raise InputError(
+                        where, f"key '{key}' has NaN/inf at frame {f}, sensor {s} "
+                        f"({IMU_ORDER[s]}) where imu_valid is True"
+                    )
+            elif not np.isfinite(v).all():
+                idx = np.argwhere(~np.isfinite(v))[0].tolist()
+                raise InputError(where, f"key '{key}' has NaN/inf at index {idx}")
+        conf = self.kp2d[..., 2]
+        if (conf < 0).any() or (conf > 1).any():
+            raise InputError(where, "key 'kp2d' confidence (channel 2) outside [0, 1]")
+        if not (self.fps > 0 and np.isfinite(self.fps)):
+            raise InputError(where, f"key 'fps' must be positive, got {self.fps}")
+        if (self.image_size <= 0).any():
+            raise InputError(where, f"key 'image_size' must be positive, got {self.image_size}")
+        ori = np.nan_to_num(self.imu_ori[self.imu_valid])
+        if ori.size:
+            err = np.abs(ori @ np.swapaxes(ori, -1, -2) - np.eye(3)).max()
+            if err > 1e-2:
+                raise InputError(where, f"key 'imu_ori' holds non-rotation matrices (|R R^T - I| = {err:.3g})")
+        return self
+
+    # -- file I/O ---------------------------------------------------------------------------
+    def save(self, path: str | Path) -> Path:
+        """Validate, then write atomically (never leaves a half-written file at ``path``)."""
+        path = Path(path)
+        self.validate(path)
+        arrays: dict[str, np.ndarray] = {
+            "format": np.array(FORMAT),
+            "version": np.array(VERSION),
+            "fps": np.array(self.fps, dtype=np.float32),
+            "meta": np.array(json.dumps(self.meta)),
+        }
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name in ("fps", "meta") or v is None:
+                continue
+            if f.name in ("imu_valid", "joint_valid"):
+                arrays[f.name] = v.astype(bool)
+            elif f.name == "image_size":
+                arrays[f.name] = v.astype(np.int64)
+            else:
+                arrays[f.name] = v.astype(np.float32)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".npz.part")
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                np.savez_compressed(fh, **arrays)
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+        return path
+
+    @staticmethod
+    def load(path: str | Path) -> "Recording":
+        path = Path(path)
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                data = {k: z[k] for k in z.files}
+        except FileNotFoundError:
+            raise InputError(path, "file not found") from None
+        except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
+            raise InputError(path, f"not a readable .npz file ({e})") from None
+        if str(data.get("format", "")) != FORMAT:
+            raise InputError(path, f"key 'format' must be {FORMAT!r}, got {data.get('format')!r}")
+        version = int(data.get("version", -1))
+        if version != VERSION:
+            raise InputError(path, f"Recording version {version} is not supported (this is {VERSION})")
+        required = ("imu_ori", "imu_acc", "imu_valid", "kp2d", "K", "image_size", "cam_R", "cam_t")
+        for key in required:
+            if key not in data:
+                raise InputError(path, f"missing key '{key}'")
+        try:
+            meta = json.loads(str(data["meta"])) if "meta" in data else {}
+        except json.JSONDecodeError as e:
+            raise InputError(path, f"key 'meta' is not JSON ({e})") from None
+        kw = {f.name: data[f.name] for f in fields(Recording) if f.name in data and f.name not in ("fps", "meta")}
+        fps = float(data["fps"]) if "fps" in data else 60.0
+        return Recording(fps=fps, meta=meta, **kw).validate(path)

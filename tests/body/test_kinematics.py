@@ -1,0 +1,53 @@
+import torch
+
+from diffcap import geometry as g
+from diffcap.body import (
+    JOINT_INDEX,
+    PARENTS,
+    Skeleton,
+    forward_kinematics,
+    global_to_local,
+    local_to_global,
+)
+
+
+def random_pose(n: int, seed: int = 0) -> torch.Tensor:
+    gen = torch.Generator().manual_seed(seed)
+    return g.axis_angle_to_matrix(0.6 * torch.randn(n, 24, 3, generator=gen))
+
+
+def test_fk_ik_round_trip():
+    local = random_pose(10)
+    glob = local_to_global(local)
+    assert torch.allclose(global_to_local(glob), local, atol=1e-5)
+
+
+def test_fk_matches_parent_chain():
+    sk = Skeleton.smpl_neutral()
+    local = random_pose(4, 1)
+    root = torch.randn(4, 3)
+    glob, joints = forward_kinematics(local, sk.offsets, root)
+    assert torch.allclose(joints[:, 0], root)
+    for j in range(1, 24):
+        p = PARENTS[j]
+        expect = joints[:, p] + (glob[:, p] @ sk.offsets[j, :, None])[..., 0]
+        assert torch.allclose(joints[:, j], expect, atol=1e-5)
+    assert torch.allclose(glob, local_to_global(local), atol=1e-6)
+
+
+def test_rest_pose_is_t_pose_in_world_convention():
+    joints = Skeleton.smpl_neutral().rest_joints()
+    assert joints[JOINT_INDEX["head"], 1] > 0.5  # head up (+Y)
+    assert joints[JOINT_INDEX["left_wrist"], 0] > 0.6  # left arm along +X
+    assert joints[JOINT_INDEX["right_wrist"], 0] < -0.6
+    assert joints[JOINT_INDEX["left_ankle"], 1] < -0.8
+    assert joints[JOINT_INDEX["left_foot"], 2] > joints[JOINT_INDEX["left_ankle"], 2]  # toes +Z
+
+
+def test_root_rotation_turns_whole_body():
+    sk = Skeleton.smpl_neutral()
+    local = torch.eye(3).repeat(1, 24, 1, 1)
+    local[0, 0] = g.axis_rotation("Y", torch.tensor(torch.pi / 2))
+    _, joints = forward_kinematics(local, sk.offsets)
+    # Turning 90 deg about +Y takes the left arm (+X) to -Z.
+    assert joints[0, JOINT_INDEX["left_wrist"], 2] < -0.6
