@@ -1,0 +1,3 @@
+from diffcap.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,157 @@
+"""Dataset folder -> training shards, in parallel, resumable, with progress and throughput.
+
+One shard per source sequence (``<stem>.npz``, or ``<stem>_<n>.npz``), holding ``variants``
+synthetic captures of it (each its own camera and capture condition), as model features.
+A shard that exists is skipped (resume); a shard is written atomically; a bad source file is
+reported by name and reason in ``errors.txt`` and the rest carry on.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import multiprocessing as mp
+import os
+import tempfile
+import time
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from diffcap.data.features import recording_features
+from diffcap.data.synthesize import synthesize_recording
+from diffcap.io.errors import InputError
+from diffcap.sensors.imu import ImuNoiseModel
+
+SUFFIX = {"bvh": (".bvh",), "amass": (".npz",), "aistpp": (".pkl",), "3dpw": (".pkl",),
+          "totalcapture": (".pkl",)}  # fmt: skip
+#: Condition mix of the training data: mostly a camera that sees, plus the failure cases.
+DEFAULT_MIX = (("clean", 0.4), ("noisy", 0.15), ("occluded", 0.25), ("out-of-view", 0.2))
+
+
+@dataclass(frozen=True)
+class PreprocessConfig:
+    data: str
+    format: str
+    out: str
+    variants: int = 2
+    seed: int = 0
+    workers: int = 2
+    imu_noise: bool = True
+
+
+def list_sources(data: str | Path, fmt: str) -> list[Path]:
+    root = Path(data)
+    if root.is_file():
+        return [root]
+    if not root.is_dir():
+        raise InputError(root, "no such file or directory")
+    return sorted(p for p in root.rglob("*") if p.suffix.lower() in SUFFIX[fmt] and p.is_file())
+
+
+def load_sequences(path: Path, fmt: str):
+    """Yield (output stem, MotionSequence) for each sequence in one source file."""
+    if fmt == "bvh":
+        from diffcap.io.bvh_motion import load_bvh
+
+        yield path.stem, load_bvh(path)
+        return
+    from diffcap.io.smpl_datasets import load_motion_files
+
+    seqs = list(load_motion_files(path, fmt))
+    for n, (_, seq) in enumerate(seqs):
+        yield (path.stem if len(seqs) == 1 else f"{path.stem}_{n}"), seq
+
+
+def _save_npz_atomic(path: Path, arrays: dict) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".part")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            np.savez(fh, **arrays)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def _pick_condition(rng: np.random.Generator) -> str:
+    names, p = zip(*DEFAULT_MIX)
+    return str(rng.choice(names, p=np.array(p) / sum(p)))
+
+
+def process_file(cfg: PreprocessConfig, path: Path) -> tuple[str, int, str | None]:
+    """Returns (source, frames written, error or None)."""
+    torch.set_num_threads(1)
+    out = Path(cfg.out)
+    frames = 0
+    try:
+        for stem, seq in load_sequences(path, cfg.format):
+            dest = out / f"{stem}.npz"
+            if dest.exists():
+                continue
+            file_seed = zlib.crc32(stem.encode()) ^ cfg.seed
+            rng = np.random.default_rng(file_seed)
+            arrays: dict[str, np.ndarray] = {}
+            conds = []
+            for v in range(cfg.variants):
+                cond = _pick_condition(rng)
+                noise = ImuNoiseModel() if cfg.imu_noise else None
+                rec = synthesize_recording(seq, cond, seed=file_seed * 31 + v, imu_noise=noise)
+                f = recording_features(rec)
+                arrays[f"imu_{v}"] = f.imu.numpy()
+                arrays[f"kp_{v}"] = f.kp.numpy()
+                conds.append(cond)
+                if v == 0:
+                    arrays["joints_root"] = f.joints_root.numpy()
+                    arrays["rot6d_root"] = f.rot6d_root.numpy()
+                    arrays["gt_local_rot"] = rec.gt_local_rot
+                    arrays["rest_offsets"] = rec.rest_offsets
+            arrays["meta"] = np.array(json.dumps({"source": str(path), "name": stem,
+                                                  "conditions": conds, "frames": len(seq)}))
+            _save_npz_atomic(dest, arrays)
+            frames += len(seq) * cfg.variants
+    except (InputError, ValueError, KeyError, OSError) as e:
+        return str(path), frames, str(e) if isinstance(e, InputError) else f"{path}: {e}"
+    return str(path), frames, None
+
+
+def _work(args):
+    return process_file(*args)
+
+
+def preprocess(cfg: PreprocessConfig) -> dict:
+    """Run over every source file; returns a summary with the frames-per-second figure."""
+    sources = list_sources(cfg.data, cfg.format)
+    if not sources:
+        raise InputError(cfg.data, f"no {cfg.format} files found")
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    frames, errors = 0, []
+    jobs = [(cfg, p) for p in sources]
+    bar = tqdm(total=len(jobs), unit="file", desc="preprocess", dynamic_ncols=True)
+    with contextlib.ExitStack() as stack:
+        if cfg.workers > 1:
+            pool = stack.enter_context(mp.get_context("spawn").Pool(cfg.workers))
+            results = pool.imap_unordered(_work, jobs, chunksize=4)
+        else:
+            results = map(_work, jobs)
+        for _src, n, err in results:
+            frames += n
+            if err:
+                errors.append(err)
+                tqdm.write(f"skipped {err}")
+            bar.update(1)
+            bar.set_postfix(fps=f"{frames / (time.perf_counter() - t0):.0f}")
+    bar.close()
+    dt = time.perf_counter() - t0
+    if errors:
+        (out / "errors.txt").write_text("\n".join(errors) + "\n")
+    summary = {"files": len(sources), "errors": len(errors), "frames_written": frames,
+               "seconds": round(dt, 1), "frames_per_second": round(frames / max(dt, 1e-9), 1)}
+    (out / "preprocess.json").write_text(json.dumps(summary, indent=2))
+    return summary

@@ -1,0 +1,180 @@
+"""DDIM sampling (Song et al. 2021) for a network that predicts the clean sample ``x_0``.
+
+With ``tau_1 > ... > tau_K`` the visited timesteps, ``abar`` the schedule's cumulative alphas,
+``t = tau_k`` and ``abar_prev = abar[tau_{k+1}]`` (``1`` after the last step), one step is
+
+    eps_hat = (x_t - sqrt(abar_t) x0_hat) / sqrt(1 - abar_t)
+    sigma   = eta * sqrt((1 - abar_prev) / (1 - abar_t)) * sqrt(1 - abar_t / abar_prev)
+    x_prev  = sqrt(abar_prev) x0_hat + sqrt(1 - abar_prev - sigma^2) eps_hat + sigma z,
+
+which, substituting ``eps_hat``, is ``x_prev = a_k x0_hat + b_k x_t + sigma_k z`` with
+
+    b_k = sqrt(1 - abar_prev - sigma^2) / sqrt(1 - abar_t),   a_k = sqrt(abar_prev) - b_k sqrt(abar_t).
+
+``a_k``, ``b_k`` and ``sigma_k`` are computed once in float64 when the sampler is built. Because
+the last step lands on ``abar_prev = 1`` (diffusers' ``set_alpha_to_one=True``; guided
+diffusion's respaced ``alphas_cumprod_prev[0] = 1``) the sampler returns the network's last
+``x0_hat`` unchanged.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from jaxtyping import Float, Int
+from torch import Tensor
+
+from diffcap.diffusion.schedule import NoiseSchedule, cosine_schedule
+
+__all__ = ["Spacing", "SamplerConfig", "DdimSampler", "ddim_timesteps", "DenoiseFn"]
+
+Spacing = Literal["official", "trailing"]
+
+#: ``denoise_fn(x_t, t) -> x0_hat`` with ``t`` a ``(batch,)`` int64 tensor of one timestep.
+DenoiseFn = Callable[[Tensor, Tensor], Tensor]
+
+
+@dataclass(frozen=True)
+class SamplerConfig:
+    """Diffusion settings shared by training (``num_train_timesteps``) and DDIM inference."""
+
+    num_train_timesteps: int = 1000
+    """``T``: the number of noise levels of the cosine schedule used in training."""
+    num_steps: int = 5
+    """``K``: DDIM steps at inference (the paper uses 5)."""
+    spacing: Spacing = "official"
+    """``"official"``: guided diffusion's ``ddimK`` respacing, ``{800, 600, 400, 200, 0}`` for K=5;
+    ``"trailing"``: ``{999, 799, 599, 399, 199}``, which starts from a truly noisy level."""
+    eta: float = 0.0
+    """DDIM stochasticity: 0 is deterministic (the paper), 1 is DDPM-like ancestral noise."""
+
+    def __post_init__(self) -> None:
+        if self.spacing not in ("official", "trailing"):
+            raise ValueError(f"spacing must be 'official' or 'trailing', got {self.spacing!r}")
+        if self.eta < 0.0:
+            raise ValueError(f"eta must be >= 0, got {self.eta}")
+        ddim_timesteps(self.num_steps, self.num_train_timesteps, self.spacing)
+
+
+def ddim_timesteps(
+    num_steps: int = 5, num_train_timesteps: int = 1000, spacing: Spacing = "official"
+) -> tuple[int, ...]:
+    """The timesteps DDIM visits, noisiest first.
+
+    ``"official"`` reproduces guided diffusion's ``space_timesteps(T, "ddimK")`` used by the
+    authors (through MDM): the smallest stride ``s`` with ``len(range(0, T, s)) == K``; for ``K``
+    dividing ``T`` this equals diffusers' ``"leading"`` spacing. ``"trailing"`` is diffusers'
+    ``round(arange(T, 0, -T/K)) - 1``.
+    """
+    if not 1 <= num_steps <= num_train_timesteps:
+        raise ValueError(f"num_steps must be in 1..{num_train_timesteps}, got {num_steps}")
+    if spacing == "official":
+        for stride in range(1, num_train_timesteps + 1):
+            steps = range(0, num_train_timesteps, stride)
+            if len(steps) == num_steps:
+                return tuple(reversed(steps))
+        raise ValueError(f"no integer stride gives {num_steps} of {num_train_timesteps} steps")
+    if spacing == "trailing":
+        ratio = num_train_timesteps / num_steps
+        return tuple(round(num_train_timesteps - k * ratio) - 1 for k in range(num_steps))
+    raise ValueError(f"spacing must be 'official' or 'trailing', got {spacing!r}")
+
+
+class DdimSampler:
+    """Deterministic (``eta = 0``) or stochastic DDIM over precomputed per-step coefficients."""
+
+    timesteps: Int[Tensor, " K"]
+    """Visited timesteps, noisiest first."""
+    coef_x0: Float[Tensor, " K"]
+    """``a_k``: weight of ``x0_hat`` in ``x_prev`` (float64)."""
+    coef_xt: Float[Tensor, " K"]
+    """``b_k``: weight of ``x_t`` in ``x_prev`` (float64)."""
+    sigma: Float[Tensor, " K"]
+    """``sigma_k``: standard deviation of the fresh noise added at step ``k`` (float64)."""
+
+    def __init__(self, schedule: NoiseSchedule, timesteps: Sequence[int], eta: float = 0.0):
+        steps = [int(t) for t in timesteps]
+        if not steps or any(a <= b for a, b in zip(steps, steps[1:], strict=False)):
+            raise ValueError(f"timesteps must be non-empty and strictly decreasing, got {steps}")
+        if steps[0] >= schedule.num_timesteps or steps[-1] < 0:
+            raise ValueError(f"timesteps must lie in 0..{schedule.num_timesteps - 1}")
+        if eta < 0.0:
+            raise ValueError(f"eta must be >= 0, got {eta}")
+        self.eta = float(eta)
+        self.timesteps = torch.tensor(steps, dtype=torch.long)
+        abar = schedule.alphas_cumprod.to(torch.float64)[self.timesteps]
+        abar_prev = torch.cat([abar[1:], abar.new_ones(1)])
+        sigma = eta * ((1 - abar_prev) / (1 - abar) * (1 - abar / abar_prev)).clamp_min(0).sqrt()
+        self.coef_xt = (1 - abar_prev - sigma**2).clamp_min(0).sqrt() / (1 - abar).sqrt()
+        self.coef_x0 = abar_prev.sqrt() - self.coef_xt * abar.sqrt()
+        self.sigma = sigma
+        # Python floats for the loop: a scalar-times-tensor is the cheapest per-step arithmetic.
+        self._steps = tuple(
+            zip(steps, self.coef_x0.tolist(), self.coef_xt.tolist(), sigma.tolist(), strict=True)
+        )
+
+    @classmethod
+    def from_config(cls, config: SamplerConfig) -> DdimSampler:
+        """The sampler over the cosine schedule that ``config`` describes."""
+        schedule = cosine_schedule(config.num_train_timesteps)
+        steps = ddim_timesteps(config.num_steps, config.num_train_timesteps, config.spacing)
+        return cls(schedule, steps, eta=config.eta)
+
+    @property
+    def num_steps(self) -> int:
+        """``K``, the number of network evaluations per sample."""
+        return len(self._steps)
+
+    def step(
+        self,
+        k: int,
+        x_t: Float[Tensor, "*shape"],
+        x0_hat: Float[Tensor, "*shape"],
+        noise: Float[Tensor, "*shape"] | None = None,
+    ) -> Float[Tensor, "*shape"]:
+        """Step ``k`` (0-based) from ``x_{tau_k}`` to ``x_{tau_{k+1}}`` given the prediction.
+
+        ``noise`` is the standard normal ``z``; it is required when ``sigma_k > 0``.
+        """
+        _, a, b, s = self._steps[k]
+        x_prev = a * x0_hat + b * x_t
+        if s > 0.0:
+            if noise is None:
+                raise ValueError(f"step {k} has sigma {s:.3g} > 0 and needs noise")
+            x_prev = x_prev + s * noise
+        return x_prev
+
+    def sample(
+        self,
+        denoise_fn: DenoiseFn,
+        shape: Sequence[int],
+        generator: torch.Generator | None = None,
+        x_T: Tensor | None = None,
+        device: torch.device | str | None = None,
+        dtype: torch.dtype = torch.float32,
+    ) -> Tensor:
+        """Run the ``K`` DDIM steps from ``x_T`` (standard normal unless given) to ``x_0``.
+
+        ``shape`` starts with the batch size; ``denoise_fn`` gets ``x_t`` and a ``(batch,)``
+        int64 timestep tensor. With the official spacing ``x_T`` is pure noise even though the
+        first visited level is ``t = 800`` (``abar ~ 0.1``), as in the authors' sampler.
+        ``generator`` draws ``x_T`` and, when ``eta > 0``, the per-step noise.
+        """
+        if x_T is None:
+            x = torch.randn(tuple(shape), generator=generator, device=device, dtype=dtype)
+        else:
+            if tuple(x_T.shape) != tuple(shape):
+                raise ValueError(f"x_T has shape {tuple(x_T.shape)}, expected {tuple(shape)}")
+            x = x_T
+        batch = x.shape[0]
+        for k, (t, _, _, s) in enumerate(self._steps):
+            t_batch = torch.full((batch,), t, dtype=torch.long, device=x.device)
+            x0_hat = denoise_fn(x, t_batch)
+            noise = None
+            if s > 0.0:
+                noise = torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
+            x = self.step(k, x, x0_hat, noise)
+        return x

@@ -1,0 +1,126 @@
+"""The two-stage model (JDM then PDM) with its normalisation, and one-window sampling.
+
+:class:`TwoStageModel` holds both denoisers and the :class:`~diffcap.models.config.NormStats` of
+its config as non-persistent buffers (they are saved in ``config.json``, not in the weights), so
+``model.to(device)`` moves everything. :func:`sample_window` is the inference of one window:
+z-score the inputs, DDIM-sample the JDM, feed its normalised joints to the PDM, DDIM-sample the
+PDM, and undo the z-scoring of both outputs. The PDM sees the JDM joints in normalised units, as
+training must feed them too.
+"""
+
+from __future__ import annotations
+
+import torch
+from jaxtyping import Bool, Float
+from torch import Tensor, nn
+
+from diffcap.diffusion.ddim import DdimSampler
+from diffcap.models.config import (
+    IMU_DIM,
+    JOINT_DIM,
+    KPT_CHANNELS,
+    NUM_KPTS,
+    NUM_POS_JOINTS,
+    NUM_ROT_JOINTS,
+    ROT_DIM,
+    ModelConfig,
+)
+from diffcap.models.denoiser import JointDiffusionModel, PoseDiffusionModel
+
+__all__ = ["TwoStageModel", "sample_window"]
+
+
+class TwoStageModel(nn.Module):
+    """JDM + PDM built from a :class:`ModelConfig`, with (de)normalisation helpers.
+
+    There is no ``forward``: training calls ``model.jdm`` and ``model.pdm`` directly, inference
+    calls :func:`sample_window`.
+    """
+
+    imu_mean: Tensor
+    imu_std: Tensor
+    kp_mean: Tensor
+    kp_std: Tensor
+    joints_mean: Tensor
+    joints_std: Tensor
+    rot6d_mean: Tensor
+    rot6d_std: Tensor
+
+    def __init__(self, config: ModelConfig):
+        super().__init__()
+        self.config = config
+        self.jdm = JointDiffusionModel(config.jdm)
+        self.pdm = PoseDiffusionModel(config.pdm)
+        for name in ("imu", "kp", "joints", "rot6d"):
+            for kind in ("mean", "std"):
+                key = f"{name}_{kind}"
+                self.register_buffer(key, getattr(config.stats, key).clone(), persistent=False)
+
+    def norm_imu(self, imu: Float[Tensor, "*batch 72"]) -> Float[Tensor, "*batch 72"]:
+        """Z-score pelvis-relative IMU features."""
+        return (imu - self.imu_mean) / self.imu_std
+
+    def norm_kp(self, kp: Float[Tensor, "*batch kpts 3"]) -> Float[Tensor, "*batch kpts 3"]:
+        """Z-score preprocessed keypoints (u, v on the Z = 1 plane, root-relative; confidence)."""
+        return (kp - self.kp_mean) / self.kp_std
+
+    def norm_joints(self, joints: Float[Tensor, "*batch 23 3"]) -> Float[Tensor, "*batch 69"]:
+        """Z-score root-frame joint positions (metres) and flatten them to the JDM layout."""
+        return ((joints - self.joints_mean) / self.joints_std).flatten(-2)
+
+    def denorm_joints(self, x: Float[Tensor, "*batch 69"]) -> Float[Tensor, "*batch 23 3"]:
+        """Inverse of :meth:`norm_joints`: root-frame joint positions in metres."""
+        return x.unflatten(-1, (NUM_POS_JOINTS, 3)) * self.joints_std + self.joints_mean
+
+    def norm_rot6d(self, rot6d: Float[Tensor, "*batch 24 6"]) -> Float[Tensor, "*batch 144"]:
+        """Z-score root-frame 6D global rotations and flatten them to the PDM layout."""
+        return ((rot6d - self.rot6d_mean) / self.rot6d_std).flatten(-2)
+
+    def denorm_rot6d(self, x: Float[Tensor, "*batch 144"]) -> Float[Tensor, "*batch 24 6"]:
+        """Inverse of :meth:`norm_rot6d` (not re-orthogonalised: use ``sixd_to_matrix``)."""
+        return x.unflatten(-1, (NUM_ROT_JOINTS, 6)) * self.rot6d_std + self.rot6d_mean
+
+
+@torch.no_grad()
+def sample_window(
+    model: TwoStageModel,
+    imu: Float[Tensor, "batch time 72"],
+    kp: Float[Tensor, "batch time kpts 3"],
+    cond_mask: Bool[Tensor, " batch"] | None = None,
+    sampler: DdimSampler | None = None,
+    generator: torch.Generator | None = None,
+) -> tuple[Float[Tensor, "batch time 23 3"], Float[Tensor, "batch time 24 6"]]:
+    """Joints and rotations of one window (``time <= window``) by JDM then PDM DDIM sampling.
+
+    Inputs are un-normalised: ``imu`` pelvis-relative (54 orientation entries, then 18
+    accelerations), ``kp`` preprocessed keypoints. ``cond_mask[b]`` False ignores sample ``b``'s
+    keypoints (``None`` keeps all). ``sampler`` defaults to the model config's; ``generator``
+    draws the initial noise of both stages. Returns root-frame joint positions (metres, pelvis
+    removed) and root-frame 6D global rotations. Put the model in ``eval()`` mode first.
+    """
+    batch, time = imu.shape[:2]
+    if tuple(imu.shape) != (batch, time, IMU_DIM):
+        raise ValueError(f"imu must have shape (batch, time, {IMU_DIM}), got {tuple(imu.shape)}")
+    if tuple(kp.shape) != (batch, time, NUM_KPTS, KPT_CHANNELS):
+        raise ValueError(
+            f"kp must have shape {(batch, time, NUM_KPTS, KPT_CHANNELS)}, got {tuple(kp.shape)}"
+        )
+    if sampler is None:
+        sampler = DdimSampler.from_config(model.config.sampler)
+    imu_n = model.norm_imu(imu)
+    kp_emb = model.jdm.encode_keypoints(model.norm_kp(kp), cond_mask)
+
+    def jdm_fn(x_t: Tensor, t: Tensor) -> Tensor:
+        return model.jdm.denoise(x_t, t, imu_n, kp_emb)
+
+    joints_n = sampler.sample(
+        jdm_fn, (batch, time, JOINT_DIM), generator, device=imu.device, dtype=imu.dtype
+    )
+
+    def pdm_fn(x_t: Tensor, t: Tensor) -> Tensor:
+        return model.pdm(x_t, t, joints_n, imu_n)
+
+    rot_n = sampler.sample(
+        pdm_fn, (batch, time, ROT_DIM), generator, device=imu.device, dtype=imu.dtype
+    )
+    return model.denorm_joints(joints_n), model.denorm_rot6d(rot_n)
