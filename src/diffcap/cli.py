@@ -46,6 +46,72 @@ def _cmd_preprocess(a: argparse.Namespace) -> int:
     return 0 if s["errors"] < s["files"] else 1
 
 
+def _load_model(checkpoint: str | None):
+    from diffcap.models.checkpoint import load_checkpoint
+    from diffcap.models.shipped import shipped_checkpoint
+
+    path = checkpoint or shipped_checkpoint()
+    try:
+        return load_checkpoint(path), str(path)
+    except (ValueError, OSError) as e:
+        raise InputError(path, f"cannot load checkpoint: {e}") from None
+
+
+def _cmd_train(a: argparse.Namespace) -> int:
+    from diffcap.train.loop import TrainConfig, Trainer
+
+    cfg = TrainConfig(shards=a.shards, out=a.out, preset=a.preset, jdm_steps=a.jdm_steps,
+                      pdm_steps=a.pdm_steps, batch=a.batch, lr=a.lr, exclude=a.exclude,
+                      seed=a.seed, save_every=a.save_every, device=a.device, threads=a.threads)
+    Trainer(cfg).run()
+    print(f"checkpoint: {a.out}")
+    return 0
+
+
+def _cmd_eval(a: argparse.Namespace) -> int:
+    from diffcap.eval.run import evaluate, iter_recordings, iter_synthesized
+
+    model, ckpt = _load_model(a.checkpoint)
+    if a.inputs:
+        recs = iter_recordings(a.inputs)
+    elif a.data and a.format:
+        recs = iter_synthesized(a.data, a.format, a.condition, a.seed)
+    else:
+        raise InputError("eval", "give --inputs, or --data with --format (and --condition)")
+    res = evaluate(model, recs, a.method, stride=a.stride, seed=a.seed)
+    res["checkpoint"] = ckpt
+    Path(a.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(a.json).write_text(json.dumps(res, indent=2))
+    print(f"{res['method']}: {res['sequences']} sequences, {res['frames']} frames, "
+          f"MPJPE {res['mpjpe_mm']:.1f} mm, PA-MPJPE {res['pa_mpjpe_mm']:.1f} mm, "
+          f"JDM {res['jdm_mpjpe_mm']:.1f} mm, jitter {res['jitter']:.2f} km/s^3 -> {a.json}")
+    return 0
+
+
+def _cmd_capture(a: argparse.Namespace) -> int:
+    from diffcap.data.recording import Recording
+    from diffcap.inference.offline import capture
+    from diffcap.inference.output import save_capture
+
+    model, ckpt = _load_model(a.checkpoint)
+    rec = Recording.load(a.inputs)
+    cap = capture(model, rec, a.method, stride=a.stride, seed=a.seed)
+    meta = {"model": ckpt, "method": a.method, "stride": a.stride, "source": a.inputs}
+    out = Path(a.out)
+    if out.suffix.lower() != ".npz":
+        raise InputError(out, "output must end in .npz")
+    save_capture(cap, out, meta)
+    print(f"captured {rec.num_frames} frames -> {out}")
+    return 0
+
+
+def _cmd_demo(a: argparse.Namespace) -> int:
+    from diffcap.demo import run_demo
+
+    run_demo(a.out, checkpoint=a.checkpoint, seconds=a.seconds, seed=a.seed)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="diffcap", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -70,6 +136,53 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--workers", type=int, default=2, help="parallel processes")
     s.add_argument("--no-imu-noise", action="store_true", help="ideal IMUs (no noise model)")
     s.set_defaults(fn=_cmd_preprocess)
+
+    s = sub.add_parser("train", help="train the JDM, then the PDM on the JDM's estimates",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    s.add_argument("--shards", required=True, help="folder written by diffcap preprocess")
+    s.add_argument("--out", required=True, help="checkpoint folder (resumes if it holds train_state.pt)")
+    s.add_argument("--preset", default="small", choices=("paper", "small", "tiny"))
+    s.add_argument("--jdm-steps", type=int, default=20000)
+    s.add_argument("--pdm-steps", type=int, default=20000)
+    s.add_argument("--batch", type=int, default=64, help="windows of 60 frames per step")
+    s.add_argument("--lr", type=float, default=1e-4, help="AdamW learning rate")
+    s.add_argument("--exclude", default=None, help="regex of shard names to hold out")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--save-every", type=int, default=1000, help="steps between checkpoints")
+    s.add_argument("--device", default="auto", help="auto | cpu | cuda[:N]")
+    s.add_argument("--threads", type=int, default=0, help="CPU threads (0: torch default)")
+    s.set_defaults(fn=_cmd_train)
+
+    s = sub.add_parser("eval", help="metrics of a method on Recordings with ground truth",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    s.add_argument("--checkpoint", default=None, help="checkpoint folder (default: the shipped model)")
+    s.add_argument("--inputs", default=None, help="a Recording .npz or a folder of them")
+    s.add_argument("--data", default=None, help="or: a dataset file/folder, synthesised on the fly")
+    s.add_argument("--format", default=None, choices=FORMATS)
+    s.add_argument("--condition", default="clean", help=CONDITION_HELP)
+    s.add_argument("--method", default="diffcap", choices=("diffcap", "diffcap-no-camera"))
+    s.add_argument("--stride", type=int, default=30, help="sliding-window step, frames")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--json", required=True, help="output JSON")
+    s.set_defaults(fn=_cmd_eval)
+
+    s = sub.add_parser("capture", help="capture a Recording with the model",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    s.add_argument("--inputs", required=True, help="a Recording .npz")
+    s.add_argument("--checkpoint", default=None, help="checkpoint folder (default: the shipped model)")
+    s.add_argument("--method", default="diffcap", choices=("diffcap", "diffcap-no-camera"))
+    s.add_argument("--stride", type=int, default=30, help="sliding-window step, frames")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--out", required=True, help="output .npz (diffcap-capture format)")
+    s.set_defaults(fn=_cmd_capture)
+
+    s = sub.add_parser("demo", help="the main job: capture a generated motion with the shipped model",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    s.add_argument("--out", default="demo_out", help="output folder")
+    s.add_argument("--checkpoint", default=None, help="checkpoint folder (default: the shipped model)")
+    s.add_argument("--seconds", type=float, default=12.0, help="length of the generated motion")
+    s.add_argument("--seed", type=int, default=0)
+    s.set_defaults(fn=_cmd_demo)
     return p
 
 

@@ -9,13 +9,17 @@ With ``tau_1 > ... > tau_K`` the visited timesteps, ``abar`` the schedule's cumu
 
 which, substituting ``eps_hat``, is ``x_prev = a_k x0_hat + b_k x_t + sigma_k z`` with
 
-    b_k = sqrt(1 - abar_prev - sigma^2) / sqrt(1 - abar_t),   a_k = sqrt(abar_prev) - b_k sqrt(abar_t).
+    b_k = sqrt(1 - abar_prev - sigma^2) / sqrt(1 - abar_t)
+    a_k = sqrt(abar_prev) - b_k sqrt(abar_t).
 
 ``a_k``, ``b_k`` and ``sigma_k`` are computed once in float64 when the sampler is built. Because
 the last step lands on ``abar_prev = 1`` (diffusers' ``set_alpha_to_one=True``; guided
 diffusion's respaced ``alphas_cumprod_prev[0] = 1``) the sampler returns the network's last
 ``x0_hat`` unchanged.
 """
+
+# jaxtyping shape strings are not forward references.
+# ruff: noqa: F722
 
 from __future__ import annotations
 

@@ -10,6 +10,9 @@ of the first ``t + 1`` alphas (the guided-diffusion / diffusers convention). The
 tensors in float64 so that samplers can derive their coefficients without rounding drift.
 """
 
+# jaxtyping shape strings are not forward references.
+# ruff: noqa: F722
+
 from __future__ import annotations
 
 import math
@@ -45,10 +48,10 @@ class NoiseSchedule:
 
     def q_sample(
         self,
-        x0: Float[Tensor, "batch *rest"],
+        x0: Float[Tensor, "batch ..."],
         t: Int[Tensor, " batch"],
-        noise: Float[Tensor, "batch *rest"],
-    ) -> Float[Tensor, "batch *rest"]:
+        noise: Float[Tensor, "batch ..."],
+    ) -> Float[Tensor, "batch ..."]:
         """Noise clean data to level ``t``: ``sqrt(abar_t) x0 + sqrt(1 - abar_t) noise``.
 
         ``t`` holds one integer timestep per batch element, in ``0 .. T-1``; the result has

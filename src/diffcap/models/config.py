@@ -1,4 +1,4 @@
-"""Typed configuration of the two denoisers, the diffusion settings and the normalisation statistics.
+"""Typed configuration of the two denoisers, the diffusion settings and the normalisation stats.
 
 A :class:`ModelConfig` is everything needed to rebuild a trained model: it is written to a
 checkpoint's ``config.json`` (see :mod:`diffcap.models.checkpoint`) and read back by
@@ -10,6 +10,9 @@ checkpoint's ``config.json`` (see :mod:`diffcap.models.checkpoint`) and read bac
   already expressed relative to the pelvis sensor (see REFERENCE "Inputs");
 - keypoints: 33 MediaPipe landmarks x (u, v, confidence) after the Z = 1 / bbox / root steps.
 """
+
+# jaxtyping shape strings are not forward references.
+# ruff: noqa: F722
 
 from __future__ import annotations
 
@@ -77,7 +80,9 @@ class DenoiserConfig:
         if self.latent_dim % self.num_heads != 0:
             raise ValueError(f"num_heads {self.num_heads} must divide latent_dim {self.latent_dim}")
         if self.latent_dim % 2 != 0:
-            raise ValueError(f"latent_dim must be even for sinusoidal embeddings, got {self.latent_dim}")
+            raise ValueError(
+                f"latent_dim must be even for sinusoidal embeddings, got {self.latent_dim}"
+            )
         if min(self.num_layers, self.ff_dim, self.window) < 1:
             raise ValueError("num_layers, ff_dim and window must be >= 1")
         if not 0.0 <= self.dropout < 1.0:
@@ -109,8 +114,8 @@ class NormStats:
     Computed on the training set and saved with the model; every tensor is float32.
     """
 
-    imu_mean: Float[Tensor, "72"]
-    imu_std: Float[Tensor, "72"]
+    imu_mean: Float[Tensor, " 72"]
+    imu_std: Float[Tensor, " 72"]
     kp_mean: Float[Tensor, "kpts 3"]
     kp_std: Float[Tensor, "kpts 3"]
     joints_mean: Float[Tensor, "23 3"]
@@ -126,7 +131,9 @@ class NormStats:
             value = getattr(self, f.name)
             if not isinstance(value, Tensor) or tuple(value.shape) != _STAT_SHAPES[name]:
                 got = tuple(value.shape) if isinstance(value, Tensor) else type(value).__name__
-                raise ValueError(f"{f.name} must be a tensor of shape {_STAT_SHAPES[name]}, got {got}")
+                raise ValueError(
+                    f"{f.name} must be a tensor of shape {_STAT_SHAPES[name]}, got {got}"
+                )
             if not torch.isfinite(value).all():
                 raise ValueError(f"{f.name} has non-finite values")
             if f.name.endswith("_std") and not (value > 0).all():
@@ -150,9 +157,8 @@ class NormStats:
         """Inverse of :meth:`to_dict`; raises ``ValueError`` on missing, extra or bad entries."""
         names = {f.name for f in fields(cls)}
         if set(data) != names:
-            raise ValueError(
-                f"stats: missing {sorted(names - set(data))}, unexpected {sorted(set(data) - names)}"
-            )
+            missing, unexpected = sorted(names - set(data)), sorted(set(data) - names)
+            raise ValueError(f"stats: missing {missing}, unexpected {unexpected}")
         return cls(**{k: torch.tensor(v, dtype=torch.float32) for k, v in data.items()})
 
     def __eq__(self, other: object) -> bool:
@@ -227,7 +233,9 @@ class ModelConfig:
         if not isinstance(data, dict):
             raise ValueError(f"model config must be a JSON object, got {type(data).__name__}")
         if data.get("version") != CONFIG_VERSION:
-            raise ValueError(f"model config version {data.get('version')!r}, expected {CONFIG_VERSION}")
+            raise ValueError(
+                f"model config version {data.get('version')!r}, expected {CONFIG_VERSION}"
+            )
         expected = {"version", "jdm", "pdm", "sampler", "window", "cond_drop_prob", "stats"}
         if set(data) != expected:
             raise ValueError(

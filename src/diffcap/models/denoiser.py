@@ -15,6 +15,9 @@ prefix's output is dropped and the frame outputs are projected back to the data 
   PDM where it enters the JDM: as the prepended token (MDM's layout), not added to every frame.
 """
 
+# jaxtyping shape strings are not forward references.
+# ruff: noqa: F722
+
 from __future__ import annotations
 
 import math
@@ -44,10 +47,12 @@ __all__ = [
 def sinusoidal_embedding(
     positions: Float[Tensor, " n"] | Int[Tensor, " n"], dim: int, max_period: float = 10000.0
 ) -> Float[Tensor, "n dim"]:
-    """Transformer sinusoids ``[sin(p w_i), cos(p w_i)]`` with ``w_i = max_period^(-i / (dim/2))``."""
+    """Transformer sinusoids ``[sin(p w_i), cos(p w_i)]``, ``w_i = max_period^(-i / (dim/2))``."""
     half = dim // 2
     freqs = torch.exp(
-        -math.log(max_period) * torch.arange(half, dtype=torch.float32, device=positions.device) / half
+        -math.log(max_period)
+        * torch.arange(half, dtype=torch.float32, device=positions.device)
+        / half
     )
     angles = positions.float()[:, None] * freqs[None, :]
     return torch.cat([torch.sin(angles), torch.cos(angles)], dim=-1)
@@ -72,7 +77,9 @@ class SinusoidalPositionalEncoding(nn.Module):
 
     def __init__(self, dim: int, max_len: int, dropout: float):
         super().__init__()
-        self.register_buffer("pe", sinusoidal_embedding(torch.arange(max_len), dim), persistent=False)
+        self.register_buffer(
+            "pe", sinusoidal_embedding(torch.arange(max_len), dim), persistent=False
+        )
         self.dropout = nn.Dropout(dropout)
 
     def forward(self, x: Float[Tensor, "batch tokens dim"]) -> Float[Tensor, "batch tokens dim"]:
@@ -160,7 +167,9 @@ class JointDiffusionModel(nn.Module):
         emb = self.kp_proj(flat)
         if cond_mask is not None:
             if tuple(cond_mask.shape) != (batch,):
-                raise ValueError(f"cond_mask must have shape ({batch},), got {tuple(cond_mask.shape)}")
+                raise ValueError(
+                    f"cond_mask must have shape ({batch},), got {tuple(cond_mask.shape)}"
+                )
             emb = emb * cond_mask.to(emb.dtype)[:, None]
         return emb
 

@@ -8,6 +8,9 @@ PDM, and undo the z-scoring of both outputs. The PDM sees the JDM joints in norm
 training must feed them too.
 """
 
+# jaxtyping shape strings are not forward references.
+# ruff: noqa: F722
+
 from __future__ import annotations
 
 import torch
@@ -34,7 +37,9 @@ class TwoStageModel(nn.Module):
     """JDM + PDM built from a :class:`ModelConfig`, with (de)normalisation helpers.
 
     There is no ``forward``: training calls ``model.jdm`` and ``model.pdm`` directly, inference
-    calls :func:`sample_window`.
+    calls :func:`sample_window`. The statistics are fixed at construction: build the model from
+    a config that already holds the training set's :class:`NormStats`, since checkpoints save
+    ``config.stats``.
     """
 
     imu_mean: Tensor

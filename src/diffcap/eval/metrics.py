@@ -1,0 +1,65 @@
+"""Pose metrics of our protocol (REFERENCE "Evaluation protocol ... and ours").
+
+MPJPE / PA-MPJPE in millimetres over the 22 joints every source provides (the hand ends left
+out), pelvis-aligned, computed on forward kinematics of the local rotations with the subject's
+own bone lengths. Jitter: mean norm of the third difference of joint positions times fps³,
+in km/s³ (as PIP and TransPose report it).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from diffcap.body.skeleton import EVAL_JOINTS, forward_kinematics
+from diffcap.geometry import procrustes_align
+
+
+def root_aligned_joints(local_rot: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
+    """(N, 24, 3) joints of ``local_rot`` with the pelvis at the origin (world orientation), metres."""
+    return forward_kinematics(local_rot, offsets)[1]
+
+
+def mpjpe_mm(pred: torch.Tensor, gt: torch.Tensor, joints=EVAL_JOINTS) -> torch.Tensor:
+    """Per-frame mean joint error (N,) in mm of pelvis-aligned (N, 24, 3) joints in metres."""
+    p = pred - pred[:, :1]
+    g = gt - gt[:, :1]
+    return 1000 * (p[:, joints] - g[:, joints]).norm(dim=-1).mean(-1)
+
+
+def pa_mpjpe_mm(pred: torch.Tensor, gt: torch.Tensor, joints=EVAL_JOINTS) -> torch.Tensor:
+    """Per-frame error (N,) in mm after a similarity Procrustes alignment per frame."""
+    p, g = pred[:, joints].double(), gt[:, joints].double()
+    return 1000 * (procrustes_align(p, g) - g).norm(dim=-1).mean(-1).float()
+
+
+def jitter_km_s3(joints: torch.Tensor, fps: float) -> float:
+    """Mean third-difference magnitude of (N, J, 3) joints (metres), km/s³; 0 for < 4 frames."""
+    if joints.shape[0] < 4:
+        return 0.0
+    d3 = joints[3:] - 3 * joints[2:-1] + 3 * joints[1:-2] - joints[:-3]
+    return float(d3.norm(dim=-1).mean() * fps**3 / 1000)
+
+
+def pose_metrics(
+    pred_local: torch.Tensor,
+    gt_local: torch.Tensor,
+    offsets: torch.Tensor,
+    fps: float,
+    pred_joints_root: torch.Tensor | None = None,
+) -> dict[str, float]:
+    """Sequence metrics from predicted and true SMPL-24 local rotations (N, 24, 3, 3).
+
+    ``pred_joints_root`` (N, 24, 3), when given, are the JDM's joint estimates in the same
+    world-oriented, pelvis-centred frame, scored as ``jdm_mpjpe_mm``.
+    """
+    pj = root_aligned_joints(pred_local, offsets)
+    gj = root_aligned_joints(gt_local, offsets)
+    out = {
+        "mpjpe_mm": float(mpjpe_mm(pj, gj).mean()),
+        "pa_mpjpe_mm": float(pa_mpjpe_mm(pj, gj).mean()),
+        "jitter": jitter_km_s3(pj, fps),
+        "gt_jitter": jitter_km_s3(gj, fps),
+    }
+    if pred_joints_root is not None:
+        out["jdm_mpjpe_mm"] = float(mpjpe_mm(pred_joints_root, gj).mean())
+    return out

@@ -1,0 +1,64 @@
+"""``diffcap eval``: metrics per sequence and their frame-weighted means."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from diffcap.data.recording import Recording
+from diffcap.eval.metrics import pose_metrics
+from diffcap.inference.offline import capture
+from diffcap.io.errors import InputError
+from diffcap.models.two_stage import TwoStageModel
+
+
+def iter_recordings(inputs: str | Path) -> Iterator[tuple[str, Recording]]:
+    p = Path(inputs)
+    files = sorted(p.rglob("*.npz")) if p.is_dir() else [p]
+    if not files:
+        raise InputError(p, "no Recordings (*.npz) found")
+    for f in files:
+        yield f.stem, Recording.load(f)
+
+
+def iter_synthesized(data: str, fmt: str, condition: str, seed: int = 0) -> Iterator[tuple[str, Recording]]:
+    from diffcap.data.preprocess import list_sources, load_sequences
+    from diffcap.data.synthesize import synthesize_recording
+
+    for path in list_sources(data, fmt):
+        for stem, seq in load_sequences(path, fmt):
+            yield stem, synthesize_recording(seq, condition, seed=seed)
+
+
+def evaluate(
+    model: TwoStageModel,
+    recordings: Iterable[tuple[str, Recording]],
+    method: str = "diffcap",
+    *,
+    stride: int = 30,
+    seed: int = 0,
+    progress: bool = True,
+) -> dict:
+    per_seq = []
+    for name, rec in tqdm(recordings, desc=f"eval {method}", disable=not progress, unit="seq"):
+        if not rec.has_ground_truth or rec.rest_offsets is None:
+            raise InputError(name, "evaluation needs ground truth (gt_local_rot, gt_trans, rest_offsets)")
+        cap = capture(model, rec, method, stride=stride, seed=seed)
+        offsets = torch.from_numpy(rec.rest_offsets).float()
+        m = pose_metrics(cap.local_rot, torch.from_numpy(rec.gt_local_rot).float(), offsets,
+                         rec.fps, pred_joints_root=cap.jdm_joints)
+        m.update(name=name, frames=rec.num_frames, condition=rec.meta.get("condition"))
+        per_seq.append(m)
+    if not per_seq:
+        raise InputError("eval", "nothing to evaluate")
+    frames = sum(s["frames"] for s in per_seq)
+    out: dict = {"method": method, "sequences": len(per_seq), "frames": frames}
+    for k in ("mpjpe_mm", "pa_mpjpe_mm", "jdm_mpjpe_mm", "jitter", "gt_jitter"):
+        out[k] = sum(s[k] * s["frames"] for s in per_seq) / frames
+    # Translation is not estimated by this version: no root error to report.
+    out["root_err_m"] = None
+    out["per_sequence"] = per_seq
+    return out

@@ -1,0 +1,152 @@
+"""Checkpoint directories (DESIGN "Stable interface 4"): ``config.json`` + ``model.safetensors``.
+
+``config.json`` is ``{"format": "diffcap-checkpoint", "version": 1, "package_version": ...,
+"model": ModelConfig.to_dict()}`` (normalisation statistics included, as lists);
+``model.safetensors`` holds the :class:`TwoStageModel` state dict. Loading never unpickles. A
+checkpoint that cannot be used raises :class:`~diffcap.io.errors.InputError` (a ``ValueError``)
+naming the path and the problem. Saving writes a sibling temporary directory and renames it into
+place, so a crash never leaves a half-written checkpoint under the final name.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import uuid
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from diffcap.io.errors import InputError
+from diffcap.models.config import ModelConfig
+from diffcap.models.two_stage import TwoStageModel
+
+__all__ = [
+    "CHECKPOINT_FORMAT",
+    "CHECKPOINT_VERSION",
+    "CONFIG_FILE",
+    "WEIGHTS_FILE",
+    "load_checkpoint",
+    "read_checkpoint_config",
+    "save_checkpoint",
+]
+
+CHECKPOINT_FORMAT = "diffcap-checkpoint"
+CHECKPOINT_VERSION = 1
+CONFIG_FILE = "config.json"
+WEIGHTS_FILE = "model.safetensors"
+
+
+def _package_version() -> str:
+    try:
+        return metadata.version("diffcap")
+    except metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def save_checkpoint(model: TwoStageModel, path: str | Path, overwrite: bool = False) -> Path:
+    """Write ``model`` (weights on any device; saved as they are) to the directory ``path``.
+
+    An existing checkpoint at ``path`` is replaced only with ``overwrite=True``; any other
+    existing path is never touched. Returns ``path``.
+    """
+    path = Path(path)
+    if path.exists():
+        if not overwrite:
+            raise FileExistsError(f"{path}: already exists (pass overwrite=True to replace it)")
+        if not (path / CONFIG_FILE).is_file():
+            raise FileExistsError(f"{path}: exists and is not a checkpoint; refusing to replace it")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex}"
+    tmp.mkdir()
+    try:
+        header = {
+            "format": CHECKPOINT_FORMAT,
+            "version": CHECKPOINT_VERSION,
+            "package_version": _package_version(),
+            "model": model.config.to_dict(),
+        }
+        (tmp / CONFIG_FILE).write_text(json.dumps(header, indent=2) + "\n")
+        tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+        save_file(tensors, str(tmp / WEIGHTS_FILE), metadata={"format": CHECKPOINT_FORMAT})
+        if path.exists():
+            old = path.parent / f".{path.name}.old-{uuid.uuid4().hex}"
+            os.replace(path, old)
+            os.replace(tmp, path)
+            shutil.rmtree(old)
+        else:
+            os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+    return path
+
+
+def _read_header(path: Path) -> dict[str, Any]:
+    if not path.is_dir():
+        raise InputError(path, "not a checkpoint directory (missing or not a directory)")
+    config_path = path / CONFIG_FILE
+    if not config_path.is_file():
+        raise InputError(path, f"no {CONFIG_FILE}")
+    try:
+        header = json.loads(config_path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise InputError(config_path, f"unreadable JSON ({err})") from err
+    if not isinstance(header, dict):
+        raise InputError(config_path, "not a JSON object")
+    if header.get("format") != CHECKPOINT_FORMAT:
+        raise InputError(
+            config_path, f"format is {header.get('format')!r}, expected {CHECKPOINT_FORMAT!r}"
+        )
+    if header.get("version") != CHECKPOINT_VERSION:
+        raise InputError(
+            config_path,
+            f"checkpoint version {header.get('version')!r}, this code reads {CHECKPOINT_VERSION}",
+        )
+    return header
+
+
+def read_checkpoint_config(path: str | Path) -> ModelConfig:
+    """The :class:`ModelConfig` of the checkpoint at ``path``, without loading weights."""
+    path = Path(path)
+    header = _read_header(path)
+    try:
+        return ModelConfig.from_dict(header.get("model"))  # type: ignore[arg-type]
+    except ValueError as err:
+        raise InputError(path / CONFIG_FILE, str(err)) from err
+
+
+def load_checkpoint(path: str | Path, device: torch.device | str = "cpu") -> TwoStageModel:
+    """Rebuild the model saved at ``path`` on ``device``, in ``eval()`` mode."""
+    path = Path(path)
+    config = read_checkpoint_config(path)
+    weights_path = path / WEIGHTS_FILE
+    if not weights_path.is_file():
+        raise InputError(path, f"no {WEIGHTS_FILE}")
+    try:
+        tensors = load_file(str(weights_path))
+    except (SafetensorError, OSError) as err:
+        raise InputError(weights_path, f"unreadable safetensors file ({err})") from err
+    model = TwoStageModel(config)
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(tensors))
+    unexpected = sorted(set(tensors) - set(expected))
+    wrong = sorted(
+        f"{k} {tuple(tensors[k].shape)} != {tuple(v.shape)}"
+        for k, v in expected.items()
+        if k in tensors and tensors[k].shape != v.shape
+    )
+    problems = []
+    for label, names in (("missing", missing), ("unexpected", unexpected), ("wrong shape", wrong)):
+        if names:
+            shown = ", ".join(names[:5]) + (f" and {len(names) - 5} more" if len(names) > 5 else "")
+            problems.append(f"{label} tensors: {shown}")
+    if problems:
+        raise InputError(weights_path, "weights do not match config.json; " + "; ".join(problems))
+    model.load_state_dict(tensors)
+    return model.to(device).eval()

@@ -1,0 +1,15 @@
+"""Where the model shipped inside the package lives."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from diffcap.io.errors import InputError
+
+SHIPPED = Path(__file__).resolve().parent.parent / "assets" / "model"
+
+
+def shipped_checkpoint() -> Path:
+    if not (SHIPPED / "config.json").exists():
+        raise InputError(SHIPPED, "the shipped model is missing from this installation")
+    return SHIPPED

@@ -1,0 +1,88 @@
+"""Training windows drawn from preprocessed shards (see :mod:`diffcap.data.preprocess`)."""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from diffcap.io.errors import InputError
+from diffcap.models.config import NormStats
+
+
+@dataclass
+class WindowBatch:
+    imu: torch.Tensor  # (B, N, 72)
+    kp: torch.Tensor  # (B, N, 33, 3)
+    joints_root: torch.Tensor  # (B, N, 23, 3) metres, pelvis frame
+    rot6d_root: torch.Tensor  # (B, N, 24, 6)
+
+
+class ShardDataset:
+    """All shards of a folder held in memory as concatenated per-frame arrays.
+
+    ``exclude`` is a regular expression on shard names: matching sequences are held out (for
+    example ``"_youthful_"`` holds out one Bandai-Namco style).
+    """
+
+    def __init__(self, folder: str | Path, window: int = 60, exclude: str | None = None,
+                 include: str | None = None):
+        folder = Path(folder)
+        files = sorted(folder.glob("*.npz"))
+        if exclude:
+            files = [f for f in files if not re.search(exclude, f.stem)]
+        if include:
+            files = [f for f in files if re.search(include, f.stem)]
+        if not files:
+            raise InputError(folder, "no shards (*.npz) left to train on")
+        imu, kp, joints, rot, starts = [], [], [], [], []
+        offset = 0
+        self.names: list[str] = []
+        for f in files:
+            with np.load(f) as z:
+                n = z["joints_root"].shape[0]
+                if n < window:
+                    continue
+                variants = sorted(int(k.split("_")[1]) for k in z.files if k.startswith("imu_"))
+                for v in variants:
+                    imu.append(z[f"imu_{v}"])
+                    kp.append(z[f"kp_{v}"])
+                    joints.append(z["joints_root"])
+                    rot.append(z["rot6d_root"])
+                    starts.append(np.arange(offset, offset + n - window + 1))
+                    offset += n
+                self.names.append(json.loads(str(z["meta"]))["name"])
+        if not starts:
+            raise InputError(folder, f"no shard has a full window of {window} frames")
+        self.window = window
+        self.imu = torch.from_numpy(np.concatenate(imu)).float()
+        self.kp = torch.from_numpy(np.concatenate(kp)).float()
+        self.joints = torch.from_numpy(np.concatenate(joints)).float()
+        self.rot6d = torch.from_numpy(np.concatenate(rot)).float()
+        self.starts = torch.from_numpy(np.concatenate(starts))
+
+    @property
+    def frames(self) -> int:
+        return int(self.imu.shape[0])
+
+    def sample(self, batch: int, generator: torch.Generator) -> WindowBatch:
+        k = torch.randint(len(self.starts), (batch,), generator=generator)
+        idx = self.starts[k][:, None] + torch.arange(self.window)[None]
+        return WindowBatch(self.imu[idx], self.kp[idx], self.joints[idx], self.rot6d[idx])
+
+    def stats(self) -> NormStats:
+        """Mean / std of inputs and targets (std floored so constant features stay finite)."""
+
+        def ms(x: torch.Tensor, floor: float) -> tuple[torch.Tensor, torch.Tensor]:
+            x = x.double()
+            return x.mean(0).float(), x.std(0).clamp_min(floor).float()
+
+        im, isd = ms(self.imu, 1e-2)
+        km, ksd = ms(self.kp, 1e-2)
+        jm, jsd = ms(self.joints, 1e-3)
+        rm, rsd = ms(self.rot6d, 1e-2)
+        return NormStats(im, isd, km, ksd, jm, jsd, rm, rsd)

@@ -1,0 +1,104 @@
+import json
+
+import pytest
+import torch
+from safetensors.torch import load_file, save_file
+
+from diffcap.models import (
+    ModelConfig,
+    NormStats,
+    TwoStageModel,
+    load_checkpoint,
+    read_checkpoint_config,
+    sample_window,
+    save_checkpoint,
+)
+
+
+def _model() -> TwoStageModel:
+    torch.manual_seed(0)
+    base = NormStats.identity().__dict__
+    stats = NormStats(**{k: v + 0.25 if k.endswith("_mean") else v * 3.0 for k, v in base.items()})
+    return TwoStageModel(ModelConfig.from_preset("tiny", stats=stats)).eval()
+
+
+def test_round_trip_gives_identical_outputs(tmp_path):
+    model = _model()
+    path = save_checkpoint(model, tmp_path / "ckpt")
+    assert sorted(p.name for p in path.iterdir()) == ["config.json", "model.safetensors"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ckpt"]
+    header = json.loads((path / "config.json").read_text())
+    assert header["format"] == "diffcap-checkpoint" and header["version"] == 1
+    assert "package_version" in header and header["model"]["stats"]["imu_std"][0] == 3.0
+
+    loaded = load_checkpoint(path)
+    assert not loaded.training
+    assert read_checkpoint_config(path) == model.config
+    imu, kp = torch.randn(2, 60, 72), torch.randn(2, 60, 33, 3)
+    expected = sample_window(model, imu, kp, generator=torch.Generator().manual_seed(7))
+    got = sample_window(loaded, imu, kp, generator=torch.Generator().manual_seed(7))
+    torch.testing.assert_close(got, expected, rtol=0, atol=0)
+
+
+def test_overwrite_is_explicit_and_only_of_checkpoints(tmp_path):
+    model = _model()
+    path = save_checkpoint(model, tmp_path / "ckpt")
+    with pytest.raises(FileExistsError):
+        save_checkpoint(model, path)
+    save_checkpoint(model, path, overwrite=True)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ckpt"]
+    (tmp_path / "other").mkdir()
+    with pytest.raises(FileExistsError, match="not a checkpoint"):
+        save_checkpoint(model, tmp_path / "other", overwrite=True)
+
+
+def _edit_header(path, **changes):
+    header = json.loads((path / "config.json").read_text())
+    header.update(changes)
+    (path / "config.json").write_text(json.dumps(header))
+
+
+@pytest.mark.parametrize(
+    ("damage", "message"),
+    [
+        (lambda p: _edit_header(p, format="mdm-args"), "format is 'mdm-args'"),
+        (lambda p: _edit_header(p, version=2), "checkpoint version 2"),
+        (lambda p: (p / "config.json").write_text("{not json"), "unreadable JSON"),
+        (lambda p: (p / "model.safetensors").unlink(), "no model.safetensors"),
+        (lambda p: (p / "model.safetensors").write_bytes(b"garbage"), "unreadable safetensors"),
+    ],
+)
+def test_bad_checkpoint_gives_one_clear_error(tmp_path, damage, message):
+    path = save_checkpoint(_model(), tmp_path / "ckpt")
+    damage(path)
+    with pytest.raises(ValueError, match=message) as info:
+        load_checkpoint(path)
+    assert str(path) in str(info.value)
+
+
+def test_missing_and_mismatched_tensors_are_named(tmp_path):
+    path = save_checkpoint(_model(), tmp_path / "ckpt")
+    tensors = load_file(str(path / "model.safetensors"))
+    del tensors["pdm.backbone.output_proj.bias"]
+    tensors["jdm.kp_proj.weight"] = torch.zeros(3, 3)
+    save_file(tensors, str(path / "model.safetensors"))
+    with pytest.raises(ValueError) as info:
+        load_checkpoint(path)
+    text = str(info.value)
+    assert str(path) in text
+    assert "missing tensors: pdm.backbone.output_proj.bias" in text
+    assert "wrong shape" in text and "jdm.kp_proj.weight" in text
+
+
+def test_config_of_another_size_does_not_load_these_weights(tmp_path):
+    path = save_checkpoint(_model(), tmp_path / "ckpt")
+    header = json.loads((path / "config.json").read_text())
+    header["model"]["pdm"]["latent_dim"] = 64
+    (path / "config.json").write_text(json.dumps(header))
+    with pytest.raises(ValueError, match="wrong shape"):
+        load_checkpoint(path)
+
+
+def test_not_a_directory(tmp_path):
+    with pytest.raises(ValueError, match="not a checkpoint directory"):
+        load_checkpoint(tmp_path / "nothing")
