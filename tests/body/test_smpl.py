@@ -15,7 +15,6 @@ from diffcap.body.smpl import (
     MEDIAPIPE33_NAMES,
     MEDIAPIPE33_VERTEX_IDS,
     SmplModel,
-    restricted_load,
     synthetic_smpl_arrays,
 )
 from diffcap.io.errors import InputError
@@ -28,7 +27,7 @@ def arrays() -> dict[str, np.ndarray]:
     return synthetic_smpl_arrays(num_vertices=NV, num_betas=10, seed=1)
 
 
-def dump_chumpy_pickle(arrays: dict, path, sparse_regressor: bool = True) -> None:
+def dump_chumpy_pickle(arrays: dict, path, sparse_regressor: bool = True, protocol: int = 2) -> None:
     """Write ``arrays`` as the original SMPL files are: chumpy ``Ch`` wrappers, sparse regressor.
 
     A throwaway ``chumpy.ch.Ch`` exists only while dumping, so the file names the real class
@@ -57,7 +56,7 @@ def dump_chumpy_pickle(arrays: dict, path, sparse_regressor: bool = True) -> Non
         mp.setitem(sys.modules, "chumpy", package)
         mp.setitem(sys.modules, "chumpy.ch", ch_module)
         with open(path, "wb") as f:
-            pickle.dump(data, f, protocol=2)
+            pickle.dump(data, f, protocol=protocol)
 
 
 @pytest.fixture(scope="module")
@@ -110,6 +109,12 @@ def test_npz_and_chumpy_pickle_load_identically(model_files):
         assert torch.equal(getattr(a, name), getattr(b, name)), name
 
 
+def test_protocol_0_chumpy_pickle_loads(arrays, tmp_path, model):
+    dump_chumpy_pickle(arrays, tmp_path / "old.pkl", sparse_regressor=False, protocol=0)
+    old = SmplModel.load(tmp_path / "old.pkl", dtype=torch.float64)
+    assert torch.equal(old.shapedirs, model.shapedirs) and torch.equal(old.weights, model.weights)
+
+
 def test_npz_with_sparse_regressor_object_and_transposed_posedirs(arrays, tmp_path, model):
     sparse = pytest.importorskip("scipy.sparse")
     other = dict(arrays)
@@ -122,17 +127,13 @@ def test_npz_with_sparse_regressor_object_and_transposed_posedirs(arrays, tmp_pa
 
 
 @pytest.mark.parametrize("kind", ["csc_matrix", "csr_matrix", "coo_matrix"])
-def test_sparse_stand_in_densifies_like_scipy(kind, tmp_path):
+def test_sparse_regressors_densify_like_scipy(arrays, kind, tmp_path, model):
     sparse = pytest.importorskip("scipy.sparse")
-    rng = np.random.default_rng(0)
-    dense = rng.random((5, 7)) * (rng.random((5, 7)) > 0.6)
+    data = dict(arrays, J_regressor=getattr(sparse, kind)(arrays["J_regressor"]))
     with open(tmp_path / "m.pkl", "wb") as f:
-        pickle.dump({"v_template": np.zeros((7, 3)), "J": getattr(sparse, kind)(dense)}, f)
-    from diffcap.body.smpl import _to_array
-
-    with open(tmp_path / "m.pkl", "rb") as f:
-        data = restricted_load(f, "m.pkl", model_classes=True)
-    assert np.allclose(_to_array(data["J"], "m.pkl", "J"), dense)
+        pickle.dump(data, f)
+    loaded = SmplModel.load(tmp_path / "m.pkl", dtype=torch.float64)
+    assert torch.allclose(loaded.j_regressor, model.j_regressor, atol=1e-15)
 
 
 def test_identity_pose_zero_betas_gives_template(model, arrays):

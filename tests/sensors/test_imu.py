@@ -90,7 +90,8 @@ def test_rotating_pelvis_orientation_and_site_acceleration():
     inner = acc[4:-4, 5]
     h = 2 / FPS * omega  # finite-difference attenuation for n = 2: 2(1 - cos h) / h^2
     expected_mag = omega**2 * radius * 2 * (1 - math.cos(h)) / h**2
-    assert torch.allclose(inner.norm(dim=-1), torch.full((n - 8,), expected_mag, dtype=torch.float64), rtol=1e-9)
+    expected_norm = torch.full((n - 8,), expected_mag, dtype=torch.float64)
+    assert torch.allclose(inner.norm(dim=-1), expected_norm, rtol=1e-9)
     pos = (expected[4:-4] @ site)[:, [0, 2]]
     assert ((torch.nn.functional.normalize(inner[:, [0, 2]], dim=-1) * -pos / radius).sum(-1) > 0.9999).all()
 
@@ -199,6 +200,6 @@ def test_noise_is_deterministic(clean_imu):
     r1 = model.apply(ori, acc, FPS, torch.Generator().manual_seed(7))
     r2 = model.apply(ori, acc, FPS, torch.Generator().manual_seed(7))
     r3 = model.apply(ori, acc, FPS, torch.Generator().manual_seed(8))
-    for x, y in zip(r1, r2):
+    for x, y in zip(r1, r2, strict=True):
         assert torch.equal(torch.nan_to_num(x.double()), torch.nan_to_num(y.double()))
     assert not torch.equal(torch.nan_to_num(r1[1]), torch.nan_to_num(r3[1]))

@@ -1,4 +1,3 @@
-# ruff: noqa: F722  (jaxtyping shape strings are not forward references)
 """The SMPL body model, loaded from the user's own licensed file, and its mesh sites.
 
 Frames and units: the SMPL model frame is the rest frame of the template (Y up, facing +Z,
@@ -169,22 +168,28 @@ def _to_array(value: Any, where: str, key: str) -> np.ndarray:
 
 def _read_npz(path: Path) -> dict[str, Any]:
     """``np.load`` without ``allow_pickle``: object members go through :func:`restricted_load`."""
+    header_readers = {
+        (1, 0): np.lib.format.read_array_header_1_0,
+        (2, 0): np.lib.format.read_array_header_2_0,
+    }
     out: dict[str, Any] = {}
-    with zipfile.ZipFile(path) as zf:
-        for member in zf.namelist():
-            key = member.removesuffix(".npy")
-            with zf.open(member) as f:
-                version = np.lib.format.read_magic(f)
-                header = (
-                    np.lib.format.read_array_header_1_0(f)
-                    if version == (1, 0)
-                    else np.lib.format.read_array_header_2_0(f)
-                )
-                if header[2].hasobject:
-                    out[key] = restricted_load(f, path, model_classes=True)
-                    continue
-            with zf.open(member) as f:
-                out[key] = np.lib.format.read_array(f, allow_pickle=False)
+    try:
+        with zipfile.ZipFile(path) as zf:
+            for member in zf.namelist():
+                key = member.removesuffix(".npy")
+                with zf.open(member) as f:
+                    version = np.lib.format.read_magic(f)
+                    if version not in header_readers:
+                        raise InputError(path, f"'{key}': unsupported .npy version {version}")
+                    if header_readers[version](f)[2].hasobject:
+                        out[key] = restricted_load(f, path, model_classes=True)
+                        continue
+                with zf.open(member) as f:
+                    out[key] = np.lib.format.read_array(f, allow_pickle=False)
+    except (OSError, ValueError, zipfile.BadZipFile) as e:
+        if isinstance(e, InputError):
+            raise
+        raise InputError(path, f"cannot read as .npz: {e}") from e
     return out
 
 
@@ -240,12 +245,15 @@ class SmplModel:
 
         v = get("v_template")
         n = v.shape[0]
-        expect = {"shapedirs": (n, 3), "J_regressor": (NUM_JOINTS, n), "weights": (n, NUM_JOINTS)}
+        if v.ndim != 2 or v.shape[1] != 3:
+            raise InputError(where, f"'v_template' has shape {v.shape}, expected (V, 3)")
+        expect = {"shapedirs": (n, 3, None), "J_regressor": (NUM_JOINTS, n), "weights": (n, NUM_JOINTS)}
         arr = {"v_template": v} | {k: get(k) for k in expect}
-        for key, lead in expect.items():
-            ndim = len(lead) + (key == "shapedirs")
-            if arr[key].shape[: len(lead)] != lead or arr[key].ndim != ndim:
-                raise InputError(where, f"'{key}' has shape {arr[key].shape}, expected {lead}(+)")
+        for key, want in expect.items():
+            got = arr[key].shape
+            if len(got) != len(want) or any(w not in (None, g) for w, g in zip(want, got, strict=True)):
+                want_s = str(want).replace("None", "betas")
+                raise InputError(where, f"'{key}' has shape {got}, expected {want_s}")
         pd = get("posedirs")
         if pd.shape == (NUM_POSE_FEATURES, 3 * n):
             pd = pd.T
@@ -254,9 +262,7 @@ class SmplModel:
             raise InputError(where, f"'posedirs' has shape {pd.shape}, expected ({n}, 3, 207)")
         parents = get("kintree_table").astype(np.int64)[0]
         if [int(p) for p in parents[1:]] != list(PARENTS[1:]):
-            raise InputError(
-                where, "'kintree_table' is not the SMPL-24 tree (SMPL-H/X unsupported)"
-            )
+            raise InputError(where, "'kintree_table' is not the SMPL-24 tree (SMPL-H/X unsupported)")
         t = {k: torch.as_tensor(a, dtype=dtype) for k, a in arr.items()}
         return SmplModel(
             v_template=t["v_template"],
@@ -269,7 +275,7 @@ class SmplModel:
             j_shapedirs=torch.einsum("jv,vcb->jcb", t["J_regressor"], t["shapedirs"]),
         )
 
-    def to(self, dtype: torch.dtype | None = None, device: torch.device | str | None = None):
+    def to(self, dtype: torch.dtype | None = None, device: torch.device | str | None = None) -> SmplModel:
         """A copy with floating tensors in ``dtype`` and everything on ``device``."""
         moved = {}
         for f in fields(self):
@@ -311,27 +317,26 @@ class SmplModel:
         """
         if trans is not None and pelvis is not None:
             raise ValueError("give either the SMPL trans or the pelvis position, not both")
-        m = self if self.v_template.dtype == local_rot.dtype else self.to(local_rot.dtype)
-        m = m if m.v_template.device == local_rot.device else m.to(device=local_rot.device)
-        b = m._betas(betas, local_rot)
-        J = m.rest_joints(b)
-        offsets = torch.cat([0 * J[..., :1, :], J[..., 1:, :] - J[..., PARENTS[1:], :]], dim=-2)
+        dt, dev = local_rot.dtype, local_rot.device
+
+        def cast(x: Tensor) -> Tensor:
+            return x.to(device=dev, dtype=dt)
+
+        b = self._betas(betas, local_rot)
+        J = cast(self.j_template) + torch.einsum("jcb,...b->...jc", cast(self.j_shapedirs), b)
+        offsets = torch.cat([0 * J[..., :1, :], J[..., 1:, :] - J[..., list(PARENTS[1:]), :]], dim=-2)
         glob, joints = forward_kinematics(local_rot, offsets, J[..., 0, :])
         shift = pelvis - J[..., 0, :] if pelvis is not None else trans
         # Skinning transform of joint j: x -> G_j (x - J_j) + p_j.
         skin_t = joints - (glob @ J[..., None])[..., 0]
-        if vertex_ids is None:
-            v0, sd, pd, w = m.v_template, m.shapedirs, m.posedirs, m.weights
-        else:
-            ids = torch.as_tensor(list(vertex_ids), dtype=torch.long, device=local_rot.device)
-            v0, sd, pd, w = m.v_template[ids], m.shapedirs[ids], m.posedirs[ids], m.weights[ids]
+        rows = [self.v_template, self.shapedirs, self.posedirs, self.weights]
+        if vertex_ids is not None:
+            ids = torch.as_tensor(list(vertex_ids), dtype=torch.long, device=self.v_template.device)
+            rows = [x[ids] for x in rows]
+        v0, sd, pd, w = (cast(x) for x in rows)
         eye = torch.eye(3, dtype=local_rot.dtype, device=local_rot.device)
         pose_feat = (local_rot[..., 1:, :, :] - eye).flatten(-3)
-        v_posed = (
-            v0
-            + torch.einsum("vcb,...b->...vc", sd, b)
-            + torch.einsum("vcp,...p->...vc", pd, pose_feat)
-        )
+        v_posed = v0 + torch.einsum("vcb,...b->...vc", sd, b) + torch.einsum("vcp,...p->...vc", pd, pose_feat)
         rot = torch.einsum("vj,...jab->...vab", w, glob)
         verts = (rot @ v_posed[..., None])[..., 0] + torch.einsum("vj,...ja->...va", w, skin_t)
         if shift is not None:
@@ -354,9 +359,7 @@ def synthetic_smpl_arrays(
     rest = Skeleton.smpl_neutral().rest_joints().double().numpy() + np.array(NEUTRAL_REST_PELVIS)
     bone = rng.integers(0, NUM_JOINTS, num_vertices)
     bone[:NUM_JOINTS] = np.arange(NUM_JOINTS)
-    mp_bones = (
-        [15] * 11 + [16, 17, 18, 19, 20, 21] + [22, 23] * 3 + [1, 2, 4, 5, 7, 8, 7, 8, 10, 11]
-    )
+    mp_bones = [15] * 11 + [16, 17, 18, 19, 20, 21] + [22, 23] * 3 + [1, 2, 4, 5, 7, 8, 7, 8, 10, 11]
     for ids, bones in ((IMU_VERTEX_IDS, IMU_JOINT_IDS), (MEDIAPIPE33_VERTEX_IDS, mp_bones)):
         for v, j in zip(ids, bones, strict=True):
             if v < num_vertices:

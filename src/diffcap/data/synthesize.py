@@ -34,7 +34,7 @@ def synthesize_recording(
     valid = torch.ones(ori.shape[:2], dtype=torch.bool)
     if imu_noise is not None:
         ori, acc, valid = imu_noise.apply(ori, acc, seq.fps, gen)
-    cam = camera or place_camera_looking_at(joints, gen)
+    cam = camera or place_camera_looking_at(joints, gen, keep_in_view=condition != "out-of-view")
     landmarks = landmarks_from_body(glob, joints)
     kp2d = synthesize_keypoints(landmarks, cam, condition, gen)
     meta = dict(seq.meta)

@@ -1,4 +1,3 @@
-# ruff: noqa: F722  (jaxtyping shape strings are not forward references)
 """AIST++ motions and cameras.
 
 Motions (``motions/<sequence>.pkl``): ``smpl_poses`` (N, 72) local axis-angles, ``smpl_trans``

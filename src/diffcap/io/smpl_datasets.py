@@ -1,4 +1,3 @@
-# ruff: noqa: F722  (jaxtyping shape strings are not forward references)
 """SMPL-parameter datasets -> :class:`MotionSequence` (world Y up, metres, pelvis position, 60 fps).
 
 The readers live in :mod:`~diffcap.io.amass`, :mod:`~diffcap.io.aistpp`, :mod:`~diffcap.io.pw3d`
@@ -74,8 +73,7 @@ def get_array(
     except (TypeError, ValueError) as e:
         raise InputError(where, f"key '{key}' is not numeric: {e}") from e
     if shape is not None and (
-        a.ndim != len(shape)
-        or any(s is not None and s != n for s, n in zip(shape, a.shape, strict=True))
+        a.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, a.shape, strict=True))
     ):
         want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
         raise InputError(where, f"key '{key}' has shape {a.shape}, expected {want}")
@@ -157,7 +155,9 @@ def smpl_motion(
             "shape_applied": False,
             "rest_pelvis_source": "assumed: SMPL neutral template, zero betas (no model file)",
         }
-    if not trans_is_pelvis:
+    if trans_is_pelvis:
+        meta["rest_pelvis_source"] = "unused: the file gives the pelvis position"
+    else:
         pelvis = pelvis + rest_pelvis
     if world_rot is not None:
         C = torch.as_tensor(world_rot, dtype=torch.float64)

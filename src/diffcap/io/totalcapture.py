@@ -1,4 +1,3 @@
-# ruff: noqa: F722  (jaxtyping shape strings are not forward references)
 """TotalCapture as processed by DIP (``TotalCapture_60FPS_Original/<s1_acting1>.pkl``).
 
 Assumed layout (Python 2 pickle, latin1, 60 fps, world Y up, gravity -Y):
@@ -69,9 +68,7 @@ def load_totalcapture(
     data = read_pickle(path)
     ori = get_array(data, "ori", path, finite=False)
     if ori.shape[1:] not in ((6, 3, 3), (6, 4)):
-        raise InputError(
-            path, f"key 'ori' has shape {ori.shape}, expected (N, 6, 3, 3) or (N, 6, 4)"
-        )
+        raise InputError(path, f"key 'ori' has shape {ori.shape}, expected (N, 6, 3, 3) or (N, 6, 4)")
     quat = ori.ndim == 3
     acc = get_array(data, "acc", path, (None, 6, 3), finite=False)
     poses = body_pose_24(get_array(data, ("gt", "pose"), path, (None, None)), path, "gt")

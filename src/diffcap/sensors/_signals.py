@@ -18,7 +18,7 @@ def _gaussian_kernel(sigma_frames: float, dtype: torch.dtype) -> Tensor:
 
 def smooth_normal(
     frames: int, shape: tuple[int, ...], sigma_frames: float, generator: torch.Generator
-) -> Float[Tensor, "time *shape"]:
+) -> Float[Tensor, " time *shape"]:
     """Temporally correlated standard-normal noise (unit std per sample, Gaussian kernel)."""
     k = _gaussian_kernel(sigma_frames, torch.float32)
     width = int(math.prod(shape))
@@ -27,7 +27,7 @@ def smooth_normal(
     return out[:, 0].T.reshape(frames, *shape)
 
 
-def smooth_in_time(x: Float[Tensor, "time *rest"], sigma_frames: float) -> Float[Tensor, "time *rest"]:
+def smooth_in_time(x: Float[Tensor, " time *rest"], sigma_frames: float) -> Float[Tensor, " time *rest"]:
     """Gaussian low-pass along time with edge replication (the length is kept)."""
     if sigma_frames <= 0 or x.shape[0] < 2:
         return x
@@ -39,7 +39,9 @@ def smooth_in_time(x: Float[Tensor, "time *rest"], sigma_frames: float) -> Float
     return out[:, 0].T.reshape(x.shape)
 
 
-def fill_nearest(x: Float[Tensor, "time *rest"], valid: Bool[Tensor, "time"]) -> Float[Tensor, "time *rest"]:
+def fill_nearest(
+    x: Float[Tensor, " time *rest"], valid: Bool[Tensor, " time"]
+) -> Float[Tensor, " time *rest"]:
     """Replace frames where ``valid`` is False by the nearest earlier (else later) valid frame."""
     if bool(valid.all()) or not bool(valid.any()):
         return x

@@ -26,12 +26,12 @@ class Camera:
 
     K: Float[Tensor, "3 3"]
     R: Float[Tensor, "3 3"]
-    t: Float[Tensor, "3"]
+    t: Float[Tensor, " 3"]
     width: int
     height: int
 
     @property
-    def center(self) -> Float[Tensor, "3"]:
+    def center(self) -> Float[Tensor, " 3"]:
         """Camera position in the world, metres."""
         return -(self.R.T @ self.t)
 
@@ -77,8 +77,9 @@ class Camera:
         }
 
     @staticmethod
-    def from_dict(d: dict[str, Any]) -> "Camera":
+    def from_dict(d: dict[str, Any]) -> Camera:
         """Inverse of :meth:`to_dict`; values may be lists, numpy arrays or tensors."""
+
         def f32(x: Any) -> Tensor:
             return torch.as_tensor(x, dtype=torch.float32).clone()
 
@@ -94,7 +95,7 @@ def intrinsics(focal: float, width: int, height: int) -> Float[Tensor, "3 3"]:
 
 
 def look_at_rotation(
-    eye: Float[Tensor, "3"], target: Float[Tensor, "3"], roll_rad: float = 0.0
+    eye: Float[Tensor, " 3"], target: Float[Tensor, " 3"], roll_rad: float = 0.0
 ) -> Float[Tensor, "3 3"]:
     """World->camera rotation of a camera at ``eye`` looking at ``target`` (world Y up), rolled."""
     forward = torch.nn.functional.normalize(target - eye, dim=0)
@@ -117,6 +118,8 @@ def place_camera_looking_at(
     depth_range: tuple[float, float] = (3.0, 8.0),
     lateral_jitter_m: float = 0.0,
     min_depth_m: float = 1.0,
+    keep_in_view: bool = False,
+    max_depth_m: float = 40.0,
 ) -> Camera:
     """A random static camera around the subject, looking at its mean pelvis (world, metres).
 
@@ -128,6 +131,9 @@ def place_camera_looking_at(
     its axis until every joint of every frame is at least ``min_depth_m`` in front. fx = fy ~
     U(focal_range) pixels (1000-1500 at 1920x1080 is a 65-88 degree horizontal field of view).
     The camera stays put for the whole clip: a subject may walk out of view, as in real capture.
+    With ``keep_in_view`` it aims at the middle of the whole path instead and backs away (up to
+    ``max_depth_m``) until every joint of every frame is inside the image with a 5 % margin:
+    the in-view captures (``clean``, ``noisy``, ``occluded``) must not lose the subject.
     """
 
     def uniform(lo: float, hi: float) -> float:
@@ -145,6 +151,9 @@ def place_camera_looking_at(
 
     joints = joints_world.detach().to(torch.float32)
     target = joints[:, 0].mean(0)
+    if keep_in_view:
+        lo, hi = joints[:, 0].amin(0), joints[:, 0].amax(0)
+        target = 0.5 * (lo + hi)
     to_camera = torch.stack(
         [torch.sin(yaw) * torch.cos(pitch), torch.sin(pitch), torch.cos(yaw) * torch.cos(pitch)]
     )
@@ -155,4 +164,15 @@ def place_camera_looking_at(
     nearest = float((joints.reshape(-1, 3) @ R.T + t)[:, 2].min())
     if nearest < min_depth_m:
         t[2] += min_depth_m - nearest
-    return Camera(intrinsics(focal, width, height), R, t, width, height)
+    K = intrinsics(focal, width, height)
+    if keep_in_view:
+        pts = joints.reshape(-1, 3)
+        margin = torch.tensor([0.05 * width, 0.05 * height])
+        size = torch.tensor([float(width), float(height)])
+        while float(t[2]) < max_depth_m:
+            cam = pts @ R.T + t
+            uv = cam[:, :2] / cam[:, 2:] * torch.stack([K[0, 0], K[1, 1]]) + K[:2, 2]
+            if bool(((uv >= margin) & (uv <= size - margin)).all()):
+                break
+            t[2] += 0.25
+    return Camera(K, R, t, width, height)

@@ -42,9 +42,9 @@ class OcclusionConfig:
 
     duration_s: tuple[float, float] = (1.5, 4.0)
     """Time one occluder takes to cross the body, seconds."""
-    gap_s: tuple[float, float] = (1.0, 4.0)
+    gap_s: tuple[float, float] = (0.75, 3.0)
     """Time between one occluder leaving and the next arriving, seconds."""
-    size: tuple[float, float] = (0.25, 0.5)
+    size: tuple[float, float] = (0.3, 0.5)
     """Occluder diameter (or square-equivalent side) as a fraction of the bbox scale max(w, h)."""
     hidden_conf: tuple[float, float] = (0.0, 0.4)
     """Confidence range of hidden points."""
@@ -63,7 +63,7 @@ class OutOfViewConfig:
     recorded K / R / t remain valid for every point that is still seen.
     """
 
-    fraction: float = 0.4
+    fraction: float = 0.35
     """Share of the clip spent fully out of view (each stretch draws 0.85-1.15 times it)."""
     period_s: float = 8.0
     """Average spacing of the stretches, seconds: a clip of T s gets round(T / period) of them."""
@@ -238,7 +238,8 @@ def synthesize_keypoints(
     """MediaPipe-like detections of world landmarks (metres): pixel x, pixel y, conf in [0, 1]."""
     cond = get_condition(condition)
     frames = landmarks_world.shape[0]
-    cam = camera.to_camera(landmarks_world.detach().to(torch.float32))
+    # Synthesis runs on the CPU, where the generator lives.
+    cam = camera.to_camera(landmarks_world.detach().to("cpu", torch.float32))
     front = cam[..., 2] > MIN_DEPTH_M
     xy = cam[..., :2] / cam[..., 2:].clamp_min(MIN_DEPTH_M)
     uv_true = camera.z1_to_pixels(xy)

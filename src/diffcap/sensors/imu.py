@@ -37,7 +37,7 @@ class ImuSites:
     offsets: Float[Tensor, "imus 3"]
 
     @staticmethod
-    def from_offsets(offsets: Float[Tensor, "joints 3"]) -> "ImuSites":
+    def from_offsets(offsets: Float[Tensor, "joints 3"]) -> ImuSites:
         """Default sites for a subject with rest ``offsets`` (metres, parent frame, T-pose).
 
         Bone frames equal the world in the rest T-pose (+Y up, +Z forward, +X left), so the
@@ -60,7 +60,7 @@ class ImuSites:
         return ImuSites(along + s * surface)
 
     @staticmethod
-    def from_skeleton(skeleton: Skeleton) -> "ImuSites":
+    def from_skeleton(skeleton: Skeleton) -> ImuSites:
         """Default sites for ``skeleton`` (see :meth:`from_offsets`)."""
         return ImuSites.from_offsets(skeleton.offsets)
 
@@ -137,9 +137,16 @@ class ImuNoiseModel:
     """Range of dropout durations, seconds (uniform)."""
 
     @staticmethod
-    def none() -> "ImuNoiseModel":
+    def none() -> ImuNoiseModel:
         """A model that changes nothing (all errors zero)."""
-        return ImuNoiseModel(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        return ImuNoiseModel(
+            acc_noise=0.0,
+            ori_noise_deg=0.0,
+            acc_bias=0.0,
+            ori_bias_deg=0.0,
+            yaw_drift_deg_per_min=0.0,
+            dropout_per_s=0.0,
+        )
 
     def apply(
         self,
@@ -147,32 +154,31 @@ class ImuNoiseModel:
         imu_acc: Float[Tensor, "time imus 3"],
         fps: float,
         generator: torch.Generator,
-    ) -> tuple[
-        Float[Tensor, "time imus 3 3"], Float[Tensor, "time imus 3"], Bool[Tensor, "time imus"]
-    ]:
+    ) -> tuple[Float[Tensor, "time imus 3 3"], Float[Tensor, "time imus 3"], Bool[Tensor, "time imus"]]:
         """Noisy world orientations, noisy world free accelerations (m/s^2), and validity.
 
         Dropped samples are NaN with ``valid`` False. Every random draw is made whatever the
         settings, so changing one error's size leaves the others' realisations unchanged.
         """
         frames, imus = imu_ori.shape[:2]
-        dtype = imu_ori.dtype
+        dtype, device = imu_ori.dtype, imu_ori.device
 
+        # Draws happen on the generator's device (CPU) so results do not depend on the data's.
         def randn(*shape: int) -> Tensor:
-            return torch.randn(*shape, generator=generator, dtype=dtype)
+            return torch.randn(*shape, generator=generator, dtype=dtype).to(device)
 
         def rand(*shape: int) -> Tensor:
-            return torch.rand(*shape, generator=generator, dtype=dtype)
+            return torch.rand(*shape, generator=generator, dtype=dtype).to(device)
 
         deg = torch.pi / 180
         bias_rot = axis_angle_to_matrix(randn(imus, 3) * (self.ori_bias_deg * deg))
         rate = (2 * rand(imus) - 1) * (self.yaw_drift_deg_per_min * deg / 60)  # rad/s
-        seconds = torch.arange(frames, dtype=dtype) / fps
+        seconds = torch.arange(frames, dtype=dtype, device=device) / fps
         drift = axis_rotation("Y", seconds[:, None] * rate[None, :])
         jitter = axis_angle_to_matrix(randn(frames, imus, 3) * (self.ori_noise_deg * deg))
         err = drift @ bias_rot[None] @ jitter
 
-        g = torch.tensor([0.0, GRAVITY, 0.0], dtype=dtype)
+        g = torch.tensor([0.0, GRAVITY, 0.0], dtype=dtype, device=device)
         acc = (err @ (imu_acc + g)[..., None])[..., 0] - g
         acc = acc + randn(imus, 3)[None] * self.acc_bias + randn(frames, imus, 3) * self.acc_noise
         ori = err @ imu_ori
@@ -187,7 +193,7 @@ class ImuNoiseModel:
         starts = rand(frames, imus) < self.dropout_per_s / fps
         lo, hi = self.dropout_s
         lengths = ((lo + (hi - lo) * rand(frames, imus)) * fps).round().long().clamp_min(1)
-        valid = torch.ones(frames, imus, dtype=torch.bool)
+        valid = torch.ones(frames, imus, dtype=torch.bool, device=starts.device)
         for t, i in starts.nonzero().tolist():
             valid[t : t + int(lengths[t, i]), i] = False
         return valid
