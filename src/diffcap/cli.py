@@ -50,7 +50,9 @@ def _load_model(checkpoint: str | None):
     from diffcap.models.checkpoint import load_checkpoint
     from diffcap.models.shipped import shipped_checkpoint
 
-    path = checkpoint or shipped_checkpoint()
+    path = Path(checkpoint) if checkpoint else shipped_checkpoint()
+    if (path / "checkpoint" / "config.json").exists():  # a training run folder
+        path = path / "checkpoint"
     try:
         return load_checkpoint(path), str(path)
     except (ValueError, OSError) as e:
@@ -64,7 +66,7 @@ def _cmd_train(a: argparse.Namespace) -> int:
                       pdm_steps=a.pdm_steps, batch=a.batch, lr=a.lr, exclude=a.exclude,
                       seed=a.seed, save_every=a.save_every, device=a.device, threads=a.threads)
     Trainer(cfg).run()
-    print(f"checkpoint: {a.out}")
+    print(f"checkpoint: {Path(a.out) / 'checkpoint'}")
     return 0
 
 

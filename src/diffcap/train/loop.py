@@ -4,7 +4,8 @@ Loss = MSE between predicted and true clean data (x0-prediction), uniform timest
 keypoint condition dropped with probability ``cond_drop_prob``. AdamW, lr 1e-4, batch 64 by
 default. Single process, or several under ``torchrun`` (DistributedDataParallel; gloo on CPU,
 nccl on GPU), each rank drawing its own batches. Rank 0 writes checkpoints, ``loss.jsonl`` and
-``train_state.pt`` (optimiser and step, loaded with ``weights_only=True``) for resume.
+``train_state.pt`` (optimiser and step, loaded with ``weights_only=True``) for resume; the
+model itself is the checkpoint folder ``OUT/checkpoint`` (config.json + model.safetensors).
 """
 
 from __future__ import annotations
@@ -82,7 +83,7 @@ class Trainer:
         self.gen = torch.Generator().manual_seed(cfg.seed * 1000 + self.rank)
         state = self._load_state()
         if state is not None:
-            self.model = load_checkpoint(self.out, self.device)
+            self.model = load_checkpoint(self.out / "checkpoint", self.device)
             self.step = int(state["step"])
         else:
             mcfg = ModelConfig.from_preset(cfg.preset, stats=self.data.stats())
@@ -111,7 +112,7 @@ class Trainer:
     def save(self) -> None:
         if self.rank != 0:
             return
-        save_checkpoint(self.model, self.out, overwrite=True)
+        save_checkpoint(self.model, self.out / "checkpoint", overwrite=True)
         tmp = _state_path(self.out).with_suffix(".part")
         torch.save({"step": self.step, "opt_jdm": self.opt_jdm.state_dict(),
                     "opt_pdm": self.opt_pdm.state_dict()}, tmp)
