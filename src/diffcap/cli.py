@@ -14,18 +14,20 @@ CONDITION_HELP = "capture condition: clean | noisy[:sigma] | occluded | out-of-v
 
 
 def _cmd_synth(a: argparse.Namespace) -> int:
-    from diffcap.data.preprocess import list_sources, load_sequences
+    from diffcap.data.preprocess import list_sources, load_sequences, smpl_model
     from diffcap.data.synthesize import synthesize_recording
     from diffcap.sensors.imu import ImuNoiseModel
 
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     n_ok, n_bad = 0, 0
+    smpl = smpl_model(a.smpl)
     for path in list_sources(a.data, a.format):
         try:
-            for stem, seq in load_sequences(path, a.format):
+            for stem, seq in load_sequences(path, a.format, smpl, a.joint_map):
                 rec = synthesize_recording(
-                    seq, a.condition, seed=a.seed, imu_noise=ImuNoiseModel() if a.imu_noise else None
+                    seq, a.condition, seed=a.seed, imu_noise=ImuNoiseModel() if a.imu_noise else None,
+                    smpl=smpl,
                 )
                 rec.save(out / f"{stem}.npz")
                 n_ok += 1
@@ -41,7 +43,8 @@ def _cmd_preprocess(a: argparse.Namespace) -> int:
     from diffcap.data.preprocess import PreprocessConfig, preprocess
 
     s = preprocess(PreprocessConfig(data=a.data, format=a.format, out=a.out, variants=a.variants,
-                                    seed=a.seed, workers=a.workers, imu_noise=not a.no_imu_noise))
+                                    seed=a.seed, workers=a.workers, imu_noise=not a.no_imu_noise,
+                                    smpl=a.smpl, joint_map=a.joint_map))
     print(json.dumps(s, indent=2))
     return 0 if s["errors"] < s["files"] else 1
 
@@ -126,17 +129,23 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0, help="seed of camera placement and noise")
     s.add_argument("--imu-noise", action="store_true", help="apply the IMU sensor noise model")
     s.add_argument("--out", required=True, help="output folder; one <stem>.npz per sequence")
+
+    s.add_argument("--smpl", default=None, help="your SMPL model file (.npz/.pkl) for SMPL datasets")
+    s.add_argument("--joint-map", default=None, help="JSON map SMPL joint -> BVH joint (see README)")
     s.set_defaults(fn=_cmd_synth)
 
     s = sub.add_parser("preprocess", help="turn a dataset folder into training shards",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    s.add_argument("--data", required=True, help="dataset folder (searched recursively)")
+    s.add_argument("--data", required=True,
+                   help="dataset folder (searched recursively) or archive (.tar.xz/.tar.gz/.zip, unpacked into OUT/_source)")
     s.add_argument("--format", required=True, choices=FORMATS)
     s.add_argument("--out", required=True, help="shard folder (existing shards are kept: resume)")
     s.add_argument("--variants", type=int, default=2, help="synthetic captures per sequence")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--workers", type=int, default=2, help="parallel processes")
     s.add_argument("--no-imu-noise", action="store_true", help="ideal IMUs (no noise model)")
+    s.add_argument("--smpl", default=None, help="your SMPL model file (.npz/.pkl) for SMPL datasets")
+    s.add_argument("--joint-map", default=None, help="JSON map SMPL joint -> BVH joint (see README)")
     s.set_defaults(fn=_cmd_preprocess)
 
     s = sub.add_parser("train", help="train the JDM, then the PDM on the JDM's estimates",

@@ -9,11 +9,15 @@ reported by name and reason in ``errors.txt`` and the rest carry on.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
+import functools
 import json
 import multiprocessing as mp
 import os
+import tarfile
 import tempfile
 import time
+import zipfile
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,6 +46,37 @@ class PreprocessConfig:
     seed: int = 0
     workers: int = 2
     imu_noise: bool = True
+    smpl: str | None = None
+    """The user's SMPL model file (.npz or .pkl): mesh-vertex sensor sites for SMPL datasets."""
+    joint_map: str | None = None
+    """JSON joint map for a BVH skeleton that no built-in map fits."""
+
+
+ARCHIVES = (".tar.xz", ".tar.gz", ".tgz", ".tar.bz2", ".tar", ".zip")
+
+
+def is_archive(path: Path) -> bool:
+    return path.is_file() and any(path.name.lower().endswith(a) for a in ARCHIVES)
+
+
+def unpack(archive: Path, dest: Path) -> Path:
+    """Extract ``archive`` into ``dest`` once (a marker file makes reruns skip it)."""
+    marker = dest / ".unpacked"
+    if marker.exists():
+        return dest
+    dest.mkdir(parents=True, exist_ok=True)
+    print(f"unpacking {archive} -> {dest}", flush=True)
+    try:
+        if archive.name.lower().endswith(".zip"):
+            with zipfile.ZipFile(archive) as z:
+                z.extractall(dest)
+        else:
+            with tarfile.open(archive) as t:
+                t.extractall(dest, filter="data")
+    except (tarfile.TarError, zipfile.BadZipFile, EOFError, OSError) as e:
+        raise InputError(archive, f"cannot unpack archive: {e}") from None
+    marker.write_text(str(archive))
+    return dest
 
 
 def list_sources(data: str | Path, fmt: str) -> list[Path]:
@@ -53,16 +88,30 @@ def list_sources(data: str | Path, fmt: str) -> list[Path]:
     return sorted(p for p in root.rglob("*") if p.suffix.lower() in SUFFIX[fmt] and p.is_file())
 
 
-def load_sequences(path: Path, fmt: str):
+def load_joint_map(path: str | Path | None) -> str | None:
+    """Register a user's JSON joint map (SMPL joint -> source joint) and return its name."""
+    if path is None:
+        return None
+    from diffcap.body.retarget import register_joint_map
+
+    try:
+        mapping = json.loads(Path(path).read_text())
+        register_joint_map(f"user:{path}", mapping)
+    except (OSError, json.JSONDecodeError, ValueError, AttributeError) as e:
+        raise InputError(path, f"bad joint map: {e}") from None
+    return f"user:{path}"
+
+
+def load_sequences(path: Path, fmt: str, smpl=None, joint_map: str | None = None):
     """Yield (output stem, MotionSequence) for each sequence in one source file."""
     if fmt == "bvh":
         from diffcap.io.bvh_motion import load_bvh
 
-        yield path.stem, load_bvh(path)
+        yield path.stem, load_bvh(path, joint_map=load_joint_map(joint_map))
         return
     from diffcap.io.smpl_datasets import load_motion_files
 
-    seqs = list(load_motion_files(path, fmt))
+    seqs = list(load_motion_files(path, fmt, smpl_model=smpl))
     for n, (_, seq) in enumerate(seqs):
         yield (path.stem if len(seqs) == 1 else f"{path.stem}_{n}"), seq
 
@@ -89,7 +138,8 @@ def process_file(cfg: PreprocessConfig, path: Path) -> tuple[str, int, str | Non
     out = Path(cfg.out)
     frames = 0
     try:
-        for stem, seq in load_sequences(path, cfg.format):
+        smpl = smpl_model(cfg.smpl)
+        for stem, seq in load_sequences(path, cfg.format, smpl, cfg.joint_map):
             dest = out / f"{stem}.npz"
             if dest.exists():
                 continue
@@ -100,7 +150,7 @@ def process_file(cfg: PreprocessConfig, path: Path) -> tuple[str, int, str | Non
             for v in range(cfg.variants):
                 cond = _pick_condition(rng)
                 noise = ImuNoiseModel() if cfg.imu_noise else None
-                rec = synthesize_recording(seq, cond, seed=file_seed * 31 + v, imu_noise=noise)
+                rec = synthesize_recording(seq, cond, seed=file_seed * 31 + v, imu_noise=noise, smpl=smpl)
                 f = recording_features(rec)
                 arrays[f"imu_{v}"] = f.imu.numpy()
                 arrays[f"kp_{v}"] = f.kp.numpy()
@@ -119,12 +169,25 @@ def process_file(cfg: PreprocessConfig, path: Path) -> tuple[str, int, str | Non
     return str(path), frames, None
 
 
+@functools.lru_cache(maxsize=2)
+def smpl_model(path: str | None):
+    if path is None:
+        return None
+    from diffcap.body.smpl import SmplModel
+
+    return SmplModel.load(path)
+
+
 def _work(args):
     return process_file(*args)
 
 
 def preprocess(cfg: PreprocessConfig) -> dict:
     """Run over every source file; returns a summary with the frames-per-second figure."""
+    data = Path(cfg.data)
+    if is_archive(data):
+        data = unpack(data, Path(cfg.out) / "_source")
+        cfg = dataclasses.replace(cfg, data=str(data))
     sources = list_sources(cfg.data, cfg.format)
     if not sources:
         raise InputError(cfg.data, f"no {cfg.format} files found")

@@ -156,7 +156,10 @@ class Recording:
     def load(path: str | Path) -> "Recording":
         path = Path(path)
         try:
-            with np.load(path, allow_pickle=False) as z:
+            z = np.load(path, allow_pickle=False)
+            if not isinstance(z, np.lib.npyio.NpzFile):  # a bare .npy array under an .npz name
+                raise ValueError(f"holds a single {type(z).__name__}, not an archive of named arrays")
+            with z:
                 data = {k: z[k] for k in z.files}
         except FileNotFoundError:
             raise InputError(path, "file not found") from None
@@ -164,7 +167,10 @@ class Recording:
             raise InputError(path, f"not a readable .npz file ({e})") from None
         if str(data.get("format", "")) != FORMAT:
             raise InputError(path, f"key 'format' must be {FORMAT!r}, got {data.get('format')!r}")
-        version = int(data.get("version", -1))
+        try:
+            version = int(data.get("version", -1))
+        except (TypeError, ValueError):
+            raise InputError(path, f"key 'version' must be an integer, got {data['version']!r}") from None
         if version != VERSION:
             raise InputError(path, f"Recording version {version} is not supported (this is {VERSION})")
         required = ("imu_ori", "imu_acc", "imu_valid", "kp2d", "K", "image_size", "cam_R", "cam_t")
@@ -176,5 +182,8 @@ class Recording:
         except json.JSONDecodeError as e:
             raise InputError(path, f"key 'meta' is not JSON ({e})") from None
         kw = {f.name: data[f.name] for f in fields(Recording) if f.name in data and f.name not in ("fps", "meta")}
-        fps = float(data["fps"]) if "fps" in data else 60.0
+        try:
+            fps = float(data["fps"]) if "fps" in data else 60.0
+        except (TypeError, ValueError):
+            raise InputError(path, f"key 'fps' must be a number, got {data['fps']!r}") from None
         return Recording(fps=fps, meta=meta, **kw).validate(path)
