@@ -13,6 +13,17 @@ FORMATS = ("bvh", "amass", "aistpp", "3dpw", "totalcapture")
 CONDITION_HELP = "capture condition: clean | noisy[:sigma] | occluded | out-of-view"
 
 
+def _condition(spec: str) -> str:
+    """argparse type of ``--condition``: an unknown name is a usage error, before any work."""
+    from diffcap.sensors.conditions import get_condition
+
+    try:
+        get_condition(spec)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+    return spec
+
+
 def _cmd_synth(a: argparse.Namespace) -> int:
     from diffcap.data.preprocess import list_sources, load_sequences, smpl_model
     from diffcap.data.synthesize import synthesize_recording
@@ -125,7 +136,7 @@ def build_parser() -> argparse.ArgumentParser:
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     s.add_argument("--data", required=True, help="a source file or a folder (searched recursively)")
     s.add_argument("--format", required=True, choices=FORMATS)
-    s.add_argument("--condition", default="clean", help=CONDITION_HELP)
+    s.add_argument("--condition", default="clean", type=_condition, help=CONDITION_HELP)
     s.add_argument("--seed", type=int, default=0, help="seed of camera placement and noise")
     s.add_argument("--imu-noise", action="store_true", help="apply the IMU sensor noise model")
     s.add_argument("--out", required=True, help="output folder; one <stem>.npz per sequence")
@@ -136,8 +147,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("preprocess", help="turn a dataset folder into training shards",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    s.add_argument("--data", required=True,
-                   help="dataset folder (searched recursively) or archive (.tar.xz/.tar.gz/.zip, unpacked into OUT/_source)")
+    s.add_argument("--data", required=True, help="dataset folder (searched recursively) or archive "
+                   "(.tar.xz/.tar.gz/.zip, unpacked into OUT/_source)")
     s.add_argument("--format", required=True, choices=FORMATS)
     s.add_argument("--out", required=True, help="shard folder (existing shards are kept: resume)")
     s.add_argument("--variants", type=int, default=2, help="synthetic captures per sequence")
@@ -170,7 +181,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--inputs", default=None, help="a Recording .npz or a folder of them")
     s.add_argument("--data", default=None, help="or: a dataset file/folder, synthesised on the fly")
     s.add_argument("--format", default=None, choices=FORMATS)
-    s.add_argument("--condition", default="clean", help=CONDITION_HELP)
+    s.add_argument("--condition", default="clean", type=_condition, help=CONDITION_HELP)
     s.add_argument("--method", default="diffcap", choices=("diffcap", "diffcap-no-camera"))
     s.add_argument("--stride", type=int, default=30, help="sliding-window step, frames")
     s.add_argument("--seed", type=int, default=0)

@@ -1,4 +1,4 @@
-"""The Recording file (DESIGN interface 1): lossless round trip, atomic save, one clear error per bad input."""
+"""The Recording (DESIGN interface 1): lossless round trip, atomic save, one clear error per bad input."""
 
 from __future__ import annotations
 
@@ -97,6 +97,11 @@ def _nan_where_valid(x, a):
     return x
 
 
+def _inf_where_valid(x, a):
+    x[0, 3, 2] = -np.inf
+    return x
+
+
 def _set_conf(value):
     def fn(x, a):
         x[2, 7, 2] = value
@@ -116,20 +121,21 @@ BAD = {
     "kp2d_shape": (_corrupt("kp2d", lambda x, a: x[:, :17]), ["kp2d", "shape"]),
     "kp2d_no_confidence": (_corrupt("kp2d", lambda x, a: x[..., :2]), ["kp2d", "shape"]),
     "imu_acc_nan": (_corrupt("imu_acc", _nan_where_valid), ["imu_acc", "NaN", "imu_valid"]),
-    "imu_acc_inf": (_corrupt("imu_acc", lambda x, a: x + np.where(np.arange(x.size).reshape(x.shape) == 7,
-                                                                  np.inf, 0)), ["imu_acc", "inf"]),
+    "imu_acc_inf": (_corrupt("imu_acc", _inf_where_valid), ["imu_acc", "inf"]),
     "confidence_above_1": (_corrupt("kp2d", _set_conf(1.5)), ["kp2d", "confidence", "[0, 1]"]),
     "confidence_negative": (_corrupt("kp2d", _set_conf(-0.2)), ["kp2d", "confidence", "[0, 1]"]),
     "non_rotation": (_corrupt("imu_ori", _scale_rot), ["imu_ori", "rotation"]),
     "missing_kp2d": (lambda a: a.pop("kp2d"), ["kp2d", "missing"]),
     "missing_imu_valid": (lambda a: a.pop("imu_valid"), ["imu_valid", "missing"]),
-    "wrong_format": (_corrupt("format", lambda x, a: np.array("diffcap-capture")), ["format", "diffcap-capture"]),
+    "wrong_format": (_corrupt("format", lambda x, a: np.array("diffcap-capture")),
+                     ["format", "diffcap-capture"]),
     "no_format": (lambda a: a.pop("format"), ["format"]),
     "version_2": (_corrupt("version", lambda x, a: np.array(2)), ["version 2"]),
     "version_text": (_corrupt("version", lambda x, a: np.array("one")), ["version", "integer"]),
     "fps_text": (_corrupt("fps", lambda x, a: np.array("sixty")), ["fps", "number"]),
     "fps_zero": (_corrupt("fps", lambda x, a: np.array(0.0)), ["fps", "positive"]),
     "meta_not_json": (_corrupt("meta", lambda x, a: np.array("{oops")), ["meta", "JSON"]),
+    "imu_valid_shape": (_corrupt("imu_valid", lambda x, a: x[:, :5]), ["imu_valid", "shape"]),
     "imu_valid_float": (_corrupt("imu_valid", lambda x, a: x.astype(np.float32)), ["imu_valid", "bool"]),
     "gt_joints_shape": (_corrupt("gt_joints", lambda x, a: x[:-1]), ["gt_joints", "shape"]),
 }

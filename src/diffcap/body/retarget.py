@@ -11,16 +11,15 @@ source chain between two anchors is rigid.
 
 Adding a skeleton: call :func:`register_joint_map` with a dict from every SMPL joint name to a
 source joint name, to ``(driver, other, fraction)`` for the point ``fraction`` of the way from
-source joint ``driver`` to source joint ``other`` that turns with ``driver``, or to ``None`` for a joint the source lacks (it is then
-placed at the SMPL template offset, scaled to the subject, and marked invalid). Or pass the
-same dict as JSON with ``diffcap synth --joint-map FILE``.
+source joint ``driver`` to source joint ``other`` that turns with ``driver``, or to ``None`` for
+a joint the source lacks (it is then placed at the SMPL template offset, scaled to the subject,
+and marked invalid). Or pass the same dict as JSON with ``diffcap synth --joint-map FILE``.
 """
 
 from __future__ import annotations
 
 import re
 from dataclasses import dataclass
-from typing import Union
 
 import torch
 
@@ -36,7 +35,7 @@ from diffcap.body.skeleton import (
 )
 from diffcap.io.errors import InputError
 
-Anchor = Union[str, tuple[str, str, float], None]
+Anchor = str | tuple[str, str, float] | None
 JointMap = dict[str, Anchor]
 
 
@@ -48,7 +47,7 @@ def _sided(template: dict[str, Anchor], left: str, right: str) -> JointMap:
             out[k] = v
             continue
         for smpl_side, src_side in (("left", left), ("right", right)):
-            def fill(s: str) -> str:
+            def fill(s: str, src_side: str = src_side) -> str:
                 return s.replace("{S}", src_side)
             if isinstance(v, tuple):
                 vv: Anchor = (fill(v[0]), fill(v[1]), v[2])

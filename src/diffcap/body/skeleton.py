@@ -64,7 +64,7 @@ class Skeleton:
     offsets: Float[Tensor, "joints 3"]
 
     @staticmethod
-    def smpl_neutral() -> "Skeleton":
+    def smpl_neutral() -> Skeleton:
         return Skeleton(torch.tensor(SMPL_NEUTRAL_OFFSETS, dtype=torch.float32))
 
     def rest_joints(self) -> Float[Tensor, "joints 3"]:
@@ -72,7 +72,7 @@ class Skeleton:
         eye = torch.eye(3).expand(NUM_JOINTS, 3, 3)
         return forward_kinematics(eye, self.offsets)[1]
 
-    def bone_lengths(self) -> Float[Tensor, "joints"]:
+    def bone_lengths(self) -> Float[Tensor, " joints"]:
         return self.offsets.norm(dim=-1)
 
 

@@ -27,11 +27,11 @@ class MotionSequence:
     skeleton: Skeleton
     fps: float
     name: str = "motion"
-    joint_valid: Bool[Tensor, "joints"] = field(
+    joint_valid: Bool[Tensor, " joints"] = field(
         default_factory=lambda: torch.ones(NUM_JOINTS, dtype=torch.bool)
     )
     #: SMPL shape coefficients when the source is an SMPL dataset (enables mesh sites).
-    betas: Float[Tensor, "betas"] | None = None
+    betas: Float[Tensor, " betas"] | None = None
     meta: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -52,7 +52,7 @@ class MotionSequence:
     def joints(self) -> Float[Tensor, "time joints 3"]:
         return self.fk()[1]
 
-    def resample(self, fps: float = TARGET_FPS) -> "MotionSequence":
+    def resample(self, fps: float = TARGET_FPS) -> MotionSequence:
         """Resample in time: slerp for rotations, linear for translation."""
         if abs(fps - self.fps) < 1e-6:
             return self
@@ -70,5 +70,5 @@ class MotionSequence:
         trans = self.trans[i0] * (1 - w[:, None]) + self.trans[i1] * w[:, None]
         return replace(self, local_rot=rot, trans=trans, fps=fps)
 
-    def slice(self, start: int, stop: int) -> "MotionSequence":
+    def slice(self, start: int, stop: int) -> MotionSequence:
         return replace(self, local_rot=self.local_rot[start:stop], trans=self.trans[start:stop])

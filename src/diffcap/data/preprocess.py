@@ -128,7 +128,7 @@ def _save_npz_atomic(path: Path, arrays: dict) -> None:
 
 
 def _pick_condition(rng: np.random.Generator) -> str:
-    names, p = zip(*DEFAULT_MIX)
+    names, p = zip(*DEFAULT_MIX, strict=True)
     return str(rng.choice(names, p=np.array(p) / sum(p)))
 
 

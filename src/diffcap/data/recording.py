@@ -63,15 +63,15 @@ class Recording:
     def has_ground_truth(self) -> bool:
         return self.gt_local_rot is not None and self.gt_trans is not None
 
-    def validate(self, where: str | Path = "<recording>") -> "Recording":
+    def validate(self, where: str | Path = "<recording>") -> Recording:
         """Check shapes, dtypes, finiteness and ranges; raise :class:`InputError` on the first problem."""
         n = self.num_frames
         if n == 0:
             raise InputError(where, "recording has no frames")
-        expect = {
+        expect = {  # imu_valid first: the NaN checks of imu_ori / imu_acc use it
+            "imu_valid": (n, NUM_IMUS),
             "imu_ori": (n, NUM_IMUS, 3, 3),
             "imu_acc": (n, NUM_IMUS, 3),
-            "imu_valid": (n, NUM_IMUS),
             "kp2d": (n, NUM_KPTS, 3),
             "K": (3, 3),
             "image_size": (2,),
@@ -117,7 +117,9 @@ class Recording:
         if ori.size:
             err = np.abs(ori @ np.swapaxes(ori, -1, -2) - np.eye(3)).max()
             if err > 1e-2:
-                raise InputError(where, f"key 'imu_ori' holds non-rotation matrices (|R R^T - I| = {err:.3g})")
+                raise InputError(
+                    where, f"key 'imu_ori' holds non-rotation matrices (|R R^T - I| = {err:.3g})"
+                )
         return self
 
     # -- file I/O ---------------------------------------------------------------------------
@@ -153,7 +155,7 @@ class Recording:
         return path
 
     @staticmethod
-    def load(path: str | Path) -> "Recording":
+    def load(path: str | Path) -> Recording:
         path = Path(path)
         try:
             z = np.load(path, allow_pickle=False)
@@ -181,7 +183,8 @@ class Recording:
             meta = json.loads(str(data["meta"])) if "meta" in data else {}
         except json.JSONDecodeError as e:
             raise InputError(path, f"key 'meta' is not JSON ({e})") from None
-        kw = {f.name: data[f.name] for f in fields(Recording) if f.name in data and f.name not in ("fps", "meta")}
+        kw = {f.name: data[f.name] for f in fields(Recording)
+              if f.name in data and f.name not in ("fps", "meta")}
         try:
             fps = float(data["fps"]) if "fps" in data else 60.0
         except (TypeError, ValueError):

@@ -62,7 +62,7 @@ def run_model(
         imu_b, kp_b = imu_w[i : i + batch_windows], kp_w[i : i + batch_windows]
         keep = torch.full((imu_b.shape[0],), use_camera)
         emb = model.jdm.encode_keypoints(kp_b, keep)
-        x = sampler.sample(lambda x_t, t: model.jdm.denoise(x_t, t, imu_b, emb),
+        x = sampler.sample(lambda x_t, t, imu_b=imu_b, emb=emb: model.jdm.denoise(x_t, t, imu_b, emb),
                            (imu_b.shape[0], window, 69), gen)
         joints_w.append(model.denorm_joints(x))
     joints = cross_fade(torch.cat(joints_w), starts, n)  # (N, 23, 3) metres
@@ -70,7 +70,7 @@ def run_model(
     rot_w = []
     for i in range(0, len(starts), batch_windows):
         imu_b, jn_b = imu_w[i : i + batch_windows], jn_w[i : i + batch_windows]
-        x = sampler.sample(lambda x_t, t: model.pdm(x_t, t, jn_b, imu_b),
+        x = sampler.sample(lambda x_t, t, jn_b=jn_b, imu_b=imu_b: model.pdm(x_t, t, jn_b, imu_b),
                            (imu_b.shape[0], window, 144), gen)
         rot_w.append(sixd_to_matrix(model.denorm_rot6d(x)))
     rot = cross_fade(torch.cat(rot_w), starts, n, rotations=True)

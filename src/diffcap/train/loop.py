@@ -94,8 +94,9 @@ class Trainer:
         self.sampler = DdimSampler.from_config(self.model.config.sampler)
         self.jdm = self._wrap(self.model.jdm)
         self.pdm = self._wrap(self.model.pdm)
-        self.opt_jdm = torch.optim.AdamW(self.model.jdm.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-        self.opt_pdm = torch.optim.AdamW(self.model.pdm.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        opt = dict(lr=cfg.lr, weight_decay=cfg.weight_decay)
+        self.opt_jdm = torch.optim.AdamW(self.model.jdm.parameters(), **opt)
+        self.opt_pdm = torch.optim.AdamW(self.model.pdm.parameters(), **opt)
         if state is not None:
             self.opt_jdm.load_state_dict(state["opt_jdm"])
             self.opt_pdm.load_state_dict(state["opt_pdm"])

@@ -1,0 +1,102 @@
+"""Training the tiny model on shards of procedural walks: the JDM loss falls and the JDM gets better."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from diffcap.data.features import recording_features
+from diffcap.data.procedural import procedural_walk
+from diffcap.data.recording import Recording
+from diffcap.data.synthesize import synthesize_recording
+from diffcap.inference.offline import capture
+from diffcap.models.checkpoint import load_checkpoint
+from diffcap.models.config import ModelConfig
+from diffcap.models.two_stage import TwoStageModel
+from diffcap.train.dataset import ShardDataset
+from diffcap.train.loop import Trainer, TrainConfig
+
+
+def write_walk_shards(folder: Path, seeds: range, seconds: float = 4.0) -> None:
+    """Shards with the keys :func:`diffcap.data.preprocess.process_file` writes, one variant each."""
+    folder.mkdir(parents=True, exist_ok=True)
+    for s in seeds:
+        rec = synthesize_recording(procedural_walk(seconds, seed=s), "clean", seed=s)
+        f = recording_features(rec)
+        name = f"walk_{s:02d}"
+        np.savez(folder / f"{name}.npz", imu_0=f.imu.numpy(), kp_0=f.kp.numpy(),
+                 joints_root=f.joints_root.numpy(), rot6d_root=f.rot6d_root.numpy(),
+                 gt_local_rot=rec.gt_local_rot, rest_offsets=rec.rest_offsets,
+                 meta=np.array(json.dumps({"name": name, "conditions": ["clean"],
+                                           "frames": rec.num_frames})))
+
+
+def jdm_error_mm(model: TwoStageModel, rec: Recording) -> float:
+    """Mean distance (mm) of the JDM's joints 1..23 to the truth, both pelvis-centred in world axes."""
+    est = capture(model, rec, stride=30).jdm_joints.numpy()
+    gt = rec.gt_joints - rec.gt_joints[:, :1]
+    return float(np.linalg.norm(est[:, 1:] - gt[:, 1:], axis=-1).mean() * 1000)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    torch.set_num_threads(1)
+    root = tmp_path_factory.mktemp("train")
+    write_walk_shards(root / "shards", range(4))
+    cfg = TrainConfig(shards=str(root / "shards"), out=str(root / "run"), preset="tiny", jdm_steps=40,
+                      pdm_steps=20, batch=16, lr=1e-3, log_every=5, save_every=1000, device="cpu",
+                      threads=1, seed=0)
+    torch.manual_seed(0)
+    trainer = Trainer(cfg)
+    history = trainer.run()
+    return cfg, trainer, history
+
+
+def test_shards_load_as_windows(tmp_path):
+    write_walk_shards(tmp_path, range(2), seconds=1.5)
+    data = ShardDataset(tmp_path)
+    assert data.names == ["walk_00", "walk_01"] and data.frames == 180
+    assert len(data.starts) == 2 * (90 - 60 + 1)  # no window crosses from one walk into the next
+    b = data.sample(3, torch.Generator().manual_seed(0))
+    assert b.imu.shape == (3, 60, 72) and b.kp.shape == (3, 60, 33, 3)
+    assert b.joints_root.shape == (3, 60, 23, 3) and b.rot6d_root.shape == (3, 60, 24, 6)
+    assert ShardDataset(tmp_path, exclude="_01").names == ["walk_00"]
+
+
+def test_jdm_loss_falls(trained):
+    cfg, _, history = trained
+    logs = [json.loads(line) for line in (Path(cfg.out) / "loss.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in logs] == list(range(5, 61, 5))
+    assert [r["stage"] for r in logs] == ["jdm"] * 8 + ["pdm"] * 4
+    jdm = [r["loss"] for r in logs if r["stage"] == "jdm"]
+    assert jdm == pytest.approx(history["jdm"])
+    assert all(np.isfinite(r["loss"]) for r in logs)
+    first, last = jdm[0], float(np.mean(jdm[-2:]))
+    assert last < 0.8 * first, jdm
+
+
+def test_checkpoint_rebuilds_the_trained_model(trained):
+    cfg, trainer, _ = trained
+    out = Path(cfg.out)
+    assert (out / "train_state.pt").is_file()
+    assert json.loads((out / "train_config.json").read_text())["jdm_steps"] == 40
+    assert torch.load(out / "train_state.pt", weights_only=True)["step"] == 60
+    loaded = load_checkpoint(out / "checkpoint")
+    assert loaded.config == trainer.model.config
+    for k, v in trainer.model.state_dict().items():
+        torch.testing.assert_close(loaded.state_dict()[k], v.cpu(), msg=k)
+
+
+def test_trained_jdm_beats_an_untrained_one_on_a_held_out_walk(trained):
+    torch.set_num_threads(1)
+    _, trainer, _ = trained
+    rec = synthesize_recording(procedural_walk(3.0, seed=50), "clean", seed=50)
+    torch.manual_seed(1)
+    untrained = TwoStageModel(ModelConfig.from_preset("tiny", stats=trainer.model.config.stats))
+    err_trained = jdm_error_mm(trainer.model.cpu(), rec)
+    err_untrained = jdm_error_mm(untrained, rec)
+    assert err_trained < 0.8 * err_untrained, (err_trained, err_untrained)
