@@ -18,7 +18,7 @@ from diffcap.models.checkpoint import load_checkpoint
 from diffcap.models.config import ModelConfig
 from diffcap.models.two_stage import TwoStageModel
 from diffcap.train.dataset import ShardDataset
-from diffcap.train.loop import Trainer, TrainConfig
+from diffcap.train.loop import TrainConfig, Trainer
 
 
 def write_walk_shards(folder: Path, seeds: range, seconds: float = 4.0) -> None:
@@ -100,3 +100,18 @@ def test_trained_jdm_beats_an_untrained_one_on_a_held_out_walk(trained):
     err_trained = jdm_error_mm(trainer.model.cpu(), rec)
     err_untrained = jdm_error_mm(untrained, rec)
     assert err_trained < 0.8 * err_untrained, (err_trained, err_untrained)
+
+
+def test_seed_decides_the_initial_weights(tmp_path):
+    torch.set_num_threads(1)
+    write_walk_shards(tmp_path / "s", range(1), seconds=1.5)
+
+    def init(seed: int) -> dict[str, torch.Tensor]:
+        torch.seed()  # whatever state the caller left behind must not matter
+        cfg = TrainConfig(shards=str(tmp_path / "s"), out=str(tmp_path / f"r{seed}"), preset="tiny",
+                          seed=seed, device="cpu", threads=1)
+        return Trainer(cfg).model.state_dict()
+
+    a, b, c = init(0), init(0), init(1)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert not all(torch.equal(a[k], c[k]) for k in a)

@@ -1,5 +1,15 @@
-"""Offline capture of a whole Recording: sliding windows, batched, JDM over the whole sequence
-first, then the PDM over the blended joints (REFERENCE "Sliding window")."""
+"""Offline capture of a whole Recording: sliding windows, batched across windows.
+
+Two modes, both with the cross-fade of :mod:`diffcap.inference.sliding`:
+- ``"sequence"`` (default, the paper's offline inference): the JDM runs over the whole sequence
+  and its windows are blended first; the PDM then runs over windows of the blended joints.
+- ``"window"``: each window runs the JDM then the PDM on that window's own joints, and joints
+  and rotations are blended afterwards: exactly what the live stream computes
+  (:class:`diffcap.inference.streaming.StreamingEngine` gives the same poses).
+
+Each window's initial noise is drawn from its own generator seeded ``seed + window index``, so
+results do not depend on how windows are batched.
+"""
 
 from __future__ import annotations
 
@@ -12,10 +22,12 @@ from diffcap.data.features import Features, sensor_features
 from diffcap.data.recording import Recording
 from diffcap.diffusion.ddim import DdimSampler
 from diffcap.geometry import sixd_to_matrix
-from diffcap.inference.sliding import cross_fade, window_starts
+from diffcap.inference.sliding import cross_fade, window_ends
+from diffcap.models.config import JOINT_DIM, ROT_DIM
 from diffcap.models.two_stage import TwoStageModel
 
 METHODS = ("diffcap", "diffcap-no-camera")
+MODES = ("sequence", "window")
 
 
 @dataclass
@@ -29,12 +41,30 @@ class Capture:
     fps: float
 
 
-def _windows(x: torch.Tensor, starts: list[int], window: int) -> torch.Tensor:
-    """(W, window, ...) slices; a sequence shorter than a window is edge-padded at its end."""
+def window_noise(seed: int, index: int, dim: int, window: int) -> torch.Tensor:
+    """The initial DDIM noise x_T (window, dim) of window ``index``: same offline and live."""
+    return torch.randn(window, dim, generator=torch.Generator().manual_seed(seed * 100003 + index))
+
+
+def _windows(x: torch.Tensor, ends: list[int], window: int) -> torch.Tensor:
+    """(W, window, ...) slices ending at ``ends``; a short sequence is edge-padded at its end."""
     n = x.shape[0]
     if n < window:
         x = torch.cat([x, x[-1:].expand(window - n, *x.shape[1:])])
-    return torch.stack([x[s : s + window] for s in starts])
+    return torch.stack([x[max(e, window) - window : max(e, window)] for e in ends])
+
+
+def sample_jdm(model, sampler, imu_n, kp_n, use_camera: bool, noise: torch.Tensor) -> torch.Tensor:
+    """Normalised JDM joints (B, window, 69) of normalised windows."""
+    keep = torch.full((imu_n.shape[0],), use_camera)
+    emb = model.jdm.encode_keypoints(kp_n, keep)
+    return sampler.sample(lambda x_t, t: model.jdm.denoise(x_t, t, imu_n, emb), noise.shape, x_T=noise)
+
+
+def sample_pdm(model, sampler, imu_n, joints_n, noise: torch.Tensor) -> torch.Tensor:
+    """Root-frame global rotations (B, window, 24, 3, 3) from normalised IMU and JDM joints."""
+    x = sampler.sample(lambda x_t, t: model.pdm(x_t, t, joints_n, imu_n), noise.shape, x_T=noise)
+    return sixd_to_matrix(model.denorm_rot6d(x))
 
 
 @torch.no_grad()
@@ -44,37 +74,45 @@ def run_model(
     *,
     use_camera: bool = True,
     stride: int = 30,
+    mode: str = "sequence",
     sampler: DdimSampler | None = None,
     batch_windows: int = 64,
     seed: int = 0,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Root-frame joints (N, 23, 3) and root-frame global rotations (N, 24, 3, 3) of a sequence."""
+    if mode not in MODES:
+        raise ValueError(f"unknown mode {mode!r}; choose from {MODES}")
     model.eval()
     window = model.config.window
     n = f.imu.shape[0]
-    starts = window_starts(n, window, stride)
+    ends = window_ends(n, window, stride)
     sampler = sampler or DdimSampler.from_config(model.config.sampler)
-    gen = torch.Generator().manual_seed(seed)
-    imu_w = model.norm_imu(_windows(f.imu, starts, window))
-    kp_w = model.norm_kp(_windows(f.kp, starts, window))
-    joints_w = []
-    for i in range(0, len(starts), batch_windows):
-        imu_b, kp_b = imu_w[i : i + batch_windows], kp_w[i : i + batch_windows]
-        keep = torch.full((imu_b.shape[0],), use_camera)
-        emb = model.jdm.encode_keypoints(kp_b, keep)
-        x = sampler.sample(lambda x_t, t, imu_b=imu_b, emb=emb: model.jdm.denoise(x_t, t, imu_b, emb),
-                           (imu_b.shape[0], window, 69), gen)
-        joints_w.append(model.denorm_joints(x))
-    joints = cross_fade(torch.cat(joints_w), starts, n)  # (N, 23, 3) metres
-    jn_w = model.norm_joints(_windows(joints, starts, window))
-    rot_w = []
-    for i in range(0, len(starts), batch_windows):
-        imu_b, jn_b = imu_w[i : i + batch_windows], jn_w[i : i + batch_windows]
-        x = sampler.sample(lambda x_t, t, jn_b=jn_b, imu_b=imu_b: model.pdm(x_t, t, jn_b, imu_b),
-                           (imu_b.shape[0], window, 144), gen)
-        rot_w.append(sixd_to_matrix(model.denorm_rot6d(x)))
-    rot = cross_fade(torch.cat(rot_w), starts, n, rotations=True)
-    return joints, rot
+    imu_w = model.norm_imu(_windows(f.imu, ends, window))
+    kp_w = model.norm_kp(_windows(f.kp, ends, window))
+    nz_j = torch.stack([window_noise(seed, k, JOINT_DIM, window) for k in range(len(ends))])
+    nz_r = torch.stack([window_noise(seed + 1, k, ROT_DIM, window) for k in range(len(ends))])
+    chunks = [slice(i, i + batch_windows) for i in range(0, len(ends), batch_windows)]
+    joints_n = torch.cat([sample_jdm(model, sampler, imu_w[c], kp_w[c], use_camera, nz_j[c]) for c in chunks])
+    joints = cross_fade(model.denorm_joints(joints_n), ends, n, stride)  # (N, 23, 3) metres
+    if mode == "sequence":
+        joints_n = model.norm_joints(_windows(joints, ends, window))
+    rot_w = torch.cat([sample_pdm(model, sampler, imu_w[c], joints_n[c], nz_r[c]) for c in chunks])
+    return joints, cross_fade(rot_w, ends, n, stride, rotations=True)
+
+
+def assemble(
+    joints_root: torch.Tensor, glob_root: torch.Tensor, root_ori: torch.Tensor, offsets: torch.Tensor, fps: float
+) -> Capture:
+    """World-oriented pose from root-frame estimates; the root orientation is the pelvis IMU's."""
+    local = global_to_local(glob_root)
+    local[:, 0] = root_ori
+    # Translation is not estimated by this version (RobustCap-style translation is a later
+    # stage): the pelvis stays at the origin.
+    trans = torch.zeros(len(local), 3)
+    _, joints = forward_kinematics(local, offsets, trans)
+    jdm = torch.cat([torch.zeros(len(local), 1, 3), joints_root], 1)
+    jdm = (root_ori[:, None] @ jdm[..., None])[..., 0]
+    return Capture(local_rot=local, joints=joints, trans=trans, jdm_joints=jdm, fps=fps)
 
 
 def capture(
@@ -83,6 +121,7 @@ def capture(
     method: str = "diffcap",
     *,
     stride: int = 30,
+    mode: str = "sequence",
     sampler: DdimSampler | None = None,
     seed: int = 0,
     batch_windows: int = 64,
@@ -91,16 +130,8 @@ def capture(
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose from {METHODS}")
     f = sensor_features(rec)
-    joints_root, glob_root = run_model(model, f, use_camera=method == "diffcap", stride=stride,
+    joints_root, glob_root = run_model(model, f, use_camera=method == "diffcap", stride=stride, mode=mode,
                                        sampler=sampler, seed=seed, batch_windows=batch_windows)
-    local = global_to_local(glob_root)
-    local[:, 0] = f.root_ori  # the root orientation is the pelvis IMU's
     offsets = (torch.from_numpy(rec.rest_offsets).float() if rec.rest_offsets is not None
                else Skeleton.smpl_neutral().offsets)
-    # Translation is not estimated yet (RobustCap-style translation is a later stage): the
-    # pelvis stays at the origin unless ground truth is given for reference in metrics.
-    trans = torch.zeros(len(local), 3)
-    _, joints = forward_kinematics(local, offsets, trans)
-    jdm = torch.cat([torch.zeros(len(local), 1, 3), joints_root], 1)
-    jdm = (f.root_ori[:, None] @ jdm[..., None])[..., 0]
-    return Capture(local_rot=local, joints=joints, trans=trans, jdm_joints=jdm, fps=rec.fps)
+    return assemble(joints_root, glob_root, f.root_ori, offsets, rec.fps)

@@ -1,8 +1,16 @@
-"""Sliding windows with the paper's linear cross-fade (Sec. 3.3 and REFERENCE "Sliding window").
+"""Sliding windows with the paper's linear cross-fade (Sec. 3.3, REFERENCE "Sliding window").
 
-The first window emits its frames directly; each later window blends the frames it shares
-with what is already emitted as ``new * c + old * (1 - c)``, ``c`` rising linearly over the
-overlap (1/overlap ... 1, as the official code), and emits its remaining frames directly.
+One rule serves offline capture and the live stream, so that both give the same poses. Windows
+of ``W`` frames end every ``S`` frames (``stride``). The first window emits its frames up to
+``W - S`` directly and keeps its last ``S`` frames *pending*. Each later window blends the
+pending frames with its own estimate of them, ``new * c + old * (1 - c)`` with ``c`` rising
+linearly 1/S, 2/S, ..., 1 (the official weights), emits them, and keeps its own last ``S``
+frames pending. At ``S = 30`` this is exactly the paper's offline scheme (every frame seen by
+two windows, blended over the 30-frame overlap); at the live demo's ``S = 10`` only a window's
+last 20 frames are used and the algorithmic latency is ``2 S - 1`` frames (19 frames, 0.32 s
+at 60 fps, the paper's figure). A sequence whose length is not on the grid gets a last window
+ending at its last frame, which blends the pending frames and emits the rest.
+
 Positions blend linearly; rotations as sign-checked quaternion lerp.
 """
 
@@ -13,14 +21,16 @@ import torch
 from diffcap.geometry import matrix_to_quat, quat_lerp_sign_checked, quat_to_matrix
 
 
-def window_starts(n: int, window: int = 60, stride: int = 30) -> list[int]:
-    """Start frames covering ``n`` frames; the last window ends at ``n`` (for ``n >= window``)."""
+def window_ends(n: int, window: int = 60, stride: int = 30) -> list[int]:
+    """Exclusive end frames of the windows over ``n`` frames (one end ``n`` when ``n <= window``)."""
+    if not 1 <= stride <= window // 2:
+        raise ValueError(f"stride must be in [1, {window // 2}] for windows of {window}, got {stride}")
     if n <= window:
-        return [0]
-    starts = list(range(0, n - window + 1, stride))
-    if starts[-1] + window < n:
-        starts.append(n - window)
-    return starts
+        return [n]
+    ends = list(range(window, n + 1, stride))
+    if ends[-1] < n:
+        ends.append(n)
+    return ends
 
 
 def blend_weights(overlap: int) -> torch.Tensor:
@@ -28,27 +38,74 @@ def blend_weights(overlap: int) -> torch.Tensor:
     return torch.arange(1, overlap + 1, dtype=torch.float32) / overlap
 
 
-def cross_fade(windows: torch.Tensor, starts: list[int], n: int, rotations: bool = False) -> torch.Tensor:
-    """Merge per-window outputs (W, window, ...) into (n, ...).
+class CrossFader:
+    """Merges window outputs one at a time; returns each frame once, when it is final.
 
-    With ``rotations=True`` the trailing dims must be (..., 3, 3) rotation matrices.
+    ``push(values, end, last)``: ``values`` are the window's estimates of frames
+    ``[end - len(values), end)``; ``last=True`` for the final window (emits everything left).
+    Returns ``(first_frame, frames)``. With ``rotations=True`` values are (..., 3, 3) matrices.
     """
-    window = windows.shape[1]
-    out = torch.empty((n, *windows.shape[2:]), dtype=windows.dtype)
-    if rotations:
-        windows = matrix_to_quat(windows)
-        out = torch.empty((n, *windows.shape[2:]), dtype=windows.dtype)
-    end = 0
-    for k, s in enumerate(starts):
-        w = windows[k, : min(window, n - s)]
-        overlap = max(0, end - s)
-        if overlap:
-            c = blend_weights(overlap).reshape(-1, *([1] * (w.dim() - 1)))
-            old, new = out[s:end], w[:overlap]
-            if rotations:
-                out[s:end] = quat_lerp_sign_checked(old, new, c.expand(new.shape[:-1] + (1,))[..., 0])
-            else:
-                out[s:end] = new * c + old * (1 - c)
-        out[end : s + w.shape[0]] = w[overlap:]
-        end = s + w.shape[0]
-    return quat_to_matrix(out) if rotations else out
+
+    def __init__(self, stride: int, rotations: bool = False):
+        if stride < 1:
+            raise ValueError(f"stride must be >= 1, got {stride}")
+        self.stride = stride
+        self.rotations = rotations
+        self.pending: torch.Tensor | None = None
+        self.pending_start = 0
+        self.emitted = 0  # frames [0, emitted) are final
+
+    def _blend(self, old: torch.Tensor, new: torch.Tensor) -> torch.Tensor:
+        c = blend_weights(old.shape[0]).reshape(-1, *([1] * (old.dim() - 1)))
+        if self.rotations:
+            return quat_lerp_sign_checked(old, new, c[..., 0].expand(old.shape[:-1]))
+        return new * c + old * (1 - c)
+
+    def push(self, values: torch.Tensor, end: int, last: bool = False) -> tuple[int, torch.Tensor]:
+        v = matrix_to_quat(values) if self.rotations else values
+        start = end - v.shape[0]
+        out = []
+        if self.pending is not None:
+            p0, p1 = self.pending_start, self.pending_start + self.pending.shape[0]
+            if start > p0:
+                raise ValueError(f"window [{start}, {end}) leaves a gap after pending frame {p0}")
+            out.append(self._blend(self.pending, v[p0 - start : p1 - start]))
+            done = p1
+        else:
+            done = start
+        keep_from = end if last else max(done, end - self.stride)
+        out.append(v[done - start : keep_from - start])
+        self.pending = None if last else v[keep_from - start :]
+        self.pending_start = keep_from
+        first = self.emitted
+        frames = torch.cat(out) if out else v[:0]
+        self.emitted = keep_from
+        return first, quat_to_matrix(frames) if self.rotations else frames
+
+    def flush(self) -> tuple[int, torch.Tensor]:
+        """Emit the pending frames as they are (end of a stream)."""
+        first = self.emitted
+        if self.pending is None:
+            empty = torch.empty(0)
+            return first, empty
+        frames = self.pending
+        self.emitted += frames.shape[0]
+        self.pending = None
+        return first, quat_to_matrix(frames) if self.rotations else frames
+
+
+def cross_fade(
+    windows: torch.Tensor, ends: list[int], n: int, stride: int, rotations: bool = False
+) -> torch.Tensor:
+    """Merge per-window outputs (W, window, ...) ending at ``ends`` into (n, ...)."""
+    fader = CrossFader(stride, rotations)
+    parts = []
+    for k, e in enumerate(ends):
+        w = windows[k]
+        if e < w.shape[0]:  # a padded window over a short sequence
+            w = w[:e]
+        parts.append(fader.push(w, e, last=k == len(ends) - 1)[1])
+    out = torch.cat(parts)
+    if out.shape[0] != n:
+        raise AssertionError(f"cross-fade produced {out.shape[0]} frames for {n}")
+    return out

@@ -73,6 +73,7 @@ class Trainer:
             backend = "nccl" if torch.cuda.is_available() and cfg.device != "cpu" else "gloo"
             dist.init_process_group(backend)
         self.rank, self.world = _rank()
+        torch.manual_seed(cfg.seed)  # initial weights and dropout follow cfg.seed (torch seeds randomly)
         if cfg.device == "auto":
             dev = f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu"
         else:

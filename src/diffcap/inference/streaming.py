@@ -1,0 +1,128 @@
+"""The streaming engine: frames in one at a time, poses out at a fixed latency.
+
+Every ``stride`` frames (10 by default, as the paper's live demo) the engine runs the JDM then
+the PDM over the last ``window`` (60) frames and cross-fades with the previous window
+(:class:`~diffcap.inference.sliding.CrossFader`). A frame's pose is emitted ``2 * stride - 1``
+frames after it arrived at the latest (19 frames = 0.32 s at 60 fps for stride 10). Memory is
+bounded: only the last ``window`` frames are kept. The output equals offline capture in
+``mode="window"`` with the same stride and seed (``tests/inference/test_streaming.py``).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from diffcap.body.skeleton import Skeleton
+from diffcap.data.features import PELVIS_IMU
+from diffcap.diffusion.ddim import DdimSampler
+from diffcap.inference.offline import Capture, assemble, sample_jdm, sample_pdm, window_noise
+from diffcap.inference.sliding import CrossFader
+from diffcap.models.config import JOINT_DIM, ROT_DIM
+from diffcap.models.two_stage import TwoStageModel
+from diffcap.sensors.normalize import normalize_imu, normalize_keypoints
+
+
+@dataclass
+class StreamConfig:
+    stride: int = 10
+    """Frames between two model runs (also the blend length)."""
+    use_camera: bool = True
+    """False: the keypoint condition is dropped (IMU-only, ``diffcap-no-camera``)."""
+    seed: int = 0
+
+
+class StreamingEngine:
+    """Push one frame at a time; returns the poses that became final (a :class:`Capture` slice)."""
+
+    def __init__(
+        self,
+        model: TwoStageModel,
+        K: np.ndarray | torch.Tensor,
+        config: StreamConfig | None = None,
+        offsets: torch.Tensor | None = None,
+        sampler: DdimSampler | None = None,
+        fps: float = 60.0,
+    ):
+        self.model = model.eval()
+        self.cfg = config or StreamConfig()
+        self.window = model.config.window
+        if not 1 <= self.cfg.stride <= self.window // 2:
+            raise ValueError(f"stride must be in [1, {self.window // 2}], got {self.cfg.stride}")
+        self.K = torch.as_tensor(np.asarray(K), dtype=torch.float32)
+        self.offsets = offsets if offsets is not None else Skeleton.smpl_neutral().offsets
+        self.sampler = sampler or DdimSampler.from_config(model.config.sampler)
+        self.fps = fps
+        self.imu: deque[torch.Tensor] = deque(maxlen=self.window)
+        self.kp: deque[torch.Tensor] = deque(maxlen=self.window)
+        self.root: deque[torch.Tensor] = deque(maxlen=self.window)
+        self.count = 0
+        self.windows_run = 0
+        self.last_end = 0
+        self.f_joints = CrossFader(self.cfg.stride)
+        self.f_rot = CrossFader(self.cfg.stride, rotations=True)
+
+    @property
+    def latency_frames(self) -> int:
+        """Algorithmic latency: the most frames a pose waits before it is emitted."""
+        return 2 * self.cfg.stride - 1
+
+    def push(self, imu_ori, imu_acc, imu_valid, kp2d) -> Capture | None:
+        """Add one frame: imu_ori (6,3,3) world bone orientations, imu_acc (6,3) free acc m/s²,
+        imu_valid (6,) bool, kp2d (33,3) pixels + confidence. Returns newly final poses or None."""
+        ori = torch.as_tensor(np.nan_to_num(np.asarray(imu_ori, dtype=np.float32)))
+        acc = torch.as_tensor(np.nan_to_num(np.asarray(imu_acc, dtype=np.float32)))
+        valid = torch.as_tensor(np.asarray(imu_valid, dtype=bool))
+        ori = torch.where(valid[:, None, None], ori, torch.zeros_like(ori))
+        acc = torch.where(valid[:, None], acc, torch.zeros_like(acc))
+        self.imu.append(normalize_imu(ori[None], acc[None])[0])
+        self.kp.append(normalize_keypoints(torch.as_tensor(np.asarray(kp2d, dtype=np.float32))[None], self.K)[0])
+        self.root.append(ori[PELVIS_IMU])
+        self.count += 1
+        if self.count >= self.window and (self.count - self.window) % self.cfg.stride == 0:
+            return self._run(last=False)
+        return None
+
+    def flush(self) -> Capture | None:
+        """End of stream: run a last window if frames are uncovered, emit everything left."""
+        if self.count == 0:
+            return None
+        if self.last_end < self.count:
+            return self._run(last=True)
+        first, joints = self.f_joints.flush()
+        _, rot = self.f_rot.flush()
+        return self._emit(first, joints, rot)
+
+    @torch.no_grad()
+    def _run(self, last: bool) -> Capture:
+        imu, kp = torch.stack(list(self.imu)), torch.stack(list(self.kp))
+        n = imu.shape[0]
+        if n < self.window:  # a stream shorter than one window: pad as offline does
+            imu = torch.cat([imu, imu[-1:].expand(self.window - n, -1)])
+            kp = torch.cat([kp, kp[-1:].expand(self.window - n, -1, -1)])
+        m, k = self.model, self.windows_run
+        imu_n, kp_n = m.norm_imu(imu)[None], m.norm_kp(kp)[None]
+        nz_j = window_noise(self.cfg.seed, k, JOINT_DIM, self.window)[None]
+        nz_r = window_noise(self.cfg.seed + 1, k, ROT_DIM, self.window)[None]
+        joints_n = sample_jdm(m, self.sampler, imu_n, kp_n, self.cfg.use_camera, nz_j)
+        rot = sample_pdm(m, self.sampler, imu_n, joints_n, nz_r)[0][:n]
+        joints = m.denorm_joints(joints_n)[0][:n]
+        self.windows_run += 1
+        self.last_end = self.count
+        first, joints = self.f_joints.push(joints, self.count, last)
+        _, rot = self.f_rot.push(rot, self.count, last)
+        return self._emit(first, joints, rot)
+
+    def _emit(self, first: int, joints: torch.Tensor, rot: torch.Tensor) -> Capture | None:
+        if joints.shape[0] == 0:
+            return None
+        # Root orientations of the emitted frames are still in the buffer (latency < window).
+        roots = list(self.root)
+        offset = self.count - len(roots)
+        root = torch.stack(roots[first - offset : first - offset + joints.shape[0]])
+        cap = assemble(joints, rot, root, self.offsets, self.fps)
+        cap.first_frame = first  # type: ignore[attr-defined]
+        return cap

@@ -1,0 +1,75 @@
+import numpy as np
+import pytest
+import torch
+
+from diffcap.data.procedural import procedural_walk
+from diffcap.data.synthesize import synthesize_recording
+from diffcap.inference.offline import capture
+from diffcap.inference.sliding import cross_fade, window_ends
+from diffcap.inference.streaming import StreamConfig, StreamingEngine
+from diffcap.models.config import ModelConfig
+from diffcap.models.two_stage import TwoStageModel
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.manual_seed(0)
+    return TwoStageModel(ModelConfig.from_preset("tiny")).eval()
+
+
+def stream(model, rec, stride):
+    eng = StreamingEngine(model, rec.K, StreamConfig(stride=stride),
+                          offsets=torch.from_numpy(rec.rest_offsets))
+    outs, when = [], []
+    for t in range(rec.num_frames):
+        out = eng.push(rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t], rec.kp2d[t])
+        if out is not None:
+            outs.append(out)
+            when.append((t, out.first_frame, out.local_rot.shape[0]))
+    out = eng.flush()
+    if out is not None:
+        outs.append(out)
+    return outs, when, eng
+
+
+@pytest.mark.parametrize("frames, stride", [(157, 10), (150, 30), (45, 10)])
+def test_stream_equals_offline_window_mode(model, frames, stride):
+    rec = synthesize_recording(procedural_walk(seconds=frames / 60, seed=1), "occluded", seed=2)
+    outs, when, eng = stream(model, rec, stride)
+    local = torch.cat([o.local_rot for o in outs])
+    assert local.shape[0] == rec.num_frames
+    off = capture(model, rec, stride=stride, mode="window")
+    assert torch.allclose(local, off.local_rot, atol=1e-5)
+    joints = torch.cat([o.joints for o in outs])
+    assert (joints - off.joints).norm(dim=-1).max() < 1e-4  # metres
+    # After the first window (start-up: nothing before 60 frames), every frame leaves at most
+    # 2*stride - 1 frames after it arrived.
+    for t, first, k in when[1:]:
+        assert t - first <= eng.latency_frames
+
+
+def test_latency_of_stride_10_is_the_papers_0_32_s(model):
+    eng = StreamingEngine(model, np.eye(3), StreamConfig(stride=10))
+    assert eng.latency_frames == 19 and abs(eng.latency_frames / 60 - 0.32) < 0.01
+
+
+def test_memory_is_bounded(model):
+    rec = synthesize_recording(procedural_walk(seconds=3, seed=0), "clean", seed=0)
+    eng = StreamingEngine(model, rec.K, StreamConfig(stride=30))
+    for rep in range(3):
+        for t in range(rec.num_frames):
+            eng.push(rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t], rec.kp2d[t])
+    assert len(eng.imu) == eng.window and len(eng.root) == eng.window
+    assert eng.f_joints.pending.shape[0] == 30
+
+
+def test_cross_fade_weights_and_coverage():
+    n, stride = 150, 30
+    ends = window_ends(n, 60, stride)
+    assert ends == [60, 90, 120, 150]
+    # Window k predicts the constant k: the overlap ramps from the old to the new value.
+    w = torch.stack([torch.full((60, 1), float(k)) for k in range(len(ends))])
+    out = cross_fade(w, ends, n, stride)[:, 0]
+    assert torch.all(out[:30] == 0)
+    assert torch.allclose(out[30:60], torch.arange(1, 31) / 30)
+    assert out[59] == 1.0 and torch.allclose(out[60:90], 1 + torch.arange(1, 31) / 30)
