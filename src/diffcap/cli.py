@@ -79,8 +79,10 @@ def _cmd_train(a: argparse.Namespace) -> int:
     cfg = TrainConfig(shards=a.shards, out=a.out, preset=a.preset, jdm_steps=a.jdm_steps,
                       pdm_steps=a.pdm_steps, batch=a.batch, lr=a.lr, exclude=a.exclude,
                       seed=a.seed, save_every=a.save_every, device=a.device, threads=a.threads)
-    Trainer(cfg).run()
-    print(f"checkpoint: {Path(a.out) / 'checkpoint'}")
+    trainer = Trainer(cfg)
+    trainer.run()
+    if trainer.rank == 0:
+        print(f"checkpoint: {Path(a.out) / 'checkpoint'}")
     return 0
 
 
@@ -109,13 +111,13 @@ def _cmd_capture(a: argparse.Namespace) -> int:
     from diffcap.inference.offline import capture
     from diffcap.inference.output import save_capture
 
+    out = Path(a.out)
+    if out.suffix.lower() != ".npz":
+        raise InputError(out, "output must end in .npz (BVH export is not available yet)")
     model, ckpt = _load_model(a.checkpoint)
     rec = Recording.load(a.inputs)
     cap = capture(model, rec, a.method, stride=a.stride, seed=a.seed)
     meta = {"model": ckpt, "method": a.method, "stride": a.stride, "source": a.inputs}
-    out = Path(a.out)
-    if out.suffix.lower() != ".npz":
-        raise InputError(out, "output must end in .npz")
     save_capture(cap, out, meta)
     print(f"captured {rec.num_frames} frames -> {out}")
     return 0

@@ -44,7 +44,7 @@ def test_stream_equals_offline_window_mode(model, frames, stride):
     assert (joints - off.joints).norm(dim=-1).max() < 1e-4  # metres
     # After the first window (start-up: nothing before 60 frames), every frame leaves at most
     # 2*stride - 1 frames after it arrived.
-    for t, first, k in when[1:]:
+    for t, first, _k in when[1:]:
         assert t - first <= eng.latency_frames
 
 
@@ -56,7 +56,7 @@ def test_latency_of_stride_10_is_the_papers_0_32_s(model):
 def test_memory_is_bounded(model):
     rec = synthesize_recording(procedural_walk(seconds=3, seed=0), "clean", seed=0)
     eng = StreamingEngine(model, rec.K, StreamConfig(stride=30))
-    for rep in range(3):
+    for _ in range(3):
         for t in range(rec.num_frames):
             eng.push(rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t], rec.kp2d[t])
     assert len(eng.imu) == eng.window and len(eng.root) == eng.window

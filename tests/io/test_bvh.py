@@ -45,7 +45,9 @@ def test_retarget_reproduces_source_positions(kw, tmp_path):
     names = m.names
     # Compare every anchored joint with the source joint it stands on, in metres, Y up.
     scale = {1.0: 0.01, 0.01: 1.0, 10.0: 0.001}[kw.get("unit_scale", 1.0)]
-    conv = torch.tensor([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]], dtype=torch.float64) if kw.get("z_up") else torch.eye(3, dtype=torch.float64)
+    conv = torch.eye(3, dtype=torch.float64)
+    if kw.get("z_up"):
+        conv = torch.tensor([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]], dtype=torch.float64)
     src = scale * glob_p @ conv.T
     joints = seq.joints().double()
     pairs = {"pelvis": "Hips", "left_knee": "LowerLeg_L", "right_ankle": "Foot_R", "head": "Head",

@@ -176,7 +176,7 @@ class Trainer:
             torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
             opt.step()
             self.step += 1
-            run_loss, n = run_loss + float(loss), n + 1
+            run_loss, n = run_loss + loss.item(), n + 1
             bar.update(1)
             if self.step % cfg.log_every == 0 or self.step == total:
                 avg = run_loss / n
@@ -193,4 +193,7 @@ class Trainer:
         if log:
             log.close()
         self.save()
+        if self.world > 1:
+            dist.barrier()
+            dist.destroy_process_group()
         return history
