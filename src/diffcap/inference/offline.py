@@ -101,7 +101,11 @@ def run_model(
 
 
 def assemble(
-    joints_root: torch.Tensor, glob_root: torch.Tensor, root_ori: torch.Tensor, offsets: torch.Tensor, fps: float
+    joints_root: torch.Tensor,
+    glob_root: torch.Tensor,
+    root_ori: torch.Tensor,
+    offsets: torch.Tensor,
+    fps: float,
 ) -> Capture:
     """World-oriented pose from root-frame estimates; the root orientation is the pelvis IMU's."""
     local = global_to_local(glob_root)

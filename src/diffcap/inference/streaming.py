@@ -79,7 +79,8 @@ class StreamingEngine:
         ori = torch.where(valid[:, None, None], ori, torch.zeros_like(ori))
         acc = torch.where(valid[:, None], acc, torch.zeros_like(acc))
         self.imu.append(normalize_imu(ori[None], acc[None])[0])
-        self.kp.append(normalize_keypoints(torch.as_tensor(np.asarray(kp2d, dtype=np.float32))[None], self.K)[0])
+        kp = torch.as_tensor(np.asarray(kp2d, dtype=np.float32))
+        self.kp.append(normalize_keypoints(kp[None], self.K)[0])
         self.root.append(ori[PELVIS_IMU])
         self.count += 1
         if self.count >= self.window and (self.count - self.window) % self.cfg.stride == 0:
