@@ -130,6 +130,22 @@ def _cmd_demo(a: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench(a: argparse.Namespace) -> int:
+    from diffcap.inference.bench import BenchSpec, run_isolated
+
+    models = [a.preset] if a.preset else ["shipped", "paper"]
+    strides = [a.stride] if a.stride else ([10, 30] if a.kind == "realtime" else [30])
+    paths = [a.path] if a.path else (["eager", "fast"] if a.kind == "realtime" else ["eager"])
+    specs = [BenchSpec(model=m, stride=s, steps=a.steps, path=p, seconds=a.seconds, threads=a.threads)
+             for m in models for s in strides for p in paths]
+    rows = run_isolated(a.kind, specs)
+    if a.json:
+        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.json).write_text(json.dumps(rows, indent=2))
+        print(f"wrote {a.json}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="diffcap", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -207,6 +223,19 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seconds", type=float, default=12.0, help="length of the generated motion")
     s.add_argument("--seed", type=int, default=0)
     s.set_defaults(fn=_cmd_demo)
+
+    s = sub.add_parser("bench", help="speed: streaming (realtime) or batched offline capture",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    s.add_argument("kind", choices=("realtime", "offline"))
+    s.add_argument("--preset", default=None,
+                   help="'shipped' or paper|small|tiny (random weights); default: shipped and paper")
+    s.add_argument("--stride", type=int, default=None, help="frames between windows (default: 10 and 30)")
+    s.add_argument("--steps", type=int, default=5, help="DDIM steps")
+    s.add_argument("--path", default=None, choices=("eager", "fast"), help="default: both")
+    s.add_argument("--seconds", type=float, default=20.0, help="length of the benchmark stream")
+    s.add_argument("--threads", type=int, default=2, help="CPU threads")
+    s.add_argument("--json", default=None, help="write the rows as a JSON list")
+    s.set_defaults(fn=_cmd_bench)
     return p
 
 

@@ -73,3 +73,17 @@ def test_cross_fade_weights_and_coverage():
     assert torch.all(out[:30] == 0)
     assert torch.allclose(out[30:60], torch.arange(1, 31) / 30)
     assert out[59] == 1.0 and torch.allclose(out[60:90], 1 + torch.arange(1, 31) / 30)
+
+
+def test_fast_path_matches_eager_stream(model):
+    pytest.importorskip("onnxruntime")
+    rec = synthesize_recording(procedural_walk(seconds=1.5, seed=3), "clean", seed=1)
+    outs = {}
+    for path in ("eager", "fast"):
+        eng = StreamingEngine(model, rec.K, StreamConfig(stride=10, path=path),
+                              offsets=torch.from_numpy(rec.rest_offsets))
+        caps = [eng.push(rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t], rec.kp2d[t])
+                for t in range(rec.num_frames)] + [eng.flush()]
+        outs[path] = torch.cat([c.joints for c in caps if c is not None])
+    assert outs["fast"].shape == outs["eager"].shape
+    assert (outs["fast"] - outs["eager"]).norm(dim=-1).max() < 1e-3  # metres: <= 1 mm

@@ -19,6 +19,7 @@ import torch
 from diffcap.body.skeleton import Skeleton
 from diffcap.data.features import PELVIS_IMU
 from diffcap.diffusion.ddim import DdimSampler
+from diffcap.geometry import sixd_to_matrix
 from diffcap.inference.offline import Capture, assemble, sample_jdm, sample_pdm, window_noise
 from diffcap.inference.sliding import CrossFader
 from diffcap.models.config import JOINT_DIM, ROT_DIM
@@ -33,6 +34,10 @@ class StreamConfig:
     use_camera: bool = True
     """False: the keypoint condition is dropped (IMU-only, ``diffcap-no-camera``)."""
     seed: int = 0
+    path: str = "eager"
+    """"eager" (PyTorch, the reference) or "fast" (the whole window as one ONNX Runtime graph)."""
+    threads: int = 0
+    """ONNX Runtime intra-op threads for the fast path (0: its default)."""
 
 
 class StreamingEngine:
@@ -55,6 +60,13 @@ class StreamingEngine:
         self.K = torch.as_tensor(np.asarray(K), dtype=torch.float32)
         self.offsets = offsets if offsets is not None else Skeleton.smpl_neutral().offsets
         self.sampler = sampler or DdimSampler.from_config(model.config.sampler)
+        if self.cfg.path not in ("eager", "fast"):
+            raise ValueError(f"path must be 'eager' or 'fast', got {self.cfg.path!r}")
+        self.fast = None
+        if self.cfg.path == "fast":
+            from diffcap.inference.fast import OnnxWindowSampler
+
+            self.fast = OnnxWindowSampler(model, self.sampler, threads=self.cfg.threads)
         self.fps = fps
         self.imu: deque[torch.Tensor] = deque(maxlen=self.window)
         self.kp: deque[torch.Tensor] = deque(maxlen=self.window)
@@ -108,8 +120,13 @@ class StreamingEngine:
         imu_n, kp_n = m.norm_imu(imu)[None], m.norm_kp(kp)[None]
         nz_j = window_noise(self.cfg.seed, k, JOINT_DIM, self.window)[None]
         nz_r = window_noise(self.cfg.seed + 1, k, ROT_DIM, self.window)[None]
-        joints_n = sample_jdm(m, self.sampler, imu_n, kp_n, self.cfg.use_camera, nz_j)
-        rot = sample_pdm(m, self.sampler, imu_n, joints_n, nz_r)[0][:n]
+        if self.fast is not None:
+            keep = torch.full((1,), float(self.cfg.use_camera))
+            joints_n, rot6d = self.fast(imu_n, kp_n, keep, nz_j, nz_r)
+            rot = sixd_to_matrix(rot6d)[0][:n]
+        else:
+            joints_n = sample_jdm(m, self.sampler, imu_n, kp_n, self.cfg.use_camera, nz_j)
+            rot = sample_pdm(m, self.sampler, imu_n, joints_n, nz_r)[0][:n]
         joints = m.denorm_joints(joints_n)[0][:n]
         self.windows_run += 1
         self.last_end = self.count

@@ -1,0 +1,126 @@
+"""``diffcap bench``: speed of streaming (per window, real-time factor, latency, memory) and of
+batched offline capture. Timing does not need trained weights: presets run with random ones.
+
+Each configuration runs in its own process, so its peak memory is its own.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import resource
+import statistics
+import time
+from dataclasses import asdict, dataclass
+
+import torch
+
+from diffcap.data.procedural import procedural_walk
+from diffcap.data.recording import Recording
+from diffcap.data.synthesize import synthesize_recording
+from diffcap.diffusion.ddim import DdimSampler, SamplerConfig
+from diffcap.models.config import ModelConfig
+from diffcap.models.two_stage import TwoStageModel
+
+
+@dataclass(frozen=True)
+class BenchSpec:
+    model: str
+    """"shipped" or a preset name (random weights)."""
+    stride: int = 10
+    steps: int = 5
+    path: str = "eager"
+    seconds: float = 20.0
+    threads: int = 2
+
+
+def load_model(name: str, steps: int) -> tuple[TwoStageModel, DdimSampler]:
+    if name == "shipped":
+        from diffcap.models.checkpoint import load_checkpoint
+        from diffcap.models.shipped import shipped_checkpoint
+
+        model = load_checkpoint(shipped_checkpoint())
+    else:
+        torch.manual_seed(0)
+        model = TwoStageModel(ModelConfig.from_preset(name)).eval()
+    cfg = model.config.sampler
+    sampler = DdimSampler.from_config(SamplerConfig(cfg.num_train_timesteps, steps, cfg.spacing, cfg.eta))
+    return model, sampler
+
+
+def _recording(seconds: float) -> Recording:
+    return synthesize_recording(procedural_walk(seconds=seconds, seed=0), "clean", seed=0)
+
+
+def _peak_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def measure_realtime(spec: BenchSpec) -> dict:
+    from diffcap.inference.streaming import StreamConfig, StreamingEngine
+
+    torch.set_num_threads(spec.threads)
+    model, sampler = load_model(spec.model, spec.steps)
+    rec = _recording(spec.seconds)
+    eng = StreamingEngine(model, rec.K, StreamConfig(stride=spec.stride, path=spec.path, threads=spec.threads),
+                          sampler=sampler)
+    warm = StreamingEngine(model, rec.K, StreamConfig(stride=spec.stride), sampler=sampler)
+    warm.fast = eng.fast
+    for t in range(model.config.window + spec.stride):  # warm-up: first windows allocate
+        warm.push(rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t], rec.kp2d[t])
+    per_window, per_frame = [], []
+    t_all = time.perf_counter()
+    for t in range(rec.num_frames):
+        t0 = time.perf_counter()
+        runs = eng.windows_run
+        eng.push(rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t], rec.kp2d[t])
+        dt = time.perf_counter() - t0
+        (per_window if eng.windows_run > runs else per_frame).append(dt)
+    total = time.perf_counter() - t_all
+    med = statistics.median(per_window)
+    p99 = sorted(per_window)[min(len(per_window) - 1, int(0.99 * len(per_window)))]
+    algo = eng.latency_frames / rec.fps
+    return {
+        "preset": spec.model, "stride": spec.stride, "steps": spec.steps, "path": spec.path,
+        "windows": len(per_window), "frames": rec.num_frames,
+        "ms_per_window_median": round(1000 * med, 2), "ms_per_window_p99": round(1000 * p99, 2),
+        "ms_per_frame_overhead": round(1000 * statistics.median(per_frame), 3) if per_frame else 0.0,
+        "realtime_factor": round(rec.num_frames / total / rec.fps, 2),
+        # A pose waits its algorithmic latency, then the window that emits it must be computed.
+        "algorithmic_latency_s": round(algo, 3),
+        "latency_s": round(algo + med, 3),
+        "latency_p99_s": round(algo + p99, 3),
+        "peak_mem_mb": round(_peak_mb(), 1),
+        "threads": spec.threads,
+    }  # fmt: skip
+
+
+def measure_offline(spec: BenchSpec) -> dict:
+    from diffcap.inference.offline import capture
+
+    torch.set_num_threads(spec.threads)
+    model, sampler = load_model(spec.model, spec.steps)
+    rec = _recording(spec.seconds)
+    capture(model, rec, stride=spec.stride, sampler=sampler)  # warm-up
+    t0 = time.perf_counter()
+    capture(model, rec, stride=spec.stride, sampler=sampler)
+    dt = time.perf_counter() - t0
+    return {"preset": spec.model, "stride": spec.stride, "steps": spec.steps, "path": "eager-batched",
+            "frames": rec.num_frames, "seconds": round(dt, 3), "fps": round(rec.num_frames / dt, 1),
+            "realtime_factor": round(rec.num_frames / dt / rec.fps, 1), "peak_mem_mb": round(_peak_mb(), 1)}
+
+
+def _child(args):
+    kind, spec = args
+    return (measure_realtime if kind == "realtime" else measure_offline)(BenchSpec(**spec))
+
+
+def run_isolated(kind: str, specs: list[BenchSpec]) -> list[dict]:
+    """Measure each spec in a fresh process, one after another (never two at once)."""
+    rows = []
+    ctx = mp.get_context("spawn")
+    for spec in specs:
+        with ctx.Pool(1) as pool:
+            row = pool.apply(_child, ((kind, asdict(spec)),))
+        print(" ".join(f"{k}={v}" for k, v in row.items()), flush=True)
+        rows.append(row)
+    return rows

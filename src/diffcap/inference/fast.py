@@ -1,0 +1,96 @@
+"""The fast CPU path: the whole two-stage DDIM sampling of a batch of windows as ONE graph.
+
+:class:`WindowSampler` unrolls the ``K`` deterministic DDIM steps of the JDM and then of the
+PDM with the sampler's precomputed coefficients baked in as constants, and computes the
+keypoint condition once. Exported to ONNX and run by ONNX Runtime it has no per-step Python
+overhead; the eager path (:func:`diffcap.inference.offline.sample_jdm` / ``sample_pdm``) stays
+the reference, and ``tests/inference/test_fast.py`` checks both agree.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from diffcap.diffusion.ddim import DdimSampler
+from diffcap.models.two_stage import TwoStageModel
+
+INPUTS = ("imu_n", "kp_n", "keep", "noise_joints", "noise_rot")
+OUTPUTS = ("joints_n", "rot6d")
+
+
+class WindowSampler(nn.Module):
+    """(imu_n, kp_n, keep, x_T of both stages) -> (normalised JDM joints, 6D root-frame rotations).
+
+    Shapes: imu_n (B, W, 72), kp_n (B, W, 33, 3) normalised inputs; keep (B,) float, 1 = use
+    the keypoint condition; noise_joints (B, W, 69), noise_rot (B, W, 144).
+    """
+
+    def __init__(self, model: TwoStageModel, sampler: DdimSampler):
+        super().__init__()
+        if sampler.eta != 0.0:
+            raise ValueError("the fast path supports deterministic DDIM (eta = 0) only")
+        self.model = model.eval()
+        self.steps = [(int(t), float(a), float(b)) for t, a, b, _ in sampler._steps]
+
+    def _loop(self, fn, x: torch.Tensor) -> torch.Tensor:
+        batch = x.shape[0]
+        for t, a, b in self.steps:
+            x = a * fn(x, torch.full((batch,), t, dtype=torch.long)) + b * x
+        return x
+
+    def forward(self, imu_n, kp_n, keep, noise_joints, noise_rot):
+        m = self.model
+        emb = m.jdm.kp_proj(kp_n.flatten(1)) * keep[:, None]
+        joints_n = self._loop(lambda x, t: m.jdm.denoise(x, t, imu_n, emb), noise_joints)
+        rot = self._loop(lambda x, t: m.pdm(x, t, joints_n, imu_n), noise_rot)
+        return joints_n, m.denorm_rot6d(rot)
+
+
+def export_onnx(model: TwoStageModel, sampler: DdimSampler, path: str | Path) -> Path:
+    """Write the :class:`WindowSampler` graph (dynamic batch) to ``path``."""
+    path = Path(path)
+    w = model.config.window
+    ws = WindowSampler(model, sampler).eval()
+    args = (torch.zeros(1, w, 72), torch.zeros(1, w, 33, 3), torch.ones(1),
+            torch.zeros(1, w, 69), torch.zeros(1, w, 144))  # fmt: skip
+    dyn = {name: {0: "batch"} for name in INPUTS + OUTPUTS}
+    # Traced with autograd on: under no_grad nn.TransformerEncoderLayer takes its fused CPU kernel,
+    # which has no ONNX form.
+    with warnings.catch_warnings(), torch.enable_grad():
+        warnings.simplefilter("ignore")  # tracer warnings about shape checks that are constant here
+        torch.onnx.export(ws, args, str(path), dynamo=False, opset_version=17, input_names=list(INPUTS),
+                          output_names=list(OUTPUTS), dynamic_axes=dyn)
+    model.eval()  # the exporter restores the wrapper's mode; keep the model in eval
+    return path
+
+
+class OnnxWindowSampler:
+    """ONNX Runtime session over an exported :class:`WindowSampler`, same call as the module."""
+
+    def __init__(self, model: TwoStageModel, sampler: DdimSampler, threads: int = 0,
+                 path: str | Path | None = None):
+        import onnxruntime as ort
+
+        if path is None:
+            self._tmp = tempfile.TemporaryDirectory(prefix="diffcap-onnx-")
+            path = Path(self._tmp.name) / "window_sampler.onnx"
+        export_onnx(model, sampler, path)
+        opts = ort.SessionOptions()
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        if threads:
+            opts.intra_op_num_threads = threads
+            opts.inter_op_num_threads = 1
+        self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        self.path = Path(path)
+
+    def __call__(self, imu_n, kp_n, keep, noise_joints, noise_rot) -> tuple[torch.Tensor, torch.Tensor]:
+        feeds = dict(zip(INPUTS, (imu_n, kp_n, keep, noise_joints, noise_rot), strict=True))
+        feeds = {k: np.ascontiguousarray(v.numpy(), dtype=np.float32) for k, v in feeds.items()}
+        joints_n, rot6d = self.session.run(list(OUTPUTS), feeds)
+        return torch.from_numpy(joints_n), torch.from_numpy(rot6d)
