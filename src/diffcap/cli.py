@@ -146,6 +146,15 @@ def _cmd_bench(a: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_import_imu(a: argparse.Namespace) -> int:
+    from diffcap.io.imu_import import import_imu
+
+    rec = import_imu(a.ori, a.acc, fps=a.fps, acc_unit=a.acc_unit)
+    rec.save(a.out)
+    print(f"{a.out}: {rec.num_frames} frames, no camera")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="diffcap", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -236,6 +245,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--threads", type=int, default=2, help="CPU threads")
     s.add_argument("--json", default=None, help="write the rows as a JSON list")
     s.set_defaults(fn=_cmd_bench)
+
+    s = sub.add_parser("import-imu", help="real IMU streams (torch .pt / .npy) -> a camera-less Recording",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    s.add_argument("--ori", required=True, help="(N, 6, 3, 3) calibrated bone orientations, world (Y up)")
+    s.add_argument("--acc", required=True, help="(N, 6, 3) FREE accelerations, world frame")
+    s.add_argument("--acc-unit", default="m/s2", choices=("m/s2", "g"))
+    s.add_argument("--fps", type=float, default=60.0)
+    s.add_argument("--out", required=True, help="output Recording .npz")
+    s.set_defaults(fn=_cmd_import_imu)
     return p
 
 

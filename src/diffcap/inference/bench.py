@@ -61,8 +61,8 @@ def measure_realtime(spec: BenchSpec) -> dict:
     torch.set_num_threads(spec.threads)
     model, sampler = load_model(spec.model, spec.steps)
     rec = _recording(spec.seconds)
-    eng = StreamingEngine(model, rec.K, StreamConfig(stride=spec.stride, path=spec.path, threads=spec.threads),
-                          sampler=sampler)
+    cfg = StreamConfig(stride=spec.stride, path=spec.path, threads=spec.threads)
+    eng = StreamingEngine(model, rec.K, cfg, sampler=sampler)
     warm = StreamingEngine(model, rec.K, StreamConfig(stride=spec.stride), sampler=sampler)
     warm.fast = eng.fast
     for t in range(model.config.window + spec.stride):  # warm-up: first windows allocate
