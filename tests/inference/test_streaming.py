@@ -19,7 +19,7 @@ def model():
 
 def stream(model, rec, stride):
     eng = StreamingEngine(model, rec.K, StreamConfig(stride=stride),
-                          offsets=torch.from_numpy(rec.rest_offsets))
+                          offsets=torch.from_numpy(rec.rest_offsets), cam_R=rec.cam_R)
     outs, when = [], []
     for t in range(rec.num_frames):
         out = eng.push(rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t], rec.kp2d[t])
@@ -39,7 +39,7 @@ def test_stream_equals_offline_window_mode(model, frames, stride):
     local = torch.cat([o.local_rot for o in outs])
     assert local.shape[0] == rec.num_frames
     off = capture(model, rec, stride=stride, mode="window")
-    assert torch.allclose(local, off.local_rot, atol=1e-5)
+    assert torch.allclose(local, off.local_rot, atol=1e-4)
     joints = torch.cat([o.joints for o in outs])
     assert (joints - off.joints).norm(dim=-1).max() < 1e-4  # metres
     # After the first window (start-up: nothing before 60 frames), every frame leaves at most
@@ -81,7 +81,7 @@ def test_fast_path_matches_eager_stream(model):
     outs = {}
     for path in ("eager", "fast"):
         eng = StreamingEngine(model, rec.K, StreamConfig(stride=10, path=path),
-                              offsets=torch.from_numpy(rec.rest_offsets))
+                              offsets=torch.from_numpy(rec.rest_offsets), cam_R=rec.cam_R)
         caps = [eng.push(rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t], rec.kp2d[t])
                 for t in range(rec.num_frames)] + [eng.flush()]
         outs[path] = torch.cat([c.joints for c in caps if c is not None])

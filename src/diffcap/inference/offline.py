@@ -133,7 +133,8 @@ def capture(
     """Capture ``rec`` with ``method`` ("diffcap", or "diffcap-no-camera": condition dropped)."""
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose from {METHODS}")
-    f = sensor_features(rec)
+    # Without the camera its calibration is unknown too: the IMUs stay in a virtual camera frame.
+    f = sensor_features(rec, use_camera_frame=method == "diffcap")
     joints_root, glob_root = run_model(model, f, use_camera=method == "diffcap", stride=stride, mode=mode,
                                        sampler=sampler, seed=seed, batch_windows=batch_windows)
     offsets = (torch.from_numpy(rec.rest_offsets).float() if rec.rest_offsets is not None

@@ -17,14 +17,14 @@ import numpy as np
 import torch
 
 from diffcap.body.skeleton import Skeleton
-from diffcap.data.features import PELVIS_IMU
+from diffcap.data.features import VIRTUAL_CAM_R, imu_features
 from diffcap.diffusion.ddim import DdimSampler
 from diffcap.geometry import sixd_to_matrix
 from diffcap.inference.offline import Capture, assemble, sample_jdm, sample_pdm, window_noise
 from diffcap.inference.sliding import CrossFader
 from diffcap.models.config import JOINT_DIM, ROT_DIM
 from diffcap.models.two_stage import TwoStageModel
-from diffcap.sensors.normalize import normalize_imu, normalize_keypoints
+from diffcap.sensors.normalize import normalize_keypoints
 
 
 @dataclass
@@ -51,6 +51,7 @@ class StreamingEngine:
         offsets: torch.Tensor | None = None,
         sampler: DdimSampler | None = None,
         fps: float = 60.0,
+        cam_R: np.ndarray | torch.Tensor | None = None,
     ):
         self.model = model.eval()
         self.cfg = config or StreamConfig()
@@ -58,6 +59,10 @@ class StreamingEngine:
         if not 1 <= self.cfg.stride <= self.window // 2:
             raise ValueError(f"stride must be in [1, {self.window // 2}], got {self.cfg.stride}")
         self.K = torch.as_tensor(np.asarray(K), dtype=torch.float32)
+        # World -> camera rotation of the IMU-camera calibration; without a camera (or when the
+        # camera is not used) the level virtual camera, exactly as offline capture.
+        use_cam = cam_R is not None and self.cfg.use_camera
+        self.cam_R = torch.as_tensor(np.asarray(cam_R), dtype=torch.float32) if use_cam else VIRTUAL_CAM_R
         self.offsets = offsets if offsets is not None else Skeleton.smpl_neutral().offsets
         self.sampler = sampler or DdimSampler.from_config(model.config.sampler)
         if self.cfg.path not in ("eager", "fast"):
@@ -85,15 +90,13 @@ class StreamingEngine:
     def push(self, imu_ori, imu_acc, imu_valid, kp2d) -> Capture | None:
         """Add one frame: imu_ori (6,3,3) world bone orientations, imu_acc (6,3) free acc m/s²,
         imu_valid (6,) bool, kp2d (33,3) pixels + confidence. Returns newly final poses or None."""
-        ori = torch.as_tensor(np.nan_to_num(np.asarray(imu_ori, dtype=np.float32)))
-        acc = torch.as_tensor(np.nan_to_num(np.asarray(imu_acc, dtype=np.float32)))
-        valid = torch.as_tensor(np.asarray(imu_valid, dtype=bool))
-        ori = torch.where(valid[:, None, None], ori, torch.zeros_like(ori))
-        acc = torch.where(valid[:, None], acc, torch.zeros_like(acc))
-        self.imu.append(normalize_imu(ori[None], acc[None])[0])
+        imu, root = imu_features(torch.as_tensor(np.asarray(imu_ori, dtype=np.float32)),
+                                 torch.as_tensor(np.asarray(imu_acc, dtype=np.float32)),
+                                 torch.as_tensor(np.asarray(imu_valid, dtype=bool)), self.cam_R)
+        self.imu.append(imu)
         kp = torch.as_tensor(np.asarray(kp2d, dtype=np.float32))
         self.kp.append(normalize_keypoints(kp[None], self.K)[0])
-        self.root.append(ori[PELVIS_IMU])
+        self.root.append(root)
         self.count += 1
         if self.count >= self.window and (self.count - self.window) % self.cfg.stride == 0:
             return self._run(last=False)
