@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import zlib
 from pathlib import Path
 
 from diffcap.io.errors import InputError
@@ -37,7 +38,7 @@ def _cmd_synth(a: argparse.Namespace) -> int:
         try:
             for stem, seq in load_sequences(path, a.format, smpl, a.joint_map):
                 rec = synthesize_recording(
-                    seq, a.condition, seed=a.seed, imu_noise=ImuNoiseModel() if a.imu_noise else None,
+                    seq, a.condition, seed=zlib.crc32(stem.encode()) ^ a.seed, imu_noise=ImuNoiseModel() if a.imu_noise else None,
                     smpl=smpl,
                 )
                 rec.save(out / f"{stem}.npz")

@@ -49,13 +49,13 @@ def test_stream_equals_offline_window_mode(model, frames, stride):
 
 
 def test_latency_of_stride_10_is_the_papers_0_32_s(model):
-    eng = StreamingEngine(model, np.eye(3), StreamConfig(stride=10))
+    eng = StreamingEngine(model, np.eye(3), StreamConfig(stride=10), cam_R=np.eye(3))
     assert eng.latency_frames == 19 and abs(eng.latency_frames / 60 - 0.32) < 0.01
 
 
 def test_memory_is_bounded(model):
     rec = synthesize_recording(procedural_walk(seconds=3, seed=0), "clean", seed=0)
-    eng = StreamingEngine(model, rec.K, StreamConfig(stride=30))
+    eng = StreamingEngine(model, rec.K, StreamConfig(stride=30), cam_R=rec.cam_R)
     for _ in range(3):
         for t in range(rec.num_frames):
             eng.push(rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t], rec.kp2d[t])

@@ -35,7 +35,8 @@ def test_position_channels_replace_offset():
 
 @pytest.mark.parametrize(
     "kw", [dict(), dict(order="XYZ", six_channels_everywhere=False),
-           dict(z_up=True, unit_scale=0.01), dict(order="YZX", unit_scale=10.0)],
+           dict(z_up=True, unit_scale=0.01), dict(order="YZX", unit_scale=10.0),
+           dict(unit_scale=1 / 2.54)],
 )
 def test_retarget_reproduces_source_positions(kw, tmp_path):
     m = make_bvh(frames=30, **kw)
@@ -44,7 +45,7 @@ def test_retarget_reproduces_source_positions(kw, tmp_path):
     glob_r, glob_p = m.global_transforms()
     names = m.names
     # Compare every anchored joint with the source joint it stands on, in metres, Y up.
-    scale = {1.0: 0.01, 0.01: 1.0, 10.0: 0.001}[kw.get("unit_scale", 1.0)]
+    scale = {1.0: 0.01, 0.01: 1.0, 10.0: 0.001, 1 / 2.54: 0.0254}[kw.get("unit_scale", 1.0)]
     conv = torch.eye(3, dtype=torch.float64)
     if kw.get("z_up"):
         conv = torch.tensor([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]], dtype=torch.float64)

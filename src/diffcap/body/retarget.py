@@ -231,6 +231,9 @@ def retarget(
 
     T = torch.zeros(NUM_JOINTS, 3, 3, dtype=R_src.dtype)
     for j in range(NUM_JOINTS):
+        if not valid[j]:  # a joint the source lacks turns with its parent (identity local rotation)
+            T[j] = T[PARENTS[j]]
+            continue
         c = main_child[j]
         if c is not None and valid[c]:
             w1, c1 = pos[r, c] - pos[r, j], tmpl[c]

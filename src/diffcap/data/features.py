@@ -58,8 +58,21 @@ def imu_features(
     ori = torch.where(imu_valid[..., None, None], ori, torch.zeros_like(ori))
     acc = torch.where(imu_valid[..., None], acc, torch.zeros_like(acc))
     R = cam_R.float()
-    imu = normalize_imu(R @ ori, acc @ R.T)
+    imu = normalize_imu(R @ ori, acc @ R.T, valid=imu_valid)
     return imu, ori[..., PELVIS_IMU, :, :]
+
+
+def fill_root_gaps(root: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """(N, 3, 3) pelvis orientations with dropped frames held from the nearest earlier valid one
+    (the first valid one at the start; identity if the pelvis sensor never reported)."""
+    if bool(valid.all()):
+        return root
+    if not bool(valid.any()):
+        return torch.eye(3).expand_as(root).clone()
+    idx = torch.arange(len(valid))
+    last = torch.cummax(torch.where(valid, idx, torch.full_like(idx, -1)), 0).values
+    last = torch.where(last < 0, idx[valid][0], last)
+    return root[last]
 
 
 def sensor_features(rec: Recording, use_camera_frame: bool = True) -> Features:
@@ -68,6 +81,7 @@ def sensor_features(rec: Recording, use_camera_frame: bool = True) -> Features:
     imu, root = imu_features(torch.from_numpy(rec.imu_ori), torch.from_numpy(rec.imu_acc),
                              torch.from_numpy(rec.imu_valid), cam_R)
     kp = normalize_keypoints(torch.from_numpy(rec.kp2d).float(), torch.from_numpy(rec.K).float())
+    root = fill_root_gaps(root, torch.from_numpy(rec.imu_valid[:, PELVIS_IMU]))
     return Features(imu=imu, kp=kp, root_ori=root)
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import zlib
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
@@ -30,7 +31,8 @@ def iter_synthesized(data: str, fmt: str, condition: str, seed: int = 0) -> Iter
 
     for path in list_sources(data, fmt):
         for stem, seq in load_sequences(path, fmt):
-            yield stem, synthesize_recording(seq, condition, seed=seed)
+            # Each sequence its own camera and noise, as preprocessing does.
+            yield stem, synthesize_recording(seq, condition, seed=zlib.crc32(stem.encode()) ^ seed)
 
 
 def evaluate(

@@ -62,8 +62,8 @@ def measure_realtime(spec: BenchSpec) -> dict:
     model, sampler = load_model(spec.model, spec.steps)
     rec = _recording(spec.seconds)
     cfg = StreamConfig(stride=spec.stride, path=spec.path, threads=spec.threads)
-    eng = StreamingEngine(model, rec.K, cfg, sampler=sampler)
-    warm = StreamingEngine(model, rec.K, StreamConfig(stride=spec.stride), sampler=sampler)
+    eng = StreamingEngine(model, rec.K, cfg, sampler=sampler, cam_R=rec.cam_R)
+    warm = StreamingEngine(model, rec.K, StreamConfig(stride=spec.stride), sampler=sampler, cam_R=rec.cam_R)
     warm.fast = eng.fast
     for t in range(model.config.window + spec.stride):  # warm-up: first windows allocate
         warm.push(rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t], rec.kp2d[t])

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from diffcap.body.skeleton import Skeleton
-from diffcap.data.features import VIRTUAL_CAM_R, imu_features
+from diffcap.data.features import PELVIS_IMU, VIRTUAL_CAM_R, imu_features
 from diffcap.diffusion.ddim import DdimSampler
 from diffcap.geometry import sixd_to_matrix
 from diffcap.inference.offline import Capture, assemble, sample_jdm, sample_pdm, window_noise
@@ -61,7 +61,9 @@ class StreamingEngine:
         self.K = torch.as_tensor(np.asarray(K), dtype=torch.float32)
         # World -> camera rotation of the IMU-camera calibration; without a camera (or when the
         # camera is not used) the level virtual camera, exactly as offline capture.
-        use_cam = cam_R is not None and self.cfg.use_camera
+        if self.cfg.use_camera and cam_R is None:
+            raise ValueError("cam_R (world -> camera) is required when the camera is used")
+        use_cam = self.cfg.use_camera
         self.cam_R = torch.as_tensor(np.asarray(cam_R), dtype=torch.float32) if use_cam else VIRTUAL_CAM_R
         self.offsets = offsets if offsets is not None else Skeleton.smpl_neutral().offsets
         self.sampler = sampler or DdimSampler.from_config(model.config.sampler)
@@ -90,9 +92,11 @@ class StreamingEngine:
     def push(self, imu_ori, imu_acc, imu_valid, kp2d) -> Capture | None:
         """Add one frame: imu_ori (6,3,3) world bone orientations, imu_acc (6,3) free acc m/s²,
         imu_valid (6,) bool, kp2d (33,3) pixels + confidence. Returns newly final poses or None."""
+        valid = torch.as_tensor(np.asarray(imu_valid, dtype=bool))
         imu, root = imu_features(torch.as_tensor(np.asarray(imu_ori, dtype=np.float32)),
-                                 torch.as_tensor(np.asarray(imu_acc, dtype=np.float32)),
-                                 torch.as_tensor(np.asarray(imu_valid, dtype=bool)), self.cam_R)
+                                 torch.as_tensor(np.asarray(imu_acc, dtype=np.float32)), valid, self.cam_R)
+        if not valid[PELVIS_IMU]:  # hold the last pelvis orientation through a dropout
+            root = self.root[-1] if self.root else torch.eye(3)
         self.imu.append(imu)
         kp = torch.as_tensor(np.asarray(kp2d, dtype=np.float32))
         self.kp.append(normalize_keypoints(kp[None], self.K)[0])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import torch
@@ -15,7 +16,7 @@ UNIT_TO_METRES = {"m": 1.0, "cm": 0.01, "mm": 0.001, "inch": 0.0254}
 
 
 def detect_up_and_unit(names: list[str], glob_pos: torch.Tensor, map_name: str) -> tuple[str, float]:
-    """Up axis ("y"/"z") from head-above-ankles, unit from the body's height (assumes an adult)."""
+    """Up axis ("y"/"z") from head-above-ankles, unit from the body's size (assumes an adult)."""
     mp = JOINT_MAPS[map_name]
     idx = {strip_namespace(n): i for i, n in enumerate(names)}
 
@@ -27,15 +28,14 @@ def detect_up_and_unit(names: list[str], glob_pos: torch.Tensor, map_name: str) 
     axis = int(v.abs().argmax())
     if axis == 0 or v[axis] < 0:
         raise ValueError(f"head is not above the ankles along +Y or +Z (mean head-ankle {v.tolist()})")
-    height = float(v[axis])  # roughly 1.3-1.6 m for an adult, head joint to ankle
-    if height > 300:
-        unit = 0.001
-    elif height > 20:
-        unit = 0.01
-    elif height > 10:
-        unit = 0.0254
-    else:
-        unit = 1.0
+    # Unit from the body's size, not its pose: ankle-knee-hip-pelvis bone lengths plus the pelvis
+    # to head distance is about 1.5 m for an adult; take the unit that comes closest to that.
+    chain = sum(
+        (at(a) - at(b)).norm(dim=-1).mean()
+        for a, b in (("left_ankle", "left_knee"), ("left_knee", "left_hip"), ("left_hip", "pelvis"),
+                     ("pelvis", "head"))
+    )
+    unit = min(UNIT_TO_METRES.values(), key=lambda u: abs(math.log(float(chain) * u / 1.5)))
     return ("y" if axis == 1 else "z"), unit
 
 

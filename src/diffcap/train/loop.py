@@ -148,10 +148,9 @@ class Trainer:
         with torch.no_grad():  # the PDM learns from the JDM's own estimates
             m.jdm.eval()
             kp_emb = m.jdm.encode_keypoints(m.norm_kp(b.kp), keep)
-            joints_n = self.sampler.sample(
-                lambda x, t: m.jdm.denoise(x, t, imu_n, kp_emb), (imu_n.shape[0], imu_n.shape[1], 69),
-                self.gen, device=self.device, dtype=imu_n.dtype,
-            )
+            x_T = torch.randn((imu_n.shape[0], imu_n.shape[1], 69), generator=self.gen).to(self.device)
+            joints_n = self.sampler.sample(lambda x, t: m.jdm.denoise(x, t, imu_n, kp_emb), x_T.shape,
+                                           x_T=x_T)
         x0 = m.norm_rot6d(b.rot6d_root)
         x_t, t = self._noised(x0)
         pred = self.pdm(x_t, t, joints_n, imu_n)
