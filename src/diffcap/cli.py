@@ -37,10 +37,9 @@ def _cmd_synth(a: argparse.Namespace) -> int:
     for path in list_sources(a.data, a.format):
         try:
             for stem, seq in load_sequences(path, a.format, smpl, a.joint_map):
-                rec = synthesize_recording(
-                    seq, a.condition, seed=zlib.crc32(stem.encode()) ^ a.seed, imu_noise=ImuNoiseModel() if a.imu_noise else None,
-                    smpl=smpl,
-                )
+                noise = ImuNoiseModel() if a.imu_noise else None
+                seed = zlib.crc32(stem.encode()) ^ a.seed  # each sequence its own camera
+                rec = synthesize_recording(seq, a.condition, seed=seed, imu_noise=noise, smpl=smpl)
                 rec.save(out / f"{stem}.npz")
                 n_ok += 1
                 print(f"{out / (stem + '.npz')}: {rec.num_frames} frames, {a.condition}")
@@ -108,18 +107,28 @@ def _cmd_eval(a: argparse.Namespace) -> int:
 
 
 def _cmd_capture(a: argparse.Namespace) -> int:
+    import torch
+
     from diffcap.data.recording import Recording
     from diffcap.inference.offline import capture
     from diffcap.inference.output import save_capture
 
     out = Path(a.out)
-    if out.suffix.lower() != ".npz":
-        raise InputError(out, "output must end in .npz (BVH export is not available yet)")
+    if out.suffix.lower() not in (".npz", ".bvh"):
+        raise InputError(out, "output must end in .npz (capture format) or .bvh")
     model, ckpt = _load_model(a.checkpoint)
     rec = Recording.load(a.inputs)
     cap = capture(model, rec, a.method, stride=a.stride, seed=a.seed)
     meta = {"model": ckpt, "method": a.method, "stride": a.stride, "source": a.inputs}
-    save_capture(cap, out, meta)
+    if out.suffix.lower() == ".bvh":
+        from diffcap.body.skeleton import Skeleton
+        from diffcap.io.export import export_bvh
+
+        offsets = (torch.from_numpy(rec.rest_offsets) if rec.rest_offsets is not None
+                   else Skeleton.smpl_neutral().offsets)
+        export_bvh(out, cap.local_rot, cap.trans, offsets, cap.fps)
+    else:
+        save_capture(cap, out, meta)
     print(f"captured {rec.num_frames} frames -> {out}")
     return 0
 
@@ -223,7 +232,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--method", default="diffcap", choices=("diffcap", "diffcap-no-camera"))
     s.add_argument("--stride", type=int, default=30, help="sliding-window step, frames")
     s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--out", required=True, help="output .npz (diffcap-capture format)")
+    s.add_argument("--out", required=True, help="output .npz (diffcap-capture format) or .bvh (Blender)")
     s.set_defaults(fn=_cmd_capture)
 
     s = sub.add_parser("demo", help="the main job: capture a generated motion with the shipped model",

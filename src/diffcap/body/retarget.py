@@ -96,6 +96,8 @@ JOINT_MAPS: dict[str, JointMap] = {
         "{side}_foot": "{S}ToeBase", "{side}_collar": "{S}Shoulder", "{side}_shoulder": "{S}Arm",
         "{side}_elbow": "{S}ForeArm", "{side}_wrist": "{S}Hand", "{side}_hand": "{S}HandMiddle1",
     }, "Left", "Right"),
+    # Our own BVH export (diffcap capture --out X.bvh): SMPL-24 names.
+    "smpl": {n: n for n in JOINT_NAMES},
     # Ubisoft LAFAN1.
     "lafan1": _sided({
         "pelvis": "Hips", "spine1": "Spine", "spine2": "Spine1", "spine3": "Spine2",

@@ -1,0 +1,86 @@
+"""Export of a capture: BVH (SMPL-24 skeleton, opens in Blender) and AMASS-style ``.npz``.
+
+BVH: centimetres, Y up, the root with six channels and every joint with ``Zrotation Xrotation
+Yrotation``; the rest pose is the subject's T-pose (SMPL convention: facing +Z, left = +X).
+AMASS-style npz: ``poses`` (N, 72) axis-angle, ``trans`` (N, 3) pelvis position in metres, in
+our Y-up world (``up`` = "y" in the file; AMASS itself is Z up: rotate by [[1,0,0],[0,0,-1],[0,1,0]]
+to get there), ``mocap_framerate``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from diffcap.body.skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS
+from diffcap.geometry import matrix_to_axis_angle
+from diffcap.io.bvh import BvhJoint, BvhMotion, write_bvh
+
+ROT_CHANNELS = ["Zrotation", "Xrotation", "Yrotation"]
+
+
+def matrix_to_euler_zxy(R: torch.Tensor) -> torch.Tensor:
+    """Degrees (z, x, y) with R = Rz(z) @ Rx(x) @ Ry(y), the inverse of ``euler_to_matrix("ZXY")``."""
+    # Rz Rx Ry: R[2,1] = sin(x); R[0,1] = -sin z cos x; R[1,1] = cos z cos x;
+    # R[2,0] = -cos x sin y; R[2,2] = cos x cos y.
+    x = torch.asin(R[..., 2, 1].clamp(-1.0, 1.0))
+    z = torch.atan2(-R[..., 0, 1], R[..., 1, 1])
+    y = torch.atan2(-R[..., 2, 0], R[..., 2, 2])
+    return torch.rad2deg(torch.stack([z, x, y], dim=-1))
+
+
+def capture_to_bvh(
+    local_rot: torch.Tensor, trans: torch.Tensor, offsets: torch.Tensor, fps: float
+) -> BvhMotion:
+    """BvhMotion of SMPL-24 local rotations (N, 24, 3, 3), pelvis positions (N, 3) m, offsets (24, 3) m."""
+    joints: list[BvhJoint] = []
+    kids = {j: [c for c in range(NUM_JOINTS) if PARENTS[c] == j] for j in range(NUM_JOINTS)}
+    order: list[int] = []
+
+    def add(j: int, parent_idx: int) -> None:
+        ch = (["Xposition", "Yposition", "Zposition"] if j == 0 else []) + ROT_CHANNELS
+        off = np.zeros(3) if j == 0 else offsets[j].double().numpy() * 100
+        joints.append(BvhJoint(JOINT_NAMES[j], parent_idx, off, ch))
+        order.append(j)
+        me = len(joints) - 1
+        if not kids[j]:  # leaves get an End Site a few cm along their bone
+            d = offsets[j].double().numpy() * 100
+            tip = d / max(np.linalg.norm(d), 1e-9) * 5.0
+            joints.append(BvhJoint(f"{JOINT_NAMES[j]}_End", me, tip, [], True))
+        for c in kids[j]:
+            add(c, me)
+
+    add(0, -1)
+    euler = matrix_to_euler_zxy(local_rot.double())  # (N, 24, 3)
+    cols = [trans.double().numpy() * 100]
+    cols += [euler[:, j].numpy() for j in order]
+    return BvhMotion(joints, 1.0 / fps, np.concatenate(cols, axis=1))
+
+
+def export_bvh(path: str | Path, local_rot, trans, offsets, fps: float) -> Path:
+    write_bvh(capture_to_bvh(local_rot, trans, offsets, fps), path)
+    return Path(path)
+
+
+def export_amass_npz(path: str | Path, local_rot, trans, fps: float, meta: dict | None = None) -> Path:
+    """AMASS-style npz (Y-up world, see module docstring), written atomically."""
+    path = Path(path)
+    poses = matrix_to_axis_angle(local_rot).reshape(-1, 72).numpy().astype(np.float64)
+    arrays = {"poses": poses, "trans": np.asarray(trans, dtype=np.float64),
+              "mocap_framerate": np.array(fps), "betas": np.zeros(10), "gender": np.array("neutral"),
+              "up": np.array("y"), "trans_is_pelvis": np.array(True),
+              "meta": np.array(json.dumps(meta or {}))}  # fmt: skip
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".part")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            np.savez(fh, **arrays)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
