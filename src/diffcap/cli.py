@@ -40,6 +40,7 @@ def _cmd_synth(a: argparse.Namespace) -> int:
                 noise = ImuNoiseModel() if a.imu_noise else None
                 seed = zlib.crc32(stem.encode()) ^ a.seed  # each sequence its own camera
                 rec = synthesize_recording(seq, a.condition, seed=seed, imu_noise=noise, smpl=smpl)
+                rec.meta.update(seed=a.seed, sequence_seed=seed)
                 rec.save(out / f"{stem}.npz")
                 n_ok += 1
                 print(f"{out / (stem + '.npz')}: {rec.num_frames} frames, {a.condition}")
