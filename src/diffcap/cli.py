@@ -94,7 +94,7 @@ def _cmd_eval(a: argparse.Namespace) -> int:
     if a.inputs:
         recs = iter_recordings(a.inputs)
     elif a.data and a.format:
-        recs = iter_synthesized(a.data, a.format, a.condition, a.seed)
+        recs = iter_synthesized(a.data, a.format, a.condition, a.seed, imu_noise=a.imu_noise)
     else:
         raise InputError("eval", "give --inputs, or --data with --format (and --condition)")
     res = evaluate(model, recs, a.method, stride=a.stride, seed=a.seed)
@@ -220,6 +220,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--data", default=None, help="or: a dataset file/folder, synthesised on the fly")
     s.add_argument("--format", default=None, choices=FORMATS)
     s.add_argument("--condition", default="clean", type=_condition, help=CONDITION_HELP)
+    s.add_argument("--imu-noise", action="store_true", help="with --data: apply the IMU noise model")
     s.add_argument("--method", default="diffcap", choices=("diffcap", "diffcap-no-camera"))
     s.add_argument("--stride", type=int, default=30, help="sliding-window step, frames")
     s.add_argument("--seed", type=int, default=0)
