@@ -166,6 +166,23 @@ def _cmd_import_imu(a: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_render(a: argparse.Namespace) -> int:
+    import numpy as np
+
+    from diffcap.eval.plots import skeleton_animation
+
+    try:
+        with np.load(a.capture, allow_pickle=False) as z:
+            if str(z["format"]) != "diffcap-capture":
+                raise InputError(a.capture, "not a diffcap-capture file")
+            joints, fps = z["joints"], float(z["fps"])
+    except (OSError, KeyError, ValueError) as e:
+        raise InputError(a.capture, f"cannot read capture ({e})") from None
+    out = skeleton_animation({Path(a.capture).stem: joints}, None, a.out, fps=fps, every=a.every)
+    print(f"wrote {out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="diffcap", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -257,6 +274,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--threads", type=int, default=2, help="CPU threads")
     s.add_argument("--json", default=None, help="write the rows as a JSON list")
     s.set_defaults(fn=_cmd_bench)
+
+    s = sub.add_parser("render", help="animate a capture (.npz) as a GIF",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    s.add_argument("capture", help="a diffcap-capture .npz")
+    s.add_argument("--out", required=True, help="output .gif")
+    s.add_argument("--every", type=int, default=4, help="draw every k-th frame")
+    s.set_defaults(fn=_cmd_render)
 
     s = sub.add_parser("import-imu", help="real IMU streams (torch .pt / .npy) -> a camera-less Recording",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)

@@ -24,27 +24,28 @@ def _draw(ax, joints: np.ndarray, color: str, label: str) -> None:
 
 def skeleton_animation(
     panels: dict[str, np.ndarray],
-    truth: np.ndarray,
+    truth: np.ndarray | None,
     path: str | Path,
     fps: float = 60.0,
     every: int = 4,
     size_px: int = 320,
 ) -> Path:
-    """GIF: one panel per method (N, 24, 3) with the truth drawn beside it in grey.
+    """GIF: one panel per method (N, 24, 3) with the truth (if given) drawn beside it in grey.
 
     Joints are pelvis-centred, world-oriented, metres (Y up is drawn up).
     """
     path = Path(path)
     frames = []
-    n = truth.shape[0]
+    n = next(iter(panels.values())).shape[0]
     fig = plt.figure(figsize=(size_px * len(panels) / 100, size_px / 100), dpi=100)
     for t in range(0, n, every):
         fig.clf()
         for k, (name, joints) in enumerate(panels.items()):
             ax = fig.add_subplot(1, len(panels), k + 1, projection="3d")
-            gt = truth[t] - truth[t, :1]
-            pr = joints[t] - joints[t, :1] + np.array([0.9, 0, 0])
-            _draw(ax, gt, "0.55", "truth")
+            pr = joints[t] - joints[t, :1]
+            if truth is not None:
+                _draw(ax, truth[t] - truth[t, :1], "0.55", "truth")
+                pr = pr + np.array([0.9, 0, 0])
             _draw(ax, pr, "tab:blue", name)
             ax.set_xlim(-0.6, 1.5)
             ax.set_ylim(-1.0, 1.0)
