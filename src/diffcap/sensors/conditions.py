@@ -40,9 +40,9 @@ class OcclusionConfig:
     get a low confidence and a wrong position that drifts, as a detector guesses them.
     """
 
-    duration_s: tuple[float, float] = (1.5, 4.0)
+    duration_s: tuple[float, float] = (1.0, 3.0)
     """Time one occluder takes to cross the body, seconds."""
-    gap_s: tuple[float, float] = (0.75, 3.0)
+    gap_s: tuple[float, float] = (1.25, 4.0)
     """Time between one occluder leaving and the next arriving, seconds."""
     size: tuple[float, float] = (0.3, 0.5)
     """Occluder diameter (or square-equivalent side) as a fraction of the bbox scale max(w, h)."""
@@ -156,7 +156,8 @@ def _occlusion_mask(
     centre, half = (lo + hi) / 2, ((hi - lo) / 2).clamp_min(1.0)
     scale = 2 * half.amax(-1)
     hidden = torch.zeros(frames, NUM_LANDMARKS, dtype=torch.bool)
-    t = float(uniform(g, 0.0, cfg.gap_s[1])) * fps
+    # The first occluder arrives within the first 30 % of the clip, so short clips get one too.
+    t = float(uniform(g, 0.0, min(cfg.gap_s[1], 0.3 * frames / fps))) * fps
     while t < frames:
         length = float(uniform(g, *cfg.duration_s)) * fps
         radius_frac = float(uniform(g, *cfg.size)) / 2
