@@ -3,8 +3,11 @@
 Each SMPL joint is *anchored* on a source joint (or on a point part-way along a source bone,
 or, when the source lacks it, on a default offset) and takes its orientation from that source
 joint. A per-joint constant correction ``T_j`` makes the SMPL local frames follow SMPL's own
-convention (T-pose = identity, facing +Z, left = +X): it is fitted on a reference frame so that
-each bone's direction matches the SMPL template's and the body's forward axis stays forward.
+convention (T-pose = identity, facing +Z, left = +X): each bone's direction (measured on a
+reference frame, it is rigid) is turned onto the SMPL template's, and the twist about the bone
+is fixed by the body's forward axis *of the rig's rest (all-zero-rotation) configuration*, so
+every clip of one rig gets the same correction (without rest positions, the forward axis of the
+reference frame is used, which makes the twist depend on that frame's pose).
 Because the correction is constant and the rest offsets are measured in the same frames,
 forward kinematics of the result reproduces the source joint positions exactly wherever the
 source chain between two anchors is rigid.
@@ -181,12 +184,14 @@ def retarget(
     up: str = "y",
     where: str = "<bvh>",
     ref_frame: int = 0,
+    rest_pos: torch.Tensor | None = None,
 ) -> Retargeted:
     """Map a source skeleton's global rotations (F, J, 3, 3) and positions (F, J, 3) onto SMPL-24.
 
     ``scale`` converts the source unit to metres (0.01 for centimetres); ``up`` is the source's
-    up axis ("y" or "z"). Returns SMPL-24 local rotations, pelvis translation, the subject's rest
-    offsets (metres) and which joints the source really has.
+    up axis ("y" or "z"). ``rest_pos`` (J, 3): the source joints' positions with every rotation
+    zero (file units and axes), which fixes bone twists per rig. Returns SMPL-24 local rotations,
+    pelvis translation, the subject's rest offsets (metres) and which joints the source has.
     """
     names = [strip_namespace(n) for n in names]
     key = joint_map or detect_joint_map(names, where)
@@ -198,19 +203,26 @@ def retarget(
     idx = {n: i for i, n in enumerate(names)}
 
     drivers = torch.zeros(NUM_JOINTS, dtype=torch.long)
-    pos = torch.zeros(F, NUM_JOINTS, 3, dtype=R_src.dtype)
     valid = torch.ones(NUM_JOINTS, dtype=torch.bool)
+
+    def anchor_positions(P: torch.Tensor) -> torch.Tensor:
+        out = torch.zeros(*P.shape[:-2], NUM_JOINTS, 3, dtype=P.dtype)
+        for j, jn in enumerate(JOINT_NAMES):
+            a = mp[jn]
+            if isinstance(a, str):
+                out[..., j, :] = P[..., idx[a], :]
+            elif a is not None:
+                out[..., j, :] = (1 - a[2]) * P[..., idx[a[0]], :] + a[2] * P[..., idx[a[1]], :]
+        return out
+
     for j, jn in enumerate(JOINT_NAMES):
         a = mp[jn]
         if a is None:
             valid[j] = False
             drivers[j] = -1
-        elif isinstance(a, str):
-            drivers[j] = idx[a]
-            pos[:, j] = P_src[:, idx[a]]
         else:
-            drivers[j] = idx[a[0]]
-            pos[:, j] = (1 - a[2]) * P_src[:, idx[a[0]]] + a[2] * P_src[:, idx[a[1]]]
+            drivers[j] = idx[a if isinstance(a, str) else a[0]]
+    pos = anchor_positions(P_src)
     # A joint the source lacks inherits its parent's driver (it moves rigidly with the parent).
     for j in range(NUM_JOINTS):
         if drivers[j] < 0:
@@ -222,12 +234,23 @@ def retarget(
     main_child[0], main_child[9] = 3, 12  # pelvis -> spine1, spine3 -> neck
 
     r = ref_frame
-    lateral = pos[r, JOINT_INDEX["left_hip"]] - pos[r, JOINT_INDEX["right_hip"]]
-    lateral = lateral - lateral[1] * torch.tensor([0.0, 1, 0], dtype=R_src.dtype)
-    up_w = torch.tensor([0.0, 1, 0], dtype=R_src.dtype)
+    J = JOINT_INDEX
+    if rest_pos is not None:
+        # Rest configuration: every global rotation is C (identity in the file's axes), so a
+        # direction d in it is C^T d in every joint's local frame.
+        pos0 = anchor_positions(scale * (rest_pos.to(R_src) @ C.T))
+        up_w = pos0[J["neck"]] - pos0[J["pelvis"]]
+        lateral = pos0[J["left_hip"]] - pos0[J["right_hip"]]
+        rest_R: torch.Tensor | None = C
+    else:
+        up_w = torch.tensor([0.0, 1, 0], dtype=R_src.dtype)
+        lateral = pos[r, J["left_hip"]] - pos[r, J["right_hip"]]
+        rest_R = None
+    up_w = up_w / up_w.norm().clamp_min(1e-9)
+    lateral = lateral - (lateral @ up_w) * up_w
     forward = torch.linalg.cross(lateral, up_w)
     if forward.norm() < 1e-6:
-        raise InputError(where, "cannot find the body's facing in the reference frame")
+        raise InputError(where, "cannot find the body's facing (hips and spine are parallel)")
     forward, lateral = forward / forward.norm(), lateral / lateral.norm()
     ez, ex = torch.tensor([0.0, 0, 1], dtype=R_src.dtype), torch.tensor([1.0, 0, 0], dtype=R_src.dtype)
 
@@ -246,7 +269,8 @@ def retarget(
         c1 = c1 / c1.norm()
         w2, c2 = (lateral, ex) if abs(float(c1[2])) > 0.7 else (forward, ez)
         Rb = R_src[r, drivers[j]]
-        F_src = _frame_from(Rb.T @ w1, Rb.T @ w2)
+        R2 = rest_R if rest_R is not None else Rb
+        F_src = _frame_from(Rb.T @ w1, R2.T @ w2)
         F_can = _frame_from(c1, c2)
         T[j] = F_can @ F_src.T
 

@@ -78,6 +78,14 @@ class BvhMotion:
                     trans[:, ji, _POS[c]] = block[:, k]
         return rot, trans
 
+    def rest_positions(self) -> torch.Tensor:
+        """(J, 3) joint positions with every rotation zero and the hierarchy's OFFSETs (file units)."""
+        pos: list[torch.Tensor] = []
+        for joint in self.joints:
+            off = torch.from_numpy(joint.offset)
+            pos.append(off if joint.parent < 0 else pos[joint.parent] + off)
+        return torch.stack(pos)
+
     def global_transforms(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Global rotations (F, J, 3, 3) and positions (F, J, 3) in the file's world frame and unit."""
         local_r, local_t = self.local_transforms()

@@ -55,9 +55,8 @@ def load_bvh(
         up_d, scale_d = detect_up_and_unit(bvh.names, glob_pos, key)
         scale = scale_d if unit == "auto" else UNIT_TO_METRES[unit]
         up_axis = up_d if up == "auto" else up.lower()
-        rt = retarget(
-            bvh.names, glob_rot, glob_pos, joint_map=key, scale=scale, up=up_axis, where=str(path)
-        )
+        rt = retarget(bvh.names, glob_rot, glob_pos, joint_map=key, scale=scale, up=up_axis,
+                      where=str(path), rest_pos=bvh.rest_positions())
     except (KeyError, ValueError) as e:
         if isinstance(e, InputError):
             raise
