@@ -199,7 +199,6 @@ def retarget(
     C = UP_TO_Y[up].to(glob_rot)
     R_src = C @ glob_rot
     P_src = scale * (glob_pos @ C.T)
-    F = R_src.shape[0]
     idx = {n: i for i, n in enumerate(names)}
 
     drivers = torch.zeros(NUM_JOINTS, dtype=torch.long)

@@ -13,9 +13,7 @@ import dataclasses
 import functools
 import json
 import multiprocessing as mp
-import os
 import tarfile
-import tempfile
 import time
 import zipfile
 import zlib
@@ -28,6 +26,7 @@ from tqdm import tqdm
 
 from diffcap.data.features import recording_features
 from diffcap.data.synthesize import synthesize_recording
+from diffcap.io.atomic import save_npz_atomic
 from diffcap.io.errors import InputError
 from diffcap.sensors.imu import ImuNoiseModel
 
@@ -116,17 +115,6 @@ def load_sequences(path: Path, fmt: str, smpl=None, joint_map: str | None = None
         yield (path.stem if len(seqs) == 1 else f"{path.stem}_{n}"), seq
 
 
-def _save_npz_atomic(path: Path, arrays: dict) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".part")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **arrays)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
 def _pick_condition(rng: np.random.Generator) -> str:
     names, p = zip(*DEFAULT_MIX, strict=True)
     return str(rng.choice(names, p=np.array(p) / sum(p)))
@@ -162,7 +150,7 @@ def process_file(cfg: PreprocessConfig, path: Path) -> tuple[str, int, str | Non
                     arrays["rest_offsets"] = rec.rest_offsets
             arrays["meta"] = np.array(json.dumps({"source": str(path), "name": stem,
                                                   "conditions": conds, "frames": len(seq)}))
-            _save_npz_atomic(dest, arrays)
+            save_npz_atomic(dest, arrays, compressed=False)
             frames += len(seq) * cfg.variants
     except (InputError, ValueError, KeyError, OSError) as e:
         return str(path), frames, str(e) if isinstance(e, InputError) else f"{path}: {e}"

@@ -9,14 +9,13 @@ key and the problem; saving is atomic (a temp file renamed into place).
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import zipfile
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
 
+from diffcap.io.atomic import save_npz_atomic
 from diffcap.io.errors import InputError
 
 FORMAT = "diffcap-recording"
@@ -143,16 +142,7 @@ class Recording:
                 arrays[f.name] = v.astype(np.int64)
             else:
                 arrays[f.name] = v.astype(np.float32)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".npz.part")
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                np.savez_compressed(fh, **arrays)
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-        return path
+        return save_npz_atomic(path, arrays)
 
     @staticmethod
     def load(path: str | Path) -> Recording:

@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from diffcap.inference.offline import Capture
+from diffcap.io.atomic import save_npz_atomic
 
 FORMAT = "diffcap-capture"
 VERSION = 1
@@ -28,13 +27,4 @@ def save_capture(cap: Capture, path: str | Path, meta: dict, timestamp: np.ndarr
         "joints": (cap.joints).numpy().astype(np.float32),
         "timestamp": ts, "meta": np.array(json.dumps(meta)),
     }  # fmt: skip
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".part")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez_compressed(fh, **arrays)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+    return save_npz_atomic(path, arrays)

@@ -10,8 +10,6 @@ to get there), ``mocap_framerate``.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +17,7 @@ import torch
 
 from diffcap.body.skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS
 from diffcap.geometry import matrix_to_axis_angle
+from diffcap.io.atomic import save_npz_atomic
 from diffcap.io.bvh import BvhJoint, BvhMotion, write_bvh
 
 ROT_CHANNELS = ["Zrotation", "Xrotation", "Yrotation"]
@@ -75,12 +74,4 @@ def export_amass_npz(path: str | Path, local_rot, trans, fps: float, meta: dict 
               "mocap_framerate": np.array(fps), "betas": np.zeros(10), "gender": np.array("neutral"),
               "up": np.array("y"), "trans_is_pelvis": np.array(True),
               "meta": np.array(json.dumps(meta or {}))}  # fmt: skip
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".part")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **arrays)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+    return save_npz_atomic(path, arrays, compressed=False)
