@@ -28,6 +28,7 @@ from torch import Tensor
 
 from diffcap.body.skeleton import NUM_JOINTS, PARENTS, Skeleton, forward_kinematics
 from diffcap.io.errors import InputError
+from diffcap.sensors.keypoints import MEDIAPIPE_NAMES
 
 #: Vertices under the six IMUs, lab order [left forearm, right forearm, left lower leg,
 #: right lower leg, head, pelvis] (TransPose / PIP / RobustCap ``vi_mask``).
@@ -36,14 +37,7 @@ IMU_VERTEX_IDS: tuple[int, ...] = (1961, 5424, 1176, 4662, 411, 3021)
 IMU_JOINT_IDS: tuple[int, ...] = (18, 19, 4, 5, 15, 0)
 
 #: MediaPipe Pose landmark order (``mp.solutions.pose.PoseLandmark``); "left" is the subject's.
-MEDIAPIPE33_NAMES: tuple[str, ...] = (
-    "nose", "left_eye_inner", "left_eye", "left_eye_outer", "right_eye_inner", "right_eye",
-    "right_eye_outer", "left_ear", "right_ear", "mouth_left", "mouth_right", "left_shoulder",
-    "right_shoulder", "left_elbow", "right_elbow", "left_wrist", "right_wrist", "left_pinky",
-    "right_pinky", "left_index", "right_index", "left_thumb", "right_thumb", "left_hip",
-    "right_hip", "left_knee", "right_knee", "left_ankle", "right_ankle", "left_heel",
-    "right_heel", "left_foot_index", "right_foot_index",
-)  # fmt: skip
+MEDIAPIPE33_NAMES: tuple[str, ...] = tuple(MEDIAPIPE_NAMES)
 #: One SMPL vertex per MediaPipe landmark, in :data:`MEDIAPIPE33_NAMES` order: the authors'
 #: own list (RobustCap ``config.mp_mask``, MIT), which the DiffCap synthetic data used. It agrees
 #: with the SMPL-X project's OpenPose/COCO vertex table where both name a point (nose 332, left
