@@ -59,4 +59,5 @@ __all__ = [
     "read_method",
     "read_method_config",
     "save_method_checkpoint",
+    "visual_weight",
 ]

@@ -171,9 +171,13 @@ class ConditionedDenoiser(nn.Module):
         """Normalised IMU and keypoints to their per-frame and condition parts."""
         batch, time = imu.shape[:2]
         if tuple(imu.shape) != (batch, time, IMU_DIM) or time > self.config.window:
-            raise ValueError(f"imu must have shape (batch, <= {self.config.window}, 72), got {tuple(imu.shape)}")
+            raise ValueError(
+                f"imu must have shape (batch, <= {self.config.window}, 72), got {tuple(imu.shape)}"
+            )
         if tuple(kp.shape) != (batch, time, NUM_KPTS, KPT_CHANNELS):
-            raise ValueError(f"kp must have shape {(batch, time, NUM_KPTS, KPT_CHANNELS)}, got {tuple(kp.shape)}")
+            raise ValueError(
+                f"kp must have shape {(batch, time, NUM_KPTS, KPT_CHANNELS)}, got {tuple(kp.shape)}"
+            )
         keep = torch.ones(batch, dtype=imu.dtype, device=imu.device)
         if cond_mask is not None:
             if tuple(cond_mask.shape) != (batch,):
@@ -197,8 +201,10 @@ class ConditionedDenoiser(nn.Module):
     ) -> Float[Tensor, "batch time out"]:
         """``x0_hat`` given a precomputed :meth:`encode`."""
         if x_t.shape[:2] != cond.frames.shape[:2] or x_t.shape[-1] != self.out_dim:
-            raise ValueError(f"x_t has shape {tuple(x_t.shape)}, expected (*{tuple(cond.frames.shape[:2])}, "
-                             f"{self.out_dim})")
+            raise ValueError(
+                f"x_t has shape {tuple(x_t.shape)}, expected (*{tuple(cond.frames.shape[:2])}, "
+                f"{self.out_dim})"
+            )
         prefix = self.backbone.time_embed(t) + cond.token
         return self.backbone(torch.cat([x_t, cond.frames], dim=-1), prefix)
 

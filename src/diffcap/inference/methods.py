@@ -1,0 +1,241 @@
+"""Every method of the paper's comparisons behind one interface, run the way DiffCap is run.
+
+:func:`predict` turns a sequence's :class:`~diffcap.data.features.Features` into root-frame joints
+and global rotations with any method of :data:`METHOD_NAMES`, over the same sliding windows as
+:func:`diffcap.inference.offline.run_model` (:func:`~diffcap.inference.sliding.window_ends`, the
+same stride rule and cross-fade) and batching windows the same way; :func:`capture_method` is
+:func:`diffcap.inference.offline.capture` for any method, assembled by
+:func:`~diffcap.inference.offline.assemble` (root orientation = the pelvis IMU's, for every method,
+``vision-only`` included).
+
+Two-stage methods run as DiffCap's ``"sequence"`` mode: the first stage over every window, the
+cross-faded joints re-windowed for the second. Diffusion methods draw window ``k``'s initial
+noise from :func:`~diffcap.inference.offline.window_noise` (seed for joints, ``seed + 1`` for
+rotations), so results do not depend on batching. The methods that ignore the camera
+(:data:`CAMERA_FREE`) get their IMU features in the level virtual camera's frame, as
+``diffcap-no-camera`` always has.
+"""
+
+# jaxtyping shape strings are not forward references.
+# ruff: noqa: F722
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+
+import torch
+from jaxtyping import Float
+from torch import Tensor, nn
+
+from diffcap.body.skeleton import Skeleton, forward_kinematics, global_to_local
+from diffcap.data.features import Features, sensor_features
+from diffcap.data.recording import Recording
+from diffcap.diffusion.ddim import DdimSampler
+from diffcap.geometry import sixd_to_matrix
+from diffcap.inference.offline import Capture, _windows, assemble, run_model, sample_pdm, window_noise
+from diffcap.inference.sliding import cross_fade, window_ends
+from diffcap.models.baselines import (
+    BASELINE_METHODS,
+    BaselineModel,
+    ImuOnlyModel,
+    NoDiffusionModel,
+    OneStageModel,
+    RobustCapStyleModel,
+    VisionOnlyModel,
+    fuse_branches,
+    visual_weight,
+)
+from diffcap.models.config import JOINT_DIM, ROT_DIM
+from diffcap.models.two_stage import TwoStageModel
+
+__all__ = [
+    "CAMERA_FREE",
+    "METHOD_NAMES",
+    "Models",
+    "capture_method",
+    "method_features",
+    "model_for",
+    "predict",
+]
+
+#: Every selectable method: DiffCap, DiffCap with its keypoint condition dropped, and the baselines.
+METHOD_NAMES = ("diffcap", "diffcap-no-camera", *BASELINE_METHODS)
+#: Methods that use no camera at all (not even its calibration).
+CAMERA_FREE = ("diffcap-no-camera", "imu-only")
+_DIFFCAP = ("diffcap", "diffcap-no-camera")
+
+#: One model, or models by method name (``diffcap-no-camera`` falls back to ``diffcap``'s).
+Models = nn.Module | Mapping[str, nn.Module]
+
+
+def model_for(method: str, models: Models) -> TwoStageModel | BaselineModel:
+    """The model that runs ``method``, checked to be of the right kind."""
+    if method not in METHOD_NAMES:
+        raise ValueError(f"unknown method {method!r}; choose from {METHOD_NAMES}")
+    if isinstance(models, Mapping):
+        key = "diffcap" if method == "diffcap-no-camera" and method not in models else method
+        if key not in models:
+            raise ValueError(f"no model for method {method!r}; have {sorted(models)}")
+        model = models[key]
+    else:
+        model = models
+    if method in _DIFFCAP:
+        if not isinstance(model, TwoStageModel):
+            raise ValueError(f"method {method!r} needs a DiffCap TwoStageModel, got {type(model).__name__}")
+    elif not isinstance(model, BaselineModel) or model.method != method:
+        got = model.method if isinstance(model, BaselineModel) else type(model).__name__
+        raise ValueError(f"method {method!r} needs its own baseline model, got {got}")
+    return model
+
+
+def method_features(rec: Recording, method: str) -> Features:
+    """Model inputs of ``rec`` as ``method`` sees them (virtual camera frame for :data:`CAMERA_FREE`)."""
+    if method not in METHOD_NAMES:
+        raise ValueError(f"unknown method {method!r}; choose from {METHOD_NAMES}")
+    return sensor_features(rec, use_camera_frame=method not in CAMERA_FREE)
+
+
+def _regress(
+    model: BaselineModel, imu_n: Tensor, kp_n: Tensor, conf: Tensor, thresholds: tuple[float, float]
+) -> tuple[Tensor, Tensor]:
+    """Root-frame joints (B, W, 23, 3) and rotations (B, W, 24, 3, 3) of a regressor's windows."""
+
+    def out(j: Tensor, r: Tensor) -> tuple[Tensor, Tensor]:
+        return model.denorm_joints(j), sixd_to_matrix(model.denorm_rot6d(r))
+
+    if isinstance(model, ImuOnlyModel):
+        return out(*model(imu_n))
+    if isinstance(model, VisionOnlyModel):
+        return out(*model(kp_n))
+    assert isinstance(model, RobustCapStyleModel)
+    inertial, visual = model(imu_n, kp_n)
+    return fuse_branches(visual_weight(conf, *thresholds), out(*inertial), out(*visual))
+
+
+def _fixed_t(model: BaselineModel, batch: int, device: torch.device) -> Tensor:
+    return torch.full((batch,), model.config.regress_t, dtype=torch.long, device=device)
+
+
+def _joint_stage(
+    model: BaselineModel, sampler: DdimSampler, imu_n: Tensor, kp_n: Tensor, noise: Tensor
+) -> Tensor:
+    """Normalised first-stage joints (B, W, 69) of a two-stage method's windows."""
+    if isinstance(model, NoDiffusionModel):
+        return model.jdm(torch.zeros_like(noise), _fixed_t(model, len(noise), noise.device), imu_n, kp_n)
+    jdm = model.jdm
+    cond = jdm.encode(imu_n, kp_n)
+    return sampler.sample(lambda x_t, t: jdm.denoise(x_t, t, cond), noise.shape, x_T=noise)
+
+
+def _pose_stage(
+    model: BaselineModel, sampler: DdimSampler, imu_n: Tensor, joints_n: Tensor, noise: Tensor
+) -> Tensor:
+    """Root-frame rotations (B, W, 24, 3, 3) of a two-stage method's second stage."""
+    if isinstance(model, NoDiffusionModel):
+        t = _fixed_t(model, len(noise), noise.device)
+        return sixd_to_matrix(model.denorm_rot6d(model.pdm(torch.zeros_like(noise), t, joints_n, imu_n)))
+    return sample_pdm(model, sampler, imu_n, joints_n, noise)
+
+
+def _root_frame_joints(glob_root: Tensor, offsets: Tensor) -> Tensor:
+    """Joints 1..23 (N, 23, 3) in the root frame by FK of root-frame global rotations."""
+    local = global_to_local(glob_root)
+    local[:, 0] = torch.eye(3, dtype=local.dtype, device=local.device)
+    return forward_kinematics(local, offsets.to(local))[1][:, 1:]
+
+
+@torch.no_grad()
+def predict(
+    method: str,
+    models: Models,
+    features: Features,
+    stride: int = 30,
+    seed: int = 0,
+    *,
+    sampler: DdimSampler | None = None,
+    batch_windows: int = 64,
+    offsets: Float[Tensor, "24 3"] | None = None,
+    thresholds: tuple[float, float] | None = None,
+) -> tuple[Float[Tensor, "time 23 3"], Float[Tensor, "time 24 3 3"]]:
+    """Root-frame joints (metres, pelvis removed) and root-frame global rotations of a sequence.
+
+    ``features`` as :func:`method_features` gives them. ``sampler`` overrides the model config's
+    DDIM settings (diffusion methods); ``offsets`` is the rest skeleton that ``one-stage`` (no
+    joint stage) derives its joints from by FK (SMPL neutral when not given); ``thresholds``
+    overrides ``robustcap-style``'s (``inertial_below``, ``visual_from``), e.g.
+    :data:`~diffcap.models.baselines.LIVE_THRESHOLDS`. Outputs are on the CPU.
+    """
+    model = model_for(method, models)
+    model.eval()
+    if isinstance(model, TwoStageModel):
+        return run_model(
+            model,
+            features,
+            use_camera=method == "diffcap",
+            stride=stride,
+            sampler=sampler,
+            batch_windows=batch_windows,
+            seed=seed,
+        )
+    cfg = model.config
+    device = next(model.parameters()).device
+    window, n = cfg.window, features.imu.shape[0]
+    ends = window_ends(n, window, stride)
+    sampler = sampler or DdimSampler.from_config(cfg.sampler)
+    imu_w = model.norm_imu(_windows(features.imu.float(), ends, window).to(device))
+    kp_raw = _windows(features.kp.float(), ends, window).to(device)
+    kp_w = model.norm_kp(kp_raw)
+    nz_j = torch.stack([window_noise(seed, k, JOINT_DIM, window) for k in range(len(ends))]).to(device)
+    nz_r = torch.stack([window_noise(seed + 1, k, ROT_DIM, window) for k in range(len(ends))]).to(device)
+    chunks = [slice(i, i + batch_windows) for i in range(0, len(ends), batch_windows)]
+
+    def batched(fn: Callable[[slice], Tensor | tuple[Tensor, Tensor]]) -> list[Tensor]:
+        outs = [fn(c) for c in chunks]
+        if isinstance(outs[0], tuple):
+            return [torch.cat([o[i] for o in outs]).cpu() for i in range(len(outs[0]))]
+        return [torch.cat(outs).cpu()]  # type: ignore[arg-type]
+
+    if isinstance(model, ImuOnlyModel | VisionOnlyModel | RobustCapStyleModel):
+        conf = kp_raw[..., 2].mean(-1)
+        cuts = thresholds or (cfg.inertial_below, cfg.visual_from)
+        joints_w, rot_w = batched(lambda c: _regress(model, imu_w[c], kp_w[c], conf[c], cuts))
+        return cross_fade(joints_w, ends, n, stride), cross_fade(rot_w, ends, n, stride, rotations=True)
+    if isinstance(model, OneStageModel):
+        net = model.net
+
+        def one_stage(c: slice) -> Tensor:
+            cond = net.encode(imu_w[c], kp_w[c])
+            x = sampler.sample(lambda x_t, t: net.denoise(x_t, t, cond), nz_r[c].shape, x_T=nz_r[c])
+            return sixd_to_matrix(model.denorm_rot6d(x))
+
+        glob = cross_fade(batched(one_stage)[0], ends, n, stride, rotations=True)
+        skeleton = offsets if offsets is not None else Skeleton.smpl_neutral().offsets
+        return _root_frame_joints(glob, skeleton), glob
+    (joints_n,) = batched(lambda c: _joint_stage(model, sampler, imu_w[c], kp_w[c], nz_j[c]))
+    joints = cross_fade(model.denorm_joints(joints_n.to(device)).cpu(), ends, n, stride)
+    joints_w = model.norm_joints(_windows(joints, ends, window).to(device))
+    (rot_w,) = batched(lambda c: _pose_stage(model, sampler, imu_w[c], joints_w[c], nz_r[c]))
+    return joints, cross_fade(rot_w, ends, n, stride, rotations=True)
+
+
+def capture_method(
+    method: str,
+    models: Models,
+    rec: Recording,
+    *,
+    stride: int = 30,
+    seed: int = 0,
+    sampler: DdimSampler | None = None,
+    batch_windows: int = 64,
+) -> Capture:
+    """Capture ``rec`` with any method of :data:`METHOD_NAMES` (translation: pelvis at the origin)."""
+    f = method_features(rec, method)
+    offsets = (
+        torch.from_numpy(rec.rest_offsets).float()
+        if rec.rest_offsets is not None
+        else Skeleton.smpl_neutral().offsets
+    )
+    joints_root, glob_root = predict(
+        method, models, f, stride, seed, sampler=sampler, batch_windows=batch_windows, offsets=offsets
+    )
+    return assemble(joints_root, glob_root, f.root_ori, offsets, rec.fps)
