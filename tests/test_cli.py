@@ -223,3 +223,10 @@ def test_eval_writes_the_metrics_json(tiny_ckpt, tmp_path):
     assert res["method"] == "diffcap" and res["sequences"] == 2 and res["frames"] == 110
     assert [s["name"] for s in res["per_sequence"]] == ["a", "b"]
     assert res["mpjpe_mm"] > 0 and res["pa_mpjpe_mm"] <= res["mpjpe_mm"]
+
+
+def test_cli_method_names_match_the_inference_registry():
+    from diffcap.cli import METHOD_NAMES
+    from diffcap.inference import methods
+
+    assert METHOD_NAMES == tuple(methods.METHOD_NAMES)

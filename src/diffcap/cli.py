@@ -11,6 +11,8 @@ from pathlib import Path
 from diffcap.io.errors import InputError
 
 FORMATS = ("bvh", "amass", "aistpp", "3dpw", "totalcapture")
+METHOD_NAMES = ("diffcap", "diffcap-no-camera", "imu-only", "vision-only", "robustcap-style",
+                "no-diffusion", "one-stage", "both-as-condition", "both-as-sequence")
 CONDITION_HELP = "capture condition: clean | noisy[:sigma] | occluded | out-of-view"
 
 
@@ -62,7 +64,7 @@ def _cmd_preprocess(a: argparse.Namespace) -> int:
 
 
 def _load_model(checkpoint: str | None):
-    from diffcap.models.checkpoint import load_checkpoint
+    from diffcap.models.baselines import load_method as load_checkpoint
     from diffcap.models.shipped import shipped_checkpoint
 
     path = Path(checkpoint) if checkpoint else shipped_checkpoint()
@@ -75,6 +77,18 @@ def _load_model(checkpoint: str | None):
 
 
 def _cmd_train(a: argparse.Namespace) -> int:
+    if a.method != "diffcap":
+        from diffcap.train.baselines import train_method
+
+        if a.threads:
+            import torch
+
+            torch.set_num_threads(a.threads)
+        train_method(a.method, a.shards, a.out, steps=a.jdm_steps, batch=a.batch, lr=a.lr,
+                     preset=a.preset, exclude=a.exclude, seed=a.seed, jdm_from=a.jdm_from,
+                     device=a.device, save_every=a.save_every)
+        print(f"checkpoint: {Path(a.out) / 'checkpoint'}")
+        return 0
     from diffcap.train.loop import TrainConfig, Trainer
 
     cfg = TrainConfig(shards=a.shards, out=a.out, preset=a.preset, jdm_steps=a.jdm_steps,
@@ -219,6 +233,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--shards", required=True, help="folder written by diffcap preprocess")
     s.add_argument("--out", required=True, help="checkpoint folder (resumes if it holds train_state.pt)")
     s.add_argument("--preset", default="small", choices=("paper", "small", "tiny"))
+    s.add_argument("--method", default="diffcap", choices=tuple(m for m in METHOD_NAMES if m != "diffcap-no-camera"),
+                   help="diffcap, or a baseline / ablation (trained for --jdm-steps per stage)")
+    s.add_argument("--jdm-from", default=None, help="baselines: reuse (frozen) the JDM of this checkpoint")
     s.add_argument("--jdm-steps", type=int, default=20000)
     s.add_argument("--pdm-steps", type=int, default=20000)
     s.add_argument("--batch", type=int, default=64, help="windows of 60 frames per step")
@@ -238,7 +255,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--format", default=None, choices=FORMATS)
     s.add_argument("--condition", default="clean", type=_condition, help=CONDITION_HELP)
     s.add_argument("--imu-noise", action="store_true", help="with --data: apply the IMU noise model")
-    s.add_argument("--method", default="diffcap", choices=("diffcap", "diffcap-no-camera"))
+    s.add_argument("--method", default="diffcap", choices=METHOD_NAMES,
+                   help="diffcap, diffcap-no-camera (same model, camera dropped) or a baseline / "
+                   "ablation; the checkpoint must hold that method's model")
     s.add_argument("--stride", type=int, default=30, help="sliding-window step, frames")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--json", required=True, help="output JSON")

@@ -11,9 +11,8 @@ from tqdm import tqdm
 
 from diffcap.data.recording import Recording
 from diffcap.eval.metrics import pose_metrics
-from diffcap.inference.offline import capture
+from diffcap.inference.methods import capture_method
 from diffcap.io.errors import InputError
-from diffcap.models.two_stage import TwoStageModel
 
 
 def iter_recordings(inputs: str | Path) -> Iterator[tuple[str, Recording]]:
@@ -41,7 +40,7 @@ def iter_synthesized(
 
 
 def evaluate(
-    model: TwoStageModel,
+    model,
     recordings: Iterable[tuple[str, Recording]],
     method: str = "diffcap",
     *,
@@ -53,7 +52,7 @@ def evaluate(
     for name, rec in tqdm(recordings, desc=f"eval {method}", disable=not progress, unit="seq"):
         if not rec.has_ground_truth or rec.rest_offsets is None:
             raise InputError(name, "evaluation needs ground truth (gt_local_rot, gt_trans, rest_offsets)")
-        cap = capture(model, rec, method, stride=stride, seed=seed)
+        cap = capture_method(method, model, rec, stride=stride, seed=seed)
         offsets = torch.from_numpy(rec.rest_offsets).float()
         m = pose_metrics(cap.local_rot, torch.from_numpy(rec.gt_local_rot).float(), offsets,
                          rec.fps, pred_joints_root=cap.jdm_joints)
