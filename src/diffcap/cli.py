@@ -233,7 +233,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--shards", required=True, help="folder written by diffcap preprocess")
     s.add_argument("--out", required=True, help="checkpoint folder (resumes if it holds train_state.pt)")
     s.add_argument("--preset", default="small", choices=("paper", "small", "tiny"))
-    s.add_argument("--method", default="diffcap", choices=tuple(m for m in METHOD_NAMES if m != "diffcap-no-camera"),
+    trainable = tuple(m for m in METHOD_NAMES if m != "diffcap-no-camera")
+    s.add_argument("--method", default="diffcap", choices=trainable,
                    help="diffcap, or a baseline / ablation (trained for --jdm-steps per stage)")
     s.add_argument("--jdm-from", default=None, help="baselines: reuse (frozen) the JDM of this checkpoint")
     s.add_argument("--jdm-steps", type=int, default=20000)
