@@ -197,6 +197,69 @@ def _cmd_render(a: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_serve(a: argparse.Namespace) -> int:
+    import asyncio
+    import logging
+
+    from diffcap.live.server import LiveServer, ServerConfig, check_host
+    from diffcap.models.two_stage import TwoStageModel
+
+    try:  # before the model loads: a refused address costs nothing
+        check_host(a.host, a.allow_remote)
+    except ValueError as e:
+        raise InputError("--host", str(e)) from None
+    if a.threads:
+        import torch
+
+        torch.set_num_threads(a.threads)
+    model, ckpt = _load_model(a.checkpoint)
+    if not isinstance(model, TwoStageModel):
+        raise InputError(ckpt, "live capture needs a DiffCap model, not a baseline")
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
+    cfg = ServerConfig(host=a.host, port=a.port, allow_remote=a.allow_remote, ws_port=a.ws_port,
+                       stride=a.stride, path=a.path, seed=a.seed)
+    try:
+        asyncio.run(LiveServer(model, cfg, model_name=ckpt).serve_forever())
+    except KeyboardInterrupt:
+        pass
+    except (OSError, RuntimeError) as e:
+        raise InputError(f"{a.host}:{a.port}", str(e)) from None
+    return 0
+
+
+def _cmd_replay(a: argparse.Namespace) -> int:
+    import asyncio
+
+    import numpy as np
+
+    from diffcap.data.recording import Recording
+    from diffcap.inference.output import save_capture
+    from diffcap.live.replay import ReplayError, parse_address, replay, to_capture
+
+    try:
+        host, port = parse_address(a.server)
+        speed = None if a.speed == "max" else float(a.speed)
+    except ValueError as e:
+        raise InputError("--server/--speed", str(e)) from None
+    rec = Recording.load(a.recording)
+    try:
+        res = asyncio.run(replay(rec, host, port, speed=speed, use_camera=a.method == "diffcap",
+                                 name=Path(a.recording).stem))
+    except (OSError, ReplayError, asyncio.TimeoutError) as e:
+        raise InputError(a.server, f"replay failed: {e or type(e).__name__}") from None
+    lat = res.latency_s
+    print(f"{len(res.poses)}/{res.frames_sent} poses back, server stride {res.server.get('stride')}"
+          + (f", latency mean {np.mean(lat):.3f} s, max {np.max(lat):.3f} s" if lat else ""))
+    if a.out and res.poses:
+        cap, ts = to_capture(res.poses)
+        meta = {"model": res.server.get("model", ""), "method": a.method, "mode": "live-replay",
+                "stride": res.server.get("stride"), "server": a.server, "speed": a.speed,
+                "source": a.recording, "missing_frames": res.missing}
+        save_capture(cap, a.out, meta, timestamp=ts)
+        print(f"wrote {a.out}")
+    return 0 if not res.missing else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="diffcap", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -310,6 +373,30 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--fps", type=float, default=60.0)
     s.add_argument("--out", required=True, help="output Recording .npz")
     s.set_defaults(fn=_cmd_import_imu)
+    s = sub.add_parser("serve", help="live capture server: sensor streams in, poses out (TCP, JSON lines)",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    s.add_argument("--host", default="127.0.0.1", help="bind address; non-loopback needs --allow-remote")
+    s.add_argument("--port", type=int, default=8765, help="TCP port (0: any free port)")
+    s.add_argument("--allow-remote", action="store_true",
+                   help="allow a non-loopback --host (the protocol has no authentication or encryption)")
+    s.add_argument("--ws-port", type=int, default=None,
+                   help="also serve WebSocket on this port (needs the 'websockets' package)")
+    s.add_argument("--checkpoint", default=None, help="checkpoint folder (default: the shipped model)")
+    s.add_argument("--stride", type=int, default=10,
+                   help="frames between model runs; latency 2*stride-1 frames (0.32 s at 10)")
+    s.add_argument("--path", default="eager", choices=("eager", "fast"), help="PyTorch or ONNX Runtime")
+    s.add_argument("--seed", type=int, default=0, help="seed of the DDIM noise")
+    s.add_argument("--threads", type=int, default=0, help="CPU threads (0: torch default)")
+    s.set_defaults(fn=_cmd_serve)
+
+    s = sub.add_parser("replay", help="stream a Recording to a live server as simulated sensors",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    s.add_argument("recording", help="a Recording .npz")
+    s.add_argument("--server", default="127.0.0.1:8765", help="HOST:PORT of diffcap serve")
+    s.add_argument("--speed", default="1", help="1 = real time, 2 = twice as fast, max = as fast as served")
+    s.add_argument("--method", default="diffcap", choices=("diffcap", "diffcap-no-camera"))
+    s.add_argument("--out", default=None, help="save the poses (.npz, diffcap-capture format)")
+    s.set_defaults(fn=_cmd_replay)
     return p
 
 

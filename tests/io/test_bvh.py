@@ -114,3 +114,21 @@ def test_resampled_to_60fps(tmp_path):
     write_bvh(m, tmp_path / "m.bvh")
     seq = load_bvh(tmp_path / "m.bvh")
     assert seq.fps == 60.0 and len(seq) == 61
+
+
+def test_rest_twist_reference_is_the_same_for_every_clip(tmp_path):
+    from diffcap.geometry import matrix_to_6d
+
+    rows = []
+    for seed in (1, 2):
+        m = make_bvh(frames=30, seed=seed)
+        write_bvh(m, tmp_path / f"m{seed}.bvh")
+        seq = load_bvh(tmp_path / f"m{seed}.bvh", fps=30, twist_reference="rest")
+        glob_r, _ = m.global_transforms()
+        # The per-joint correction T = R_smpl^T R_src is constant; compare it across clips.
+        from diffcap.body import local_to_global
+
+        R = local_to_global(seq.local_rot.double())
+        src = glob_r[:, m.index("LowerArm_L")]
+        rows.append(matrix_to_6d(R[0, 18].T @ src[0]))
+    assert torch.allclose(rows[0], rows[1], atol=1e-5)

@@ -39,6 +39,13 @@ def detect_up_and_unit(names: list[str], glob_pos: torch.Tensor, map_name: str) 
     return ("y" if axis == 1 else "z"), unit
 
 
+#: How bone twists are fixed when retargeting (see :func:`diffcap.body.retarget.retarget`):
+#: "frame0" by the body's forward axis in the clip's first frame (what the shipped model was
+#: trained with), "rest" by the rig's rest configuration (the same for every clip of a rig; the
+#: next model will be trained with it). Changing it changes every bone frame the model sees.
+TWIST_REFERENCE = "frame0"
+
+
 def load_bvh(
     path: str | Path,
     *,
@@ -46,8 +53,12 @@ def load_bvh(
     unit: str = "auto",
     up: str = "auto",
     fps: float = TARGET_FPS,
+    twist_reference: str | None = None,
 ) -> MotionSequence:
     """Read a BVH file and retarget it onto SMPL-24 (world Y up, metres), resampled to ``fps``."""
+    twist = twist_reference or TWIST_REFERENCE
+    if twist not in ("frame0", "rest"):
+        raise ValueError(f"twist_reference must be 'frame0' or 'rest', got {twist!r}")
     bvh = read_bvh(path)
     glob_rot, glob_pos = bvh.global_transforms()
     key = joint_map or detect_joint_map(bvh.names, str(path))
@@ -56,7 +67,7 @@ def load_bvh(
         scale = scale_d if unit == "auto" else UNIT_TO_METRES[unit]
         up_axis = up_d if up == "auto" else up.lower()
         rt = retarget(bvh.names, glob_rot, glob_pos, joint_map=key, scale=scale, up=up_axis,
-                      where=str(path), rest_pos=bvh.rest_positions())
+                      where=str(path), rest_pos=bvh.rest_positions() if twist == "rest" else None)
     except (KeyError, ValueError) as e:
         if isinstance(e, InputError):
             raise
@@ -69,6 +80,6 @@ def load_bvh(
         name=Path(path).stem,
         joint_valid=rt.joint_valid,
         meta={"source": str(path), "format": "bvh", "joint_map": key, "unit_scale": scale,
-              "up": up_axis, "source_fps": 1.0 / bvh.frame_time},
+              "up": up_axis, "source_fps": 1.0 / bvh.frame_time, "twist_reference": twist},
     )
     return seq.resample(fps)

@@ -1,0 +1,381 @@
+"""``diffcap serve``: an asyncio server that turns live sensor streams into poses.
+
+Each *source* connection (``hello`` with role "source") gets its own :class:`FrameAligner` and
+:class:`StreamingEngine`; its ``pose`` messages go to every *subscriber* connection and, when
+its hello asked with ``subscribe: true``, back to the source itself. The model runs in one
+worker thread shared by all sources, so the event loop keeps reading and writing meanwhile.
+
+Queues are bounded. A source that sends faster than the model runs stops being read (TCP
+back-pressure), so no frame is lost; a subscriber that reads slower than poses come is dropped
+(its connection closed with an ``error``; a source only loses its echo) rather than stalling
+the others. The server binds a loopback address unless told otherwise: the protocol has no
+authentication and no encryption. Optionally it also speaks the same messages over WebSocket
+(one JSON message per text frame), for browsers, when the ``websockets`` package is installed.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import ipaddress
+import logging
+from collections.abc import AsyncIterator, Awaitable, Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from itertools import count
+
+import numpy as np
+import torch
+
+from diffcap.inference.streaming import StreamConfig, StreamingEngine
+from diffcap.live.align import AlignConfig, Frame, FrameAligner
+from diffcap.live.protocol import (
+    FPS,
+    MAX_LINE,
+    Bye,
+    Hello,
+    ImuSample,
+    KpSample,
+    LineFramer,
+    ProtocolError,
+    bye_msg,
+    encode,
+    error_msg,
+    hello_msg,
+    parse,
+    pose_msg,
+)
+from diffcap.models.two_stage import TwoStageModel
+
+log = logging.getLogger("diffcap.live")
+CLOSE_TIMEOUT_S = 5.0
+"""Seconds a closing connection may take to write its last messages."""
+
+
+@dataclass(frozen=True)
+class ServerConfig:
+    host: str = "127.0.0.1"
+    """Address to bind; a non-loopback one needs ``allow_remote``."""
+    port: int = 8765
+    """TCP port (0: any free port; :attr:`LiveServer.port` tells which)."""
+    allow_remote: bool = False
+    """Allow binding a non-loopback address (the protocol is unauthenticated, unencrypted)."""
+    ws_port: int | None = None
+    """Also serve WebSocket on this port (needs the ``websockets`` package); None: off."""
+    stride: int = 10
+    """Frames between two model runs: latency 2·stride − 1 frames (19 = 0.32 s at stride 10)."""
+    path: str = "eager"
+    """Model path of the streaming engine: "eager" (PyTorch) or "fast" (ONNX Runtime)."""
+    seed: int = 0
+    """Seed of the per-window DDIM noise (the same as offline capture's)."""
+    subscriber_queue: int = 512
+    """Messages buffered per subscriber; beyond that it is too slow and dropped."""
+    source_queue: int = 120
+    """Aligned frames buffered per source before its socket stops being read."""
+    align: AlignConfig = field(default_factory=AlignConfig)
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def check_host(host: str, allow_remote: bool) -> None:
+    """Refuse a non-loopback bind address unless ``allow_remote`` (raises ValueError)."""
+    if not allow_remote and not is_loopback(host):
+        raise ValueError(f"{host!r} is not a loopback address and the live protocol has no "
+                         "authentication or encryption; pass --allow-remote to serve on it")
+
+
+class _Client:
+    """One connection: its messages in, a bounded outbox out (written by one task)."""
+
+    def __init__(self, cid: int, peer: str, send: Callable[[bytes], Awaitable[None]],
+                 shutdown: Callable[[], Awaitable[None]], size: int):
+        self.id, self.peer, self.size = cid, peer, size
+        self.hello: Hello | None = None
+        self.subscribed = False
+        self.closing = False
+        self._send, self._shutdown = send, shutdown
+        # Bounded by ``put``, not by the queue, so that the closing sentinel always fits.
+        self._out: asyncio.Queue[bytes | None] = asyncio.Queue()
+        self.writer = asyncio.create_task(self._write())
+
+    def put(self, msg: dict | bytes) -> bool:
+        """Queue a message (ignored once closing); False, nothing queued, when the outbox is full."""
+        if self.closing:
+            return True
+        if self._out.qsize() >= self.size:
+            return False
+        self._out.put_nowait(msg if isinstance(msg, bytes) else encode(msg))
+        return True
+
+    def too_slow(self) -> None:
+        """Stop the poses of a reader that cannot keep up; a pure subscriber is disconnected."""
+        self.subscribed = False
+        while not self._out.empty():
+            self._out.get_nowait()
+        fatal = self.hello is None or self.hello.role == "subscriber"
+        self.put(error_msg("subscribe", f"too slow: more than {self.size} messages queued; "
+                           + ("disconnected" if fatal else "poses no longer echoed"), fatal=fatal))
+        if fatal:
+            self.close()
+        log.warning("client %d (%s) too slow: %s", self.id, self.peer, "dropped" if fatal else "echo off")
+
+    def close(self) -> None:
+        """Close the connection once the queued messages are written."""
+        if not self.closing:
+            self.closing, self.subscribed = True, False
+            self._out.put_nowait(None)
+
+    async def _write(self) -> None:
+        try:
+            while (data := await self._out.get()) is not None:
+                await self._send(data)
+        except (ConnectionError, OSError):
+            pass
+        finally:
+            await self._shutdown()  # also ends the reading side of the connection
+
+
+class _Session:
+    """A source: aligner -> bounded frame queue -> streaming engine (worker thread) -> poses."""
+
+    def __init__(self, server: LiveServer, client: _Client, hello: Hello, engine: StreamingEngine):
+        self.server, self.client, self.engine = server, client, engine
+        self.aligner = FrameAligner(server.cfg.align, use_camera=hello.use_camera)
+        self.frames: asyncio.Queue[Frame | None] = asyncio.Queue(maxsize=server.cfg.source_queue)
+        self.pending: dict[int, tuple[float, float]] = {}  # frame -> (time, confidence)
+        self.poses = 0
+        self.task = asyncio.create_task(self._work())
+
+    async def feed(self, frames: list[Frame]) -> None:
+        for f in frames:
+            await self.frames.put(f)
+
+    async def end(self) -> None:
+        """End of the source's stream: the last frames, a flush, then all poses are out."""
+        if not self.task.done():
+            await self.feed(self.aligner.finish())
+            await self.frames.put(None)
+        await self.task
+
+    async def _work(self) -> None:
+        loop = asyncio.get_running_loop()
+        run = self.server.executor
+        try:
+            while (f := await self.frames.get()) is not None:
+                self.pending[f.index] = (f.time, f.confidence)
+                cap = await loop.run_in_executor(run, self.engine.push, f.ori, f.acc, f.valid, f.kp)
+                self._publish(cap)
+            self._publish(await loop.run_in_executor(run, self.engine.flush))
+        except Exception as e:  # a model failure ends this source, never the server
+            log.exception("source %d: streaming engine failed", self.client.id)
+            self.client.put(error_msg("server", f"streaming engine failed: {e}", fatal=True))
+            self.client.close()
+            while await self.frames.get() is not None:  # keep the reader unblocked until end()
+                pass
+
+    def _publish(self, cap) -> None:
+        if cap is None:
+            return
+        for i in range(cap.local_rot.shape[0]):
+            k = cap.first_frame + i
+            t, conf = self.pending.pop(k)
+            self.server.publish(self.client, dict(source=self.client.id, frame=k, timestamp=t,
+                                                  local_rot=cap.local_rot[i], trans=cap.trans[i],
+                                                  joints=cap.joints[i], confidence=conf))
+            self.poses += 1
+
+
+class LiveServer:
+    """``await start()``, then ``port``; ``await stop()`` ends every connection."""
+
+    def __init__(self, model: TwoStageModel, config: ServerConfig | None = None, model_name: str = ""):
+        if not isinstance(model, TwoStageModel):
+            raise ValueError(f"live capture needs a DiffCap two-stage model, got {type(model).__name__}")
+        self.model = model.eval()
+        self.cfg = config or ServerConfig()
+        self.model_name = model_name
+        check_host(self.cfg.host, self.cfg.allow_remote)
+        self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="diffcap-model")
+        self.clients: dict[int, _Client] = {}
+        self.sessions: dict[int, _Session] = {}
+        self._ids = count(1)
+        self._tcp: asyncio.base_events.Server | None = None
+        self._ws = None
+        self._handlers: set[asyncio.Task] = set()
+        self._stopping = False
+        self.port: int | None = None
+        self.ws_port: int | None = None
+
+    async def start(self) -> None:
+        self._tcp = await asyncio.start_server(self._on_tcp, self.cfg.host, self.cfg.port)
+        self.port = self._tcp.sockets[0].getsockname()[1]
+        log.info("serving on %s:%d (stride %d, %s path)", self.cfg.host, self.port, self.cfg.stride,
+                 self.cfg.path)
+        if self.cfg.ws_port is not None:
+            try:
+                import websockets
+            except ImportError:
+                await self.stop()
+                raise RuntimeError("WebSocket needs the 'websockets' package") from None
+            self._ws = await websockets.serve(self._on_ws, self.cfg.host, self.cfg.ws_port, max_size=MAX_LINE)
+            self.ws_port = next(iter(self._ws.sockets)).getsockname()[1]
+            log.info("WebSocket on %s:%d", self.cfg.host, self.ws_port)
+
+    async def serve_forever(self) -> None:
+        await self.start()
+        try:
+            await asyncio.Event().wait()
+        finally:
+            await self.stop()
+
+    async def stop(self) -> None:
+        self._stopping = True
+        for srv in (self._tcp, self._ws):
+            if srv is not None:
+                srv.close()
+        for t in list(self._handlers):
+            t.cancel()
+        await asyncio.gather(*self._handlers, return_exceptions=True)
+        for srv in (self._tcp, self._ws):
+            if srv is not None:
+                await srv.wait_closed()
+        self._tcp = self._ws = None
+        self.executor.shutdown(wait=False)
+
+    # -- connections ---------------------------------------------------------------------
+
+    async def _on_tcp(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        async def send(data: bytes) -> None:
+            writer.write(data)
+            await writer.drain()
+
+        async def shutdown() -> None:
+            writer.close()
+
+        async def lines() -> AsyncIterator[bytes | ProtocolError]:
+            framer = LineFramer()
+            while data := await reader.read(1 << 16):
+                for line in framer.feed(data):
+                    yield line
+
+        peer = writer.get_extra_info("peername")
+        try:
+            await self._serve(f"{peer[0]}:{peer[1]}" if peer else "?", send, shutdown, lines())
+        finally:
+            writer.close()
+            try:
+                await writer.wait_closed()
+            except (ConnectionError, OSError):
+                pass
+
+    async def _on_ws(self, ws) -> None:
+        async def send(data: bytes) -> None:
+            await ws.send(data[:-1].decode())
+
+        async def lines() -> AsyncIterator[bytes | ProtocolError]:
+            async for m in ws:
+                yield m.encode() if isinstance(m, str) else m
+
+        await self._serve(f"ws {ws.remote_address}", send, ws.close, lines())
+
+    async def _serve(self, peer: str, send, shutdown, lines: AsyncIterator[bytes | ProtocolError]) -> None:
+        task = asyncio.current_task()
+        self._handlers.add(task)  # type: ignore[arg-type]
+        c = _Client(next(self._ids), peer, send, shutdown, self.cfg.subscriber_queue)
+        self.clients[c.id] = c
+        log.info("client %d connected from %s", c.id, peer)
+        try:
+            async for line in lines:
+                if c.closing:
+                    break
+                try:
+                    if isinstance(line, ProtocolError):
+                        raise line
+                    await self._on_message(c, parse(line))
+                except ProtocolError as e:
+                    c.put(error_msg(e.field, e.problem, e.fatal))
+                    if e.fatal:
+                        c.close()
+        except (ConnectionError, OSError):
+            pass
+        except Exception as e:  # a bug in handling one client never takes the server down
+            log.exception("client %d: internal error", c.id)
+            c.put(error_msg("server", f"internal error: {e}", fatal=True))
+            c.close()
+        finally:
+            c.subscribed = False
+            session = self.sessions.pop(c.id, None)
+            if session is not None and self._stopping:
+                session.task.cancel()
+            elif session is not None:  # a source gone without bye: its last poses still go out
+                await session.end()
+            c.close()
+            try:  # a peer that stopped reading must not hold the handler forever
+                await asyncio.wait_for(c.writer, CLOSE_TIMEOUT_S)
+            except asyncio.TimeoutError:
+                pass
+            self.clients.pop(c.id, None)
+            self._handlers.discard(task)  # type: ignore[arg-type]
+            log.info("client %d gone", c.id)
+
+    async def _on_message(self, c: _Client, msg) -> None:
+        if isinstance(msg, Hello):
+            await self._on_hello(c, msg)
+        elif c.hello is None:
+            raise ProtocolError("type", "the first message must be 'hello'")
+        elif isinstance(msg, Bye):
+            session = self.sessions.pop(c.id, None)
+            if session is not None:
+                await session.end()
+            c.put(bye_msg(frames=session.aligner.next, poses=session.poses, late=session.aligner.late)
+                  if session is not None else bye_msg())
+            c.close()
+        elif c.hello.role != "source":
+            kind = "imu" if isinstance(msg, ImuSample) else "kp"
+            raise ProtocolError("type", f"a subscriber only receives; '{kind}' needs role source")
+        elif isinstance(msg, ImuSample):
+            s = self.sessions[c.id]
+            await s.feed(s.aligner.add_imu(msg))
+        elif isinstance(msg, KpSample):
+            s = self.sessions[c.id]
+            await s.feed(s.aligner.add_kp(msg))
+
+    async def _on_hello(self, c: _Client, h: Hello) -> None:
+        if c.hello is not None:
+            raise ProtocolError("type", "hello was already received on this connection")
+        info = dict(model=self.model_name, fps=FPS, stride=self.cfg.stride, window=self.model.config.window,
+                    latency_frames=2 * self.cfg.stride - 1)
+        if h.role == "subscriber":
+            c.hello, c.subscribed = h, True
+            c.put(hello_msg("server", client=c.id, sources=sorted(self.sessions), **info))
+            return
+        cfg = StreamConfig(stride=self.cfg.stride, use_camera=h.use_camera, seed=self.cfg.seed,
+                           path=self.cfg.path)
+        offsets = None if h.rest_offsets is None else torch.from_numpy(h.rest_offsets).float()
+        K = h.K if h.K is not None else np.eye(3)
+        loop = asyncio.get_running_loop()
+        # Built in the worker thread: the fast path exports an ONNX graph, seconds of work.
+        engine = await loop.run_in_executor(self.executor, lambda: StreamingEngine(
+            self.model, K, cfg, offsets=offsets, fps=FPS, cam_R=h.cam_R))
+        c.hello, c.subscribed = h, h.subscribe
+        self.sessions[c.id] = _Session(self, c, h, engine)
+        c.put(hello_msg("server", client=c.id, source=c.id, **info))
+        log.info("source %d (%s) started%s", c.id, h.name or c.peer, "" if h.use_camera else ", IMU only")
+
+    def publish(self, source: _Client, pose: dict) -> None:
+        """Queue one pose for every subscriber and for its source if it subscribed."""
+        cache: dict[bool, bytes] = {}
+        for c in list(self.clients.values()):
+            if not c.subscribed or c.closing or (c.hello.role == "source" and c is not source):  # type: ignore[union-attr]
+                continue
+            want = c.hello.joints  # type: ignore[union-attr]
+            if want not in cache:
+                cache[want] = encode(pose_msg(**{**pose, "joints": pose["joints"] if want else None}))
+            if not c.put(cache[want]):
+                c.too_slow()
