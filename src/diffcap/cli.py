@@ -219,7 +219,11 @@ def _cmd_serve(a: argparse.Namespace) -> int:
     cfg = ServerConfig(host=a.host, port=a.port, allow_remote=a.allow_remote, ws_port=a.ws_port,
                        stride=a.stride, path=a.path, seed=a.seed)
     try:
-        asyncio.run(LiveServer(model, cfg, model_name=ckpt).serve_forever())
+        server = LiveServer(model, cfg, model_name=ckpt)
+    except ValueError as e:
+        raise InputError("serve", str(e)) from None
+    try:
+        asyncio.run(server.serve_forever())
     except KeyboardInterrupt:
         pass
     except (OSError, RuntimeError) as e:
@@ -239,13 +243,15 @@ def _cmd_replay(a: argparse.Namespace) -> int:
     try:
         host, port = parse_address(a.server)
         speed = None if a.speed == "max" else float(a.speed)
+        if speed is not None and not speed > 0:
+            raise ValueError(f"--speed must be positive or 'max', got {a.speed}")
     except ValueError as e:
         raise InputError("--server/--speed", str(e)) from None
     rec = Recording.load(a.recording)
     try:
         res = asyncio.run(replay(rec, host, port, speed=speed, use_camera=a.method == "diffcap",
                                  name=Path(a.recording).stem))
-    except (OSError, ReplayError, asyncio.TimeoutError) as e:
+    except (OSError, ValueError, ReplayError, asyncio.TimeoutError) as e:
         raise InputError(a.server, f"replay failed: {e or type(e).__name__}") from None
     lat = res.latency_s
     print(f"{len(res.poses)}/{res.frames_sent} poses back, server stride {res.server.get('stride')}"
@@ -394,7 +400,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("recording", help="a Recording .npz")
     s.add_argument("--server", default="127.0.0.1:8765", help="HOST:PORT of diffcap serve")
     s.add_argument("--speed", default="1", help="1 = real time, 2 = twice as fast, max = as fast as served")
-    s.add_argument("--method", default="diffcap", choices=("diffcap", "diffcap-no-camera"))
+    s.add_argument("--method", default="diffcap", choices=("diffcap", "diffcap-no-camera"),
+                   help="diffcap-no-camera: the server ignores the keypoints (IMU only)")
     s.add_argument("--out", default=None, help="save the poses (.npz, diffcap-capture format)")
     s.set_defaults(fn=_cmd_replay)
     return p

@@ -26,8 +26,8 @@ from diffcap.live.protocol import (
 )
 
 EYE = np.eye(3).tolist()
-HELLO = {"type": "hello", "version": VERSION, "role": "source", "K": [[500, 0, 320], [0, 500, 240], [0, 0, 1]],
-         "image_size": [640, 480], "cam_R": EYE}
+HELLO = {"type": "hello", "version": VERSION, "role": "source", "image_size": [640, 480], "cam_R": EYE,
+         "K": [[500, 0, 320], [0, 500, 240], [0, 0, 1]]}
 
 
 def _rotations(n: int, seed: int = 0) -> np.ndarray:
@@ -117,7 +117,8 @@ BAD = [
      "sensors[0].acc", "NaN/inf"),
     (json.dumps(_imu(sensors=[_sensor(acc=[0, "1", 0])] + [_sensor()] * 5)), "sensors[0].acc[1]", "number"),
     (json.dumps(_imu(sensors=[_sensor(valid="yes")] + [_sensor()] * 5)), "sensors[0].valid", "true or false"),
-    (json.dumps({"type": "imu", "timestamp": 0, "sensor": 6, "ori": EYE, "acc": [0, 0, 0]}), "sensor", "index"),
+    (json.dumps({"type": "imu", "timestamp": 0, "sensor": 6, "ori": EYE, "acc": [0, 0, 0]}),
+     "sensor", "index"),
     (json.dumps(_kp(kp=[[1.0, 2.0, 0.5]] * 32)), "kp", "expected 33 entries"),
     (json.dumps(_kp(kp=[[1.0, 2.0, 1.5]] * 33)), "kp[0][2]", "[0, 1]"),
     (json.dumps(_kp(kp=[[None, 2.0, 0.5]] * 33)), "kp[0]", "finite"),
@@ -133,7 +134,8 @@ def test_malformed_message_names_field_and_problem(line, field, problem):
 
 
 def test_invalid_sensor_may_carry_nan_and_missing_keypoints_null():
-    msg = parse(json.dumps(_imu(sensors=[_sensor(ori=None, acc=[float("nan")] * 3, valid=False)] + [_sensor()] * 5)))
+    dropped = _sensor(ori=None, acc=[float("nan")] * 3, valid=False)
+    msg = parse(json.dumps(_imu(sensors=[dropped] + [_sensor()] * 5)))
     assert msg.valid.tolist() == [False] + [True] * 5
     kp = parse(json.dumps(_kp(kp=[[None, None, 0.0]] + [[1.0, 2.0, 0.5]] * 32)))
     assert kp.kp[0].tolist() == [0.0, 0.0, 0.0]

@@ -16,6 +16,7 @@ authentication and no encryption. Optionally it also speaks the same messages ov
 from __future__ import annotations
 
 import asyncio
+import importlib.util
 import ipaddress
 import logging
 from collections.abc import AsyncIterator, Awaitable, Callable
@@ -135,8 +136,8 @@ class _Client:
         try:
             while (data := await self._out.get()) is not None:
                 await self._send(data)
-        except (ConnectionError, OSError):
-            pass
+        except Exception as e:  # the peer went away (TCP reset, WebSocket closed): stop writing
+            log.debug("client %d: write failed: %s", self.id, e)
         finally:
             await self._shutdown()  # also ends the reading side of the connection
 
@@ -201,11 +202,17 @@ class LiveServer:
         self.cfg = config or ServerConfig()
         self.model_name = model_name
         check_host(self.cfg.host, self.cfg.allow_remote)
+        if not 1 <= self.cfg.stride <= model.config.window // 2:  # found now, not at a source's hello
+            raise ValueError(f"stride must be in [1, {model.config.window // 2}], got {self.cfg.stride}")
+        if self.cfg.path not in ("eager", "fast"):
+            raise ValueError(f"path must be 'eager' or 'fast', got {self.cfg.path!r}")
+        if self.cfg.path == "fast" and importlib.util.find_spec("onnxruntime") is None:
+            raise ValueError("path 'fast' needs onnxruntime (pip install 'diffcap[fast]')")
         self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="diffcap-model")
         self.clients: dict[int, _Client] = {}
         self.sessions: dict[int, _Session] = {}
         self._ids = count(1)
-        self._tcp: asyncio.base_events.Server | None = None
+        self._tcp: asyncio.Server | None = None
         self._ws = None
         self._handlers: set[asyncio.Task] = set()
         self._stopping = False
@@ -267,6 +274,8 @@ class LiveServer:
         peer = writer.get_extra_info("peername")
         try:
             await self._serve(f"{peer[0]}:{peer[1]}" if peer else "?", send, shutdown, lines())
+        except asyncio.CancelledError:
+            pass  # stop(): asyncio's stream callback would log a cancelled handler as an error
         finally:
             writer.close()
             try:
@@ -275,12 +284,17 @@ class LiveServer:
                 pass
 
     async def _on_ws(self, ws) -> None:
+        from websockets.exceptions import ConnectionClosed
+
         async def send(data: bytes) -> None:
             await ws.send(data[:-1].decode())
 
         async def lines() -> AsyncIterator[bytes | ProtocolError]:
-            async for m in ws:
-                yield m.encode() if isinstance(m, str) else m
+            try:
+                async for m in ws:
+                    yield m.encode() if isinstance(m, str) else m
+            except ConnectionClosed:
+                return
 
         await self._serve(f"ws {ws.remote_address}", send, ws.close, lines())
 
@@ -344,7 +358,8 @@ class LiveServer:
             await s.feed(s.aligner.add_imu(msg))
         elif isinstance(msg, KpSample):
             s = self.sessions[c.id]
-            await s.feed(s.aligner.add_kp(msg))
+            if s.aligner.use_camera:  # IMU-only: keypoints neither used nor reported as confidence
+                await s.feed(s.aligner.add_kp(msg))
 
     async def _on_hello(self, c: _Client, h: Hello) -> None:
         if c.hello is not None:
