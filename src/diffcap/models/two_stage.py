@@ -30,17 +30,12 @@ from diffcap.models.config import (
 )
 from diffcap.models.denoiser import JointDiffusionModel, PoseDiffusionModel
 
-__all__ = ["TwoStageModel", "sample_window"]
+__all__ = ["Normalizer", "TwoStageModel", "sample_window"]
 
 
-class TwoStageModel(nn.Module):
-    """JDM + PDM built from a :class:`ModelConfig`, with (de)normalisation helpers.
-
-    There is no ``forward``: training calls ``model.jdm`` and ``model.pdm`` directly, inference
-    calls :func:`sample_window`. The statistics are fixed at construction: build the model from
-    a config that already holds the training set's :class:`NormStats`, since checkpoints save
-    ``config.stats``.
-    """
+class Normalizer(nn.Module):
+    """The z-scoring of model inputs and targets with the statistics of a config's ``stats``,
+    held as non-persistent buffers (saved in ``config.json``, not in the weights)."""
 
     imu_mean: Tensor
     imu_std: Tensor
@@ -51,15 +46,12 @@ class TwoStageModel(nn.Module):
     rot6d_mean: Tensor
     rot6d_std: Tensor
 
-    def __init__(self, config: ModelConfig):
+    def __init__(self, stats):
         super().__init__()
-        self.config = config
-        self.jdm = JointDiffusionModel(config.jdm)
-        self.pdm = PoseDiffusionModel(config.pdm)
         for name in ("imu", "kp", "joints", "rot6d"):
             for kind in ("mean", "std"):
                 key = f"{name}_{kind}"
-                self.register_buffer(key, getattr(config.stats, key).clone(), persistent=False)
+                self.register_buffer(key, getattr(stats, key).clone(), persistent=False)
 
     def norm_imu(self, imu: Float[Tensor, "*batch 72"]) -> Float[Tensor, "*batch 72"]:
         """Z-score pelvis-relative IMU features."""
@@ -84,6 +76,22 @@ class TwoStageModel(nn.Module):
     def denorm_rot6d(self, x: Float[Tensor, "*batch 144"]) -> Float[Tensor, "*batch 24 6"]:
         """Inverse of :meth:`norm_rot6d` (not re-orthogonalised: use ``sixd_to_matrix``)."""
         return x.unflatten(-1, (NUM_ROT_JOINTS, 6)) * self.rot6d_std + self.rot6d_mean
+
+
+
+
+class TwoStageModel(Normalizer):
+    """JDM + PDM built from a :class:`ModelConfig`, with (de)normalisation helpers.
+
+    There is no ``forward``: training calls ``model.jdm`` and ``model.pdm`` directly, inference
+    calls :func:`sample_window`.
+    """
+
+    def __init__(self, config: ModelConfig):
+        super().__init__(config.stats)
+        self.config = config
+        self.jdm = JointDiffusionModel(config.jdm)
+        self.pdm = PoseDiffusionModel(config.pdm)
 
 
 @torch.no_grad()

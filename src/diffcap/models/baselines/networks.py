@@ -48,8 +48,6 @@ from diffcap.models.config import (
     JOINT_DIM,
     KPT_CHANNELS,
     NUM_KPTS,
-    NUM_POS_JOINTS,
-    NUM_ROT_JOINTS,
     ROT_DIM,
     DenoiserConfig,
 )
@@ -59,6 +57,7 @@ from diffcap.models.denoiser import (
     SinusoidalPositionalEncoding,
     _EncoderBackbone,
 )
+from diffcap.models.two_stage import Normalizer
 
 __all__ = [
     "KP_FRAME_DIM",
@@ -220,54 +219,17 @@ class ConditionedDenoiser(nn.Module):
         return self.denoise(x_t, t, self.encode(imu, kp, cond_mask))
 
 
-class BaselineModel(nn.Module):
+class BaselineModel(Normalizer):
     """A method's networks with its config and normalisation helpers (no ``forward`` of its own
     beyond the networks': inference is :func:`diffcap.inference.methods.predict`)."""
 
-    imu_mean: Tensor
-    imu_std: Tensor
-    kp_mean: Tensor
-    kp_std: Tensor
-    joints_mean: Tensor
-    joints_std: Tensor
-    rot6d_mean: Tensor
-    rot6d_std: Tensor
-
     def __init__(self, config: BaselineConfig):
-        super().__init__()
+        super().__init__(config.stats)
         self.config = config
-        for name in ("imu", "kp", "joints", "rot6d"):
-            for kind in ("mean", "std"):
-                key = f"{name}_{kind}"
-                self.register_buffer(key, getattr(config.stats, key).clone(), persistent=False)
 
     @property
     def method(self) -> str:
         return self.config.method
-
-    def norm_imu(self, imu: Float[Tensor, "*batch 72"]) -> Float[Tensor, "*batch 72"]:
-        """Z-score pelvis-relative IMU features."""
-        return (imu - self.imu_mean) / self.imu_std
-
-    def norm_kp(self, kp: Float[Tensor, "*batch kpts 3"]) -> Float[Tensor, "*batch kpts 3"]:
-        """Z-score preprocessed keypoints."""
-        return (kp - self.kp_mean) / self.kp_std
-
-    def norm_joints(self, joints: Float[Tensor, "*batch 23 3"]) -> Float[Tensor, "*batch 69"]:
-        """Z-score root-frame joint positions (metres), flattened."""
-        return ((joints - self.joints_mean) / self.joints_std).flatten(-2)
-
-    def denorm_joints(self, x: Float[Tensor, "*batch 69"]) -> Float[Tensor, "*batch 23 3"]:
-        """Inverse of :meth:`norm_joints`: root-frame joint positions in metres."""
-        return x.unflatten(-1, (NUM_POS_JOINTS, 3)) * self.joints_std + self.joints_mean
-
-    def norm_rot6d(self, rot6d: Float[Tensor, "*batch 24 6"]) -> Float[Tensor, "*batch 144"]:
-        """Z-score root-frame 6D global rotations, flattened."""
-        return ((rot6d - self.rot6d_mean) / self.rot6d_std).flatten(-2)
-
-    def denorm_rot6d(self, x: Float[Tensor, "*batch 144"]) -> Float[Tensor, "*batch 24 6"]:
-        """Inverse of :meth:`norm_rot6d` (not re-orthogonalised)."""
-        return x.unflatten(-1, (NUM_ROT_JOINTS, 6)) * self.rot6d_std + self.rot6d_mean
 
 
 def _split(out: Tensor) -> tuple[Tensor, Tensor]:
