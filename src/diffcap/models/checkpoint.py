@@ -49,8 +49,11 @@ def _package_version() -> str:
         return "unknown"
 
 
-def save_checkpoint(model: TwoStageModel, path: str | Path, overwrite: bool = False) -> Path:
-    """Write ``model`` (weights on any device; saved as they are) to the directory ``path``.
+def write_checkpoint(
+    model: torch.nn.Module, path: str | Path, extra: dict[str, Any], overwrite: bool = False
+) -> Path:
+    """Write ``config.json`` (the format header plus ``extra``) and ``model.safetensors`` of
+    ``model`` to the directory ``path`` atomically (a temporary sibling renamed into place).
 
     An existing checkpoint at ``path`` is replaced only with ``overwrite=True``; any other
     existing path is never touched. Returns ``path``.
@@ -69,7 +72,7 @@ def save_checkpoint(model: TwoStageModel, path: str | Path, overwrite: bool = Fa
             "format": CHECKPOINT_FORMAT,
             "version": CHECKPOINT_VERSION,
             "package_version": _package_version(),
-            "model": model.config.to_dict(),
+            **extra,
         }
         (tmp / CONFIG_FILE).write_text(json.dumps(header, indent=2) + "\n")
         tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
@@ -85,6 +88,11 @@ def save_checkpoint(model: TwoStageModel, path: str | Path, overwrite: bool = Fa
         if tmp.exists():
             shutil.rmtree(tmp)
     return path
+
+
+def save_checkpoint(model: TwoStageModel, path: str | Path, overwrite: bool = False) -> Path:
+    """Write a DiffCap ``model`` to the directory ``path`` (see :func:`write_checkpoint`)."""
+    return write_checkpoint(model, path, {"model": model.config.to_dict()}, overwrite)
 
 
 def _read_header(path: Path) -> dict[str, Any]:

@@ -88,6 +88,26 @@ class SinusoidalPositionalEncoding(nn.Module):
         return self.dropout(x + self.pe[: x.shape[1]].to(x.dtype))
 
 
+def make_encoder(config: DenoiserConfig) -> nn.TransformerEncoder:
+    """The transformer encoder of a :class:`DenoiserConfig` (batch first; a final LayerNorm
+    when pre-norm)."""
+    layer = nn.TransformerEncoderLayer(
+        d_model=config.latent_dim,
+        nhead=config.num_heads,
+        dim_feedforward=config.ff_dim,
+        dropout=config.dropout,
+        activation=config.activation,
+        batch_first=True,
+        norm_first=config.norm_first,
+    )
+    return nn.TransformerEncoder(
+        layer,
+        num_layers=config.num_layers,
+        norm=nn.LayerNorm(config.latent_dim) if config.norm_first else None,
+        enable_nested_tensor=False,
+    )
+
+
 class _EncoderBackbone(nn.Module):
     """Per-frame input projection, prefix token, positional encoding, encoder, output projection."""
 
@@ -98,21 +118,7 @@ class _EncoderBackbone(nn.Module):
         self.input_proj = nn.Linear(in_dim, d)
         self.time_embed = TimestepEmbedding(d)
         self.pos_enc = SinusoidalPositionalEncoding(d, config.window + 1, config.dropout)
-        layer = nn.TransformerEncoderLayer(
-            d_model=d,
-            nhead=config.num_heads,
-            dim_feedforward=config.ff_dim,
-            dropout=config.dropout,
-            activation=config.activation,
-            batch_first=True,
-            norm_first=config.norm_first,
-        )
-        self.encoder = nn.TransformerEncoder(
-            layer,
-            num_layers=config.num_layers,
-            norm=nn.LayerNorm(d) if config.norm_first else None,
-            enable_nested_tensor=False,
-        )
+        self.encoder = make_encoder(config)
         self.output_proj = nn.Linear(d, out_dim)
 
     def forward(

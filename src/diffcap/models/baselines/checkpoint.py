@@ -9,27 +9,21 @@ A baseline's ``config.json`` is ``{"format": "diffcap-checkpoint", "version": 1,
 
 from __future__ import annotations
 
-import json
-import os
-import shutil
-import uuid
-from importlib import metadata
 from pathlib import Path
 
 import torch
 from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
 
 from diffcap.io.errors import InputError
 from diffcap.models.baselines.config import BaselineConfig
 from diffcap.models.baselines.networks import BaselineModel, build_baseline
 from diffcap.models.checkpoint import (
-    CHECKPOINT_FORMAT,
-    CHECKPOINT_VERSION,
     CONFIG_FILE,
     WEIGHTS_FILE,
     _read_header,
     load_checkpoint,
+    write_checkpoint,
 )
 from diffcap.models.two_stage import TwoStageModel
 
@@ -41,41 +35,8 @@ def save_method_checkpoint(model: BaselineModel, path: str | Path, overwrite: bo
 
     An existing checkpoint is replaced only with ``overwrite=True``; returns ``path``.
     """
-    path = Path(path)
-    if path.exists():
-        if not overwrite:
-            raise FileExistsError(f"{path}: already exists (pass overwrite=True to replace it)")
-        if not (path / CONFIG_FILE).is_file():
-            raise FileExistsError(f"{path}: exists and is not a checkpoint; refusing to replace it")
-    try:
-        version = metadata.version("diffcap")
-    except metadata.PackageNotFoundError:
-        version = "unknown"
-    header = {
-        "format": CHECKPOINT_FORMAT,
-        "version": CHECKPOINT_VERSION,
-        "package_version": version,
-        "method": model.config.method,
-        "model": model.config.to_dict(),
-    }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex}"
-    tmp.mkdir()
-    try:
-        (tmp / CONFIG_FILE).write_text(json.dumps(header, indent=2) + "\n")
-        tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-        save_file(tensors, str(tmp / WEIGHTS_FILE), metadata={"format": CHECKPOINT_FORMAT})
-        if path.exists():
-            old = path.parent / f".{path.name}.old-{uuid.uuid4().hex}"
-            os.replace(path, old)
-            os.replace(tmp, path)
-            shutil.rmtree(old)
-        else:
-            os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp)
-    return path
+    extra = {"method": model.config.method, "model": model.config.to_dict()}
+    return write_checkpoint(model, path, extra, overwrite)
 
 
 def read_method(path: str | Path) -> str:

@@ -56,6 +56,7 @@ from diffcap.models.denoiser import (
     PoseDiffusionModel,
     SinusoidalPositionalEncoding,
     _EncoderBackbone,
+    make_encoder,
 )
 from diffcap.models.two_stage import Normalizer
 
@@ -97,21 +98,7 @@ class FrameRegressor(nn.Module):
         d = config.latent_dim
         self.input_proj = nn.Linear(in_dim, d)
         self.pos_enc = SinusoidalPositionalEncoding(d, config.window, config.dropout)
-        layer = nn.TransformerEncoderLayer(
-            d_model=d,
-            nhead=config.num_heads,
-            dim_feedforward=config.ff_dim,
-            dropout=config.dropout,
-            activation=config.activation,
-            batch_first=True,
-            norm_first=config.norm_first,
-        )
-        self.encoder = nn.TransformerEncoder(
-            layer,
-            num_layers=config.num_layers,
-            norm=nn.LayerNorm(d) if config.norm_first else None,
-            enable_nested_tensor=False,
-        )
+        self.encoder = make_encoder(config)
         self.output_proj = nn.Linear(d, out_dim)
 
     def forward(self, frames: Float[Tensor, "batch time in_dim"]) -> Float[Tensor, "batch time out_dim"]:
