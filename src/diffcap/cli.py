@@ -93,7 +93,8 @@ def _cmd_train(a: argparse.Namespace) -> int:
 
     cfg = TrainConfig(shards=a.shards, out=a.out, preset=a.preset, jdm_steps=a.jdm_steps,
                       pdm_steps=a.pdm_steps, batch=a.batch, lr=a.lr, exclude=a.exclude,
-                      seed=a.seed, save_every=a.save_every, device=a.device, threads=a.threads)
+                      seed=a.seed, save_every=a.save_every, device=a.device, threads=a.threads,
+                      init=a.init)
     trainer = Trainer(cfg)
     trainer.run()
     if trainer.rank == 0:
@@ -305,6 +306,8 @@ def build_parser() -> argparse.ArgumentParser:
     trainable = tuple(m for m in METHOD_NAMES if m != "diffcap-no-camera")
     s.add_argument("--method", default="diffcap", choices=trainable,
                    help="diffcap, or a baseline / ablation (trained for --jdm-steps per stage)")
+    s.add_argument("--init", default=None,
+                   help="fine-tune: start from this checkpoint (weights and normalisation), not a fresh --preset")
     s.add_argument("--jdm-from", default=None, help="baselines: reuse (frozen) the JDM of this checkpoint")
     s.add_argument("--jdm-steps", type=int, default=20000)
     s.add_argument("--pdm-steps", type=int, default=20000)
@@ -386,7 +389,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--allow-remote", action="store_true",
                    help="allow a non-loopback --host (the protocol has no authentication or encryption)")
     s.add_argument("--ws-port", type=int, default=None,
-                   help="also serve WebSocket on this port (needs the 'websockets' package)")
+                   help="also serve WebSocket on this port (needs the 'websockets' package), "
+                        "and the browser viewer at http://HOST:WS_PORT/")
     s.add_argument("--checkpoint", default=None, help="checkpoint folder (default: the shipped model)")
     s.add_argument("--stride", type=int, default=10,
                    help="frames between model runs; latency 2*stride-1 frames (0.32 s at 10)")

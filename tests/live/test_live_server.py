@@ -6,61 +6,18 @@ import asyncio
 import json
 import socket
 import threading
-from contextlib import contextmanager
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from live_helpers import server_thread
 
 from diffcap.cli import build_parser, main
-from diffcap.data.procedural import procedural_walk
 from diffcap.data.recording import Recording
-from diffcap.data.synthesize import synthesize_recording
 from diffcap.inference.offline import capture
 from diffcap.live.protocol import VERSION, Hello, encode, imu_msg, kp_msg
 from diffcap.live.replay import replay, source_hello
 from diffcap.live.server import LiveServer, ServerConfig, _Client, check_host
-from diffcap.models.baselines import load_method
-from diffcap.models.checkpoint import save_checkpoint
-from diffcap.models.config import ModelConfig
-from diffcap.models.two_stage import TwoStageModel
-
-
-@pytest.fixture(scope="module")
-def ckpt(tmp_path_factory) -> Path:
-    torch.set_num_threads(1)
-    torch.manual_seed(0)
-    model = TwoStageModel(ModelConfig.from_preset("tiny"))
-    return save_checkpoint(model, tmp_path_factory.mktemp("ckpt") / "tiny")
-
-
-@pytest.fixture(scope="module")
-def model(ckpt):
-    return load_method(ckpt)
-
-
-@pytest.fixture(scope="module")
-def rec_path(tmp_path_factory) -> Path:
-    rec = synthesize_recording(procedural_walk(seconds=2), "clean", seed=0)
-    return rec.save(tmp_path_factory.mktemp("rec") / "walk.npz")
-
-
-@contextmanager
-def server_thread(model, **cfg):
-    """A LiveServer on an ephemeral loopback port, its event loop in a background thread."""
-    loop = asyncio.new_event_loop()
-    thread = threading.Thread(target=loop.run_forever, daemon=True)
-    thread.start()
-    server = LiveServer(model, ServerConfig(port=0, **cfg), model_name="tiny")
-    asyncio.run_coroutine_threadsafe(server.start(), loop).result(10)
-    try:
-        yield server
-    finally:
-        asyncio.run_coroutine_threadsafe(server.stop(), loop).result(10)
-        loop.call_soon_threadsafe(loop.stop)
-        thread.join(10)
-        loop.close()
 
 
 class LineClient:

@@ -22,6 +22,8 @@ import logging
 from collections.abc import AsyncIterator, Awaitable, Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from http import HTTPStatus
+from importlib import resources
 from itertools import count
 
 import numpy as np
@@ -73,6 +75,25 @@ class ServerConfig:
     source_queue: int = 120
     """Aligned frames buffered per source before its socket stops being read."""
     align: AlignConfig = field(default_factory=AlignConfig)
+
+
+VIEWER_PATHS = ("/", "/index.html", "/viewer")
+
+
+def _serve_viewer(connection, request):
+    """Plain HTTP GETs on the WebSocket port: the browser viewer page at ``/`` (anything else
+    404); WebSocket upgrades pass through to the protocol."""
+    if request.headers.get("Upgrade", "").lower() == "websocket":
+        return None
+    path = request.path.split("?", 1)[0]
+    if path not in VIEWER_PATHS:
+        return connection.respond(HTTPStatus.NOT_FOUND, "not found: the viewer is at /\n")
+    page = resources.files("diffcap.live").joinpath("viewer.html").read_text(encoding="utf-8")
+    response = connection.respond(HTTPStatus.OK, page)
+    del response.headers["Content-Type"]
+    response.headers["Content-Type"] = "text/html; charset=utf-8"
+    response.headers["Cache-Control"] = "no-store"
+    return response
 
 
 def is_loopback(host: str) -> bool:
@@ -230,7 +251,8 @@ class LiveServer:
             except ImportError:
                 await self.stop()
                 raise RuntimeError("WebSocket needs the 'websockets' package") from None
-            self._ws = await websockets.serve(self._on_ws, self.cfg.host, self.cfg.ws_port, max_size=MAX_LINE)
+            self._ws = await websockets.serve(self._on_ws, self.cfg.host, self.cfg.ws_port, max_size=MAX_LINE,
+                                              process_request=_serve_viewer)
             self.ws_port = next(iter(self._ws.sockets)).getsockname()[1]
             log.info("WebSocket on %s:%d", self.cfg.host, self.ws_port)
 

@@ -52,12 +52,20 @@ class TrainConfig:
     device: str = "auto"
     threads: int = 0
     """torch CPU threads (0: leave torch's default)."""
+    init: str | None = None
+    """Start from this checkpoint's weights and normalisation (fine-tuning) instead of a fresh
+    ``preset`` model; the optimiser and the step counter start afresh. Ignored when resuming."""
 
 
 def _rank() -> tuple[int, int]:
     if dist.is_available() and dist.is_initialized():
         return dist.get_rank(), dist.get_world_size()
     return 0, 1
+
+
+def _checkpoint_dir(path: Path) -> Path:
+    """A checkpoint folder, or a training run folder holding one in ``checkpoint/``."""
+    return path / "checkpoint" if (path / "checkpoint" / "config.json").exists() else path
 
 
 def _state_path(out: Path) -> Path:
@@ -86,6 +94,9 @@ class Trainer:
         if state is not None:
             self.model = load_checkpoint(self.out / "checkpoint", self.device)
             self.step = int(state["step"])
+        elif cfg.init:
+            self.model = load_checkpoint(_checkpoint_dir(Path(cfg.init)), self.device)
+            self.step = 0
         else:
             mcfg = ModelConfig.from_preset(cfg.preset, stats=self.data.stats())
             self.model = TwoStageModel(mcfg).to(self.device)
