@@ -173,11 +173,98 @@ def _cmd_bench(a: argparse.Namespace) -> int:
 
 
 def _cmd_import_imu(a: argparse.Namespace) -> int:
-    from diffcap.io.imu_import import import_imu
+    if a.raw:
+        from diffcap.live.rig import recording_from_raw
 
-    rec = import_imu(a.ori, a.acc, fps=a.fps, acc_unit=a.acc_unit)
+        if a.ori or a.acc or not a.calibration:
+            raise InputError("import-imu", "--raw takes --calibration (and --keypoints), not --ori/--acc")
+        rec = recording_from_raw(a.raw, a.calibration, keypoints=a.keypoints, fps=a.fps)
+    else:
+        from diffcap.io.imu_import import import_imu
+
+        if not (a.ori and a.acc):
+            raise InputError("import-imu", "give --ori and --acc (calibrated), or --raw with --calibration")
+        if a.keypoints:
+            raise InputError("--keypoints", "keypoints need a calibrated camera: --raw and --calibration")
+        rec = import_imu(a.ori, a.acc, fps=a.fps, acc_unit=a.acc_unit)
     rec.save(a.out)
-    print(f"{a.out}: {rec.num_frames} frames, no camera")
+    valid = rec.imu_valid.mean() * 100
+    cam = "no camera" if rec.meta.get("camera") is None else f"keypoints from {rec.meta['keypoints']}"
+    print(f"{a.out}: {rec.num_frames} frames at {rec.fps:g} fps, sensors valid {valid:.1f} %, {cam}")
+    return 0
+
+
+def _cmd_calibrate(a: argparse.Namespace) -> int:
+    from diffcap.geometry import geodesic_angle
+    from diffcap.live.rig import calibrate, save_calibration
+
+    calib = calibrate(a.align, a.pose, acc_format=a.acc_format, quat_order=a.quat_order,
+                      pose_kind=a.pose_kind, heading_deg=a.heading, align_sensor=a.align_sensor,
+                      camera_align=a.camera_align, jump=a.jump, jump_keypoints=a.jump_keypoints, fps=a.fps)
+    save_calibration(calib, a.out, quat_order=a.quat_order, acc_format_name=a.acc_format)
+    import torch
+
+    tilt = float(torch.rad2deg(geodesic_angle(calib.R_WI, torch.eye(3))))
+    print(f"wrote {a.out}: IMU world -> world {tilt:.1f} deg; acceleration bias (m/s^2) "
+          + " ".join(f"{float(b.norm()):.2f}" for b in calib.acc_bias)
+          + ("; camera calibrated" if calib.R_CW is not None else "; no camera")
+          + ("" if calib.time_offset_s is None
+             else f"; video - IMU clock {calib.time_offset_s * 1000:.1f} ms"))
+    return 0
+
+
+def _cmd_record_imu(a: argparse.Namespace) -> int:
+    import asyncio
+
+    from diffcap.live.source import record_imu
+
+    print(f"recording raw IMU lines from udp {a.host}:{a.udp} for {a.seconds:g} s ...", file=sys.stderr)
+    stats = asyncio.run(record_imu(a.udp, a.out, a.seconds, host=a.host, quat_order=a.quat_order,
+                                   arrival_clock=not a.sender_clock))
+    print(f"wrote {a.out}: {stats.summary()}")
+    return 0 if stats.readings else 1
+
+
+def _cmd_source(a: argparse.Namespace) -> int:
+    import asyncio
+
+    from diffcap.live.detect import parse_intrinsics
+    from diffcap.live.replay import parse_address
+    from diffcap.live.rig import load_calibration
+    from diffcap.live.source import run_source
+
+    calib, extra = load_calibration(a.calibration)
+    try:
+        server = parse_address(a.server)
+    except ValueError as e:
+        raise InputError("--server", str(e)) from None
+    video = a.video if a.video is not None else (int(a.camera) if a.camera is not None else None)
+    K = parse_intrinsics(a.intrinsics) if a.intrinsics else None
+    size = tuple(int(v) for v in a.image_size.split("x"))
+    try:
+        stats = asyncio.run(run_source(server, a.imu_udp, calib, quat_order=extra.get("quat_order", "wxyz"),
+                                       video=video, K=K, image_size=size, seconds=a.seconds,
+                                       imu_host=a.imu_host))
+    except KeyboardInterrupt:
+        return 0
+    except (ConnectionError, OSError, ValueError) as e:
+        raise InputError(a.server, f"source stopped: {e}") from None
+    print(stats.summary())
+    return 0
+
+
+def _cmd_detect(a: argparse.Namespace) -> int:
+    from diffcap.live.detect import detect_video, parse_intrinsics
+
+    K = parse_intrinsics(a.intrinsics) if a.intrinsics else None
+    src = a.video if a.video is not None else int(a.camera)
+    track = detect_video(src, K=K, max_frames=a.max_frames)
+    track.save(a.out)
+    conf = track.kp2d[..., 2]
+    found = float((conf.max(1) > 0).mean() * 100)
+    w, h = track.image_size
+    print(f"wrote {a.out}: {len(conf)} frames at {track.fps:g} fps, {w}x{h}, "
+          f"person found in {found:.1f} % of frames, mean confidence {float(conf.mean()):.2f}")
     return 0
 
 
@@ -307,7 +394,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--method", default="diffcap", choices=trainable,
                    help="diffcap, or a baseline / ablation (trained for --jdm-steps per stage)")
     s.add_argument("--init", default=None,
-                   help="fine-tune: start from this checkpoint (weights and normalisation), not a fresh --preset")
+                   help="fine-tune: start from this checkpoint (weights, normalisation), not --preset")
     s.add_argument("--jdm-from", default=None, help="baselines: reuse (frozen) the JDM of this checkpoint")
     s.add_argument("--jdm-steps", type=int, default=20000)
     s.add_argument("--pdm-steps", type=int, default=20000)
@@ -376,12 +463,65 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("import-imu", help="real IMU streams (torch .pt / .npy) -> a camera-less Recording",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    s.add_argument("--ori", required=True, help="(N, 6, 3, 3) calibrated bone orientations, world (Y up)")
-    s.add_argument("--acc", required=True, help="(N, 6, 3) FREE accelerations, world frame")
+    s.add_argument("--ori", default=None, help="(N, 6, 3, 3) calibrated bone orientations, world (Y up)")
+    s.add_argument("--acc", default=None, help="(N, 6, 3) FREE accelerations, world frame")
+    s.add_argument("--raw", default=None, help="or: a raw IMU CSV (docs/imu-input.md), with --calibration")
+    s.add_argument("--calibration", default=None, help="calibration JSON of diffcap calibrate (for --raw)")
+    s.add_argument("--keypoints", default=None, help="diffcap detect output of the same take (--raw)")
     s.add_argument("--acc-unit", default="m/s2", choices=("m/s2", "g"))
     s.add_argument("--fps", type=float, default=60.0)
     s.add_argument("--out", required=True, help="output Recording .npz")
     s.set_defaults(fn=_cmd_import_imu)
+    s = sub.add_parser("detect", help="MediaPipe Pose keypoints of a video or webcam -> .npz",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    g = s.add_mutually_exclusive_group(required=True)
+    g.add_argument("--video", default=None, help="a video file")
+    g.add_argument("--camera", default=None, help="a camera index (0 = the first webcam)")
+    s.add_argument("--out", required=True, help="output keypoints .npz (diffcap-keypoints)")
+    s.add_argument("--intrinsics", default=None, help="fx,fy,cx,cy in pixels (default: a webcam-like guess)")
+    s.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
+    s.set_defaults(fn=_cmd_detect)
+
+    s = sub.add_parser("calibrate", help="IMU mountings, IMU world, camera rotation, clock offset",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    s.add_argument("--align", required=True, help="raw CSV: one sensor held along the body axes")
+    s.add_argument("--pose", required=True, help="raw CSV: six sensors on, standing still in the pose")
+    s.add_argument("--pose-kind", default="t", choices=("t", "a"), help="T-pose or A-pose (arms 70 deg down)")
+    s.add_argument("--heading", type=float, default=0.0, help="direction faced in the pose, deg about up")
+    s.add_argument("--align-sensor", type=int, default=None, help="index of the held sensor")
+    s.add_argument("--camera-align", default=None, help="raw CSV: the sensor held along the camera axes")
+    s.add_argument("--jump", default=None, help="raw CSV of a jump in view (clock offset)")
+    s.add_argument("--jump-keypoints", default=None, help="diffcap detect output of the jump's video")
+    s.add_argument("--acc-format", default="free", help="free|free-g|noitom|accelerometer|accelerometer-g")
+    s.add_argument("--quat-order", default="wxyz", choices=("wxyz", "xyzw"))
+    s.add_argument("--fps", type=float, default=60.0)
+    s.add_argument("--out", required=True, help="calibration JSON")
+    s.set_defaults(fn=_cmd_calibrate)
+
+    s = sub.add_parser("record-imu", help="save raw IMU lines arriving over UDP to a CSV (calibration takes)",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    s.add_argument("--udp", type=int, required=True, help="UDP port the IMU bridge sends to")
+    s.add_argument("--host", default="127.0.0.1", help="address to listen on")
+    s.add_argument("--seconds", type=float, required=True)
+    s.add_argument("--quat-order", default="wxyz", choices=("wxyz", "xyzw"), help="of the incoming lines")
+    s.add_argument("--sender-clock", action="store_true", help="keep the sender's timestamps, not arrival")
+    s.add_argument("--out", required=True, help="raw CSV (w-first quaternions)")
+    s.set_defaults(fn=_cmd_record_imu)
+
+    s = sub.add_parser("source", help="live source: calibrated UDP IMUs (+ webcam) -> serve",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    s.add_argument("--server", default="127.0.0.1:8765", help="HOST:PORT of diffcap serve")
+    s.add_argument("--imu-udp", type=int, required=True, help="UDP port the IMU bridge sends raw lines to")
+    s.add_argument("--imu-host", default="127.0.0.1", help="address to listen on for IMU lines")
+    s.add_argument("--calibration", required=True, help="JSON of diffcap calibrate")
+    g = s.add_mutually_exclusive_group()
+    g.add_argument("--camera", default=None, help="webcam index for keypoints (omit: IMU only)")
+    g.add_argument("--video", default=None, help="or a video file played as the camera")
+    s.add_argument("--intrinsics", default=None, help="fx,fy,cx,cy pixels (default: a webcam-like guess)")
+    s.add_argument("--image-size", default="640x480", help="WIDTHxHEIGHT of the camera")
+    s.add_argument("--seconds", type=float, default=None, help="stop after this long (default: Ctrl-C)")
+    s.set_defaults(fn=_cmd_source)
+
     s = sub.add_parser("serve", help="live capture server: sensor streams in, poses out (TCP, JSON lines)",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     s.add_argument("--host", default="127.0.0.1", help="bind address; non-loopback needs --allow-remote")

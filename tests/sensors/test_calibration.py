@@ -276,3 +276,72 @@ def test_time_offset_from_jump(offset: float) -> None:
     pixels[10:13] = math.nan
     est = time_offset_from_jump(acc, pixels, fps_imu, fps_video)
     assert abs(est - offset) < 0.5 / fps_video
+
+
+# -- the same procedure from raw CSV files, through the command line --------------------------
+
+
+def _write_csv(path, R_IS: torch.Tensor, acc: torch.Tensor, gen: torch.Generator, sensors=range(6),
+               drop: tuple[int, int, int] | None = None) -> None:
+    """Raw lines (x, y, z, w quaternion order), each sensor with its own small clock jitter."""
+    from diffcap.live.imu_csv import format_line
+
+    q = matrix_to_quat(R_IS)  # w, x, y, z
+    lines = ["timestamp_s,sensor,qx,qy,qz,qw,ax,ay,az  (header: skipped)", "# a comment"]
+    for f in range(R_IS.shape[0]):
+        for i in sensors:
+            if drop is not None and i == drop[0] and drop[1] <= f < drop[2]:
+                continue
+            t = 100.0 + f / FPS + float(torch.rand((), generator=gen)) * 0.002
+            w, x, y, z = q[f, i].tolist()
+            lines.append(format_line(t, i, (x, y, z, w), acc[f, i].tolist()))
+    path.write_text("\n".join(lines) + "\n")
+
+
+def test_calibrate_and_import_raw_csv_through_the_cli(scene: Scene, tmp_path) -> None:
+    from diffcap.cli import main
+    from diffcap.data.recording import Recording
+
+    gen = torch.Generator().manual_seed(11)
+    held = scene.held_world[:, None].expand(-1, 6, 3, 3)
+    _write_csv(tmp_path / "align.csv", held, torch.zeros(held.shape[0], 6, 3), gen, sensors=[2])
+    _write_csv(tmp_path / "tpose.csv", scene.tpose_ori, scene.tpose_acc, gen)
+    cam = scene.held_camera[:, None].expand(-1, 6, 3, 3)
+    _write_csv(tmp_path / "cam.csv", cam, torch.zeros(cam.shape[0], 6, 3), gen, sensors=[2])
+    _write_csv(tmp_path / "walk.csv", scene.walk_ori_clean, scene.walk_acc_raw, gen, drop=(3, 60, 90))
+    calib_path = tmp_path / "calib.json"
+    assert main(["calibrate", "--align", str(tmp_path / "align.csv"), "--pose", str(tmp_path / "tpose.csv"),
+                 "--camera-align", str(tmp_path / "cam.csv"), "--acc-format", "accelerometer",
+                 "--quat-order", "xyzw", "--heading", str(math.degrees(scene.heading)),
+                 "--out", str(calib_path)]) == 0
+    out = tmp_path / "walk.npz"
+    assert main(["import-imu", "--raw", str(tmp_path / "walk.csv"), "--calibration", str(calib_path),
+                 "--out", str(out)]) == 0
+    rec = Recording.load(out)
+    n = min(rec.num_frames, scene.walk_bone.shape[0])
+    ori = torch.from_numpy(rec.imu_ori[:n])
+    valid = torch.from_numpy(rec.imu_valid[:n])
+    # a missing frame next to a reading is filled by it (1.5 frames); beyond that the dropout shows
+    assert not bool(valid[61:89, 3].any()) and bool(valid[90:, 3].all())
+    err = _deg(torch.where(valid[..., None, None], ori, scene.walk_bone[:n]), scene.walk_bone[:n])
+    assert float(err.max()) < 2.0  # noise-free take: what is left is the calibration error
+    acc_err = (torch.from_numpy(rec.imu_acc[:n]) - scene.walk_acc[:n]).norm(dim=-1)[valid]
+    assert float(acc_err.median()) < 0.5  # m/s^2
+    from diffcap.live.rig import load_calibration
+
+    calib, _ = load_calibration(calib_path)
+    assert float(_deg(calib.R_CW, scene.R_CW)) < 2.0
+
+
+def test_raw_csv_errors_name_the_line_and_field(tmp_path) -> None:
+    from diffcap.io.errors import InputError
+    from diffcap.live.imu_csv import read_imu_csv
+
+    good = "0.0,pelvis,1,0,0,0,0,0,0"
+    for bad, expect in [("0.0,7,1,0,0,0,0,0,0", "sensor"), ("0.0,0,1,0,0,0,0,0", "9 comma"),
+                        ("0.0,0,2,0,0,0,0,0,0", "norm"), ("0.0,0,1,0,0,0,nan,0,0", "ax"),
+                        ("x,0,1,0,0,0,0,0,0", "timestamp_s")]:
+        p = tmp_path / "bad.csv"
+        p.write_text(good + "\n" + bad + "\n")
+        with pytest.raises(InputError, match=f"line 2.*{expect}"):
+            read_imu_csv(p)

@@ -1,0 +1,201 @@
+"""2D keypoints from video with the real MediaPipe Pose detector (``pip install -e ".[video]"``).
+
+REFERENCE settings: ``mp.solutions.pose``, all 33 landmarks, ``model_complexity=1``,
+``min_detection_confidence=0.0``, ``min_tracking_confidence=0.5``; a frame with no detection
+gets confidence 0 everywhere. MediaPipe 0.10.21 carries its Pose models inside the wheel, so
+nothing is downloaded (its 1.x releases need a separate model file and are not supported).
+
+Output keypoints are in IMAGE PIXELS of the frame as decoded (x right, y down) with MediaPipe's
+per-landmark visibility as the confidence: the ``kp2d`` convention of the Recording.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from jaxtyping import Float
+
+from diffcap.io.atomic import save_npz_atomic
+from diffcap.io.errors import InputError
+
+NUM_KPTS = 33
+#: Focal length / image width of a typical webcam (REFERENCE: 623.8 px at 640 px wide).
+DEFAULT_FOCAL_PER_WIDTH = 623.8 / 640.0
+KEYPOINTS_FORMAT = "diffcap-keypoints"
+KEYPOINTS_VERSION = 1
+
+
+def _mediapipe():
+    try:
+        import mediapipe as mp
+    except ImportError:
+        raise RuntimeError('diffcap detect needs MediaPipe 0.10.21: pip install -e ".[video]"') from None
+    if not hasattr(mp, "solutions"):
+        raise RuntimeError(
+            f"MediaPipe {getattr(mp, '__version__', '?')} has no mp.solutions.pose; "
+            'install 0.10.21: pip install -e ".[video]"'
+        )
+    return mp
+
+
+def default_intrinsics(width: int, height: int) -> Float[np.ndarray, "3 3"]:
+    """A webcam-like guess (pixels) for when the camera is not calibrated: fx = fy = 0.975·width,
+    principal point at the image centre. Calibrate (OpenCV's chessboard) for real work."""
+    f = DEFAULT_FOCAL_PER_WIDTH * width
+    return np.array([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1]], dtype=np.float32)
+
+
+class PoseDetector:
+    """MediaPipe Pose on a stream of frames (tracking between frames, as live)."""
+
+    def __init__(self, model_complexity: int = 1):
+        mp = _mediapipe()
+        self._pose = mp.solutions.pose.Pose(
+            static_image_mode=False,
+            model_complexity=model_complexity,
+            min_detection_confidence=0.0,
+            min_tracking_confidence=0.5,
+        )
+
+    def __call__(self, rgb: np.ndarray) -> Float[np.ndarray, "33 3"]:
+        """One RGB uint8 frame (H, W, 3) -> (33, 3) x, y in pixels and confidence in [0, 1]."""
+        h, w = rgb.shape[:2]
+        res = self._pose.process(rgb)
+        out = np.zeros((NUM_KPTS, 3), dtype=np.float32)
+        if res.pose_landmarks is not None:
+            lm = res.pose_landmarks.landmark
+            out[:, 0] = [p.x * w for p in lm]
+            out[:, 1] = [p.y * h for p in lm]
+            out[:, 2] = np.clip([p.visibility for p in lm], 0.0, 1.0)
+        return out
+
+    def close(self) -> None:
+        self._pose.close()
+
+    def __enter__(self) -> PoseDetector:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+@dataclass
+class KeypointTrack:
+    """Keypoints of a video: ``kp2d`` (N, 33, 3) pixels + confidence, ``timestamps`` (N,) seconds
+    of the video clock, the image size (width, height) and intrinsics ``K`` (pixels)."""
+
+    kp2d: Float[np.ndarray, "frames 33 3"]
+    timestamps: Float[np.ndarray, " frames"]
+    image_size: tuple[int, int]
+    K: Float[np.ndarray, "3 3"]
+    fps: float
+    source: str = ""
+
+    def save(self, path: str | Path) -> Path:
+        return save_npz_atomic(path, {
+            "format": np.array(KEYPOINTS_FORMAT), "version": np.array(KEYPOINTS_VERSION),
+            "kp2d": self.kp2d.astype(np.float32), "timestamps": self.timestamps.astype(np.float64),
+            "image_size": np.array(self.image_size, np.int32), "K": self.K.astype(np.float32),
+            "fps": np.array(self.fps), "source": np.array(self.source)})
+
+    @staticmethod
+    def load(path: str | Path) -> KeypointTrack:
+        path = Path(path)
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                if str(z.get("format", "")) != KEYPOINTS_FORMAT:
+                    raise InputError(path, f"not a {KEYPOINTS_FORMAT} file (written by diffcap detect)")
+                kp = z["kp2d"]
+                if kp.ndim != 3 or kp.shape[1:] != (NUM_KPTS, 3):
+                    raise InputError(path, f"kp2d: expected (N, 33, 3), got {kp.shape}")
+                t = z["timestamps"]
+                if t.shape != (len(kp),) or not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
+                    raise InputError(path, "timestamps: expected N increasing finite seconds")
+                return KeypointTrack(
+                    kp2d=kp,
+                    timestamps=t,
+                    image_size=tuple(int(v) for v in z["image_size"]),
+                    K=z["K"],
+                    fps=float(z["fps"]),
+                    source=str(z["source"]),
+                )
+        except (OSError, ValueError, KeyError) as e:
+            raise InputError(path, f"cannot read keypoints ({type(e).__name__}: {e})") from None
+
+
+def open_video(source: str | int):
+    """cv2.VideoCapture of a file path or a camera index, with a clear error if it fails."""
+    import cv2
+
+    cap = cv2.VideoCapture(source)
+    if not cap.isOpened():
+        what = f"camera {source}" if isinstance(source, int) else str(source)
+        raise InputError(what, "cannot open video (missing file, unknown codec or no such camera)")
+    return cap
+
+
+def frames(cap, max_frames: int | None = None) -> Iterator[tuple[float, np.ndarray]]:
+    """(timestamp seconds, RGB frame) from a cv2.VideoCapture; file timestamps come from the
+    container (frame index / fps when it has none), camera timestamps from the wall clock."""
+    import cv2
+
+    fps = cap.get(cv2.CAP_PROP_FPS) or 30.0
+    t0, n = time.perf_counter(), 0
+    while max_frames is None or n < max_frames:
+        ok, bgr = cap.read()
+        if not ok:
+            return
+        ms = cap.get(cv2.CAP_PROP_POS_MSEC)
+        t = ms / 1000.0 if ms and ms > 0 else (n / fps if fps > 0 else time.perf_counter() - t0)
+        n += 1
+        yield t, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def detect_video(
+    path: str | Path, K: np.ndarray | None = None, max_frames: int | None = None, progress: bool = True
+) -> KeypointTrack:
+    """Run the detector over a whole video file."""
+    import cv2
+    from tqdm import tqdm
+
+    cap = open_video(str(path))
+    try:
+        fps = float(cap.get(cv2.CAP_PROP_FPS) or 30.0)
+        total = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) or None
+        w, h = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+        kps, ts = [], []
+        with PoseDetector() as det:
+            for t, rgb in tqdm(
+                frames(cap, max_frames), total=total, desc="detect", disable=not progress, unit="frame"
+            ):
+                if ts and t <= ts[-1]:
+                    t = ts[-1] + 1.0 / fps  # some containers repeat a timestamp
+                kps.append(det(rgb))
+                ts.append(t)
+    finally:
+        cap.release()
+    if not kps:
+        raise InputError(path, "the video has no readable frame")
+    return KeypointTrack(
+        kp2d=np.stack(kps),
+        timestamps=np.array(ts),
+        image_size=(w, h),
+        K=default_intrinsics(w, h) if K is None else np.asarray(K, np.float32),
+        fps=fps,
+        source=str(path),
+    )
+
+
+def parse_intrinsics(spec: str) -> np.ndarray:
+    """``fx,fy,cx,cy`` (pixels) -> K."""
+    try:
+        fx, fy, cx, cy = (float(v) for v in spec.split(","))
+    except ValueError:
+        raise InputError("--intrinsics", f"expected fx,fy,cx,cy in pixels, got {spec!r}") from None
+    if min(fx, fy) <= 0:
+        raise InputError("--intrinsics", "focal lengths must be positive")
+    return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float32)

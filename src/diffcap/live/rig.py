@@ -1,0 +1,180 @@
+"""From raw sensor files to calibrated data: ``diffcap calibrate`` and ``diffcap import-imu --raw``.
+
+A user's rig is six IMUs streaming raw lines (:mod:`diffcap.live.imu_csv`) and, optionally, a
+camera whose keypoints ``diffcap detect`` wrote. Calibration (``docs/calibration.md``) needs three
+or four short takes recorded as raw CSV: one sensor held along the body axes (``--align``), the
+subject standing still in a T- or A-pose (``--pose``), optionally the same sensor held along the
+camera axes (``--camera-align``) and a jump in view (``--jump`` with its keypoints).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from diffcap.data.recording import Recording
+from diffcap.io.errors import InputError
+from diffcap.live.detect import KeypointTrack
+from diffcap.live.imu_csv import ACC_FORMATS, RawImuStream, read_imu_csv
+from diffcap.sensors.calibration import (
+    ImuCalibration,
+    a_pose_bone_rotations,
+    apply_calibration,
+    imu_to_camera_rotation,
+    imu_world_to_body_world,
+    sensor_to_bone_offsets,
+    time_offset_from_jump,
+)
+
+PELVIS = 5
+HIPS = (23, 24)  # MediaPipe left / right hip
+
+
+def _held_sensor(stream: RawImuStream, sensor: int | None, source: str) -> torch.Tensor:
+    """Raw quaternions of the one sensor held in an alignment take."""
+    present = [i for i in range(6) if stream.valid[:, i].any()]
+    if sensor is None:
+        if len(present) != 1:
+            raise InputError(source, f"sensors {present} report: say which one was held (--align-sensor)")
+        sensor = present[0]
+    if sensor not in present:
+        raise InputError(source, f"sensor {sensor} has no reading in this take")
+    q = torch.from_numpy(stream.quat_wxyz[stream.valid[:, sensor], sensor]).double()
+    return q
+
+
+def calibrate(
+    align: str | Path,
+    pose: str | Path,
+    acc_format: str = "free",
+    quat_order: str = "wxyz",
+    pose_kind: str = "t",
+    heading_deg: float = 0.0,
+    align_sensor: int | None = None,
+    camera_align: str | Path | None = None,
+    jump: str | Path | None = None,
+    jump_keypoints: str | Path | None = None,
+    fps: float = 60.0,
+) -> ImuCalibration:
+    """An :class:`ImuCalibration` from the raw calibration takes (see the module docstring)."""
+    if acc_format not in ACC_FORMATS:
+        raise InputError("--acc-format", f"unknown {acc_format!r}; one of {', '.join(ACC_FORMATS)}")
+    fmt = ACC_FORMATS[acc_format]
+    a = read_imu_csv(align, fps, quat_order)
+    R_WI = imu_world_to_body_world(_held_sensor(a, align_sensor, str(align)))
+    p = read_imu_csv(pose, fps, quat_order)
+    missing = [i for i in range(6) if not p.valid[:, i].any()]
+    if missing:
+        raise InputError(pose, f"sensors {missing} have no reading in the calibration pose")
+    expected = {"t": None, "a": a_pose_bone_rotations()}.get(pose_kind.lower(), "bad")
+    if isinstance(expected, str):
+        raise InputError("--pose-kind", f"expected t or a, got {pose_kind!r}")
+    ori = torch.from_numpy(np.where(p.valid[..., None], p.quat_wxyz, np.nan)).double()
+    acc = torch.from_numpy(np.where(p.valid[..., None], p.acc, np.nan)).float()
+    calib = sensor_to_bone_offsets(
+        ori, acc, R_WI.float(), fmt, expected_bone_rot=expected, heading=math.radians(heading_deg)
+    )
+    R_CW = offset = None
+    if camera_align is not None:
+        c = read_imu_csv(camera_align, fps, quat_order)
+        R_CW = imu_to_camera_rotation(_held_sensor(c, align_sensor, str(camera_align)), calib.R_WI)
+    if jump is not None:
+        if jump_keypoints is None:
+            raise InputError(
+                "--jump", "a jump take needs its keypoints too (--jump-keypoints, from diffcap detect)"
+            )
+        j = read_imu_csv(jump, fps, quat_order)
+        kp = KeypointTrack.load(jump_keypoints)
+        _, acc_w = apply_calibration(torch.from_numpy(j.quat_wxyz), torch.from_numpy(j.acc), calib)
+        up = acc_w[:, PELVIS, 1].masked_fill(~torch.from_numpy(j.valid[:, PELVIS]), math.nan)
+        hip = kp.kp2d[:, HIPS, 1].mean(1)
+        hip = np.where(kp.kp2d[:, HIPS, 2].min(1) > 0.3, hip, np.nan)
+        # Both clocks start at their own first sample; the offset is between the files' clocks.
+        off = time_offset_from_jump(up, torch.from_numpy(hip), fps, kp.fps, max_offset_s=2.0)
+        offset = off + float(kp.timestamps[0]) - float(j.times[0])
+    return ImuCalibration(
+        R_WI=calib.R_WI,
+        R_SB=calib.R_SB,
+        acc_bias=calib.acc_bias,
+        acc_format=fmt,
+        R_CW=R_CW,
+        time_offset_s=offset,
+    )
+
+
+def save_calibration(calib: ImuCalibration, path: str | Path, **extra) -> Path:
+    path = Path(path)
+    tmp = path.with_name(path.name + ".part")
+    tmp.write_text(
+        json.dumps({"format": "diffcap-calibration", "version": 1, **calib.to_dict(), **extra}, indent=2)
+    )
+    tmp.replace(path)
+    return path
+
+
+def load_calibration(path: str | Path) -> tuple[ImuCalibration, dict]:
+    """The calibration and the extra keys saved with it (``quat_order``)."""
+    path = Path(path)
+    try:
+        d = json.loads(Path(path).read_text())
+        if d.get("format") != "diffcap-calibration":
+            raise InputError(path, "not a diffcap-calibration file (written by diffcap calibrate)")
+        return ImuCalibration.from_dict(d), d
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise InputError(path, f"cannot read calibration ({type(e).__name__}: {e})") from None
+
+
+def keypoints_on_grid(
+    kp: KeypointTrack, times_video: np.ndarray, max_gap_s: float | None = None
+) -> np.ndarray:
+    """(N, 33, 3) keypoints at the given video-clock times: the nearest video frame within half a
+    frame (``max_gap_s``), confidence 0 where the video has no frame that close."""
+    gap = 0.5 / kp.fps + 1e-6 if max_gap_s is None else max_gap_s
+    k = np.clip(np.searchsorted(kp.timestamps, times_video), 1, len(kp.timestamps) - 1)
+    prev, nxt = kp.timestamps[k - 1], kp.timestamps[k]
+    k = np.where(np.abs(times_video - prev) <= np.abs(nxt - times_video), k - 1, k)
+    out = kp.kp2d[k].astype(np.float32).copy()
+    far = np.abs(kp.timestamps[k] - times_video) > gap
+    out[far] = 0.0
+    return out
+
+
+def recording_from_raw(
+    raw_csv: str | Path, calibration: str | Path, keypoints: str | Path | None = None, fps: float = 60.0
+) -> Recording:
+    """A Recording from a raw IMU take, its calibration and (optionally) the video's keypoints."""
+    calib, extra = load_calibration(calibration)
+    raw = read_imu_csv(raw_csv, fps, extra.get("quat_order", "wxyz"))
+    ori, acc = apply_calibration(torch.from_numpy(raw.quat_wxyz), torch.from_numpy(raw.acc), calib)
+    n = len(raw.times)
+    valid = raw.valid & np.isfinite(ori.numpy()).reshape(n, 6, -1).all(-1)
+    meta: dict = {"source": str(raw_csv), "calibration": str(calibration), "camera": None}
+    kp2d, K, size = np.zeros((n, 33, 3), np.float32), np.eye(3, dtype=np.float32), np.array([640, 480])
+    cam_R = np.eye(3, dtype=np.float32)
+    if keypoints is not None:
+        if calib.R_CW is None:
+            raise InputError(
+                calibration, "keypoints need the IMU-camera rotation: calibrate with --camera-align"
+            )
+        track = KeypointTrack.load(keypoints)
+        offset = calib.time_offset_s or 0.0
+        kp2d = keypoints_on_grid(track, raw.times + offset)
+        K, size, cam_R = track.K, np.array(track.image_size), calib.R_CW.numpy()
+        meta.update(camera="calibrated", keypoints=str(keypoints), time_offset_s=offset)
+    rec = Recording(
+        imu_ori=np.where(valid[..., None, None], ori.numpy(), np.nan).astype(np.float32),
+        imu_acc=np.where(valid[..., None], acc.numpy(), np.nan).astype(np.float32),
+        imu_valid=valid,
+        kp2d=kp2d,
+        K=np.asarray(K, np.float32),
+        image_size=size,
+        cam_R=np.asarray(cam_R, np.float32),
+        cam_t=np.zeros(3, np.float32),
+        fps=fps,
+        meta=meta,
+    )
+    return rec.validate(raw_csv)

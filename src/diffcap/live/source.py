@@ -1,0 +1,254 @@
+"""``diffcap source`` / ``diffcap record-imu``: real sensors into ``diffcap serve``.
+
+The IMU side listens for raw lines (:mod:`diffcap.live.imu_csv`) on a UDP port, as vendor
+bridges send them; each reading is calibrated (``diffcap calibrate``) into a bone orientation
+and a free acceleration in the project world and forwarded as a one-sensor ``imu`` message
+(protocol v1). The camera side runs MediaPipe Pose on a webcam or video in a thread and
+forwards ``kp`` messages. Clock: every reading and every camera frame is stamped with this
+machine's wall clock (``time.time()``) when it arrives, so both share one clock; the
+calibration's video-minus-IMU offset (``--jump``), if any, is taken off the camera's stamps.
+
+Bad datagrams never stop the bridge: each is dropped with a logged reason (rate-limited) and
+counted; the counts are printed at the end.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from diffcap.geometry import quat_to_matrix
+from diffcap.live.imu_csv import ImuLineError, RawReading, format_line, parse_line
+from diffcap.live.protocol import FPS, MAX_LINE, encode, hello_msg, kp_msg
+from diffcap.sensors.calibration import ImuCalibration, free_acceleration_world
+
+log = logging.getLogger("diffcap.source")
+MAX_DATAGRAM = 65507
+
+
+@dataclass
+class BridgeStats:
+    readings: int = 0
+    frames: int = 0
+    poses: int = 0
+    rejected: Counter = field(default_factory=Counter)
+
+    def summary(self) -> str:
+        bad = ", ".join(f"{k}: {v}" for k, v in self.rejected.most_common()) or "none"
+        return (
+            f"{self.readings} IMU readings, {self.frames} camera frames, {self.poses} poses back; "
+            f"rejected: {bad}"
+        )
+
+
+def calibrated_reading(r: RawReading, calib: ImuCalibration) -> tuple[np.ndarray, np.ndarray]:
+    """One raw reading -> (bone orientation (3, 3), free acceleration (3,) m/s²), world frame."""
+    R_IS = quat_to_matrix(torch.tensor(r.quat_wxyz, dtype=torch.float64)).float()
+    bone = calib.R_WI @ R_IS @ calib.R_SB[r.sensor]
+    acc = (
+        free_acceleration_world(
+            torch.tensor(r.acc)[None, None], R_IS[None, None], calib.R_WI, calib.acc_format
+        )[0, 0]
+        - calib.acc_bias[r.sensor]
+    )
+    return bone.numpy().astype(np.float64), acc.numpy().astype(np.float64)
+
+
+class _UdpLines(asyncio.DatagramProtocol):
+    """Parses each datagram into readings; bad lines are counted and dropped."""
+
+    def __init__(self, on_reading, stats: BridgeStats, quat_order: str):
+        self.on_reading, self.stats, self.quat_order = on_reading, stats, quat_order
+        self._last_log = 0.0
+
+    def datagram_received(self, data: bytes, addr) -> None:
+        now = time.time()
+        try:
+            text = data.decode("utf-8")
+        except UnicodeDecodeError:
+            return self._reject("not UTF-8", addr)
+        for line in text.splitlines():
+            try:
+                r = parse_line(line, "datagram", self.quat_order)
+            except ImuLineError as e:
+                self._reject(e.problem.split(":")[0], addr, str(e))
+                continue
+            if r is not None:
+                self.stats.readings += 1
+                self.on_reading(now, r)
+
+    def _reject(self, why: str, addr, detail: str = "") -> None:
+        self.stats.rejected[why] += 1
+        if time.monotonic() - self._last_log > 1.0:  # at most one log line a second
+            self._last_log = time.monotonic()
+            log.warning("dropped a reading from %s: %s", addr, detail or why)
+
+
+async def record_imu(
+    port: int,
+    out: str | Path,
+    seconds: float,
+    host: str = "127.0.0.1",
+    quat_order: str = "wxyz",
+    arrival_clock: bool = True,
+) -> BridgeStats:
+    """Write every valid reading received on ``host:port`` for ``seconds`` to a raw CSV
+    (w-first quaternions), stamped on arrival (or with the sender's stamp)."""
+    stats = BridgeStats()
+    rows: list[str] = []
+
+    def keep(now: float, r: RawReading) -> None:
+        rows.append(format_line(now if arrival_clock else r.t, r.sensor, r.quat_wxyz, r.acc))
+
+    loop = asyncio.get_running_loop()
+    transport, _ = await loop.create_datagram_endpoint(
+        lambda: _UdpLines(keep, stats, quat_order), local_addr=(host, port)
+    )
+    try:
+        await asyncio.sleep(seconds)
+    finally:
+        transport.close()
+    out = Path(out)
+    tmp = out.with_name(out.name + ".part")
+    tmp.write_text("timestamp_s,sensor,qw,qx,qy,qz,ax,ay,az\n" + "\n".join(rows) + "\n")
+    tmp.replace(out)
+    return stats
+
+
+def _camera_thread(video, K, loop, queue: asyncio.Queue, stop: threading.Event, stats: BridgeStats) -> None:
+    from diffcap.live.detect import PoseDetector, frames, open_video
+
+    cap = open_video(video)
+    try:
+        with PoseDetector() as det:
+            for _, rgb in frames(cap):
+                if stop.is_set():
+                    return
+                t = time.time()
+                kp = det(rgb)
+                stats.frames += 1
+                loop.call_soon_threadsafe(_put_latest, queue, (t, kp))
+    finally:
+        cap.release()
+        loop.call_soon_threadsafe(_put_latest, queue, None)
+
+
+def _put_latest(queue: asyncio.Queue, item) -> None:
+    """Bounded: when the sender falls behind, the oldest camera frame goes."""
+    if queue.full():
+        queue.get_nowait()
+    queue.put_nowait(item)
+
+
+async def run_source(
+    server: tuple[str, int],
+    imu_port: int,
+    calib: ImuCalibration,
+    quat_order: str = "wxyz",
+    video: str | int | None = None,
+    K: np.ndarray | None = None,
+    image_size: tuple[int, int] = (640, 480),
+    seconds: float | None = None,
+    imu_host: str = "127.0.0.1",
+    name: str = "live",
+) -> BridgeStats:
+    """Bridge UDP IMU readings (and a camera) to the server until ``seconds`` pass or Ctrl-C."""
+    from diffcap.live.detect import default_intrinsics
+
+    use_camera = video is not None
+    if use_camera and calib.R_CW is None:
+        raise ValueError("a camera needs the IMU-camera rotation: calibrate with --camera-align")
+    K = default_intrinsics(*image_size) if K is None else K
+    stats = BridgeStats()
+    reader, writer = await asyncio.open_connection(*server, limit=2 * MAX_LINE)
+    cam_R = calib.R_CW.numpy() if calib.R_CW is not None else np.eye(3)
+    writer.write(
+        encode(
+            hello_msg(
+                "source",
+                subscribe=True,
+                joints=False,
+                use_camera=use_camera,
+                fps=FPS,
+                K=np.asarray(K, np.float64).tolist(),
+                image_size=list(image_size),
+                cam_R=np.asarray(cam_R, np.float64).tolist(),
+                name=name,
+            )
+        )
+    )
+    offset = calib.time_offset_s or 0.0
+
+    def forward(now: float, r: RawReading) -> None:
+        bone, acc = calibrated_reading(r, calib)
+        if not (np.isfinite(bone).all() and np.isfinite(acc).all()):
+            stats.rejected["not finite after calibration"] += 1
+            return
+        writer.write(
+            encode(
+                {
+                    "type": "imu",
+                    "timestamp": now,
+                    "sensor": r.sensor,
+                    "ori": bone.tolist(),
+                    "acc": acc.tolist(),
+                    "valid": True,
+                }
+            )
+        )
+
+    async def replies() -> None:
+        while line := await reader.readline():
+            if b'"type": "pose"' in line or b'"type":"pose"' in line:
+                stats.poses += 1
+            elif b'"error"' in line:
+                log.warning("server: %s", line.decode(errors="replace").strip()[:200])
+
+    loop = asyncio.get_running_loop()
+    transport, _ = await loop.create_datagram_endpoint(
+        lambda: _UdpLines(forward, stats, quat_order), local_addr=(imu_host, imu_port)
+    )
+    stop = threading.Event()
+    queue: asyncio.Queue = asyncio.Queue(maxsize=4)
+    if use_camera:
+        threading.Thread(
+            target=_camera_thread, args=(video, K, loop, queue, stop, stats), daemon=True
+        ).start()
+    back = asyncio.create_task(replies())
+    t_end = None if seconds is None else time.monotonic() + seconds
+    try:
+        while t_end is None or time.monotonic() < t_end:
+            if use_camera:
+                try:
+                    item = await asyncio.wait_for(queue.get(), 0.05)
+                except TimeoutError:
+                    item = ...
+                if item is None:
+                    break  # the video ended
+                if item is not ...:
+                    t, kp = item
+                    writer.write(encode(kp_msg(t - offset, kp)))
+            else:
+                await asyncio.sleep(0.05)
+            await writer.drain()
+            if back.done():
+                break
+    finally:
+        stop.set()
+        transport.close()
+        writer.write(encode({"type": "bye"}))
+        try:
+            await writer.drain()
+            await asyncio.wait_for(back, 5.0)
+        except (TimeoutError, ConnectionError):
+            pass
+        writer.close()
+    return stats
