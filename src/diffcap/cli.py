@@ -492,7 +492,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--camera-align", default=None, help="raw CSV: the sensor held along the camera axes")
     s.add_argument("--jump", default=None, help="raw CSV of a jump in view (clock offset)")
     s.add_argument("--jump-keypoints", default=None, help="diffcap detect output of the jump's video")
-    s.add_argument("--acc-format", default="free", help="free|free-g|noitom|accelerometer|accelerometer-g")
+    s.add_argument("--acc-format", default="free", help="see docs/imu-input.md (free, noitom, ...)")
     s.add_argument("--quat-order", default="wxyz", choices=("wxyz", "xyzw"))
     s.add_argument("--fps", type=float, default=60.0)
     s.add_argument("--out", required=True, help="calibration JSON")

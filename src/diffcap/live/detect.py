@@ -138,44 +138,55 @@ def open_video(source: str | int):
     return cap
 
 
-def frames(cap, max_frames: int | None = None) -> Iterator[tuple[float, np.ndarray]]:
-    """(timestamp seconds, RGB frame) from a cv2.VideoCapture; file timestamps come from the
-    container (frame index / fps when it has none), camera timestamps from the wall clock."""
+def frames(cap, max_frames: int | None = None, wall_clock: bool = False
+           ) -> Iterator[tuple[float, np.ndarray]]:
+    """(timestamp seconds, RGB frame) from a cv2.VideoCapture. A file's timestamps come from the
+    container (frame index / fps when it has none); with ``wall_clock`` (cameras) each frame is
+    stamped with ``time.time()`` when it is read, the clock ``diffcap record-imu`` stamps with."""
     import cv2
 
     fps = cap.get(cv2.CAP_PROP_FPS) or 30.0
-    t0, n = time.perf_counter(), 0
+    n = 0
     while max_frames is None or n < max_frames:
         ok, bgr = cap.read()
         if not ok:
             return
-        ms = cap.get(cv2.CAP_PROP_POS_MSEC)
-        t = ms / 1000.0 if ms and ms > 0 else (n / fps if fps > 0 else time.perf_counter() - t0)
+        if wall_clock:
+            t = time.time()
+        else:
+            ms = cap.get(cv2.CAP_PROP_POS_MSEC)
+            t = ms / 1000.0 if ms and ms > 0 else n / fps
         n += 1
         yield t, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
 def detect_video(
-    path: str | Path, K: np.ndarray | None = None, max_frames: int | None = None, progress: bool = True
+    path: str | Path | int, K: np.ndarray | None = None, max_frames: int | None = None, progress: bool = True
 ) -> KeypointTrack:
-    """Run the detector over a whole video file."""
+    """Run the detector over a whole video file, or a camera (an int) until ``max_frames`` or
+    Ctrl-C; camera frames are stamped with the wall clock (see :func:`frames`)."""
     import cv2
     from tqdm import tqdm
 
-    cap = open_video(str(path))
+    camera = isinstance(path, int)
+    cap = open_video(path if camera else str(path))
     try:
         fps = float(cap.get(cv2.CAP_PROP_FPS) or 30.0)
         total = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) or None
         w, h = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
         kps, ts = [], []
         with PoseDetector() as det:
-            for t, rgb in tqdm(
-                frames(cap, max_frames), total=total, desc="detect", disable=not progress, unit="frame"
-            ):
-                if ts and t <= ts[-1]:
-                    t = ts[-1] + 1.0 / fps  # some containers repeat a timestamp
-                kps.append(det(rgb))
-                ts.append(t)
+            stream = tqdm(frames(cap, max_frames, wall_clock=camera), total=total, desc="detect",
+                          disable=not progress, unit="frame")
+            try:
+                for t, rgb in stream:
+                    if ts and t <= ts[-1]:
+                        t = ts[-1] + 1.0 / fps  # some containers repeat a timestamp
+                    kps.append(det(rgb))
+                    ts.append(t)
+            except KeyboardInterrupt:
+                if not camera:
+                    raise  # a camera is stopped with Ctrl-C; what was seen is kept
     finally:
         cap.release()
     if not kps:

@@ -34,10 +34,15 @@ SENSOR_NAMES = ("left_forearm", "right_forearm", "left_lower_leg", "right_lower_
 NUM_FIELDS = 9
 #: Named device conventions for ``--acc-format``.
 ACC_FORMATS: dict[str, AccelerationFormat] = {
-    "free": AccelerationFormat(),  # free acceleration, m/s^2, inertial frame (Xsens "free acc")
+    # free acceleration (gravity removed) in the IMU inertial frame, m/s^2 (Xsens / Movella "free acc")
+    "free": AccelerationFormat(),
     "free-g": AccelerationFormat(unit="g"),
-    "noitom": AccelerationFormat.noitom(),  # free, in g, negated
-    "accelerometer": AccelerationFormat.accelerometer("m/s^2"),  # raw specific force, sensor frame
+    # free acceleration in the sensor's own frame (Android TYPE_LINEAR_ACCELERATION, BNO055 LIA)
+    "free-sensor": AccelerationFormat(frame="sensor"),
+    "free-sensor-g": AccelerationFormat(unit="g", frame="sensor"),  # iOS CoreMotion userAcceleration
+    "noitom": AccelerationFormat.noitom(),  # free, inertial frame, in g, negated
+    # a raw accelerometer: specific force (+1 g up at rest) in the sensor frame
+    "accelerometer": AccelerationFormat.accelerometer("m/s^2"),
     "accelerometer-g": AccelerationFormat.accelerometer("g"),
 }
 QUAT_NORM_TOL = 0.05
