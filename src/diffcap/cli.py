@@ -118,7 +118,9 @@ def _cmd_eval(a: argparse.Namespace) -> int:
     Path(a.json).write_text(json.dumps(res, indent=2))
     print(f"{res['method']}: {res['sequences']} sequences, {res['frames']} frames, "
           f"MPJPE {res['mpjpe_mm']:.1f} mm, PA-MPJPE {res['pa_mpjpe_mm']:.1f} mm, "
-          f"JDM {res['jdm_mpjpe_mm']:.1f} mm, jitter {res['jitter']:.2f} km/s^3 -> {a.json}")
+          f"JDM {res['jdm_mpjpe_mm']:.1f} mm, jitter {res['jitter']:.2f} km/s^3, "
+          f"root {res['root_err_m']:.3f} m (1 s drift {res['root_err_1s_m'] or float('nan'):.3f} m), "
+          f"foot skate {res['foot_skate_mm']:.1f} mm/frame (truth {res['gt_foot_skate_mm']:.1f}) -> {a.json}")
     return 0
 
 

@@ -19,7 +19,7 @@ def model():
 
 def stream(model, rec, stride):
     eng = StreamingEngine(model, rec.K, StreamConfig(stride=stride),
-                          offsets=torch.from_numpy(rec.rest_offsets), cam_R=rec.cam_R)
+                          offsets=torch.from_numpy(rec.rest_offsets), cam_R=rec.cam_R, cam_t=rec.cam_t)
     outs, when = [], []
     for t in range(rec.num_frames):
         out = eng.push(rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t], rec.kp2d[t])
@@ -81,7 +81,7 @@ def test_fast_path_matches_eager_stream(model):
     outs = {}
     for path in ("eager", "fast"):
         eng = StreamingEngine(model, rec.K, StreamConfig(stride=10, path=path),
-                              offsets=torch.from_numpy(rec.rest_offsets), cam_R=rec.cam_R)
+                              offsets=torch.from_numpy(rec.rest_offsets), cam_R=rec.cam_R, cam_t=rec.cam_t)
         caps = [eng.push(rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t], rec.kp2d[t])
                 for t in range(rec.num_frames)] + [eng.flush()]
         outs[path] = torch.cat([c.joints for c in caps if c is not None])

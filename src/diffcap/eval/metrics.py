@@ -63,3 +63,38 @@ def pose_metrics(
     if pred_joints_root is not None:
         out["jdm_mpjpe_mm"] = float(mpjpe_mm(pred_joints_root, gj).mean())
     return out
+
+
+FOOT_JOINTS = (7, 8, 10, 11)  # SMPL ankles and feet
+
+
+def foot_skate_mm(joints_world: torch.Tensor, contact_m: float = 0.05) -> float:
+    """Mean horizontal slide (mm per frame) of foot joints while on the ground: a foot joint is
+    in contact when it is within ``contact_m`` of the sequence's floor (the 5th percentile of
+    the lowest foot joint's height); world frame, Y up, metres in."""
+    feet = joints_world[:, list(FOOT_JOINTS)]
+    floor = torch.quantile(feet[..., 1].min(-1).values, 0.05)
+    slide = (feet[1:, :, [0, 2]] - feet[:-1, :, [0, 2]]).norm(dim=-1)
+    contact = (feet[1:, :, 1] < floor + contact_m) & (feet[:-1, :, 1] < floor + contact_m)
+    return float(1000 * slide[contact].mean()) if bool(contact.any()) else 0.0
+
+
+def translation_metrics(
+    pred_trans: torch.Tensor, gt_trans: torch.Tensor, pred_joints: torch.Tensor, gt_joints: torch.Tensor,
+    fps: float,
+) -> dict:
+    """Root translation errors (world, metres) with the first frame's position aligned:
+    ``root_err_m`` the mean distance over the sequence, ``root_err_1s_m`` the mean error of the
+    displacement over one second (drift rate, TransPose-style), plus foot skating (mm/frame) of
+    the prediction and of the ground truth for reference."""
+    p = pred_trans - pred_trans[:1]
+    g = gt_trans - gt_trans[:1]
+    k = max(1, int(round(fps)))
+    out = {"root_err_m": float((p - g).norm(dim=-1).mean())}
+    if len(p) > k:
+        out["root_err_1s_m"] = float(((p[k:] - p[:-k]) - (g[k:] - g[:-k])).norm(dim=-1).mean())
+    else:
+        out["root_err_1s_m"] = None
+    out["foot_skate_mm"] = foot_skate_mm(pred_joints)
+    out["gt_foot_skate_mm"] = foot_skate_mm(gt_joints)
+    return out

@@ -9,8 +9,9 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
+from diffcap.body.skeleton import forward_kinematics
 from diffcap.data.recording import Recording
-from diffcap.eval.metrics import pose_metrics
+from diffcap.eval.metrics import pose_metrics, translation_metrics
 from diffcap.inference.methods import capture_method
 from diffcap.io.errors import InputError
 
@@ -56,15 +57,21 @@ def evaluate(
         offsets = torch.from_numpy(rec.rest_offsets).float()
         m = pose_metrics(cap.local_rot, torch.from_numpy(rec.gt_local_rot).float(), offsets,
                          rec.fps, pred_joints_root=cap.jdm_joints)
+        gt_local = torch.from_numpy(rec.gt_local_rot).float()
+        gt_trans = torch.from_numpy(rec.gt_trans).float()
+        _, gt_joints = forward_kinematics(gt_local, offsets, gt_trans)
+        m.update(translation_metrics(cap.trans, gt_trans, cap.joints, gt_joints, rec.fps))
         m.update(name=name, frames=rec.num_frames, condition=rec.meta.get("condition"))
         per_seq.append(m)
     if not per_seq:
         raise InputError("eval", "nothing to evaluate")
     frames = sum(s["frames"] for s in per_seq)
     out: dict = {"method": method, "sequences": len(per_seq), "frames": frames}
-    for k in ("mpjpe_mm", "pa_mpjpe_mm", "jdm_mpjpe_mm", "jitter", "gt_jitter"):
+    for k in ("mpjpe_mm", "pa_mpjpe_mm", "jdm_mpjpe_mm", "jitter", "gt_jitter", "root_err_m",
+              "foot_skate_mm", "gt_foot_skate_mm"):
         out[k] = sum(s[k] * s["frames"] for s in per_seq) / frames
-    # Translation is not estimated by this version: no root error to report.
-    out["root_err_m"] = None
+    long = [s for s in per_seq if s["root_err_1s_m"] is not None]
+    n_long = sum(s["frames"] for s in long)
+    out["root_err_1s_m"] = sum(s["root_err_1s_m"] * s["frames"] for s in long) / n_long if long else None
     out["per_sequence"] = per_seq
     return out

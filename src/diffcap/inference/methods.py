@@ -32,7 +32,15 @@ from diffcap.data.features import Features, sensor_features
 from diffcap.data.recording import Recording
 from diffcap.diffusion.ddim import DdimSampler
 from diffcap.geometry import sixd_to_matrix
-from diffcap.inference.offline import Capture, _windows, assemble, run_model, sample_pdm, window_noise
+from diffcap.inference.offline import (
+    Capture,
+    _windows,
+    assemble,
+    root_tracker,
+    run_model,
+    sample_pdm,
+    window_noise,
+)
 from diffcap.inference.sliding import cross_fade, window_ends
 from diffcap.models.baselines import (
     BASELINE_METHODS,
@@ -228,7 +236,8 @@ def capture_method(
     sampler: DdimSampler | None = None,
     batch_windows: int = 64,
 ) -> Capture:
-    """Capture ``rec`` with any method of :data:`METHOD_NAMES` (translation: pelvis at the origin)."""
+    """Capture ``rec`` with any method of :data:`METHOD_NAMES`; the root translation uses the
+    camera for the methods that see it (:func:`~diffcap.inference.offline.root_tracker`)."""
     f = method_features(rec, method)
     offsets = (
         torch.from_numpy(rec.rest_offsets).float()
@@ -238,4 +247,5 @@ def capture_method(
     joints_root, glob_root = predict(
         method, models, f, stride, seed, sampler=sampler, batch_windows=batch_windows, offsets=offsets
     )
-    return assemble(joints_root, glob_root, f.root_ori, offsets, rec.fps)
+    return assemble(joints_root, glob_root, f.root_ori, offsets, rec.fps,
+                    tracker=root_tracker(rec, method not in CAMERA_FREE), kp2d=rec.kp2d)

@@ -15,14 +15,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from diffcap.body.skeleton import Skeleton, forward_kinematics, global_to_local
-from diffcap.data.features import Features, sensor_features
+from diffcap.data.features import Features, has_camera, sensor_features
 from diffcap.data.recording import Recording
 from diffcap.diffusion.ddim import DdimSampler
 from diffcap.geometry import sixd_to_matrix
 from diffcap.inference.sliding import cross_fade, window_ends
+from diffcap.inference.translation import RootTracker
 from diffcap.models.config import JOINT_DIM, ROT_DIM
 from diffcap.models.two_stage import TwoStageModel
 
@@ -106,17 +108,26 @@ def assemble(
     root_ori: torch.Tensor,
     offsets: torch.Tensor,
     fps: float,
+    tracker: RootTracker | None = None,
+    kp2d: np.ndarray | None = None,
 ) -> Capture:
-    """World-oriented pose from root-frame estimates; the root orientation is the pelvis IMU's."""
+    """World pose from root-frame estimates; the root orientation is the pelvis IMU's and the
+    root translation comes from ``tracker`` (:mod:`diffcap.inference.translation`, fed the
+    frames' raw ``kp2d`` in pixels), or stays at the origin without one."""
     local = global_to_local(glob_root)
     local[:, 0] = root_ori
-    # Translation is not estimated by this version (RobustCap-style translation is a later
-    # stage): the pelvis stays at the origin.
-    trans = torch.zeros(len(local), 3)
-    _, joints = forward_kinematics(local, offsets, trans)
+    _, rel = forward_kinematics(local, offsets)  # world orientation, pelvis at the origin
+    trans = tracker.run(rel, kp2d) if tracker is not None else torch.zeros(len(local), 3)
+    joints = rel + trans[:, None]
     jdm = torch.cat([torch.zeros(len(local), 1, 3), joints_root], 1)
     jdm = (root_ori[:, None] @ jdm[..., None])[..., 0]
     return Capture(local_rot=local, joints=joints, trans=trans, jdm_joints=jdm, fps=fps)
+
+
+def root_tracker(rec: Recording, use_camera: bool) -> RootTracker:
+    """The translation tracker of a Recording (its camera used only if the method uses it)."""
+    use = use_camera and has_camera(rec)
+    return RootTracker(rec.K, rec.cam_R, rec.cam_t, use_camera=use)
 
 
 def capture(
@@ -139,4 +150,5 @@ def capture(
                                        sampler=sampler, seed=seed, batch_windows=batch_windows)
     offsets = (torch.from_numpy(rec.rest_offsets).float() if rec.rest_offsets is not None
                else Skeleton.smpl_neutral().offsets)
-    return assemble(joints_root, glob_root, f.root_ori, offsets, rec.fps)
+    return assemble(joints_root, glob_root, f.root_ori, offsets, rec.fps,
+                    tracker=root_tracker(rec, method == "diffcap"), kp2d=rec.kp2d)

@@ -22,6 +22,7 @@ from diffcap.diffusion.ddim import DdimSampler
 from diffcap.geometry import sixd_to_matrix
 from diffcap.inference.offline import Capture, assemble, sample_jdm, sample_pdm, window_noise
 from diffcap.inference.sliding import CrossFader
+from diffcap.inference.translation import RootTracker
 from diffcap.models.config import JOINT_DIM, ROT_DIM
 from diffcap.models.two_stage import TwoStageModel
 from diffcap.sensors.normalize import normalize_keypoints
@@ -52,6 +53,7 @@ class StreamingEngine:
         sampler: DdimSampler | None = None,
         fps: float = 60.0,
         cam_R: np.ndarray | torch.Tensor | None = None,
+        cam_t: np.ndarray | torch.Tensor | None = None,
     ):
         self.model = model.eval()
         self.cfg = config or StreamConfig()
@@ -75,6 +77,11 @@ class StreamingEngine:
 
             self.fast = OnnxWindowSampler(model, self.sampler, threads=self.cfg.threads)
         self.fps = fps
+        # Root translation, causal, as offline capture computes it (camera_t: camera extrinsic
+        # translation, metres; unknown live -> the camera sits at the world origin).
+        self.tracker = RootTracker(self.K.numpy(), None if cam_R is None else np.asarray(cam_R),
+                                   None if cam_t is None else np.asarray(cam_t), use_camera=use_cam)
+        self.kp_raw: deque[np.ndarray] = deque(maxlen=self.window)
         self.imu: deque[torch.Tensor] = deque(maxlen=self.window)
         self.kp: deque[torch.Tensor] = deque(maxlen=self.window)
         self.root: deque[torch.Tensor] = deque(maxlen=self.window)
@@ -100,6 +107,7 @@ class StreamingEngine:
         self.imu.append(imu)
         kp = torch.as_tensor(np.asarray(kp2d, dtype=np.float32))
         self.kp.append(normalize_keypoints(kp[None], self.K)[0])
+        self.kp_raw.append(kp.numpy())
         self.root.append(root)
         self.count += 1
         if self.count >= self.window and (self.count - self.window) % self.cfg.stride == 0:
@@ -147,7 +155,9 @@ class StreamingEngine:
         # Root orientations of the emitted frames are still in the buffer (latency < window).
         roots = list(self.root)
         offset = self.count - len(roots)
-        root = torch.stack(roots[first - offset : first - offset + joints.shape[0]])
-        cap = assemble(joints, rot, root, self.offsets, self.fps)
+        sel = slice(first - offset, first - offset + joints.shape[0])
+        root = torch.stack(roots[sel])
+        kp = np.stack(list(self.kp_raw)[sel])
+        cap = assemble(joints, rot, root, self.offsets, self.fps, tracker=self.tracker, kp2d=kp)
         cap.first_frame = first  # type: ignore[attr-defined]
         return cap

@@ -65,6 +65,9 @@ class Hello:
     """[width, height] pixels."""
     cam_R: Float[np.ndarray, "3 3"] | None = None
     """World -> camera rotation of the IMU-camera calibration: X_cam = cam_R · X_world + t."""
+    cam_t: Float[np.ndarray, " 3"] | None = None
+    """That ``t`` in metres, if known (root translation then in the world's origin; else the
+    camera is taken to sit at the world origin)."""
     rest_offsets: Float[np.ndarray, "24 3"] | None = None
     """Subject's SMPL-24 rest bone offsets, metres (default: the neutral body)."""
     name: str = ""
@@ -201,12 +204,16 @@ def parse_hello(d: dict) -> Hello:
         if not (np.isfinite(s).all() and (s > 0).all() and (s == np.round(s)).all()):
             raise ProtocolError("image_size", f"expected [width, height] positive pixels, got {s.tolist()}")
         size = (int(s[0]), int(s[1]))
+    cam_t = None
+    if d.get("cam_t") is not None:
+        cam_t = _numbers(d["cam_t"], (3,), "cam_t")
+        _finite(cam_t, "cam_t")
     offsets = None
     if d.get("rest_offsets") is not None:
         offsets = _numbers(d["rest_offsets"], (NUM_JOINTS, 3), "rest_offsets")
         _finite(offsets, "rest_offsets")
     return Hello(role=role, subscribe=_bool(d, "subscribe", False), joints=joints,
-                 use_camera=use_camera, K=K, image_size=size, cam_R=cam_R,
+                 use_camera=use_camera, K=K, image_size=size, cam_R=cam_R, cam_t=cam_t,
                  rest_offsets=offsets, name=name)
 
 

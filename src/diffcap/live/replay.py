@@ -71,6 +71,8 @@ def source_hello(rec: Recording, use_camera: bool = True, name: str = "") -> dic
     msg = hello_msg("source", subscribe=True, joints=True, use_camera=use_camera, fps=FPS,
                     K=np.asarray(rec.K, np.float64).tolist(), image_size=[int(v) for v in rec.image_size],
                     cam_R=np.asarray(cam_R, np.float64).tolist(), name=name)
+    if has_camera(rec):
+        msg["cam_t"] = np.asarray(rec.cam_t, np.float64).tolist()
     if rec.rest_offsets is not None:
         msg["rest_offsets"] = np.asarray(rec.rest_offsets, np.float64).tolist()
     return msg

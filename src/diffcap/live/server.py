@@ -399,7 +399,7 @@ class LiveServer:
         loop = asyncio.get_running_loop()
         # Built in the worker thread: the fast path exports an ONNX graph, seconds of work.
         engine = await loop.run_in_executor(self.executor, lambda: StreamingEngine(
-            self.model, K, cfg, offsets=offsets, fps=FPS, cam_R=h.cam_R))
+            self.model, K, cfg, offsets=offsets, fps=FPS, cam_R=h.cam_R, cam_t=h.cam_t))
         c.hello, c.subscribed = h, h.subscribe
         self.sessions[c.id] = _Session(self, c, h, engine)
         c.put(hello_msg("server", client=c.id, source=c.id, **info))

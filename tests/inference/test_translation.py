@@ -1,0 +1,89 @@
+"""Root translation (world frame, Y up, metres): foot contact, the camera's closed-form root and
+the floor, on known cases."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from diffcap.body.skeleton import forward_kinematics
+from diffcap.data.procedural import procedural_walk
+from diffcap.data.synthesize import synthesize_recording
+from diffcap.inference.translation import RootTracker, TranslationConfig, camera_root
+
+
+def _walk(seconds: float = 6.0):
+    """The procedural walk's pose with a root path that keeps the lower foot planted (hard
+    contact): the generator itself slides its feet, so its own root path cannot be followed
+    by foot contact. Returns (sequence, world joints on that path, joints relative to the root)."""
+    seq = procedural_walk(seconds=seconds, seed=4)
+    _, joints = seq.fk()
+    rel = joints - joints[:, :1]  # world orientation, pelvis at the origin
+    low = rel[:, [7, 10], 1].min(-1).values < rel[:, [8, 11], 1].min(-1).values
+    foot = torch.where(low[:, None], rel[:, [7, 10]].mean(1), rel[:, [8, 11]].mean(1))
+    prev = torch.where(low[1:, None], rel[:-1, [7, 10]].mean(1), rel[:-1, [8, 11]].mean(1))
+    step = torch.cat([torch.zeros(1, 3), prev - foot[1:]])
+    step[:, 1] = 0
+    root = step.cumsum(0)
+    return seq, rel + root[:, None], rel
+
+
+def test_foot_contact_follows_a_planted_walk_without_camera():
+    seq, joints, rel = _walk()
+    trans = RootTracker(use_camera=False).run(rel)
+    gt = joints[:, 0] - joints[:1, 0]
+    travelled = float((gt[1:, [0, 2]] - gt[:-1, [0, 2]]).norm(dim=-1).sum())
+    err = (trans[:, [0, 2]] - trans[:1, [0, 2]] - gt[:, [0, 2]]).norm(dim=-1)
+    assert travelled > 2.0  # metres: a real walk
+    assert float(err[-1]) < 0.05 * travelled  # soft contact drifts under 5 % of the distance
+    zero = gt[:, [0, 2]].norm(dim=-1)  # what a still root would score
+    assert float(err.mean()) < 0.1 * float(zero.mean())
+
+
+def test_floor_puts_the_lowest_foot_joint_at_sole_height():
+    _, _, rel = _walk(2.0)
+    cfg = TranslationConfig(sole_m=0.03)
+    trans = RootTracker(use_camera=False, config=cfg).run(rel)
+    feet_y = (rel + trans[:, None])[:, [7, 8, 10, 11], 1].min(-1).values
+    assert torch.allclose(feet_y, torch.full_like(feet_y, 0.03), atol=1e-5)
+
+
+def test_camera_root_recovers_the_exact_root_from_perfect_keypoints():
+    rng = np.random.default_rng(0)
+    rel = rng.normal(0, 0.4, (24, 3))
+    t = np.array([0.3, -0.2, 3.5])  # camera frame, metres
+    X = rel + t
+    from diffcap.inference.translation import _JOINT
+
+    uv = X[_JOINT, :2] / X[_JOINT, 2:]
+    est = camera_root(rel, uv, np.ones(12))
+    assert np.allclose(est, t, atol=1e-9)
+
+
+def test_tracker_with_a_clean_camera_lands_on_the_true_world_position():
+    seq = procedural_walk(seconds=4.0, seed=4)
+    rec = synthesize_recording(seq, "clean", seed=3)
+    gt = torch.from_numpy(rec.gt_trans).float()
+    _, gt_joints = forward_kinematics(torch.from_numpy(rec.gt_local_rot).float(),
+                                      torch.from_numpy(rec.rest_offsets).float(), gt)
+    gt_rel = gt_joints - gt_joints[:, :1]
+    tr = RootTracker(rec.K, rec.cam_R, rec.cam_t, use_camera=True)
+    # Per frame, the camera alone (clean keypoints, true pose) puts the root within a few cm.
+    cam = [tr._camera_estimate(gt_rel[t].double().numpy(), rec.kp2d[t]) for t in range(rec.num_frames)]
+    ok = [t for t, c in enumerate(cam) if c is not None]
+    assert len(ok) > 0.8 * rec.num_frames  # clean: confident nearly all the time
+    cam_err = np.linalg.norm(np.stack([cam[t] for t in ok]) - gt[ok].numpy(), axis=-1)
+    assert np.median(cam_err) < 0.05
+    # Tracked: the start is the camera's world position (no alignment), and the pull keeps the
+    # horizontal error bounded even though this walk's feet slide (14 mm a frame).
+    trans = tr.run(gt_rel, rec.kp2d)
+    err = (trans[:, [0, 2]] - gt[:, [0, 2]]).norm(dim=-1)
+    assert float(err[0]) < 0.05 and float(err.max()) < 0.6
+
+
+def test_stream_and_offline_translation_agree_when_the_camera_is_not_used():
+    _, _, rel = _walk(2.0)
+    a = RootTracker(use_camera=False).run(rel)
+    tr = RootTracker(use_camera=False)
+    b = torch.cat([tr.run(rel[:50]), tr.run(rel[50:77]), tr.run(rel[77:])])
+    assert torch.allclose(a, b)
