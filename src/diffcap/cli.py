@@ -147,8 +147,20 @@ def _cmd_capture(a: argparse.Namespace) -> int:
         export_bvh(out, cap.local_rot, cap.trans, offsets, cap.fps)
     else:
         save_capture(cap, out, meta)
+    from diffcap.eval.plausibility import plausibility
+
+    p = plausibility(cap.local_rot, cap.joints, cap.trans, cap.fps)
     print(f"captured {rec.num_frames} frames -> {out}")
-    return 0
+    print(f"  finite: {p['finite']}, joint rotations within limits: {p['within_limits_pct']:.2f} %"
+          + (f" (over: {p['violations_pct_by_joint']})" if p["violations_pct_by_joint"] else "")
+          + f", jitter {p['jitter_km_s3']:.2f} km/s^3, root moved within {p['trans_extent_m']} m")
+    if a.picture:
+        from diffcap.eval.plots import skeleton_filmstrip
+
+        skeleton_filmstrip(cap.joints.numpy(), a.picture, cap.fps, title=f"{Path(a.inputs).name} ({a.method})",
+                           trans=cap.trans.numpy())
+        print(f"  picture -> {a.picture}")
+    return 0 if p["finite"] else 1
 
 
 def _cmd_demo(a: argparse.Namespace) -> int:
@@ -433,6 +445,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--stride", type=int, default=30, help="sliding-window step, frames")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--out", required=True, help="output .npz (diffcap-capture format) or .bvh (Blender)")
+    s.add_argument("--picture", default=None, help="also write a PNG filmstrip of the capture")
     s.set_defaults(fn=_cmd_capture)
 
     s = sub.add_parser("demo", help="the main job: capture a generated motion with the shipped model",

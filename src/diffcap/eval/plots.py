@@ -63,6 +63,40 @@ def skeleton_animation(
     return path
 
 
+def skeleton_filmstrip(joints: np.ndarray, path: str | Path, fps: float = 60.0, panels: int = 8,
+                       title: str = "", trans: np.ndarray | None = None) -> Path:
+    """PNG: ``panels`` evenly spaced frames of a capture side by side (world joints, metres, Y up),
+    each pelvis-centred, plus (if given) the root path seen from above."""
+    path = Path(path)
+    n = joints.shape[0]
+    idx = np.linspace(0, n - 1, panels).round().astype(int)
+    cols = panels + (trans is not None)
+    fig = plt.figure(figsize=(1.6 * cols, 3.0), dpi=110)
+    for k, t in enumerate(idx):
+        ax = fig.add_subplot(1, cols, k + 1, projection="3d")
+        _draw(ax, joints[t] - joints[t, :1], "tab:blue", "")
+        ax.set_xlim(-0.55, 0.55)
+        ax.set_ylim(-0.55, 0.55)
+        ax.set_zlim(-1.0, 0.8)
+        ax.set_box_aspect((1.1, 1.1, 1.7), zoom=1.35)
+        ax.view_init(elev=10, azim=-75)
+        ax.set_axis_off()
+        ax.set_title(f"t={t / fps:.1f}s", fontsize=8)
+    if trans is not None:
+        ax = fig.add_subplot(1, cols, cols)
+        ax.plot(trans[:, 0], trans[:, 2], lw=1.2)
+        ax.plot(trans[:1, 0], trans[:1, 2], "o", ms=4)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_title("root path (x, z) m", fontsize=8)
+        ax.tick_params(labelsize=6)
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
 def error_plot(errors: dict[str, np.ndarray], path: str | Path, fps: float = 60.0,
                shade: np.ndarray | None = None, shade_label: str = "") -> Path:
     """PNG of per-frame MPJPE (mm) per method; ``shade`` (N,) bool marks frames (e.g. camera lost)."""
