@@ -150,3 +150,22 @@ def test_line_framer_splits_chunks_and_skips_an_overlong_line():
     assert f.feed(b"yyyy\n{}\n") == [b"{}"]  # the tail of the long line is dropped, not parsed
     out = f.feed(b"z" * 17 + b"\nok\n")
     assert isinstance(out[0], ProtocolError) and out[1:] == [b"ok"]
+
+
+def test_absurd_timestamps_and_magnitudes_are_refused():
+    """1e308 s would freeze the frame clock (t0 + k/60 == t0); 1e308 m/s^2 overflows float32."""
+    import pytest as _pytest
+
+    from diffcap.live.protocol import ProtocolError as _PE
+    from diffcap.live.protocol import parse as _parse
+
+    with _pytest.raises(_PE, match="timestamp.*out of range"):
+        _parse('{"type": "kp", "timestamp": 1e308, "kp": []}')
+    msg = {"type": "imu", "timestamp": 0.0, "sensor": 2, "ori": [[1, 0, 0], [0, 1, 0], [0, 0, 1]],
+           "acc": [0, 1e308, 0], "valid": True}
+    import json as _json
+
+    with _pytest.raises(_PE, match=r"acc\[1\].*out of range"):
+        _parse(_json.dumps(msg))
+    with _pytest.raises(_PE, match="malformed|type"):
+        _parse('{"type": ["imu"]}')

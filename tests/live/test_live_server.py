@@ -6,6 +6,7 @@ import asyncio
 import json
 import socket
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -247,3 +248,100 @@ def test_websocket_subscriber_receives_the_poses_of_a_tcp_source(model, rec_path
     assert hello["role"] == "server" and err["field"] == "message" and "bad JSON" in err["problem"]
     assert [p["frame"] for p in poses] == list(range(rec.num_frames))
     assert np.allclose(poses[-1]["joints"], tcp[-1].joints.numpy(), atol=1e-6)
+
+
+def _fuzz_packets(rec: Recording, n: int, seed: int) -> list[bytes]:
+    """Random garbage, random JSON, and valid messages with random mutations (wrong types,
+    NaN, huge numbers, missing keys, wrong sensor counts, timestamps back in time or far ahead)."""
+    rng = np.random.default_rng(seed)
+    leaves = [None, "NaN", float("nan"), 1e308, -1, 0, "x", [], {}, [1, 2], True, [[1, 2, 3]] * 3]
+    packets = []
+
+    def mutate(x):
+        if isinstance(x, dict) and x and rng.random() < 0.8:
+            k = list(x)[rng.integers(len(x))]
+            if rng.random() < 0.3:
+                return {kk: v for kk, v in x.items() if kk != k}
+            return {**x, k: mutate(x[k])}
+        if isinstance(x, list) and x and rng.random() < 0.8:
+            i = int(rng.integers(len(x)))
+            if rng.random() < 0.2:
+                return x[:i] + x[i + 1:]  # one element short: a wrong sensor or keypoint count
+            return x[:i] + [mutate(x[i])] + x[i + 1:]
+        return leaves[rng.integers(len(leaves))]
+
+    for k in range(n):
+        t = int(rng.integers(rec.num_frames))
+        r = rng.random()
+        if r < 0.2:
+            packets.append(rng.integers(0, 256, int(rng.integers(1, 300)), dtype=np.uint8).tobytes() + b"\n")
+        elif r < 0.3:
+            packets.append(json.dumps({"type": str(rng.choice(["imu", "kp", "pose", "?"])),
+                                       "timestamp": float(rng.normal(0, 1e3))}).encode() + b"\n")
+        else:
+            good = (imu_msg if r < 0.65 else lambda ts, *_: kp_msg(ts, rec.kp2d[t]))(
+                t / 60 + float(rng.choice([0, -5, 1e6])), rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t])
+            packets.append(json.dumps(mutate(json.loads(encode(good))), allow_nan=True).encode() + b"\n")
+    return packets
+
+
+def test_fuzz_thousands_of_random_packets_then_the_server_still_answers_correctly(model, rec_path):
+    rec = Recording.load(rec_path)
+    with server_thread(model) as server:
+        replies, reconnects = [], 0
+        reader_done = threading.Event()
+
+        def read(client) -> None:
+            try:
+                while (m := client.recv()) is not None:
+                    replies.append(m)
+                    if m["type"] == "bye":
+                        break
+            except OSError:
+                pass  # reset by the server after a fatal error
+            finally:
+                reader_done.set()
+
+        def connect() -> LineClient:
+            client = LineClient(server.port, timeout=120)
+            client.send(source_hello(rec, name="fuzzer"))
+            assert client.recv()["role"] == "server"
+            reader_done.clear()
+            threading.Thread(target=read, args=(client,), daemon=True).start()
+            return client
+
+        c = connect()
+        for p in _fuzz_packets(rec, 3000, seed=0):
+            if reader_done.is_set():  # closed after a fatal error (a bad hello): come back
+                reconnects += 1
+                c.close()
+                c = connect()
+            try:
+                c.sock.sendall(p)
+            except OSError:
+                reader_done.wait(10)
+        time.sleep(0.5)  # the last packets are answered (or a last fatal error closes it)
+        if reader_done.is_set():
+            c.close()
+            c = connect()
+        c.send({"type": "bye"})  # the server answers everything, then its own bye
+        assert reader_done.wait(120), "the server stopped answering"
+        c.close()
+        assert replies[-1]["type"] == "bye"
+        c = LineClient(server.port)
+        c.send(source_hello(rec, name="vanishing"))
+        c.sock.sendall(b'{"type": "imu", "timestamp": 0.5, "sens')  # and vanish mid-message
+        c.close()
+        # Every reply was a well-formed protocol message; the bad input got errors with a field.
+        assert replies and all(isinstance(m, dict) and "type" in m for m in replies)
+        errors = [m for m in replies if m["type"] == "error"]
+        assert len(errors) > 1000 and all(m["field"] and m["problem"] for m in errors)
+        assert not [m for m in errors if m["field"] == "server"]  # no internal error, ever
+        fatal = [m for m in errors if m["fatal"]]
+        assert len(fatal) <= reconnects + 1 and all(m["field"] == "version" for m in fatal)
+        # Afterwards a clean client streams the Recording and gets exactly the offline result.
+        res = asyncio.run(replay(rec, "127.0.0.1", server.port, speed=None))
+    assert res.missing == [] and not res.errors
+    offline = capture(model, rec, stride=10, mode="window")
+    local = torch.stack([p.local_rot for p in res.poses])
+    assert torch.allclose(local, offline.local_rot, atol=1e-4)

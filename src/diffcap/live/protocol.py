@@ -35,6 +35,10 @@ NUM_JOINTS = 24
 ROLES = ("source", "subscriber")
 ROT_TOL = 1e-2
 """Largest |R Rᵀ − I| entry accepted for an orientation or camera rotation."""
+MAX_ABS = 1e7
+"""Largest accepted magnitude of any other number (pixels, m/s², metres, matrix entries)."""
+MAX_TIMESTAMP = 1e10
+"""Largest accepted |timestamp| in seconds (about 317 years)."""
 DECIMALS = 6
 """Decimals of the floats in ``pose`` messages (1e-6 of a quaternion unit, a micrometre)."""
 
@@ -127,6 +131,8 @@ def _numbers(x: Any, shape: tuple[int, ...], field: str, nullable: bool = False)
                 return
             if isinstance(v, bool) or not isinstance(v, (int, float)):
                 raise ProtocolError(path, f"expected a number, got {json.dumps(v)[:40]}")
+            if abs(v) > MAX_ABS:  # NaN passes here and is judged by the field's own rule
+                raise ProtocolError(path, f"{v:.3g} is out of range (|x| <= {MAX_ABS:.0e})")
             return
         if not isinstance(v, list):
             raise ProtocolError(path, f"expected a list of {shape[depth]}, got {type(v).__name__}")
@@ -168,6 +174,10 @@ def _timestamp(d: dict) -> float:
         raise ProtocolError("timestamp", "required: seconds as a number")
     if not math.isfinite(t):
         raise ProtocolError("timestamp", "must be finite")
+    if abs(t) > MAX_TIMESTAMP:
+        # Beyond this a frame period (1/60 s) is lost in the float's rounding: the frame clock
+        # would stand still. Unix time (1.8e9 s) fits; so does any session clock.
+        raise ProtocolError("timestamp", f"|{t:.3g}| s is out of range (at most {MAX_TIMESTAMP:.0e} s)")
     return float(t)
 
 
@@ -281,10 +291,16 @@ def parse(line: bytes | str) -> Message:
     if not isinstance(d, dict):
         raise ProtocolError("message", f"expected a JSON object, got {type(d).__name__}")
     kind = d.get("type")
-    if kind not in _PARSERS:
+    if not isinstance(kind, str) or kind not in _PARSERS:
         known = sorted(_PARSERS)
         raise ProtocolError("type", f"unknown message type {json.dumps(kind)[:40]}; expected one of {known}")
-    return _PARSERS[kind](d)
+    try:
+        return _PARSERS[kind](d)
+    except ProtocolError:
+        raise
+    except (TypeError, ValueError, KeyError, IndexError, AttributeError, OverflowError) as e:
+        # A field of a type no check above foresaw: still the client's error, never the server's.
+        raise ProtocolError("message", f"malformed {kind} message ({type(e).__name__}: {e})"[:300]) from None
 
 
 # -- encoding --------------------------------------------------------------------------------
