@@ -157,8 +157,8 @@ def _cmd_capture(a: argparse.Namespace) -> int:
     if a.picture:
         from diffcap.eval.plots import skeleton_filmstrip
 
-        skeleton_filmstrip(cap.joints.numpy(), a.picture, cap.fps, title=f"{Path(a.inputs).name} ({a.method})",
-                           trans=cap.trans.numpy())
+        skeleton_filmstrip(cap.joints.numpy(), a.picture, cap.fps,
+                           title=f"{Path(a.inputs).name} ({a.method})", trans=cap.trans.numpy())
         print(f"  picture -> {a.picture}")
     return 0 if p["finite"] else 1
 

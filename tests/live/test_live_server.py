@@ -270,7 +270,7 @@ def _fuzz_packets(rec: Recording, n: int, seed: int) -> list[bytes]:
             return x[:i] + [mutate(x[i])] + x[i + 1:]
         return leaves[rng.integers(len(leaves))]
 
-    for k in range(n):
+    for _ in range(n):
         t = int(rng.integers(rec.num_frames))
         r = rng.random()
         if r < 0.2:
