@@ -279,8 +279,9 @@ def _fuzz_packets(rec: Recording, n: int, seed: int) -> list[bytes]:
             packets.append(json.dumps({"type": str(rng.choice(["imu", "kp", "pose", "?"])),
                                        "timestamp": float(rng.normal(0, 1e3))}).encode() + b"\n")
         else:
-            good = (imu_msg if r < 0.65 else lambda ts, *_: kp_msg(ts, rec.kp2d[t]))(
-                t / 60 + float(rng.choice([0, -5, 1e6])), rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t])
+            ts = t / 60 + float(rng.choice([0, -5, 1e6]))  # in order, back in time, far ahead
+            good = (imu_msg(ts, rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t]) if r < 0.65
+                    else kp_msg(ts, rec.kp2d[t]))
             packets.append(json.dumps(mutate(json.loads(encode(good))), allow_nan=True).encode() + b"\n")
     return packets
 
