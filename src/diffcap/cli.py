@@ -267,6 +267,51 @@ def _cmd_source(a: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_benchmark(a: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from diffcap.eval.benchmark import SUITES, orderings, run_benchmark
+
+    suite = SUITES["quick" if a.quick else a.suite]
+    if a.max_sequences:
+        suite = replace(suite, max_sequences=a.max_sequences)
+    res = run_benchmark(a.data, a.format, a.out, suite=suite, checkpoints=a.checkpoints, seed=a.seed,
+                        imu_noise=not a.no_imu_noise)
+    for line in orderings(res):
+        print(" -", line)
+    if res["skipped"]:
+        print("skipped:", ", ".join(res["skipped"]))
+    print(f"wrote {Path(a.out) / 'results.json'}, {Path(a.out) / 'report.md'}, methods.png, sigma.png "
+          f"({len(res['runs'])} runs, {res['seconds']:.0f} s)")
+    return 0
+
+
+def _cmd_train_baselines(a: argparse.Namespace) -> int:
+    from diffcap.models.baselines import BASELINE_METHODS
+    from diffcap.train.baselines import train_method
+    from diffcap.train.dataset import ShardDataset
+
+    if a.threads:
+        import torch
+
+        torch.set_num_threads(a.threads)
+    methods = a.methods.split(",") if a.methods else list(BASELINE_METHODS)
+    unknown = sorted(set(methods) - set(BASELINE_METHODS))
+    if unknown:
+        raise InputError("--methods", f"unknown {unknown}; choose from {list(BASELINE_METHODS)}")
+    data = ShardDataset(a.shards, exclude=a.exclude)  # loaded once, shared by every method
+    for m in methods:
+        dest = Path(a.out) / m
+        if (dest / "checkpoint" / "config.json").exists() and not a.overwrite:
+            print(f"{m}: {dest / 'checkpoint'} exists, skipped (--overwrite to retrain)")
+            continue
+        print(f"{m}: training {a.steps} steps per stage -> {dest}", flush=True)
+        train_method(m, a.shards, dest, steps=a.steps, batch=a.batch, lr=a.lr, preset=a.preset,
+                     exclude=a.exclude, seed=a.seed, data=data, device=a.device, save_every=a.save_every,
+                     jdm_from=a.jdm_from if m == "no-diffusion" else None)
+    return 0
+
+
 def _cmd_detect(a: argparse.Namespace) -> int:
     from diffcap.live.detect import detect_video, parse_intrinsics
 
@@ -487,6 +532,38 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--fps", type=float, default=60.0)
     s.add_argument("--out", required=True, help="output Recording .npz")
     s.set_defaults(fn=_cmd_import_imu)
+    s = sub.add_parser("benchmark", help="the paper's comparisons (Tables 1-7) as tables and plots",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    s.add_argument("--suite", default="paper", choices=("paper", "quick"))
+    s.add_argument("--quick", action="store_true", help="the quick suite: 3 sequences, fewer sweep points")
+    s.add_argument("--data", required=True, help="held-out motion (folder or file)")
+    s.add_argument("--format", required=True, help="bvh | amass | aistpp | 3dpw | totalcapture")
+    s.add_argument("--checkpoints", default=None,
+                   help="folder of METHOD/checkpoint (train-baselines); diffcap: else the shipped model")
+    s.add_argument("--out", required=True, help="output folder")
+    s.add_argument("--max-sequences", type=int, default=None, help="use only the first N sequences")
+    s.add_argument("--no-imu-noise", action="store_true", help="noise-free synthetic IMUs")
+    s.add_argument("--seed", type=int, default=0)
+    s.set_defaults(fn=_cmd_benchmark)
+
+    s = sub.add_parser("train-baselines", help="train every baseline and ablation: OUT/METHOD/checkpoint",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    s.add_argument("--shards", required=True, help="folder written by diffcap preprocess")
+    s.add_argument("--out", required=True, help="one sub-folder per method")
+    s.add_argument("--methods", default=None, help="comma-separated subset (default: all)")
+    s.add_argument("--steps", type=int, default=3000, help="optimiser steps per stage")
+    s.add_argument("--batch", type=int, default=64)
+    s.add_argument("--lr", type=float, default=2e-4)
+    s.add_argument("--preset", default="small", choices=("paper", "small", "tiny"))
+    s.add_argument("--exclude", default=None, help="regex of shard names to hold out")
+    s.add_argument("--jdm-from", default=None, help="no-diffusion: reuse this DiffCap checkpoint's JDM")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--save-every", type=int, default=1000)
+    s.add_argument("--device", default="auto")
+    s.add_argument("--threads", type=int, default=0)
+    s.add_argument("--overwrite", action="store_true")
+    s.set_defaults(fn=_cmd_train_baselines)
+
     s = sub.add_parser("detect", help="MediaPipe Pose keypoints of a video or webcam -> .npz",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     g = s.add_mutually_exclusive_group(required=True)

@@ -48,12 +48,13 @@ def evaluate(
     stride: int = 30,
     seed: int = 0,
     progress: bool = True,
+    sampler=None,
 ) -> dict:
     per_seq = []
     for name, rec in tqdm(recordings, desc=f"eval {method}", disable=not progress, unit="seq"):
         if not rec.has_ground_truth or rec.rest_offsets is None:
             raise InputError(name, "evaluation needs ground truth (gt_local_rot, gt_trans, rest_offsets)")
-        cap = capture_method(method, model, rec, stride=stride, seed=seed)
+        cap = capture_method(method, model, rec, stride=stride, seed=seed, sampler=sampler)
         offsets = torch.from_numpy(rec.rest_offsets).float()
         m = pose_metrics(cap.local_rot, torch.from_numpy(rec.gt_local_rot).float(), offsets,
                          rec.fps, pred_joints_root=cap.jdm_joints)
