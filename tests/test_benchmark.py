@@ -6,8 +6,8 @@ import json
 import math
 
 import torch
-from bvh_factory import make_bvh
 
+from bvh_factory import make_bvh
 from diffcap.cli import main
 from diffcap.io.bvh import write_bvh
 from diffcap.models.baselines import BASELINE_METHODS, BaselineConfig, build_baseline, save_method_checkpoint
