@@ -44,7 +44,8 @@ def test_quick_benchmark_writes_every_table_result_and_plot(tmp_path, capsys):
     assert res["skipped"] == {"vision-only": res["skipped"]["vision-only"]}  # the one not trained
     assert "train-baselines" in res["skipped"]["vision-only"]
     assert res["sequences"]["clean"] == 2
-    runs = {(r["table"], r["method"], r["condition"], r["steps"], r["stride"]): r["metrics"] for r in res["runs"]}
+    runs = {(r["table"], r["method"], r["condition"], r["steps"], r["stride"]): r["metrics"]
+            for r in res["runs"]}
     for m in ("diffcap", "diffcap-no-camera", "imu-only", "robustcap-style"):
         for c in ("clean", "occluded", "out-of-view"):
             assert math.isfinite(runs[("methods", m, c, 5, 30)]["mpjpe_mm"])
