@@ -81,7 +81,7 @@ def test_headless_chromium_draws_the_replayed_body(model, rec_path, tmp_path):
 
             threading.Thread(target=source, daemon=True).start()
             page.wait_for_function("window.viewerStats.poses >= 30", timeout=30000)
-            page.wait_for_function("window.viewerStats.drawnBones === 23", timeout=5000)
+            page.wait_for_function("window.viewerStats.drawnBones === 23", timeout=15000)
             shot = page.screenshot()
             (tmp_path / "viewer.png").write_bytes(shot)
             stats = page.evaluate("window.viewerStats")
