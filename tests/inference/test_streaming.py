@@ -87,3 +87,22 @@ def test_fast_path_matches_eager_stream(model):
         outs[path] = torch.cat([c.joints for c in caps if c is not None])
     assert outs["fast"].shape == outs["eager"].shape
     assert (outs["fast"] - outs["eager"]).norm(dim=-1).max() < 1e-3  # metres: <= 1 mm
+
+
+def test_bf16_path_runs_and_stays_close_to_the_fp32_reference(model):
+    """bf16 autocast: same windows, same noise; only the matrix products lose precision."""
+    rec = synthesize_recording(procedural_walk(seconds=1.5, seed=1), "clean", seed=2)
+    outs = {}
+    for path in ("eager", "bf16"):
+        eng = StreamingEngine(model, rec.K, StreamConfig(stride=10, path=path),
+                              offsets=torch.from_numpy(rec.rest_offsets), cam_R=rec.cam_R, cam_t=rec.cam_t)
+        caps = [c for t in range(rec.num_frames)
+                if (c := eng.push(rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t], rec.kp2d[t])) is not None]
+        caps.append(eng.flush())
+        joints = torch.cat([c.joints for c in caps if c is not None])
+        outs[path] = joints - joints[:, :1]  # the pose; the root path is another stage
+    assert outs["bf16"].dtype == torch.float32 and outs["bf16"].shape == outs["eager"].shape
+    diff = (outs["bf16"] - outs["eager"]).norm(dim=-1)
+    assert 0 < float(diff.mean()) < 0.02  # metres: different arithmetic, not a different answer
+    with pytest.raises(ValueError, match="path must be one of"):
+        StreamingEngine(model, rec.K, StreamConfig(path="int3"), cam_R=rec.cam_R)

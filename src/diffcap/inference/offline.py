@@ -59,13 +59,15 @@ def _windows(x: torch.Tensor, ends: list[int], window: int) -> torch.Tensor:
 def sample_jdm(model, sampler, imu_n, kp_n, use_camera: bool, noise: torch.Tensor) -> torch.Tensor:
     """Normalised JDM joints (B, window, 69) of normalised windows."""
     keep = torch.full((imu_n.shape[0],), use_camera)
-    emb = model.jdm.encode_keypoints(kp_n, keep)
-    return sampler.sample(lambda x_t, t: model.jdm.denoise(x_t, t, imu_n, emb), noise.shape, x_T=noise)
+    emb = model.jdm.encode_keypoints(kp_n, keep).float()
+    # .float(): under bf16 autocast the network's output is bf16; the sampler stays fp32.
+    return sampler.sample(lambda x_t, t: model.jdm.denoise(x_t, t, imu_n, emb).float(), noise.shape,
+                          x_T=noise)
 
 
 def sample_pdm(model, sampler, imu_n, joints_n, noise: torch.Tensor) -> torch.Tensor:
     """Root-frame global rotations (B, window, 24, 3, 3) from normalised IMU and JDM joints."""
-    x = sampler.sample(lambda x_t, t: model.pdm(x_t, t, joints_n, imu_n), noise.shape, x_T=noise)
+    x = sampler.sample(lambda x_t, t: model.pdm(x_t, t, joints_n, imu_n).float(), noise.shape, x_T=noise)
     return sixd_to_matrix(model.denorm_rot6d(x))
 
 

@@ -27,6 +27,8 @@ from diffcap.models.config import JOINT_DIM, ROT_DIM
 from diffcap.models.two_stage import TwoStageModel
 from diffcap.sensors.normalize import normalize_keypoints
 
+PATHS = ("eager", "fast", "bf16")
+
 
 @dataclass
 class StreamConfig:
@@ -36,7 +38,9 @@ class StreamConfig:
     """False: the keypoint condition is dropped (IMU-only, ``diffcap-no-camera``)."""
     seed: int = 0
     path: str = "eager"
-    """"eager" (PyTorch, the reference) or "fast" (the whole window as one ONNX Runtime graph)."""
+    """"eager" (PyTorch fp32, the reference), "fast" (the whole window as one ONNX Runtime
+    graph, fp32) or "bf16" (eager under bfloat16 autocast: the matrix products in bf16, which
+    CPUs with AMX / AVX-512 BF16 run several times faster; accuracy: ``docs/realtime.md``)."""
     threads: int = 0
     """ONNX Runtime intra-op threads for the fast path (0: its default)."""
 
@@ -69,8 +73,8 @@ class StreamingEngine:
         self.cam_R = torch.as_tensor(np.asarray(cam_R), dtype=torch.float32) if use_cam else VIRTUAL_CAM_R
         self.offsets = offsets if offsets is not None else Skeleton.smpl_neutral().offsets
         self.sampler = sampler or DdimSampler.from_config(model.config.sampler)
-        if self.cfg.path not in ("eager", "fast"):
-            raise ValueError(f"path must be 'eager' or 'fast', got {self.cfg.path!r}")
+        if self.cfg.path not in PATHS:
+            raise ValueError(f"path must be one of {PATHS}, got {self.cfg.path!r}")
         self.fast = None
         if self.cfg.path == "fast":
             from diffcap.inference.fast import OnnxWindowSampler
@@ -140,8 +144,9 @@ class StreamingEngine:
             joints_n, rot6d = self.fast(imu_n, kp_n, keep, nz_j, nz_r)
             rot = sixd_to_matrix(rot6d)[0][:n]
         else:
-            joints_n = sample_jdm(m, self.sampler, imu_n, kp_n, self.cfg.use_camera, nz_j)
-            rot = sample_pdm(m, self.sampler, imu_n, joints_n, nz_r)[0][:n]
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.cfg.path == "bf16"):
+                joints_n = sample_jdm(m, self.sampler, imu_n, kp_n, self.cfg.use_camera, nz_j)
+                rot = sample_pdm(m, self.sampler, imu_n, joints_n, nz_r)[0][:n]
         joints = m.denorm_joints(joints_n)[0][:n]
         self.windows_run += 1
         self.last_end = self.count
