@@ -198,7 +198,8 @@ def _cmd_import_imu(a: argparse.Namespace) -> int:
 
         if a.ori or a.acc or not a.calibration:
             raise InputError("import-imu", "--raw takes --calibration (and --keypoints), not --ori/--acc")
-        rec = recording_from_raw(a.raw, a.calibration, keypoints=a.keypoints, fps=a.fps)
+        rec = recording_from_raw(a.raw, a.calibration, keypoints=a.keypoints, fps=a.fps,
+                                 quat_order=a.quat_order)
     else:
         from diffcap.io.imu_import import import_imu
 
@@ -221,7 +222,7 @@ def _cmd_calibrate(a: argparse.Namespace) -> int:
     calib = calibrate(a.align, a.pose, acc_format=a.acc_format, quat_order=a.quat_order,
                       pose_kind=a.pose_kind, heading_deg=a.heading, align_sensor=a.align_sensor,
                       camera_align=a.camera_align, jump=a.jump, jump_keypoints=a.jump_keypoints, fps=a.fps)
-    save_calibration(calib, a.out, quat_order=a.quat_order, acc_format_name=a.acc_format)
+    save_calibration(calib, a.out, acc_format_name=a.acc_format)
     import torch
 
     tilt = float(torch.rad2deg(geodesic_angle(calib.R_WI, torch.eye(3))))
@@ -253,20 +254,21 @@ def _cmd_source(a: argparse.Namespace) -> int:
     from diffcap.live.rig import load_calibration
     from diffcap.live.source import run_source
 
-    calib, extra = load_calibration(a.calibration)
+    calib, _ = load_calibration(a.calibration)
     try:
         server = parse_address(a.server)
     except ValueError as e:
         raise InputError("--server", str(e)) from None
     video = a.video if a.video is not None else (int(a.camera) if a.camera is not None else None)
     K = parse_intrinsics(a.intrinsics) if a.intrinsics else None
-    size = tuple(int(v) for v in a.image_size.split("x"))
+    from diffcap.live.source import BridgeStats
+
+    stats = BridgeStats()
     try:
-        stats = asyncio.run(run_source(server, a.imu_udp, calib, quat_order=extra.get("quat_order", "wxyz"),
-                                       video=video, K=K, image_size=size, seconds=a.seconds,
-                                       imu_host=a.imu_host))
+        asyncio.run(run_source(server, a.imu_udp, calib, quat_order=a.quat_order, video=video, K=K,
+                               seconds=a.seconds, imu_host=a.imu_host, stats=stats))
     except KeyboardInterrupt:
-        return 0
+        pass
     except (ConnectionError, OSError, ValueError) as e:
         raise InputError(a.server, f"source stopped: {e}") from None
     print(stats.summary())
@@ -535,6 +537,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--raw", default=None, help="or: a raw IMU CSV (docs/imu-input.md), with --calibration")
     s.add_argument("--calibration", default=None, help="calibration JSON of diffcap calibrate (for --raw)")
     s.add_argument("--keypoints", default=None, help="diffcap detect output of the same take (--raw)")
+    s.add_argument("--quat-order", default="wxyz", choices=("wxyz", "xyzw"),
+                   help="of the --raw file (record-imu writes wxyz)")
     s.add_argument("--acc-unit", default="m/s2", choices=("m/s2", "g"))
     s.add_argument("--fps", type=float, default=60.0)
     s.add_argument("--out", required=True, help="output Recording .npz")
@@ -592,7 +596,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--jump", default=None, help="raw CSV of a jump in view (clock offset)")
     s.add_argument("--jump-keypoints", default=None, help="diffcap detect output of the jump's video")
     s.add_argument("--acc-format", default="free", help="see docs/imu-input.md (free, noitom, ...)")
-    s.add_argument("--quat-order", default="wxyz", choices=("wxyz", "xyzw"))
+    s.add_argument("--quat-order", default="wxyz", choices=("wxyz", "xyzw"),
+                   help="of the calibration CSVs (record-imu writes wxyz)")
     s.add_argument("--fps", type=float, default=60.0)
     s.add_argument("--out", required=True, help="calibration JSON")
     s.set_defaults(fn=_cmd_calibrate)
@@ -613,11 +618,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--imu-udp", type=int, required=True, help="UDP port the IMU bridge sends raw lines to")
     s.add_argument("--imu-host", default="127.0.0.1", help="address to listen on for IMU lines")
     s.add_argument("--calibration", required=True, help="JSON of diffcap calibrate")
+    s.add_argument("--quat-order", default="wxyz", choices=("wxyz", "xyzw"), help="of the incoming UDP lines")
     g = s.add_mutually_exclusive_group()
     g.add_argument("--camera", default=None, help="webcam index for keypoints (omit: IMU only)")
     g.add_argument("--video", default=None, help="or a video file played as the camera")
     s.add_argument("--intrinsics", default=None, help="fx,fy,cx,cy pixels (default: a webcam-like guess)")
-    s.add_argument("--image-size", default="640x480", help="WIDTHxHEIGHT of the camera")
     s.add_argument("--seconds", type=float, default=None, help="stop after this long (default: Ctrl-C)")
     s.set_defaults(fn=_cmd_source)
 

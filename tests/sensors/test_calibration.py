@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import pytest
 import torch
 
@@ -316,7 +317,7 @@ def test_calibrate_and_import_raw_csv_through_the_cli(scene: Scene, tmp_path) ->
                  "--out", str(calib_path)]) == 0
     out = tmp_path / "walk.npz"
     assert main(["import-imu", "--raw", str(tmp_path / "walk.csv"), "--calibration", str(calib_path),
-                 "--out", str(out)]) == 0
+                 "--quat-order", "xyzw", "--out", str(out)]) == 0
     rec = Recording.load(out)
     n = min(rec.num_frames, scene.walk_bone.shape[0])
     ori = torch.from_numpy(rec.imu_ori[:n])
@@ -345,3 +346,37 @@ def test_raw_csv_errors_name_the_line_and_field(tmp_path) -> None:
         p.write_text(good + "\n" + bad + "\n")
         with pytest.raises(InputError, match=f"line 2.*{expect}"):
             read_imu_csv(p)
+
+
+def test_calibrate_finds_the_clock_offset_from_a_jump_in_raw_files(scene: Scene, tmp_path) -> None:
+    """IMU take from t = 100 s, a webcam video starting 1.3 s later at an uneven ~30 fps, its
+    clock 0.137 s ahead: ``calibrate --jump`` recovers the offset within one video frame."""
+    from diffcap.cli import main
+    from diffcap.live.detect import KeypointTrack
+    from diffcap.live.rig import load_calibration
+
+    gen = torch.Generator().manual_seed(5)
+    offset, n = 0.137, int(7 * FPS)
+    held = scene.held_world[:, None].expand(-1, 6, 3, 3)
+    _write_csv(tmp_path / "align.csv", held, torch.zeros(held.shape[0], 6, 3), gen, sensors=[2])
+    _write_csv(tmp_path / "tpose.csv", scene.tpose_ori, scene.tpose_acc, gen)
+    _, up = _jump(torch.arange(n) / FPS - 2.0)  # the jump 3 s into the IMU take
+    free = torch.zeros(n, 6, 3)
+    free[..., 1] = up[:, None]
+    bone = axis_rotation("Y", torch.tensor(scene.heading)).expand(n, 6, 3, 3)
+    ori, acc = _raw(scene.R_WI, scene.R_SB, bone, free, gen)
+    _write_csv(tmp_path / "jump.csv", ori, acc, gen)  # stamped 100 + f / 60
+    frames = int(4.5 * 30)
+    t_video = 101.3 + torch.arange(frames) / 30.0 + (torch.rand(frames, generator=gen) - 0.5) * 0.01
+    h, _ = _jump(t_video - offset - 100.0 - 2.0)  # what the camera sees at its own clock time
+    kp = torch.zeros(frames, 33, 3)
+    kp[..., 0], kp[..., 1], kp[..., 2] = 320.0, 200.0, 0.9
+    kp[:, [23, 24], 1] = (540.0 - 250.0 * h)[:, None]
+    KeypointTrack(kp2d=kp.numpy(), timestamps=t_video.double().numpy(), image_size=(640, 480),
+                  K=np.eye(3, dtype=np.float32), fps=30.0).save(tmp_path / "jump_kp.npz")
+    assert main(["calibrate", "--align", str(tmp_path / "align.csv"), "--pose", str(tmp_path / "tpose.csv"),
+                 "--acc-format", "accelerometer", "--quat-order", "xyzw",
+                 "--heading", str(math.degrees(scene.heading)), "--jump", str(tmp_path / "jump.csv"),
+                 "--jump-keypoints", str(tmp_path / "jump_kp.npz"), "--out", str(tmp_path / "c.json")]) == 0
+    calib, _ = load_calibration(tmp_path / "c.json")
+    assert abs(calib.time_offset_s - offset) < 1 / 30

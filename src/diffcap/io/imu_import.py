@@ -52,12 +52,19 @@ def recording_from_imu(
         meta={"source": source, "camera": None, "acc_unit_in": acc_unit},
     )  # fmt: skip
     rec.validate(source or "imu")
-    # Free acceleration averages to ~0 over a take; a mean near 9.8 m/s^2 means gravity was left in.
+    check_free_acceleration(acc, valid, source or "imu")
+    return rec
+
+
+def check_free_acceleration(acc: np.ndarray, valid: np.ndarray, source: str) -> None:
+    """Free acceleration averages to ~0 over a take; a mean near 9.8 m/s^2 means gravity was
+    left in (a raw accelerometer stream, or the wrong sign or unit)."""
+    if not valid.any():
+        return
     mean_acc = float(np.linalg.norm(np.nanmean(acc[valid], axis=0)))
     if mean_acc > 5.0:
-        raise InputError(source or "imu", f"mean acceleration {mean_acc:.1f} m/s^2: looks like raw "
-                         "acceleration with gravity; give FREE acceleration (gravity removed)")
-    return rec
+        raise InputError(source, f"mean acceleration {mean_acc:.1f} m/s^2: looks like raw acceleration "
+                         "with gravity (or a flipped sign); give FREE acceleration / the right --acc-format")
 
 
 def import_imu(

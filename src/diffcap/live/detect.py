@@ -172,7 +172,7 @@ def detect_video(
     cap = open_video(path if camera else str(path))
     try:
         fps = float(cap.get(cv2.CAP_PROP_FPS) or 30.0)
-        total = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) or None
+        total = max(int(cap.get(cv2.CAP_PROP_FRAME_COUNT)), 0) or None  # cameras report -1
         w, h = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
         kps, ts = [], []
         with PoseDetector() as det:

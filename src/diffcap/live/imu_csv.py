@@ -45,6 +45,8 @@ ACC_FORMATS: dict[str, AccelerationFormat] = {
     "accelerometer": AccelerationFormat.accelerometer("m/s^2"),
     "accelerometer-g": AccelerationFormat.accelerometer("g"),
 }
+MAX_SPAN_S = 6 * 3600.0
+"""Longest take accepted on one grid (a stray timestamp would otherwise allocate it all)."""
 QUAT_NORM_TOL = 0.05
 """Largest accepted | |q| - 1 |: further off is a wrong field order or a corrupt packet."""
 
@@ -117,7 +119,7 @@ def parse_line(line: str, where: str = "line", quat_order: str = "wxyz") -> RawR
         raise ValueError(f"quat_order must be 'wxyz' or 'xyzw', got {quat_order!r}")
     n = math.sqrt(sum(v * v for v in q))
     if abs(n - 1.0) > QUAT_NORM_TOL:
-        raise ImuLineError(where, f"quaternion norm {n:.3f} is not 1 (wrong --quat-order or field order?)")
+        raise ImuLineError(where, f"quaternion norm {n:.3f} is not 1 (fields out of order? corrupt line?)")
     return RawReading(t=t, sensor=sensor, quat_wxyz=tuple(v / n for v in q), acc=tuple(acc))
 
 
@@ -150,6 +152,9 @@ def readings_to_grid(
     q = np.array([r.quat_wxyz for r in readings], dtype=np.float64)
     a = np.array([r.acc for r in readings], dtype=np.float64)
     t0, t1 = float(t.min()), float(t.max())
+    if t1 - t0 > MAX_SPAN_S:
+        raise InputError(source, f"timestamps span {t1 - t0:.3g} s (more than {MAX_SPAN_S:.0f} s): "
+                         "a stray timestamp, or seconds mixed with milliseconds?")
     grid = t0 + np.arange(int(math.floor((t1 - t0) * fps + 0.01)) + 1) / fps
     n = len(grid)
     quat, acc = np.zeros((n, 6, 4)), np.zeros((n, 6, 3))

@@ -18,6 +18,7 @@ import torch
 
 from diffcap.data.recording import Recording
 from diffcap.io.errors import InputError
+from diffcap.io.imu_import import check_free_acceleration
 from diffcap.live.detect import KeypointTrack
 from diffcap.live.imu_csv import ACC_FORMATS, RawImuStream, read_imu_csv
 from diffcap.sensors.calibration import (
@@ -92,10 +93,19 @@ def calibrate(
         _, acc_w = apply_calibration(torch.from_numpy(j.quat_wxyz), torch.from_numpy(j.acc), calib)
         up = acc_w[:, PELVIS, 1].masked_fill(~torch.from_numpy(j.valid[:, PELVIS]), math.nan)
         hip = kp.kp2d[:, HIPS, 1].mean(1)
-        hip = np.where(kp.kp2d[:, HIPS, 2].min(1) > 0.3, hip, np.nan)
-        # Both clocks start at their own first sample; the offset is between the files' clocks.
-        off = time_offset_from_jump(up, torch.from_numpy(hip), fps, kp.fps, max_offset_s=2.0)
-        offset = off + float(kp.timestamps[0]) - float(j.times[0])
+        ok = kp.kp2d[:, HIPS, 2].min(1) > 0.3
+        if ok.sum() < 10:
+            raise InputError(jump_keypoints, "the hips are seen in fewer than 10 frames of the jump video")
+        # The hip's image height on a regular grid at the video rate, on the IMU take's
+        # timeline (its first reading = 0) using the frames' own timestamps: webcam frames come
+        # unevenly, and the two takes rarely start together.
+        grid = float(j.times[0]) + np.arange(int((kp.timestamps[-1] - j.times[0]) * kp.fps) + 1) / kp.fps
+        if len(grid) < 10:
+            raise InputError(jump_keypoints, "the jump video ends before the IMU take starts (clocks?)")
+        hip_grid = np.interp(grid, kp.timestamps[ok], hip[ok], left=np.nan, right=np.nan)
+        near = np.abs(grid[:, None] - kp.timestamps[ok][None, :]).min(1) <= 1.5 / kp.fps
+        hip_grid = np.where(near, hip_grid, np.nan)
+        offset = time_offset_from_jump(up, torch.from_numpy(hip_grid), fps, kp.fps, max_offset_s=2.0)
     return ImuCalibration(
         R_WI=calib.R_WI,
         R_SB=calib.R_SB,
@@ -144,11 +154,13 @@ def keypoints_on_grid(
 
 
 def recording_from_raw(
-    raw_csv: str | Path, calibration: str | Path, keypoints: str | Path | None = None, fps: float = 60.0
+    raw_csv: str | Path, calibration: str | Path, keypoints: str | Path | None = None, fps: float = 60.0,
+    quat_order: str = "wxyz",
 ) -> Recording:
-    """A Recording from a raw IMU take, its calibration and (optionally) the video's keypoints."""
-    calib, extra = load_calibration(calibration)
-    raw = read_imu_csv(raw_csv, fps, extra.get("quat_order", "wxyz"))
+    """A Recording from a raw IMU take (quaternions in ``quat_order``; ``record-imu`` writes
+    w first), its calibration and (optionally) the video's keypoints on the same clock."""
+    calib, _ = load_calibration(calibration)
+    raw = read_imu_csv(raw_csv, fps, quat_order)
     ori, acc = apply_calibration(torch.from_numpy(raw.quat_wxyz), torch.from_numpy(raw.acc), calib)
     n = len(raw.times)
     valid = raw.valid & np.isfinite(ori.numpy()).reshape(n, 6, -1).all(-1)
@@ -163,6 +175,11 @@ def recording_from_raw(
         track = KeypointTrack.load(keypoints)
         offset = calib.time_offset_s or 0.0
         kp2d = keypoints_on_grid(track, raw.times + offset)
+        if not (kp2d[..., 2] > 0).any():
+            raise InputError(keypoints, f"no video frame overlaps the IMU take in time (video "
+                             f"{track.timestamps[0]:.3f}-{track.timestamps[-1]:.3f} s, IMU + offset "
+                             f"{raw.times[0] + offset:.3f}-{raw.times[-1] + offset:.3f} s): record both "
+                             "with diffcap record-imu / detect --camera (one clock)")
         K, size, cam_R = track.K, np.array(track.image_size), calib.R_CW.numpy()
         meta.update(camera="calibrated", keypoints=str(keypoints), time_offset_s=offset)
     rec = Recording(
@@ -177,4 +194,6 @@ def recording_from_raw(
         fps=fps,
         meta=meta,
     )
-    return rec.validate(raw_csv)
+    rec.validate(raw_csv)
+    check_free_acceleration(rec.imu_acc, rec.imu_valid, str(raw_csv))
+    return rec

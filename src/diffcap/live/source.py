@@ -123,22 +123,35 @@ async def record_imu(
     return stats
 
 
-def _camera_thread(video, K, loop, queue: asyncio.Queue, stop: threading.Event, stats: BridgeStats) -> None:
-    from diffcap.live.detect import PoseDetector, frames, open_video
+def _camera_thread(
+    cap, loop, queue: asyncio.Queue, stop: threading.Event, stats: BridgeStats, pace: bool
+) -> None:
+    """Detect keypoints on every frame of an opened cv2 capture; ``pace``: a video file is
+    played at its own rate (a camera delivers frames in real time by itself)."""
+    from diffcap.live.detect import PoseDetector, frames
 
-    cap = open_video(video)
+    def put(item) -> None:
+        if not loop.is_closed():
+            loop.call_soon_threadsafe(_put_latest, queue, item)
+
+    t0 = None
     try:
         with PoseDetector() as det:
-            for _, rgb in frames(cap):
+            for t_file, rgb in frames(cap):
                 if stop.is_set():
                     return
+                if pace:
+                    t0 = time.monotonic() - t_file if t0 is None else t0
+                    time.sleep(max(0.0, t0 + t_file - time.monotonic()))
                 t = time.time()
                 kp = det(rgb)
                 stats.frames += 1
-                loop.call_soon_threadsafe(_put_latest, queue, (t, kp))
+                put((t, kp))
+    except Exception as e:  # a camera unplugged mid-stream: the bridge goes on IMU-only
+        log.warning("camera stopped: %s", e)
     finally:
         cap.release()
-        loop.call_soon_threadsafe(_put_latest, queue, None)
+        put(None)
 
 
 def _put_latest(queue: asyncio.Queue, item) -> None:
@@ -155,84 +168,99 @@ async def run_source(
     quat_order: str = "wxyz",
     video: str | int | None = None,
     K: np.ndarray | None = None,
-    image_size: tuple[int, int] = (640, 480),
     seconds: float | None = None,
     imu_host: str = "127.0.0.1",
     name: str = "live",
+    stats: BridgeStats | None = None,
 ) -> BridgeStats:
-    """Bridge UDP IMU readings (and a camera) to the server until ``seconds`` pass or Ctrl-C."""
-    from diffcap.live.detect import default_intrinsics
+    """Bridge UDP IMU readings (and a camera or video) to the server until ``seconds`` pass,
+    the video ends, or the task is cancelled (Ctrl-C). ``stats`` (optional) is filled in
+    place, so a caller still has the counts after an interruption."""
+    from diffcap.live.detect import default_intrinsics, open_video
 
     use_camera = video is not None
     if use_camera and calib.R_CW is None:
         raise ValueError("a camera needs the IMU-camera rotation: calibrate with --camera-align")
-    K = default_intrinsics(*image_size) if K is None else K
-    stats = BridgeStats()
-    reader, writer = await asyncio.open_connection(*server, limit=2 * MAX_LINE)
-    cam_R = calib.R_CW.numpy() if calib.R_CW is not None else np.eye(3)
-    writer.write(
-        encode(
-            hello_msg(
-                "source",
-                subscribe=True,
-                joints=False,
-                use_camera=use_camera,
-                fps=FPS,
-                K=np.asarray(K, np.float64).tolist(),
-                image_size=list(image_size),
-                cam_R=np.asarray(cam_R, np.float64).tolist(),
-                name=name,
-            )
-        )
-    )
-    offset = calib.time_offset_s or 0.0
+    stats = stats if stats is not None else BridgeStats()
+    cap, size = None, (640, 480)
+    if use_camera:
+        import cv2
 
-    def forward(now: float, r: RawReading) -> None:
-        bone, acc = calibrated_reading(r, calib)
-        if not (np.isfinite(bone).all() and np.isfinite(acc).all()):
-            stats.rejected["not finite after calibration"] += 1
-            return
+        cap = open_video(video)  # InputError now, before anything is connected
+        size = (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
+    K = default_intrinsics(*size) if K is None else K
+    loop = asyncio.get_running_loop()
+    stop = threading.Event()
+    transport = writer = back = None
+    try:
+        reader, writer = await asyncio.open_connection(*server, limit=2 * MAX_LINE)
+        cam_R = calib.R_CW.numpy() if calib.R_CW is not None else np.eye(3)
         writer.write(
             encode(
-                {
-                    "type": "imu",
-                    "timestamp": now,
-                    "sensor": r.sensor,
-                    "ori": bone.tolist(),
-                    "acc": acc.tolist(),
-                    "valid": True,
-                }
+                hello_msg(
+                    "source",
+                    subscribe=True,
+                    joints=False,
+                    use_camera=use_camera,
+                    fps=FPS,
+                    K=np.asarray(K, np.float64).tolist(),
+                    image_size=list(size),
+                    cam_R=np.asarray(cam_R, np.float64).tolist(),
+                    name=name,
+                )
             )
         )
+        offset = calib.time_offset_s or 0.0
 
-    async def replies() -> None:
-        while line := await reader.readline():
-            if b'"type": "pose"' in line or b'"type":"pose"' in line:
-                stats.poses += 1
-            elif b'"error"' in line:
-                log.warning("server: %s", line.decode(errors="replace").strip()[:200])
+        def forward(now: float, r: RawReading) -> None:
+            bone, acc = calibrated_reading(r, calib)
+            if not (np.isfinite(bone).all() and np.isfinite(acc).all()):
+                stats.rejected["not finite after calibration"] += 1
+                return
+            writer.write(
+                encode(
+                    {
+                        "type": "imu",
+                        "timestamp": now,
+                        "sensor": r.sensor,
+                        "ori": bone.tolist(),
+                        "acc": acc.tolist(),
+                        "valid": True,
+                    }
+                )
+            )
 
-    loop = asyncio.get_running_loop()
-    transport, _ = await loop.create_datagram_endpoint(
-        lambda: _UdpLines(forward, stats, quat_order), local_addr=(imu_host, imu_port)
-    )
-    stop = threading.Event()
-    queue: asyncio.Queue = asyncio.Queue(maxsize=4)
-    if use_camera:
-        threading.Thread(
-            target=_camera_thread, args=(video, K, loop, queue, stop, stats), daemon=True
-        ).start()
-    back = asyncio.create_task(replies())
-    t_end = None if seconds is None else time.monotonic() + seconds
-    try:
+        async def replies() -> None:
+            try:
+                while line := await reader.readline():
+                    if b'"type": "pose"' in line or b'"type":"pose"' in line:
+                        stats.poses += 1
+                    elif b'"error"' in line:
+                        log.warning("server: %s", line.decode(errors="replace").strip()[:200])
+            except (ValueError, ConnectionError) as e:  # an over-long line, a reset
+                log.warning("server connection: %s", e)
+
+        transport, _ = await loop.create_datagram_endpoint(
+            lambda: _UdpLines(forward, stats, quat_order), local_addr=(imu_host, imu_port)
+        )
+        queue: asyncio.Queue = asyncio.Queue(maxsize=4)
+        if cap is not None:
+            threading.Thread(
+                target=_camera_thread,
+                args=(cap, loop, queue, stop, stats, isinstance(video, str)),
+                daemon=True,
+            ).start()
+            cap = None  # the thread owns (and releases) it now
+        back = asyncio.create_task(replies())
+        t_end = None if seconds is None else time.monotonic() + seconds
         while t_end is None or time.monotonic() < t_end:
             if use_camera:
                 try:
                     item = await asyncio.wait_for(queue.get(), 0.05)
-                except TimeoutError:
+                except asyncio.TimeoutError:
                     item = ...
                 if item is None:
-                    break  # the video ended
+                    break  # the video ended (or the camera stopped)
                 if item is not ...:
                     t, kp = item
                     writer.write(encode(kp_msg(t - offset, kp)))
@@ -243,12 +271,17 @@ async def run_source(
                 break
     finally:
         stop.set()
-        transport.close()
-        writer.write(encode({"type": "bye"}))
-        try:
-            await writer.drain()
-            await asyncio.wait_for(back, 5.0)
-        except (TimeoutError, ConnectionError):
-            pass
-        writer.close()
+        if cap is not None:
+            cap.release()
+        if transport is not None:
+            transport.close()
+        if writer is not None:
+            try:
+                writer.write(encode({"type": "bye"}))
+                await writer.drain()
+                if back is not None:
+                    await asyncio.wait_for(back, 5.0)
+            except (asyncio.TimeoutError, ConnectionError, OSError):
+                pass
+            writer.close()
     return stats
