@@ -112,11 +112,11 @@ def _cmd_eval(a: argparse.Namespace) -> int:
         recs = iter_synthesized(a.data, a.format, a.condition, a.seed, imu_noise=a.imu_noise)
     else:
         raise InputError("eval", "give --inputs, or --data with --format (and --condition)")
-    import torch
+    from diffcap.inference.offline import bf16_networks
 
-    # bf16: the networks' matrix products in bfloat16 (the streaming engine's "bf16" path), to
+    # bf16: the denoisers' matrix products in bfloat16 (the streaming engine's "bf16" path), to
     # measure what the reduced precision costs in accuracy.
-    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=a.precision == "bf16"):
+    with bf16_networks(a.precision == "bf16"):
         res = evaluate(model, recs, a.method, stride=a.stride, seed=a.seed)
     res["precision"] = a.precision
     res["checkpoint"] = ckpt

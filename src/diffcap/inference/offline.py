@@ -13,6 +13,8 @@ results do not depend on how windows are batched.
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 from dataclasses import dataclass
 
 import numpy as np
@@ -56,8 +58,31 @@ def _windows(x: torch.Tensor, ends: list[int], window: int) -> torch.Tensor:
     return torch.stack([x[max(e, window) - window : max(e, window)] for e in ends])
 
 
+_BF16: contextvars.ContextVar[bool] = contextvars.ContextVar("diffcap_bf16_networks", default=False)
+
+
+@contextlib.contextmanager
+def bf16_networks(enabled: bool = True):
+    """Within this block the denoisers run under bfloat16 autocast (their matrix products in
+    bf16); everything around them (sampler arithmetic, kinematics, translation) stays fp32."""
+    token = _BF16.set(enabled)
+    try:
+        yield
+    finally:
+        _BF16.reset(token)
+
+
+def _autocast():
+    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=_BF16.get())
+
+
 def sample_jdm(model, sampler, imu_n, kp_n, use_camera: bool, noise: torch.Tensor) -> torch.Tensor:
     """Normalised JDM joints (B, window, 69) of normalised windows."""
+    with _autocast():
+        return _sample_jdm(model, sampler, imu_n, kp_n, use_camera, noise)
+
+
+def _sample_jdm(model, sampler, imu_n, kp_n, use_camera: bool, noise: torch.Tensor) -> torch.Tensor:
     keep = torch.full((imu_n.shape[0],), use_camera)
     emb = model.jdm.encode_keypoints(kp_n, keep).float()
     # .float(): under bf16 autocast the network's output is bf16; the sampler stays fp32.
@@ -67,7 +92,8 @@ def sample_jdm(model, sampler, imu_n, kp_n, use_camera: bool, noise: torch.Tenso
 
 def sample_pdm(model, sampler, imu_n, joints_n, noise: torch.Tensor) -> torch.Tensor:
     """Root-frame global rotations (B, window, 24, 3, 3) from normalised IMU and JDM joints."""
-    x = sampler.sample(lambda x_t, t: model.pdm(x_t, t, joints_n, imu_n).float(), noise.shape, x_T=noise)
+    with _autocast():
+        x = sampler.sample(lambda x_t, t: model.pdm(x_t, t, joints_n, imu_n).float(), noise.shape, x_T=noise)
     return sixd_to_matrix(model.denorm_rot6d(x))
 
 

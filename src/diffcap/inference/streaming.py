@@ -20,7 +20,7 @@ from diffcap.body.skeleton import Skeleton
 from diffcap.data.features import PELVIS_IMU, VIRTUAL_CAM_R, imu_features
 from diffcap.diffusion.ddim import DdimSampler
 from diffcap.geometry import sixd_to_matrix
-from diffcap.inference.offline import Capture, assemble, sample_jdm, sample_pdm, window_noise
+from diffcap.inference.offline import Capture, assemble, bf16_networks, sample_jdm, sample_pdm, window_noise
 from diffcap.inference.sliding import CrossFader
 from diffcap.inference.translation import RootTracker
 from diffcap.models.config import JOINT_DIM, ROT_DIM
@@ -144,7 +144,7 @@ class StreamingEngine:
             joints_n, rot6d = self.fast(imu_n, kp_n, keep, nz_j, nz_r)
             rot = sixd_to_matrix(rot6d)[0][:n]
         else:
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.cfg.path == "bf16"):
+            with bf16_networks(self.cfg.path == "bf16"):
                 joints_n = sample_jdm(m, self.sampler, imu_n, kp_n, self.cfg.use_camera, nz_j)
                 rot = sample_pdm(m, self.sampler, imu_n, joints_n, nz_r)[0][:n]
         joints = m.denorm_joints(joints_n)[0][:n]
