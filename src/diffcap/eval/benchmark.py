@@ -81,7 +81,8 @@ def find_checkpoints(root: str | Path | None, methods) -> tuple[dict, dict]:
         if hit is None and m == "diffcap":
             hit = shipped_checkpoint()
         if hit is None:
-            missing[m] = f"no checkpoint under {root}/{m}: train it with diffcap train-baselines"
+            where = f"under {root}/{m}" if root is not None else "(no --checkpoints folder given)"
+            missing[m] = f"no checkpoint {where}: train it with diffcap train-baselines"
         else:
             found[m] = hit
     if "diffcap-no-camera" in methods and "diffcap" in found:
