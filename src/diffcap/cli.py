@@ -116,6 +116,10 @@ def _cmd_eval(a: argparse.Namespace) -> int:
 
     # bf16: the denoisers' matrix products in bfloat16 (the streaming engine's "bf16" path), to
     # measure what the reduced precision costs in accuracy.
+    if a.precision == "int8":
+        from diffcap.models.quantize import to_int8
+
+        model = to_int8(model)  # int8 dynamic quantisation of every Linear layer
     with bf16_networks(a.precision == "bf16"):
         res = evaluate(model, recs, a.method, stride=a.stride, seed=a.seed)
     res["precision"] = a.precision
@@ -181,7 +185,7 @@ def _cmd_bench(a: argparse.Namespace) -> int:
 
     models = [a.preset] if a.preset else ["shipped", "paper"]
     strides = [a.stride] if a.stride else ([10, 30] if a.kind == "realtime" else [30])
-    paths = [a.path] if a.path else (["eager", "fast", "bf16"] if a.kind == "realtime" else ["eager"])
+    paths = [a.path] if a.path else (["eager", "fast", "int8"] if a.kind == "realtime" else ["eager"])
     specs = [BenchSpec(model=m, stride=s, steps=a.steps, path=p, seconds=a.seconds, threads=a.threads)
              for m in models for s in strides for p in paths]
     rows = run_isolated(a.kind, specs)
@@ -487,7 +491,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "ablation; the checkpoint must hold that method's model")
     s.add_argument("--stride", type=int, default=30, help="sliding-window step, frames")
     s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--precision", default="fp32", choices=("fp32", "bf16"), help="network arithmetic")
+    s.add_argument("--precision", default="fp32", choices=("fp32", "int8", "bf16"), help="network arithmetic")
     s.add_argument("--json", required=True, help="output JSON")
     s.set_defaults(fn=_cmd_eval)
 
@@ -517,7 +521,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="'shipped' or paper|small|tiny (random weights); default: shipped and paper")
     s.add_argument("--stride", type=int, default=None, help="frames between windows (default: 10 and 30)")
     s.add_argument("--steps", type=int, default=5, help="DDIM steps")
-    s.add_argument("--path", default=None, choices=("eager", "fast", "bf16"), help="default: all three")
+    s.add_argument("--path", default=None, choices=("eager", "fast", "int8", "bf16"),
+                   help="default: eager, fast and int8")
     s.add_argument("--seconds", type=float, default=20.0, help="length of the benchmark stream")
     s.add_argument("--threads", type=int, default=2, help="CPU threads")
     s.add_argument("--json", default=None, help="write the rows as a JSON list")

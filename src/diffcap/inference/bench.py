@@ -64,7 +64,7 @@ def measure_realtime(spec: BenchSpec) -> dict:
     cfg = StreamConfig(stride=spec.stride, path=spec.path, threads=spec.threads)
     eng = StreamingEngine(model, rec.K, cfg, sampler=sampler, cam_R=rec.cam_R)
     warm = StreamingEngine(model, rec.K, StreamConfig(stride=spec.stride), sampler=sampler, cam_R=rec.cam_R)
-    warm.fast = eng.fast
+    warm.fast, warm.net = eng.fast, eng.net  # warm the path being measured
     for t in range(model.config.window + spec.stride):  # warm-up: first windows allocate
         warm.push(rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t], rec.kp2d[t])
     per_window, per_frame = [], []

@@ -27,7 +27,7 @@ from diffcap.models.config import JOINT_DIM, ROT_DIM
 from diffcap.models.two_stage import TwoStageModel
 from diffcap.sensors.normalize import normalize_keypoints
 
-PATHS = ("eager", "fast", "bf16")
+PATHS = ("eager", "fast", "int8", "bf16")
 
 
 @dataclass
@@ -39,8 +39,9 @@ class StreamConfig:
     seed: int = 0
     path: str = "eager"
     """"eager" (PyTorch fp32, the reference), "fast" (the whole window as one ONNX Runtime
-    graph, fp32) or "bf16" (eager under bfloat16 autocast: the matrix products in bf16, which
-    CPUs with AMX / AVX-512 BF16 run several times faster; accuracy: ``docs/realtime.md``)."""
+    graph, fp32), "int8" (eager with int8 dynamic quantisation of every Linear layer,
+    :mod:`diffcap.models.quantize`) or "bf16" (eager under bfloat16 autocast); the accuracy of
+    the reduced-precision paths is measured in ``docs/realtime.md``."""
     threads: int = 0
     """ONNX Runtime intra-op threads for the fast path (0: its default)."""
 
@@ -76,6 +77,11 @@ class StreamingEngine:
         if self.cfg.path not in PATHS:
             raise ValueError(f"path must be one of {PATHS}, got {self.cfg.path!r}")
         self.fast = None
+        self.net = self.model
+        if self.cfg.path == "int8":
+            from diffcap.models.quantize import to_int8
+
+            self.net = to_int8(self.model)
         if self.cfg.path == "fast":
             from diffcap.inference.fast import OnnxWindowSampler
 
@@ -145,8 +151,8 @@ class StreamingEngine:
             rot = sixd_to_matrix(rot6d)[0][:n]
         else:
             with bf16_networks(self.cfg.path == "bf16"):
-                joints_n = sample_jdm(m, self.sampler, imu_n, kp_n, self.cfg.use_camera, nz_j)
-                rot = sample_pdm(m, self.sampler, imu_n, joints_n, nz_r)[0][:n]
+                joints_n = sample_jdm(self.net, self.sampler, imu_n, kp_n, self.cfg.use_camera, nz_j)
+                rot = sample_pdm(self.net, self.sampler, imu_n, joints_n, nz_r)[0][:n]
         joints = m.denorm_joints(joints_n)[0][:n]
         self.windows_run += 1
         self.last_end = self.count
