@@ -643,7 +643,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--checkpoint", default=None, help="checkpoint folder (default: the shipped model)")
     s.add_argument("--stride", type=int, default=10,
                    help="frames between model runs; latency 2*stride-1 frames (0.32 s at 10)")
-    s.add_argument("--path", default="eager", choices=("eager", "fast"), help="PyTorch or ONNX Runtime")
+    s.add_argument("--path", default="eager", choices=("eager", "fast", "int8", "bf16"),
+                   help="PyTorch fp32, ONNX Runtime, int8 or bf16 (docs/realtime.md)")
     s.add_argument("--seed", type=int, default=0, help="seed of the DDIM noise")
     s.add_argument("--threads", type=int, default=0, help="CPU threads (0: torch default)")
     s.set_defaults(fn=_cmd_serve)

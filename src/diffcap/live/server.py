@@ -29,7 +29,7 @@ from itertools import count
 import numpy as np
 import torch
 
-from diffcap.inference.streaming import StreamConfig, StreamingEngine
+from diffcap.inference.streaming import PATHS, StreamConfig, StreamingEngine
 from diffcap.live.align import AlignConfig, Frame, FrameAligner
 from diffcap.live.protocol import (
     FPS,
@@ -67,7 +67,8 @@ class ServerConfig:
     stride: int = 10
     """Frames between two model runs: latency 2·stride − 1 frames (19 = 0.32 s at stride 10)."""
     path: str = "eager"
-    """Model path of the streaming engine: "eager" (PyTorch) or "fast" (ONNX Runtime)."""
+    """Model path of the streaming engine: "eager" (PyTorch fp32), "fast" (ONNX Runtime) or
+    "int8" (PyTorch, int8 Linear layers); see ``docs/realtime.md``."""
     seed: int = 0
     """Seed of the per-window DDIM noise (the same as offline capture's)."""
     subscriber_queue: int = 512
@@ -225,8 +226,8 @@ class LiveServer:
         check_host(self.cfg.host, self.cfg.allow_remote)
         if not 1 <= self.cfg.stride <= model.config.window // 2:  # found now, not at a source's hello
             raise ValueError(f"stride must be in [1, {model.config.window // 2}], got {self.cfg.stride}")
-        if self.cfg.path not in ("eager", "fast"):
-            raise ValueError(f"path must be 'eager' or 'fast', got {self.cfg.path!r}")
+        if self.cfg.path not in PATHS:
+            raise ValueError(f"path must be one of {PATHS}, got {self.cfg.path!r}")
         if self.cfg.path == "fast" and importlib.util.find_spec("onnxruntime") is None:
             raise ValueError("path 'fast' needs onnxruntime (pip install 'diffcap[fast]')")
         self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="diffcap-model")
