@@ -58,7 +58,8 @@ def _cmd_preprocess(a: argparse.Namespace) -> int:
 
     s = preprocess(PreprocessConfig(data=a.data, format=a.format, out=a.out, variants=a.variants,
                                     seed=a.seed, workers=a.workers, imu_noise=not a.no_imu_noise,
-                                    smpl=a.smpl, joint_map=a.joint_map))
+                                    smpl=a.smpl, joint_map=a.joint_map,
+                                    twist_reference=a.twist_reference))
     print(json.dumps(s, indent=2))
     return 0 if s["errors"] < s["files"] else 1
 
@@ -109,7 +110,8 @@ def _cmd_eval(a: argparse.Namespace) -> int:
     if a.inputs:
         recs = iter_recordings(a.inputs)
     elif a.data and a.format:
-        recs = iter_synthesized(a.data, a.format, a.condition, a.seed, imu_noise=a.imu_noise)
+        recs = iter_synthesized(a.data, a.format, a.condition, a.seed, imu_noise=a.imu_noise,
+                                twist_reference=a.twist_reference)
     else:
         raise InputError("eval", "give --inputs, or --data with --format (and --condition)")
     from diffcap.inference.offline import bf16_networks
@@ -454,6 +456,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-imu-noise", action="store_true", help="ideal IMUs (no noise model)")
     s.add_argument("--smpl", default=None, help="your SMPL model file (.npz/.pkl) for SMPL datasets")
     s.add_argument("--joint-map", default=None, help="JSON map SMPL joint -> BVH joint (see README)")
+    s.add_argument("--twist-reference", default=None, choices=("frame0", "rest"),
+                   help="BVH bone-twist rule (default frame0, as the shipped model; rest: per rig)")
     s.set_defaults(fn=_cmd_preprocess)
 
     s = sub.add_parser("train", help="train the JDM, then the PDM on the JDM's estimates",
@@ -486,6 +490,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--format", default=None, choices=FORMATS)
     s.add_argument("--condition", default="clean", type=_condition, help=CONDITION_HELP)
     s.add_argument("--imu-noise", action="store_true", help="with --data: apply the IMU noise model")
+    s.add_argument("--twist-reference", default=None, choices=("frame0", "rest"),
+                   help="BVH bone-twist rule (default frame0, as the shipped model; rest: per rig)")
     s.add_argument("--method", default="diffcap", choices=METHOD_NAMES,
                    help="diffcap, diffcap-no-camera (same model, camera dropped) or a baseline / "
                    "ablation; the checkpoint must hold that method's model")

@@ -108,3 +108,16 @@ def test_two_workers_write_the_same_shards(run1, sources, tmp_path):
         assert a.files == b.files
         for k in ("imu_0", "kp_1", "joints_root"):
             np.testing.assert_allclose(a[k], b[k], atol=1e-5, err_msg=k)
+
+
+def test_twist_reference_reaches_the_bvh_loader(tmp_path):
+    from diffcap.data.preprocess import load_sequences
+
+    src = tmp_path / "take.bvh"
+    write_bvh(make_bvh(frames=20, seed=3), src)
+    (_, a), = load_sequences(src, "bvh")
+    (_, b), = load_sequences(src, "bvh", twist_reference="rest")
+    assert a.meta["twist_reference"] == "frame0" and b.meta["twist_reference"] == "rest"
+    cfg = PreprocessConfig(data=str(src), format="bvh", out=str(tmp_path / "out"), workers=1,
+                           twist_reference="rest")
+    assert preprocess(cfg)["errors"] == 0

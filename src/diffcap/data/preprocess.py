@@ -49,6 +49,9 @@ class PreprocessConfig:
     """The user's SMPL model file (.npz or .pkl): mesh-vertex sensor sites for SMPL datasets."""
     joint_map: str | None = None
     """JSON joint map for a BVH skeleton that no built-in map fits."""
+    twist_reference: str | None = None
+    """BVH retargeting bone-twist rule: "frame0" (the default, what the shipped model was
+    trained with) or "rest" (per rig, clip-independent); see :func:`diffcap.io.bvh_motion.load_bvh`."""
 
 
 ARCHIVES = (".tar.xz", ".tar.gz", ".tgz", ".tar.bz2", ".tar", ".zip")
@@ -101,12 +104,13 @@ def load_joint_map(path: str | Path | None) -> str | None:
     return f"user:{path}"
 
 
-def load_sequences(path: Path, fmt: str, smpl=None, joint_map: str | None = None):
+def load_sequences(path: Path, fmt: str, smpl=None, joint_map: str | None = None,
+                   twist_reference: str | None = None):
     """Yield (output stem, MotionSequence) for each sequence in one source file."""
     if fmt == "bvh":
         from diffcap.io.bvh_motion import load_bvh
 
-        yield path.stem, load_bvh(path, joint_map=load_joint_map(joint_map))
+        yield path.stem, load_bvh(path, joint_map=load_joint_map(joint_map), twist_reference=twist_reference)
         return
     from diffcap.io.smpl_datasets import load_motion_files
 
@@ -127,7 +131,7 @@ def process_file(cfg: PreprocessConfig, path: Path) -> tuple[str, int, str | Non
     frames = 0
     try:
         smpl = smpl_model(cfg.smpl)
-        for stem, seq in load_sequences(path, cfg.format, smpl, cfg.joint_map):
+        for stem, seq in load_sequences(path, cfg.format, smpl, cfg.joint_map, cfg.twist_reference):
             dest = out / f"{stem}.npz"
             if dest.exists():
                 continue

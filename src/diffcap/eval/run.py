@@ -26,14 +26,15 @@ def iter_recordings(inputs: str | Path) -> Iterator[tuple[str, Recording]]:
 
 
 def iter_synthesized(
-    data: str, fmt: str, condition: str, seed: int = 0, imu_noise: bool = False
+    data: str, fmt: str, condition: str, seed: int = 0, imu_noise: bool = False,
+    twist_reference: str | None = None,
 ) -> Iterator[tuple[str, Recording]]:
     from diffcap.data.preprocess import list_sources, load_sequences
     from diffcap.data.synthesize import synthesize_recording
     from diffcap.sensors.imu import ImuNoiseModel
 
     for path in list_sources(data, fmt):
-        for stem, seq in load_sequences(path, fmt):
+        for stem, seq in load_sequences(path, fmt, twist_reference=twist_reference):
             # Each sequence its own camera and noise, as preprocessing does.
             noise = ImuNoiseModel() if imu_noise else None
             yield stem, synthesize_recording(seq, condition, seed=zlib.crc32(stem.encode()) ^ seed,
