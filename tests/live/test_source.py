@@ -98,3 +98,38 @@ def test_record_imu_writes_a_readable_raw_take(rec_path, tmp_path):
     q = matrix_to_quat(torch.from_numpy(rec.imu_ori[:frames]).double()).numpy()
     same = np.abs(np.abs((raw.quat_wxyz * q).sum(-1)) - 1) < 1e-5  # q and -q are one rotation
     assert same.all()
+
+
+def test_source_with_a_video_as_the_camera_sends_keypoints_too(model, rec_path, tmp_path):
+    """The camera side: MediaPipe on a video file (a real photo of a person), paced at its rate."""
+    import pytest
+
+    pytest.importorskip("mediapipe")
+    cv2 = pytest.importorskip("cv2")
+    import matplotlib.cbook as cbook
+    from PIL import Image
+
+    img = np.asarray(Image.open(cbook.get_sample_data("grace_hopper.jpg")).convert("RGB"))
+    video = tmp_path / "cam.avi"
+    vw = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 30, (img.shape[1], img.shape[0]))
+    for _ in range(45):
+        vw.write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    vw.release()
+    rec = Recording.load(rec_path)
+    calib = ImuCalibration(R_WI=torch.eye(3), R_SB=torch.eye(3).repeat(6, 1, 1), acc_bias=torch.zeros(6, 3),
+                           R_CW=torch.from_numpy(rec.cam_R).float())
+    port, frames = _free_udp_port(), 90
+    start = threading.Event()
+    with server_thread(model) as server:
+        threading.Thread(target=_send, args=(rec, port, frames, start, False), daemon=True).start()
+
+        async def run():
+            task = asyncio.create_task(run_source(("127.0.0.1", server.port), port, calib, video=str(video),
+                                                  seconds=frames / 60 + 1.0))
+            await asyncio.sleep(0.3)
+            start.set()
+            return await task
+
+        stats = asyncio.run(run())
+    assert stats.frames >= 30  # the video played at ~30 fps through the detector
+    assert stats.readings == 6 * frames and stats.poses > 0, stats.summary()
