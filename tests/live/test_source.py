@@ -112,7 +112,7 @@ def test_source_with_a_video_as_the_camera_sends_keypoints_too(model, rec_path, 
     img = np.asarray(Image.open(cbook.get_sample_data("grace_hopper.jpg")).convert("RGB"))
     video = tmp_path / "cam.avi"
     vw = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 30, (img.shape[1], img.shape[0]))
-    for _ in range(45):
+    for _ in range(120):  # 4 s: longer than the IMU stream, which ends the run here
         vw.write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
     vw.release()
     rec = Recording.load(rec_path)
