@@ -302,6 +302,7 @@ def _cmd_benchmark(a: argparse.Namespace) -> int:
 
 def _cmd_train_baselines(a: argparse.Namespace) -> int:
     from diffcap.models.baselines import BASELINE_METHODS
+    from diffcap.models.config import PRESETS
     from diffcap.train.baselines import train_method
     from diffcap.train.dataset import ShardDataset
 
@@ -313,7 +314,8 @@ def _cmd_train_baselines(a: argparse.Namespace) -> int:
     unknown = sorted(set(methods) - set(BASELINE_METHODS))
     if unknown:
         raise InputError("--methods", f"unknown {unknown}; choose from {list(BASELINE_METHODS)}")
-    data = ShardDataset(a.shards, exclude=a.exclude)  # loaded once, shared by every method
+    # Loaded once and shared by every method (the windows train_method would load itself).
+    data = ShardDataset(a.shards, window=PRESETS[a.preset].window, exclude=a.exclude)
     for m in methods:
         dest = Path(a.out) / m
         if (dest / "checkpoint" / "config.json").exists() and not a.overwrite:

@@ -22,7 +22,6 @@ Without a camera the trajectory starts at the origin, with one at the camera's e
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -54,29 +53,36 @@ class TranslationConfig:
 
 
 def camera_root(
-    rel_cam: Float[np.ndarray, "24 3"], uv: Float[np.ndarray, "12 2"], w: Float[np.ndarray, " 12"]
-) -> np.ndarray | None:
-    """Camera-frame root position t (3,) with ``rel_cam`` the joints relative to the root in
-    camera axes (metres) and ``uv`` the 12 limb keypoints on the Z = 1 plane: minimises
-    sum w (u (X_z + t_z) - (X_x + t_x))^2 + (same for v), linear in t. None if ill-posed or
-    behind the camera."""
-    X = rel_cam[_JOINT]
-    A = np.zeros((24, 3))
-    b = np.zeros(24)
-    A[0::2, 0], A[0::2, 2], b[0::2] = 1.0, -uv[:, 0], uv[:, 0] * X[:, 2] - X[:, 0]
-    A[1::2, 1], A[1::2, 2], b[1::2] = 1.0, -uv[:, 1], uv[:, 1] * X[:, 2] - X[:, 1]
-    sw = np.sqrt(np.repeat(w, 2))
-    t, *_ = np.linalg.lstsq(A * sw[:, None], b * sw, rcond=None)
-    if not np.all(np.isfinite(t)) or t[2] <= 0.3:
-        return None
+    rel_cam: Float[np.ndarray, "*frames 24 3"],
+    uv: Float[np.ndarray, "*frames 12 2"],
+    w: Float[np.ndarray, "*frames 12"],
+) -> np.ndarray:
+    """Camera-frame root positions t (..., 3) with ``rel_cam`` the joints relative to the root
+    in camera axes (metres) and ``uv`` the 12 limb keypoints on the Z = 1 plane: minimises
+    sum w (u (X_z + t_z) - (X_x + t_x))^2 + (same for v), linear in t (normal equations, one
+    3x3 system per frame). NaN where ill-posed or behind the camera."""
+    X = rel_cam[..., _JOINT, :]
+    u, v = uv[..., 0], uv[..., 1]
+    one, zero = np.ones_like(u), np.zeros_like(u)
+    A = np.concatenate([np.stack([one, zero, -u], -1), np.stack([zero, one, -v], -1)], -2)  # (..., 24, 3)
+    b = np.concatenate([u * X[..., 2] - X[..., 0], v * X[..., 2] - X[..., 1]], -1)  # (..., 24)
+    ww = np.concatenate([w, w], -1)[..., None]
+    M = np.swapaxes(A * ww, -1, -2) @ A
+    rhs = (np.swapaxes(A * ww, -1, -2) @ b[..., None])[..., 0]
+    ok = np.abs(np.linalg.det(M)) > 1e-12
+    t = np.full(rhs.shape, np.nan)
+    t[ok] = np.linalg.solve(M[ok], rhs[ok][..., None])[..., 0]
+    t[~(np.isfinite(t).all(-1) & (t[..., 2] > 0.3))] = np.nan
     return t
 
 
 class RootTracker:
-    """Causal root translation (world, metres) from one captured frame at a time."""
+    """Causal root translation (world, metres), frame by frame in order; the per-frame
+    quantities (feet, contact weights, camera estimates) of a chunk are computed at once."""
 
-    def __init__(self, K=None, cam_R=None, cam_t=None, use_camera: bool = True,
-                 config: TranslationConfig | None = None):
+    def __init__(
+        self, K=None, cam_R=None, cam_t=None, use_camera: bool = True, config: TranslationConfig | None = None
+    ):
         self.cfg = config or TranslationConfig()
         self.use_camera = use_camera and K is not None and cam_R is not None
         if self.use_camera:
@@ -87,43 +93,60 @@ class RootTracker:
         self.xz: np.ndarray | None = None
         self.camera_frames = 0
 
-    def _camera_estimate(self, rel: np.ndarray, kp2d: np.ndarray) -> np.ndarray | None:
-        kp = kp2d[_LM]
-        conf = np.clip(np.nan_to_num(kp[:, 2]), 0.0, 1.0)
+    def _camera_estimates(self, rel: np.ndarray, kp2d: np.ndarray) -> np.ndarray:
+        """(N, 3) world root positions from the camera, NaN where the keypoints are not
+        confident enough (``conf_threshold``, ``min_points``) or the solve is ill-posed."""
+        kp = kp2d[:, _LM]
+        conf = np.clip(np.nan_to_num(kp[..., 2]), 0.0, 1.0)
         ok = conf >= 0.5
-        if conf.mean() < self.cfg.conf_threshold or ok.sum() < self.cfg.min_points:
-            return None
-        uv1 = np.concatenate([np.nan_to_num(kp[:, :2]), np.ones((len(kp), 1))], 1) @ self.K_inv.T
-        t = camera_root(rel @ self.cam_R.T, uv1[:, :2] / uv1[:, 2:], np.where(ok, conf, 0.0))
-        if t is None:
-            return None
-        return self.cam_R.T @ (t - self.cam_t)
+        uv1 = np.concatenate([np.nan_to_num(kp[..., :2]), np.ones(kp.shape[:2] + (1,))], -1) @ self.K_inv.T
+        t = camera_root(rel @ self.cam_R.T, uv1[..., :2] / uv1[..., 2:], np.where(ok, conf, 0.0))
+        t[(conf.mean(-1) < self.cfg.conf_threshold) | (ok.sum(-1) < self.cfg.min_points)] = np.nan
+        return (t - self.cam_t) @ self.cam_R  # cam_R^T (t - cam_t), row vectors
 
-    def step(self, joints_rel: Float[np.ndarray, "24 3"], kp2d: Float[np.ndarray, "33 3"] | None = None
-             ) -> np.ndarray:
-        rel = np.asarray(joints_rel, np.float64)
-        cfg = self.cfg
-        h_l, h_r = rel[list(LEFT_FOOT), 1].min(), rel[list(RIGHT_FOOT), 1].min()
-        feet = np.stack([rel[list(LEFT_FOOT)].mean(0), rel[list(RIGHT_FOOT)].mean(0)])
-        cam = self._camera_estimate(rel, np.asarray(kp2d)) if self.use_camera and kp2d is not None else None
-        if self.xz is None:
-            self.xz = np.zeros(2) if cam is None else cam[[0, 2]].copy()
-        elif self.prev_feet is not None:
-            x = float(np.clip((h_r - h_l) / cfg.sharpness_m, -60.0, 60.0))
-            w_left = 1.0 / (1.0 + math.exp(-x))
-            move = w_left * (self.prev_feet[0] - feet[0]) + (1.0 - w_left) * (self.prev_feet[1] - feet[1])
-            self.xz = self.xz + move[[0, 2]]
-        if cam is not None:
-            self.camera_frames += 1
-            gap = cam[[0, 2]] - self.xz
-            self.xz = cam[[0, 2]].copy() if np.linalg.norm(gap) > cfg.reset_m else self.xz + cfg.pull * gap
-        self.prev_feet = feet
-        y = cfg.sole_m - min(h_l, h_r)
-        return np.array([self.xz[0], y, self.xz[1]])
+    def _camera_estimate(self, rel: np.ndarray, kp2d: np.ndarray) -> np.ndarray | None:
+        """One frame of :meth:`_camera_estimates` (None instead of NaN)."""
+        c = self._camera_estimates(np.asarray(rel, np.float64)[None], np.asarray(kp2d)[None])[0]
+        return None if np.isnan(c).any() else c
+
+    def step(
+        self, joints_rel: Float[np.ndarray, "24 3"], kp2d: Float[np.ndarray, "33 3"] | None = None
+    ) -> np.ndarray:
+        """One frame -> (3,) world root position."""
+        kp = None if kp2d is None else np.asarray(kp2d)[None]
+        return self.run(torch.as_tensor(np.asarray(joints_rel))[None], kp)[0].double().numpy()
 
     def run(self, joints_rel: Float[torch.Tensor, "frames 24 3"], kp2d=None) -> torch.Tensor:
         """Many frames in order -> (N, 3) world root positions (continues the tracker's state)."""
         rel = joints_rel.detach().double().numpy()
-        kp = None if kp2d is None else np.asarray(kp2d)
-        out = [self.step(rel[t], None if kp is None else kp[t]) for t in range(len(rel))]
-        return torch.from_numpy(np.stack(out)).float() if out else torch.zeros(0, 3)
+        n, cfg = len(rel), self.cfg
+        if n == 0:
+            return torch.zeros(0, 3)
+        h_l, h_r = rel[:, list(LEFT_FOOT), 1].min(-1), rel[:, list(RIGHT_FOOT), 1].min(-1)
+        feet = np.stack([rel[:, list(LEFT_FOOT)].mean(1), rel[:, list(RIGHT_FOOT)].mean(1)], 1)  # (N, 2, 3)
+        w_left = 1.0 / (1.0 + np.exp(-np.clip((h_r - h_l) / cfg.sharpness_m, -60.0, 60.0)))
+        cam = (
+            self._camera_estimates(rel, np.asarray(kp2d))
+            if self.use_camera and kp2d is not None
+            else np.full((n, 3), np.nan)
+        )
+        has_cam = ~np.isnan(cam).any(-1)
+        out = np.empty((n, 3))
+        out[:, 1] = cfg.sole_m - np.minimum(h_l, h_r)
+        for t in range(n):  # only the recursion is sequential
+            if self.xz is None:
+                self.xz = cam[t, [0, 2]].copy() if has_cam[t] else np.zeros(2)
+            elif self.prev_feet is not None:
+                move = w_left[t] * (self.prev_feet[0] - feet[t, 0]) + (1.0 - w_left[t]) * (
+                    self.prev_feet[1] - feet[t, 1]
+                )
+                self.xz = self.xz + move[[0, 2]]
+            if has_cam[t]:
+                self.camera_frames += 1
+                gap = cam[t, [0, 2]] - self.xz
+                self.xz = (
+                    cam[t, [0, 2]].copy() if np.linalg.norm(gap) > cfg.reset_m else self.xz + cfg.pull * gap
+                )
+            self.prev_feet = feet[t]
+            out[t, 0], out[t, 2] = self.xz
+        return torch.from_numpy(out).float()
