@@ -9,6 +9,7 @@ camera axes (``--camera-align``) and a jump in view (``--jump`` with its keypoin
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -106,14 +107,7 @@ def calibrate(
         near = np.abs(grid[:, None] - kp.timestamps[ok][None, :]).min(1) <= 1.5 / kp.fps
         hip_grid = np.where(near, hip_grid, np.nan)
         offset = time_offset_from_jump(up, torch.from_numpy(hip_grid), fps, kp.fps, max_offset_s=2.0)
-    return ImuCalibration(
-        R_WI=calib.R_WI,
-        R_SB=calib.R_SB,
-        acc_bias=calib.acc_bias,
-        acc_format=fmt,
-        R_CW=R_CW,
-        time_offset_s=offset,
-    )
+    return dataclasses.replace(calib, R_CW=R_CW, time_offset_s=offset)
 
 
 def save_calibration(calib: ImuCalibration, path: str | Path, **extra) -> Path:
