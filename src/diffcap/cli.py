@@ -123,7 +123,7 @@ def _cmd_eval(a: argparse.Namespace) -> int:
 
         model = to_int8(model)  # int8 dynamic quantisation of every Linear layer
     with bf16_networks(a.precision == "bf16"):
-        res = evaluate(model, recs, a.method, stride=a.stride, seed=a.seed)
+        res = evaluate(model, recs, a.method, stride=a.stride, seed=a.seed, translation=a.translation)
     res["precision"] = a.precision
     res["checkpoint"] = ckpt
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)
@@ -328,6 +328,35 @@ def _cmd_train_baselines(a: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_train_translation(a: argparse.Namespace) -> int:
+    from diffcap.data.preprocess import list_sources, load_sequences
+    from diffcap.train.translation import TranslationTrainConfig, shard_sources, train_translation
+
+    if a.shards:
+        sources = [Path(s) for s in shard_sources(a.shards, a.exclude)]
+        fmt = a.format or "bvh"
+    elif a.data and a.format:
+        sources, fmt = list_sources(a.data, a.format), a.format
+    else:
+        raise InputError("train-translation", "give --shards (their source motions), or --data with --format")
+    if a.limit:
+        sources = sources[: a.limit]
+    print(f"train-translation: {len(sources)} source files -> {a.out}", flush=True)
+
+    def sequences():
+        for path in sources:
+            if not path.exists():
+                raise InputError(path, "source motion of a shard is missing")
+            yield from load_sequences(path, fmt, twist_reference=a.twist_reference)
+
+    cfg = TranslationTrainConfig(out=a.out, steps=a.steps, batch=a.batch, window=a.window, lr=a.lr,
+                                 seed=a.seed, hidden=a.hidden, layers=a.layers, threads=a.threads or None)
+    res = train_translation(cfg, sequences())
+    print(f"{res['clips']} clips, {res['frames']} frames, loss {res['first_loss']:.3f} -> "
+          f"{res['last_loss']:.3f} in {res['seconds']:.0f} s -> {a.out}")
+    return 0
+
+
 def _cmd_detect(a: argparse.Namespace) -> int:
     from diffcap.live.detect import detect_video, parse_intrinsics
 
@@ -500,6 +529,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--stride", type=int, default=30, help="sliding-window step, frames")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--precision", default="fp32", choices=("fp32", "int8", "bf16"), help="network arithmetic")
+    s.add_argument("--translation", default="learned", choices=("learned", "heuristic"),
+                   help="root motion between camera fixes: the shipped contact/velocity network, or "
+                   "the lower foot standing (no network)")
     s.add_argument("--json", required=True, help="output JSON")
     s.set_defaults(fn=_cmd_eval)
 
@@ -587,6 +619,26 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--threads", type=int, default=0)
     s.add_argument("--overwrite", action="store_true")
     s.set_defaults(fn=_cmd_train_baselines)
+
+    s = sub.add_parser("train-translation",
+                       help="train the foot-contact / root-velocity network of the root translation",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    s.add_argument("--shards", default=None, help="train on the source motions of these shards")
+    s.add_argument("--data", default=None, help="or: a dataset folder (with --format)")
+    s.add_argument("--format", default=None, choices=FORMATS)
+    s.add_argument("--exclude", default=None, help="regex of shard names to hold out (with --shards)")
+    s.add_argument("--twist-reference", default=None, choices=("frame0", "rest"), help="BVH bone-twist rule")
+    s.add_argument("--out", required=True, help="checkpoint folder to write")
+    s.add_argument("--steps", type=int, default=4000)
+    s.add_argument("--batch", type=int, default=32)
+    s.add_argument("--window", type=int, default=180, help="training window, frames (60 fps)")
+    s.add_argument("--lr", type=float, default=1e-3)
+    s.add_argument("--hidden", type=int, default=128)
+    s.add_argument("--layers", type=int, default=2)
+    s.add_argument("--limit", type=int, default=0, help="use only the first N source files (0: all)")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--threads", type=int, default=0, help="CPU threads (0: torch default)")
+    s.set_defaults(fn=_cmd_train_translation)
 
     s = sub.add_parser("detect", help="MediaPipe Pose keypoints of a video or webcam -> .npz",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)

@@ -5,27 +5,12 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from planted import planted_walk as _walk
 
 from diffcap.body.skeleton import forward_kinematics
 from diffcap.data.procedural import procedural_walk
 from diffcap.data.synthesize import synthesize_recording
 from diffcap.inference.translation import RootTracker, TranslationConfig, camera_root
-
-
-def _walk(seconds: float = 6.0):
-    """The procedural walk's pose with a root path that keeps the lower foot planted (hard
-    contact): the generator itself slides its feet, so its own root path cannot be followed
-    by foot contact. Returns (sequence, world joints on that path, joints relative to the root)."""
-    seq = procedural_walk(seconds=seconds, seed=4)
-    _, joints = seq.fk()
-    rel = joints - joints[:, :1]  # world orientation, pelvis at the origin
-    low = rel[:, [7, 10], 1].min(-1).values < rel[:, [8, 11], 1].min(-1).values
-    foot = torch.where(low[:, None], rel[:, [7, 10]].mean(1), rel[:, [8, 11]].mean(1))
-    prev = torch.where(low[1:, None], rel[:-1, [7, 10]].mean(1), rel[:-1, [8, 11]].mean(1))
-    step = torch.cat([torch.zeros(1, 3), prev - foot[1:]])
-    step[:, 1] = 0
-    root = step.cumsum(0)
-    return seq, rel + root[:, None], rel
 
 
 def test_foot_contact_follows_a_planted_walk_without_camera():
@@ -87,3 +72,27 @@ def test_stream_and_offline_translation_agree_when_the_camera_is_not_used():
     tr = RootTracker(use_camera=False)
     b = torch.cat([tr.run(rel[:50]), tr.run(rel[50:77]), tr.run(rel[77:])])
     assert torch.allclose(a, b)
+
+
+def test_first_camera_fix_after_a_blind_start_anchors_without_a_jump():
+    seq = procedural_walk(seconds=4.0, seed=4)
+    rec = synthesize_recording(seq, "clean", seed=3)
+    gt = torch.from_numpy(rec.gt_trans).float()
+    _, gt_joints = forward_kinematics(torch.from_numpy(rec.gt_local_rot).float(),
+                                      torch.from_numpy(rec.rest_offsets).float(), gt)
+    gt_rel = gt_joints - gt_joints[:, :1]
+    kp = rec.kp2d.copy()
+    kp[:40] = 0.0  # the camera misses the first 40 frames
+    trans = RootTracker(rec.K, rec.cam_R, rec.cam_t, use_camera=True).run(gt_rel, kp)
+    steps = (trans[1:, [0, 2]] - trans[:-1, [0, 2]]).norm(dim=-1)
+    assert float(steps.max()) < 0.1  # metres per frame: no jump at frame 40
+    # Relative to its start the track follows the truth (first frame aligned) better than foot
+    # contact alone (this walk's feet slide, so contact alone drifts).
+    def err(tr):
+        return ((tr - tr[:1]) - (gt - gt[:1]))[:, [0, 2]].norm(dim=-1).mean()
+
+    blind = RootTracker(use_camera=False).run(gt_rel)
+    assert float(err(trans)) < 0.7 * float(err(blind))
+    # With the camera seeing the first frame the track is in the camera's world (absolute).
+    absolute = RootTracker(rec.K, rec.cam_R, rec.cam_t, use_camera=True).run(gt_rel, rec.kp2d)
+    assert float((absolute[0, [0, 2]] - gt[0, [0, 2]]).norm()) < 0.05

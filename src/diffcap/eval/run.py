@@ -50,12 +50,14 @@ def evaluate(
     seed: int = 0,
     progress: bool = True,
     sampler=None,
+    translation: str = "learned",
 ) -> dict:
     per_seq = []
     for name, rec in tqdm(recordings, desc=f"eval {method}", disable=not progress, unit="seq"):
         if not rec.has_ground_truth or rec.rest_offsets is None:
             raise InputError(name, "evaluation needs ground truth (gt_local_rot, gt_trans, rest_offsets)")
-        cap = capture_method(method, model, rec, stride=stride, seed=seed, sampler=sampler)
+        cap = capture_method(method, model, rec, stride=stride, seed=seed, sampler=sampler,
+                             translation=translation)
         offsets = torch.from_numpy(rec.rest_offsets).float()
         m = pose_metrics(cap.local_rot, torch.from_numpy(rec.gt_local_rot).float(), offsets,
                          rec.fps, pred_joints_root=cap.jdm_joints)
@@ -68,7 +70,7 @@ def evaluate(
     if not per_seq:
         raise InputError("eval", "nothing to evaluate")
     frames = sum(s["frames"] for s in per_seq)
-    out: dict = {"method": method, "sequences": len(per_seq), "frames": frames}
+    out: dict = {"method": method, "sequences": len(per_seq), "frames": frames, "translation": translation}
     for k in ("mpjpe_mm", "pa_mpjpe_mm", "jdm_mpjpe_mm", "jitter", "gt_jitter", "root_err_m",
               "foot_skate_mm", "gt_foot_skate_mm"):
         out[k] = sum(s[k] * s["frames"] for s in per_seq) / frames

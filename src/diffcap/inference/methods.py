@@ -36,6 +36,7 @@ from diffcap.inference.offline import (
     Capture,
     _windows,
     assemble,
+    recording_tracker_imu,
     root_tracker,
     run_model,
     sample_pdm,
@@ -235,6 +236,7 @@ def capture_method(
     seed: int = 0,
     sampler: DdimSampler | None = None,
     batch_windows: int = 64,
+    translation: str = "learned",
 ) -> Capture:
     """Capture ``rec`` with any method of :data:`METHOD_NAMES`; the root translation uses the
     camera for the methods that see it (:func:`~diffcap.inference.offline.root_tracker`)."""
@@ -248,4 +250,5 @@ def capture_method(
         method, models, f, stride, seed, sampler=sampler, batch_windows=batch_windows, offsets=offsets
     )
     return assemble(joints_root, glob_root, f.root_ori, offsets, rec.fps,
-                    tracker=root_tracker(rec, method not in CAMERA_FREE), kp2d=rec.kp2d)
+                    tracker=root_tracker(rec, method not in CAMERA_FREE, translation), kp2d=rec.kp2d,
+                    imu=recording_tracker_imu(rec, f.root_ori))

@@ -26,7 +26,7 @@ from diffcap.data.recording import Recording
 from diffcap.diffusion.ddim import DdimSampler
 from diffcap.geometry import sixd_to_matrix
 from diffcap.inference.sliding import cross_fade, window_ends
-from diffcap.inference.translation import RootTracker
+from diffcap.inference.translation import RootTracker, load_translation, tracker_imu
 from diffcap.models.config import JOINT_DIM, ROT_DIM
 from diffcap.models.two_stage import TwoStageModel
 
@@ -138,24 +138,32 @@ def assemble(
     fps: float,
     tracker: RootTracker | None = None,
     kp2d: np.ndarray | None = None,
+    imu: tuple | None = None,
 ) -> Capture:
     """World pose from root-frame estimates; the root orientation is the pelvis IMU's and the
     root translation comes from ``tracker`` (:mod:`diffcap.inference.translation`, fed the
-    frames' raw ``kp2d`` in pixels), or stays at the origin without one."""
+    frames' raw ``kp2d`` in pixels and ``imu`` = (world ori, world acc, valid) with the pelvis
+    held, :func:`~diffcap.inference.translation.tracker_imu`), or stays at the origin without one."""
     local = global_to_local(glob_root)
     local[:, 0] = root_ori
     _, rel = forward_kinematics(local, offsets)  # world orientation, pelvis at the origin
-    trans = tracker.run(rel, kp2d) if tracker is not None else torch.zeros(len(local), 3)
+    trans = tracker.run(rel, kp2d, imu=imu) if tracker is not None else torch.zeros(len(local), 3)
     joints = rel + trans[:, None]
     jdm = torch.cat([torch.zeros(len(local), 1, 3), joints_root], 1)
     jdm = (root_ori[:, None] @ jdm[..., None])[..., 0]
     return Capture(local_rot=local, joints=joints, trans=trans, jdm_joints=jdm, fps=fps)
 
 
-def root_tracker(rec: Recording, use_camera: bool) -> RootTracker:
-    """The translation tracker of a Recording (its camera used only if the method uses it)."""
+def root_tracker(rec: Recording, use_camera: bool, translation: str = "learned") -> RootTracker:
+    """The translation tracker of a Recording (its camera used only if the method uses it;
+    ``translation`` one of :data:`~diffcap.inference.translation.TRANSLATION_MODES`)."""
     use = use_camera and has_camera(rec)
-    return RootTracker(rec.K, rec.cam_R, rec.cam_t, use_camera=use)
+    return RootTracker(rec.K, rec.cam_R, rec.cam_t, use_camera=use, net=load_translation(translation))
+
+
+def recording_tracker_imu(rec: Recording, root_ori: torch.Tensor) -> tuple:
+    """:func:`~diffcap.inference.translation.tracker_imu` of a Recording."""
+    return tracker_imu(rec.imu_ori, rec.imu_acc, rec.imu_valid, root_ori.numpy())
 
 
 def capture(
@@ -168,8 +176,10 @@ def capture(
     sampler: DdimSampler | None = None,
     seed: int = 0,
     batch_windows: int = 64,
+    translation: str = "learned",
 ) -> Capture:
-    """Capture ``rec`` with ``method`` ("diffcap", or "diffcap-no-camera": condition dropped)."""
+    """Capture ``rec`` with ``method`` ("diffcap", or "diffcap-no-camera": condition dropped);
+    ``translation`` picks how the root moves (:data:`~diffcap.inference.translation.TRANSLATION_MODES`)."""
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose from {METHODS}")
     # Without the camera its calibration is unknown too: the IMUs stay in a virtual camera frame.
@@ -179,4 +189,5 @@ def capture(
     offsets = (torch.from_numpy(rec.rest_offsets).float() if rec.rest_offsets is not None
                else Skeleton.smpl_neutral().offsets)
     return assemble(joints_root, glob_root, f.root_ori, offsets, rec.fps,
-                    tracker=root_tracker(rec, method == "diffcap"), kp2d=rec.kp2d)
+                    tracker=root_tracker(rec, method == "diffcap", translation), kp2d=rec.kp2d,
+                    imu=recording_tracker_imu(rec, f.root_ori))

@@ -22,7 +22,7 @@ from diffcap.diffusion.ddim import DdimSampler
 from diffcap.geometry import sixd_to_matrix
 from diffcap.inference.offline import Capture, assemble, bf16_networks, sample_jdm, sample_pdm, window_noise
 from diffcap.inference.sliding import CrossFader
-from diffcap.inference.translation import RootTracker
+from diffcap.inference.translation import RootTracker, load_translation, tracker_imu
 from diffcap.models.config import JOINT_DIM, ROT_DIM
 from diffcap.models.two_stage import TwoStageModel
 from diffcap.sensors.normalize import normalize_keypoints
@@ -44,6 +44,8 @@ class StreamConfig:
     the reduced-precision paths is measured in ``docs/realtime.md``."""
     threads: int = 0
     """ONNX Runtime intra-op threads for the fast path (0: its default)."""
+    translation: str = "learned"
+    """Root motion between camera fixes (:data:`~diffcap.inference.translation.TRANSLATION_MODES`)."""
 
 
 class StreamingEngine:
@@ -90,7 +92,9 @@ class StreamingEngine:
         # Root translation, causal, as offline capture computes it (camera_t: camera extrinsic
         # translation, metres; unknown live -> the camera sits at the world origin).
         self.tracker = RootTracker(self.K.numpy(), None if cam_R is None else np.asarray(cam_R),
-                                   None if cam_t is None else np.asarray(cam_t), use_camera=use_cam)
+                                   None if cam_t is None else np.asarray(cam_t), use_camera=use_cam,
+                                   net=load_translation(self.cfg.translation))
+        self.imu_raw: deque[tuple[np.ndarray, np.ndarray, np.ndarray]] = deque(maxlen=self.window)
         self.kp_raw: deque[np.ndarray] = deque(maxlen=self.window)
         self.imu: deque[torch.Tensor] = deque(maxlen=self.window)
         self.kp: deque[torch.Tensor] = deque(maxlen=self.window)
@@ -119,6 +123,9 @@ class StreamingEngine:
         self.kp.append(normalize_keypoints(kp[None], self.K)[0])
         self.kp_raw.append(kp.numpy())
         self.root.append(root)
+        self.imu_raw.append(tracker_imu(np.asarray(imu_ori, np.float32)[None],
+                                        np.asarray(imu_acc, np.float32)[None],
+                                        valid.numpy()[None], root.numpy()[None]))
         self.count += 1
         if self.count >= self.window and (self.count - self.window) % self.cfg.stride == 0:
             return self._run(last=False)
@@ -169,6 +176,7 @@ class StreamingEngine:
         sel = slice(first - offset, first - offset + joints.shape[0])
         root = torch.stack(roots[sel])
         kp = np.stack(list(self.kp_raw)[sel])
-        cap = assemble(joints, rot, root, self.offsets, self.fps, tracker=self.tracker, kp2d=kp)
+        imu = tuple(np.concatenate(parts) for parts in zip(*list(self.imu_raw)[sel], strict=True))
+        cap = assemble(joints, rot, root, self.offsets, self.fps, tracker=self.tracker, kp2d=kp, imu=imu)
         cap.first_frame = first  # type: ignore[attr-defined]
         return cap

@@ -1,33 +1,46 @@
-"""Global root translation, the RobustCap way but without a learned network: foot contact from
-the captured pose, the camera's root position when the keypoints are confident, a flat floor.
+"""Global root translation, the RobustCap way: learned foot contact and root velocity, the
+camera's root position when the keypoints are confident, a flat floor.
 
 Per frame, causally (the same code runs offline and live, so the stream equals offline capture):
 
-1. **Feet.** With ``joints_rel`` the captured joints relative to the pelvis in the WORLD
-   orientation (metres), the foot that is lower is taken as the one on the ground, softly:
-   ``w_left = sigmoid((h_right - h_left) / sharpness)``. The root moves horizontally by the
-   weighted displacement of the feet relative to the pelvis, negated, so that the standing foot
-   stays put (RobustCap's contact-weighted foot displacement).
+1. **Feet and velocity.** With ``joints_rel`` the captured joints relative to the pelvis in the
+   WORLD orientation (metres) and the six IMUs, the translation network
+   (:mod:`diffcap.models.translation_net`, causal LSTM, its state carried from call to call)
+   gives foot-contact probabilities and the pelvis velocity. The root moves by the displacement
+   of the foot most likely on the ground, negated (so that it stays put), blended with the
+   network's velocity by RobustCap's weight ``(clamp(c, 0.5, 0.9) - 0.5) / 0.4`` of the contact
+   probability ``c`` — the feet when one surely stands, the velocity in the air.
+   Without a network (``net=None``: the rule of earlier versions, kept for comparison) the lower
+   foot is taken as the standing one, softly, ``w_left = sigmoid((h_right - h_left) / sharpness)``,
+   and there is no velocity term.
 2. **Camera.** When the mean confidence of the 12 limb keypoints (shoulders … ankles, the points
    that are SMPL joints) is at least ``conf_threshold`` (RobustCap: 0.8), the camera-frame root
    position that best reprojects the captured joints onto them is solved in closed form
    (translation-only PnP: two linear equations per point, weighted by confidence), taken to the
    world with the camera extrinsics, and the horizontal position is pulled towards it by
    ``pull`` per frame (RobustCap: lerp 0.05) — snapped to it when further than ``reset_m``.
-3. **Floor.** The root height puts the lowest foot joint ``sole_m`` above the floor y = 0
-   (the flat floor along gravity of RobustCap; jumps are not followed).
+   The track's origin is fixed by the first frame: the camera's position of the subject when
+   it sees the first frame, else the start; after a blind start the first fix only anchors
+   (later fixes are taken relative to it), so the track does not jump by the distance to the
+   camera world's origin.
+3. **Floor.** While a foot is on the ground (``c >= 0.5``, or always without a network) the
+   root height puts the lowest foot joint ``sole_m`` above the floor y = 0 (RobustCap's flat
+   floor along gravity); in the air it follows the network's vertical velocity, never below
+   that height.
 
-Without a camera the trajectory starts at the origin, with one at the camera's estimate.
+Without a camera (or before its first fix) the trajectory starts at the origin.
 """
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 from jaxtyping import Float
 
+from diffcap.models.translation_net import PELVIS_IMU, TranslationNet, translation_inputs
 from diffcap.sensors.keypoints import LANDMARK_JOINTS
 
 LEFT_FOOT = (7, 10)  # SMPL left ankle, left foot
@@ -48,8 +61,42 @@ class TranslationConfig:
     """Per-frame lerp towards the camera's horizontal root position."""
     reset_m: float = 1.0
     """Snap to the camera estimate when further than this (metres)."""
+    foot_choice: str = "contact-and-height"
+    """Which foot's displacement moves the root (with a network): "contact", the foot the
+    network thinks more likely planted (RobustCap), or "contact-and-height", its contact
+    probabilities weighted by the soft lower-foot rule (the network often reports both feet
+    planted)."""
     sole_m: float = 0.03
     """Height of the lowest foot joint above the floor when standing (SMPL foot joint ~3 cm)."""
+
+
+#: How the root moves between camera fixes: "learned" (the translation network) or "heuristic"
+#: (the lower foot stands; no network).
+TRANSLATION_MODES = ("learned", "heuristic")
+
+
+@functools.lru_cache(maxsize=4)
+def load_translation(mode: str = "learned", checkpoint: str | None = None) -> TranslationNet | None:
+    """The network of a :data:`TRANSLATION_MODES` mode (None for "heuristic"); ``checkpoint``
+    another than the shipped one. Loaded once per process."""
+    if mode not in TRANSLATION_MODES:
+        raise ValueError(f"translation must be one of {TRANSLATION_MODES}, got {mode!r}")
+    if mode == "heuristic":
+        return None
+    from diffcap.models.shipped import shipped_translation_checkpoint
+    from diffcap.models.translation_net import load_translation_net
+
+    return load_translation_net(checkpoint or shipped_translation_checkpoint())
+
+
+def tracker_imu(imu_ori, imu_acc, imu_valid, root_ori) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The ``imu`` argument of :meth:`RootTracker.run`: world orientations with the pelvis
+    replaced by ``root_ori`` (held through its dropouts), world accelerations, validity."""
+    ori = np.array(imu_ori, dtype=np.float32, copy=True)
+    ori[:, PELVIS_IMU] = np.asarray(root_ori, dtype=np.float32)
+    valid = np.array(imu_valid, dtype=bool, copy=True)
+    valid[:, PELVIS_IMU] = True
+    return ori, np.asarray(imu_acc, dtype=np.float32), valid
 
 
 def camera_root(
@@ -78,10 +125,16 @@ def camera_root(
 
 class RootTracker:
     """Causal root translation (world, metres), frame by frame in order; the per-frame
-    quantities (feet, contact weights, camera estimates) of a chunk are computed at once."""
+    quantities (feet, network outputs, camera estimates) of a chunk are computed at once.
+
+    ``net``: the translation network (None: the foot-height rule). It needs the IMUs of every
+    frame: :meth:`run` then takes ``imu=(ori (N,6,3,3) world, acc (N,6,3) world m/s², valid (N,6))``
+    with the pelvis orientation already held through dropouts.
+    """
 
     def __init__(
-        self, K=None, cam_R=None, cam_t=None, use_camera: bool = True, config: TranslationConfig | None = None
+        self, K=None, cam_R=None, cam_t=None, use_camera: bool = True,
+        config: TranslationConfig | None = None, net: TranslationNet | None = None,
     ):
         self.cfg = config or TranslationConfig()
         self.use_camera = use_camera and K is not None and cam_R is not None
@@ -89,8 +142,15 @@ class RootTracker:
             self.K_inv = np.linalg.inv(np.asarray(K, np.float64))
             self.cam_R = np.asarray(cam_R, np.float64)
             self.cam_t = np.zeros(3) if cam_t is None else np.asarray(cam_t, np.float64)
+        self.net = net
+        self.state = None
         self.prev_feet: np.ndarray | None = None
         self.xz: np.ndarray | None = None
+        self.y: float | None = None
+        self.cam_offset: np.ndarray | None = None
+        """Camera position minus tracked position at the first fix (zero when the camera saw the
+        first frame): the camera's root is used relative to it, so the track never jumps to the
+        camera's absolute position after a blind start."""
         self.camera_frames = 0
 
     def _camera_estimates(self, rel: np.ndarray, kp2d: np.ndarray) -> np.ndarray:
@@ -109,14 +169,28 @@ class RootTracker:
         c = self._camera_estimates(np.asarray(rel, np.float64)[None], np.asarray(kp2d)[None])[0]
         return None if np.isnan(c).any() else c
 
-    def step(
-        self, joints_rel: Float[np.ndarray, "24 3"], kp2d: Float[np.ndarray, "33 3"] | None = None
-    ) -> np.ndarray:
-        """One frame -> (3,) world root position."""
-        kp = None if kp2d is None else np.asarray(kp2d)[None]
-        return self.run(torch.as_tensor(np.asarray(joints_rel))[None], kp)[0].double().numpy()
+    def _network(self, rel: torch.Tensor, imu) -> tuple[np.ndarray, np.ndarray]:
+        """Contact probabilities (N, 2) and world pelvis displacement per frame (N, 3), metres."""
+        if imu is None:
+            raise ValueError("this tracker has a translation network: pass imu=(ori, acc, valid)")
+        ori, acc, valid = (torch.as_tensor(np.asarray(a)) for a in imu)
+        x = translation_inputs(ori, acc, valid, rel.float())
+        with torch.no_grad():
+            logit, vel, self.state = self.net(x[None], self.state)
+        root = torch.nan_to_num(ori[:, PELVIS_IMU].double())
+        step = (root @ vel[0].double()[..., None])[..., 0] / self.net.config.fps
+        return torch.sigmoid(logit[0]).double().numpy(), step.numpy()
 
-    def run(self, joints_rel: Float[torch.Tensor, "frames 24 3"], kp2d=None) -> torch.Tensor:
+    def step(
+        self, joints_rel: Float[np.ndarray, "24 3"], kp2d: Float[np.ndarray, "33 3"] | None = None,
+        imu=None,
+    ) -> np.ndarray:
+        """One frame -> (3,) world root position (``imu``: this frame's (ori, acc, valid))."""
+        kp = None if kp2d is None else np.asarray(kp2d)[None]
+        one = None if imu is None else tuple(np.asarray(a)[None] for a in imu)
+        return self.run(torch.as_tensor(np.asarray(joints_rel))[None], kp, imu=one)[0].double().numpy()
+
+    def run(self, joints_rel: Float[torch.Tensor, "frames 24 3"], kp2d=None, imu=None) -> torch.Tensor:
         """Many frames in order -> (N, 3) world root positions (continues the tracker's state)."""
         rel = joints_rel.detach().double().numpy()
         n, cfg = len(rel), self.cfg
@@ -124,29 +198,50 @@ class RootTracker:
             return torch.zeros(0, 3)
         h_l, h_r = rel[:, list(LEFT_FOOT), 1].min(-1), rel[:, list(RIGHT_FOOT), 1].min(-1)
         feet = np.stack([rel[:, list(LEFT_FOOT)].mean(1), rel[:, list(RIGHT_FOOT)].mean(1)], 1)  # (N, 2, 3)
-        w_left = 1.0 / (1.0 + np.exp(-np.clip((h_r - h_l) / cfg.sharpness_m, -60.0, 60.0)))
+        low_left = 1.0 / (1.0 + np.exp(-np.clip((h_r - h_l) / cfg.sharpness_m, -60.0, 60.0)))
+        if self.net is not None:
+            prob, vel_step = self._network(joints_rel.detach(), imu)
+            if cfg.foot_choice == "contact":
+                w_left = (prob[:, 0] >= prob[:, 1]).astype(np.float64)
+            else:  # both feet often look planted to the network: the lower of them stands
+                a, b = prob[:, 0] * low_left, prob[:, 1] * (1.0 - low_left)
+                w_left = a / np.maximum(a + b, 1e-9)
+            c = prob.max(-1)
+            w_feet = (np.clip(c, 0.5, 0.9) - 0.5) / 0.4
+            grounded = c >= 0.5
+        else:
+            w_left = low_left
+            vel_step = np.zeros((n, 3))
+            w_feet = np.ones(n)
+            grounded = np.ones(n, dtype=bool)
         cam = (
             self._camera_estimates(rel, np.asarray(kp2d))
             if self.use_camera and kp2d is not None
             else np.full((n, 3), np.nan)
         )
         has_cam = ~np.isnan(cam).any(-1)
+        floor_y = cfg.sole_m - np.minimum(h_l, h_r)
         out = np.empty((n, 3))
-        out[:, 1] = cfg.sole_m - np.minimum(h_l, h_r)
         for t in range(n):  # only the recursion is sequential
             if self.xz is None:
                 self.xz = cam[t, [0, 2]].copy() if has_cam[t] else np.zeros(2)
+                self.y = floor_y[t]
+                self.cam_offset = np.zeros(2) if has_cam[t] else None
             elif self.prev_feet is not None:
-                move = w_left[t] * (self.prev_feet[0] - feet[t, 0]) + (1.0 - w_left[t]) * (
+                foot = w_left[t] * (self.prev_feet[0] - feet[t, 0]) + (1.0 - w_left[t]) * (
                     self.prev_feet[1] - feet[t, 1]
                 )
+                move = w_feet[t] * foot + (1.0 - w_feet[t]) * vel_step[t]
                 self.xz = self.xz + move[[0, 2]]
+                self.y = floor_y[t] if grounded[t] else max(self.y + vel_step[t, 1], floor_y[t])
             if has_cam[t]:
                 self.camera_frames += 1
-                gap = cam[t, [0, 2]] - self.xz
-                self.xz = (
-                    cam[t, [0, 2]].copy() if np.linalg.norm(gap) > cfg.reset_m else self.xz + cfg.pull * gap
-                )
+                if self.cam_offset is None:  # first fix after a blind start: anchor, no jump
+                    self.cam_offset = cam[t, [0, 2]] - self.xz
+                target = cam[t, [0, 2]] - self.cam_offset
+                gap = target - self.xz
+                self.xz = target if np.linalg.norm(gap) > cfg.reset_m else self.xz + cfg.pull * gap
             self.prev_feet = feet[t]
             out[t, 0], out[t, 2] = self.xz
+            out[t, 1] = self.y
         return torch.from_numpy(out).float()

@@ -1,0 +1,198 @@
+"""Training of the translation network (:mod:`diffcap.models.translation_net`) on motion capture.
+
+Data: the same source motions as the pose model — the sources listed in a shard folder's
+metadata (``--shards``, honouring ``--exclude``) or every file of a dataset folder — each turned
+into six virtual IMUs with the IMU noise model (no camera: the network never reads keypoints).
+Per clip and frame:
+
+- inputs: :func:`~diffcap.models.translation_net.translation_inputs` of the noisy IMU and the
+  true pose (joints relative to the pelvis); in training the joint part gets Gaussian noise of
+  ``joint_noise_m`` so that the network tolerates a captured pose's errors;
+- ``contact`` (2): a foot (mean of ankle and foot joint) moves less than ``contact_m`` in one
+  frame (TransPose's rule, 0.008 m at 60 fps);
+- ``vel_root`` (3): the pelvis velocity (m/s) in the frame of the measured pelvis sensor, so that
+  rotating a prediction back with that sensor reproduces the world velocity.
+
+Loss (TransPose / RobustCap style): binary cross-entropy of the contacts, plus the error of the
+world-frame pelvis displacement accumulated over 1, 3, 9 and 27 frames (centimetres, squared),
+which penalises drift rather than only per-frame velocity. Windows of ``window`` frames, the
+recurrence starting from zero; AdamW; progress bar and ``loss.jsonl`` as the pose model's.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import time
+import zlib
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.nn.functional import binary_cross_entropy_with_logits
+from tqdm import tqdm
+
+from diffcap.data.motion import MotionSequence
+from diffcap.io.errors import InputError
+from diffcap.models.translation_net import (
+    PELVIS_IMU,
+    TranslationNet,
+    TranslationNetConfig,
+    save_translation_net,
+    translation_inputs,
+)
+from diffcap.sensors.imu import ImuNoiseModel, synthesize_imu
+
+__all__ = ["ClipTargets", "TranslationTrainConfig", "clip_targets", "shard_sources", "train_translation"]
+
+#: Foot points of the contact labels: (ankle, foot) joints of each side (SMPL-24 ids).
+FEET = ((7, 10), (8, 11))
+HORIZONS = (1, 3, 9, 27)
+
+
+@dataclass
+class ClipTargets:
+    inputs: torch.Tensor  # (N, 135), true pose
+    contact: torch.Tensor  # (N, 2) 0/1
+    vel_root: torch.Tensor  # (N, 3) m/s, pelvis-sensor frame
+    root_ori: torch.Tensor  # (N, 3, 3) measured pelvis sensor, world
+
+
+def clip_targets(seq: MotionSequence, seed: int, contact_m: float = 0.008,
+                 imu_noise: ImuNoiseModel | None = None) -> ClipTargets:
+    """Network inputs and targets of one motion (resampled to 60 fps), its IMUs synthesised."""
+    if abs(seq.fps - 60.0) > 1e-6:
+        seq = seq.resample(60.0)
+    glob, joints = seq.fk()  # world, metres
+    ori, acc = synthesize_imu(glob, joints, seq.fps)
+    noise = ImuNoiseModel() if imu_noise is None else imu_noise
+    ori, acc, valid = noise.apply(ori, acc, seq.fps, torch.Generator().manual_seed(seed))
+    ori = torch.nan_to_num(ori)
+    # A dropped pelvis sample: hold the last valid orientation (as capture does).
+    root = ori[:, PELVIS_IMU].clone()
+    for t in range(1, len(root)):
+        if not valid[t, PELVIS_IMU]:
+            root[t] = root[t - 1]
+    ori[:, PELVIS_IMU] = root
+    valid[:, PELVIS_IMU] = True
+    x = translation_inputs(ori, acc, valid, joints - joints[:, :1])
+    feet = torch.stack([joints[:, list(f)].mean(1) for f in FEET], 1)  # (N, 2, 3)
+    step = torch.cat([feet[1:2] - feet[:1], feet[1:] - feet[:-1]], 0).norm(dim=-1)
+    contact = (step < contact_m).float()
+    pelvis = joints[:, 0]
+    vel = torch.cat([pelvis[1:2] - pelvis[:1], pelvis[1:] - pelvis[:-1]], 0) * seq.fps
+    vel_root = (root.transpose(-1, -2) @ vel[..., None])[..., 0]
+    return ClipTargets(x.float(), contact, vel_root.float(), root.float())
+
+
+def shard_sources(shards: str | Path, exclude: str | None = None) -> list[str]:
+    """The source files a ``diffcap preprocess`` folder was made from (shards whose name matches
+    ``exclude`` left out), each once, sorted."""
+    rx = re.compile(exclude) if exclude else None
+    out = set()
+    for f in sorted(Path(shards).glob("*.npz")):
+        if rx and rx.search(f.stem):
+            continue
+        try:
+            with np.load(f) as z:
+                out.add(json.loads(str(z["meta"]))["source"])
+        except (OSError, KeyError, ValueError) as err:
+            raise InputError(f, f"not a preprocessed shard ({err})") from None
+    return sorted(out)
+
+
+@dataclass(frozen=True)
+class TranslationTrainConfig:
+    out: str
+    steps: int = 4000
+    batch: int = 32
+    window: int = 180
+    lr: float = 1e-3
+    seed: int = 0
+    joint_noise_m: float = 0.02
+    contact_m: float = 0.008
+    hidden: int = 128
+    layers: int = 2
+    threads: int | None = None
+
+
+def _windows(clips: list[ClipTargets], window: int, batch: int, gen: torch.Generator):
+    lengths = torch.tensor([len(c.inputs) for c in clips], dtype=torch.float64)
+    p = (lengths - window + 1).clamp_min(0)
+    if float(p.sum()) == 0:
+        raise InputError("training data", f"no clip has {window} frames")
+    idx = torch.multinomial(p / p.sum(), batch, replacement=True, generator=gen)
+    parts = {k: [] for k in ("inputs", "contact", "vel_root", "root_ori")}
+    for i in idx.tolist():
+        c = clips[i]
+        s = int(torch.randint(0, len(c.inputs) - window + 1, (1,), generator=gen))
+        for k in parts:
+            parts[k].append(getattr(c, k)[s : s + window])
+    return {k: torch.stack(v) for k, v in parts.items()}
+
+
+def translation_loss(net: TranslationNet, b: dict, fps: float = 60.0) -> tuple[torch.Tensor, dict]:
+    """BCE of contacts + accumulated world displacement error (cm²) over :data:`HORIZONS`."""
+    logit, vel, _ = net(b["inputs"])
+    bce = binary_cross_entropy_with_logits(logit, b["contact"])
+    R = b["root_ori"]
+    d_pred = (R @ vel[..., None])[..., 0] / fps * 100.0  # cm per frame, world
+    d_true = (R @ b["vel_root"][..., None])[..., 0] / fps * 100.0
+    zero = torch.zeros_like(d_pred[:, :1])
+    c_pred = torch.cat([zero, d_pred.cumsum(1)], 1)
+    c_true = torch.cat([zero, d_true.cumsum(1)], 1)
+    disp = sum(((c_pred[:, n:] - c_pred[:, :-n]) - (c_true[:, n:] - c_true[:, :-n])).pow(2).sum(-1).mean()
+               / n for n in HORIZONS)
+    return bce + disp, {"bce": float(bce.detach()), "disp_cm2": float(disp.detach())}
+
+
+def train_translation(cfg: TranslationTrainConfig, sequences, progress: bool = True) -> dict:
+    """Train on ``sequences`` (an iterable of (name, MotionSequence)); writes ``cfg.out``
+    (a checkpoint directory) and ``loss.jsonl`` beside it. Returns a summary."""
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    out = Path(cfg.out)
+    t0 = time.time()
+    clips = []
+    for name, seq in tqdm(sequences, desc="synthesising IMUs", unit="clip", disable=not progress):
+        clips.append(clip_targets(seq, zlib.crc32(name.encode()) ^ cfg.seed, cfg.contact_m))
+    if not clips:
+        raise InputError(cfg.out, "no training motion")
+    frames = sum(len(c.inputs) for c in clips)
+    x = torch.cat([c.inputs for c in clips])
+    net = TranslationNet(TranslationNetConfig(hidden=cfg.hidden, layers=cfg.layers))
+    net.set_normalization(x.mean(0), x.std(0))
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, cfg.steps)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    log_path = out.parent / f"{out.name}.loss.jsonl"
+    log = log_path.open("w")
+    first = last = None
+    bar = tqdm(range(cfg.steps), desc="training translation", disable=not progress)
+    net.train()
+    for step in bar:
+        b = _windows(clips, cfg.window, cfg.batch, gen)
+        b["inputs"] = b["inputs"].clone()
+        b["inputs"][..., -69:] += cfg.joint_noise_m * torch.randn(b["inputs"][..., -69:].shape, generator=gen)
+        loss, parts = translation_loss(net, b)
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
+        opt.step()
+        sched.step()
+        last = float(loss.detach())
+        first = last if first is None else first
+        if step % 50 == 0 or step == cfg.steps - 1:
+            row = {"step": step, "loss": last, **parts, "seconds": round(time.time() - t0, 1)}
+            log.write(json.dumps(row) + "\n")
+            log.flush()
+            bar.set_postfix(loss=f"{last:.3f}")
+    log.close()
+    net.eval()
+    save_translation_net(net, out, overwrite=True)
+    summary = {"clips": len(clips), "frames": frames, "first_loss": first, "last_loss": last,
+               "seconds": round(time.time() - t0, 1), "config": asdict(cfg)}
+    (out / "train_summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
