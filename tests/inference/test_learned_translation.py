@@ -166,3 +166,15 @@ def test_shipped_network_follows_a_planted_walk_from_noisy_imus():
     err = ((trans - trans[:1]) - (gt - gt[:1]))[:, [0, 2]].norm(dim=-1).mean()
     still = (gt - gt[:1])[:, [0, 2]].norm(dim=-1).mean()
     assert float(still) > 1.0 and float(err) < 0.15 * float(still)
+
+
+def test_pelvis_dropout_with_garbage_values_keeps_the_track_finite():
+    torch.manual_seed(0)
+    net = TranslationNet(TranslationNetConfig(hidden=16, layers=1)).eval()
+    rel, (ori, acc, valid) = _rel_and_imu(seconds=2.0)
+    acc, valid = acc.copy(), valid.copy()
+    acc[50:60, 5] = np.inf  # a dropped pelvis sensor whose reading is garbage
+    valid[50:60, 5] = False
+    imu = tracker_imu(ori, acc, valid, ori[:, 5])
+    trans = RootTracker(use_camera=False, net=net).run(rel, imu=imu)
+    assert torch.isfinite(trans).all()

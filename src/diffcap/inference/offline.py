@@ -158,7 +158,8 @@ def root_tracker(rec: Recording, use_camera: bool, translation: str = "learned")
     """The translation tracker of a Recording (its camera used only if the method uses it;
     ``translation`` one of :data:`~diffcap.inference.translation.TRANSLATION_MODES`)."""
     use = use_camera and has_camera(rec)
-    return RootTracker(rec.K, rec.cam_R, rec.cam_t, use_camera=use, net=load_translation(translation))
+    return RootTracker(rec.K, rec.cam_R, rec.cam_t, use_camera=use, net=load_translation(translation),
+                       fps=rec.fps)
 
 
 def recording_tracker_imu(rec: Recording, root_ori: torch.Tensor) -> tuple:

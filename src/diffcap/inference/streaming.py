@@ -93,7 +93,7 @@ class StreamingEngine:
         # translation, metres; unknown live -> the camera sits at the world origin).
         self.tracker = RootTracker(self.K.numpy(), None if cam_R is None else np.asarray(cam_R),
                                    None if cam_t is None else np.asarray(cam_t), use_camera=use_cam,
-                                   net=load_translation(self.cfg.translation))
+                                   net=load_translation(self.cfg.translation), fps=fps)
         self.imu_raw: deque[tuple[np.ndarray, np.ndarray, np.ndarray]] = deque(maxlen=self.window)
         self.kp_raw: deque[np.ndarray] = deque(maxlen=self.window)
         self.imu: deque[torch.Tensor] = deque(maxlen=self.window)

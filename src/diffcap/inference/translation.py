@@ -95,8 +95,12 @@ def tracker_imu(imu_ori, imu_acc, imu_valid, root_ori) -> tuple[np.ndarray, np.n
     ori = np.array(imu_ori, dtype=np.float32, copy=True)
     ori[:, PELVIS_IMU] = np.asarray(root_ori, dtype=np.float32)
     valid = np.array(imu_valid, dtype=bool, copy=True)
+    # A dropped pelvis keeps its held orientation but reads zero acceleration (as in training,
+    # where the dropped sample is NaN -> 0): whatever the input holds there is not a reading.
+    acc = np.array(imu_acc, dtype=np.float32, copy=True)
+    acc[~valid[:, PELVIS_IMU], PELVIS_IMU] = 0.0
     valid[:, PELVIS_IMU] = True
-    return ori, np.asarray(imu_acc, dtype=np.float32), valid
+    return ori, acc, valid
 
 
 def camera_root(
@@ -134,9 +138,11 @@ class RootTracker:
 
     def __init__(
         self, K=None, cam_R=None, cam_t=None, use_camera: bool = True,
-        config: TranslationConfig | None = None, net: TranslationNet | None = None,
+        config: TranslationConfig | None = None, net: TranslationNet | None = None, fps: float = 60.0,
     ):
         self.cfg = config or TranslationConfig()
+        self.fps = float(fps)
+        """Frame rate of the stream: the network's velocity (m/s) becomes a step per frame."""
         self.use_camera = use_camera and K is not None and cam_R is not None
         if self.use_camera:
             self.K_inv = np.linalg.inv(np.asarray(K, np.float64))
@@ -178,7 +184,7 @@ class RootTracker:
         with torch.no_grad():
             logit, vel, self.state = self.net(x[None], self.state)
         root = torch.nan_to_num(ori[:, PELVIS_IMU].double())
-        step = (root @ vel[0].double()[..., None])[..., 0] / self.net.config.fps
+        step = (root @ vel[0].double()[..., None])[..., 0] / self.fps
         return torch.sigmoid(logit[0]).double().numpy(), step.numpy()
 
     def step(

@@ -26,6 +26,7 @@ saved with the weights. :func:`diffcap.train.translation.train_translation` trai
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -64,8 +65,8 @@ def translation_inputs(
     (m/s²), ``rel_world`` the captured joints minus the pelvis in WORLD axes (metres). A dropped
     sensor contributes zeros; a dropped pelvis sensor makes the whole frame zeros but the joints.
     """
-    ori = torch.nan_to_num(imu_ori.float())
-    acc = torch.nan_to_num(imu_acc.float())
+    ori = torch.nan_to_num(imu_ori.float(), nan=0.0, posinf=0.0, neginf=0.0)
+    acc = torch.nan_to_num(imu_acc.float(), nan=0.0, posinf=0.0, neginf=0.0)
     valid = imu_valid.bool()
     root = ori[..., PELVIS_IMU, :, :]
     root_t = root.transpose(-1, -2)
@@ -90,7 +91,7 @@ class TranslationNetConfig:
     """Frame rate the network was trained at (velocities are per second, contact per frame)."""
 
     def __post_init__(self) -> None:
-        if self.hidden < 1 or self.layers < 1 or self.fps <= 0:
+        if not (1 <= self.hidden <= 4096 and 1 <= self.layers <= 8 and 0 < self.fps < math.inf):
             raise ValueError(f"bad TranslationNetConfig {self}")
 
     @classmethod
@@ -153,6 +154,9 @@ def load_translation_net(path: str | Path) -> TranslationNet:
         tensors = load_file(str(path / WEIGHTS_FILE))
     except (SafetensorError, OSError) as err:
         raise InputError(path / WEIGHTS_FILE, f"unreadable safetensors file ({err})") from err
+    bad = [k for k, v in tensors.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if bad or ("in_std" in tensors and not bool((tensors["in_std"] > 0).all())):
+        raise InputError(path / WEIGHTS_FILE, f"non-finite weights {bad} or in_std <= 0")
     try:
         net.load_state_dict(tensors)
     except RuntimeError as err:

@@ -71,6 +71,8 @@ def clip_targets(seq: MotionSequence, seed: int, contact_m: float = 0.008,
     ori = torch.nan_to_num(ori)
     # A dropped pelvis sample: hold the last valid orientation (as capture does).
     root = ori[:, PELVIS_IMU].clone()
+    if not valid[0, PELVIS_IMU]:
+        root[0] = torch.eye(3)  # as the streaming engine does before the first reading
     for t in range(1, len(root)):
         if not valid[t, PELVIS_IMU]:
             root[t] = root[t - 1]
