@@ -45,13 +45,18 @@ def test_camera_root_recovers_the_exact_root_from_perfect_keypoints():
     assert np.allclose(est, t, atol=1e-9)
 
 
-def test_tracker_with_a_clean_camera_lands_on_the_true_world_position():
-    seq = procedural_walk(seconds=4.0, seed=4)
-    rec = synthesize_recording(seq, "clean", seed=3)
+def _seen_walk():
+    """A clean camera's Recording of a 4 s walk, its true pelvis path (world, metres) and its
+    true joints relative to the pelvis (world axes)."""
+    rec = synthesize_recording(procedural_walk(seconds=4.0, seed=4), "clean", seed=3)
     gt = torch.from_numpy(rec.gt_trans).float()
     _, gt_joints = forward_kinematics(torch.from_numpy(rec.gt_local_rot).float(),
                                       torch.from_numpy(rec.rest_offsets).float(), gt)
-    gt_rel = gt_joints - gt_joints[:, :1]
+    return rec, gt, gt_joints - gt_joints[:, :1]
+
+
+def test_tracker_with_a_clean_camera_lands_on_the_true_world_position():
+    rec, gt, gt_rel = _seen_walk()
     tr = RootTracker(rec.K, rec.cam_R, rec.cam_t, use_camera=True)
     # Per frame, the camera alone (clean keypoints, true pose) puts the root within a few cm.
     cam = [tr._camera_estimate(gt_rel[t].double().numpy(), rec.kp2d[t]) for t in range(rec.num_frames)]
@@ -75,12 +80,7 @@ def test_stream_and_offline_translation_agree_when_the_camera_is_not_used():
 
 
 def test_first_camera_fix_after_a_blind_start_anchors_without_a_jump():
-    seq = procedural_walk(seconds=4.0, seed=4)
-    rec = synthesize_recording(seq, "clean", seed=3)
-    gt = torch.from_numpy(rec.gt_trans).float()
-    _, gt_joints = forward_kinematics(torch.from_numpy(rec.gt_local_rot).float(),
-                                      torch.from_numpy(rec.rest_offsets).float(), gt)
-    gt_rel = gt_joints - gt_joints[:, :1]
+    rec, gt, gt_rel = _seen_walk()
     kp = rec.kp2d.copy()
     kp[:40] = 0.0  # the camera misses the first 40 frames
     trans = RootTracker(rec.K, rec.cam_R, rec.cam_t, use_camera=True).run(gt_rel, kp)
