@@ -32,11 +32,10 @@ from pathlib import Path
 
 import torch
 from jaxtyping import Bool, Float
-from safetensors import SafetensorError
-from safetensors.torch import load_file
 from torch import Tensor, nn
 
 from diffcap.io.errors import InputError
+from diffcap.models.baselines.checkpoint import load_weights
 from diffcap.models.checkpoint import CONFIG_FILE, WEIGHTS_FILE, _read_header, write_checkpoint
 
 __all__ = [
@@ -150,10 +149,7 @@ def load_translation_net(path: str | Path) -> TranslationNet:
         net = TranslationNet(TranslationNetConfig.from_dict(header.get("model")))
     except (ValueError, TypeError) as err:
         raise InputError(path / CONFIG_FILE, str(err)) from err
-    try:
-        tensors = load_file(str(path / WEIGHTS_FILE))
-    except (SafetensorError, OSError) as err:
-        raise InputError(path / WEIGHTS_FILE, f"unreadable safetensors file ({err})") from err
+    tensors = load_weights(path)
     bad = [k for k, v in tensors.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
     if bad or ("in_std" in tensors and not bool((tensors["in_std"] > 0).all())):
         raise InputError(path / WEIGHTS_FILE, f"non-finite weights {bad} or in_std <= 0")

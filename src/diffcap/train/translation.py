@@ -33,6 +33,7 @@ import torch
 from torch.nn.functional import binary_cross_entropy_with_logits
 from tqdm import tqdm
 
+from diffcap.data.features import fill_root_gaps
 from diffcap.data.motion import MotionSequence
 from diffcap.io.errors import InputError
 from diffcap.models.translation_net import (
@@ -69,13 +70,8 @@ def clip_targets(seq: MotionSequence, seed: int, contact_m: float = 0.008,
     noise = ImuNoiseModel() if imu_noise is None else imu_noise
     ori, acc, valid = noise.apply(ori, acc, seq.fps, torch.Generator().manual_seed(seed))
     ori = torch.nan_to_num(ori)
-    # A dropped pelvis sample: hold the last valid orientation (as capture does).
-    root = ori[:, PELVIS_IMU].clone()
-    if not valid[0, PELVIS_IMU]:
-        root[0] = torch.eye(3)  # as the streaming engine does before the first reading
-    for t in range(1, len(root)):
-        if not valid[t, PELVIS_IMU]:
-            root[t] = root[t - 1]
+    # A dropped pelvis sample holds its last valid orientation, as offline capture does.
+    root = fill_root_gaps(ori[:, PELVIS_IMU], valid[:, PELVIS_IMU])
     ori[:, PELVIS_IMU] = root
     valid[:, PELVIS_IMU] = True
     x = translation_inputs(ori, acc, valid, joints - joints[:, :1])
