@@ -230,3 +230,12 @@ def test_cli_method_names_match_the_inference_registry():
     from diffcap.inference import methods
 
     assert METHOD_NAMES == tuple(methods.METHOD_NAMES)
+
+
+def test_train_rejects_an_unknown_condition_before_loading_anything(tmp_path, capsys):
+    rc = main(["train", "--shards", str(tmp_path / "missing"), "--out", str(tmp_path / "run"),
+               "--conditions", "clean,foggy"])
+    assert rc != 0
+    err = capsys.readouterr().err
+    assert "--conditions" in err and "foggy" in err and "Traceback" not in err, err
+    assert not (tmp_path / "run").exists()

@@ -77,6 +77,19 @@ def _load_model(checkpoint: str | None):
         raise InputError(path, f"cannot load checkpoint: {e}") from None
 
 
+def _conditions_arg(text: str | None) -> tuple[str, ...] | None:
+    """``--conditions clean,occluded`` as a tuple of known capture-condition names."""
+    if not text:
+        return None
+    from diffcap.sensors.conditions import CONDITION_NAMES
+
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    unknown = sorted(set(names) - set(CONDITION_NAMES))
+    if unknown or not names:
+        raise InputError("--conditions", f"unknown {unknown}; choose from {list(CONDITION_NAMES)}")
+    return names
+
+
 def _cmd_train(a: argparse.Namespace) -> int:
     if a.method != "diffcap":
         from diffcap.train.baselines import train_method
@@ -95,7 +108,7 @@ def _cmd_train(a: argparse.Namespace) -> int:
     cfg = TrainConfig(shards=a.shards, out=a.out, preset=a.preset, jdm_steps=a.jdm_steps,
                       pdm_steps=a.pdm_steps, batch=a.batch, lr=a.lr, exclude=a.exclude,
                       seed=a.seed, save_every=a.save_every, device=a.device, threads=a.threads,
-                      init=a.init)
+                      init=a.init, conditions=_conditions_arg(a.conditions))
     trainer = Trainer(cfg)
     trainer.run()
     if trainer.rank == 0:
@@ -507,6 +520,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--batch", type=int, default=64, help="windows of 60 frames per step")
     s.add_argument("--lr", type=float, default=1e-4, help="AdamW learning rate")
     s.add_argument("--exclude", default=None, help="regex of shard names to hold out")
+    s.add_argument("--conditions", default=None,
+                   help="comma list: train only on shard variants of these capture conditions "
+                   "(e.g. clean,occluded,out-of-view leaves out the large-noise 'noisy' ones)")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--save-every", type=int, default=1000, help="steps between checkpoints")
     s.add_argument("--device", default="auto", help="auto | cpu | cuda[:N]")

@@ -14,6 +14,7 @@ from diffcap.data.procedural import procedural_walk
 from diffcap.data.recording import Recording
 from diffcap.data.synthesize import synthesize_recording
 from diffcap.inference.offline import capture
+from diffcap.io.errors import InputError
 from diffcap.models.checkpoint import load_checkpoint
 from diffcap.models.config import ModelConfig
 from diffcap.models.two_stage import TwoStageModel
@@ -65,6 +66,30 @@ def test_shards_load_as_windows(tmp_path):
     assert b.imu.shape == (3, 60, 72) and b.kp.shape == (3, 60, 33, 3)
     assert b.joints_root.shape == (3, 60, 23, 3) and b.rot6d_root.shape == (3, 60, 24, 6)
     assert ShardDataset(tmp_path, exclude="_01").names == ["walk_00"]
+
+
+def test_conditions_keep_only_the_named_variants(tmp_path):
+    write_walk_shards(tmp_path, range(1), seconds=1.5)  # walk_00: one variant, "clean"
+    rec = synthesize_recording(procedural_walk(2.0, seed=5), "noisy", seed=5)
+    f = recording_features(rec)
+    noisy_kp = f.kp.numpy()
+    np.savez(tmp_path / "walk_05.npz", imu_0=f.imu.numpy(), kp_0=noisy_kp,
+             imu_1=f.imu.numpy(), kp_1=np.zeros_like(noisy_kp), joints_root=f.joints_root.numpy(),
+             rot6d_root=f.rot6d_root.numpy(),
+             meta=np.array(json.dumps({"name": "walk_05", "conditions": ["noisy", "occluded"]})))
+    assert ShardDataset(tmp_path).frames == 90 + 2 * 120
+    clean = ShardDataset(tmp_path, conditions=("clean",))
+    assert clean.names == ["walk_00"] and clean.frames == 90
+    occluded = ShardDataset(tmp_path, conditions=("occluded", "out-of-view"))
+    assert occluded.names == ["walk_05"] and occluded.frames == 120
+    assert torch.equal(occluded.kp, torch.zeros(120, 33, 3))  # variant 1, not the noisy variant 0
+    with pytest.raises(InputError, match="no shard has a full window"):
+        ShardDataset(tmp_path, conditions=("out-of-view",))
+    np.savez(tmp_path / "walk_09.npz", imu_0=f.imu.numpy(), kp_0=noisy_kp,
+             joints_root=f.joints_root.numpy(), rot6d_root=f.rot6d_root.numpy(),
+             meta=np.array(json.dumps({"name": "walk_09"})))
+    with pytest.raises(InputError, match="walk_09.npz.*one condition per variant"):
+        ShardDataset(tmp_path, conditions=("clean",))
 
 
 def test_jdm_loss_falls(trained):

@@ -26,11 +26,14 @@ class ShardDataset:
     """All shards of a folder held in memory as concatenated per-frame arrays.
 
     ``exclude`` is a regular expression on shard names: matching sequences are held out (for
-    example ``"_youthful_"`` holds out one Bandai-Namco style).
+    example ``"_youthful_"`` holds out one Bandai-Namco style). ``conditions`` keeps only the
+    synthesised variants whose capture condition (``meta["conditions"]``, written by
+    :func:`diffcap.data.preprocess.process_file`) is one of these names, e.g.
+    ``("clean", "occluded", "out-of-view")`` to train without the ``noisy`` variants.
     """
 
     def __init__(self, folder: str | Path, window: int = 60, exclude: str | None = None,
-                 include: str | None = None):
+                 include: str | None = None, conditions: tuple[str, ...] | None = None):
         folder = Path(folder)
         files = sorted(folder.glob("*.npz"))
         if exclude:
@@ -47,7 +50,14 @@ class ShardDataset:
                 n = z["joints_root"].shape[0]
                 if n < window:
                     continue
+                meta = json.loads(str(z["meta"]))
                 variants = sorted(int(k.split("_")[1]) for k in z.files if k.startswith("imu_"))
+                if conditions is not None:
+                    names = meta.get("conditions")
+                    if not isinstance(names, list) or len(names) != len(variants):
+                        raise InputError(f, "shard meta lacks one condition per variant; "
+                                         "cannot filter by --conditions")
+                    variants = [v for v in variants if names[v] in conditions]
                 for v in variants:
                     imu.append(z[f"imu_{v}"])
                     kp.append(z[f"kp_{v}"])
@@ -55,9 +65,11 @@ class ShardDataset:
                     rot.append(z["rot6d_root"])
                     starts.append(np.arange(offset, offset + n - window + 1))
                     offset += n
-                self.names.append(json.loads(str(z["meta"]))["name"])
+                if variants:
+                    self.names.append(meta["name"])
         if not starts:
-            raise InputError(folder, f"no shard has a full window of {window} frames")
+            what = f" in conditions {list(conditions)}" if conditions is not None else ""
+            raise InputError(folder, f"no shard has a full window of {window} frames{what}")
         self.window = window
         self.imu = torch.from_numpy(np.concatenate(imu)).float()
         self.kp = torch.from_numpy(np.concatenate(kp)).float()

@@ -46,6 +46,8 @@ class TrainConfig:
     weight_decay: float = 0.0
     exclude: str | None = None
     """Regex of shard names to hold out."""
+    conditions: tuple[str, ...] | None = None
+    """Train only on shard variants synthesised under these capture conditions (None: all)."""
     seed: int = 0
     save_every: int = 1000
     log_every: int = 50
@@ -88,7 +90,7 @@ class Trainer:
             dev = cfg.device
         self.device = torch.device(dev)
         self.out = Path(cfg.out)
-        self.data = data or ShardDataset(cfg.shards, exclude=cfg.exclude)
+        self.data = data or ShardDataset(cfg.shards, exclude=cfg.exclude, conditions=cfg.conditions)
         self.gen = torch.Generator().manual_seed(cfg.seed * 1000 + self.rank)
         state = self._load_state()
         if state is not None:
