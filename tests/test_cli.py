@@ -239,3 +239,12 @@ def test_train_rejects_an_unknown_condition_before_loading_anything(tmp_path, ca
     err = capsys.readouterr().err
     assert "--conditions" in err and "foggy" in err and "Traceback" not in err, err
     assert not (tmp_path / "run").exists()
+
+
+def test_eval_rejects_a_negative_guidance_scale(tmp_path, capsys):
+    rc = main(["eval", "--data", str(tmp_path), "--format", "bvh", "--guidance", "-1",
+               "--json", str(tmp_path / "r.json")])
+    assert rc != 0
+    err = capsys.readouterr().err
+    assert "--guidance" in err and ">= 0" in err and "Traceback" not in err, err
+    assert not (tmp_path / "r.json").exists()

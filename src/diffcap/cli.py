@@ -64,17 +64,30 @@ def _cmd_preprocess(a: argparse.Namespace) -> int:
     return 0 if s["errors"] < s["files"] else 1
 
 
-def _load_model(checkpoint: str | None):
+def _load_model(checkpoint: str | None, guidance: float | None = None):
+    """The checkpoint's model (the shipped one by default); ``guidance`` overrides its sampler's
+    classifier-free guidance scale (DiffCap models only)."""
+    from dataclasses import replace
+
     from diffcap.models.baselines import load_method as load_checkpoint
     from diffcap.models.shipped import shipped_checkpoint
+    from diffcap.models.two_stage import TwoStageModel
 
     path = Path(checkpoint) if checkpoint else shipped_checkpoint()
     if (path / "checkpoint" / "config.json").exists():  # a training run folder
         path = path / "checkpoint"
     try:
-        return load_checkpoint(path), str(path)
+        model = load_checkpoint(path)
     except (ValueError, OSError) as e:
         raise InputError(path, f"cannot load checkpoint: {e}") from None
+    if guidance is not None:
+        if not isinstance(model, TwoStageModel):
+            raise InputError(path, "--guidance applies to DiffCap models, not to a baseline")
+        try:
+            model.config = replace(model.config, sampler=replace(model.config.sampler, guidance=guidance))
+        except ValueError as e:
+            raise InputError("--guidance", str(e)) from None
+    return model, str(path)
 
 
 def _conditions_arg(text: str | None) -> tuple[str, ...] | None:
@@ -119,7 +132,7 @@ def _cmd_train(a: argparse.Namespace) -> int:
 def _cmd_eval(a: argparse.Namespace) -> int:
     from diffcap.eval.run import evaluate, iter_recordings, iter_synthesized
 
-    model, ckpt = _load_model(a.checkpoint)
+    model, ckpt = _load_model(a.checkpoint, a.guidance)
     if a.inputs:
         recs = iter_recordings(a.inputs)
     elif a.data and a.format:
@@ -139,6 +152,8 @@ def _cmd_eval(a: argparse.Namespace) -> int:
         res = evaluate(model, recs, a.method, stride=a.stride, seed=a.seed, translation=a.translation)
     res["precision"] = a.precision
     res["checkpoint"] = ckpt
+    if hasattr(model, "config") and hasattr(model.config, "sampler"):
+        res["guidance"] = model.config.sampler.guidance
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)
     Path(a.json).write_text(json.dumps(res, indent=2))
     print(f"{res['method']}: {res['sequences']} sequences, {res['frames']} frames, "
@@ -159,7 +174,7 @@ def _cmd_capture(a: argparse.Namespace) -> int:
     out = Path(a.out)
     if out.suffix.lower() not in (".npz", ".bvh"):
         raise InputError(out, "output must end in .npz (capture format) or .bvh")
-    model, ckpt = _load_model(a.checkpoint)
+    model, ckpt = _load_model(a.checkpoint, a.guidance)
     rec = Recording.load(a.inputs)
     cap = capture(model, rec, a.method, stride=a.stride, seed=a.seed)
     meta = {"model": ckpt, "method": a.method, "stride": a.stride, "source": a.inputs}
@@ -548,6 +563,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--translation", default="learned", choices=("learned", "heuristic"),
                    help="root motion between camera fixes: the shipped contact/velocity network, or "
                    "the lower foot standing (no network)")
+    s.add_argument("--guidance", type=float, default=None,
+                   help="classifier-free guidance scale w of the keypoint condition (default: the "
+                   "checkpoint's; 1 = plain conditional sampling)")
     s.add_argument("--json", required=True, help="output JSON")
     s.set_defaults(fn=_cmd_eval)
 
@@ -560,6 +578,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--out", required=True, help="output .npz (diffcap-capture format) or .bvh (Blender)")
     s.add_argument("--picture", default=None, help="also write a PNG filmstrip of the capture")
+    s.add_argument("--guidance", type=float, default=None,
+                   help="classifier-free guidance scale w of the keypoint condition (default: the "
+                   "checkpoint's; 1 = plain conditional sampling)")
     s.set_defaults(fn=_cmd_capture)
 
     s = sub.add_parser("demo", help="the main job: capture a generated motion with the shipped model",

@@ -106,3 +106,22 @@ def test_bf16_path_runs_and_stays_close_to_the_fp32_reference(model):
     assert 0 < float(diff.mean()) < 0.02  # metres: different arithmetic, not a different answer
     with pytest.raises(ValueError, match="path must be one of"):
         StreamingEngine(model, rec.K, StreamConfig(path="int3"), cam_R=rec.cam_R)
+
+
+def test_fast_path_applies_guidance_like_the_eager_path(model):
+    pytest.importorskip("onnxruntime")
+    from dataclasses import replace
+
+    guided = TwoStageModel(model.config).eval()
+    guided.load_state_dict(model.state_dict())
+    guided.config = replace(model.config, sampler=replace(model.config.sampler, guidance=3.0))
+    rec = synthesize_recording(procedural_walk(seconds=1.5, seed=3), "clean", seed=1)
+    outs = {}
+    for name, m, path in (("eager", guided, "eager"), ("fast", guided, "fast"), ("w1", model, "eager")):
+        eng = StreamingEngine(m, rec.K, StreamConfig(stride=10, path=path),
+                              offsets=torch.from_numpy(rec.rest_offsets), cam_R=rec.cam_R, cam_t=rec.cam_t)
+        caps = [eng.push(rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t], rec.kp2d[t])
+                for t in range(rec.num_frames)] + [eng.flush()]
+        outs[name] = torch.cat([c.joints for c in caps if c is not None])
+    assert (outs["fast"] - outs["eager"]).norm(dim=-1).max() < 1e-3  # metres
+    assert (outs["eager"] - outs["w1"]).norm(dim=-1).max() > 1e-3  # guidance did change the pose

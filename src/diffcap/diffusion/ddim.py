@@ -16,6 +16,15 @@ which, substituting ``eps_hat``, is ``x_prev = a_k x0_hat + b_k x_t + sigma_k z`
 the last step lands on ``abar_prev = 1`` (diffusers' ``set_alpha_to_one=True``; guided
 diffusion's respaced ``alphas_cumprod_prev[0] = 1``) the sampler returns the network's last
 ``x0_hat`` unchanged.
+
+Classifier-free guidance (Ho & Salimans 2022) works on the same ``x0`` predictions: with
+``x0_c`` the prediction given the condition ``c`` and ``x0_u`` the one with ``c`` dropped (the
+model learns both because training drops ``c`` with probability 0.1),
+
+    x0_hat = x0_u + w (x0_c - x0_u),
+
+``w = 1`` being plain conditional sampling, which is what the authors' sampler does (their guidance
+flag is read by no model). :func:`classifier_free_guidance` applies it.
 """
 
 # jaxtyping shape strings are not forward references.
@@ -33,7 +42,14 @@ from torch import Tensor
 
 from diffcap.diffusion.schedule import NoiseSchedule, cosine_schedule
 
-__all__ = ["Spacing", "SamplerConfig", "DdimSampler", "ddim_timesteps", "DenoiseFn"]
+__all__ = [
+    "Spacing",
+    "SamplerConfig",
+    "DdimSampler",
+    "ddim_timesteps",
+    "DenoiseFn",
+    "classifier_free_guidance",
+]
 
 Spacing = Literal["official", "trailing"]
 
@@ -54,12 +70,17 @@ class SamplerConfig:
     ``"trailing"``: ``{999, 799, 599, 399, 199}``, which starts from a truly noisy level."""
     eta: float = 0.0
     """DDIM stochasticity: 0 is deterministic (the paper), 1 is DDPM-like ancestral noise."""
+    guidance: float = 1.0
+    """``w``: classifier-free guidance scale of the condition (the JDM's keypoints); 1 is plain
+    conditional sampling as in the authors' code, larger values lean harder on the camera."""
 
     def __post_init__(self) -> None:
         if self.spacing not in ("official", "trailing"):
             raise ValueError(f"spacing must be 'official' or 'trailing', got {self.spacing!r}")
         if self.eta < 0.0:
             raise ValueError(f"eta must be >= 0, got {self.eta}")
+        if not 0.0 <= self.guidance < float("inf"):
+            raise ValueError(f"guidance must be finite and >= 0, got {self.guidance}")
         ddim_timesteps(self.num_steps, self.num_train_timesteps, self.spacing)
 
 
@@ -99,7 +120,11 @@ class DdimSampler:
     sigma: Float[Tensor, " K"]
     """``sigma_k``: standard deviation of the fresh noise added at step ``k`` (float64)."""
 
-    def __init__(self, schedule: NoiseSchedule, timesteps: Sequence[int], eta: float = 0.0):
+    guidance: float
+    """``w`` of :func:`classifier_free_guidance` for denoisers that have a condition to drop."""
+
+    def __init__(self, schedule: NoiseSchedule, timesteps: Sequence[int], eta: float = 0.0,
+                 guidance: float = 1.0):
         steps = [int(t) for t in timesteps]
         if not steps or any(a <= b for a, b in zip(steps, steps[1:], strict=False)):
             raise ValueError(f"timesteps must be non-empty and strictly decreasing, got {steps}")
@@ -108,6 +133,7 @@ class DdimSampler:
         if eta < 0.0:
             raise ValueError(f"eta must be >= 0, got {eta}")
         self.eta = float(eta)
+        self.guidance = float(guidance)
         self.timesteps = torch.tensor(steps, dtype=torch.long)
         abar = schedule.alphas_cumprod.to(torch.float64)[self.timesteps]
         abar_prev = torch.cat([abar[1:], abar.new_ones(1)])
@@ -125,7 +151,7 @@ class DdimSampler:
         """The sampler over the cosine schedule that ``config`` describes."""
         schedule = cosine_schedule(config.num_train_timesteps)
         steps = ddim_timesteps(config.num_steps, config.num_train_timesteps, config.spacing)
-        return cls(schedule, steps, eta=config.eta)
+        return cls(schedule, steps, eta=config.eta, guidance=config.guidance)
 
     @property
     def num_steps(self) -> int:
@@ -182,3 +208,17 @@ class DdimSampler:
                 noise = torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
             x = self.step(k, x, x0_hat, noise)
         return x
+
+
+def classifier_free_guidance(pair_fn: DenoiseFn, scale: float) -> DenoiseFn:
+    """A denoiser of ``batch`` samples from ``pair_fn``, which denoises ``2 * batch``: the first
+    half with the condition, the second half with it dropped. Returns ``x0_u + w (x0_c - x0_u)``
+    at ``w = scale``; one network call on the doubled batch per step."""
+
+    def fn(x_t: Tensor, t: Tensor) -> Tensor:
+        batch = x_t.shape[0]
+        out = pair_fn(torch.cat([x_t, x_t]), torch.cat([t, t]))
+        x0_c, x0_u = out[:batch], out[batch:]
+        return x0_u + scale * (x0_c - x0_u)
+
+    return fn

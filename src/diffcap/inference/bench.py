@@ -10,14 +10,14 @@ import multiprocessing as mp
 import resource
 import statistics
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import torch
 
 from diffcap.data.procedural import procedural_walk
 from diffcap.data.recording import Recording
 from diffcap.data.synthesize import synthesize_recording
-from diffcap.diffusion.ddim import DdimSampler, SamplerConfig
+from diffcap.diffusion.ddim import DdimSampler
 from diffcap.models.config import ModelConfig
 from diffcap.models.two_stage import TwoStageModel
 
@@ -43,7 +43,7 @@ def load_model(name: str, steps: int) -> tuple[TwoStageModel, DdimSampler]:
         torch.manual_seed(0)
         model = TwoStageModel(ModelConfig.from_preset(name)).eval()
     cfg = model.config.sampler
-    sampler = DdimSampler.from_config(SamplerConfig(cfg.num_train_timesteps, steps, cfg.spacing, cfg.eta))
+    sampler = DdimSampler.from_config(replace(cfg, num_steps=steps))
     return model, sampler
 
 

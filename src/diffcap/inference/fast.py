@@ -18,7 +18,7 @@ import torch
 from torch import nn
 
 from diffcap.diffusion.ddim import DdimSampler
-from diffcap.models.two_stage import TwoStageModel
+from diffcap.models.two_stage import TwoStageModel, jdm_denoiser
 
 INPUTS = ("imu_n", "kp_n", "keep", "noise_joints", "noise_rot")
 OUTPUTS = ("joints_n", "rot6d")
@@ -37,6 +37,7 @@ class WindowSampler(nn.Module):
             raise ValueError("the fast path supports deterministic DDIM (eta = 0) only")
         self.model = model.eval()
         self.steps = [(int(t), float(a), float(b)) for t, a, b, _ in sampler._steps]
+        self.guidance = float(sampler.guidance)
 
     def _loop(self, fn, x: torch.Tensor) -> torch.Tensor:
         batch = x.shape[0]
@@ -47,7 +48,7 @@ class WindowSampler(nn.Module):
     def forward(self, imu_n, kp_n, keep, noise_joints, noise_rot):
         m = self.model
         emb = m.jdm.kp_proj(kp_n.flatten(1)) * keep[:, None]
-        joints_n = self._loop(lambda x, t: m.jdm.denoise(x, t, imu_n, emb), noise_joints)
+        joints_n = self._loop(jdm_denoiser(m, imu_n, emb, self.guidance), noise_joints)
         rot = self._loop(lambda x, t: m.pdm(x, t, joints_n, imu_n), noise_rot)
         return joints_n, m.denorm_rot6d(rot)
 

@@ -28,7 +28,7 @@ from diffcap.geometry import sixd_to_matrix
 from diffcap.inference.sliding import cross_fade, window_ends
 from diffcap.inference.translation import RootTracker, load_translation, tracker_imu
 from diffcap.models.config import JOINT_DIM, ROT_DIM
-from diffcap.models.two_stage import TwoStageModel
+from diffcap.models.two_stage import TwoStageModel, jdm_denoiser
 
 METHODS = ("diffcap", "diffcap-no-camera")
 MODES = ("sequence", "window")
@@ -85,9 +85,9 @@ def sample_jdm(model, sampler, imu_n, kp_n, use_camera: bool, noise: torch.Tenso
 def _sample_jdm(model, sampler, imu_n, kp_n, use_camera: bool, noise: torch.Tensor) -> torch.Tensor:
     keep = torch.full((imu_n.shape[0],), use_camera)
     emb = model.jdm.encode_keypoints(kp_n, keep).float()
-    # .float(): under bf16 autocast the network's output is bf16; the sampler stays fp32.
-    return sampler.sample(lambda x_t, t: model.jdm.denoise(x_t, t, imu_n, emb).float(), noise.shape,
-                          x_T=noise)
+    # Without the camera there is nothing to guide by: w = 1 also halves the work.
+    fn = jdm_denoiser(model, imu_n, emb, sampler.guidance if use_camera else 1.0)
+    return sampler.sample(fn, noise.shape, x_T=noise)
 
 
 def sample_pdm(model, sampler, imu_n, joints_n, noise: torch.Tensor) -> torch.Tensor:

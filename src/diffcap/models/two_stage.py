@@ -17,7 +17,7 @@ import torch
 from jaxtyping import Bool, Float
 from torch import Tensor, nn
 
-from diffcap.diffusion.ddim import DdimSampler
+from diffcap.diffusion.ddim import DdimSampler, DenoiseFn, classifier_free_guidance
 from diffcap.models.config import (
     IMU_DIM,
     JOINT_DIM,
@@ -30,7 +30,7 @@ from diffcap.models.config import (
 )
 from diffcap.models.denoiser import JointDiffusionModel, PoseDiffusionModel
 
-__all__ = ["Normalizer", "TwoStageModel", "sample_window"]
+__all__ = ["Normalizer", "TwoStageModel", "jdm_denoiser", "sample_window"]
 
 
 class Normalizer(nn.Module):
@@ -94,6 +94,25 @@ class TwoStageModel(Normalizer):
         self.pdm = PoseDiffusionModel(config.pdm)
 
 
+def jdm_denoiser(
+    model: TwoStageModel,
+    imu_n: Float[Tensor, "batch time 72"],
+    kp_emb: Float[Tensor, "batch dim"],
+    guidance: float = 1.0,
+) -> DenoiseFn:
+    """The JDM as a DDIM ``x0`` predictor for normalised IMU windows and their keypoint token.
+
+    ``guidance`` is the classifier-free guidance scale ``w``: other than 1, every step also
+    predicts with the token dropped (zero, as in training's condition drop) and returns
+    ``x0_u + w (x0_c - x0_u)``. Windows whose token is already zero come out as with ``w = 1``.
+    The output is float32 even under bf16 autocast, so the sampler's arithmetic stays fp32.
+    """
+    if guidance == 1.0:
+        return lambda x_t, t: model.jdm.denoise(x_t, t, imu_n, kp_emb).float()
+    emb2, imu2 = torch.cat([kp_emb, torch.zeros_like(kp_emb)]), torch.cat([imu_n, imu_n])
+    return classifier_free_guidance(lambda x_t, t: model.jdm.denoise(x_t, t, imu2, emb2).float(), guidance)
+
+
 @torch.no_grad()
 def sample_window(
     model: TwoStageModel,
@@ -108,7 +127,8 @@ def sample_window(
     Inputs are un-normalised: ``imu`` pelvis-relative (54 orientation entries, then 18
     accelerations), ``kp`` preprocessed keypoints. ``cond_mask[b]`` False ignores sample ``b``'s
     keypoints (``None`` keeps all). ``sampler`` defaults to the model config's; ``generator``
-    draws the initial noise of both stages. Returns root-frame joint positions (metres, pelvis
+    draws the initial noise of both stages; the sampler's ``guidance`` applies to the JDM's
+    keypoint condition. Returns root-frame joint positions (metres, pelvis
     removed) and root-frame 6D global rotations. Put the model in ``eval()`` mode first.
     """
     batch, time = imu.shape[:2]
@@ -122,12 +142,12 @@ def sample_window(
         sampler = DdimSampler.from_config(model.config.sampler)
     imu_n = model.norm_imu(imu)
     kp_emb = model.jdm.encode_keypoints(model.norm_kp(kp), cond_mask)
-
-    def jdm_fn(x_t: Tensor, t: Tensor) -> Tensor:
-        return model.jdm.denoise(x_t, t, imu_n, kp_emb)
-
     joints_n = sampler.sample(
-        jdm_fn, (batch, time, JOINT_DIM), generator, device=imu.device, dtype=imu.dtype
+        jdm_denoiser(model, imu_n, kp_emb, sampler.guidance),
+        (batch, time, JOINT_DIM),
+        generator,
+        device=imu.device,
+        dtype=imu.dtype,
     )
 
     def pdm_fn(x_t: Tensor, t: Tensor) -> Tensor:

@@ -1,0 +1,78 @@
+"""Classifier-free guidance: x0 = x0_u + w (x0_c - x0_u) on the JDM's keypoint condition."""
+
+from dataclasses import replace
+
+import pytest
+import torch
+
+from diffcap.data.features import recording_features
+from diffcap.data.procedural import procedural_walk
+from diffcap.data.synthesize import synthesize_recording
+from diffcap.diffusion import DdimSampler, SamplerConfig, classifier_free_guidance
+from diffcap.inference.offline import run_model
+from diffcap.models import ModelConfig, TwoStageModel, sample_window
+
+
+def test_guidance_formula_on_known_predictions():
+    # pair_fn sees [conditioned; unconditioned]: it returns 3 for the first half, 1 for the second.
+    def pair_fn(x, t):
+        half = x.shape[0] // 2
+        assert x.shape[0] == 4 and torch.equal(x[:half], x[half:]) and torch.equal(t[:half], t[half:])
+        return torch.cat([torch.full_like(x[:half], 3.0), torch.full_like(x[half:], 1.0)])
+
+    x, t = torch.zeros(2, 5, 7), torch.full((2,), 800)
+    for w, want in [(0.0, 1.0), (1.0, 3.0), (2.5, 6.0)]:  # 1 + w * (3 - 1)
+        torch.testing.assert_close(classifier_free_guidance(pair_fn, w)(x, t), torch.full_like(x, want))
+
+
+def test_guidance_setting_is_validated_and_defaults_to_plain_conditional():
+    assert SamplerConfig().guidance == 1.0 and DdimSampler.from_config(SamplerConfig()).guidance == 1.0
+    assert DdimSampler.from_config(SamplerConfig(guidance=3.0)).guidance == 3.0
+    for bad in (-0.5, float("inf"), float("nan")):
+        with pytest.raises(ValueError, match="guidance"):
+            SamplerConfig(guidance=bad)
+    # A config written before guidance existed loads as w = 1.
+    d = ModelConfig.from_preset("tiny").to_dict()
+    del d["sampler"]["guidance"]
+    assert ModelConfig.from_dict(d).sampler.guidance == 1.0
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    torch.manual_seed(0)
+    return TwoStageModel(ModelConfig.from_preset("tiny")).eval()
+
+
+def _sampler(model, w):
+    return DdimSampler.from_config(replace(model.config.sampler, guidance=w))
+
+
+def test_w0_ignores_the_camera_and_w1_is_the_unguided_sampler(tiny):
+    f = recording_features(synthesize_recording(procedural_walk(2.0, seed=4), "clean", seed=4))
+    no_cam = run_model(tiny, f, use_camera=False)
+    plain = run_model(tiny, f, use_camera=True)
+    w0 = run_model(tiny, f, use_camera=True, sampler=_sampler(tiny, 0.0))
+    w1 = run_model(tiny, f, use_camera=True, sampler=_sampler(tiny, 1.0))
+    w3 = run_model(tiny, f, use_camera=True, sampler=_sampler(tiny, 3.0))
+    for a, b in zip(w0, no_cam, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=0)
+    for a, b in zip(w1, plain, strict=True):
+        torch.testing.assert_close(a, b)
+    # The untrained camera branch makes x0_c differ from x0_u, so w = 3 moves the joints further
+    # from the camera-less answer than w = 1 does.
+    d1 = (plain[0] - no_cam[0]).norm(dim=-1).mean()
+    d3 = (w3[0] - no_cam[0]).norm(dim=-1).mean()
+    assert d1 > 1e-4 and d3 > 1.5 * d1
+    # Without the camera guidance has nothing to act on.
+    for a, b in zip(run_model(tiny, f, use_camera=False, sampler=_sampler(tiny, 3.0)), no_cam, strict=True):
+        torch.testing.assert_close(a, b)
+
+
+def test_sample_window_guides_only_the_windows_that_keep_the_camera(tiny):
+    imu, kp = torch.randn(2, 60, 72), torch.randn(2, 60, 33, 3)
+    keep = torch.tensor([True, False])
+    g = torch.Generator
+    plain = sample_window(tiny, imu, kp, keep, _sampler(tiny, 1.0), g().manual_seed(0))
+    guided = sample_window(tiny, imu, kp, keep, _sampler(tiny, 4.0), g().manual_seed(0))
+    torch.testing.assert_close(guided[0][1], plain[0][1], atol=1e-5, rtol=0)  # camera dropped
+    assert (guided[0][0] - plain[0][0]).abs().max() > 1e-4
