@@ -241,10 +241,13 @@ def test_train_rejects_an_unknown_condition_before_loading_anything(tmp_path, ca
     assert not (tmp_path / "run").exists()
 
 
-def test_eval_rejects_a_negative_guidance_scale(tmp_path, capsys):
-    rc = main(["eval", "--data", str(tmp_path), "--format", "bvh", "--guidance", "-1",
-               "--json", str(tmp_path / "r.json")])
-    assert rc != 0
+@pytest.mark.parametrize("cmd", ["eval", "train"])
+def test_a_negative_guidance_scale_is_a_usage_error(tmp_path, capsys, cmd):
+    args = (["eval", "--data", str(tmp_path), "--format", "bvh", "--json", str(tmp_path / "r.json")]
+            if cmd == "eval" else ["train", "--shards", str(tmp_path), "--out", str(tmp_path / "run")])
+    with pytest.raises(SystemExit) as e:
+        main([*args, "--guidance", "-1"])
+    assert e.value.code == 2
     err = capsys.readouterr().err
     assert "--guidance" in err and ">= 0" in err and "Traceback" not in err, err
-    assert not (tmp_path / "r.json").exists()
+    assert not (tmp_path / "r.json").exists() and not (tmp_path / "run").exists()

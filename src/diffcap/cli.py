@@ -90,6 +90,17 @@ def _load_model(checkpoint: str | None, guidance: float | None = None):
     return model, str(path)
 
 
+def _guidance(text: str) -> float:
+    """argparse type of ``--guidance``: a finite scale >= 0."""
+    try:
+        w = float(text)
+    except ValueError:
+        w = float("nan")
+    if not 0.0 <= w < float("inf"):
+        raise argparse.ArgumentTypeError(f"guidance must be finite and >= 0, got {text!r}")
+    return w
+
+
 def _conditions_arg(text: str | None) -> tuple[str, ...] | None:
     """``--conditions clean,occluded`` as a tuple of known capture-condition names."""
     if not text:
@@ -121,7 +132,7 @@ def _cmd_train(a: argparse.Namespace) -> int:
     cfg = TrainConfig(shards=a.shards, out=a.out, preset=a.preset, jdm_steps=a.jdm_steps,
                       pdm_steps=a.pdm_steps, batch=a.batch, lr=a.lr, exclude=a.exclude,
                       seed=a.seed, save_every=a.save_every, device=a.device, threads=a.threads,
-                      init=a.init, conditions=_conditions_arg(a.conditions))
+                      init=a.init, conditions=_conditions_arg(a.conditions), guidance=a.guidance)
     trainer = Trainer(cfg)
     trainer.run()
     if trainer.rank == 0:
@@ -538,6 +549,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--conditions", default=None,
                    help="comma list: train only on shard variants of these capture conditions "
                    "(e.g. clean,occluded,out-of-view leaves out the large-noise 'noisy' ones)")
+    s.add_argument("--guidance", type=_guidance, default=None,
+                   help="classifier-free guidance scale saved with the model; the PDM trains on "
+                   "JDM joints sampled with it (default: keep the model's, 1 for a new one)")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--save-every", type=int, default=1000, help="steps between checkpoints")
     s.add_argument("--device", default="auto", help="auto | cpu | cuda[:N]")
@@ -563,7 +577,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--translation", default="learned", choices=("learned", "heuristic"),
                    help="root motion between camera fixes: the shipped contact/velocity network, or "
                    "the lower foot standing (no network)")
-    s.add_argument("--guidance", type=float, default=None,
+    s.add_argument("--guidance", type=_guidance, default=None,
                    help="classifier-free guidance scale w of the keypoint condition (default: the "
                    "checkpoint's; 1 = plain conditional sampling)")
     s.add_argument("--json", required=True, help="output JSON")
@@ -578,7 +592,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--out", required=True, help="output .npz (diffcap-capture format) or .bvh (Blender)")
     s.add_argument("--picture", default=None, help="also write a PNG filmstrip of the capture")
-    s.add_argument("--guidance", type=float, default=None,
+    s.add_argument("--guidance", type=_guidance, default=None,
                    help="classifier-free guidance scale w of the keypoint condition (default: the "
                    "checkpoint's; 1 = plain conditional sampling)")
     s.set_defaults(fn=_cmd_capture)

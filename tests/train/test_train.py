@@ -140,3 +140,18 @@ def test_seed_decides_the_initial_weights(tmp_path):
     a, b, c = init(0), init(0), init(1)
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert not all(torch.equal(a[k], c[k]) for k in a)
+
+
+def test_guidance_is_saved_with_the_model_and_used_for_the_pdm_inputs(tmp_path, monkeypatch):
+    write_walk_shards(tmp_path / "shards", range(1), seconds=1.5)
+    cfg = TrainConfig(shards=str(tmp_path / "shards"), out=str(tmp_path / "run"), preset="tiny",
+                      jdm_steps=1, pdm_steps=2, batch=4, save_every=1000, device="cpu", threads=1,
+                      guidance=2.5)
+    import diffcap.train.loop as loop
+
+    seen = []
+    real = loop.jdm_denoiser
+    monkeypatch.setattr(loop, "jdm_denoiser", lambda *a: seen.append(a[3]) or real(*a))
+    Trainer(cfg).run()
+    assert seen == [2.5, 2.5]  # one guided JDM sampling per PDM step
+    assert load_checkpoint(tmp_path / "run" / "checkpoint").config.sampler.guidance == 2.5

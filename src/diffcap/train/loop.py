@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import torch
@@ -25,7 +25,7 @@ from diffcap.diffusion.ddim import DdimSampler
 from diffcap.diffusion.schedule import cosine_schedule
 from diffcap.models.checkpoint import load_checkpoint, save_checkpoint
 from diffcap.models.config import ModelConfig
-from diffcap.models.two_stage import TwoStageModel
+from diffcap.models.two_stage import TwoStageModel, jdm_denoiser
 from diffcap.train.dataset import ShardDataset, WindowBatch
 
 
@@ -48,6 +48,9 @@ class TrainConfig:
     """Regex of shard names to hold out."""
     conditions: tuple[str, ...] | None = None
     """Train only on shard variants synthesised under these capture conditions (None: all)."""
+    guidance: float | None = None
+    """Set the model's classifier-free guidance scale (saved in its sampler config); the PDM then
+    trains on JDM joints sampled with it, as inference will produce them. None: keep the model's."""
     seed: int = 0
     save_every: int = 1000
     log_every: int = 50
@@ -103,6 +106,9 @@ class Trainer:
             mcfg = ModelConfig.from_preset(cfg.preset, stats=self.data.stats())
             self.model = TwoStageModel(mcfg).to(self.device)
             self.step = 0
+        if cfg.guidance is not None:  # saved with the model; the PDM learns from guided joints
+            mc = self.model.config
+            self.model.config = replace(mc, sampler=replace(mc.sampler, guidance=cfg.guidance))
         self.schedule = cosine_schedule(self.model.config.sampler.num_train_timesteps)
         self.abar = self.schedule.alphas_cumprod.float().to(self.device)
         self.sampler = DdimSampler.from_config(self.model.config.sampler)
@@ -162,8 +168,9 @@ class Trainer:
             m.jdm.eval()
             kp_emb = m.jdm.encode_keypoints(m.norm_kp(b.kp), keep)
             x_T = torch.randn((imu_n.shape[0], imu_n.shape[1], 69), generator=self.gen).to(self.device)
-            joints_n = self.sampler.sample(lambda x, t: m.jdm.denoise(x, t, imu_n, kp_emb), x_T.shape,
-                                           x_T=x_T)
+            # With the config's guidance, as inference will sample them (dropped windows unguided).
+            joints_n = self.sampler.sample(jdm_denoiser(m, imu_n, kp_emb, self.sampler.guidance),
+                                           x_T.shape, x_T=x_T)
         x0 = m.norm_rot6d(b.rot6d_root)
         x_t, t = self._noised(x0)
         pred = self.pdm(x_t, t, joints_n, imu_n)
