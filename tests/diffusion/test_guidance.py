@@ -11,6 +11,7 @@ from diffcap.data.synthesize import synthesize_recording
 from diffcap.diffusion import DdimSampler, SamplerConfig, classifier_free_guidance
 from diffcap.inference.offline import run_model
 from diffcap.models import ModelConfig, TwoStageModel, sample_window
+from diffcap.models.two_stage import jdm_denoiser, window_confidence
 
 
 def test_guidance_formula_on_known_predictions():
@@ -47,15 +48,12 @@ def _sampler(model, w):
     return DdimSampler.from_config(replace(model.config.sampler, guidance=w))
 
 
-def test_w0_ignores_the_camera_and_w1_is_the_unguided_sampler(tiny):
+def test_w1_is_the_unguided_sampler_and_guidance_needs_the_camera(tiny):
     f = recording_features(synthesize_recording(procedural_walk(2.0, seed=4), "clean", seed=4))
     no_cam = run_model(tiny, f, use_camera=False)
     plain = run_model(tiny, f, use_camera=True)
-    w0 = run_model(tiny, f, use_camera=True, sampler=_sampler(tiny, 0.0))
     w1 = run_model(tiny, f, use_camera=True, sampler=_sampler(tiny, 1.0))
     w3 = run_model(tiny, f, use_camera=True, sampler=_sampler(tiny, 3.0))
-    for a, b in zip(w0, no_cam, strict=True):
-        torch.testing.assert_close(a, b, atol=1e-5, rtol=0)
     for a, b in zip(w1, plain, strict=True):
         torch.testing.assert_close(a, b)
     # The untrained camera branch makes x0_c differ from x0_u, so w = 3 moves the joints further
@@ -68,8 +66,38 @@ def test_w0_ignores_the_camera_and_w1_is_the_unguided_sampler(tiny):
         torch.testing.assert_close(a, b)
 
 
+def _kp_with_confidence(conf: float) -> torch.Tensor:
+    kp = torch.randn(1, 60, 33, 3) * 0.1
+    kp[..., 2] = conf
+    return kp
+
+
+def test_window_confidence_reads_the_raw_confidence_back(tiny):
+    stats = tiny.config.stats
+    kp = torch.cat([_kp_with_confidence(c) for c in (0.0, 0.25, 1.0)])
+    kp[2, :30, :, 2] = 0.0  # half the window undetected
+    conf = window_confidence(tiny, (kp - stats.kp_mean) / stats.kp_std)
+    torch.testing.assert_close(conf, torch.tensor([0.0, 0.25, 0.5]))
+
+
+@pytest.mark.parametrize("conf, want_scale", [(1.0, 5.0), (0.5, 3.0), (0.0, 1.0)])
+def test_guidance_scale_follows_the_window_confidence(tiny, conf, want_scale):
+    """w' = 1 + (w - 1) c: a window the detector saw fully gets w, an unseen one none."""
+    stats = tiny.config.stats
+    kp_n = (_kp_with_confidence(conf) - stats.kp_mean) / stats.kp_std
+    imu_n = torch.randn(1, 60, 72)
+    emb = tiny.jdm.encode_keypoints(kp_n)
+    x, t = torch.randn(1, 60, 69), torch.full((1,), 600)
+    with torch.no_grad():
+        got = jdm_denoiser(tiny, imu_n, emb, 5.0, kp_n)(x, t)
+        x0_c = tiny.jdm.denoise(x, t, imu_n, emb)
+        x0_u = tiny.jdm.denoise(x, t, imu_n, torch.zeros_like(emb))
+    assert (x0_c - x0_u).abs().max() > 1e-3
+    torch.testing.assert_close(got, x0_u + want_scale * (x0_c - x0_u), atol=1e-5, rtol=1e-4)
+
+
 def test_sample_window_guides_only_the_windows_that_keep_the_camera(tiny):
-    imu, kp = torch.randn(2, 60, 72), torch.randn(2, 60, 33, 3)
+    imu, kp = torch.randn(2, 60, 72), torch.cat([_kp_with_confidence(1.0)] * 2)
     keep = torch.tensor([True, False])
     g = torch.Generator
     plain = sample_window(tiny, imu, kp, keep, _sampler(tiny, 1.0), g().manual_seed(0))

@@ -210,15 +210,17 @@ class DdimSampler:
         return x
 
 
-def classifier_free_guidance(pair_fn: DenoiseFn, scale: float) -> DenoiseFn:
+def classifier_free_guidance(pair_fn: DenoiseFn, scale: float | Tensor) -> DenoiseFn:
     """A denoiser of ``batch`` samples from ``pair_fn``, which denoises ``2 * batch``: the first
     half with the condition, the second half with it dropped. Returns ``x0_u + w (x0_c - x0_u)``
-    at ``w = scale``; one network call on the doubled batch per step."""
+    at ``w = scale``, a number or one per sample (``(batch,)``); one network call on the doubled
+    batch per step."""
 
     def fn(x_t: Tensor, t: Tensor) -> Tensor:
         batch = x_t.shape[0]
         out = pair_fn(torch.cat([x_t, x_t]), torch.cat([t, t]))
         x0_c, x0_u = out[:batch], out[batch:]
-        return x0_u + scale * (x0_c - x0_u)
+        w = scale.reshape(batch, *([1] * (x_t.dim() - 1))).to(out) if torch.is_tensor(scale) else scale
+        return x0_u + w * (x0_c - x0_u)
 
     return fn

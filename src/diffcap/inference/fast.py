@@ -48,7 +48,7 @@ class WindowSampler(nn.Module):
     def forward(self, imu_n, kp_n, keep, noise_joints, noise_rot):
         m = self.model
         emb = m.jdm.kp_proj(kp_n.flatten(1)) * keep[:, None]
-        joints_n = self._loop(jdm_denoiser(m, imu_n, emb, self.guidance), noise_joints)
+        joints_n = self._loop(jdm_denoiser(m, imu_n, emb, self.guidance, kp_n), noise_joints)
         rot = self._loop(lambda x, t: m.pdm(x, t, joints_n, imu_n), noise_rot)
         return joints_n, m.denorm_rot6d(rot)
 

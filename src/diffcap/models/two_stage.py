@@ -30,7 +30,7 @@ from diffcap.models.config import (
 )
 from diffcap.models.denoiser import JointDiffusionModel, PoseDiffusionModel
 
-__all__ = ["Normalizer", "TwoStageModel", "jdm_denoiser", "sample_window"]
+__all__ = ["Normalizer", "TwoStageModel", "jdm_denoiser", "sample_window", "window_confidence"]
 
 
 class Normalizer(nn.Module):
@@ -94,23 +94,35 @@ class TwoStageModel(Normalizer):
         self.pdm = PoseDiffusionModel(config.pdm)
 
 
+def window_confidence(model: Normalizer, kp_n: Float[Tensor, "batch time kpts 3"]) -> Float[Tensor, " batch"]:
+    """Mean keypoint confidence (0..1) of each window, read back from its normalised keypoints."""
+    conf = kp_n[..., 2] * model.kp_std[:, 2] + model.kp_mean[:, 2]
+    return conf.float().mean(dim=(1, 2)).clamp(0.0, 1.0)
+
+
 def jdm_denoiser(
     model: TwoStageModel,
     imu_n: Float[Tensor, "batch time 72"],
     kp_emb: Float[Tensor, "batch dim"],
     guidance: float = 1.0,
+    kp_n: Float[Tensor, "batch time kpts 3"] | None = None,
 ) -> DenoiseFn:
     """The JDM as a DDIM ``x0`` predictor for normalised IMU windows and their keypoint token.
 
     ``guidance`` is the classifier-free guidance scale ``w``: other than 1, every step also
     predicts with the token dropped (zero, as in training's condition drop) and returns
-    ``x0_u + w (x0_c - x0_u)``. Windows whose token is already zero come out as with ``w = 1``.
-    The output is float32 even under bf16 autocast, so the sampler's arithmetic stays fp32.
+    ``x0_u + w' (x0_c - x0_u)``. Given the windows' normalised keypoints ``kp_n``, the scale is
+    weighted by how much the detector saw, ``w' = 1 + (w - 1) c`` with ``c`` the window's mean
+    keypoint confidence (:func:`window_confidence`): a window the subject is out of is sampled
+    plainly, as RobustCap trusts its visual branch by mean confidence. Windows whose token is
+    zero come out as with ``w = 1`` either way. The output is float32 even under bf16 autocast,
+    so the sampler's arithmetic stays fp32.
     """
     if guidance == 1.0:
         return lambda x_t, t: model.jdm.denoise(x_t, t, imu_n, kp_emb).float()
+    scale = guidance if kp_n is None else 1.0 + (guidance - 1.0) * window_confidence(model, kp_n)
     emb2, imu2 = torch.cat([kp_emb, torch.zeros_like(kp_emb)]), torch.cat([imu_n, imu_n])
-    return classifier_free_guidance(lambda x_t, t: model.jdm.denoise(x_t, t, imu2, emb2).float(), guidance)
+    return classifier_free_guidance(lambda x_t, t: model.jdm.denoise(x_t, t, imu2, emb2).float(), scale)
 
 
 @torch.no_grad()
@@ -140,10 +152,10 @@ def sample_window(
         )
     if sampler is None:
         sampler = DdimSampler.from_config(model.config.sampler)
-    imu_n = model.norm_imu(imu)
-    kp_emb = model.jdm.encode_keypoints(model.norm_kp(kp), cond_mask)
+    imu_n, kp_n = model.norm_imu(imu), model.norm_kp(kp)
+    kp_emb = model.jdm.encode_keypoints(kp_n, cond_mask)
     joints_n = sampler.sample(
-        jdm_denoiser(model, imu_n, kp_emb, sampler.guidance),
+        jdm_denoiser(model, imu_n, kp_emb, sampler.guidance, kp_n),
         (batch, time, JOINT_DIM),
         generator,
         device=imu.device,

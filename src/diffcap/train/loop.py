@@ -163,13 +163,13 @@ class Trainer:
     def pdm_loss(self) -> torch.Tensor:
         b, keep = self._batch()
         m = self.model
-        imu_n = m.norm_imu(b.imu)
+        imu_n, kp_n = m.norm_imu(b.imu), m.norm_kp(b.kp)
         with torch.no_grad():  # the PDM learns from the JDM's own estimates
             m.jdm.eval()
-            kp_emb = m.jdm.encode_keypoints(m.norm_kp(b.kp), keep)
+            kp_emb = m.jdm.encode_keypoints(kp_n, keep)
             x_T = torch.randn((imu_n.shape[0], imu_n.shape[1], 69), generator=self.gen).to(self.device)
             # With the config's guidance, as inference will sample them (dropped windows unguided).
-            joints_n = self.sampler.sample(jdm_denoiser(m, imu_n, kp_emb, self.sampler.guidance),
+            joints_n = self.sampler.sample(jdm_denoiser(m, imu_n, kp_emb, self.sampler.guidance, kp_n),
                                            x_T.shape, x_T=x_T)
         x0 = m.norm_rot6d(b.rot6d_root)
         x_t, t = self._noised(x0)
