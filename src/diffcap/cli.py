@@ -443,7 +443,7 @@ def _cmd_serve(a: argparse.Namespace) -> int:
         import torch
 
         torch.set_num_threads(a.threads)
-    model, ckpt = _load_model(a.checkpoint)
+    model, ckpt = _load_model(a.checkpoint, a.guidance)
     if not isinstance(model, TwoStageModel):
         raise InputError(ckpt, "live capture needs a DiffCap model, not a baseline")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
@@ -758,6 +758,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="PyTorch fp32, ONNX Runtime, int8 or bf16 (docs/realtime.md)")
     s.add_argument("--seed", type=int, default=0, help="seed of the DDIM noise")
     s.add_argument("--threads", type=int, default=0, help="CPU threads (0: torch default)")
+    s.add_argument("--guidance", type=_guidance, default=None,
+                   help="classifier-free guidance scale (default: the checkpoint's; 1 halves the "
+                   "JDM's work)")
     s.set_defaults(fn=_cmd_serve)
 
     s = sub.add_parser("replay", help="stream a Recording to a live server as simulated sensors",
