@@ -251,3 +251,13 @@ def test_a_negative_guidance_scale_is_a_usage_error(tmp_path, capsys, cmd):
     err = capsys.readouterr().err
     assert "--guidance" in err and ">= 0" in err and "Traceback" not in err, err
     assert not (tmp_path / "r.json").exists() and not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("extra", [["--conditions", ","], ["--method", "imu-only", "--conditions", "clean"],
+                                   ["--method", "imu-only", "--guidance", "3"]])
+def test_train_flags_that_cannot_apply_are_refused(tmp_path, capsys, extra):
+    rc = main(["train", "--shards", str(tmp_path / "missing"), "--out", str(tmp_path / "run"), *extra])
+    assert rc != 0
+    err = capsys.readouterr().err
+    assert extra[-2] in err and "Traceback" not in err, err
+    assert not (tmp_path / "run").exists()

@@ -103,13 +103,15 @@ def _guidance(text: str) -> float:
 
 def _conditions_arg(text: str | None) -> tuple[str, ...] | None:
     """``--conditions clean,occluded`` as a tuple of known capture-condition names."""
-    if not text:
+    if text is None:
         return None
     from diffcap.sensors.conditions import CONDITION_NAMES
 
     names = tuple(n.strip() for n in text.split(",") if n.strip())
+    if not names:
+        raise InputError("--conditions", f"give at least one of {list(CONDITION_NAMES)}")
     unknown = sorted(set(names) - set(CONDITION_NAMES))
-    if unknown or not names:
+    if unknown:
         raise InputError("--conditions", f"unknown {unknown}; choose from {list(CONDITION_NAMES)}")
     return names
 
@@ -118,6 +120,9 @@ def _cmd_train(a: argparse.Namespace) -> int:
     if a.method != "diffcap":
         from diffcap.train.baselines import train_method
 
+        for flag, value in (("--conditions", a.conditions), ("--guidance", a.guidance)):
+            if value is not None:
+                raise InputError(flag, f"applies to --method diffcap only, not {a.method}")
         if a.threads:
             import torch
 
@@ -163,8 +168,11 @@ def _cmd_eval(a: argparse.Namespace) -> int:
         res = evaluate(model, recs, a.method, stride=a.stride, seed=a.seed, translation=a.translation)
     res["precision"] = a.precision
     res["checkpoint"] = ckpt
-    if hasattr(model, "config") and hasattr(model.config, "sampler"):
-        res["guidance"] = model.config.sampler.guidance
+    from diffcap.models.two_stage import TwoStageModel
+
+    # The scale the keypoints were guided with: 1 wherever guidance does not apply.
+    res["guidance"] = (model.config.sampler.guidance
+                       if isinstance(model, TwoStageModel) and a.method == "diffcap" else 1.0)
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)
     Path(a.json).write_text(json.dumps(res, indent=2))
     print(f"{res['method']}: {res['sequences']} sequences, {res['frames']} frames, "
@@ -188,7 +196,8 @@ def _cmd_capture(a: argparse.Namespace) -> int:
     model, ckpt = _load_model(a.checkpoint, a.guidance)
     rec = Recording.load(a.inputs)
     cap = capture(model, rec, a.method, stride=a.stride, seed=a.seed)
-    meta = {"model": ckpt, "method": a.method, "stride": a.stride, "source": a.inputs}
+    meta = {"model": ckpt, "method": a.method, "stride": a.stride, "source": a.inputs,
+            "guidance": model.config.sampler.guidance if a.method == "diffcap" else 1.0}
     if out.suffix.lower() == ".bvh":
         from diffcap.body.skeleton import Skeleton
         from diffcap.io.export import export_bvh

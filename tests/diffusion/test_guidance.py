@@ -8,7 +8,7 @@ import torch
 from diffcap.data.features import recording_features
 from diffcap.data.procedural import procedural_walk
 from diffcap.data.synthesize import synthesize_recording
-from diffcap.diffusion import DdimSampler, SamplerConfig, classifier_free_guidance
+from diffcap.diffusion import DdimSampler, SamplerConfig, classifier_free_guidance, cosine_schedule
 from diffcap.inference.offline import run_model
 from diffcap.models import ModelConfig, TwoStageModel, sample_window
 from diffcap.models.two_stage import jdm_denoiser, window_confidence
@@ -32,6 +32,8 @@ def test_guidance_setting_is_validated_and_defaults_to_plain_conditional():
     for bad in (-0.5, float("inf"), float("nan")):
         with pytest.raises(ValueError, match="guidance"):
             SamplerConfig(guidance=bad)
+        with pytest.raises(ValueError, match="guidance"):
+            DdimSampler(cosine_schedule(1000), [800, 400, 0], guidance=bad)
     # A config written before guidance existed loads as w = 1.
     d = ModelConfig.from_preset("tiny").to_dict()
     del d["sampler"]["guidance"]
@@ -104,3 +106,15 @@ def test_sample_window_guides_only_the_windows_that_keep_the_camera(tiny):
     guided = sample_window(tiny, imu, kp, keep, _sampler(tiny, 4.0), g().manual_seed(0))
     torch.testing.assert_close(guided[0][1], plain[0][1], atol=1e-5, rtol=0)  # camera dropped
     assert (guided[0][0] - plain[0][0]).abs().max() > 1e-4
+
+
+def test_a_dropped_token_is_left_unguided_by_the_formula_itself(tiny):
+    """The fast path and PDM training guide every window and rely on x0_c = x0_u for a zero token."""
+    stats = tiny.config.stats
+    kp_n = (_kp_with_confidence(1.0) - stats.kp_mean) / stats.kp_std
+    imu_n, x, t = torch.randn(1, 60, 72), torch.randn(1, 60, 69), torch.full((1,), 400)
+    zero = torch.zeros(1, tiny.config.jdm.latent_dim)
+    with torch.no_grad():
+        guided = jdm_denoiser(tiny, imu_n, zero, 7.0, kp_n)(x, t)
+        plain = jdm_denoiser(tiny, imu_n, zero, 1.0)(x, t)
+    torch.testing.assert_close(guided, plain, atol=1e-5, rtol=0)

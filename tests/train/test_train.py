@@ -85,6 +85,8 @@ def test_conditions_keep_only_the_named_variants(tmp_path):
     assert torch.equal(occluded.kp, torch.zeros(120, 33, 3))  # variant 1, not the noisy variant 0
     with pytest.raises(InputError, match="no shard has a full window"):
         ShardDataset(tmp_path, conditions=("out-of-view",))
+    with pytest.raises(ValueError, match="foggy"):
+        ShardDataset(tmp_path, conditions=("foggy",))
     np.savez(tmp_path / "walk_09.npz", imu_0=f.imu.numpy(), kp_0=noisy_kp,
              joints_root=f.joints_root.numpy(), rot6d_root=f.rot6d_root.numpy(),
              meta=np.array(json.dumps({"name": "walk_09"})))

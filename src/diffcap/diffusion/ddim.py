@@ -132,6 +132,8 @@ class DdimSampler:
             raise ValueError(f"timesteps must lie in 0..{schedule.num_timesteps - 1}")
         if eta < 0.0:
             raise ValueError(f"eta must be >= 0, got {eta}")
+        if not 0.0 <= guidance < float("inf"):
+            raise ValueError(f"guidance must be finite and >= 0, got {guidance}")
         self.eta = float(eta)
         self.guidance = float(guidance)
         self.timesteps = torch.tensor(steps, dtype=torch.long)

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -131,6 +132,8 @@ def _reused_jdm(name: str, preset: str, path: Path) -> tuple[BaselineConfig, dic
     if PRESETS[preset] != net:
         raise ValueError(f"preset {preset!r} differs from the JDM of {path} ({net})")
     jdm = {k.removeprefix("jdm."): v for k, v in load_weights(path).items() if k.startswith("jdm.")}
+    # Baselines sample without guidance: a DiffCap checkpoint's scale does not carry over.
+    sampler = replace(sampler, guidance=1.0)
     return BaselineConfig.from_preset(name, preset, stats=stats, sampler=sampler), jdm
 
 

@@ -35,6 +35,12 @@ class ShardDataset:
     def __init__(self, folder: str | Path, window: int = 60, exclude: str | None = None,
                  include: str | None = None, conditions: tuple[str, ...] | None = None):
         folder = Path(folder)
+        if conditions is not None:
+            from diffcap.sensors.conditions import CONDITION_NAMES
+
+            unknown = sorted(set(conditions) - set(CONDITION_NAMES))
+            if unknown or not conditions:
+                raise ValueError(f"conditions {list(conditions)}: choose from {list(CONDITION_NAMES)}")
         files = sorted(folder.glob("*.npz"))
         if exclude:
             files = [f for f in files if not re.search(exclude, f.stem)]
@@ -54,7 +60,7 @@ class ShardDataset:
                 variants = sorted(int(k.split("_")[1]) for k in z.files if k.startswith("imu_"))
                 if conditions is not None:
                     names = meta.get("conditions")
-                    if not isinstance(names, list) or len(names) != len(variants):
+                    if not isinstance(names, list) or variants != list(range(len(names))):
                         raise InputError(f, "shard meta lacks one condition per variant; "
                                          "cannot filter by --conditions")
                     variants = [v for v in variants if names[v] in conditions]
