@@ -17,6 +17,7 @@ import glob
 import json
 import re
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -101,8 +102,8 @@ def main() -> None:
     a.lr = a.lr or (1e-3 if a.model == "mlp" else 5e-4)
     torch.set_num_threads(a.threads)
     files = sorted(glob.glob(f"{a.shards}/*.npz"))
-    held = [f for f in files if re.search(a.holdout, f)]
-    rest = [f for f in files if not re.search(a.holdout, f)]
+    held = [f for f in files if re.search(a.holdout, Path(f).stem)]  # shard names, as ShardDataset
+    rest = [f for f in files if not re.search(a.holdout, Path(f).stem)]
     rng = np.random.default_rng(0)
     rest = list(rng.choice(rest, min(a.train_clips, len(rest)), replace=False))
     win = 1 if a.model == "mlp" else 60

@@ -80,40 +80,40 @@ def _load_model(checkpoint: str | None, guidance: float | None = None):
         model = load_checkpoint(path)
     except (ValueError, OSError) as e:
         raise InputError(path, f"cannot load checkpoint: {e}") from None
-    if guidance is not None:
+    if guidance is not None:  # already checked by the argparse type
         if not isinstance(model, TwoStageModel):
             raise InputError(path, "--guidance applies to DiffCap models, not to a baseline")
-        try:
-            model.config = replace(model.config, sampler=replace(model.config.sampler, guidance=guidance))
-        except ValueError as e:
-            raise InputError("--guidance", str(e)) from None
+        model.config = replace(model.config, sampler=replace(model.config.sampler, guidance=guidance))
     return model, str(path)
+
+
+def _applied_guidance(model, method: str) -> float:
+    """The guidance scale a capture with ``method`` used: 1 wherever guidance does not apply."""
+    from diffcap.models.two_stage import TwoStageModel
+
+    return model.config.sampler.guidance if isinstance(model, TwoStageModel) and method == "diffcap" else 1.0
 
 
 def _guidance(text: str) -> float:
     """argparse type of ``--guidance``: a finite scale >= 0."""
+    from diffcap.diffusion.ddim import check_guidance
+
     try:
-        w = float(text)
+        return check_guidance(float(text))
     except ValueError:
-        w = float("nan")
-    if not 0.0 <= w < float("inf"):
-        raise argparse.ArgumentTypeError(f"guidance must be finite and >= 0, got {text!r}")
-    return w
+        raise argparse.ArgumentTypeError(f"guidance must be finite and >= 0, got {text!r}") from None
 
 
 def _conditions_arg(text: str | None) -> tuple[str, ...] | None:
     """``--conditions clean,occluded`` as a tuple of known capture-condition names."""
     if text is None:
         return None
-    from diffcap.sensors.conditions import CONDITION_NAMES
+    from diffcap.sensors.conditions import check_condition_names
 
-    names = tuple(n.strip() for n in text.split(",") if n.strip())
-    if not names:
-        raise InputError("--conditions", f"give at least one of {list(CONDITION_NAMES)}")
-    unknown = sorted(set(names) - set(CONDITION_NAMES))
-    if unknown:
-        raise InputError("--conditions", f"unknown {unknown}; choose from {list(CONDITION_NAMES)}")
-    return names
+    try:
+        return check_condition_names(n.strip() for n in text.split(",") if n.strip())
+    except ValueError as e:
+        raise InputError("--conditions", str(e)) from None
 
 
 def _cmd_train(a: argparse.Namespace) -> int:
@@ -168,11 +168,7 @@ def _cmd_eval(a: argparse.Namespace) -> int:
         res = evaluate(model, recs, a.method, stride=a.stride, seed=a.seed, translation=a.translation)
     res["precision"] = a.precision
     res["checkpoint"] = ckpt
-    from diffcap.models.two_stage import TwoStageModel
-
-    # The scale the keypoints were guided with: 1 wherever guidance does not apply.
-    res["guidance"] = (model.config.sampler.guidance
-                       if isinstance(model, TwoStageModel) and a.method == "diffcap" else 1.0)
+    res["guidance"] = _applied_guidance(model, a.method)
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)
     Path(a.json).write_text(json.dumps(res, indent=2))
     print(f"{res['method']}: {res['sequences']} sequences, {res['frames']} frames, "
@@ -197,7 +193,7 @@ def _cmd_capture(a: argparse.Namespace) -> int:
     rec = Recording.load(a.inputs)
     cap = capture(model, rec, a.method, stride=a.stride, seed=a.seed)
     meta = {"model": ckpt, "method": a.method, "stride": a.stride, "source": a.inputs,
-            "guidance": model.config.sampler.guidance if a.method == "diffcap" else 1.0}
+            "guidance": _applied_guidance(model, a.method)}
     if out.suffix.lower() == ".bvh":
         from diffcap.body.skeleton import Skeleton
         from diffcap.io.export import export_bvh

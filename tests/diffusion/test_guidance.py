@@ -58,6 +58,12 @@ def test_w1_is_the_unguided_sampler_and_guidance_needs_the_camera(tiny):
     w3 = run_model(tiny, f, use_camera=True, sampler=_sampler(tiny, 3.0))
     for a, b in zip(w1, plain, strict=True):
         torch.testing.assert_close(a, b)
+    # The scale saved in a model's config is the one its default sampler uses.
+    saved = TwoStageModel(tiny.config).eval()
+    saved.load_state_dict(tiny.state_dict())
+    saved.config = replace(tiny.config, sampler=replace(tiny.config.sampler, guidance=3.0))
+    for a, b in zip(run_model(saved, f, use_camera=True), w3, strict=True):
+        torch.testing.assert_close(a, b)
     # The untrained camera branch makes x0_c differ from x0_u, so w = 3 moves the joints further
     # from the camera-less answer than w = 1 does.
     d1 = (plain[0] - no_cam[0]).norm(dim=-1).mean()
@@ -91,7 +97,7 @@ def test_guidance_scale_follows_the_window_confidence(tiny, conf, want_scale):
     emb = tiny.jdm.encode_keypoints(kp_n)
     x, t = torch.randn(1, 60, 69), torch.full((1,), 600)
     with torch.no_grad():
-        got = jdm_denoiser(tiny, imu_n, emb, 5.0, kp_n)(x, t)
+        got = jdm_denoiser(tiny, imu_n, kp_n, emb, 5.0)(x, t)
         x0_c = tiny.jdm.denoise(x, t, imu_n, emb)
         x0_u = tiny.jdm.denoise(x, t, imu_n, torch.zeros_like(emb))
     assert (x0_c - x0_u).abs().max() > 1e-3
@@ -115,6 +121,6 @@ def test_a_dropped_token_is_left_unguided_by_the_formula_itself(tiny):
     imu_n, x, t = torch.randn(1, 60, 72), torch.randn(1, 60, 69), torch.full((1,), 400)
     zero = torch.zeros(1, tiny.config.jdm.latent_dim)
     with torch.no_grad():
-        guided = jdm_denoiser(tiny, imu_n, zero, 7.0, kp_n)(x, t)
-        plain = jdm_denoiser(tiny, imu_n, zero, 1.0)(x, t)
+        guided = jdm_denoiser(tiny, imu_n, kp_n, zero, 7.0)(x, t)
+        plain = jdm_denoiser(tiny, imu_n, kp_n, zero, 1.0)(x, t)
     torch.testing.assert_close(guided, plain, atol=1e-5, rtol=0)

@@ -153,7 +153,7 @@ def test_guidance_is_saved_with_the_model_and_used_for_the_pdm_inputs(tmp_path, 
 
     seen = []
     real = loop.jdm_denoiser
-    monkeypatch.setattr(loop, "jdm_denoiser", lambda *a: seen.append(a[3]) or real(*a))
+    monkeypatch.setattr(loop, "jdm_denoiser", lambda *a: seen.append(a[4]) or real(*a))
     Trainer(cfg).run()
     assert seen == [2.5, 2.5]  # one guided JDM sampling per PDM step
     assert load_checkpoint(tmp_path / "run" / "checkpoint").config.sampler.guidance == 2.5

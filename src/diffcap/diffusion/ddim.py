@@ -48,6 +48,7 @@ __all__ = [
     "DdimSampler",
     "ddim_timesteps",
     "DenoiseFn",
+    "check_guidance",
     "classifier_free_guidance",
 ]
 
@@ -79,8 +80,7 @@ class SamplerConfig:
             raise ValueError(f"spacing must be 'official' or 'trailing', got {self.spacing!r}")
         if self.eta < 0.0:
             raise ValueError(f"eta must be >= 0, got {self.eta}")
-        if not 0.0 <= self.guidance < float("inf"):
-            raise ValueError(f"guidance must be finite and >= 0, got {self.guidance}")
+        check_guidance(self.guidance)
         ddim_timesteps(self.num_steps, self.num_train_timesteps, self.spacing)
 
 
@@ -132,10 +132,8 @@ class DdimSampler:
             raise ValueError(f"timesteps must lie in 0..{schedule.num_timesteps - 1}")
         if eta < 0.0:
             raise ValueError(f"eta must be >= 0, got {eta}")
-        if not 0.0 <= guidance < float("inf"):
-            raise ValueError(f"guidance must be finite and >= 0, got {guidance}")
         self.eta = float(eta)
-        self.guidance = float(guidance)
+        self.guidance = check_guidance(guidance)
         self.timesteps = torch.tensor(steps, dtype=torch.long)
         abar = schedule.alphas_cumprod.to(torch.float64)[self.timesteps]
         abar_prev = torch.cat([abar[1:], abar.new_ones(1)])
@@ -210,6 +208,13 @@ class DdimSampler:
                 noise = torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
             x = self.step(k, x, x0_hat, noise)
         return x
+
+
+def check_guidance(scale: float) -> float:
+    """``scale`` as a float if it is a valid guidance scale (finite, >= 0), else ValueError."""
+    if not 0.0 <= scale < float("inf"):
+        raise ValueError(f"guidance must be finite and >= 0, got {scale}")
+    return float(scale)
 
 
 def classifier_free_guidance(pair_fn: DenoiseFn, scale: float | Tensor) -> DenoiseFn:

@@ -31,13 +31,14 @@ class WindowSampler(nn.Module):
     the keypoint condition; noise_joints (B, W, 69), noise_rot (B, W, 144).
     """
 
-    def __init__(self, model: TwoStageModel, sampler: DdimSampler):
+    def __init__(self, model: TwoStageModel, sampler: DdimSampler, guidance: float | None = None):
         super().__init__()
         if sampler.eta != 0.0:
             raise ValueError("the fast path supports deterministic DDIM (eta = 0) only")
         self.model = model.eval()
         self.steps = [(int(t), float(a), float(b)) for t, a, b, _ in sampler._steps]
-        self.guidance = float(sampler.guidance)
+        self.guidance = float(sampler.guidance if guidance is None else guidance)
+        """Fixed in the exported graph: the sampler's, unless given (1 when no camera is used)."""
 
     def _loop(self, fn, x: torch.Tensor) -> torch.Tensor:
         batch = x.shape[0]
@@ -48,16 +49,17 @@ class WindowSampler(nn.Module):
     def forward(self, imu_n, kp_n, keep, noise_joints, noise_rot):
         m = self.model
         emb = m.jdm.kp_proj(kp_n.flatten(1)) * keep[:, None]
-        joints_n = self._loop(jdm_denoiser(m, imu_n, emb, self.guidance, kp_n), noise_joints)
+        joints_n = self._loop(jdm_denoiser(m, imu_n, kp_n, emb, self.guidance), noise_joints)
         rot = self._loop(lambda x, t: m.pdm(x, t, joints_n, imu_n), noise_rot)
         return joints_n, m.denorm_rot6d(rot)
 
 
-def export_onnx(model: TwoStageModel, sampler: DdimSampler, path: str | Path) -> Path:
+def export_onnx(model: TwoStageModel, sampler: DdimSampler, path: str | Path,
+                guidance: float | None = None) -> Path:
     """Write the :class:`WindowSampler` graph (dynamic batch) to ``path``."""
     path = Path(path)
     w = model.config.window
-    ws = WindowSampler(model, sampler).eval()
+    ws = WindowSampler(model, sampler, guidance).eval()
     args = (torch.zeros(1, w, 72), torch.zeros(1, w, 33, 3), torch.ones(1),
             torch.zeros(1, w, 69), torch.zeros(1, w, 144))  # fmt: skip
     dyn = {name: {0: "batch"} for name in INPUTS + OUTPUTS}
@@ -75,13 +77,13 @@ class OnnxWindowSampler:
     """ONNX Runtime session over an exported :class:`WindowSampler`, same call as the module."""
 
     def __init__(self, model: TwoStageModel, sampler: DdimSampler, threads: int = 0,
-                 path: str | Path | None = None):
+                 path: str | Path | None = None, guidance: float | None = None):
         import onnxruntime as ort
 
         if path is None:
             self._tmp = tempfile.TemporaryDirectory(prefix="diffcap-onnx-")
             path = Path(self._tmp.name) / "window_sampler.onnx"
-        export_onnx(model, sampler, path)
+        export_onnx(model, sampler, path, guidance)
         opts = ort.SessionOptions()
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         if threads:

@@ -10,7 +10,6 @@ bounded: only the last ``window`` frames are kept. The output equals offline cap
 
 from __future__ import annotations
 
-import copy
 from collections import deque
 from dataclasses import dataclass
 
@@ -88,13 +87,10 @@ class StreamingEngine:
         if self.cfg.path == "fast":
             from diffcap.inference.fast import OnnxWindowSampler
 
-            # Without the camera every window's token is zero and guidance changes nothing: export
-            # the unguided graph, which does half the JDM work (the eager path skips it too).
-            fast_sampler = self.sampler
-            if not use_cam and self.sampler.guidance != 1.0:
-                fast_sampler = copy.copy(self.sampler)
-                fast_sampler.guidance = 1.0
-            self.fast = OnnxWindowSampler(model, fast_sampler, threads=self.cfg.threads)
+            # Without the camera every token is zero and guidance changes nothing: the unguided
+            # graph does half the JDM work (the eager path skips guidance the same way).
+            self.fast = OnnxWindowSampler(model, self.sampler, threads=self.cfg.threads,
+                                          guidance=None if use_cam else 1.0)
         self.fps = fps
         # Root translation, causal, as offline capture computes it (camera_t: camera extrinsic
         # translation, metres; unknown live -> the camera sits at the world origin).

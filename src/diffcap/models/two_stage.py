@@ -103,16 +103,16 @@ def window_confidence(model: Normalizer, kp_n: Float[Tensor, "batch time kpts 3"
 def jdm_denoiser(
     model: TwoStageModel,
     imu_n: Float[Tensor, "batch time 72"],
+    kp_n: Float[Tensor, "batch time kpts 3"],
     kp_emb: Float[Tensor, "batch dim"],
     guidance: float = 1.0,
-    kp_n: Float[Tensor, "batch time kpts 3"] | None = None,
 ) -> DenoiseFn:
     """The JDM as a DDIM ``x0`` predictor for normalised IMU windows and their keypoint token.
 
     ``guidance`` is the classifier-free guidance scale ``w``: other than 1, every step also
     predicts with the token dropped (zero, as in training's condition drop) and returns
-    ``x0_u + w' (x0_c - x0_u)``. Given the windows' normalised keypoints ``kp_n``, the scale is
-    weighted by how much the detector saw, ``w' = 1 + (w - 1) c`` with ``c`` the window's mean
+    ``x0_u + w' (x0_c - x0_u)``, the scale weighted by how much the detector saw in the
+    windows' normalised keypoints ``kp_n``: ``w' = 1 + (w - 1) c`` with ``c`` the window's mean
     keypoint confidence (:func:`window_confidence`): a window the subject is out of is sampled
     plainly, as RobustCap trusts its visual branch by mean confidence. Windows whose token is
     zero come out as with ``w = 1`` either way. The output is float32 even under bf16 autocast,
@@ -120,7 +120,7 @@ def jdm_denoiser(
     """
     if guidance == 1.0:
         return lambda x_t, t: model.jdm.denoise(x_t, t, imu_n, kp_emb).float()
-    scale = guidance if kp_n is None else 1.0 + (guidance - 1.0) * window_confidence(model, kp_n)
+    scale = 1.0 + (guidance - 1.0) * window_confidence(model, kp_n)
     emb2, imu2 = torch.cat([kp_emb, torch.zeros_like(kp_emb)]), torch.cat([imu_n, imu_n])
     return classifier_free_guidance(lambda x_t, t: model.jdm.denoise(x_t, t, imu2, emb2).float(), scale)
 
@@ -155,7 +155,7 @@ def sample_window(
     imu_n, kp_n = model.norm_imu(imu), model.norm_kp(kp)
     kp_emb = model.jdm.encode_keypoints(kp_n, cond_mask)
     joints_n = sampler.sample(
-        jdm_denoiser(model, imu_n, kp_emb, sampler.guidance, kp_n),
+        jdm_denoiser(model, imu_n, kp_n, kp_emb, sampler.guidance),
         (batch, time, JOINT_DIM),
         generator,
         device=imu.device,

@@ -106,6 +106,15 @@ CONDITIONS: dict[str, KeypointCondition] = {
 CONDITION_NAMES: tuple[str, ...] = tuple(CONDITIONS)
 
 
+def check_condition_names(names) -> tuple[str, ...]:
+    """``names`` as a tuple if it is a non-empty list of plain condition names, else ValueError."""
+    names = tuple(names)
+    unknown = sorted(set(names) - set(CONDITION_NAMES))
+    if unknown or not names:
+        raise ValueError(f"conditions {list(names)}: give one or more of {list(CONDITION_NAMES)}")
+    return names
+
+
 def get_condition(spec: str | KeypointCondition) -> KeypointCondition:
     """A condition by name; ``"noisy:0.1"`` sets the noise std on the Z=1 plane."""
     if isinstance(spec, KeypointCondition):

@@ -12,6 +12,7 @@ import torch
 
 from diffcap.io.errors import InputError
 from diffcap.models.config import NormStats
+from diffcap.sensors.conditions import check_condition_names
 
 
 @dataclass
@@ -36,11 +37,7 @@ class ShardDataset:
                  include: str | None = None, conditions: tuple[str, ...] | None = None):
         folder = Path(folder)
         if conditions is not None:
-            from diffcap.sensors.conditions import CONDITION_NAMES
-
-            unknown = sorted(set(conditions) - set(CONDITION_NAMES))
-            if unknown or not conditions:
-                raise ValueError(f"conditions {list(conditions)}: choose from {list(CONDITION_NAMES)}")
+            conditions = check_condition_names(conditions)
         files = sorted(folder.glob("*.npz"))
         if exclude:
             files = [f for f in files if not re.search(exclude, f.stem)]

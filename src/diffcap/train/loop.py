@@ -169,7 +169,7 @@ class Trainer:
             kp_emb = m.jdm.encode_keypoints(kp_n, keep)
             x_T = torch.randn((imu_n.shape[0], imu_n.shape[1], 69), generator=self.gen).to(self.device)
             # With the config's guidance, as inference will sample them (dropped windows unguided).
-            joints_n = self.sampler.sample(jdm_denoiser(m, imu_n, kp_emb, self.sampler.guidance, kp_n),
+            joints_n = self.sampler.sample(jdm_denoiser(m, imu_n, kp_n, kp_emb, self.sampler.guidance),
                                            x_T.shape, x_T=x_T)
         x0 = m.norm_rot6d(b.rot6d_root)
         x_t, t = self._noised(x0)
