@@ -261,3 +261,28 @@ def test_train_flags_that_cannot_apply_are_refused(tmp_path, capsys, extra):
     err = capsys.readouterr().err
     assert extra[-2] in err and "Traceback" not in err, err
     assert not (tmp_path / "run").exists()
+
+
+def test_eval_applies_the_saved_refinement_unless_no_refine(tmp_path):
+    from dataclasses import replace
+
+    from diffcap.inference.refine import RefineConfig
+
+    torch.manual_seed(0)
+    m = TwoStageModel(ModelConfig.from_preset("tiny"))
+    m.config = replace(m.config, refine=RefineConfig(iters=5))
+    ckpt = save_checkpoint(m, tmp_path / "refined")
+    inputs = tmp_path / "recs"
+    inputs.mkdir()
+    _recording(inputs, 70, "a")
+    res = {}
+    for flag in ([], ["--no-refine"]):
+        out = tmp_path / f"m{len(flag)}.json"
+        assert main(["eval", "--checkpoint", str(ckpt), "--inputs", str(inputs), "--json", str(out), *flag]) == 0
+        res[bool(flag)] = json.loads(out.read_text())
+    assert res[False]["refine"] == RefineConfig(iters=5).to_dict() and res[True]["refine"] is None
+    assert res[False]["mpjpe_mm"] != res[True]["mpjpe_mm"]
+    out = tmp_path / "nc.json"
+    assert main(["eval", "--checkpoint", str(ckpt), "--inputs", str(inputs), "--json", str(out),
+                 "--method", "diffcap-no-camera"]) == 0
+    assert json.loads(out.read_text())["refine"] is None

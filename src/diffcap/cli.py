@@ -64,9 +64,10 @@ def _cmd_preprocess(a: argparse.Namespace) -> int:
     return 0 if s["errors"] < s["files"] else 1
 
 
-def _load_model(checkpoint: str | None, guidance: float | None = None):
+def _load_model(checkpoint: str | None, guidance: float | None = None, refine: bool = True):
     """The checkpoint's model (the shipped one by default); ``guidance`` overrides its sampler's
-    classifier-free guidance scale (DiffCap models only)."""
+    classifier-free guidance scale (DiffCap models only); ``refine`` False drops its keypoint
+    refinement (:mod:`diffcap.inference.refine`)."""
     from dataclasses import replace
 
     from diffcap.models.baselines import load_method as load_checkpoint
@@ -84,7 +85,17 @@ def _load_model(checkpoint: str | None, guidance: float | None = None):
         if not isinstance(model, TwoStageModel):
             raise InputError(path, "--guidance applies to DiffCap models, not to a baseline")
         model.config = replace(model.config, sampler=replace(model.config.sampler, guidance=guidance))
+    if not refine and isinstance(model, TwoStageModel):
+        model.config = replace(model.config, refine=None)
     return model, str(path)
+
+
+def _applied_refine(model, method: str) -> dict | None:
+    """The keypoint refinement a capture with ``method`` used (None: none)."""
+    from diffcap.inference.refine import resolve_refine
+
+    cfg = resolve_refine(model, True) if method == "diffcap" else None
+    return None if cfg is None else cfg.to_dict()
 
 
 def _applied_guidance(model, method: str) -> float:
@@ -148,7 +159,7 @@ def _cmd_train(a: argparse.Namespace) -> int:
 def _cmd_eval(a: argparse.Namespace) -> int:
     from diffcap.eval.run import evaluate, iter_recordings, iter_synthesized
 
-    model, ckpt = _load_model(a.checkpoint, a.guidance)
+    model, ckpt = _load_model(a.checkpoint, a.guidance, refine=not a.no_refine)
     if a.inputs:
         recs = iter_recordings(a.inputs)
     elif a.data and a.format:
@@ -189,11 +200,11 @@ def _cmd_capture(a: argparse.Namespace) -> int:
     out = Path(a.out)
     if out.suffix.lower() not in (".npz", ".bvh"):
         raise InputError(out, "output must end in .npz (capture format) or .bvh")
-    model, ckpt = _load_model(a.checkpoint, a.guidance)
+    model, ckpt = _load_model(a.checkpoint, a.guidance, refine=not a.no_refine)
     rec = Recording.load(a.inputs)
     cap = capture(model, rec, a.method, stride=a.stride, seed=a.seed)
     meta = {"model": ckpt, "method": a.method, "stride": a.stride, "source": a.inputs,
-            "guidance": _applied_guidance(model, a.method)}
+            "guidance": _applied_guidance(model, a.method), "refine": _applied_refine(model, a.method)}
     if out.suffix.lower() == ".bvh":
         from diffcap.body.skeleton import Skeleton
         from diffcap.io.export import export_bvh
@@ -448,7 +459,7 @@ def _cmd_serve(a: argparse.Namespace) -> int:
         import torch
 
         torch.set_num_threads(a.threads)
-    model, ckpt = _load_model(a.checkpoint, a.guidance)
+    model, ckpt = _load_model(a.checkpoint, a.guidance, refine=not a.no_refine)
     if not isinstance(model, TwoStageModel):
         raise InputError(ckpt, "live capture needs a DiffCap model, not a baseline")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
@@ -585,6 +596,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--guidance", type=_guidance, default=None,
                    help="classifier-free guidance scale w of the keypoint condition (default: the "
                    "checkpoint's; 1 = plain conditional sampling)")
+    s.add_argument("--no-refine", action="store_true",
+                   help="skip the keypoint refinement saved with the model (the diffusion output as is)")
     s.add_argument("--json", required=True, help="output JSON")
     s.set_defaults(fn=_cmd_eval)
 
@@ -600,6 +613,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--guidance", type=_guidance, default=None,
                    help="classifier-free guidance scale w of the keypoint condition (default: the "
                    "checkpoint's; 1 = plain conditional sampling)")
+    s.add_argument("--no-refine", action="store_true",
+                   help="skip the keypoint refinement saved with the model (the diffusion output as is)")
     s.set_defaults(fn=_cmd_capture)
 
     s = sub.add_parser("demo", help="the main job: capture a generated motion with the shipped model",
@@ -766,6 +781,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--guidance", type=_guidance, default=None,
                    help="classifier-free guidance scale (default: the checkpoint's; 1 halves the "
                    "JDM's work)")
+    s.add_argument("--no-refine", action="store_true",
+                   help="skip the keypoint refinement saved with the model (the diffusion output as is)")
     s.set_defaults(fn=_cmd_serve)
 
     s = sub.add_parser("replay", help="stream a Recording to a live server as simulated sensors",

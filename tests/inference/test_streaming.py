@@ -48,6 +48,27 @@ def test_stream_equals_offline_window_mode(model, frames, stride):
         assert t - first <= eng.latency_frames
 
 
+def test_stream_refines_on_the_keypoints_as_offline_capture_does(model):
+    from dataclasses import replace
+
+    from diffcap.inference.refine import RefineConfig
+
+    refined = TwoStageModel(replace(model.config, refine=RefineConfig(iters=5)))
+    refined.load_state_dict(model.state_dict())
+    refined.eval()
+    rec = synthesize_recording(procedural_walk(seconds=100 / 60, seed=1), "clean", seed=2)
+    outs, _, _ = stream(refined, rec, 10)
+    local = torch.cat([o.local_rot for o in outs])
+    off = capture(refined, rec, stride=10, mode="window")
+    assert torch.allclose(local, off.local_rot, atol=1e-4)
+    plain = capture(model, rec, stride=10, mode="window")
+    assert (off.local_rot - plain.local_rot).abs().max() > 1e-3  # the refinement did act
+    assert torch.equal(capture(refined, rec, stride=10, mode="window", refine=False).local_rot, plain.local_rot)
+    # Without the camera nothing is refined.
+    nocam = capture(refined, rec, "diffcap-no-camera", stride=10, mode="window")
+    assert torch.equal(nocam.local_rot, capture(model, rec, "diffcap-no-camera", stride=10, mode="window").local_rot)
+
+
 def test_latency_of_stride_10_is_the_papers_0_32_s(model):
     eng = StreamingEngine(model, np.eye(3), StreamConfig(stride=10), cam_R=np.eye(3))
     assert eng.latency_frames == 19 and abs(eng.latency_frames / 60 - 0.32) < 0.01

@@ -12,7 +12,8 @@ from tqdm import tqdm
 from diffcap.body.skeleton import forward_kinematics
 from diffcap.data.recording import Recording
 from diffcap.eval.metrics import pose_metrics, translation_metrics
-from diffcap.inference.methods import capture_method
+from diffcap.inference.methods import capture_method, model_for
+from diffcap.inference.refine import resolve_refine
 from diffcap.io.errors import InputError
 
 
@@ -51,13 +52,14 @@ def evaluate(
     progress: bool = True,
     sampler=None,
     translation: str = "learned",
+    refine=True,
 ) -> dict:
     per_seq = []
     for name, rec in tqdm(recordings, desc=f"eval {method}", disable=not progress, unit="seq"):
         if not rec.has_ground_truth or rec.rest_offsets is None:
             raise InputError(name, "evaluation needs ground truth (gt_local_rot, gt_trans, rest_offsets)")
         cap = capture_method(method, model, rec, stride=stride, seed=seed, sampler=sampler,
-                             translation=translation)
+                             translation=translation, refine=refine)
         offsets = torch.from_numpy(rec.rest_offsets).float()
         m = pose_metrics(cap.local_rot, torch.from_numpy(rec.gt_local_rot).float(), offsets,
                          rec.fps, pred_joints_root=cap.jdm_joints)
@@ -71,6 +73,8 @@ def evaluate(
         raise InputError("eval", "nothing to evaluate")
     frames = sum(s["frames"] for s in per_seq)
     out: dict = {"method": method, "sequences": len(per_seq), "frames": frames, "translation": translation}
+    applied = resolve_refine(model_for(method, model), refine) if method == "diffcap" else None
+    out["refine"] = None if applied is None else applied.to_dict()
     for k in ("mpjpe_mm", "pa_mpjpe_mm", "jdm_mpjpe_mm", "jitter", "gt_jitter", "root_err_m",
               "foot_skate_mm", "gt_foot_skate_mm"):
         out[k] = sum(s[k] * s["frames"] for s in per_seq) / frames

@@ -42,6 +42,7 @@ from diffcap.inference.offline import (
     sample_pdm,
     window_noise,
 )
+from diffcap.inference.refine import RefineConfig, resolve_refine
 from diffcap.inference.sliding import cross_fade, window_ends
 from diffcap.models.baselines import (
     BASELINE_METHODS,
@@ -237,9 +238,12 @@ def capture_method(
     sampler: DdimSampler | None = None,
     batch_windows: int = 64,
     translation: str = "learned",
+    refine: bool | RefineConfig = True,
 ) -> Capture:
     """Capture ``rec`` with any method of :data:`METHOD_NAMES`; the root translation uses the
-    camera for the methods that see it (:func:`~diffcap.inference.offline.root_tracker`)."""
+    camera for the methods that see it (:func:`~diffcap.inference.offline.root_tracker`);
+    ``diffcap`` refines on the keypoints as ``refine`` says
+    (:func:`~diffcap.inference.refine.resolve_refine`), the others never do."""
     f = method_features(rec, method)
     offsets = (
         torch.from_numpy(rec.rest_offsets).float()
@@ -251,4 +255,5 @@ def capture_method(
     )
     return assemble(joints_root, glob_root, f.root_ori, offsets, rec.fps,
                     tracker=root_tracker(rec, method not in CAMERA_FREE, translation), kp2d=rec.kp2d,
-                    imu=recording_tracker_imu(rec, f.root_ori))
+                    imu=recording_tracker_imu(rec, f.root_ori),
+                    refine=resolve_refine(model_for(method, models), refine) if method == "diffcap" else None)

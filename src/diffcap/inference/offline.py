@@ -25,6 +25,7 @@ from diffcap.data.features import Features, has_camera, sensor_features
 from diffcap.data.recording import Recording
 from diffcap.diffusion.ddim import DdimSampler
 from diffcap.geometry import sixd_to_matrix
+from diffcap.inference.refine import RefineConfig, keypoints_z1, refine_pose, resolve_refine
 from diffcap.inference.sliding import cross_fade, window_ends
 from diffcap.inference.translation import RootTracker, load_translation, tracker_imu
 from diffcap.models.config import JOINT_DIM, ROT_DIM
@@ -139,13 +140,20 @@ def assemble(
     tracker: RootTracker | None = None,
     kp2d: np.ndarray | None = None,
     imu: tuple | None = None,
+    refine: RefineConfig | None = None,
 ) -> Capture:
     """World pose from root-frame estimates; the root orientation is the pelvis IMU's and the
     root translation comes from ``tracker`` (:mod:`diffcap.inference.translation`, fed the
     frames' raw ``kp2d`` in pixels and ``imu`` = (world ori, world acc, valid) with the pelvis
-    held, :func:`~diffcap.inference.translation.tracker_imu`), or stays at the origin without one."""
+    held, :func:`~diffcap.inference.translation.tracker_imu`), or stays at the origin without one.
+    With ``refine`` and a tracker that uses the camera, the pose is first refined on the
+    keypoints (:mod:`diffcap.inference.refine`)."""
     local = global_to_local(glob_root)
     local[:, 0] = root_ori
+    if refine is not None and tracker is not None and tracker.use_camera and kp2d is not None:
+        ori, valid = (None, None) if imu is None else (torch.as_tensor(imu[0]), torch.as_tensor(imu[2]))
+        kp = keypoints_z1(kp2d, tracker.K_inv)
+        local = refine_pose(local, offsets, torch.as_tensor(tracker.cam_R).float(), kp, ori, valid, refine)
     _, rel = forward_kinematics(local, offsets)  # world orientation, pelvis at the origin
     trans = tracker.run(rel, kp2d, imu=imu) if tracker is not None else torch.zeros(len(local), 3)
     joints = rel + trans[:, None]
@@ -178,9 +186,11 @@ def capture(
     seed: int = 0,
     batch_windows: int = 64,
     translation: str = "learned",
+    refine: bool | RefineConfig = True,
 ) -> Capture:
     """Capture ``rec`` with ``method`` ("diffcap", or "diffcap-no-camera": condition dropped);
-    ``translation`` picks how the root moves (:data:`~diffcap.inference.translation.TRANSLATION_MODES`)."""
+    ``translation`` picks how the root moves (:data:`~diffcap.inference.translation.TRANSLATION_MODES`);
+    ``refine`` the keypoint refinement of "diffcap" (:func:`~diffcap.inference.refine.resolve_refine`)."""
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose from {METHODS}")
     # Without the camera its calibration is unknown too: the IMUs stay in a virtual camera frame.
@@ -191,4 +201,5 @@ def capture(
                else Skeleton.smpl_neutral().offsets)
     return assemble(joints_root, glob_root, f.root_ori, offsets, rec.fps,
                     tracker=root_tracker(rec, method == "diffcap", translation), kp2d=rec.kp2d,
-                    imu=recording_tracker_imu(rec, f.root_ori))
+                    imu=recording_tracker_imu(rec, f.root_ori),
+                    refine=resolve_refine(model, refine) if method == "diffcap" else None)

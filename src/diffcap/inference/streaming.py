@@ -21,6 +21,7 @@ from diffcap.data.features import PELVIS_IMU, VIRTUAL_CAM_R, imu_features
 from diffcap.diffusion.ddim import DdimSampler
 from diffcap.geometry import sixd_to_matrix
 from diffcap.inference.offline import Capture, assemble, bf16_networks, sample_jdm, sample_pdm, window_noise
+from diffcap.inference.refine import resolve_refine
 from diffcap.inference.sliding import CrossFader
 from diffcap.inference.translation import RootTracker, load_translation, tracker_imu
 from diffcap.models.config import JOINT_DIM, ROT_DIM
@@ -46,6 +47,9 @@ class StreamConfig:
     """ONNX Runtime intra-op threads for the fast path (0: its default)."""
     translation: str = "learned"
     """Root motion between camera fixes (:data:`~diffcap.inference.translation.TRANSLATION_MODES`)."""
+    refine: bool = True
+    """Apply the model's keypoint refinement (:mod:`diffcap.inference.refine`) when the camera is
+    used; every frame is refined on its own, so the stream still equals offline capture."""
 
 
 class StreamingEngine:
@@ -92,6 +96,7 @@ class StreamingEngine:
             self.fast = OnnxWindowSampler(model, self.sampler, threads=self.cfg.threads,
                                           guidance=None if use_cam else 1.0)
         self.fps = fps
+        self.refine = resolve_refine(model, self.cfg.refine) if use_cam else None
         # Root translation, causal, as offline capture computes it (camera_t: camera extrinsic
         # translation, metres; unknown live -> the camera sits at the world origin).
         self.tracker = RootTracker(self.K.numpy(), None if cam_R is None else np.asarray(cam_R),
@@ -180,6 +185,7 @@ class StreamingEngine:
         root = torch.stack(roots[sel])
         kp = np.stack(list(self.kp_raw)[sel])
         imu = tuple(np.concatenate(parts) for parts in zip(*list(self.imu_raw)[sel], strict=True))
-        cap = assemble(joints, rot, root, self.offsets, self.fps, tracker=self.tracker, kp2d=kp, imu=imu)
+        cap = assemble(joints, rot, root, self.offsets, self.fps, tracker=self.tracker, kp2d=kp, imu=imu,
+                       refine=self.refine)
         cap.first_frame = first  # type: ignore[attr-defined]
         return cap

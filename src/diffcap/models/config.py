@@ -25,6 +25,7 @@ from jaxtyping import Float
 from torch import Tensor
 
 from diffcap.diffusion.ddim import SamplerConfig
+from diffcap.inference.refine import RefineConfig
 
 __all__ = [
     "CONFIG_VERSION",
@@ -186,6 +187,9 @@ class ModelConfig:
     serves IMU-only inference)."""
     stats: NormStats = field(default_factory=NormStats.identity)
     """Normalisation statistics of inputs and targets."""
+    refine: RefineConfig | None = None
+    """Keypoint refinement applied after sampling when the camera is used
+    (:mod:`diffcap.inference.refine`); None (older checkpoints): the diffusion output as is."""
 
     def __post_init__(self) -> None:
         if self.jdm.window != self.window or self.pdm.window != self.window:
@@ -225,7 +229,7 @@ class ModelConfig:
             "window": self.window,
             "cond_drop_prob": self.cond_drop_prob,
             "stats": self.stats.to_dict(),
-        }
+        } | ({} if self.refine is None else {"refine": self.refine.to_dict()})
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
@@ -237,10 +241,10 @@ class ModelConfig:
                 f"model config version {data.get('version')!r}, expected {CONFIG_VERSION}"
             )
         expected = {"version", "jdm", "pdm", "sampler", "window", "cond_drop_prob", "stats"}
-        if set(data) != expected:
+        if set(data) - {"refine"} != expected:
             raise ValueError(
                 f"model config: missing {sorted(expected - set(data))}, "
-                f"unexpected {sorted(set(data) - expected)}"
+                f"unexpected {sorted(set(data) - expected - {'refine'})}"
             )
         try:
             return cls(
@@ -250,6 +254,7 @@ class ModelConfig:
                 window=int(data["window"]),
                 cond_drop_prob=float(data["cond_drop_prob"]),
                 stats=NormStats.from_dict(data["stats"]),
+                refine=None if data.get("refine") is None else RefineConfig(**data["refine"]),
             )
         except TypeError as err:
             raise ValueError(f"model config: {err}") from err

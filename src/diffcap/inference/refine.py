@@ -1,0 +1,220 @@
+"""Keypoint refinement: the captured pose nudged, frame by frame, to reproject onto the 2D
+keypoints — our version of the SMPLify step the authors run on 2D keypoints + IMU orientations
+before scoring AIST++ and TotalCapture (REFERENCE, "What the published DiffCap code does not do").
+
+The diffusion models read the camera only through one condition token per 60-frame window, which
+keeps them robust when the camera fails but leaves the per-frame image evidence mostly unused.
+This step uses it directly, and only where it is trustworthy:
+
+- **Unknowns.** Per frame, small rotation corrections ``phi`` (axis-angle, radians) right-multiplied
+  onto the local rotations of the joints that move the 12 limb keypoints (spine, collars,
+  shoulders, elbows, hips, knees). The root orientation stays the pelvis IMU's; the camera-frame
+  root position is solved in closed form at every iteration (translation-only PnP, as the
+  translation tracker does), so it is not a free variable.
+- **Keypoint term.** For each of the 12 limb landmarks that ARE skeleton joints
+  (:data:`~diffcap.sensors.keypoints.LANDMARK_JOINTS`): the algebraic reprojection residual
+  ``(X + t)_xy - uv (X + t)_z`` in METRES at the point's depth (``uv`` on the camera's Z = 1
+  plane, ``X`` the joint relative to the pelvis in camera axes), under a Geman-McClure kernel of
+  scale ``kernel_m``, weighted by the detector confidence. A keypoint that disagrees with the
+  captured pose by much more than the kernel (a bad detection, heavy noise) pulls with almost
+  no force, so the diffusion estimate stands.
+- **Priors.** ``prior`` · |phi|² (stay at the diffusion estimate) and ``imu`` · ‖R_bone − R_imu‖²_F
+  for the valid forearm, lower-leg and head sensors (their world orientations are measured).
+- **Gating.** A frame is refined only with at least ``min_points`` limb keypoints of confidence
+  ≥ ``min_conf``; other frames (out of view, occluded, no camera) are returned unchanged.
+
+Every frame is solved on its own, so a live stream refines exactly as offline capture does.
+Units: metres, radians; frames named per argument.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from jaxtyping import Float
+from torch import Tensor
+
+from diffcap.body.skeleton import NUM_JOINTS, PARENTS
+from diffcap.geometry import axis_angle_to_matrix
+from diffcap.sensors.keypoints import LANDMARK_JOINTS
+
+#: Joints whose local rotation may be corrected: the chains from the pelvis to the 12 limb
+#: keypoints (spine1-3, collars, shoulders, elbows; hips, knees).
+FREE_JOINTS: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 9, 13, 14, 16, 17, 18, 19)
+#: Skeleton joint carrying each of the first five IMUs (left/right forearm, left/right lower leg,
+#: head); the sixth, the pelvis, fixes the root orientation.
+IMU_JOINTS: tuple[int, ...] = (18, 19, 4, 5, 15)
+_LANDMARKS = tuple(LANDMARK_JOINTS)
+_LM_JOINTS = tuple(LANDMARK_JOINTS[i] for i in _LANDMARKS)
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    iters: int = 20
+    """Adam iterations per call (all frames at once)."""
+    lr: float = 0.02
+    """Adam step (radians)."""
+    kernel_m: float = 0.02
+    """Geman-McClure scale of the reprojection residual, metres at the keypoint's depth."""
+    prior: float = 0.01
+    """Weight of |phi|² (m² per rad²): how firmly the diffusion estimate is kept."""
+    imu: float = 0.003
+    """Weight of the squared Frobenius distance of a sensed bone to its IMU orientation (m²)."""
+    min_conf: float = 0.5
+    """Keypoints below this confidence are ignored."""
+    min_points: int = 6
+    """Fewest confident limb keypoints for a frame to be refined."""
+
+    def __post_init__(self) -> None:
+        for name in ("iters", "min_points"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 0:
+                raise ValueError(f"refine {name} must be a non-negative integer, got {getattr(self, name)!r}")
+        for name in ("lr", "kernel_m"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"refine {name} must be > 0, got {getattr(self, name)!r}")
+        for name in ("prior", "imu"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"refine {name} must be >= 0, got {getattr(self, name)!r}")
+        if not 0.0 <= self.min_conf <= 1.0:
+            raise ValueError(f"refine min_conf must be in [0, 1], got {self.min_conf!r}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def resolve_refine(model, refine: bool | RefineConfig | None) -> RefineConfig | None:
+    """The refinement a capture applies: ``True`` the one saved with ``model`` (none for older
+    checkpoints or models without one), ``False`` / None none, or the given config."""
+    if isinstance(refine, RefineConfig):
+        return refine
+    if refine:
+        return getattr(getattr(model, "config", None), "refine", None)
+    return None
+
+
+def _levels() -> list[tuple[list[int], list[int]]]:
+    """The joints the refinement needs (every one on a path from the pelvis to a limb keypoint
+    or a sensed bone), by depth in the tree: (joints, index of each one's parent in the level
+    above)."""
+    need = set(_LM_JOINTS) | set(IMU_JOINTS)
+    for j in list(need):
+        while j:
+            j = PARENTS[j]
+            need.add(j)
+    depth = {0: 0}
+    for j in range(1, NUM_JOINTS):
+        depth[j] = depth[PARENTS[j]] + 1
+    levels: list[tuple[list[int], list[int]]] = [([0], [])]
+    for d in range(1, max(depth[j] for j in need) + 1):
+        joints = [j for j in sorted(need) if depth[j] == d]
+        levels.append((joints, [levels[-1][0].index(PARENTS[j]) for j in joints]))
+    return levels
+
+
+_LEVELS = _levels()
+
+
+_ORDER = [j for joints, _ in _LEVELS for j in joints]
+_LM_AT = [_ORDER.index(j) for j in _LM_JOINTS]
+_IMU_AT = [_ORDER.index(j) for j in IMU_JOINTS]
+
+
+def _fk_level_batched(local: Tensor, offsets: Tensor) -> tuple[Tensor, Tensor]:
+    """Global rotations (..., J, 3, 3) and positions (..., J, 3), pelvis at the origin, of the
+    needed joints in ``_ORDER``: one batched product per tree level instead of one per joint
+    (the optimisation loop is dominated by per-operation overhead)."""
+    rot = local[..., :1, :, :]
+    pos = torch.zeros_like(local[..., :1, :, 0])
+    rots, poss = [rot], [pos]
+    for joints, parent in _LEVELS[1:]:
+        p_rot, p_pos = rot[..., parent, :, :], pos[..., parent, :]
+        pos = p_pos + (p_rot @ offsets[joints, :, None])[..., 0]
+        rot = p_rot @ local[..., joints, :, :]
+        rots.append(rot)
+        poss.append(pos)
+    return torch.cat(rots, -3), torch.cat(poss, -2)
+
+
+def solve_root(X: Tensor, uv: Tensor, w: Tensor) -> Tensor:
+    """Camera-frame root positions (N, 3), metres: the t minimising
+    Σ w |(X + t)_xy − uv (X + t)_z|² for joints ``X`` (N, P, 3) relative to the root in camera
+    axes, keypoints ``uv`` (N, P, 2) on the Z = 1 plane, weights ``w`` (N, P). Differentiable."""
+    u, v = uv[..., 0], uv[..., 1]
+    one, zero = torch.ones_like(u), torch.zeros_like(u)
+    A = torch.cat([torch.stack([one, zero, -u], -1), torch.stack([zero, one, -v], -1)], -2)
+    b = torch.cat([u * X[..., 2] - X[..., 0], v * X[..., 2] - X[..., 1]], -1)
+    ww = torch.cat([w, w], -1)[..., None]
+    AtA = (A * ww).transpose(-1, -2) @ A + 1e-6 * torch.eye(3, dtype=X.dtype)
+    Atb = ((A * ww).transpose(-1, -2) @ b[..., None])[..., 0]
+    return torch.linalg.solve(AtA, Atb)
+
+
+def refine_pose(
+    local_rot: Float[Tensor, "frames 24 3 3"],
+    offsets: Float[Tensor, "24 3"],
+    cam_R: Float[Tensor, "3 3"],
+    kp_z1: Float[Tensor, "frames 33 3"],
+    imu_ori: Float[Tensor, "frames 6 3 3"] | None = None,
+    imu_valid: Float[Tensor, "frames 6"] | None = None,
+    config: RefineConfig | None = None,
+) -> Float[Tensor, "frames 24 3 3"]:
+    """Refined local rotations (the root's, world, left as given).
+
+    ``local_rot``: local rotations with the root the pelvis orientation in the WORLD; ``offsets``
+    the subject's rest offsets (metres); ``cam_R`` world -> camera; ``kp_z1`` keypoints on the
+    camera's Z = 1 plane (x, y) with confidence; ``imu_ori`` world bone orientations of the six
+    sensors (order of :data:`IMU_JOINTS` + pelvis), ``imu_valid`` which are usable.
+    """
+    cfg = config or RefineConfig()
+    local0 = local_rot.detach().float()
+    kp = torch.nan_to_num(kp_z1.float())[:, list(_LANDMARKS)]
+    conf = kp[..., 2].clamp(0.0, 1.0)
+    w = torch.where(conf >= cfg.min_conf, conf, torch.zeros_like(conf))
+    todo = (w > 0).sum(-1) >= cfg.min_points
+    if not bool(todo.any()) or cfg.iters <= 0:
+        return local_rot.clone()
+    sel = todo.nonzero()[:, 0]
+    base, uv, w = local0[sel], kp[sel, :, :2], w[sel]
+    R = cam_R.float()
+    offs = offsets.float()
+    mask = torch.zeros(NUM_JOINTS, 1)
+    mask[list(FREE_JOINTS)] = 1.0
+    use_imu = imu_ori is not None
+    if use_imu:
+        imu_R = torch.nan_to_num(imu_ori.float()[sel][:, : len(IMU_JOINTS)])
+        ok = torch.isfinite(imu_ori[sel][:, : len(IMU_JOINTS)]).flatten(-2).all(-1)
+        if imu_valid is not None:
+            ok = ok & torch.as_tensor(imu_valid)[sel][:, : len(IMU_JOINTS)].bool()
+        imu_ok = ok.float()
+    k2 = cfg.kernel_m**2
+    phi = torch.zeros(len(sel), NUM_JOINTS, 3, requires_grad=True)
+    opt = torch.optim.Adam([phi], lr=cfg.lr)
+    with torch.enable_grad():
+        for _ in range(cfg.iters):
+            glob, pos = _fk_level_batched(base @ axis_angle_to_matrix(phi * mask), offs)
+            X = pos[:, _LM_AT] @ R.T  # (n, 12, 3) camera axes, pelvis at the origin
+            t = solve_root(X, uv, w)
+            P = X + t[:, None]
+            e = P[..., :2] - uv * P[..., 2:]  # metres at the point's depth
+            s = (e * e).sum(-1)
+            loss = (w * k2 * s / (s + k2)).sum() + cfg.prior * (phi * phi * mask).sum()
+            if use_imu:
+                d = glob[:, _IMU_AT] - imu_R
+                loss = loss + cfg.imu * ((d * d).sum((-1, -2)) * imu_ok).sum()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    out = local_rot.clone()
+    with torch.no_grad():
+        out[sel] = (base @ axis_angle_to_matrix(phi.detach() * mask)).to(out.dtype)
+    return out
+
+
+def keypoints_z1(kp2d_px, K_inv) -> Tensor:
+    """Pixel detections (N, 33, 3) -> (x, y) on the camera's Z = 1 plane with confidence;
+    ``K_inv`` the inverse of the intrinsics."""
+    kp = torch.as_tensor(kp2d_px, dtype=torch.float64)
+    Kinv = torch.as_tensor(K_inv, dtype=torch.float64)
+    xy = kp[..., :2] @ Kinv[:2, :2].T + Kinv[:2, 2]
+    return torch.cat([xy, kp[..., 2:3]], -1).float()

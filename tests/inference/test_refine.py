@@ -1,0 +1,118 @@
+"""Keypoint refinement (diffcap.inference.refine): known cases in metres / camera frame."""
+
+import numpy as np
+import pytest
+import torch
+
+from diffcap.body.skeleton import forward_kinematics
+from diffcap.data.procedural import procedural_walk
+from diffcap.data.synthesize import synthesize_recording
+from diffcap.geometry import axis_angle_to_matrix
+from diffcap.inference.refine import FREE_JOINTS, RefineConfig, keypoints_z1, refine_pose, solve_root
+from diffcap.models.config import ModelConfig
+
+
+@pytest.fixture(scope="module")
+def rec():
+    return synthesize_recording(procedural_walk(seconds=1.0, seed=5), "clean", seed=3)
+
+
+def _world_local(rec) -> torch.Tensor:
+    return torch.from_numpy(rec.gt_local_rot).float()
+
+
+def _perturbed(local: torch.Tensor, deg: float, seed: int = 0) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    out = local.clone()
+    aa = torch.randn(local.shape[0], len(FREE_JOINTS), 3, generator=g)
+    aa = aa / aa.norm(dim=-1, keepdim=True) * np.deg2rad(deg)
+    out[:, list(FREE_JOINTS)] = local[:, list(FREE_JOINTS)] @ axis_angle_to_matrix(aa)
+    return out
+
+
+def _err_m(local: torch.Tensor, truth: torch.Tensor, offsets: torch.Tensor) -> float:
+    """Mean joint position error, metres, pelvis at the origin (world orientation)."""
+    return float((forward_kinematics(local, offsets)[1] - forward_kinematics(truth, offsets)[1]).norm(dim=-1).mean())
+
+
+def _inputs(rec):
+    kp = keypoints_z1(rec.kp2d, np.linalg.inv(rec.K))
+    return (torch.from_numpy(rec.rest_offsets).float(), torch.from_numpy(rec.cam_R).float(), kp,
+            torch.from_numpy(rec.imu_ori).float(), torch.from_numpy(rec.imu_valid))
+
+
+def test_keypoints_z1_known_pixels():
+    K = np.array([[600.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    kp = np.array([[[320.0, 240, 0.9], [920, 240, 0.5], [320, 740, 1.0]]])
+    z1 = keypoints_z1(kp, np.linalg.inv(K))
+    assert torch.allclose(z1[0], torch.tensor([[0.0, 0, 0.9], [1, 0, 0.5], [0, 1, 1.0]]), atol=1e-6)
+
+
+def test_solve_root_recovers_a_known_camera_frame_translation():
+    g = torch.Generator().manual_seed(1)
+    X = torch.randn(4, 12, 3, generator=g) * 0.4  # metres, camera axes, root at the origin
+    t = torch.tensor([[0.2, -0.1, 3.5], [-0.5, 0.3, 5.0], [0.0, 0.0, 2.5], [1.0, 0.5, 8.0]])
+    P = X + t[:, None]
+    uv = P[..., :2] / P[..., 2:]
+    got = solve_root(X, uv, torch.ones(4, 12))
+    assert torch.allclose(got, t, atol=1e-3)
+
+
+def test_refinement_recovers_a_perturbed_pose_from_the_keypoints(rec):
+    truth = _world_local(rec)
+    offsets, R, kp, ori, valid = _inputs(rec)
+    start = _perturbed(truth, 15.0)
+    before = _err_m(start, truth, offsets)
+    out = refine_pose(start, offsets, R, kp, ori, valid, RefineConfig(iters=60))
+    after = _err_m(out, truth, offsets)
+    assert before > 0.03 and after < 0.5 * before, (before, after)
+    # The root orientation (the pelvis IMU's) and the joints off the limb chains never move.
+    fixed = [j for j in range(24) if j not in FREE_JOINTS]
+    assert torch.equal(out[:, fixed], start[:, fixed])
+    # Rotations stay rotations.
+    eye = torch.eye(3).expand_as(out)
+    assert torch.allclose(out @ out.transpose(-1, -2), eye, atol=1e-4)
+
+
+def test_frames_without_confident_keypoints_are_returned_unchanged(rec):
+    truth = _world_local(rec)
+    offsets, R, kp, ori, valid = _inputs(rec)
+    start = _perturbed(truth, 15.0)
+    kp = kp.clone()
+    kp[:20, :, 2] = 0.0  # out of view
+    kp[20:30, :, 2] = 0.4  # every point below min_conf 0.5
+    out = refine_pose(start, offsets, R, kp, ori, valid)
+    assert torch.equal(out[:30], start[:30])
+    assert not torch.equal(out[30:], start[30:])
+    assert torch.equal(refine_pose(start, offsets, R, kp, ori, valid, RefineConfig(iters=0)), start)
+
+
+def test_grossly_wrong_keypoints_barely_move_a_correct_pose(rec):
+    """The robust kernel: detections 30-60 cm off (sigma 0.1 on the Z = 1 plane at ~4 m) must not
+    drag a correct pose; the IMU prior and |phi|² keep it where the diffusion put it."""
+    truth = _world_local(rec)
+    offsets, R, kp, ori, valid = _inputs(rec)
+    g = torch.Generator().manual_seed(2)
+    bad = kp.clone()
+    bad[..., :2] += torch.randn(bad[..., :2].shape, generator=g) * 0.1
+    out = refine_pose(truth, offsets, R, bad, ori, valid)
+    assert _err_m(out, truth, offsets) < 0.01
+
+
+def test_config_checks_and_round_trip():
+    with pytest.raises(ValueError, match="kernel_m"):
+        RefineConfig(kernel_m=0.0)
+    with pytest.raises(ValueError, match="iters"):
+        RefineConfig(iters=-1)
+    with pytest.raises(ValueError, match="min_conf"):
+        RefineConfig(min_conf=2.0)
+    cfg = ModelConfig.from_preset("tiny")
+    assert cfg.refine is None and "refine" not in cfg.to_dict()  # older checkpoints: no refinement
+    from dataclasses import replace
+
+    with_r = replace(cfg, refine=RefineConfig(iters=7))
+    assert ModelConfig.from_dict(with_r.to_dict()).refine == RefineConfig(iters=7)
+    d = with_r.to_dict()
+    d["refine"]["bogus"] = 1
+    with pytest.raises((ValueError, TypeError)):
+        ModelConfig.from_dict(d)
