@@ -45,7 +45,14 @@ def test_quick_benchmark_writes_every_table_result_and_plot(tmp_path, capsys):
     assert "train-baselines" in res["skipped"]["vision-only"]
     assert res["sequences"]["clean"] == 2
     runs = {(r["table"], r["method"], r["condition"], r["steps"], r["stride"]): r["metrics"]
-            for r in res["runs"]}
+            for r in res["runs"] if not r["refine"]}
+    refined = {(r["table"], r["condition"]): r["metrics"] for r in res["runs"] if r["refine"]}
+    # DiffCap refined on the keypoints: every condition of Table 1 and every sigma of Table 7,
+    # recorded with the refinement it applied (the tables' DiffCap is the diffusion output alone).
+    assert set(refined) == {("methods", c) for c in ("clean", "occluded", "out-of-view")} | {("sigma", "noisy:0.1")}
+    assert all(m["refine"] is not None for m in refined.values())
+    assert runs[("methods", "diffcap", "clean", 5, 30)]["refine"] is None
+    assert refined[("methods", "clean")]["mpjpe_mm"] != runs[("methods", "diffcap", "clean", 5, 30)]["mpjpe_mm"]
     for m in ("diffcap", "diffcap-no-camera", "imu-only", "robustcap-style"):
         for c in ("clean", "occluded", "out-of-view"):
             assert math.isfinite(runs[("methods", m, c, 5, 30)]["mpjpe_mm"])
@@ -59,6 +66,7 @@ def test_quick_benchmark_writes_every_table_result_and_plot(tmp_path, capsys):
     for k in range(1, 8):
         assert f"Table {k}:" in report
     assert "two-stage better than one-stage under clean: " in report
+    assert "| diffcap + refinement |" in report and "(ours) keypoint refinement under clean: " in report
     assert "| vision-only | – | – | – |" in report  # skipped, shown as missing, not invented
     for png in ("methods.png", "sigma.png"):
         assert (out / png).stat().st_size > 5000

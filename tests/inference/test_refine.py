@@ -116,3 +116,38 @@ def test_config_checks_and_round_trip():
     d["refine"]["bogus"] = 1
     with pytest.raises((ValueError, TypeError)):
         ModelConfig.from_dict(d)
+
+
+def test_keypoint_jitter_reads_the_noise_of_a_track_in_body_units():
+    """A landmark moving at constant velocity has no jitter; i.i.d. Gaussian noise of sigma (per
+    axis, in units of the body's image size) reads back as sigma; an unconfident track reads 0."""
+    from diffcap.inference.refine import keypoint_jitter
+
+    T = 200
+    t = torch.arange(T, dtype=torch.float32)[:, None]
+    base = torch.zeros(T, 12, 3)
+    base[..., 0] = torch.linspace(-0.1, 0.1, 12) + 0.002 * t  # bbox width 0.2 on the Z = 1 plane
+    base[..., 1] = torch.linspace(-0.05, 0.05, 12) - 0.001 * t
+    base[..., 2] = 0.9
+    assert keypoint_jitter(base, 0.5, 15).abs().max() < 1e-4
+    g = torch.Generator().manual_seed(0)
+    noisy = base.clone()
+    noisy[..., :2] += torch.randn(T, 12, 2, generator=g) * 0.03 * 0.2  # sigma 0.03 of the body's size
+    est = keypoint_jitter(noisy, 0.5, 15)[20:]
+    assert 0.024 < float(est.median()) < 0.036, float(est.median())
+    noisy[..., 2] = 0.3
+    assert torch.equal(keypoint_jitter(noisy, 0.5, 15), torch.zeros(T, 12))
+
+
+def test_jittery_keypoints_do_not_drag_a_correct_pose(rec):
+    """Keypoints with frame-to-frame noise (sigma 0.01 on the Z = 1 plane, a few cm at the
+    subject): started at the true pose, the fit without the jitter gate is dragged away by them,
+    the gated one stays close."""
+    truth = _world_local(rec)
+    offsets, R, kp, ori, valid = _inputs(rec)
+    g = torch.Generator().manual_seed(4)
+    shaky = kp.clone()
+    shaky[..., :2] += torch.randn(shaky[..., :2].shape, generator=g) * 0.01
+    gated = _err_m(refine_pose(truth, offsets, R, shaky, ori, valid), truth, offsets)
+    ungated = _err_m(refine_pose(truth, offsets, R, shaky, ori, valid, RefineConfig(jitter_ref=1e3)), truth, offsets)
+    assert gated < 0.01 and ungated > 2 * gated, (gated, ungated)

@@ -56,7 +56,9 @@ def test_stream_refines_on_the_keypoints_as_offline_capture_does(model):
     refined = TwoStageModel(replace(model.config, refine=RefineConfig(iters=5)))
     refined.load_state_dict(model.state_dict())
     refined.eval()
-    rec = synthesize_recording(procedural_walk(seconds=100 / 60, seed=1), "clean", seed=2)
+    # Jittery keypoints: the refinement's jitter gate then depends on the keypoints of frames
+    # before each emitted block, which the stream must hand over as offline capture sees them.
+    rec = synthesize_recording(procedural_walk(seconds=100 / 60, seed=1), "noisy:0.005", seed=2)
     outs, _, _ = stream(refined, rec, 10)
     local = torch.cat([o.local_rot for o in outs])
     off = capture(refined, rec, stride=10, mode="window")

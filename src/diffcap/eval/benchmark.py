@@ -13,6 +13,10 @@ our capture conditions: AIST++ (in view) -> ``clean``, 3DPW-OCC -> ``occluded``,
 6. sliding step 10 / 20 / 30 (DiffCap)        x {clean, occluded}
 7. keypoint noise sigma (Z = 1 plane, confidence kept) for DiffCap and robustcap-style, clean
 
+DiffCap runs as the diffusion models alone (``--no-refine``) in every table, so that the
+ablations compare models; the keypoint refinement the shipped model applies after sampling
+(:mod:`diffcap.inference.refine`) is an extra row of Tables 1 and 7, "diffcap + refinement".
+
 Writes ``results.json`` (every run with its settings and metrics), ``report.md`` (the tables,
 plus the paper's orderings checked on the numbers) and PNG plots. Methods without a checkpoint
 are listed as skipped with the command that trains them.
@@ -27,6 +31,7 @@ from pathlib import Path
 
 from diffcap.diffusion.ddim import DdimSampler
 from diffcap.eval.run import evaluate, iter_synthesized
+from diffcap.inference.refine import RefineConfig
 from diffcap.io.errors import InputError
 
 MAIN_METHODS = ("diffcap", "diffcap-no-camera", "imu-only", "vision-only", "robustcap-style")
@@ -64,6 +69,8 @@ class Run:
     condition: str
     steps: int = 5
     stride: int = 30
+    refine: bool = False
+    """DiffCap with the keypoint refinement after sampling (else the diffusion output as is)."""
     metrics: dict = field(default_factory=dict)
 
 
@@ -137,6 +144,11 @@ def run_benchmark(
     for m in suite.sigma_methods:
         if m in models:
             plan += [Run("sigma", m, f"noisy:{s:g}") for s in suite.sigmas if s > 0]
+    refine_cfg = RefineConfig()
+    if "diffcap" in models:
+        plan += [Run("methods", "diffcap", c, refine=True) for c in suite.conditions]
+        plan += [Run("sigma", "diffcap", f"noisy:{s:g}", refine=True) for s in suite.sigmas if s > 0]
+        refine_cfg = getattr(models["diffcap"].config, "refine", None) or RefineConfig()
     cache: dict[str, list] = {}
     t0 = time.perf_counter()
     for i, r in enumerate(plan):
@@ -150,11 +162,12 @@ def run_benchmark(
         if progress:
             print(
                 f"[{i + 1}/{len(plan)}] {r.table}: {r.method} {r.condition} "
-                f"steps {r.steps} stride {r.stride}",
+                f"steps {r.steps} stride {r.stride}" + (" + refinement" if r.refine else ""),
                 flush=True,
             )
         res = evaluate(
-            models, cache[r.condition], r.method, stride=r.stride, seed=seed, progress=False, sampler=sampler
+            models, cache[r.condition], r.method, stride=r.stride, seed=seed, progress=False, sampler=sampler,
+            refine=refine_cfg if r.refine else False,
         )
         r.metrics = {k: v for k, v in res.items() if k != "per_sequence"}
     result = {
@@ -180,9 +193,12 @@ def run_benchmark(
 # -- report ---------------------------------------------------------------------------------
 
 
-def _get(result: dict, table: str, method: str, condition: str, steps: int = 5, stride: int = 30):
+def _get(
+    result: dict, table: str, method: str, condition: str, steps: int = 5, stride: int = 30, refine: bool = False
+):
     for r in result["runs"]:
-        if (r["method"], r["condition"], r["steps"], r["stride"]) == (method, condition, steps, stride) and (
+        key = (r["method"], r["condition"], r["steps"], r["stride"], r.get("refine", False))
+        if key == (method, condition, steps, stride, refine) and (
             r["table"] == table or (table != "methods" and r["table"] == "methods")
         ):
             return r["metrics"]
@@ -240,9 +256,10 @@ def orderings(result: dict) -> list[str]:
     sig = result["suite"]["sigmas"]
     if len(sig) > 1:
 
-        def rise(m):
-            lo = g(m, "clean") if sig[0] == 0 else _get(result, "sigma", m, f"noisy:{sig[0]:g}")
-            hi = _get(result, "sigma", m, f"noisy:{sig[-1]:g}")
+        def rise(m, refine=False):
+            lo = (g(m, "clean", refine=refine) if sig[0] == 0
+                  else _get(result, "sigma", m, f"noisy:{sig[0]:g}", refine=refine))
+            hi = _get(result, "sigma", m, f"noisy:{sig[-1]:g}", refine=refine)
             return None if lo is None or hi is None else hi["mpjpe_mm"] - lo["mpjpe_mm"]
 
         a, b = rise("diffcap"), rise("robustcap-style")
@@ -251,7 +268,33 @@ def orderings(result: dict) -> list[str]:
                 f"DiffCap degrades less than robustcap-style as sigma grows to {sig[-1]:g}: "
                 f"{'yes' if a < b else 'NO'} (+{a:.1f} vs +{b:.1f} mm)"
             )
+        noisy = [(sg, _get(result, "sigma", "diffcap", f"noisy:{sg:g}", refine=True),
+                  _get(result, "sigma", "diffcap", f"noisy:{sg:g}")) for sg in sig if sg > 0]
+        if noisy and all(r is not None and p is not None for _, r, p in noisy):
+            ok = all(r["mpjpe_mm"] <= p["mpjpe_mm"] for _, r, p in noisy)
+            out.append(
+                "(ours) the refinement never hurts as keypoint noise grows: " + ("yes" if ok else "NO") + " ("
+                + ", ".join(f"sigma {sg:g}: {r['mpjpe_mm']:.1f} vs {p['mpjpe_mm']:.1f}" for sg, r, p in noisy)
+                + " mm)"
+            )
+    nocam = g("diffcap-no-camera", "clean")
+    for c in result["suite"]["conditions"]:
+        ref, plain = g("diffcap", c, refine=True), g("diffcap", c)
+        if ref is not None and plain is not None:
+            gain = "" if nocam is None else (
+                f"; camera gain over diffcap-no-camera (clean {nocam['mpjpe_mm']:.1f} mm): "
+                f"{100 * (1 - plain['mpjpe_mm'] / nocam['mpjpe_mm']):+.1f} % diffusion only, "
+                f"{100 * (1 - ref['mpjpe_mm'] / nocam['mpjpe_mm']):+.1f} % refined")
+            out.append(f"(ours) keypoint refinement under {c}: {_less(ref, plain)}{gain}")
     return out
+
+
+REFINED = "diffcap + refinement"
+
+
+def _sigma_curves(suite: dict) -> list[tuple[str, bool]]:
+    """(method, refined) of Table 7's columns: the suite's methods, then DiffCap refined."""
+    return [(m, False) for m in suite["sigma_methods"]] + [("diffcap", True)]
 
 
 def report_markdown(result: dict) -> str:
@@ -270,7 +313,9 @@ def report_markdown(result: dict) -> str:
     ]
     if result["skipped"]:
         parts += ["Skipped: " + "; ".join(f"{m} ({why})" for m, why in result["skipped"].items()), ""]
-    parts.append(_table("Table 1: comparison", [(m, [g(m, c) for c in conds]) for m in MAIN_METHODS], conds))
+    rows1 = [("diffcap (diffusion only)" if m == "diffcap" else m, [g(m, c) for c in conds]) for m in MAIN_METHODS]
+    rows1.append((REFINED, [g("diffcap", c, refine=True) for c in conds]))
+    parts.append(_table("Table 1: comparison", rows1, conds))
     parts.append(
         _table(
             "Table 2: two-stage vs one-stage",
@@ -316,12 +361,13 @@ def report_markdown(result: dict) -> str:
     rows = []
     for sg in s["sigmas"]:
         cells = [
-            g(m, "clean") if sg == 0 else _get(result, "sigma", m, f"noisy:{sg:g}")
-            for m in s["sigma_methods"]
+            g(m, "clean", refine=ref) if sg == 0 else _get(result, "sigma", m, f"noisy:{sg:g}", refine=ref)
+            for m, ref in _sigma_curves(s)
         ]
         rows.append((f"sigma {sg:g}", cells))
     parts.append(
-        _table("Table 7: keypoint noise on the Z = 1 plane (clean otherwise)", rows, list(s["sigma_methods"]))
+        _table("Table 7: keypoint noise on the Z = 1 plane (clean otherwise)", rows,
+               [REFINED if ref else m for m, ref in _sigma_curves(s)])
     )
     parts += ["## The paper's orderings on these numbers", ""] + [f"- {o}" for o in orderings(result)] + [""]
     parts += [
@@ -341,13 +387,13 @@ def plot_results(result: dict, out: Path) -> None:
     import numpy as np
 
     conds = list(result["suite"]["conditions"])
-    methods = [
-        m for m in list(MAIN_METHODS) + list(ABLATIONS) if any(_get(result, "methods", m, c) for c in conds)
-    ]
+    bars = [(m, False) for m in list(MAIN_METHODS) + list(ABLATIONS)] + [("diffcap", True)]
+    bars = [(m, ref) for m, ref in bars if any(_get(result, "methods", m, c, refine=ref) for c in conds)]
+    methods = [REFINED if ref else m for m, ref in bars]
     fig, ax = plt.subplots(figsize=(1.2 + 1.1 * len(methods), 3.6), dpi=110)
     w = 0.8 / max(1, len(conds))
     for k, c in enumerate(conds):
-        vals = [(_get(result, "methods", m, c) or {}).get("mpjpe_mm", np.nan) for m in methods]
+        vals = [(_get(result, "methods", m, c, refine=ref) or {}).get("mpjpe_mm", np.nan) for m, ref in bars]
         ax.bar(np.arange(len(methods)) + (k - (len(conds) - 1) / 2) * w, vals, w, label=c)
     ax.set_xticks(np.arange(len(methods)), methods, rotation=30, ha="right", fontsize=8)
     ax.set_ylabel("MPJPE (mm)")
@@ -358,19 +404,19 @@ def plot_results(result: dict, out: Path) -> None:
     plt.close(fig)
     fig, ax = plt.subplots(figsize=(4.5, 3.2), dpi=110)
     sig = result["suite"]["sigmas"]
-    for m in result["suite"]["sigma_methods"]:
+    for m, ref in _sigma_curves(result["suite"]):
         ys = [
             (
                 (
-                    _get(result, "methods", m, "clean")
+                    _get(result, "methods", m, "clean", refine=ref)
                     if sg == 0
-                    else _get(result, "sigma", m, f"noisy:{sg:g}")
+                    else _get(result, "sigma", m, f"noisy:{sg:g}", refine=ref)
                 )
                 or {}
             ).get("mpjpe_mm", np.nan)
             for sg in sig
         ]
-        ax.plot(sig, ys, "o-", label=m)
+        ax.plot(sig, ys, "o-", label=REFINED if ref else m)
     ax.set_xlabel("keypoint noise sigma (Z = 1 plane)")
     ax.set_ylabel("MPJPE (mm)")
     ax.legend(fontsize=8)

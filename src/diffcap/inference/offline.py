@@ -141,19 +141,23 @@ def assemble(
     kp2d: np.ndarray | None = None,
     imu: tuple | None = None,
     refine: RefineConfig | None = None,
+    kp2d_history: np.ndarray | None = None,
 ) -> Capture:
     """World pose from root-frame estimates; the root orientation is the pelvis IMU's and the
     root translation comes from ``tracker`` (:mod:`diffcap.inference.translation`, fed the
     frames' raw ``kp2d`` in pixels and ``imu`` = (world ori, world acc, valid) with the pelvis
     held, :func:`~diffcap.inference.translation.tracker_imu`), or stays at the origin without one.
     With ``refine`` and a tracker that uses the camera, the pose is first refined on the
-    keypoints (:mod:`diffcap.inference.refine`)."""
+    keypoints (:mod:`diffcap.inference.refine`; ``kp2d_history``: the pixel keypoints of the
+    frames just before ``kp2d``, for its jitter gate, when the sequence does not start here)."""
     local = global_to_local(glob_root)
     local[:, 0] = root_ori
     if refine is not None and tracker is not None and tracker.use_camera and kp2d is not None:
         ori, valid = (None, None) if imu is None else (torch.as_tensor(imu[0]), torch.as_tensor(imu[2]))
         kp = keypoints_z1(kp2d, tracker.K_inv)
-        local = refine_pose(local, offsets, torch.as_tensor(tracker.cam_R).float(), kp, ori, valid, refine)
+        past = None if kp2d_history is None or len(kp2d_history) == 0 else keypoints_z1(kp2d_history, tracker.K_inv)
+        local = refine_pose(local, offsets, torch.as_tensor(tracker.cam_R).float(), kp, ori, valid, refine,
+                            kp_history=past)
     _, rel = forward_kinematics(local, offsets)  # world orientation, pelvis at the origin
     trans = tracker.run(rel, kp2d, imu=imu) if tracker is not None else torch.zeros(len(local), 3)
     joints = rel + trans[:, None]

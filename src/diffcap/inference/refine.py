@@ -20,10 +20,17 @@ This step uses it directly, and only where it is trustworthy:
   no force, so the diffusion estimate stands.
 - **Priors.** ``prior`` · |phi|² (stay at the diffusion estimate) and ``imu`` · ‖R_bone − R_imu‖²_F
   for the valid forearm, lower-leg and head sensors (their world orientations are measured).
+- **Jitter gate.** Independent per-frame fits copy a detector's frame-to-frame noise into the
+  pose. Each landmark's noise is therefore measured causally from its own track: the robust
+  spread of its second difference over the last ``history`` frames, in units of the body's
+  image size (smooth human motion at 60 fps moves a landmark's second difference by well under
+  1 % of the body's size, detector noise by several %). Its weight is multiplied by
+  ``1 / (1 + (sigma / jitter_ref)²)``: clean keypoints keep their full weight, jittery ones fade.
 - **Gating.** A frame is refined only with at least ``min_points`` limb keypoints of confidence
   ≥ ``min_conf``; other frames (out of view, occluded, no camera) are returned unchanged.
 
-Every frame is solved on its own, so a live stream refines exactly as offline capture does.
+Every frame is solved on its own from its own and its past keypoints, so a live stream that
+hands over ``history`` past frames refines exactly as offline capture does.
 Units: metres, radians; frames named per argument.
 """
 
@@ -65,12 +72,17 @@ class RefineConfig:
     """Keypoints below this confidence are ignored."""
     min_points: int = 6
     """Fewest confident limb keypoints for a frame to be refined."""
+    history: int = 15
+    """Past frames whose second differences measure a landmark's jitter."""
+    jitter_ref: float = 0.01
+    """Landmark jitter (standard deviation, fraction of the body's image size) at which a
+    keypoint's weight is halved."""
 
     def __post_init__(self) -> None:
-        for name in ("iters", "min_points"):
+        for name in ("iters", "min_points", "history"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 0:
                 raise ValueError(f"refine {name} must be a non-negative integer, got {getattr(self, name)!r}")
-        for name in ("lr", "kernel_m"):
+        for name in ("lr", "kernel_m", "jitter_ref"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"refine {name} must be > 0, got {getattr(self, name)!r}")
         for name in ("prior", "imu"):
@@ -136,6 +148,32 @@ def _fk_level_batched(local: Tensor, offsets: Tensor) -> tuple[Tensor, Tensor]:
     return torch.cat(rots, -3), torch.cat(poss, -2)
 
 
+def keypoint_jitter(kp: Tensor, min_conf: float, history: int) -> Tensor:
+    """Per-frame, per-landmark noise (T, P) of keypoints ``kp`` (T, P, 3) on the Z = 1 plane with
+    confidence, as a fraction of the body's image size (the frame's bbox of its confident
+    points): ``median |second difference| / (1.177 √6)`` over the second differences ending in
+    the last ``history`` frames (the Rayleigh median of i.i.d. 2D Gaussian noise), only from
+    triples of confident detections; 0 where there is none yet."""
+    conf_ok = kp[..., 2] >= min_conf
+    xy = kp[..., :2]
+    big = torch.finfo(xy.dtype).max
+    lo = torch.where(conf_ok[..., None], xy, big).amin(-2)
+    hi = torch.where(conf_ok[..., None], xy, -big).amax(-2)
+    scale = (hi - lo).amax(-1).clamp_min(1e-3)  # (T,)
+    T = kp.shape[0]
+    d = torch.full(kp.shape[:2], float("nan"))
+    if T >= 3:
+        # Differences first, then the frame's scale: dividing the positions by a per-frame
+        # (noisy) scale would turn the scale's noise into position noise far from the axis.
+        dd = (xy[2:] - 2 * xy[1:-1] + xy[:-2]).norm(dim=-1) / scale[2:, None]
+        ok = conf_ok[2:] & conf_ok[1:-1] & conf_ok[:-2]
+        d[2:] = torch.where(ok, dd, torch.full_like(dd, float("nan")))
+    padded = torch.cat([torch.full((history - 1, d.shape[1]), float("nan")), d])
+    win = padded.unfold(0, history, 1)  # (T, P, history): the diffs ending at t-history+1 .. t
+    med = torch.nanmedian(win, dim=-1).values
+    return torch.nan_to_num(med, nan=0.0) / (1.177 * 6**0.5)
+
+
 def solve_root(X: Tensor, uv: Tensor, w: Tensor) -> Tensor:
     """Camera-frame root positions (N, 3), metres: the t minimising
     Σ w |(X + t)_xy − uv (X + t)_z|² for joints ``X`` (N, P, 3) relative to the root in camera
@@ -158,13 +196,16 @@ def refine_pose(
     imu_ori: Float[Tensor, "frames 6 3 3"] | None = None,
     imu_valid: Float[Tensor, "frames 6"] | None = None,
     config: RefineConfig | None = None,
+    kp_history: Float[Tensor, "past 33 3"] | None = None,
 ) -> Float[Tensor, "frames 24 3 3"]:
     """Refined local rotations (the root's, world, left as given).
 
     ``local_rot``: local rotations with the root the pelvis orientation in the WORLD; ``offsets``
     the subject's rest offsets (metres); ``cam_R`` world -> camera; ``kp_z1`` keypoints on the
     camera's Z = 1 plane (x, y) with confidence; ``imu_ori`` world bone orientations of the six
-    sensors (order of :data:`IMU_JOINTS` + pelvis), ``imu_valid`` which are usable.
+    sensors (order of :data:`IMU_JOINTS` + pelvis), ``imu_valid`` which are usable;
+    ``kp_history`` the keypoints of the frames just before (Z = 1 plane, for the jitter gate;
+    a stream passes them, offline capture starts at the sequence's first frame).
     """
     cfg = config or RefineConfig()
     local0 = local_rot.detach().float()
@@ -172,6 +213,10 @@ def refine_pose(
     conf = kp[..., 2].clamp(0.0, 1.0)
     w = torch.where(conf >= cfg.min_conf, conf, torch.zeros_like(conf))
     todo = (w > 0).sum(-1) >= cfg.min_points
+    past = (torch.zeros(0, len(_LANDMARKS), 3) if kp_history is None
+            else torch.nan_to_num(kp_history.float())[:, list(_LANDMARKS)])
+    jitter = keypoint_jitter(torch.cat([past, kp]), cfg.min_conf, cfg.history)[len(past):]
+    w = w / (1.0 + (jitter / cfg.jitter_ref) ** 2)
     if not bool(todo.any()) or cfg.iters <= 0:
         return local_rot.clone()
     sel = todo.nonzero()[:, 0]

@@ -103,7 +103,10 @@ class StreamingEngine:
                                    None if cam_t is None else np.asarray(cam_t), use_camera=use_cam,
                                    net=load_translation(self.cfg.translation), fps=fps)
         self.imu_raw: deque[tuple[np.ndarray, np.ndarray, np.ndarray]] = deque(maxlen=self.window)
-        self.kp_raw: deque[np.ndarray] = deque(maxlen=self.window)
+        # Raw keypoints also for the refinement's jitter gate: its history before the oldest
+        # frame still to be emitted.
+        self.kp_raw: deque[np.ndarray] = deque(
+            maxlen=self.window + (self.refine.history + 2 if self.refine is not None else 0))
         self.imu: deque[torch.Tensor] = deque(maxlen=self.window)
         self.kp: deque[torch.Tensor] = deque(maxlen=self.window)
         self.root: deque[torch.Tensor] = deque(maxlen=self.window)
@@ -183,9 +186,14 @@ class StreamingEngine:
         offset = self.count - len(roots)
         sel = slice(first - offset, first - offset + joints.shape[0])
         root = torch.stack(roots[sel])
-        kp = np.stack(list(self.kp_raw)[sel])
+        kps = list(self.kp_raw)
+        k0 = first - (self.count - len(kps))  # index of frame ``first`` in the keypoint buffer
+        kp = np.stack(kps[k0 : k0 + joints.shape[0]])
+        hist = None
+        if self.refine is not None and k0 > 0:
+            hist = np.stack(kps[max(0, k0 - self.refine.history - 1) : k0])
         imu = tuple(np.concatenate(parts) for parts in zip(*list(self.imu_raw)[sel], strict=True))
         cap = assemble(joints, rot, root, self.offsets, self.fps, tracker=self.tracker, kp2d=kp, imu=imu,
-                       refine=self.refine)
+                       refine=self.refine, kp2d_history=hist)
         cap.first_frame = first  # type: ignore[attr-defined]
         return cap
