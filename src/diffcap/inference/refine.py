@@ -43,7 +43,7 @@ from jaxtyping import Float
 from torch import Tensor
 
 from diffcap.body.skeleton import NUM_JOINTS, PARENTS
-from diffcap.geometry import axis_angle_to_matrix
+from diffcap.geometry import axis_angle_to_matrix, matrix_to_axis_angle
 from diffcap.sensors.keypoints import LANDMARK_JOINTS
 
 #: Joints whose local rotation may be corrected: the chains from the pelvis to the 12 limb
@@ -58,13 +58,13 @@ _LM_JOINTS = tuple(LANDMARK_JOINTS[i] for i in _LANDMARKS)
 
 @dataclass(frozen=True)
 class RefineConfig:
-    iters: int = 20
-    """Adam iterations per call (all frames at once)."""
-    lr: float = 0.02
-    """Adam step (radians)."""
+    iters: int = 5
+    """Gauss-Newton iterations (robust weights re-computed at each, IRLS)."""
+    max_step: float = 0.3
+    """Largest rotation change of one joint in one iteration (radians)."""
     kernel_m: float = 0.02
     """Geman-McClure scale of the reprojection residual, metres at the keypoint's depth."""
-    prior: float = 0.01
+    prior: float = 0.005
     """Weight of |phi|² (m² per rad²): how firmly the diffusion estimate is kept."""
     imu: float = 0.003
     """Weight of the squared Frobenius distance of a sensed bone to its IMU orientation (m²)."""
@@ -74,7 +74,7 @@ class RefineConfig:
     """Fewest confident limb keypoints for a frame to be refined."""
     history: int = 15
     """Past frames whose second differences measure a landmark's jitter."""
-    jitter_ref: float = 0.01
+    jitter_ref: float = 0.005
     """Landmark jitter (standard deviation, fraction of the body's image size) at which a
     keypoint's weight is halved."""
 
@@ -82,7 +82,7 @@ class RefineConfig:
         for name in ("iters", "min_points", "history"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 0:
                 raise ValueError(f"refine {name} must be a non-negative integer, got {getattr(self, name)!r}")
-        for name in ("lr", "kernel_m", "jitter_ref"):
+        for name in ("max_step", "kernel_m", "jitter_ref"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"refine {name} must be > 0, got {getattr(self, name)!r}")
         for name in ("prior", "imu"):
@@ -130,6 +130,22 @@ _LEVELS = _levels()
 _ORDER = [j for joints, _ in _LEVELS for j in joints]
 _LM_AT = [_ORDER.index(j) for j in _LM_JOINTS]
 _IMU_AT = [_ORDER.index(j) for j in IMU_JOINTS]
+_FREE_AT = [_ORDER.index(j) for j in FREE_JOINTS]
+
+
+def _ancestors(j: int) -> list[int]:
+    out = []
+    while j:
+        j = PARENTS[j]
+        out.append(j)
+    return out
+
+
+# (target, free joint) pairs with a non-zero Jacobian: a keypoint moves with the rotation of
+# every free joint strictly above it; a sensed bone turns with every free joint from itself up.
+_KP_PAIRS = [(i, f) for i, k in enumerate(_LM_JOINTS) for f, j in enumerate(FREE_JOINTS) if j in _ancestors(k)]
+_IMU_PAIRS = [(b, f) for b, k in enumerate(IMU_JOINTS) for f, j in enumerate(FREE_JOINTS)
+              if j == k or j in _ancestors(k)]
 
 
 def _fk_level_batched(local: Tensor, offsets: Tensor) -> tuple[Tensor, Tensor]:
@@ -223,37 +239,89 @@ def refine_pose(
     base, uv, w = local0[sel], kp[sel, :, :2], w[sel]
     R = cam_R.float()
     offs = offsets.float()
-    mask = torch.zeros(NUM_JOINTS, 1)
-    mask[list(FREE_JOINTS)] = 1.0
-    use_imu = imu_ori is not None
-    if use_imu:
+    imu_R = imu_ok = None
+    if imu_ori is not None:
         imu_R = torch.nan_to_num(imu_ori.float()[sel][:, : len(IMU_JOINTS)])
         ok = torch.isfinite(imu_ori[sel][:, : len(IMU_JOINTS)]).flatten(-2).all(-1)
         if imu_valid is not None:
             ok = ok & torch.as_tensor(imu_valid)[sel][:, : len(IMU_JOINTS)].bool()
         imu_ok = ok.float()
-    k2 = cfg.kernel_m**2
-    phi = torch.zeros(len(sel), NUM_JOINTS, 3, requires_grad=True)
-    opt = torch.optim.Adam([phi], lr=cfg.lr)
-    with torch.enable_grad():
-        for _ in range(cfg.iters):
-            glob, pos = _fk_level_batched(base @ axis_angle_to_matrix(phi * mask), offs)
-            X = pos[:, _LM_AT] @ R.T  # (n, 12, 3) camera axes, pelvis at the origin
-            t = solve_root(X, uv, w)
-            P = X + t[:, None]
-            e = P[..., :2] - uv * P[..., 2:]  # metres at the point's depth
-            s = (e * e).sum(-1)
-            loss = (w * k2 * s / (s + k2)).sum() + cfg.prior * (phi * phi * mask).sum()
-            if use_imu:
-                d = glob[:, _IMU_AT] - imu_R
-                loss = loss + cfg.imu * ((d * d).sum((-1, -2)) * imu_ok).sum()
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
+    phi = _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg)
     out = local_rot.clone()
-    with torch.no_grad():
-        out[sel] = (base @ axis_angle_to_matrix(phi.detach() * mask)).to(out.dtype)
+    out[sel] = _corrected(base, phi).to(out.dtype)
     return out
+
+
+def _corrected(base: Tensor, phi: Tensor) -> Tensor:
+    """``base`` (n, 24, 3, 3) with the free joints' local rotations right-multiplied by exp(phi)."""
+    local = base.clone()
+    local[:, list(FREE_JOINTS)] = base[:, list(FREE_JOINTS)] @ axis_angle_to_matrix(phi)
+    return local
+
+
+def _skew(v: Tensor) -> Tensor:
+    z = torch.zeros_like(v[..., 0])
+    return torch.stack([torch.stack([z, -v[..., 2], v[..., 1]], -1),
+                        torch.stack([v[..., 2], z, -v[..., 0]], -1),
+                        torch.stack([-v[..., 1], v[..., 0], z], -1)], -2)
+
+
+@torch.no_grad()
+def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig) -> Tensor:
+    """Corrections phi (n, F, 3) minimising, per frame,
+    Σ w ρ(|e|²) + imu Σ ‖R_bone − R_imu‖²_F + prior |phi|², ρ(s) = k² s / (s + k²) (Geman-McClure),
+    by Gauss-Newton with iteratively re-weighted keypoints and the camera-frame root ``t`` as
+    three more unknowns (started at its closed-form solve). Jacobians are analytic: turning
+    joint j by a small delta (its local frame) moves a point p below it by
+    ``-[p - p_j]x G_j delta`` and turns a bone below it by ``G_j delta`` (world frame)."""
+    n, F = base.shape[0], len(FREE_JOINTS)
+    dim = 3 * F + 3
+    k2 = cfg.kernel_m**2
+    kp_i, kp_f = (torch.tensor(x) for x in zip(*_KP_PAIRS, strict=True))
+    im_b, im_f = (torch.tensor(x) for x in zip(*_IMU_PAIRS, strict=True))
+    free_at = torch.tensor(_FREE_AT)
+    u, v = uv[..., 0], uv[..., 1]
+    one, zero = torch.ones_like(u), torch.zeros_like(u)
+    A = torch.stack([torch.stack([one, zero, -u], -1), torch.stack([zero, one, -v], -1)], -2)  # (n,12,2,3)
+    AC = A @ R  # d e / d p (p in world axes, pelvis at the origin)
+    eye = torch.eye(dim)
+    phi = torch.zeros(n, F, 3)
+    t = None
+    for _ in range(cfg.iters):
+        glob, pos = _fk_level_batched(_corrected(base, phi), offs)
+        p = pos[:, _LM_AT]
+        X = p @ R.T
+        if t is None:
+            t = solve_root(X, uv, w)
+        P = X + t[:, None]
+        e = P[..., :2] - uv * P[..., 2:]  # (n, 12, 2) metres at the point's depth
+        s = (e * e).sum(-1)
+        omega = w * k2 * k2 / (s + k2) ** 2  # IRLS weight of the Geman-McClure kernel
+        Jp = -_skew(p[:, kp_i] - pos[:, free_at[kp_f]]) @ glob[:, free_at[kp_f]]  # (n, pairs, 3, 3)
+        J = torch.zeros(n, len(_LM_JOINTS), F, 2, 3)
+        J[:, kp_i, kp_f] = AC[:, kp_i] @ Jp
+        J = torch.cat([J.permute(0, 1, 3, 2, 4).reshape(n, -1, 2, 3 * F), A], -1)  # (n, 12, 2, dim)
+        Jw = J * omega[..., None, None]
+        H = torch.einsum("npai,npaj->nij", Jw, J)
+        g = torch.einsum("npai,npa->ni", Jw, e)
+        if imu_R is not None and cfg.imu > 0:
+            r = matrix_to_axis_angle(glob[:, _IMU_AT] @ imu_R.transpose(-1, -2))  # (n, 5, 3) world
+            Ji = torch.zeros(n, len(IMU_JOINTS), F, 3, 3)
+            Ji[:, im_b, im_f] = glob[:, free_at[im_f]]
+            Ji = torch.cat([Ji.permute(0, 1, 3, 2, 4).reshape(n, -1, 3, 3 * F),
+                            torch.zeros(n, len(IMU_JOINTS), 3, 3)], -1)
+            wi = (2.0 * cfg.imu * imu_ok)[..., None, None]  # ‖R1 - R2‖²_F ≈ 2 θ²
+            H = H + torch.einsum("nbai,nbaj->nij", Ji * wi, Ji)
+            g = g + torch.einsum("nbai,nba->ni", Ji * wi, r)
+        H[:, : 3 * F, : 3 * F] += cfg.prior * torch.eye(3 * F)
+        g[:, : 3 * F] += cfg.prior * phi.reshape(n, -1)
+        dx = -torch.linalg.solve(H + 1e-6 * eye, g)
+        step = dx[:, : 3 * F].reshape(n, F, 3)
+        norm = step.norm(dim=-1, keepdim=True)
+        step = step * (cfg.max_step / norm.clamp_min(cfg.max_step))
+        phi = phi + step
+        t = t + dx[:, 3 * F :]
+    return phi
 
 
 def keypoints_z1(kp2d_px, K_inv) -> Tensor:
