@@ -88,15 +88,18 @@ def test_frames_without_confident_keypoints_are_returned_unchanged(rec):
 
 
 def test_grossly_wrong_keypoints_barely_move_a_correct_pose(rec):
-    """The robust kernel: detections 30-60 cm off (sigma 0.1 on the Z = 1 plane at ~4 m) must not
-    drag a correct pose; the IMU prior and |phi|² keep it where the diffusion put it."""
+    """The robust kernel: steady detections 30-60 cm off the joints (each landmark shifted by a
+    fixed 0.1 on the Z = 1 plane, so the jitter gate does not see them) must not drag a correct
+    pose; with a kernel wider than the offsets they would."""
     truth = _world_local(rec)
     offsets, R, kp, ori, valid = _inputs(rec)
     g = torch.Generator().manual_seed(2)
     bad = kp.clone()
-    bad[..., :2] += torch.randn(bad[..., :2].shape, generator=g) * 0.1
-    out = refine_pose(truth, offsets, R, bad, ori, valid)
-    assert _err_m(out, truth, offsets) < 0.01
+    shift = torch.randn(33, 2, generator=g)
+    bad[..., :2] += 0.1 * shift / shift.norm(dim=-1, keepdim=True)
+    assert _err_m(refine_pose(truth, offsets, R, bad, ori, valid), truth, offsets) < 0.01
+    wide = RefineConfig(kernel_m=0.5)
+    assert _err_m(refine_pose(truth, offsets, R, bad, ori, valid, wide), truth, offsets) > 0.03
 
 
 def test_config_checks_and_round_trip():
