@@ -96,3 +96,22 @@ def test_first_camera_fix_after_a_blind_start_anchors_without_a_jump():
     # With the camera seeing the first frame the track is in the camera's world (absolute).
     absolute = RootTracker(rec.K, rec.cam_R, rec.cam_t, use_camera=True).run(gt_rel, rec.kp2d)
     assert float((absolute[0, [0, 2]] - gt[0, [0, 2]]).norm()) < 0.05
+
+
+def test_jittery_keypoints_give_no_camera_fix_and_chunks_agree():
+    """A detector with frame-to-frame noise (sigma 0.01 on the Z = 1 plane, a few cm at the
+    subject) must not drag the root: its frames give no camera fix, while the same walk's clean
+    keypoints fix nearly every frame; fed in chunks, the jitter history carries over."""
+    rec, gt, gt_rel = _seen_walk()
+    clean = RootTracker(rec.K, rec.cam_R, rec.cam_t, use_camera=True)
+    clean.run(gt_rel, rec.kp2d)
+    assert clean.camera_frames > 0.8 * rec.num_frames
+    rng = np.random.default_rng(0)
+    kp = rec.kp2d.copy()
+    kp[..., :2] += rng.normal(0, 0.01 * rec.K[0, 0], kp[..., :2].shape)
+    noisy = RootTracker(rec.K, rec.cam_R, rec.cam_t, use_camera=True)
+    a = noisy.run(gt_rel, kp)
+    assert noisy.camera_frames < 0.05 * rec.num_frames
+    chunked = RootTracker(rec.K, rec.cam_R, rec.cam_t, use_camera=True)
+    b = torch.cat([chunked.run(gt_rel[s:s + 37], kp[s:s + 37]) for s in range(0, rec.num_frames, 37)])
+    assert torch.allclose(a, b, atol=1e-5) and chunked.camera_frames == noisy.camera_frames

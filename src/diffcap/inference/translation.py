@@ -68,6 +68,12 @@ class TranslationConfig:
     planted)."""
     sole_m: float = 0.03
     """Height of the lowest foot joint above the floor when standing (SMPL foot joint ~3 cm)."""
+    max_jitter: float = 0.01
+    """No camera fix while the limb keypoints jitter more than this (median over the confident
+    landmarks of their noise, as a fraction of the body's image size; measured from the last
+    ``jitter_history`` frames by :func:`~diffcap.inference.refine.keypoint_jitter`): a noisy
+    detector would otherwise drag the root around."""
+    jitter_history: int = 15
 
 
 #: How the root moves between camera fixes: "learned" (the translation network) or "heuristic"
@@ -158,6 +164,24 @@ class RootTracker:
         first frame): the camera's root is used relative to it, so the track never jumps to the
         camera's absolute position after a blind start."""
         self.camera_frames = 0
+        self.kp_hist: np.ndarray | None = None
+        """The last ``jitter_history`` + 1 frames' limb keypoints (Z = 1 plane, confidence)."""
+
+    def _jittery(self, kp2d: np.ndarray) -> np.ndarray:
+        """(N,) True where the limb keypoints of the frames ``kp2d`` (pixels) jitter more than
+        ``max_jitter``; continues the history of earlier calls."""
+        from diffcap.inference.refine import keypoint_jitter
+
+        kp = np.nan_to_num(np.asarray(kp2d, np.float64)[:, _LM])
+        uv1 = np.concatenate([kp[..., :2], np.ones(kp.shape[:2] + (1,))], -1) @ self.K_inv.T
+        z1 = np.concatenate([uv1[..., :2] / uv1[..., 2:], kp[..., 2:3]], -1)
+        past = self.kp_hist if self.kp_hist is not None else np.zeros((0,) + z1.shape[1:])
+        allkp = np.concatenate([past, z1])
+        self.kp_hist = allkp[-(self.cfg.jitter_history + 1):]
+        sigma = keypoint_jitter(torch.from_numpy(allkp).float(), 0.5, self.cfg.jitter_history)[len(past):]
+        seen = torch.from_numpy(z1[..., 2] >= 0.5)
+        med = torch.where(seen, sigma, torch.full_like(sigma, float("nan"))).nanmedian(-1).values
+        return np.nan_to_num(med.numpy(), nan=0.0) > self.cfg.max_jitter
 
     def _camera_estimates(self, rel: np.ndarray, kp2d: np.ndarray) -> np.ndarray:
         """(N, 3) world root positions from the camera, NaN where the keypoints are not
@@ -220,11 +244,10 @@ class RootTracker:
             vel_step = np.zeros((n, 3))
             w_feet = np.ones(n)
             grounded = np.ones(n, dtype=bool)
-        cam = (
-            self._camera_estimates(rel, np.asarray(kp2d))
-            if self.use_camera and kp2d is not None
-            else np.full((n, 3), np.nan)
-        )
+        cam = np.full((n, 3), np.nan)
+        if self.use_camera and kp2d is not None:
+            cam = self._camera_estimates(rel, np.asarray(kp2d))
+            cam[self._jittery(kp2d)] = np.nan
         has_cam = ~np.isnan(cam).any(-1)
         floor_y = cfg.sole_m - np.minimum(h_l, h_r)
         out = np.empty((n, 3))
