@@ -170,11 +170,9 @@ class RootTracker:
     def _jittery(self, kp2d: np.ndarray) -> np.ndarray:
         """(N,) True where the limb keypoints of the frames ``kp2d`` (pixels) jitter more than
         ``max_jitter``; continues the history of earlier calls."""
-        from diffcap.inference.refine import keypoint_jitter
+        from diffcap.inference.refine import keypoint_jitter, keypoints_z1
 
-        kp = np.nan_to_num(np.asarray(kp2d, np.float64)[:, _LM])
-        uv1 = np.concatenate([kp[..., :2], np.ones(kp.shape[:2] + (1,))], -1) @ self.K_inv.T
-        z1 = np.concatenate([uv1[..., :2] / uv1[..., 2:], kp[..., 2:3]], -1)
+        z1 = keypoints_z1(np.nan_to_num(np.asarray(kp2d, np.float64)[:, _LM]), self.K_inv).double().numpy()
         past = self.kp_hist if self.kp_hist is not None else np.zeros((0,) + z1.shape[1:])
         allkp = np.concatenate([past, z1])
         self.kp_hist = allkp[-(self.cfg.jitter_history + 1):]
