@@ -164,12 +164,12 @@ def _fk_level_batched(local: Tensor, offsets: Tensor) -> tuple[Tensor, Tensor]:
     return torch.cat(rots, -3), torch.cat(poss, -2)
 
 
-def keypoint_jitter(kp: Tensor, min_conf: float, history: int) -> Tensor:
+def keypoint_jitter(kp: Tensor, min_conf: float, history: int, fill: float = 0.0) -> Tensor:
     """Per-frame, per-landmark noise (T, P) of keypoints ``kp`` (T, P, 3) on the Z = 1 plane with
     confidence, as a fraction of the body's image size (the frame's bbox of its confident
     points): ``median |second difference| / (1.177 √6)`` over the second differences ending in
     the last ``history`` frames (the Rayleigh median of i.i.d. 2D Gaussian noise), only from
-    triples of confident detections; 0 where there is none yet."""
+    triples of confident detections; ``fill`` where there is none yet."""
     conf_ok = kp[..., 2] >= min_conf
     xy = kp[..., :2]
     big = torch.finfo(xy.dtype).max
@@ -187,7 +187,7 @@ def keypoint_jitter(kp: Tensor, min_conf: float, history: int) -> Tensor:
     padded = torch.cat([torch.full((history - 1, d.shape[1]), float("nan")), d])
     win = padded.unfold(0, history, 1)  # (T, P, history): the diffs ending at t-history+1 .. t
     med = torch.nanmedian(win, dim=-1).values
-    return torch.nan_to_num(med, nan=0.0) / (1.177 * 6**0.5)
+    return torch.nan_to_num(med / (1.177 * 6**0.5), nan=fill)
 
 
 def solve_root(X: Tensor, uv: Tensor, w: Tensor) -> Tensor:

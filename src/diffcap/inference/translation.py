@@ -167,19 +167,18 @@ class RootTracker:
         self.kp_hist: np.ndarray | None = None
         """The last ``jitter_history`` + 1 frames' limb keypoints (Z = 1 plane, confidence)."""
 
-    def _jittery(self, kp2d: np.ndarray) -> np.ndarray:
-        """(N,) True where the limb keypoints of the frames ``kp2d`` (pixels) jitter more than
-        ``max_jitter``; continues the history of earlier calls."""
+    def _jitter(self, kp2d: np.ndarray) -> np.ndarray:
+        """(N,) median noise of the confident limb keypoints of the frames ``kp2d`` (pixels), NaN
+        while no frame-to-frame difference has been seen; continues the history of earlier calls."""
         from diffcap.inference.refine import keypoint_jitter, keypoints_z1
 
         z1 = keypoints_z1(np.nan_to_num(np.asarray(kp2d, np.float64)[:, _LM]), self.K_inv).double().numpy()
         past = self.kp_hist if self.kp_hist is not None else np.zeros((0,) + z1.shape[1:])
         allkp = np.concatenate([past, z1])
         self.kp_hist = allkp[-(self.cfg.jitter_history + 1):]
-        sigma = keypoint_jitter(torch.from_numpy(allkp).float(), 0.5, self.cfg.jitter_history)[len(past):]
-        seen = torch.from_numpy(z1[..., 2] >= 0.5)
-        med = torch.where(seen, sigma, torch.full_like(sigma, float("nan"))).nanmedian(-1).values
-        return np.nan_to_num(med.numpy(), nan=0.0) > self.cfg.max_jitter
+        sigma = keypoint_jitter(torch.from_numpy(allkp).float(), 0.5, self.cfg.jitter_history,
+                                fill=float("nan"))[len(past):]
+        return sigma.nanmedian(-1).values.double().numpy()
 
     def _camera_estimates(self, rel: np.ndarray, kp2d: np.ndarray) -> np.ndarray:
         """(N, 3) world root positions from the camera, NaN where the keypoints are not
@@ -243,9 +242,12 @@ class RootTracker:
             w_feet = np.ones(n)
             grounded = np.ones(n, dtype=bool)
         cam = np.full((n, 3), np.nan)
+        jitter_known = np.zeros(n, dtype=bool)
         if self.use_camera and kp2d is not None:
             cam = self._camera_estimates(rel, np.asarray(kp2d))
-            cam[self._jittery(kp2d)] = np.nan
+            jitter = self._jitter(kp2d)
+            jitter_known = ~np.isnan(jitter)
+            cam[jitter_known & (jitter > self.cfg.max_jitter)] = np.nan
         has_cam = ~np.isnan(cam).any(-1)
         floor_y = cfg.sole_m - np.minimum(h_l, h_r)
         out = np.empty((n, 3))
@@ -261,7 +263,9 @@ class RootTracker:
                 move = w_feet[t] * foot + (1.0 - w_feet[t]) * vel_step[t]
                 self.xz = self.xz + move[[0, 2]]
                 self.y = floor_y[t] if grounded[t] else max(self.y + vel_step[t, 1], floor_y[t])
-            if has_cam[t]:
+            # Until the keypoints' jitter is known, a fix may place the track's origin (the
+            # camera's absolute position of the subject) but not pull or snap it.
+            if has_cam[t] and (jitter_known[t] or self.camera_frames == 0):
                 self.camera_frames += 1
                 if self.cam_offset is None:  # first fix after a blind start: anchor, no jump
                     self.cam_offset = cam[t, [0, 2]] - self.xz
