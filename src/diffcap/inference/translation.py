@@ -19,6 +19,8 @@ Per frame, causally (the same code runs offline and live, so the stream equals o
    (translation-only PnP: two linear equations per point, weighted by confidence), taken to the
    world with the camera extrinsics, and the horizontal position is pulled towards it by
    ``pull`` per frame (RobustCap: lerp 0.05) — snapped to it when further than ``reset_m``.
+   Not while the keypoints jitter (``max_jitter``), nor, after the first fix, before their
+   jitter is known.
    The track's origin is fixed by the first frame: the camera's position of the subject when
    it sees the first frame, else the start; after a blind start the first fix only anchors
    (later fixes are taken relative to it), so the track does not jump by the distance to the
