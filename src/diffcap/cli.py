@@ -90,11 +90,12 @@ def _load_model(checkpoint: str | None, guidance: float | None = None, refine: b
     return model, str(path)
 
 
-def _applied_refine(model, method: str) -> dict | None:
-    """The keypoint refinement a capture with ``method`` used (None: none)."""
+def _applied_refine(model, method: str, camera: bool = True) -> dict | None:
+    """The keypoint refinement a capture with ``method`` used (None: none; also without a
+    ``camera``)."""
     from diffcap.inference.refine import resolve_refine
 
-    cfg = resolve_refine(model, True) if method == "diffcap" else None
+    cfg = resolve_refine(model, True) if method == "diffcap" and camera else None
     return None if cfg is None else cfg.to_dict()
 
 
@@ -194,6 +195,7 @@ def _cmd_capture(a: argparse.Namespace) -> int:
     import torch
 
     from diffcap.data.recording import Recording
+    from diffcap.data.features import has_camera
     from diffcap.inference.offline import capture
     from diffcap.inference.output import save_capture
 
@@ -204,7 +206,7 @@ def _cmd_capture(a: argparse.Namespace) -> int:
     rec = Recording.load(a.inputs)
     cap = capture(model, rec, a.method, stride=a.stride, seed=a.seed)
     meta = {"model": ckpt, "method": a.method, "stride": a.stride, "source": a.inputs,
-            "guidance": _applied_guidance(model, a.method), "refine": _applied_refine(model, a.method)}
+            "guidance": _applied_guidance(model, a.method), "refine": _applied_refine(model, a.method, has_camera(rec))}
     if out.suffix.lower() == ".bvh":
         from diffcap.body.skeleton import Skeleton
         from diffcap.io.export import export_bvh

@@ -109,6 +109,8 @@ def test_config_checks_and_round_trip():
         RefineConfig(iters=-1)
     with pytest.raises(ValueError, match="min_conf"):
         RefineConfig(min_conf=2.0)
+    with pytest.raises(ValueError, match="history"):
+        RefineConfig(history=0)
     cfg = ModelConfig.from_preset("tiny")
     assert cfg.refine is None and "refine" not in cfg.to_dict()  # older checkpoints: no refinement
     from dataclasses import replace
@@ -154,3 +156,18 @@ def test_jittery_keypoints_do_not_drag_a_correct_pose(rec):
     gated = _err_m(refine_pose(truth, offsets, R, shaky, ori, valid), truth, offsets)
     ungated = _err_m(refine_pose(truth, offsets, R, shaky, ori, valid, RefineConfig(jitter_ref=1e3)), truth, offsets)
     assert gated < 0.01 and ungated > 2 * gated, (gated, ungated)
+
+
+def test_edge_cases_empty_nan_positions_and_a_single_frame(rec):
+    truth = _world_local(rec)
+    offsets, R, kp, ori, valid = _inputs(rec)
+    assert refine_pose(truth[:0], offsets, R, kp[:0], ori[:0], valid[:0]).shape == (0, 24, 3, 3)
+    one = refine_pose(_perturbed(truth[:1], 10.0), offsets, R, kp[:1], ori[:1], valid[:1])
+    assert torch.isfinite(one).all()
+    # A confident score without a position is no detection (not a point at the principal point).
+    px = rec.kp2d.copy()
+    px[:, :, :2] = np.nan
+    z1 = keypoints_z1(px, np.linalg.inv(rec.K))
+    assert torch.equal(z1[..., 2], torch.zeros_like(z1[..., 2])) and torch.isfinite(z1).all()
+    start = _perturbed(truth, 10.0)
+    assert torch.equal(refine_pose(start, offsets, R, z1, ori, valid), start)

@@ -9,8 +9,8 @@ This step uses it directly, and only where it is trustworthy:
 - **Unknowns.** Per frame, small rotation corrections ``phi`` (axis-angle, radians) right-multiplied
   onto the local rotations of the joints that move the 12 limb keypoints (spine, collars,
   shoulders, elbows, hips, knees). The root orientation stays the pelvis IMU's; the camera-frame
-  root position is solved in closed form at every iteration (translation-only PnP, as the
-  translation tracker does), so it is not a free variable.
+  root position starts from its closed-form solve (translation-only PnP, as the translation
+  tracker does) and is then refined with the rotations as three more unknowns.
 - **Keypoint term.** For each of the 12 limb landmarks that ARE skeleton joints
   (:data:`~diffcap.sensors.keypoints.LANDMARK_JOINTS`): the algebraic reprojection residual
   ``(X + t)_xy - uv (X + t)_z`` in METRES at the point's depth (``uv`` on the camera's Z = 1
@@ -79,9 +79,11 @@ class RefineConfig:
     keypoint's weight is halved."""
 
     def __post_init__(self) -> None:
-        for name in ("iters", "min_points", "history"):
+        for name in ("iters", "min_points"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 0:
                 raise ValueError(f"refine {name} must be a non-negative integer, got {getattr(self, name)!r}")
+        if not isinstance(self.history, int) or self.history < 1:
+            raise ValueError(f"refine history must be an integer >= 1, got {self.history!r}")
         for name in ("max_step", "kernel_m", "jitter_ref"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"refine {name} must be > 0, got {getattr(self, name)!r}")
@@ -170,6 +172,10 @@ def keypoint_jitter(kp: Tensor, min_conf: float, history: int, fill: float = 0.0
     points): ``median |second difference| / (1.177 √6)`` over the second differences ending in
     the last ``history`` frames (the Rayleigh median of i.i.d. 2D Gaussian noise), only from
     triples of confident detections; ``fill`` where there is none yet."""
+    if history < 1:
+        raise ValueError(f"history must be >= 1, got {history}")
+    if kp.shape[0] == 0:
+        return torch.zeros(kp.shape[:2])
     conf_ok = kp[..., 2] >= min_conf
     xy = kp[..., :2]
     big = torch.finfo(xy.dtype).max
@@ -233,7 +239,7 @@ def refine_pose(
             else torch.nan_to_num(kp_history.float())[:, list(_LANDMARKS)])
     jitter = keypoint_jitter(torch.cat([past, kp]), cfg.min_conf, cfg.history)[len(past):]
     w = w / (1.0 + (jitter / cfg.jitter_ref) ** 2)
-    if not bool(todo.any()) or cfg.iters <= 0:
+    if local_rot.shape[0] == 0 or not bool(todo.any()) or cfg.iters <= 0:
         return local_rot.clone()
     sel = todo.nonzero()[:, 0]
     base, uv, w = local0[sel], kp[sel, :, :2], w[sel]
@@ -330,4 +336,6 @@ def keypoints_z1(kp2d_px, K_inv) -> Tensor:
     kp = torch.as_tensor(kp2d_px, dtype=torch.float64)
     Kinv = torch.as_tensor(K_inv, dtype=torch.float64)
     xy = kp[..., :2] @ Kinv[:2, :2].T + Kinv[:2, 2]
-    return torch.cat([xy, kp[..., 2:3]], -1).float()
+    ok = torch.isfinite(xy).all(-1) & torch.isfinite(kp[..., 2])
+    conf = torch.where(ok, kp[..., 2], torch.zeros_like(kp[..., 2]))  # no position: not a detection
+    return torch.cat([torch.nan_to_num(xy), conf[..., None]], -1).float()

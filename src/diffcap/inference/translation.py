@@ -77,6 +77,10 @@ class TranslationConfig:
     detector would otherwise drag the root around."""
     jitter_history: int = 15
 
+    def __post_init__(self) -> None:
+        if not isinstance(self.jitter_history, int) or self.jitter_history < 1:
+            raise ValueError(f"jitter_history must be an integer >= 1, got {self.jitter_history!r}")
+
 
 #: How the root moves between camera fixes: "learned" (the translation network) or "heuristic"
 #: (the lower foot stands; no network).
