@@ -49,10 +49,12 @@ def test_quick_benchmark_writes_every_table_result_and_plot(tmp_path, capsys):
     refined = {(r["table"], r["condition"]): r["metrics"] for r in res["runs"] if r["refine"]}
     # DiffCap refined on the keypoints: every condition of Table 1 and every sigma of Table 7,
     # recorded with the refinement it applied (the tables' DiffCap is the diffusion output alone).
-    assert set(refined) == {("methods", c) for c in ("clean", "occluded", "out-of-view")} | {("sigma", "noisy:0.1")}
+    conditions = ("clean", "occluded", "out-of-view")
+    assert set(refined) == {("methods", c) for c in conditions} | {("sigma", "noisy:0.1")}
     assert all(m["refine"] is not None for m in refined.values())
     assert runs[("methods", "diffcap", "clean", 5, 30)]["refine"] is None
-    assert refined[("methods", "clean")]["mpjpe_mm"] != runs[("methods", "diffcap", "clean", 5, 30)]["mpjpe_mm"]
+    plain_clean = runs[("methods", "diffcap", "clean", 5, 30)]
+    assert refined[("methods", "clean")]["mpjpe_mm"] != plain_clean["mpjpe_mm"]
     for m in ("diffcap", "diffcap-no-camera", "imu-only", "robustcap-style"):
         for c in ("clean", "occluded", "out-of-view"):
             assert math.isfinite(runs[("methods", m, c, 5, 30)]["mpjpe_mm"])

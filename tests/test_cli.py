@@ -278,7 +278,8 @@ def test_eval_applies_the_saved_refinement_unless_no_refine(tmp_path):
     res = {}
     for flag in ([], ["--no-refine"]):
         out = tmp_path / f"m{len(flag)}.json"
-        assert main(["eval", "--checkpoint", str(ckpt), "--inputs", str(inputs), "--json", str(out), *flag]) == 0
+        args = ["eval", "--checkpoint", str(ckpt), "--inputs", str(inputs), "--json", str(out), *flag]
+        assert main(args) == 0
         res[bool(flag)] = json.loads(out.read_text())
     assert res[False]["refine"] == RefineConfig(iters=5).to_dict() and res[True]["refine"] is None
     assert res[False]["mpjpe_mm"] != res[True]["mpjpe_mm"]

@@ -90,15 +90,6 @@ def _load_model(checkpoint: str | None, guidance: float | None = None, refine: b
     return model, str(path)
 
 
-def _applied_refine(model, method: str, camera: bool = True) -> dict | None:
-    """The keypoint refinement a capture with ``method`` used (None: none; also without a
-    ``camera``)."""
-    from diffcap.inference.refine import resolve_refine
-
-    cfg = resolve_refine(model, True) if method == "diffcap" and camera else None
-    return None if cfg is None else cfg.to_dict()
-
-
 def _applied_guidance(model, method: str) -> float:
     """The guidance scale a capture with ``method`` used: 1 wherever guidance does not apply."""
     from diffcap.models.two_stage import TwoStageModel
@@ -194,10 +185,11 @@ def _cmd_eval(a: argparse.Namespace) -> int:
 def _cmd_capture(a: argparse.Namespace) -> int:
     import torch
 
-    from diffcap.data.recording import Recording
     from diffcap.data.features import has_camera
+    from diffcap.data.recording import Recording
     from diffcap.inference.offline import capture
     from diffcap.inference.output import save_capture
+    from diffcap.inference.refine import applied_refine
 
     out = Path(a.out)
     if out.suffix.lower() not in (".npz", ".bvh"):
@@ -206,7 +198,8 @@ def _cmd_capture(a: argparse.Namespace) -> int:
     rec = Recording.load(a.inputs)
     cap = capture(model, rec, a.method, stride=a.stride, seed=a.seed)
     meta = {"model": ckpt, "method": a.method, "stride": a.stride, "source": a.inputs,
-            "guidance": _applied_guidance(model, a.method), "refine": _applied_refine(model, a.method, has_camera(rec))}
+            "guidance": _applied_guidance(model, a.method),
+            "refine": applied_refine(model, a.method, camera=has_camera(rec))}
     if out.suffix.lower() == ".bvh":
         from diffcap.body.skeleton import Skeleton
         from diffcap.io.export import export_bvh

@@ -32,7 +32,8 @@ def _perturbed(local: torch.Tensor, deg: float, seed: int = 0) -> torch.Tensor:
 
 def _err_m(local: torch.Tensor, truth: torch.Tensor, offsets: torch.Tensor) -> float:
     """Mean joint position error, metres, pelvis at the origin (world orientation)."""
-    return float((forward_kinematics(local, offsets)[1] - forward_kinematics(truth, offsets)[1]).norm(dim=-1).mean())
+    diff = forward_kinematics(local, offsets)[1] - forward_kinematics(truth, offsets)[1]
+    return float(diff.norm(dim=-1).mean())
 
 
 def _inputs(rec):
@@ -154,7 +155,8 @@ def test_jittery_keypoints_do_not_drag_a_correct_pose(rec):
     shaky = kp.clone()
     shaky[..., :2] += torch.randn(shaky[..., :2].shape, generator=g) * 0.01
     gated = _err_m(refine_pose(truth, offsets, R, shaky, ori, valid), truth, offsets)
-    ungated = _err_m(refine_pose(truth, offsets, R, shaky, ori, valid, RefineConfig(jitter_ref=1e3)), truth, offsets)
+    ungated_fit = refine_pose(truth, offsets, R, shaky, ori, valid, RefineConfig(jitter_ref=1e3))
+    ungated = _err_m(ungated_fit, truth, offsets)
     assert gated < 0.01 and ungated > 2 * gated, (gated, ungated)
 
 

@@ -65,10 +65,12 @@ def test_stream_refines_on_the_keypoints_as_offline_capture_does(model):
     assert torch.allclose(local, off.local_rot, atol=1e-4)
     plain = capture(model, rec, stride=10, mode="window")
     assert (off.local_rot - plain.local_rot).abs().max() > 1e-3  # the refinement did act
-    assert torch.equal(capture(refined, rec, stride=10, mode="window", refine=False).local_rot, plain.local_rot)
+    off_plain = capture(refined, rec, stride=10, mode="window", refine=False)
+    assert torch.equal(off_plain.local_rot, plain.local_rot)
     # Without the camera nothing is refined.
     nocam = capture(refined, rec, "diffcap-no-camera", stride=10, mode="window")
-    assert torch.equal(nocam.local_rot, capture(model, rec, "diffcap-no-camera", stride=10, mode="window").local_rot)
+    nocam_plain = capture(model, rec, "diffcap-no-camera", stride=10, mode="window")
+    assert torch.equal(nocam.local_rot, nocam_plain.local_rot)
 
 
 def test_latency_of_stride_10_is_the_papers_0_32_s(model):

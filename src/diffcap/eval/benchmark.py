@@ -194,7 +194,8 @@ def run_benchmark(
 
 
 def _get(
-    result: dict, table: str, method: str, condition: str, steps: int = 5, stride: int = 30, refine: bool = False
+    result: dict, table: str, method: str, condition: str, steps: int = 5, stride: int = 30,
+    refine: bool = False,
 ):
     for r in result["runs"]:
         key = (r["method"], r["condition"], r["steps"], r["stride"], r.get("refine", False))
@@ -313,7 +314,8 @@ def report_markdown(result: dict) -> str:
     ]
     if result["skipped"]:
         parts += ["Skipped: " + "; ".join(f"{m} ({why})" for m, why in result["skipped"].items()), ""]
-    rows1 = [("diffcap (diffusion only)" if m == "diffcap" else m, [g(m, c) for c in conds]) for m in MAIN_METHODS]
+    rows1 = [("diffcap (diffusion only)" if m == "diffcap" else m, [g(m, c) for c in conds])
+             for m in MAIN_METHODS]
     rows1.append((REFINED, [g("diffcap", c, refine=True) for c in conds]))
     parts.append(_table("Table 1: comparison", rows1, conds))
     parts.append(

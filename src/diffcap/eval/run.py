@@ -13,7 +13,7 @@ from diffcap.body.skeleton import forward_kinematics
 from diffcap.data.recording import Recording
 from diffcap.eval.metrics import pose_metrics, translation_metrics
 from diffcap.inference.methods import capture_method, model_for
-from diffcap.inference.refine import resolve_refine
+from diffcap.inference.refine import RefineConfig, applied_refine
 from diffcap.io.errors import InputError
 
 
@@ -52,7 +52,7 @@ def evaluate(
     progress: bool = True,
     sampler=None,
     translation: str = "learned",
-    refine=True,
+    refine: bool | RefineConfig = True,
 ) -> dict:
     per_seq = []
     for name, rec in tqdm(recordings, desc=f"eval {method}", disable=not progress, unit="seq"):
@@ -73,8 +73,7 @@ def evaluate(
         raise InputError("eval", "nothing to evaluate")
     frames = sum(s["frames"] for s in per_seq)
     out: dict = {"method": method, "sequences": len(per_seq), "frames": frames, "translation": translation}
-    applied = resolve_refine(model_for(method, model), refine) if method == "diffcap" else None
-    out["refine"] = None if applied is None else applied.to_dict()
+    out["refine"] = applied_refine(model_for(method, model), method, refine)
     for k in ("mpjpe_mm", "pa_mpjpe_mm", "jdm_mpjpe_mm", "jitter", "gt_jitter", "root_err_m",
               "foot_skate_mm", "gt_foot_skate_mm"):
         out[k] = sum(s[k] * s["frames"] for s in per_seq) / frames

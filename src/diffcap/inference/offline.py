@@ -155,7 +155,8 @@ def assemble(
     if refine is not None and tracker is not None and tracker.use_camera and kp2d is not None:
         ori, valid = (None, None) if imu is None else (torch.as_tensor(imu[0]), torch.as_tensor(imu[2]))
         kp = keypoints_z1(kp2d, tracker.K_inv)
-        past = None if kp2d_history is None or len(kp2d_history) == 0 else keypoints_z1(kp2d_history, tracker.K_inv)
+        past = (None if kp2d_history is None or len(kp2d_history) == 0
+                else keypoints_z1(kp2d_history, tracker.K_inv))
         local = refine_pose(local, offsets, torch.as_tensor(tracker.cam_R).float(), kp, ori, valid, refine,
                             kp_history=past)
     _, rel = forward_kinematics(local, offsets)  # world orientation, pelvis at the origin

@@ -42,9 +42,10 @@ import torch
 from jaxtyping import Float
 from torch import Tensor
 
-from diffcap.body.skeleton import NUM_JOINTS, PARENTS
+from diffcap.body.skeleton import PARENTS
 from diffcap.geometry import axis_angle_to_matrix, matrix_to_axis_angle
 from diffcap.sensors.keypoints import LANDMARK_JOINTS
+from diffcap.sensors.normalize import bbox_scale
 
 #: Joints whose local rotation may be corrected: the chains from the pelvis to the 12 limb
 #: keypoints (spine1-3, collars, shoulders, elbows; hips, knees).
@@ -107,35 +108,17 @@ def resolve_refine(model, refine: bool | RefineConfig | None) -> RefineConfig | 
     return None
 
 
-def _levels() -> list[tuple[list[int], list[int]]]:
-    """The joints the refinement needs (every one on a path from the pelvis to a limb keypoint
-    or a sensed bone), by depth in the tree: (joints, index of each one's parent in the level
-    above)."""
-    need = set(_LM_JOINTS) | set(IMU_JOINTS)
-    for j in list(need):
-        while j:
-            j = PARENTS[j]
-            need.add(j)
-    depth = {0: 0}
-    for j in range(1, NUM_JOINTS):
-        depth[j] = depth[PARENTS[j]] + 1
-    levels: list[tuple[list[int], list[int]]] = [([0], [])]
-    for d in range(1, max(depth[j] for j in need) + 1):
-        joints = [j for j in sorted(need) if depth[j] == d]
-        levels.append((joints, [levels[-1][0].index(PARENTS[j]) for j in joints]))
-    return levels
-
-
-_LEVELS = _levels()
-
-
-_ORDER = [j for joints, _ in _LEVELS for j in joints]
-_LM_AT = [_ORDER.index(j) for j in _LM_JOINTS]
-_IMU_AT = [_ORDER.index(j) for j in IMU_JOINTS]
-_FREE_AT = [_ORDER.index(j) for j in FREE_JOINTS]
+def applied_refine(
+    model, method: str, refine: bool | RefineConfig = True, camera: bool = True
+) -> dict | None:
+    """The settings (:meth:`RefineConfig.to_dict`) a capture with ``method`` refines with, None
+    where it does not (not ``diffcap``, no camera, or none resolved by :func:`resolve_refine`)."""
+    cfg = resolve_refine(model, refine) if method == "diffcap" and camera else None
+    return None if cfg is None else cfg.to_dict()
 
 
 def _ancestors(j: int) -> list[int]:
+    """The joints above ``j``, its parent first, up to the pelvis."""
     out = []
     while j:
         j = PARENTS[j]
@@ -143,11 +126,35 @@ def _ancestors(j: int) -> list[int]:
     return out
 
 
-# (target, free joint) pairs with a non-zero Jacobian: a keypoint moves with the rotation of
-# every free joint strictly above it; a sensed bone turns with every free joint from itself up.
-_KP_PAIRS = [(i, f) for i, k in enumerate(_LM_JOINTS) for f, j in enumerate(FREE_JOINTS) if j in _ancestors(k)]
-_IMU_PAIRS = [(b, f) for b, k in enumerate(IMU_JOINTS) for f, j in enumerate(FREE_JOINTS)
-              if j == k or j in _ancestors(k)]
+def _levels() -> list[tuple[list[int], list[int]]]:
+    """The joints the refinement needs (every one on a path from the pelvis to a limb keypoint
+    or a sensed bone), by depth in the tree: (joints, index of each one's parent in the level
+    above)."""
+    need = sorted({a for j in (*_LM_JOINTS, *IMU_JOINTS) for a in (j, *_ancestors(j))})
+    levels: list[tuple[list[int], list[int]]] = [([0], [])]
+    for d in range(1, max(len(_ancestors(j)) for j in need) + 1):
+        joints = [j for j in need if len(_ancestors(j)) == d]
+        levels.append((joints, [levels[-1][0].index(PARENTS[j]) for j in joints]))
+    return levels
+
+
+_LEVELS = _levels()
+_ORDER = [j for joints, _ in _LEVELS for j in joints]
+_LM_AT = [_ORDER.index(j) for j in _LM_JOINTS]
+_IMU_AT = [_ORDER.index(j) for j in IMU_JOINTS]
+_FREE_AT = torch.tensor([_ORDER.index(j) for j in FREE_JOINTS])
+
+
+def _pairs(targets, with_self: bool) -> tuple[Tensor, Tensor]:
+    """(target index, free-joint index) of every non-zero Jacobian block: a point moves with
+    every free joint strictly above it, a bone also turns with its own joint."""
+    pairs = [(i, f) for i, k in enumerate(targets) for f, j in enumerate(FREE_JOINTS)
+             if j in _ancestors(k) or (with_self and j == k)]
+    return tuple(torch.tensor(x) for x in zip(*pairs, strict=True))  # type: ignore[return-value]
+
+
+_KP_I, _KP_F = _pairs(_LM_JOINTS, with_self=False)
+_IMU_B, _IMU_F = _pairs(IMU_JOINTS, with_self=True)
 
 
 def _fk_level_batched(local: Tensor, offsets: Tensor) -> tuple[Tensor, Tensor]:
@@ -178,10 +185,7 @@ def keypoint_jitter(kp: Tensor, min_conf: float, history: int, fill: float = 0.0
         return torch.zeros(kp.shape[:2])
     conf_ok = kp[..., 2] >= min_conf
     xy = kp[..., :2]
-    big = torch.finfo(xy.dtype).max
-    lo = torch.where(conf_ok[..., None], xy, big).amin(-2)
-    hi = torch.where(conf_ok[..., None], xy, -big).amax(-2)
-    scale = (hi - lo).amax(-1).clamp_min(1e-3)  # (T,)
+    scale = bbox_scale(xy, conf_ok, 1e-3)  # (T,)
     T = kp.shape[0]
     d = torch.full(kp.shape[:2], float("nan"))
     if T >= 3:
@@ -196,18 +200,28 @@ def keypoint_jitter(kp: Tensor, min_conf: float, history: int, fill: float = 0.0
     return torch.nan_to_num(med / (1.177 * 6**0.5), nan=fill)
 
 
-def solve_root(X: Tensor, uv: Tensor, w: Tensor) -> Tensor:
-    """Camera-frame root positions (N, 3), metres: the t minimising
-    Σ w |(X + t)_xy − uv (X + t)_z|² for joints ``X`` (N, P, 3) relative to the root in camera
-    axes, keypoints ``uv`` (N, P, 2) on the Z = 1 plane, weights ``w`` (N, P). Differentiable."""
+def _projection_rows(uv: Tensor) -> Tensor:
+    """(..., P, 2, 3) d e / d P of the algebraic residual e = P_xy − uv P_z, per keypoint."""
     u, v = uv[..., 0], uv[..., 1]
     one, zero = torch.ones_like(u), torch.zeros_like(u)
-    A = torch.cat([torch.stack([one, zero, -u], -1), torch.stack([zero, one, -v], -1)], -2)
-    b = torch.cat([u * X[..., 2] - X[..., 0], v * X[..., 2] - X[..., 1]], -1)
-    ww = torch.cat([w, w], -1)[..., None]
-    AtA = (A * ww).transpose(-1, -2) @ A + 1e-6 * torch.eye(3, dtype=X.dtype)
-    Atb = ((A * ww).transpose(-1, -2) @ b[..., None])[..., 0]
-    return torch.linalg.solve(AtA, Atb)
+    return torch.stack([torch.stack([one, zero, -u], -1), torch.stack([zero, one, -v], -1)], -2)
+
+
+def root_normal_equations(X: Tensor, uv: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
+    """The 3x3 normal equations ``M t = rhs`` (per frame) of the camera-frame root t minimising
+    Σ w |(X + t)_xy − uv (X + t)_z|², for joints ``X`` (..., P, 3) relative to the root in camera
+    axes (metres), keypoints ``uv`` (..., P, 2) on the Z = 1 plane, weights ``w`` (..., P)."""
+    A = _projection_rows(uv)  # (N, P, 2, 3)
+    b = -(X[..., None, :] * A).sum(-1)  # (N, P, 2): the residual's value at t = 0, negated
+    Aw = A * w[..., None, None]
+    return torch.einsum("...pai,...paj->...ij", Aw, A), torch.einsum("...pai,...pa->...i", Aw, b)
+
+
+def solve_root(X: Tensor, uv: Tensor, w: Tensor) -> Tensor:
+    """Camera-frame root positions (N, 3), metres, of :func:`root_normal_equations` (slightly
+    damped, so a frame without weight gives t = 0 instead of failing)."""
+    M, rhs = root_normal_equations(X, uv, w)
+    return torch.linalg.solve(M + 1e-6 * torch.eye(3, dtype=X.dtype), rhs)
 
 
 def refine_pose(
@@ -235,12 +249,12 @@ def refine_pose(
     conf = kp[..., 2].clamp(0.0, 1.0)
     w = torch.where(conf >= cfg.min_conf, conf, torch.zeros_like(conf))
     todo = (w > 0).sum(-1) >= cfg.min_points
+    if local_rot.shape[0] == 0 or not bool(todo.any()) or cfg.iters <= 0:
+        return local_rot.clone()
     past = (torch.zeros(0, len(_LANDMARKS), 3) if kp_history is None
             else torch.nan_to_num(kp_history.float())[:, list(_LANDMARKS)])
     jitter = keypoint_jitter(torch.cat([past, kp]), cfg.min_conf, cfg.history)[len(past):]
     w = w / (1.0 + (jitter / cfg.jitter_ref) ** 2)
-    if local_rot.shape[0] == 0 or not bool(todo.any()) or cfg.iters <= 0:
-        return local_rot.clone()
     sel = todo.nonzero()[:, 0]
     base, uv, w = local0[sel], kp[sel, :, :2], w[sel]
     R = cam_R.float()
@@ -283,12 +297,7 @@ def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig) -> Ten
     n, F = base.shape[0], len(FREE_JOINTS)
     dim = 3 * F + 3
     k2 = cfg.kernel_m**2
-    kp_i, kp_f = (torch.tensor(x) for x in zip(*_KP_PAIRS, strict=True))
-    im_b, im_f = (torch.tensor(x) for x in zip(*_IMU_PAIRS, strict=True))
-    free_at = torch.tensor(_FREE_AT)
-    u, v = uv[..., 0], uv[..., 1]
-    one, zero = torch.ones_like(u), torch.zeros_like(u)
-    A = torch.stack([torch.stack([one, zero, -u], -1), torch.stack([zero, one, -v], -1)], -2)  # (n,12,2,3)
+    A = _projection_rows(uv)  # (n, 12, 2, 3) d e / d P
     AC = A @ R  # d e / d p (p in world axes, pelvis at the origin)
     eye = torch.eye(dim)
     phi = torch.zeros(n, F, 3)
@@ -303,9 +312,9 @@ def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig) -> Ten
         e = P[..., :2] - uv * P[..., 2:]  # (n, 12, 2) metres at the point's depth
         s = (e * e).sum(-1)
         omega = w * k2 * k2 / (s + k2) ** 2  # IRLS weight of the Geman-McClure kernel
-        Jp = -_skew(p[:, kp_i] - pos[:, free_at[kp_f]]) @ glob[:, free_at[kp_f]]  # (n, pairs, 3, 3)
+        Jp = -_skew(p[:, _KP_I] - pos[:, _FREE_AT[_KP_F]]) @ glob[:, _FREE_AT[_KP_F]]  # (n, pairs, 3, 3)
         J = torch.zeros(n, len(_LM_JOINTS), F, 2, 3)
-        J[:, kp_i, kp_f] = AC[:, kp_i] @ Jp
+        J[:, _KP_I, _KP_F] = AC[:, _KP_I] @ Jp
         J = torch.cat([J.permute(0, 1, 3, 2, 4).reshape(n, -1, 2, 3 * F), A], -1)  # (n, 12, 2, dim)
         Jw = J * omega[..., None, None]
         H = torch.einsum("npai,npaj->nij", Jw, J)
@@ -313,7 +322,7 @@ def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig) -> Ten
         if imu_R is not None and cfg.imu > 0:
             r = matrix_to_axis_angle(glob[:, _IMU_AT] @ imu_R.transpose(-1, -2))  # (n, 5, 3) world
             Ji = torch.zeros(n, len(IMU_JOINTS), F, 3, 3)
-            Ji[:, im_b, im_f] = glob[:, free_at[im_f]]
+            Ji[:, _IMU_B, _IMU_F] = glob[:, _FREE_AT[_IMU_F]]
             Ji = torch.cat([Ji.permute(0, 1, 3, 2, 4).reshape(n, -1, 3, 3 * F),
                             torch.zeros(n, len(IMU_JOINTS), 3, 3)], -1)
             wi = (2.0 * cfg.imu * imu_ok)[..., None, None]  # ‖R1 - R2‖²_F ≈ 2 θ²

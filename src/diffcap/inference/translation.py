@@ -124,14 +124,11 @@ def camera_root(
     in camera axes (metres) and ``uv`` the 12 limb keypoints on the Z = 1 plane: minimises
     sum w (u (X_z + t_z) - (X_x + t_x))^2 + (same for v), linear in t (normal equations, one
     3x3 system per frame). NaN where ill-posed or behind the camera."""
-    X = rel_cam[..., _JOINT, :]
-    u, v = uv[..., 0], uv[..., 1]
-    one, zero = np.ones_like(u), np.zeros_like(u)
-    A = np.concatenate([np.stack([one, zero, -u], -1), np.stack([zero, one, -v], -1)], -2)  # (..., 24, 3)
-    b = np.concatenate([u * X[..., 2] - X[..., 0], v * X[..., 2] - X[..., 1]], -1)  # (..., 24)
-    ww = np.concatenate([w, w], -1)[..., None]
-    M = np.swapaxes(A * ww, -1, -2) @ A
-    rhs = (np.swapaxes(A * ww, -1, -2) @ b[..., None])[..., 0]
+    from diffcap.inference.refine import root_normal_equations
+
+    X = np.asarray(rel_cam, np.float64)[..., _JOINT, :]
+    M, rhs = (a.numpy() for a in root_normal_equations(
+        *(torch.as_tensor(np.asarray(a, np.float64)) for a in (X, uv, w))))
     ok = np.abs(np.linalg.det(M)) > 1e-12
     t = np.full(rhs.shape, np.nan)
     t[ok] = np.linalg.solve(M[ok], rhs[ok][..., None])[..., 0]
@@ -189,11 +186,12 @@ class RootTracker:
     def _camera_estimates(self, rel: np.ndarray, kp2d: np.ndarray) -> np.ndarray:
         """(N, 3) world root positions from the camera, NaN where the keypoints are not
         confident enough (``conf_threshold``, ``min_points``) or the solve is ill-posed."""
-        kp = kp2d[:, _LM]
-        conf = np.clip(np.nan_to_num(kp[..., 2]), 0.0, 1.0)
+        from diffcap.inference.refine import keypoints_z1
+
+        z1 = keypoints_z1(kp2d[:, _LM], self.K_inv).double().numpy()
+        conf = np.clip(z1[..., 2], 0.0, 1.0)
         ok = conf >= 0.5
-        uv1 = np.concatenate([np.nan_to_num(kp[..., :2]), np.ones(kp.shape[:2] + (1,))], -1) @ self.K_inv.T
-        t = camera_root(rel @ self.cam_R.T, uv1[..., :2] / uv1[..., 2:], np.where(ok, conf, 0.0))
+        t = camera_root(rel @ self.cam_R.T, z1[..., :2], np.where(ok, conf, 0.0))
         t[(conf.mean(-1) < self.cfg.conf_threshold) | (ok.sum(-1) < self.cfg.min_points)] = np.nan
         return (t - self.cam_t) @ self.cam_R  # cam_R^T (t - cam_t), row vectors
 

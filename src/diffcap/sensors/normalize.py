@@ -22,6 +22,17 @@ MIN_BBOX_SCALE = 1e-2
 _RIGHT_HIP = 24
 
 
+def bbox_scale(
+    xy: Float[Tensor, "*batch points 2"], seen: Bool[Tensor, "*batch points"], min_scale: float
+) -> Float[Tensor, "*batch"]:
+    """max(width, height) of the bbox of the ``seen`` points (their units), at least ``min_scale``
+    (also where none is seen)."""
+    big = torch.finfo(xy.dtype).max
+    lo = torch.where(seen[..., None], xy, big).amin(-2)
+    hi = torch.where(seen[..., None], xy, -big).amax(-2)
+    return (hi - lo).amax(-1).clamp_min(min_scale)
+
+
 def normalize_keypoints(
     kp2d: Float[Tensor, "*batch time 33 3"],
     K: Float[Tensor, "3 3"],
@@ -39,10 +50,7 @@ def normalize_keypoints(
     Kinv = torch.linalg.inv(K.to(torch.float64)).to(kp2d)
     xy = kp2d[..., :2] @ Kinv[:2, :2].T + Kinv[:2, 2]
 
-    big = torch.finfo(xy.dtype).max
-    lo = torch.where(seen[..., None], xy, big).amin(-2)
-    hi = torch.where(seen[..., None], xy, -big).amax(-2)
-    scale = (hi - lo).amax(-1).clamp_min(min_scale)
+    scale = bbox_scale(xy, seen, min_scale)
     any_seen = seen.any(-1)
     scale = torch.where(any_seen, scale, torch.ones_like(scale))
     xy = xy / scale[..., None, None]
