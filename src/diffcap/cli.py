@@ -8,7 +8,7 @@ import sys
 import zlib
 from pathlib import Path
 
-from diffcap.io.errors import InputError
+from diffcap.errors import InputError
 
 FORMATS = ("bvh", "amass", "aistpp", "3dpw", "totalcapture")
 METHOD_NAMES = ("diffcap", "diffcap-no-camera", "imu-only", "vision-only", "robustcap-style",

@@ -17,7 +17,7 @@ from diffcap.body.smpl import (
     SmplModel,
     synthetic_smpl_arrays,
 )
-from diffcap.io.errors import InputError
+from diffcap.errors import InputError
 
 NV = 200
 

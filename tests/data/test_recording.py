@@ -11,7 +11,7 @@ import pytest
 from diffcap.data.procedural import procedural_walk
 from diffcap.data.recording import Recording
 from diffcap.data.synthesize import synthesize_recording
-from diffcap.io.errors import InputError
+from diffcap.errors import InputError
 
 
 @pytest.fixture(scope="module")

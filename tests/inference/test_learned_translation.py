@@ -15,7 +15,7 @@ from diffcap.data.motion import MotionSequence
 from diffcap.data.procedural import procedural_walk
 from diffcap.geometry import axis_rotation
 from diffcap.inference.translation import RootTracker, tracker_imu
-from diffcap.io.errors import InputError
+from diffcap.errors import InputError
 from diffcap.models.translation_net import (
     TranslationNet,
     TranslationNetConfig,

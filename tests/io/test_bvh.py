@@ -7,7 +7,7 @@ from diffcap.body import forward_kinematics
 from diffcap.body.retarget import retarget
 from diffcap.io.bvh import format_bvh, parse_bvh, read_bvh, write_bvh
 from diffcap.io.bvh_motion import load_bvh
-from diffcap.io.errors import InputError
+from diffcap.errors import InputError
 
 
 def test_write_read_identity(tmp_path):

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from diffcap.io.errors import InputError
+from diffcap.errors import InputError
 from diffcap.io.imu_import import import_imu, recording_from_imu
 
 

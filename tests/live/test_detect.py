@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from diffcap.io.errors import InputError
+from diffcap.errors import InputError
 
 mp = pytest.importorskip("mediapipe", reason='the video extra: pip install -e ".[video]"')
 cv2 = pytest.importorskip("cv2")

@@ -13,7 +13,7 @@ from diffcap.data.procedural import procedural_walk
 from diffcap.data.synthesize import synthesize_recording
 from diffcap.geometry import matrix_to_quat, quat_lerp_sign_checked, quat_to_matrix, sixd_to_matrix
 from diffcap.inference.methods import METHOD_NAMES, capture_method, method_features, predict
-from diffcap.io.errors import InputError
+from diffcap.errors import InputError
 from diffcap.models import ModelConfig, NormStats, TwoStageModel, load_checkpoint, save_checkpoint
 from diffcap.models.baselines import (
     BASELINE_METHODS,

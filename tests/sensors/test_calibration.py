@@ -335,7 +335,7 @@ def test_calibrate_and_import_raw_csv_through_the_cli(scene: Scene, tmp_path) ->
 
 
 def test_raw_csv_errors_name_the_line_and_field(tmp_path) -> None:
-    from diffcap.io.errors import InputError
+    from diffcap.errors import InputError
     from diffcap.live.imu_csv import read_imu_csv
 
     good = "0.0,pelvis,1,0,0,0,0,0,0"

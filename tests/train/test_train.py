@@ -14,7 +14,7 @@ from diffcap.data.procedural import procedural_walk
 from diffcap.data.recording import Recording
 from diffcap.data.synthesize import synthesize_recording
 from diffcap.inference.offline import capture
-from diffcap.io.errors import InputError
+from diffcap.errors import InputError
 from diffcap.models.checkpoint import load_checkpoint
 from diffcap.models.config import ModelConfig
 from diffcap.models.two_stage import TwoStageModel

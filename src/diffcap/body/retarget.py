@@ -36,7 +36,7 @@ from diffcap.body.skeleton import (
     children_of,
     global_to_local,
 )
-from diffcap.io.errors import InputError
+from diffcap.errors import InputError
 
 Anchor = str | tuple[str, str, float] | None
 JointMap = dict[str, Anchor]

@@ -27,7 +27,7 @@ from jaxtyping import Float, Int
 from torch import Tensor
 
 from diffcap.body.skeleton import NUM_JOINTS, PARENTS, Skeleton, forward_kinematics
-from diffcap.io.errors import InputError
+from diffcap.errors import InputError
 from diffcap.sensors.keypoints import MEDIAPIPE_NAMES
 
 #: Vertices under the six IMUs, lab order [left forearm, right forearm, left lower leg,

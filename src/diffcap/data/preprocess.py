@@ -26,8 +26,8 @@ from tqdm import tqdm
 
 from diffcap.data.features import recording_features
 from diffcap.data.synthesize import synthesize_recording
-from diffcap.io.atomic import save_npz_atomic
-from diffcap.io.errors import InputError
+from diffcap.atomic import save_npz_atomic
+from diffcap.errors import InputError
 from diffcap.sensors.imu import ImuNoiseModel
 
 SUFFIX = {"bvh": (".bvh",), "amass": (".npz",), "aistpp": (".pkl",), "3dpw": (".pkl",),

@@ -2,7 +2,7 @@
 
 Real and synthetic recordings share it. 60 fps; world frame Y up, metres, gravity -Y. See
 ``docs/recording-format.md`` (and DESIGN.md's stable interface 1) for the key table. Loading
-validates every key and raises one :class:`~diffcap.io.errors.InputError` naming the file, the
+validates every key and raises one :class:`~diffcap.errors.InputError` naming the file, the
 key and the problem; saving is atomic (a temp file renamed into place).
 """
 
@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from diffcap.io.atomic import save_npz_atomic
-from diffcap.io.errors import InputError
+from diffcap.atomic import save_npz_atomic
+from diffcap.errors import InputError
 
 FORMAT = "diffcap-recording"
 VERSION = 1

@@ -32,7 +32,7 @@ from pathlib import Path
 from diffcap.diffusion.ddim import DdimSampler
 from diffcap.eval.run import evaluate, iter_synthesized
 from diffcap.inference.refine import RefineConfig
-from diffcap.io.errors import InputError
+from diffcap.errors import InputError
 
 MAIN_METHODS = ("diffcap", "diffcap-no-camera", "imu-only", "vision-only", "robustcap-style")
 ABLATIONS = ("one-stage", "both-as-condition", "both-as-sequence", "no-diffusion")

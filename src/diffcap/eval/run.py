@@ -14,7 +14,7 @@ from diffcap.data.recording import Recording
 from diffcap.eval.metrics import pose_metrics, translation_metrics
 from diffcap.inference.methods import capture_method, model_for
 from diffcap.inference.refine import RefineConfig, applied_refine
-from diffcap.io.errors import InputError
+from diffcap.errors import InputError
 
 
 def iter_recordings(inputs: str | Path) -> Iterator[tuple[str, Recording]]:

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from diffcap.inference.offline import Capture
-from diffcap.io.atomic import save_npz_atomic
+from diffcap.atomic import save_npz_atomic
 
 FORMAT = "diffcap-capture"
 VERSION = 1

@@ -15,7 +15,7 @@ import numpy as np
 
 from diffcap.body.smpl import SmplModel
 from diffcap.data.motion import MotionSequence
-from diffcap.io.errors import InputError
+from diffcap.errors import InputError
 from diffcap.io.smpl_datasets import body_pose_24, get_array, read_npz, smpl_motion
 
 #: AMASS world (Z up) to ours (Y up): x stays, AMASS +Z becomes +Y, AMASS +Y becomes -Z.

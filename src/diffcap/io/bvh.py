@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from diffcap.geometry import axis_rotation
-from diffcap.io.errors import InputError
+from diffcap.errors import InputError
 
 _ROT = {"Xrotation": "X", "Yrotation": "Y", "Zrotation": "Z"}
 _POS = {"Xposition": 0, "Yposition": 1, "Zposition": 2}

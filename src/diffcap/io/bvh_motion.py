@@ -10,7 +10,7 @@ import torch
 from diffcap.body.retarget import JOINT_MAPS, detect_joint_map, retarget, strip_namespace
 from diffcap.data.motion import TARGET_FPS, MotionSequence
 from diffcap.io.bvh import read_bvh
-from diffcap.io.errors import InputError
+from diffcap.errors import InputError
 
 UNIT_TO_METRES = {"m": 1.0, "cm": 0.01, "mm": 0.001, "inch": 0.0254}
 

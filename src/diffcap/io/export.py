@@ -17,7 +17,7 @@ import torch
 
 from diffcap.body.skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS
 from diffcap.geometry import matrix_to_axis_angle
-from diffcap.io.atomic import save_npz_atomic
+from diffcap.atomic import save_npz_atomic
 from diffcap.io.bvh import BvhJoint, BvhMotion, write_bvh
 
 ROT_CHANNELS = ["Zrotation", "Xrotation", "Yrotation"]

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from diffcap.data.recording import Recording
-from diffcap.io.errors import InputError
+from diffcap.errors import InputError
 
 GRAVITY = 9.81
 #: A 640x480 webcam (REFERENCE: fx 623.8, fy 623.1, cx 313.7, cy 236.8); unused without keypoints.

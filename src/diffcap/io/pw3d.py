@@ -21,7 +21,7 @@ import torch
 from diffcap.body.smpl import SmplModel
 from diffcap.data.motion import TARGET_FPS, MotionSequence
 from diffcap.geometry import matrix_slerp
-from diffcap.io.errors import InputError
+from diffcap.errors import InputError
 from diffcap.io.smpl_datasets import body_pose_24, get_array, read_pickle, smpl_motion
 
 PW3D_FPS = 30.0

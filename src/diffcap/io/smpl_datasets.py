@@ -23,7 +23,7 @@ from diffcap.body.skeleton import NUM_JOINTS, Skeleton
 from diffcap.body.smpl import NEUTRAL_REST_PELVIS, SmplModel, restricted_load
 from diffcap.data.motion import TARGET_FPS, MotionSequence
 from diffcap.geometry import axis_angle_to_matrix
-from diffcap.io.errors import InputError
+from diffcap.errors import InputError
 
 #: Formats :func:`load_motion_files` reads, with the file extension it collects in a directory.
 FORMATS: dict[str, str] = {

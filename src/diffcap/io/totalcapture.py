@@ -29,7 +29,7 @@ from torch import Tensor
 from diffcap.body.smpl import SmplModel
 from diffcap.data.motion import MotionSequence
 from diffcap.geometry import quat_to_matrix
-from diffcap.io.errors import InputError
+from diffcap.errors import InputError
 from diffcap.io.smpl_datasets import body_pose_24, get_array, read_pickle, smpl_motion
 
 TOTALCAPTURE_FPS = 60.0

@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 from jaxtyping import Float
 
-from diffcap.io.atomic import save_npz_atomic
-from diffcap.io.errors import InputError
+from diffcap.atomic import save_npz_atomic
+from diffcap.errors import InputError
 
 NUM_KPTS = 33
 #: Focal length / image width of a typical webcam (REFERENCE: 623.8 px at 640 px wide).

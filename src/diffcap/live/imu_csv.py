@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 from jaxtyping import Bool, Float
 
-from diffcap.io.errors import InputError
+from diffcap.errors import InputError
 from diffcap.sensors.calibration import AccelerationFormat
 
 SENSOR_NAMES = ("left_forearm", "right_forearm", "left_lower_leg", "right_lower_leg", "head", "pelvis")

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from diffcap.data.recording import Recording
-from diffcap.io.errors import InputError
+from diffcap.errors import InputError
 from diffcap.io.imu_import import check_free_acceleration
 from diffcap.live.detect import KeypointTrack
 from diffcap.live.imu_csv import ACC_FORMATS, RawImuStream, read_imu_csv

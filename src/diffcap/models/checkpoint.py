@@ -3,7 +3,7 @@
 ``config.json`` is ``{"format": "diffcap-checkpoint", "version": 1, "package_version": ...,
 "model": ModelConfig.to_dict()}`` (normalisation statistics included, as lists);
 ``model.safetensors`` holds the :class:`TwoStageModel` state dict. Loading never unpickles. A
-checkpoint that cannot be used raises :class:`~diffcap.io.errors.InputError` (a ``ValueError``)
+checkpoint that cannot be used raises :class:`~diffcap.errors.InputError` (a ``ValueError``)
 naming the path and the problem. Saving writes a sibling temporary directory and renames it into
 place, so a crash never leaves a half-written checkpoint under the final name.
 """
@@ -22,7 +22,7 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-from diffcap.io.errors import InputError
+from diffcap.errors import InputError
 from diffcap.models.config import ModelConfig
 from diffcap.models.two_stage import TwoStageModel
 

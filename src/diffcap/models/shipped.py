@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from diffcap.io.errors import InputError
+from diffcap.errors import InputError
 
 SHIPPED = Path(__file__).resolve().parent.parent / "assets" / "model"
 

@@ -34,7 +34,7 @@ import torch
 from jaxtyping import Bool, Float
 from torch import Tensor, nn
 
-from diffcap.io.errors import InputError
+from diffcap.errors import InputError
 from diffcap.models.baselines.checkpoint import load_weights
 from diffcap.models.checkpoint import CONFIG_FILE, WEIGHTS_FILE, _read_header, write_checkpoint
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from diffcap.io.errors import InputError
+from diffcap.errors import InputError
 from diffcap.models.config import NormStats
 from diffcap.sensors.conditions import check_condition_names
 

@@ -35,7 +35,7 @@ from tqdm import tqdm
 
 from diffcap.data.features import fill_root_gaps
 from diffcap.data.motion import MotionSequence
-from diffcap.io.errors import InputError
+from diffcap.errors import InputError
 from diffcap.models.translation_net import (
     PELVIS_IMU,
     TranslationNet,

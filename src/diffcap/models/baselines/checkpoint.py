@@ -15,7 +15,7 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file
 
-from diffcap.io.errors import InputError
+from diffcap.errors import InputError
 from diffcap.models.baselines.config import BaselineConfig
 from diffcap.models.baselines.networks import BaselineModel, build_baseline
 from diffcap.models.checkpoint import (
