@@ -1,16 +1,24 @@
-"""The command line (DESIGN interfaces 2 and 3): outputs, exit codes and one-line errors."""
+"""The command line (DESIGN interfaces 2 and 3): outputs, exit codes and one-line errors; the
+options made from dataclasses (:mod:`diffcap.cliargs`)."""
 
 from __future__ import annotations
 
+import argparse
 import json
+import shlex
+import subprocess
+import sys
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import pytest
 import torch
 
 from bvh_factory import make_bvh
-from diffcap.cli import main
+from diffcap.cli import COMMANDS, build_parser, main
+from diffcap.cliargs import Opt, add_options, checked, field_docs, from_args
 from diffcap.data.procedural import procedural_walk
 from diffcap.data.recording import Recording
 from diffcap.data.synthesize import synthesize_recording
@@ -19,7 +27,6 @@ from diffcap.models.checkpoint import save_checkpoint
 from diffcap.models.config import ModelConfig
 from diffcap.models.two_stage import TwoStageModel
 
-SUBCOMMANDS = ("synth", "preprocess", "train", "eval", "capture", "demo")
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +62,7 @@ def _one_line_error(err: str, *words: str) -> None:
         assert w in lines[0], (w, lines[0])
 
 
-@pytest.mark.parametrize("cmd", SUBCOMMANDS)
+@pytest.mark.parametrize("cmd", list(COMMANDS))
 def test_every_subcommand_has_help(cmd, capsys):
     with pytest.raises(SystemExit) as e:
         main([cmd, "--help"])
@@ -225,17 +232,35 @@ def test_eval_writes_the_metrics_json(tiny_ckpt, tmp_path):
     assert res["mpjpe_mm"] > 0 and res["pa_mpjpe_mm"] <= res["mpjpe_mm"]
 
 
-def test_cli_method_names_match_the_inference_registry():
-    from diffcap.cli import METHOD_NAMES
-    from diffcap.inference import methods
+def _choices(cmd: str, flag: str):
+    sub = build_parser(cmd)._subparsers._group_actions[0].choices[cmd]
+    return next(a for a in sub._actions if flag in a.option_strings or a.dest == flag).choices
 
-    assert METHOD_NAMES == tuple(methods.METHOD_NAMES)
+
+def test_the_cli_choices_are_the_librarys():
+    from diffcap.inference.methods import METHOD_NAMES
+    from diffcap.inference.pipeline import MODES, PATHS
+    from diffcap.inference.translation import TRANSLATION_MODES
+    from diffcap.io.formats import FORMATS
+    from diffcap.models.baselines import TRAINABLE_METHODS
+    from diffcap.models.config import PRESETS
+
+    for cmd in ("capture", "eval"):
+        assert _choices(cmd, "--method") == METHOD_NAMES
+        assert _choices(cmd, "--path") == PATHS and _choices(cmd, "--mode") == MODES
+        assert _choices(cmd, "--translation") == TRANSLATION_MODES
+    for cmd in ("synth", "preprocess", "eval", "benchmark", "train-translation"):
+        assert _choices(cmd, "--format") == FORMATS
+    assert _choices("train", "--method") == TRAINABLE_METHODS
+    assert _choices("train", "--preset") == _choices("train-baselines", "--preset") == tuple(PRESETS)
+    assert _choices("serve", "--path") == PATHS
 
 
 def test_train_rejects_an_unknown_condition_before_loading_anything(tmp_path, capsys):
-    rc = main(["train", "--shards", str(tmp_path / "missing"), "--out", str(tmp_path / "run"),
-               "--conditions", "clean,foggy"])
-    assert rc != 0
+    with pytest.raises(SystemExit) as e:  # a usage error, found while parsing
+        main(["train", "--shards", str(tmp_path / "missing"), "--out", str(tmp_path / "run"),
+              "--conditions", "clean,foggy"])
+    assert e.value.code == 2
     err = capsys.readouterr().err
     assert "--conditions" in err and "foggy" in err and "Traceback" not in err, err
     assert not (tmp_path / "run").exists()
@@ -256,21 +281,22 @@ def test_a_negative_guidance_scale_is_a_usage_error(tmp_path, capsys, cmd):
 @pytest.mark.parametrize("extra", [["--conditions", ","], ["--method", "imu-only", "--conditions", "clean"],
                                    ["--method", "imu-only", "--guidance", "3"]])
 def test_train_flags_that_cannot_apply_are_refused(tmp_path, capsys, extra):
-    rc = main(["train", "--shards", str(tmp_path / "missing"), "--out", str(tmp_path / "run"), *extra])
-    assert rc != 0
+    try:
+        rc = main(["train", "--shards", str(tmp_path / "missing"), "--out", str(tmp_path / "run"), *extra])
+    except SystemExit as e:  # refused while parsing
+        rc = e.code
+    assert rc == 2
     err = capsys.readouterr().err
     assert extra[-2] in err and "Traceback" not in err, err
     assert not (tmp_path / "run").exists()
 
 
 def test_eval_applies_the_saved_refinement_unless_no_refine(tmp_path):
-    from dataclasses import replace
-
     from diffcap.inference.refine import RefineConfig
 
     torch.manual_seed(0)
     m = TwoStageModel(ModelConfig.from_preset("tiny"))
-    m.config = replace(m.config, refine=RefineConfig(iters=5))
+    m.capture_defaults = {"refine": RefineConfig(iters=5).to_dict()}
     ckpt = save_checkpoint(m, tmp_path / "refined")
     inputs = tmp_path / "recs"
     inputs.mkdir()
@@ -287,3 +313,196 @@ def test_eval_applies_the_saved_refinement_unless_no_refine(tmp_path):
     assert main(["eval", "--checkpoint", str(ckpt), "--inputs", str(inputs), "--json", str(out),
                  "--method", "diffcap-no-camera"]) == 0
     assert json.loads(out.read_text())["refine"] is None
+
+
+def test_capture_in_stream_mode_on_a_scaled_body_records_its_settings(tiny_ckpt, tmp_path):
+    torch.set_num_threads(1)
+    rec = _recording(tmp_path, 70)
+    out = tmp_path / "c.npz"
+    assert main(["capture", "--checkpoint", str(tiny_ckpt), "--inputs", str(rec), "--out", str(out),
+                 "--mode", "stream", "--body", "height:1.9", "--seed", "3"]) == 0
+    with np.load(out) as z:
+        meta, joints = json.loads(str(z["meta"])), z["joints"]
+    assert joints.shape == (70, 24, 3) and np.isfinite(joints).all()
+    assert (meta["mode"], meta["stride"], meta["body"], meta["seed"], meta["source"]) == (
+        "stream", 10, "height:1.9", 3, str(rec))
+
+
+def test_capture_to_bvh_and_a_bad_output_suffix(tiny_ckpt, tmp_path, capsys):
+    from diffcap.io.bvh import read_bvh
+
+    rec = _recording(tmp_path, 40)
+    assert main(["capture", "--checkpoint", str(tiny_ckpt), "--inputs", str(rec), "--out",
+                 str(tmp_path / "c.bvh")]) == 0
+    assert read_bvh(tmp_path / "c.bvh").motion.shape[0] == 40
+    missing = tmp_path / "no_such_ckpt"  # the suffix is refused before any model loads
+    assert main(["capture", "--checkpoint", str(missing), "--inputs", str(rec), "--out",
+                 str(tmp_path / "c.txt")]) == 2
+    _one_line_error(capsys.readouterr().err, "diffcap capture: error", "c.txt", ".npz")
+
+
+def test_a_bad_body_is_a_usage_error(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["capture", "--inputs", "x.npz", "--out", "y.npz", "--body", "height:7"])
+    assert e.value.code == 2
+    assert "--body" in capsys.readouterr().err
+
+
+def test_synth_seed_is_the_library_sequence_seed(tmp_path):
+    from diffcap.data.synthesize import sequence_seed
+
+    write_bvh(make_bvh(frames=30, seed=0), tmp_path / "walk.bvh")
+    assert main(["synth", "--data", str(tmp_path / "walk.bvh"), "--format", "bvh", "--seed", "5",
+                 "--out", str(tmp_path / "o")]) == 0
+    meta = Recording.load(tmp_path / "o" / "walk.npz").meta
+    assert meta["sequence_seed"] == sequence_seed("walk", 5) != sequence_seed("walk", 6)
+
+
+#: Command lines as README.md and docs/*.md give them (placeholders filled in).
+DOCUMENTED = """
+demo --out DIR
+synth --data PATH --format bvh --condition occluded --seed 1 --out DIR
+preprocess --data /work/data/data --format bvh --out shards/bn2 --variants 2 --workers 2
+train --shards shards/all --out runs/small --preset small --jdm-steps 3000 --pdm-steps 1800 --batch 64 --lr 2e-4 \
+    --exclude _youthful_ --save-every 250 --threads 2
+train --shards shards/all --out runs/ft1 --init runs/small --jdm-steps 3000 --seed 1 --guidance 6
+train --shards S --out CKPT --conditions clean,occluded,out-of-view
+eval --data DIR --format bvh --condition noisy:0.02 --method diffcap-no-camera --guidance 3 --no-refine --json OUT
+eval --checkpoint src/diffcap/assets/model --data DEV --format bvh --condition C --imu-noise --method imu-only \
+    --json out.json
+eval --inputs R --precision int8 --json o.json
+eval --inputs R --precision bf16 --translation heuristic --json o.json
+train-baselines --shards SHARDS --out DIR
+train-translation --shards /work/shards/allc --exclude _youthful_ --out /work/trans/v1 --steps 4000 --threads 1
+benchmark --suite paper --quick --data DIR --format bvh --checkpoints DIR --out DIR
+capture --inputs REC.npz --out OUT.bvh --picture X.png
+capture --inputs /tmp/real/noitom.npz --method diffcap-no-camera --out /tmp/c.npz --picture docs/x.png
+capture --inputs REC.npz --out OUT.npz --mode window --body neutral
+capture --inputs REC.npz --out OUT.npz --mode stream --body height:1.8 --stride 10
+import-imu --ori ori.pt --acc acc.pt --out REC.npz
+import-imu --raw take.csv --calibration calib.json --keypoints take_kp.npz --out take.npz
+detect --video F --out kp.npz
+detect --camera 0 --max-frames 180 --out jump_kp.npz
+record-imu --udp 9000 --seconds 3 --out /tmp/check.csv
+record-imu --udp 9000 --seconds 60 --out take.csv --sender-clock
+calibrate --align align.csv --align-sensor 5 --pose tpose.csv --camera-align camera.csv --jump jump.csv \
+    --jump-keypoints jump_kp.npz --acc-format free --out calib.json
+source --imu-udp 9000 --calibration calib.json --camera 0 --server 127.0.0.1:8765
+bench realtime --json docs/bench_realtime.json
+bench offline --preset shipped --json docs/bench_offline.json
+bench realtime --preset paper --stride 10 --path int8
+serve --ws-port 8766
+serve --host 127.0.0.1 --port 8765 --checkpoint C --stride 10 --path fast --allow-remote --ws-port 9 --seed 0 \
+    --threads 0
+serve --guidance 6 --no-refine --body height:1.7
+replay REC.npz --server 127.0.0.1:8765 --speed max --method diffcap-no-camera --out POSES.npz
+render take_capture.npz --out take.gif
+"""
+
+
+@pytest.mark.parametrize("line", [ln for ln in DOCUMENTED.replace("\\\n", "").splitlines() if ln])
+def test_documented_command_lines_parse(line):
+    args = build_parser().parse_args(shlex.split(line))
+    assert args.command == line.split()[0]
+
+
+def test_no_option_string_is_defined_twice_in_any_command():
+    for name, sub in build_parser()._subparsers._group_actions[0].choices.items():
+        strings = [s for a in sub._actions for s in a.option_strings]
+        assert len(strings) == len(set(strings)), name
+
+
+def test_cli_module_stays_small():
+    import diffcap.cli
+
+    assert len(Path(diffcap.cli.__file__).read_text().splitlines()) < 250
+
+
+def test_python_dash_m_runs_the_command_line():
+    r = subprocess.run([sys.executable, "-m", "diffcap", "--help"], capture_output=True, text=True, check=True)
+    assert r.stdout.startswith("usage: diffcap") and "capture" in r.stdout
+
+
+# -- diffcap.cliargs --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Toy:
+    """A config with one field of each kind the command line handles."""
+
+    name: str
+    """The required one, in metres."""
+    mode: Literal["fast", "slow"] = "fast"
+    """How to go: 100 % fast or slow."""
+    check: bool = True
+    """Check the result."""
+    verbose: bool = False
+    """Say more."""
+    size: int | None = None
+    """Items per batch (None: all)."""
+    rate: float = 0.5
+    count: int = 3
+    """How many."""
+
+
+def _toy_parser(**opts) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    add_options(p, Toy, **opts)
+    return p
+
+
+def test_fields_become_typed_options_with_their_docstrings_as_help():
+    actions = {a.dest: a for a in _toy_parser()._actions}
+    assert field_docs(Toy)["name"] == "The required one, in metres."
+    assert actions["name"].required and actions["name"].option_strings == ["--name"]
+    assert actions["mode"].choices == ("fast", "slow") and actions["mode"].default == "fast"
+    assert actions["check"].option_strings == ["--no-check"] and isinstance(actions["check"],
+                                                                            argparse._StoreFalseAction)
+    assert actions["verbose"].option_strings == ["--verbose"] and isinstance(actions["verbose"],
+                                                                             argparse._StoreTrueAction)
+    assert actions["size"].type is int and actions["size"].default is None
+    assert actions["rate"].type is float and actions["rate"].help == "Toy.rate."  # no docstring
+    text = _toy_parser().format_help()
+    assert "Items per batch (None: all). (default: None)" in text
+    assert "100 % fast" in text and "Turn off: check the result. (default: on)" in text
+    assert "Say more. (default: off)" in text
+
+
+def test_the_namespace_round_trips_to_the_dataclass():
+    p = _toy_parser()
+    assert from_args(Toy, p.parse_args(["--name", "a"])) == Toy(name="a")
+    a = p.parse_args(["--name", "b", "--mode", "slow", "--no-check", "--verbose", "--size", "7", "--rate", "2"])
+    assert from_args(Toy, a) == Toy("b", "slow", False, True, 7, 2.0)
+    assert from_args(Toy, a, count=9).count == 9  # fixed values win
+    with pytest.raises(SystemExit):
+        p.parse_args(["--name", "a", "--mode", "medium"])
+
+
+def test_per_command_overrides():
+    def positive(text: str) -> int:
+        if int(text) <= 0:
+            raise ValueError(f"count must be positive, got {text}")
+        return int(text)
+
+    p = _toy_parser(name=Opt(positional=True), mode=Opt(default="slow", aliases=("--speed",)),
+                    size=Opt(required=True), count=Opt(type=checked(positive)))
+    a = p.parse_args(["x", "--speed", "fast", "--size", "2", "--count", "4"])
+    assert from_args(Toy, a) == Toy("x", "fast", size=2, count=4)
+    assert from_args(Toy, p.parse_args(["x", "--size", "1"])).mode == "slow"
+    for bad in (["x"], ["x", "--size", "1", "--count", "0"]):
+        with pytest.raises(SystemExit):
+            p.parse_args(bad)
+
+
+def test_unknown_fields_and_unsupported_types_are_refused():
+    @dataclass
+    class Listy:
+        names: tuple[str, ...] = ()
+
+    with pytest.raises(TypeError, match="no field"):
+        _toy_parser(nmae=Opt())
+    with pytest.raises(TypeError, match="type= parser"):
+        add_options(argparse.ArgumentParser(), Listy)
+    p = argparse.ArgumentParser()
+    add_options(p, Listy, names=Opt(type=lambda s: tuple(s.split(","))))
+    assert from_args(Listy, p.parse_args(["--names", "a,b"])) == Listy(("a", "b"))

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -18,16 +19,17 @@ from diffcap.data.procedural import procedural_walk
 from diffcap.data.synthesize import synthesize_recording
 from diffcap.eval.metrics import mpjpe_mm, pa_mpjpe_mm, root_aligned_joints
 from diffcap.eval.plots import error_plot, skeleton_animation
-from diffcap.inference.offline import capture
+from diffcap.inference.pipeline import CaptureConfig, Pipeline, resolve_checkpoint
 from diffcap.models.checkpoint import load_checkpoint
-from diffcap.models.shipped import shipped_checkpoint
 
 
 def run_demo(out: str | Path = "demo_out", checkpoint: str | None = None, seconds: float = 12.0,
-             seed: int = 0) -> dict:
+             seed: int = 0, config: CaptureConfig | None = None) -> dict:
+    """``config``: how to capture (its method is replaced by each of the two compared)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    ckpt = checkpoint or shipped_checkpoint()
+    config = replace(config or CaptureConfig(), seed=seed)
+    ckpt = resolve_checkpoint(checkpoint)
     model = load_checkpoint(ckpt)
     seq = procedural_walk(seconds=seconds, seed=seed)
     offsets = seq.skeleton.offsets
@@ -43,7 +45,7 @@ def run_demo(out: str | Path = "demo_out", checkpoint: str | None = None, second
             shade = (rec.kp2d[..., 2] < 0.5).sum(-1) >= 3
         for method in ("diffcap", "diffcap-no-camera"):
             t0 = time.perf_counter()
-            cap = capture(model, rec, method, seed=seed)
+            cap = Pipeline(model, replace(config, method=method), name=str(ckpt)).capture(rec)
             dt = time.perf_counter() - t0
             pj = root_aligned_joints(cap.local_rot, offsets)
             e = mpjpe_mm(pj, gt).numpy()

@@ -1,14 +1,8 @@
 import torch
 
 from diffcap import geometry as g
-from diffcap.body import (
-    JOINT_INDEX,
-    PARENTS,
-    Skeleton,
-    forward_kinematics,
-    global_to_local,
-    local_to_global,
-)
+from diffcap.body import Skeleton, forward_kinematics, global_to_local, local_to_global
+from diffcap.indices import JOINT_INDEX, PARENTS
 
 
 def random_pose(n: int, seed: int = 0) -> torch.Tensor:

@@ -8,16 +8,10 @@ import pytest
 import torch
 
 from diffcap import geometry as g
-from diffcap.body import PARENTS, forward_kinematics
-from diffcap.body.smpl import (
-    IMU_VERTEX_IDS,
-    MEDIAPIPE33_JOINT_REPLACEMENTS,
-    MEDIAPIPE33_NAMES,
-    MEDIAPIPE33_VERTEX_IDS,
-    SmplModel,
-    synthetic_smpl_arrays,
-)
+from diffcap.body import forward_kinematics
+from diffcap.body.smpl import IMU_VERTEX_IDS, MEDIAPIPE33_VERTEX_IDS, SmplModel, synthetic_smpl_arrays
 from diffcap.errors import InputError
+from diffcap.indices import LANDMARK_JOINTS, MEDIAPIPE_NAMES, PARENTS
 
 NV = 200
 
@@ -224,10 +218,10 @@ def test_bad_model_files_name_the_problem(arrays, tmp_path):
 
 
 def test_site_constants_are_consistent():
-    assert len(IMU_VERTEX_IDS) == 6 and len(MEDIAPIPE33_VERTEX_IDS) == 33 == len(MEDIAPIPE33_NAMES)
+    assert len(IMU_VERTEX_IDS) == 6 and len(MEDIAPIPE33_VERTEX_IDS) == 33 == len(MEDIAPIPE_NAMES)
     assert len(set(MEDIAPIPE33_VERTEX_IDS)) == 33 and max(MEDIAPIPE33_VERTEX_IDS) < 6890
-    assert MEDIAPIPE33_NAMES[MEDIAPIPE33_VERTEX_IDS.index(332)] == "nose"
-    replaced = {MEDIAPIPE33_NAMES[i].split("_", 1)[1] for i in MEDIAPIPE33_JOINT_REPLACEMENTS}
+    assert MEDIAPIPE_NAMES[MEDIAPIPE33_VERTEX_IDS.index(332)] == "nose"
+    replaced = {MEDIAPIPE_NAMES[i].split("_", 1)[1] for i in LANDMARK_JOINTS}
     assert replaced == {"shoulder", "elbow", "wrist", "hip", "knee", "ankle"}
 
 

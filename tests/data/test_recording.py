@@ -1,4 +1,5 @@
-"""The Recording (DESIGN interface 1): lossless round trip, atomic save, one clear error per bad input."""
+"""The Recording (docs/recording-format.md): lossless round trip, atomic save, one clear error
+per bad input."""
 
 from __future__ import annotations
 

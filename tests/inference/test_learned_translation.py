@@ -11,11 +11,11 @@ import pytest
 import torch
 
 from diffcap.body.skeleton import Skeleton
-from diffcap.data.motion import MotionSequence
+from diffcap.body.motion import MotionSequence
 from diffcap.data.procedural import procedural_walk
+from diffcap.errors import InputError
 from diffcap.geometry import axis_rotation
 from diffcap.inference.translation import RootTracker, tracker_imu
-from diffcap.errors import InputError
 from diffcap.models.translation_net import (
     TranslationNet,
     TranslationNetConfig,

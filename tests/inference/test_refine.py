@@ -8,8 +8,8 @@ from diffcap.body.skeleton import forward_kinematics
 from diffcap.data.procedural import procedural_walk
 from diffcap.data.synthesize import synthesize_recording
 from diffcap.geometry import axis_angle_to_matrix
-from diffcap.inference.refine import FREE_JOINTS, RefineConfig, keypoints_z1, refine_pose, solve_root
-from diffcap.models.config import ModelConfig
+from diffcap.inference.refine import FREE_JOINTS, RefineConfig, refine_pose
+from diffcap.sensors.keypoint_geometry import keypoints_z1, solve_root
 
 
 @pytest.fixture(scope="module")
@@ -112,22 +112,15 @@ def test_config_checks_and_round_trip():
         RefineConfig(min_conf=2.0)
     with pytest.raises(ValueError, match="history"):
         RefineConfig(history=0)
-    cfg = ModelConfig.from_preset("tiny")
-    assert cfg.refine is None and "refine" not in cfg.to_dict()  # older checkpoints: no refinement
-    from dataclasses import replace
-
-    with_r = replace(cfg, refine=RefineConfig(iters=7))
-    assert ModelConfig.from_dict(with_r.to_dict()).refine == RefineConfig(iters=7)
-    d = with_r.to_dict()
-    d["refine"]["bogus"] = 1
-    with pytest.raises((ValueError, TypeError)):
-        ModelConfig.from_dict(d)
+    assert RefineConfig(**RefineConfig(iters=7).to_dict()) == RefineConfig(iters=7)
+    with pytest.raises(TypeError):
+        RefineConfig(**(RefineConfig().to_dict() | {"bogus": 1}))
 
 
 def test_keypoint_jitter_reads_the_noise_of_a_track_in_body_units():
     """A landmark moving at constant velocity has no jitter; i.i.d. Gaussian noise of sigma (per
     axis, in units of the body's image size) reads back as sigma; an unconfident track reads 0."""
-    from diffcap.inference.refine import keypoint_jitter
+    from diffcap.sensors.keypoint_geometry import keypoint_jitter
 
     T = 200
     t = torch.arange(T, dtype=torch.float32)[:, None]

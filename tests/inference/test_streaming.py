@@ -4,11 +4,15 @@ import torch
 
 from diffcap.data.procedural import procedural_walk
 from diffcap.data.synthesize import synthesize_recording
-from diffcap.inference.offline import capture
+from diffcap.inference.pipeline import CaptureConfig, Pipeline
 from diffcap.inference.sliding import cross_fade, window_ends
-from diffcap.inference.streaming import StreamConfig, StreamingEngine
 from diffcap.models.config import ModelConfig
 from diffcap.models.two_stage import TwoStageModel
+
+
+def capture(model, rec, method="diffcap", **settings):
+    """Offline capture through the one pipeline (``settings``: :class:`CaptureConfig` fields)."""
+    return Pipeline(model, CaptureConfig(method=method, **settings)).capture(rec)
 
 
 @pytest.fixture(scope="module")
@@ -17,9 +21,14 @@ def model():
     return TwoStageModel(ModelConfig.from_preset("tiny")).eval()
 
 
+def engine(model, rec, **settings):
+    """The streaming engine of ``rec``'s camera and skeleton (``settings``: CaptureConfig fields)."""
+    pipe = Pipeline(model, CaptureConfig(mode="stream", **settings))
+    return pipe.stream(rec.K, rec.cam_R, rec.cam_t, rec.fps, rest_offsets=rec.rest_offsets)
+
+
 def stream(model, rec, stride):
-    eng = StreamingEngine(model, rec.K, StreamConfig(stride=stride),
-                          offsets=torch.from_numpy(rec.rest_offsets), cam_R=rec.cam_R, cam_t=rec.cam_t)
+    eng = engine(model, rec, stride=stride)
     outs, when = [], []
     for t in range(rec.num_frames):
         out = eng.push(rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t], rec.kp2d[t])
@@ -49,12 +58,12 @@ def test_stream_equals_offline_window_mode(model, frames, stride):
 
 
 def test_stream_refines_on_the_keypoints_as_offline_capture_does(model):
-    from dataclasses import replace
 
     from diffcap.inference.refine import RefineConfig
 
-    refined = TwoStageModel(replace(model.config, refine=RefineConfig(iters=5)))
+    refined = TwoStageModel(model.config)
     refined.load_state_dict(model.state_dict())
+    refined.capture_defaults = {"refine": RefineConfig(iters=5).to_dict()}  # as a checkpoint has them
     refined.eval()
     # Jittery keypoints: the refinement's jitter gate then depends on the keypoints of frames
     # before each emitted block, which the stream must hand over as offline capture sees them.
@@ -74,13 +83,13 @@ def test_stream_refines_on_the_keypoints_as_offline_capture_does(model):
 
 
 def test_latency_of_stride_10_is_the_papers_0_32_s(model):
-    eng = StreamingEngine(model, np.eye(3), StreamConfig(stride=10), cam_R=np.eye(3))
+    eng = Pipeline(model, CaptureConfig(mode="stream")).stream(np.eye(3), np.eye(3))  # serve's default
     assert eng.latency_frames == 19 and abs(eng.latency_frames / 60 - 0.32) < 0.01
 
 
 def test_memory_is_bounded(model):
     rec = synthesize_recording(procedural_walk(seconds=3, seed=0), "clean", seed=0)
-    eng = StreamingEngine(model, rec.K, StreamConfig(stride=30), cam_R=rec.cam_R)
+    eng = engine(model, rec, stride=30)
     for _ in range(3):
         for t in range(rec.num_frames):
             eng.push(rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t], rec.kp2d[t])
@@ -105,8 +114,7 @@ def test_fast_path_matches_eager_stream(model):
     rec = synthesize_recording(procedural_walk(seconds=1.5, seed=3), "clean", seed=1)
     outs = {}
     for path in ("eager", "fast"):
-        eng = StreamingEngine(model, rec.K, StreamConfig(stride=10, path=path),
-                              offsets=torch.from_numpy(rec.rest_offsets), cam_R=rec.cam_R, cam_t=rec.cam_t)
+        eng = engine(model, rec, stride=10, path=path)
         caps = [eng.push(rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t], rec.kp2d[t])
                 for t in range(rec.num_frames)] + [eng.flush()]
         outs[path] = torch.cat([c.joints for c in caps if c is not None])
@@ -119,8 +127,7 @@ def test_bf16_path_runs_and_stays_close_to_the_fp32_reference(model):
     rec = synthesize_recording(procedural_walk(seconds=1.5, seed=1), "clean", seed=2)
     outs = {}
     for path in ("eager", "bf16"):
-        eng = StreamingEngine(model, rec.K, StreamConfig(stride=10, path=path),
-                              offsets=torch.from_numpy(rec.rest_offsets), cam_R=rec.cam_R, cam_t=rec.cam_t)
+        eng = engine(model, rec, stride=10, path=path)
         caps = [c for t in range(rec.num_frames)
                 if (c := eng.push(rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t], rec.kp2d[t])) is not None]
         caps.append(eng.flush())
@@ -130,7 +137,7 @@ def test_bf16_path_runs_and_stays_close_to_the_fp32_reference(model):
     diff = (outs["bf16"] - outs["eager"]).norm(dim=-1)
     assert 0 < float(diff.mean()) < 0.02  # metres: different arithmetic, not a different answer
     with pytest.raises(ValueError, match="path must be one of"):
-        StreamingEngine(model, rec.K, StreamConfig(path="int3"), cam_R=rec.cam_R)
+        CaptureConfig(mode="stream", path="int3")
 
 
 def test_fast_path_applies_guidance_like_the_eager_path(model):
@@ -143,8 +150,7 @@ def test_fast_path_applies_guidance_like_the_eager_path(model):
     rec = synthesize_recording(procedural_walk(seconds=1.5, seed=3), "clean", seed=1)
     outs = {}
     for name, m, path in (("eager", guided, "eager"), ("fast", guided, "fast"), ("w1", model, "eager")):
-        eng = StreamingEngine(m, rec.K, StreamConfig(stride=10, path=path),
-                              offsets=torch.from_numpy(rec.rest_offsets), cam_R=rec.cam_R, cam_t=rec.cam_t)
+        eng = engine(m, rec, stride=10, path=path)
         caps = [eng.push(rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t], rec.kp2d[t])
                 for t in range(rec.num_frames)] + [eng.flush()]
         outs[name] = torch.cat([c.joints for c in caps if c is not None])

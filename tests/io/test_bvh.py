@@ -5,9 +5,9 @@ import torch
 from bvh_factory import make_bvh
 from diffcap.body import forward_kinematics
 from diffcap.body.retarget import retarget
+from diffcap.errors import InputError
 from diffcap.io.bvh import format_bvh, parse_bvh, read_bvh, write_bvh
 from diffcap.io.bvh_motion import load_bvh
-from diffcap.errors import InputError
 
 
 def test_write_read_identity(tmp_path):
@@ -53,7 +53,7 @@ def test_retarget_reproduces_source_positions(kw, tmp_path):
     joints = seq.joints().double()
     pairs = {"pelvis": "Hips", "left_knee": "LowerLeg_L", "right_ankle": "Foot_R", "head": "Head",
              "left_wrist": "Hand_L", "right_elbow": "LowerArm_R", "left_foot": "Toes_L", "neck": "Neck"}
-    from diffcap.body import JOINT_INDEX
+    from diffcap.indices import JOINT_INDEX
     for smpl, s in pairs.items():
         err = (joints[:, JOINT_INDEX[smpl]] - src[:, names.index(s)]).norm(dim=-1).max()
         assert err < 1e-3, (smpl, float(err))
@@ -73,7 +73,7 @@ def test_retarget_of_t_pose_gives_smpl_like_frames():
     m.channels[:, 3:] = 0.0  # keep the root position, zero every rotation: the rig's T-pose
     glob_r, glob_p = m.global_transforms()
     rt = retarget(m.names, glob_r, glob_p, scale=0.01)
-    from diffcap.body import JOINT_INDEX as J
+    from diffcap.indices import JOINT_INDEX as J
     off = rt.skeleton.offsets
     assert off[J["left_elbow"], 0] > 0.2 and off[J["right_elbow"], 0] < -0.2
     assert off[J["left_knee"], 1] < -0.3 and off[J["spine2"], 1] > 0.05

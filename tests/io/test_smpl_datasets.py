@@ -8,11 +8,11 @@ import torch
 
 from diffcap import geometry as g
 from diffcap.body.smpl import NEUTRAL_REST_PELVIS, SmplModel, synthetic_smpl_arrays
+from diffcap.errors import InputError
 from diffcap.io.aistpp import aistpp_camera_file, load_aistpp, load_aistpp_cameras
 from diffcap.io.amass import AMASS_TO_Y_UP, load_amass
-from diffcap.errors import InputError
+from diffcap.io.formats import load_motion_files
 from diffcap.io.pw3d import load_3dpw
-from diffcap.io.smpl_datasets import load_motion_files
 from diffcap.io.totalcapture import DIP_TO_LAB, load_totalcapture
 
 C = torch.as_tensor(AMASS_TO_Y_UP)

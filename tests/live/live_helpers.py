@@ -12,6 +12,7 @@ import torch
 
 from diffcap.data.procedural import procedural_walk
 from diffcap.data.synthesize import synthesize_recording
+from diffcap.inference.pipeline import CaptureConfig
 from diffcap.live.server import LiveServer, ServerConfig
 from diffcap.models.baselines import load_method
 from diffcap.models.checkpoint import save_checkpoint
@@ -39,12 +40,13 @@ def rec_path(tmp_path_factory) -> Path:
 
 
 @contextmanager
-def server_thread(model, **cfg):
+def server_thread(model, stride: int = 10, **cfg):
     """A LiveServer on an ephemeral loopback port, its event loop in a background thread."""
     loop = asyncio.new_event_loop()
     thread = threading.Thread(target=loop.run_forever, daemon=True)
     thread.start()
-    server = LiveServer(model, ServerConfig(port=0, **cfg), model_name="tiny")
+    capture = CaptureConfig(mode="stream", stride=stride)
+    server = LiveServer(model, ServerConfig(port=0, capture=capture, **cfg), model_name="tiny")
     asyncio.run_coroutine_threadsafe(server.start(), loop).result(10)
     try:
         yield server

@@ -15,7 +15,7 @@ from live_helpers import server_thread
 
 from diffcap.cli import build_parser, main
 from diffcap.data.recording import Recording
-from diffcap.inference.offline import capture
+from diffcap.inference.pipeline import CaptureConfig, Pipeline
 from diffcap.live.protocol import VERSION, Hello, encode, imu_msg, kp_msg
 from diffcap.live.replay import replay, source_hello
 from diffcap.live.server import LiveServer, ServerConfig, _Client, check_host
@@ -47,6 +47,11 @@ class LineClient:
     def close(self) -> None:
         self.file.close()
         self.sock.close()
+
+
+def capture(model, rec, method="diffcap", **settings):
+    """Offline capture through the one pipeline (``settings``: :class:`CaptureConfig` fields)."""
+    return Pipeline(model, CaptureConfig(method=method, **settings)).capture(rec)
 
 
 def test_replay_cli_equals_offline_window_capture(model, ckpt, rec_path, tmp_path, capsys):

@@ -14,9 +14,9 @@ from live_helpers import server_thread
 
 from diffcap.data.recording import Recording
 from diffcap.geometry import matrix_to_quat
-from diffcap.live.imu_csv import format_line, parse_line, read_imu_csv
+from diffcap.intake.calibration import ImuCalibration
+from diffcap.intake.imu_csv import format_line, parse_line, read_imu_csv
 from diffcap.live.source import calibrated_reading, record_imu, run_source
-from diffcap.sensors.calibration import ImuCalibration
 
 
 def _free_udp_port() -> int:

@@ -11,13 +11,15 @@ import torch
 from diffcap.data.features import Features, recording_features
 from diffcap.data.procedural import procedural_walk
 from diffcap.data.synthesize import synthesize_recording
-from diffcap.geometry import matrix_to_quat, quat_lerp_sign_checked, quat_to_matrix, sixd_to_matrix
-from diffcap.inference.methods import METHOD_NAMES, capture_method, method_features, predict
 from diffcap.errors import InputError
+from diffcap.geometry import matrix_to_quat, quat_lerp_sign_checked, quat_to_matrix, sixd_to_matrix
+from diffcap.inference.methods import capture_method, method_features, predict
 from diffcap.models import ModelConfig, NormStats, TwoStageModel, load_checkpoint, save_checkpoint
 from diffcap.models.baselines import (
     BASELINE_METHODS,
     LIVE_THRESHOLDS,
+    METHOD_NAMES,
+    TRAINABLE_METHODS,
     BaselineConfig,
     build_baseline,
     load_method,
@@ -26,7 +28,7 @@ from diffcap.models.baselines import (
     save_method_checkpoint,
     visual_weight,
 )
-from diffcap.train.baselines import TRAINABLE, train_method
+from diffcap.train.baselines import train_method
 from diffcap.train.dataset import ShardDataset
 
 B, T = 2, 60
@@ -262,7 +264,22 @@ def test_imu_only_training_reduces_the_loss(walk_data, tmp_path):
     assert loaded.method == "imu-only" and loaded.config.stats == walk_data.stats()
 
 
-@pytest.mark.parametrize("method", [m for m in TRAINABLE if m not in ("diffcap", "imu-only")])
+def test_a_baseline_run_resumes_only_when_asked(walk_data, tmp_path):
+    def run(steps: int, resume: bool) -> dict[str, list[float]]:
+        return train_method("imu-only", "unused", tmp_path, steps=steps, batch=4, preset="tiny",
+                            data=walk_data, device="cpu", log_every=1, resume=resume)
+
+    run(3, resume=False)
+    assert len(run(5, resume=True)["net"]) == 2  # steps 4 and 5, with the saved optimiser
+    state = torch.load(tmp_path / "train_state.pt", weights_only=True)
+    assert state["step"] == 5 and int(state["opt_net"]["state"][0]["step"]) == 5
+    assert len(run(2, resume=False)["net"]) == 2  # afresh, from step 0
+    logs = [json.loads(line)["step"] for line in (tmp_path / "loss.jsonl").read_text().splitlines()]
+    assert logs == [1, 2, 3, 4, 5, 1, 2]
+    assert torch.load(tmp_path / "train_state.pt", weights_only=True)["step"] == 2
+
+
+@pytest.mark.parametrize("method", [m for m in TRAINABLE_METHODS if m not in ("diffcap", "imu-only")])
 def test_every_method_trains(method, walk_data, tmp_path):
     history = train_method(
         method,

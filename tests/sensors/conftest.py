@@ -7,8 +7,8 @@ import math
 import pytest
 import torch
 
+from diffcap.body.motion import MotionSequence
 from diffcap.body.skeleton import Skeleton
-from diffcap.data.motion import MotionSequence
 from diffcap.geometry import axis_rotation
 from diffcap.sensors.camera import Camera, intrinsics, look_at_rotation
 

@@ -9,10 +9,9 @@ import torch
 
 from diffcap.body.skeleton import Skeleton, forward_kinematics
 from diffcap.geometry import axis_rotation, geodesic_angle
+from diffcap.indices import IMU_JOINTS, IMU_NAMES
 from diffcap.sensors.imu import (
     GRAVITY,
-    IMU_JOINTS,
-    IMU_NAMES,
     ImuNoiseModel,
     ImuSites,
     acceleration_step,

@@ -5,12 +5,8 @@ from __future__ import annotations
 import torch
 
 from diffcap.body.skeleton import Skeleton, forward_kinematics
-from diffcap.sensors.keypoints import (
-    LANDMARK_JOINTS,
-    MEDIAPIPE_INDEX,
-    MEDIAPIPE_NAMES,
-    landmarks_from_body,
-)
+from diffcap.indices import LANDMARK_JOINTS, MEDIAPIPE_INDEX, MEDIAPIPE_NAMES
+from diffcap.sensors.keypoints import landmarks_from_body
 
 
 def _rest():

@@ -1,4 +1,5 @@
-"""``diffcap train`` under torchrun: two CPU ranks (gloo) really train together, rank 0 writes."""
+"""``diffcap train`` under torchrun: two CPU ranks (gloo) really train together, rank 0 writes;
+DiffCap and a baseline alike, since both go through the one training engine."""
 
 from __future__ import annotations
 
@@ -14,13 +15,14 @@ import pytest
 import torch
 
 from bvh_factory import make_bvh
-from diffcap.data.preprocess import PreprocessConfig, preprocess
 from diffcap.io.bvh import write_bvh
+from diffcap.models.baselines import load_method
 from diffcap.models.checkpoint import load_checkpoint, save_checkpoint
 from diffcap.models.config import ModelConfig
 from diffcap.models.two_stage import TwoStageModel
 from diffcap.train.dataset import ShardDataset
 from diffcap.train.loop import TrainConfig, Trainer
+from diffcap.train.preprocess import PreprocessConfig, preprocess
 
 pytestmark = pytest.mark.skipif(not torch.distributed.is_available() or
                                 not torch.distributed.is_gloo_available(), reason="needs gloo")
@@ -47,12 +49,12 @@ def _start_state(shards: Path, out: Path) -> dict[str, torch.Tensor]:
     return {k: v.clone() for k, v in model.state_dict().items()}
 
 
-def _train(shards: Path, out: Path, nproc: int) -> subprocess.CompletedProcess:
+def _train(shards: Path, out: Path, nproc: int, args: list[str] = TRAIN_ARGS) -> subprocess.CompletedProcess:
     launcher = ([sys.executable, "-m", "torch.distributed.run", f"--nproc_per_node={nproc}",
                  f"--master_port={_free_port()}"] if nproc > 1 else [sys.executable])
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
     return subprocess.run([*launcher, "-m", "diffcap", "train", "--shards", str(shards), "--out", str(out),
-                           *TRAIN_ARGS], env=env, capture_output=True, text=True, timeout=180)
+                           *args], env=env, capture_output=True, text=True, timeout=180)
 
 
 def _differs(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor], prefix: str) -> bool:
@@ -86,8 +88,9 @@ def test_two_ranks_train_one_model(shards, tmp_path):
     assert _differs(ddp, init, "jdm.") and _differs(ddp, init, "pdm.")
     assert all(torch.isfinite(v).all() for v in ddp.values())
     logs = [json.loads(line) for line in (ddp_out / "loss.jsonl").read_text().splitlines()]
-    assert [r["step"] for r in logs] == [10]  # one writer (rank 0), not two ranks each thinking it is 0
-    assert np.isfinite(logs[0]["loss"])
+    # one writer (rank 0), not two ranks each thinking it is 0; each stage's last steps logged
+    assert [(r["step"], r["stage"]) for r in logs] == [(6, "jdm"), (10, "pdm")]
+    assert all(np.isfinite(r["loss"]) for r in logs)
     assert json.loads((ddp_out / "train_config.json").read_text())["jdm_steps"] == 6
 
     # One process from the same start draws rank 0's batches: it ends elsewhere only because
@@ -105,3 +108,19 @@ def test_two_ranks_train_one_model(shards, tmp_path):
     again = trainer.model.state_dict()
     assert not _differs(again, single, ""), "single-process training is not reproducible"
     assert _differs(ddp, single, "jdm.") and _differs(ddp, single, "pdm.")
+
+
+def test_a_baseline_trains_on_two_ranks_too(shards, tmp_path):
+    args = ["--method", "imu-only", *TRAIN_ARGS]  # a fresh model from --seed 0 in every run
+    ddp_out, ref_out = tmp_path / "ddp", tmp_path / "single"
+    proc = _train(shards, ddp_out, nproc=2, args=args)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    proc = _train(shards, ref_out, nproc=1, args=args)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    logs = [json.loads(line) for line in (ddp_out / "loss.jsonl").read_text().splitlines()]
+    assert [(r["step"], r["stage"]) for r in logs] == [(6, "net")]  # --jdm-steps: the baseline's steps
+    assert torch.load(ddp_out / "train_state.pt", weights_only=True)["step"] == 6
+    ddp, single = (load_method(p / "checkpoint").state_dict() for p in (ddp_out, ref_out))
+    assert load_method(ddp_out / "checkpoint").method == "imu-only"
+    assert all(torch.isfinite(v).all() for v in ddp.values())
+    assert _differs(ddp, single, "net."), "rank 1's gradients were not averaged in"

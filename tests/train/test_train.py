@@ -13,8 +13,8 @@ from diffcap.data.features import recording_features
 from diffcap.data.procedural import procedural_walk
 from diffcap.data.recording import Recording
 from diffcap.data.synthesize import synthesize_recording
-from diffcap.inference.offline import capture
 from diffcap.errors import InputError
+from diffcap.inference.pipeline import CaptureConfig, Pipeline
 from diffcap.models.checkpoint import load_checkpoint
 from diffcap.models.config import ModelConfig
 from diffcap.models.two_stage import TwoStageModel
@@ -22,8 +22,13 @@ from diffcap.train.dataset import ShardDataset
 from diffcap.train.loop import TrainConfig, Trainer
 
 
+def capture(model, rec, method="diffcap", **settings):
+    """Offline capture through the one pipeline (``settings``: :class:`CaptureConfig` fields)."""
+    return Pipeline(model, CaptureConfig(method=method, **settings)).capture(rec)
+
+
 def write_walk_shards(folder: Path, seeds: range, seconds: float = 4.0) -> None:
-    """Shards with the keys :func:`diffcap.data.preprocess.process_file` writes, one variant each."""
+    """Shards with the keys :func:`diffcap.train.preprocess.process_file` writes, one variant each."""
     folder.mkdir(parents=True, exist_ok=True)
     for s in seeds:
         rec = synthesize_recording(procedural_walk(seconds, seed=s), "clean", seed=s)

@@ -1,11 +1,11 @@
-"""The SMPL-24 body: kinematic tree, subject skeleton, FK/IK, SMPL model, retargeting."""
+"""The SMPL-24 body: kinematic tree, subject skeleton, FK/IK, motion sequences, SMPL model,
+retargeting.
+
+Joint names, order and parents live in :mod:`diffcap.indices`.
+"""
 
 from diffcap.body.skeleton import (
     EVAL_JOINTS,
-    JOINT_INDEX,
-    JOINT_NAMES,
-    NUM_JOINTS,
-    PARENTS,
     Skeleton,
     forward_kinematics,
     global_to_local,
@@ -14,10 +14,6 @@ from diffcap.body.skeleton import (
 
 __all__ = [
     "EVAL_JOINTS",
-    "JOINT_INDEX",
-    "JOINT_NAMES",
-    "NUM_JOINTS",
-    "PARENTS",
     "Skeleton",
     "forward_kinematics",
     "global_to_local",

@@ -26,17 +26,9 @@ from dataclasses import dataclass
 
 import torch
 
-from diffcap.body.skeleton import (
-    JOINT_INDEX,
-    JOINT_NAMES,
-    NUM_JOINTS,
-    PARENTS,
-    SMPL_NEUTRAL_OFFSETS,
-    Skeleton,
-    children_of,
-    global_to_local,
-)
+from diffcap.body.skeleton import SMPL_NEUTRAL_OFFSETS, Skeleton, children_of, global_to_local
 from diffcap.errors import InputError
+from diffcap.indices import JOINT_INDEX, JOINT_NAMES, NUM_JOINTS, PARENTS
 
 Anchor = str | tuple[str, str, float] | None
 JointMap = dict[str, Anchor]

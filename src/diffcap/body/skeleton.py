@@ -14,17 +14,8 @@ import torch
 from jaxtyping import Float
 from torch import Tensor
 
-JOINT_NAMES: tuple[str, ...] = (
-    "pelvis", "left_hip", "right_hip", "spine1", "left_knee", "right_knee", "spine2",
-    "left_ankle", "right_ankle", "spine3", "left_foot", "right_foot", "neck", "left_collar",
-    "right_collar", "head", "left_shoulder", "right_shoulder", "left_elbow", "right_elbow",
-    "left_wrist", "right_wrist", "left_hand", "right_hand",
-)  # fmt: skip
-PARENTS: tuple[int, ...] = (
-    -1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19, 20, 21,
-)  # fmt: skip
-NUM_JOINTS = 24
-JOINT_INDEX = {n: i for i, n in enumerate(JOINT_NAMES)}
+from diffcap.indices import NUM_JOINTS, PARENTS
+
 #: The two hand ends; BVH sources rarely have them, and our metrics leave them out.
 HAND_END_JOINTS = (22, 23)
 #: The 22 joints every source provides (all but the hand ends): the joints of our MPJPE.

@@ -26,33 +26,27 @@ import torch
 from jaxtyping import Float, Int
 from torch import Tensor
 
-from diffcap.body.skeleton import NUM_JOINTS, PARENTS, Skeleton, forward_kinematics
+from diffcap.body.skeleton import Skeleton, forward_kinematics
 from diffcap.errors import InputError
-from diffcap.sensors.keypoints import MEDIAPIPE_NAMES
+from diffcap.indices import IMU_JOINTS, NUM_JOINTS, PARENTS
 
-#: Vertices under the six IMUs, lab order [left forearm, right forearm, left lower leg,
-#: right lower leg, head, pelvis] (TransPose / PIP / RobustCap ``vi_mask``).
+#: Vertices under the six IMUs, in :data:`~diffcap.indices.IMU_NAMES` order (TransPose / PIP /
+#: RobustCap ``vi_mask``; their joints, ``ji_mask``, are :data:`~diffcap.indices.IMU_JOINTS`).
 IMU_VERTEX_IDS: tuple[int, ...] = (1961, 5424, 1176, 4662, 411, 3021)
-#: The SMPL joints whose global rotations give the six IMU orientations (``ji_mask``).
-IMU_JOINT_IDS: tuple[int, ...] = (18, 19, 4, 5, 15, 0)
 
-#: MediaPipe Pose landmark order (``mp.solutions.pose.PoseLandmark``); "left" is the subject's.
-MEDIAPIPE33_NAMES: tuple[str, ...] = tuple(MEDIAPIPE_NAMES)
-#: One SMPL vertex per MediaPipe landmark, in :data:`MEDIAPIPE33_NAMES` order: the authors'
+#: One SMPL vertex per MediaPipe landmark, in :data:`~diffcap.indices.MEDIAPIPE_NAMES` order: the authors'
 #: own list (RobustCap ``config.mp_mask``, MIT), which the DiffCap synthetic data used. It agrees
 #: with the SMPL-X project's OpenPose/COCO vertex table where both name a point (nose 332, left
 #: eye 2800, ears 583/4071, pinky 2673/6133, index 2319/5782, thumb 2746/6191, heels 3387/6787,
 #: small toes 3226/6624 as foot index). Kept as published although it lists 6260 (SMPL-X's
 #: right-eye centre) as right_eye_inner, so that our keypoints match the official ones.
+#: The official synthesis takes the 12 limb landmarks from SMPL joints instead of these vertices
+#: (:data:`~diffcap.indices.LANDMARK_JOINTS`).
 MEDIAPIPE33_VERTEX_IDS: tuple[int, ...] = (
     332, 2809, 2800, 455, 6260, 3634, 3621, 583, 4071, 45, 3557, 1873, 4123, 1652, 5177, 2235,
     5670, 2673, 6133, 2319, 5782, 2746, 6191, 3138, 6528, 1176, 4662, 3381, 6727, 3387, 6787,
     3226, 6624,
 )  # fmt: skip
-#: Landmarks the official synthesis takes from SMPL joints instead of vertices: landmark -> joint.
-MEDIAPIPE33_JOINT_REPLACEMENTS: dict[int, int] = {
-    11: 16, 12: 17, 13: 18, 14: 19, 15: 20, 16: 21, 23: 1, 24: 2, 25: 4, 26: 5, 27: 7, 28: 8,
-}  # fmt: skip
 #: Rest pelvis joint of the SMPL neutral template with zero betas (metres, model frame), used to
 #: turn an SMPL translation into a pelvis position when no model file is given.
 NEUTRAL_REST_PELVIS: tuple[float, float, float] = (0.001, -0.211, 0.028)
@@ -354,7 +348,7 @@ def synthetic_smpl_arrays(
     bone = rng.integers(0, NUM_JOINTS, num_vertices)
     bone[:NUM_JOINTS] = np.arange(NUM_JOINTS)
     mp_bones = [15] * 11 + [16, 17, 18, 19, 20, 21] + [22, 23] * 3 + [1, 2, 4, 5, 7, 8, 7, 8, 10, 11]
-    for ids, bones in ((IMU_VERTEX_IDS, IMU_JOINT_IDS), (MEDIAPIPE33_VERTEX_IDS, mp_bones)):
+    for ids, bones in ((IMU_VERTEX_IDS, IMU_JOINTS), (MEDIAPIPE33_VERTEX_IDS, mp_bones)):
         for v, j in zip(ids, bones, strict=True):
             if v < num_vertices:
                 bone[v] = j

@@ -1,1 +1,1 @@
-"""Motion sequences, Recordings (the stable capture input format), windows and shards."""
+"""Recordings (the stable capture input format), their synthesis from motions, model features."""

@@ -1,11 +1,12 @@
 """Recording -> the model's per-frame inputs and targets (the one place both training and
 inference turn sensor data into network features, so they cannot disagree).
 
-Inputs: ``imu`` (N, 72) root-normalised IMU (REFERENCE "IMU normalisation") with the sensors
-first rotated into the CAMERA frame, as RobustCap and DiffCap do after IMU-camera calibration:
-the pelvis orientation then says how the body faces the camera, which is what lets the network
-read 3D from the 2D keypoints (the five relative orientations and the root-frame accelerations
-do not depend on the frame). Without a camera a level virtual camera stands in.
+Inputs: ``imu`` (N, 72) root-normalised IMU (as in DiffCap, Pan, Yi et al., which takes it from
+RobustCap; :func:`~diffcap.sensors.normalize.normalize_imu`) with the sensors first rotated into
+the CAMERA frame, as RobustCap and DiffCap do after IMU-camera calibration: the pelvis
+orientation then says how the body faces the camera, which is what lets the network read 3D
+from the 2D keypoints (the five relative orientations and the root-frame accelerations do not
+depend on the frame). Without a camera a level virtual camera stands in.
 ``kp`` (N, 33, 3) normalised keypoints (Z = 1 plane, bbox-scaled, left-hip relative, confidence).
 Targets: ``joints_root`` (N, 23, 3) joints 1..23 minus the pelvis, in the pelvis frame, metres;
 ``rot6d_root`` (N, 24, 6) global joint rotations in the pelvis frame (the pelvis is identity).
@@ -20,9 +21,8 @@ import torch
 from diffcap.body.skeleton import forward_kinematics
 from diffcap.data.recording import Recording
 from diffcap.geometry import matrix_to_6d
+from diffcap.indices import PELVIS_IMU
 from diffcap.sensors.normalize import normalize_imu, normalize_keypoints
-
-PELVIS_IMU = 5
 
 
 @dataclass

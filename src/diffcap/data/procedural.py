@@ -13,9 +13,10 @@ import math
 
 import torch
 
-from diffcap.body.skeleton import JOINT_INDEX, NUM_JOINTS, Skeleton
-from diffcap.data.motion import MotionSequence
+from diffcap.body.motion import MotionSequence
+from diffcap.body.skeleton import Skeleton
 from diffcap.geometry import axis_angle_to_matrix, axis_rotation
+from diffcap.indices import JOINT_INDEX, NUM_JOINTS
 
 J = JOINT_INDEX
 

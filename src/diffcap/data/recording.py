@@ -1,9 +1,9 @@
 """The Recording: DiffCap's one capture input format (``.npz``, format version 1).
 
 Real and synthetic recordings share it. 60 fps; world frame Y up, metres, gravity -Y. See
-``docs/recording-format.md`` (and DESIGN.md's stable interface 1) for the key table. Loading
-validates every key and raises one :class:`~diffcap.errors.InputError` naming the file, the
-key and the problem; saving is atomic (a temp file renamed into place).
+``docs/recording-format.md`` for the key table (a stable interface: a change bumps the version).
+Loading validates every key and raises one :class:`~diffcap.errors.InputError` naming the file,
+the key and the problem; saving is atomic (a temp file renamed into place).
 """
 
 from __future__ import annotations
@@ -17,12 +17,10 @@ import numpy as np
 
 from diffcap.atomic import save_npz_atomic
 from diffcap.errors import InputError
+from diffcap.indices import FPS, IMU_NAMES, NUM_IMUS, NUM_KPTS
 
 FORMAT = "diffcap-recording"
 VERSION = 1
-NUM_IMUS = 6
-NUM_KPTS = 33
-IMU_ORDER = ("left_forearm", "right_forearm", "left_lower_leg", "right_lower_leg", "head", "pelvis")
 
 
 @dataclass
@@ -46,7 +44,7 @@ class Recording:
     image_size: np.ndarray
     cam_R: np.ndarray
     cam_t: np.ndarray
-    fps: float = 60.0
+    fps: float = FPS
     gt_local_rot: np.ndarray | None = None
     gt_trans: np.ndarray | None = None
     gt_joints: np.ndarray | None = None
@@ -100,7 +98,7 @@ class Recording:
                     f, s = np.argwhere(bad)[0]
                     raise InputError(
                         where, f"key '{key}' has NaN/inf at frame {f}, sensor {s} "
-                        f"({IMU_ORDER[s]}) where imu_valid is True"
+                        f"({IMU_NAMES[s]}) where imu_valid is True"
                     )
             elif not np.isfinite(v).all():
                 idx = np.argwhere(~np.isfinite(v))[0].tolist()
@@ -176,7 +174,7 @@ class Recording:
         kw = {f.name: data[f.name] for f in fields(Recording)
               if f.name in data and f.name not in ("fps", "meta")}
         try:
-            fps = float(data["fps"]) if "fps" in data else 60.0
+            fps = float(data["fps"]) if "fps" in data else FPS
         except (TypeError, ValueError):
             raise InputError(path, f"key 'fps' must be a number, got {data['fps']!r}") from None
         return Recording(fps=fps, meta=meta, **kw).validate(path)

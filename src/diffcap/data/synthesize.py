@@ -1,18 +1,32 @@
-"""MotionSequence -> Recording: virtual IMUs and a camera's 2D keypoints under a capture condition."""
+"""MotionSequence -> Recording: virtual IMUs and a camera's 2D keypoints under a capture condition.
+
+:func:`synthesize_recording` synthesises one motion; :func:`synthesize_sources` every motion of a
+dataset file or folder (``diffcap synth``, ``diffcap eval --data``), each sequence with its own
+camera and noise (:func:`sequence_seed`, the rule preprocessing and training follow too).
+"""
 
 from __future__ import annotations
 
 import json
+import sys
+import zlib
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
 
-from diffcap.body.skeleton import NUM_JOINTS
+from diffcap.body.motion import MotionSequence
 from diffcap.body.smpl import IMU_VERTEX_IDS, MEDIAPIPE33_VERTEX_IDS, SmplModel
-from diffcap.data.motion import MotionSequence
 from diffcap.data.recording import Recording
+from diffcap.errors import InputError
+from diffcap.indices import NUM_JOINTS
+from diffcap.io.bvh_motion import TwistReference
+from diffcap.io.formats import FORMATS, list_sources, load_sequences
 from diffcap.sensors.camera import Camera, place_camera_looking_at
-from diffcap.sensors.conditions import synthesize_keypoints
+from diffcap.sensors.conditions import get_condition, synthesize_keypoints
 from diffcap.sensors.imu import ImuNoiseModel, synthesize_imu
 from diffcap.sensors.keypoints import landmarks_from_body
 
@@ -82,3 +96,86 @@ def synthesize_recording(
         joint_valid=seq.joint_valid.numpy().astype(bool).reshape(NUM_JOINTS),
         meta=meta,
     )
+
+
+def sequence_seed(stem: str, seed: int) -> int:
+    """The seed of sequence ``stem``'s synthetic capture (its camera, noise and condition mix)
+    under the run seed ``seed``: a different camera for each sequence, the same on every run."""
+    return zlib.crc32(stem.encode()) ^ seed
+
+
+def condition_spec(spec: str) -> str:
+    """``spec`` itself if it names a capture condition (``noisy:0.02`` too), else ValueError."""
+    get_condition(spec)
+    return spec
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    """Motion capture data synthesised into Recordings with ground truth."""
+
+    data: str
+    """A source file or a folder (searched recursively)."""
+    format: Literal[FORMATS]  # type: ignore[valid-type]
+    """The dataset format of the source files."""
+    condition: str = "clean"
+    """Capture condition: clean | noisy[:sigma] | occluded | out-of-view."""
+    seed: int = 0
+    """Seed of camera placement and noise (each sequence its own: :func:`sequence_seed`)."""
+    imu_noise: bool = False
+    """Apply the IMU sensor noise model."""
+    twist_reference: TwistReference | None = None
+    """BVH bone-twist rule (default frame0, as the shipped model; rest: per rig)."""
+    smpl: str | None = None
+    """Your SMPL model file (.npz/.pkl) for SMPL datasets: IMUs and keypoints on its mesh."""
+    joint_map: str | None = None
+    """JSON map SMPL joint -> BVH joint, for a BVH skeleton no built-in map fits (see README)."""
+    out: str | None = None
+    """Output folder of ``diffcap synth``: one <stem>.npz per sequence."""
+
+    def __post_init__(self) -> None:
+        if self.format not in FORMATS:
+            raise ValueError(f"format must be one of {list(FORMATS)}, got {self.format!r}")
+        condition_spec(self.condition)
+
+
+def synthesize_sources(
+    cfg: SynthConfig, on_error: Callable[[InputError], None] | None = None
+) -> Iterator[tuple[str, Recording]]:
+    """(stem, Recording) of every sequence of ``cfg.data``; a bad source file raises its
+    InputError, or is passed to ``on_error`` and skipped."""
+    smpl = SmplModel.load(cfg.smpl) if cfg.smpl else None
+    noise = ImuNoiseModel() if cfg.imu_noise else None
+    for path in list_sources(cfg.data, cfg.format):
+        try:
+            for stem, seq in load_sequences(path, cfg.format, smpl, cfg.joint_map, cfg.twist_reference):
+                seed = sequence_seed(stem, cfg.seed)
+                rec = synthesize_recording(seq, cfg.condition, seed=seed, imu_noise=noise, smpl=smpl)
+                rec.meta.update(seed=cfg.seed, sequence_seed=seed)
+                yield stem, rec
+        except InputError as e:
+            if on_error is None:
+                raise
+            on_error(e)
+
+
+def synthesize_folder(cfg: SynthConfig) -> int:
+    """Write each sequence of ``cfg.data`` as ``cfg.out/<stem>.npz`` (bad files reported and
+    skipped); returns how many were written."""
+    if cfg.out is None:
+        raise InputError("synth", "no output folder")
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    bad: list[InputError] = []
+
+    def skip(e: InputError) -> None:
+        bad.append(e)
+        print(f"skipped {e}", file=sys.stderr)
+
+    n = 0
+    for stem, rec in synthesize_sources(cfg, on_error=skip):
+        rec.save(out / f"{stem}.npz")
+        n += 1
+        print(f"{out / (stem + '.npz')}: {rec.num_frames} frames, {cfg.condition}")
+    print(f"wrote {n} recording(s) to {out}" + (f", {len(bad)} file(s) skipped" if bad else ""))
+    return n

@@ -28,11 +28,13 @@ import json
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Literal
 
-from diffcap.diffusion.ddim import DdimSampler
-from diffcap.eval.run import evaluate, iter_synthesized
-from diffcap.inference.refine import RefineConfig
 from diffcap.errors import InputError
+from diffcap.eval.run import evaluate, iter_synthesized
+from diffcap.inference.pipeline import CaptureConfig, Pipeline
+from diffcap.inference.refine import RefineConfig
+from diffcap.io.formats import FORMATS
 
 MAIN_METHODS = ("diffcap", "diffcap-no-camera", "imu-only", "vision-only", "robustcap-style")
 ABLATIONS = ("one-stage", "both-as-condition", "both-as-sequence", "no-diffusion")
@@ -60,6 +62,31 @@ SUITES = {
     "paper": Suite(),
     "quick": Suite(steps=(1, 5), strides=(10, 30), sigmas=(0.0, 0.1), max_sequences=3),
 }
+SUITE_NAMES: tuple[str, ...] = tuple(SUITES)
+
+
+@dataclass(frozen=True)
+class BenchmarkConfig:
+    """``diffcap benchmark``: a suite of comparisons on the user's held-out motions."""
+
+    data: str
+    """Held-out motion (folder or file)."""
+    format: Literal[FORMATS]  # type: ignore[valid-type]
+    """The dataset format of the source files."""
+    out: str
+    """Output folder: results.json, report.md, methods.png, sigma.png."""
+    suite: Literal[SUITE_NAMES] = "paper"  # type: ignore[valid-type]
+    """Which comparisons: the paper's Tables 1-7, or a quick subset."""
+    quick: bool = False
+    """The quick suite: 3 sequences, fewer sweep points (as --suite quick)."""
+    checkpoints: str | None = None
+    """Folder of METHOD/checkpoint (train-baselines); diffcap: else the shipped model."""
+    max_sequences: int | None = None
+    """Use only the first N sequences."""
+    imu_noise: bool = True
+    """Apply the IMU sensor noise model (False: noise-free synthetic IMUs)."""
+    seed: int = 0
+    """Seed of the synthetic captures and of the DDIM noise."""
 
 
 @dataclass
@@ -148,27 +175,24 @@ def run_benchmark(
     if "diffcap" in models:
         plan += [Run("methods", "diffcap", c, refine=True) for c in suite.conditions]
         plan += [Run("sigma", "diffcap", f"noisy:{s:g}", refine=True) for s in suite.sigmas if s > 0]
-        refine_cfg = getattr(models["diffcap"].config, "refine", None) or RefineConfig()
+        trained = models["diffcap"].capture_defaults.get("refine")
+        refine_cfg = RefineConfig(**trained) if trained else RefineConfig()
     cache: dict[str, list] = {}
     t0 = time.perf_counter()
     for i, r in enumerate(plan):
         if r.condition not in cache:
             cache[r.condition] = _recordings(data, fmt, r.condition, seed, imu_noise, suite.max_sequences)
-        model = models[r.method]
-        cfg = getattr(model, "config", None)
-        sampler = None
-        if r.steps != 5 and cfg is not None and hasattr(cfg, "sampler"):
-            sampler = DdimSampler.from_config(replace(cfg.sampler, num_steps=r.steps))
+        has_sampler = hasattr(getattr(models[r.method], "config", None), "sampler")
+        capture = CaptureConfig(method=r.method, stride=r.stride, seed=seed, refine=r.refine,
+                                steps=r.steps if r.steps != 5 and has_sampler else None)
         if progress:
             print(
                 f"[{i + 1}/{len(plan)}] {r.table}: {r.method} {r.condition} "
                 f"steps {r.steps} stride {r.stride}" + (" + refinement" if r.refine else ""),
                 flush=True,
             )
-        res = evaluate(
-            models, cache[r.condition], r.method, stride=r.stride, seed=seed, progress=False, sampler=sampler,
-            refine=refine_cfg if r.refine else False,
-        )
+        pipe = Pipeline(models, capture, refine_defaults=refine_cfg)
+        res = evaluate(pipe, cache[r.condition], progress=False)
         r.metrics = {k: v for k, v in res.items() if k != "per_sequence"}
     result = {
         "suite": suite.__dict__ | {"methods": list(suite.methods)},
@@ -188,6 +212,23 @@ def run_benchmark(
     (out / "report.md").write_text(report_markdown(result))
     plot_results(result, out)
     return result
+
+
+def benchmark(cfg: BenchmarkConfig) -> dict:
+    """:func:`run_benchmark` of ``cfg``, with the orderings found printed."""
+    suite = SUITES["quick" if cfg.quick else cfg.suite]
+    if cfg.max_sequences:
+        suite = replace(suite, max_sequences=cfg.max_sequences)
+    res = run_benchmark(cfg.data, cfg.format, cfg.out, suite=suite, checkpoints=cfg.checkpoints,
+                        seed=cfg.seed, imu_noise=cfg.imu_noise)
+    for line in orderings(res):
+        print(" -", line)
+    if res["skipped"]:
+        print("skipped:", ", ".join(res["skipped"]))
+    out = Path(cfg.out)
+    print(f"wrote {out / 'results.json'}, {out / 'report.md'}, methods.png, sigma.png "
+          f"({len(res['runs'])} runs, {res['seconds']:.0f} s)")
+    return res
 
 
 # -- report ---------------------------------------------------------------------------------

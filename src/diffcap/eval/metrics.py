@@ -1,4 +1,5 @@
-"""Pose metrics of our protocol (REFERENCE "Evaluation protocol ... and ours").
+"""Pose metrics of our protocol (the paper's MPJPE / PA-MPJPE, DiffCap Sec. 4.1 "Metrics", on joints
+every source has; docs/MODEL_CARD.md).
 
 MPJPE / PA-MPJPE in millimetres over the 22 joints every source provides (the hand ends left
 out), pelvis-aligned, computed on forward kinematics of the local rotations with the subject's
@@ -98,3 +99,12 @@ def translation_metrics(
     out["foot_skate_mm"] = foot_skate_mm(pred_joints)
     out["gt_foot_skate_mm"] = foot_skate_mm(gt_joints)
     return out
+
+
+def metrics_summary(res: dict) -> str:
+    """The means of an evaluation (:func:`diffcap.eval.run.evaluate`) in one line."""
+    return (f"{res['method']}: {res['sequences']} sequences, {res['frames']} frames, "
+            f"MPJPE {res['mpjpe_mm']:.1f} mm, PA-MPJPE {res['pa_mpjpe_mm']:.1f} mm, "
+            f"JDM {res['jdm_mpjpe_mm']:.1f} mm, jitter {res['jitter']:.2f} km/s^3, "
+            f"root {res['root_err_m']:.3f} m (1 s drift {res['root_err_1s_m'] or float('nan'):.3f} m), "
+            f"foot skate {res['foot_skate_mm']:.1f} mm/frame (truth {res['gt_foot_skate_mm']:.1f})")

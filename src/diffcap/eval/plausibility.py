@@ -8,9 +8,9 @@ import math
 
 import torch
 
-from diffcap.body.skeleton import JOINT_NAMES
 from diffcap.eval.metrics import jitter_km_s3
 from diffcap.geometry import geodesic_angle
+from diffcap.indices import JOINT_NAMES
 
 #: Largest plausible rotation (degrees) of each joint from the rest T-pose; the pelvis (world
 #: orientation) and the hand ends are not limited.
@@ -43,3 +43,11 @@ def plausibility(local_rot: torch.Tensor, joints: torch.Tensor, trans: torch.Ten
         "jitter_km_s3": round(jitter_km_s3(joints, fps), 3) if len(joints) > 3 else math.nan,
         "trans_extent_m": [round(float(v), 3) for v in extent],
     }
+
+
+def plausibility_summary(p: dict) -> str:
+    """One line of :func:`plausibility`'s checks, for a person to read."""
+    over = p["violations_pct_by_joint"]
+    return (f"finite: {p['finite']}, joint rotations within limits: {p['within_limits_pct']:.2f} %"
+            + (f" (over: {over})" if over else "")
+            + f", jitter {p['jitter_km_s3']:.2f} km/s^3, root moved within {p['trans_extent_m']} m")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import matplotlib
@@ -11,7 +12,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from PIL import Image  # noqa: E402
 
-from diffcap.body.skeleton import PARENTS  # noqa: E402
+from diffcap.indices import PARENTS  # noqa: E402
+from diffcap.io.export import load_capture  # noqa: E402
 
 
 def _draw(ax, joints: np.ndarray, color: str, label: str) -> None:
@@ -117,3 +119,24 @@ def error_plot(errors: dict[str, np.ndarray], path: str | Path, fps: float = 60.
     fig.savefig(path)
     plt.close(fig)
     return path
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    """``diffcap render``: a capture animated as a GIF."""
+
+    capture: str
+    """A diffcap-capture .npz."""
+    out: str
+    """Output .gif."""
+    every: int = 4
+    """Draw every k-th frame."""
+
+
+def render_capture(cfg: RenderConfig) -> Path:
+    """The animation of ``cfg.capture``'s skeleton, written to ``cfg.out``."""
+    z = load_capture(cfg.capture)
+    out = skeleton_animation({Path(cfg.capture).stem: z["joints"]}, None, cfg.out, fps=float(z["fps"]),
+                             every=cfg.every)
+    print(f"wrote {out}")
+    return out

@@ -10,11 +10,11 @@ import torch
 from tqdm import tqdm
 
 from diffcap.body.skeleton import forward_kinematics
+from diffcap.data.features import has_camera
 from diffcap.data.recording import Recording
-from diffcap.eval.metrics import pose_metrics, translation_metrics
-from diffcap.inference.methods import capture_method, model_for
-from diffcap.inference.refine import RefineConfig, applied_refine
 from diffcap.errors import InputError
+from diffcap.eval.metrics import pose_metrics, translation_metrics
+from diffcap.inference.pipeline import Pipeline
 
 
 def iter_recordings(inputs: str | Path) -> Iterator[tuple[str, Recording]]:
@@ -30,7 +30,7 @@ def iter_synthesized(
     data: str, fmt: str, condition: str, seed: int = 0, imu_noise: bool = False,
     twist_reference: str | None = None,
 ) -> Iterator[tuple[str, Recording]]:
-    from diffcap.data.preprocess import list_sources, load_sequences
+    from diffcap.io.formats import list_sources, load_sequences
     from diffcap.data.synthesize import synthesize_recording
     from diffcap.sensors.imu import ImuNoiseModel
 
@@ -43,23 +43,22 @@ def iter_synthesized(
 
 
 def evaluate(
-    model,
+    pipeline: Pipeline,
     recordings: Iterable[tuple[str, Recording]],
-    method: str = "diffcap",
     *,
-    stride: int = 30,
-    seed: int = 0,
     progress: bool = True,
-    sampler=None,
-    translation: str = "learned",
-    refine: bool | RefineConfig = True,
 ) -> dict:
+    """Capture each Recording with ``pipeline`` and score it against its ground truth (FK with
+    the subject's true bones, whatever body the capture was built on)."""
     per_seq = []
+    method = pipeline.config.method
+    applied = None
     for name, rec in tqdm(recordings, desc=f"eval {method}", disable=not progress, unit="seq"):
         if not rec.has_ground_truth or rec.rest_offsets is None:
             raise InputError(name, "evaluation needs ground truth (gt_local_rot, gt_trans, rest_offsets)")
-        cap = capture_method(method, model, rec, stride=stride, seed=seed, sampler=sampler,
-                             translation=translation, refine=refine)
+        cap = pipeline.capture(rec)
+        body = pipeline.offsets(rec.rest_offsets)[1]
+        applied = applied or pipeline.applied(camera=has_camera(rec), body=body)
         offsets = torch.from_numpy(rec.rest_offsets).float()
         m = pose_metrics(cap.local_rot, torch.from_numpy(rec.gt_local_rot).float(), offsets,
                          rec.fps, pred_joints_root=cap.jdm_joints)
@@ -72,8 +71,9 @@ def evaluate(
     if not per_seq:
         raise InputError("eval", "nothing to evaluate")
     frames = sum(s["frames"] for s in per_seq)
-    out: dict = {"method": method, "sequences": len(per_seq), "frames": frames, "translation": translation}
-    out["refine"] = applied_refine(model_for(method, model), method, refine)
+    out: dict = {"method": method, "sequences": len(per_seq), "frames": frames}
+    out.update({k: v for k, v in applied.items() if k not in ("method", "model")})
+    out["checkpoint"] = pipeline.name
     for k in ("mpjpe_mm", "pa_mpjpe_mm", "jdm_mpjpe_mm", "jitter", "gt_jitter", "root_err_m",
               "foot_skate_mm", "gt_foot_skate_mm"):
         out[k] = sum(s[k] * s["frames"] for s in per_seq) / frames

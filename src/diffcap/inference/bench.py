@@ -17,7 +17,7 @@ import torch
 from diffcap.data.procedural import procedural_walk
 from diffcap.data.recording import Recording
 from diffcap.data.synthesize import synthesize_recording
-from diffcap.diffusion.ddim import DdimSampler
+from diffcap.inference.pipeline import CaptureConfig, Pipeline
 from diffcap.models.config import ModelConfig
 from diffcap.models.two_stage import TwoStageModel
 
@@ -33,7 +33,7 @@ class BenchSpec:
     threads: int = 2
 
 
-def load_model(name: str, steps: int) -> tuple[TwoStageModel, DdimSampler]:
+def load_model(name: str) -> TwoStageModel:
     if name == "shipped":
         from diffcap.models.checkpoint import load_checkpoint
         from diffcap.models.shipped import shipped_checkpoint
@@ -42,9 +42,7 @@ def load_model(name: str, steps: int) -> tuple[TwoStageModel, DdimSampler]:
     else:
         torch.manual_seed(0)
         model = TwoStageModel(ModelConfig.from_preset(name)).eval()
-    cfg = model.config.sampler
-    sampler = DdimSampler.from_config(replace(cfg, num_steps=steps))
-    return model, sampler
+    return model
 
 
 def _recording(seconds: float) -> Recording:
@@ -56,14 +54,12 @@ def _peak_mb() -> float:
 
 
 def measure_realtime(spec: BenchSpec) -> dict:
-    from diffcap.inference.streaming import StreamConfig, StreamingEngine
-
-    torch.set_num_threads(spec.threads)
-    model, sampler = load_model(spec.model, spec.steps)
+    model = load_model(spec.model)
     rec = _recording(spec.seconds)
-    cfg = StreamConfig(stride=spec.stride, path=spec.path, threads=spec.threads)
-    eng = StreamingEngine(model, rec.K, cfg, sampler=sampler, cam_R=rec.cam_R)
-    warm = StreamingEngine(model, rec.K, StreamConfig(stride=spec.stride), sampler=sampler, cam_R=rec.cam_R)
+    cfg = CaptureConfig(mode="stream", stride=spec.stride, steps=spec.steps, path=spec.path,
+                        threads=spec.threads)
+    eng = Pipeline(model, cfg).stream(rec.K, rec.cam_R, rec.cam_t, rec.fps)
+    warm = Pipeline(model, replace(cfg, path="eager")).stream(rec.K, rec.cam_R, rec.cam_t, rec.fps)
     warm.fast, warm.net = eng.fast, eng.net  # warm the path being measured
     for t in range(model.config.window + spec.stride):  # warm-up: first windows allocate
         warm.push(rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t], rec.kp2d[t])
@@ -95,14 +91,12 @@ def measure_realtime(spec: BenchSpec) -> dict:
 
 
 def measure_offline(spec: BenchSpec) -> dict:
-    from diffcap.inference.offline import capture
-
-    torch.set_num_threads(spec.threads)
-    model, sampler = load_model(spec.model, spec.steps)
+    pipe = Pipeline(load_model(spec.model), CaptureConfig(stride=spec.stride, steps=spec.steps,
+                                                          threads=spec.threads))
     rec = _recording(spec.seconds)
-    capture(model, rec, stride=spec.stride, sampler=sampler)  # warm-up
+    pipe.capture(rec)  # warm-up
     t0 = time.perf_counter()
-    capture(model, rec, stride=spec.stride, sampler=sampler)
+    pipe.capture(rec)
     dt = time.perf_counter() - t0
     return {"preset": spec.model, "stride": spec.stride, "steps": spec.steps, "path": "eager-batched",
             "frames": rec.num_frames, "seconds": round(dt, 3), "fps": round(rec.num_frames / dt, 1),

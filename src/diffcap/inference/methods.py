@@ -4,7 +4,7 @@
 and global rotations with any method of :data:`METHOD_NAMES`, over the same sliding windows as
 :func:`diffcap.inference.offline.run_model` (:func:`~diffcap.inference.sliding.window_ends`, the
 same stride rule and cross-fade) and batching windows the same way; :func:`capture_method` is
-:func:`diffcap.inference.offline.capture` for any method, assembled by
+the capture of a Recording with any method, assembled by
 :func:`~diffcap.inference.offline.assemble` (root orientation = the pelvis IMU's, for every method,
 ``vision-only`` included).
 
@@ -42,10 +42,10 @@ from diffcap.inference.offline import (
     sample_pdm,
     window_noise,
 )
-from diffcap.inference.refine import RefineConfig, resolve_refine
+from diffcap.inference.refine import RefineConfig
 from diffcap.inference.sliding import cross_fade, window_ends
 from diffcap.models.baselines import (
-    BASELINE_METHODS,
+    METHOD_NAMES,
     BaselineModel,
     ImuOnlyModel,
     NoDiffusionModel,
@@ -68,8 +68,6 @@ __all__ = [
     "predict",
 ]
 
-#: Every selectable method: DiffCap, DiffCap with its keypoint condition dropped, and the baselines.
-METHOD_NAMES = ("diffcap", "diffcap-no-camera", *BASELINE_METHODS)
 #: Methods that use no camera at all (not even its calibration).
 CAMERA_FREE = ("diffcap-no-camera", "imu-only")
 _DIFFCAP = ("diffcap", "diffcap-no-camera")
@@ -162,6 +160,7 @@ def predict(
     stride: int = 30,
     seed: int = 0,
     *,
+    mode: str = "sequence",
     sampler: DdimSampler | None = None,
     batch_windows: int = 64,
     offsets: Float[Tensor, "24 3"] | None = None,
@@ -170,8 +169,10 @@ def predict(
     """Root-frame joints (metres, pelvis removed) and root-frame global rotations of a sequence.
 
     ``features`` as :func:`method_features` gives them. ``sampler`` overrides the model config's
-    DDIM settings (diffusion methods); ``offsets`` is the rest skeleton that ``one-stage`` (no
-    joint stage) derives its joints from by FK (SMPL neutral when not given); ``thresholds``
+    DDIM settings (diffusion methods); ``mode`` is DiffCap's
+    (:func:`~diffcap.inference.offline.run_model`; the other two-stage methods always run as
+    "sequence"); ``offsets`` is the rest skeleton that ``one-stage`` (no joint stage) derives
+    its joints from by FK (SMPL neutral when not given); ``thresholds``
     overrides ``robustcap-style``'s (``inertial_below``, ``visual_from``), e.g.
     :data:`~diffcap.models.baselines.LIVE_THRESHOLDS`. Outputs are on the CPU.
     """
@@ -183,6 +184,7 @@ def predict(
             features,
             use_camera=method == "diffcap",
             stride=stride,
+            mode=mode,
             sampler=sampler,
             batch_windows=batch_windows,
             seed=seed,
@@ -234,26 +236,27 @@ def capture_method(
     rec: Recording,
     *,
     stride: int = 30,
+    mode: str = "sequence",
     seed: int = 0,
     sampler: DdimSampler | None = None,
     batch_windows: int = 64,
     translation: str = "learned",
-    refine: bool | RefineConfig = True,
+    refine: RefineConfig | None = None,
+    offsets: Float[Tensor, "24 3"] | None = None,
 ) -> Capture:
-    """Capture ``rec`` with any method of :data:`METHOD_NAMES`; the root translation uses the
-    camera for the methods that see it (:func:`~diffcap.inference.offline.root_tracker`);
-    ``diffcap`` refines on the keypoints as ``refine`` says
-    (:func:`~diffcap.inference.refine.resolve_refine`), the others never do."""
+    """Capture ``rec`` with any method of :data:`METHOD_NAMES` on the rest ``offsets`` (metres;
+    SMPL neutral when not given); the root translation uses the camera for the methods that see
+    it (:func:`~diffcap.inference.offline.root_tracker`); ``refine`` (``diffcap`` only) fits the
+    pose to the keypoints after sampling. :class:`~diffcap.inference.pipeline.Pipeline` decides
+    these settings; call it rather than this."""
+    if refine is not None and method != "diffcap":
+        raise ValueError(f"the keypoint refinement applies to diffcap, not {method}")
     f = method_features(rec, method)
-    offsets = (
-        torch.from_numpy(rec.rest_offsets).float()
-        if rec.rest_offsets is not None
-        else Skeleton.smpl_neutral().offsets
-    )
+    offsets = offsets if offsets is not None else Skeleton.smpl_neutral().offsets
     joints_root, glob_root = predict(
-        method, models, f, stride, seed, sampler=sampler, batch_windows=batch_windows, offsets=offsets
+        method, models, f, stride, seed, mode=mode, sampler=sampler, batch_windows=batch_windows,
+        offsets=offsets,
     )
     return assemble(joints_root, glob_root, f.root_ori, offsets, rec.fps,
                     tracker=root_tracker(rec, method not in CAMERA_FREE, translation), kp2d=rec.kp2d,
-                    imu=recording_tracker_imu(rec, f.root_ori),
-                    refine=resolve_refine(model_for(method, models), refine) if method == "diffcap" else None)
+                    imu=recording_tracker_imu(rec, f.root_ori), refine=refine)

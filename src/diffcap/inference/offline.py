@@ -1,4 +1,6 @@
-"""Offline capture of a whole Recording: sliding windows, batched across windows.
+"""DiffCap's offline inference over a whole sequence: sliding windows, batched across windows,
+and the assembly of root-frame estimates into a world pose (used by every method and the live
+stream; :class:`~diffcap.inference.pipeline.Pipeline` is the entry point).
 
 Two modes, both with the cross-fade of :mod:`diffcap.inference.sliding`:
 - ``"sequence"`` (default, the paper's offline inference): the JDM runs over the whole sequence
@@ -20,18 +22,18 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from diffcap.body.skeleton import Skeleton, forward_kinematics, global_to_local
-from diffcap.data.features import Features, has_camera, sensor_features
+from diffcap.body.skeleton import forward_kinematics, global_to_local
+from diffcap.data.features import Features, has_camera
 from diffcap.data.recording import Recording
 from diffcap.diffusion.ddim import DdimSampler
 from diffcap.geometry import sixd_to_matrix
-from diffcap.inference.refine import RefineConfig, keypoints_z1, refine_pose, resolve_refine
+from diffcap.inference.refine import RefineConfig, refine_pose
 from diffcap.inference.sliding import cross_fade, window_ends
 from diffcap.inference.translation import RootTracker, load_translation, tracker_imu
 from diffcap.models.config import JOINT_DIM, ROT_DIM
 from diffcap.models.two_stage import TwoStageModel, jdm_denoiser
+from diffcap.sensors.keypoint_geometry import keypoints_z1
 
-METHODS = ("diffcap", "diffcap-no-camera")
 MODES = ("sequence", "window")
 
 
@@ -178,33 +180,3 @@ def root_tracker(rec: Recording, use_camera: bool, translation: str = "learned")
 def recording_tracker_imu(rec: Recording, root_ori: torch.Tensor) -> tuple:
     """:func:`~diffcap.inference.translation.tracker_imu` of a Recording."""
     return tracker_imu(rec.imu_ori, rec.imu_acc, rec.imu_valid, root_ori.numpy())
-
-
-def capture(
-    model: TwoStageModel,
-    rec: Recording,
-    method: str = "diffcap",
-    *,
-    stride: int = 30,
-    mode: str = "sequence",
-    sampler: DdimSampler | None = None,
-    seed: int = 0,
-    batch_windows: int = 64,
-    translation: str = "learned",
-    refine: bool | RefineConfig = True,
-) -> Capture:
-    """Capture ``rec`` with ``method`` ("diffcap", or "diffcap-no-camera": condition dropped);
-    ``translation`` picks how the root moves (:data:`~diffcap.inference.translation.TRANSLATION_MODES`);
-    ``refine`` the keypoint refinement of "diffcap" (:func:`~diffcap.inference.refine.resolve_refine`)."""
-    if method not in METHODS:
-        raise ValueError(f"unknown method {method!r}; choose from {METHODS}")
-    # Without the camera its calibration is unknown too: the IMUs stay in a virtual camera frame.
-    f = sensor_features(rec, use_camera_frame=method == "diffcap")
-    joints_root, glob_root = run_model(model, f, use_camera=method == "diffcap", stride=stride, mode=mode,
-                                       sampler=sampler, seed=seed, batch_windows=batch_windows)
-    offsets = (torch.from_numpy(rec.rest_offsets).float() if rec.rest_offsets is not None
-               else Skeleton.smpl_neutral().offsets)
-    return assemble(joints_root, glob_root, f.root_ori, offsets, rec.fps,
-                    tracker=root_tracker(rec, method == "diffcap", translation), kp2d=rec.kp2d,
-                    imu=recording_tracker_imu(rec, f.root_ori),
-                    refine=resolve_refine(model, refine) if method == "diffcap" else None)

@@ -1,6 +1,6 @@
 """Keypoint refinement: the captured pose nudged, frame by frame, to reproject onto the 2D
 keypoints — our version of the SMPLify step the authors run on 2D keypoints + IMU orientations
-before scoring AIST++ and TotalCapture (REFERENCE, "What the published DiffCap code does not do").
+before scoring AIST++ and TotalCapture (their evaluation code, not described in the paper).
 
 The diffusion models read the camera only through one condition token per 60-frame window, which
 keeps them robust when the camera fails but leaves the per-frame image evidence mostly unused.
@@ -12,7 +12,7 @@ This step uses it directly, and only where it is trustworthy:
   root position starts from its closed-form solve (translation-only PnP, as the translation
   tracker does) and is then refined with the rotations as three more unknowns.
 - **Keypoint term.** For each of the 12 limb landmarks that ARE skeleton joints
-  (:data:`~diffcap.sensors.keypoints.LANDMARK_JOINTS`): the algebraic reprojection residual
+  (:data:`~diffcap.indices.LANDMARK_JOINTS`): the algebraic reprojection residual
   ``(X + t)_xy - uv (X + t)_z`` in METRES at the point's depth (``uv`` on the camera's Z = 1
   plane, ``X`` the joint relative to the pelvis in camera axes), under a Geman-McClure kernel of
   scale ``kernel_m``, weighted by the detector confidence. A keypoint that disagrees with the
@@ -42,17 +42,15 @@ import torch
 from jaxtyping import Float
 from torch import Tensor
 
-from diffcap.body.skeleton import PARENTS
 from diffcap.geometry import axis_angle_to_matrix, matrix_to_axis_angle
-from diffcap.sensors.keypoints import LANDMARK_JOINTS
-from diffcap.sensors.normalize import bbox_scale
+from diffcap.indices import LANDMARK_JOINTS, NON_PELVIS_IMU_JOINTS, PARENTS
+from diffcap.sensors.keypoint_geometry import keypoint_jitter, projection_rows, solve_root
 
 #: Joints whose local rotation may be corrected: the chains from the pelvis to the 12 limb
 #: keypoints (spine1-3, collars, shoulders, elbows; hips, knees).
 FREE_JOINTS: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 9, 13, 14, 16, 17, 18, 19)
 #: Skeleton joint carrying each of the first five IMUs (left/right forearm, left/right lower leg,
 #: head); the sixth, the pelvis, fixes the root orientation.
-IMU_JOINTS: tuple[int, ...] = (18, 19, 4, 5, 15)
 _LANDMARKS = tuple(LANDMARK_JOINTS)
 _LM_JOINTS = tuple(LANDMARK_JOINTS[i] for i in _LANDMARKS)
 
@@ -98,25 +96,6 @@ class RefineConfig:
         return asdict(self)
 
 
-def resolve_refine(model, refine: bool | RefineConfig | None) -> RefineConfig | None:
-    """The refinement a capture applies: ``True`` the one saved with ``model`` (none for older
-    checkpoints or models without one), ``False`` / None none, or the given config."""
-    if isinstance(refine, RefineConfig):
-        return refine
-    if refine:
-        return getattr(getattr(model, "config", None), "refine", None)
-    return None
-
-
-def applied_refine(
-    model, method: str, refine: bool | RefineConfig = True, camera: bool = True
-) -> dict | None:
-    """The settings (:meth:`RefineConfig.to_dict`) a capture with ``method`` refines with, None
-    where it does not (not ``diffcap``, no camera, or none resolved by :func:`resolve_refine`)."""
-    cfg = resolve_refine(model, refine) if method == "diffcap" and camera else None
-    return None if cfg is None else cfg.to_dict()
-
-
 def _ancestors(j: int) -> list[int]:
     """The joints above ``j``, its parent first, up to the pelvis."""
     out = []
@@ -130,7 +109,7 @@ def _levels() -> list[tuple[list[int], list[int]]]:
     """The joints the refinement needs (every one on a path from the pelvis to a limb keypoint
     or a sensed bone), by depth in the tree: (joints, index of each one's parent in the level
     above)."""
-    need = sorted({a for j in (*_LM_JOINTS, *IMU_JOINTS) for a in (j, *_ancestors(j))})
+    need = sorted({a for j in (*_LM_JOINTS, *NON_PELVIS_IMU_JOINTS) for a in (j, *_ancestors(j))})
     levels: list[tuple[list[int], list[int]]] = [([0], [])]
     for d in range(1, max(len(_ancestors(j)) for j in need) + 1):
         joints = [j for j in need if len(_ancestors(j)) == d]
@@ -141,7 +120,7 @@ def _levels() -> list[tuple[list[int], list[int]]]:
 _LEVELS = _levels()
 _ORDER = [j for joints, _ in _LEVELS for j in joints]
 _LM_AT = [_ORDER.index(j) for j in _LM_JOINTS]
-_IMU_AT = [_ORDER.index(j) for j in IMU_JOINTS]
+_IMU_AT = [_ORDER.index(j) for j in NON_PELVIS_IMU_JOINTS]
 _FREE_AT = torch.tensor([_ORDER.index(j) for j in FREE_JOINTS])
 
 
@@ -154,7 +133,7 @@ def _pairs(targets, with_self: bool) -> tuple[Tensor, Tensor]:
 
 
 _KP_I, _KP_F = _pairs(_LM_JOINTS, with_self=False)
-_IMU_B, _IMU_F = _pairs(IMU_JOINTS, with_self=True)
+_IMU_B, _IMU_F = _pairs(NON_PELVIS_IMU_JOINTS, with_self=True)
 
 
 def _fk_level_batched(local: Tensor, offsets: Tensor) -> tuple[Tensor, Tensor]:
@@ -173,57 +152,6 @@ def _fk_level_batched(local: Tensor, offsets: Tensor) -> tuple[Tensor, Tensor]:
     return torch.cat(rots, -3), torch.cat(poss, -2)
 
 
-def keypoint_jitter(kp: Tensor, min_conf: float, history: int, fill: float = 0.0) -> Tensor:
-    """Per-frame, per-landmark noise (T, P) of keypoints ``kp`` (T, P, 3) on the Z = 1 plane with
-    confidence, as a fraction of the body's image size (the frame's bbox of its confident
-    points): ``median |second difference| / (1.177 √6)`` over the second differences ending in
-    the last ``history`` frames (the Rayleigh median of i.i.d. 2D Gaussian noise), only from
-    triples of confident detections; ``fill`` where there is none yet."""
-    if history < 1:
-        raise ValueError(f"history must be >= 1, got {history}")
-    if kp.shape[0] == 0:
-        return torch.zeros(kp.shape[:2])
-    conf_ok = kp[..., 2] >= min_conf
-    xy = kp[..., :2]
-    scale = bbox_scale(xy, conf_ok, 1e-3)  # (T,)
-    T = kp.shape[0]
-    d = torch.full(kp.shape[:2], float("nan"))
-    if T >= 3:
-        # Differences first, then the frame's scale: dividing the positions by a per-frame
-        # (noisy) scale would turn the scale's noise into position noise far from the axis.
-        dd = (xy[2:] - 2 * xy[1:-1] + xy[:-2]).norm(dim=-1) / scale[2:, None]
-        ok = conf_ok[2:] & conf_ok[1:-1] & conf_ok[:-2]
-        d[2:] = torch.where(ok, dd, torch.full_like(dd, float("nan")))
-    padded = torch.cat([torch.full((history - 1, d.shape[1]), float("nan")), d])
-    win = padded.unfold(0, history, 1)  # (T, P, history): the diffs ending at t-history+1 .. t
-    med = torch.nanmedian(win, dim=-1).values
-    return torch.nan_to_num(med / (1.177 * 6**0.5), nan=fill)
-
-
-def _projection_rows(uv: Tensor) -> Tensor:
-    """(..., P, 2, 3) d e / d P of the algebraic residual e = P_xy − uv P_z, per keypoint."""
-    u, v = uv[..., 0], uv[..., 1]
-    one, zero = torch.ones_like(u), torch.zeros_like(u)
-    return torch.stack([torch.stack([one, zero, -u], -1), torch.stack([zero, one, -v], -1)], -2)
-
-
-def root_normal_equations(X: Tensor, uv: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
-    """The 3x3 normal equations ``M t = rhs`` (per frame) of the camera-frame root t minimising
-    Σ w |(X + t)_xy − uv (X + t)_z|², for joints ``X`` (..., P, 3) relative to the root in camera
-    axes (metres), keypoints ``uv`` (..., P, 2) on the Z = 1 plane, weights ``w`` (..., P)."""
-    A = _projection_rows(uv)  # (N, P, 2, 3)
-    b = -(X[..., None, :] * A).sum(-1)  # (N, P, 2): the residual's value at t = 0, negated
-    Aw = A * w[..., None, None]
-    return torch.einsum("...pai,...paj->...ij", Aw, A), torch.einsum("...pai,...pa->...i", Aw, b)
-
-
-def solve_root(X: Tensor, uv: Tensor, w: Tensor) -> Tensor:
-    """Camera-frame root positions (N, 3), metres, of :func:`root_normal_equations` (slightly
-    damped, so a frame without weight gives t = 0 instead of failing)."""
-    M, rhs = root_normal_equations(X, uv, w)
-    return torch.linalg.solve(M + 1e-6 * torch.eye(3, dtype=X.dtype), rhs)
-
-
 def refine_pose(
     local_rot: Float[Tensor, "frames 24 3 3"],
     offsets: Float[Tensor, "24 3"],
@@ -239,7 +167,7 @@ def refine_pose(
     ``local_rot``: local rotations with the root the pelvis orientation in the WORLD; ``offsets``
     the subject's rest offsets (metres); ``cam_R`` world -> camera; ``kp_z1`` keypoints on the
     camera's Z = 1 plane (x, y) with confidence; ``imu_ori`` world bone orientations of the six
-    sensors (order of :data:`IMU_JOINTS` + pelvis), ``imu_valid`` which are usable;
+    sensors (order of :data:`NON_PELVIS_IMU_JOINTS` + pelvis), ``imu_valid`` which are usable;
     ``kp_history`` the keypoints of the frames just before (Z = 1 plane, for the jitter gate;
     a stream passes them, offline capture starts at the sequence's first frame).
     """
@@ -261,10 +189,10 @@ def refine_pose(
     offs = offsets.float()
     imu_R = imu_ok = None
     if imu_ori is not None:
-        imu_R = torch.nan_to_num(imu_ori.float()[sel][:, : len(IMU_JOINTS)])
-        ok = torch.isfinite(imu_ori[sel][:, : len(IMU_JOINTS)]).flatten(-2).all(-1)
+        imu_R = torch.nan_to_num(imu_ori.float()[sel][:, : len(NON_PELVIS_IMU_JOINTS)])
+        ok = torch.isfinite(imu_ori[sel][:, : len(NON_PELVIS_IMU_JOINTS)]).flatten(-2).all(-1)
         if imu_valid is not None:
-            ok = ok & torch.as_tensor(imu_valid)[sel][:, : len(IMU_JOINTS)].bool()
+            ok = ok & torch.as_tensor(imu_valid)[sel][:, : len(NON_PELVIS_IMU_JOINTS)].bool()
         imu_ok = ok.float()
     phi = _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg)
     out = local_rot.clone()
@@ -297,7 +225,7 @@ def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig) -> Ten
     n, F = base.shape[0], len(FREE_JOINTS)
     dim = 3 * F + 3
     k2 = cfg.kernel_m**2
-    A = _projection_rows(uv)  # (n, 12, 2, 3) d e / d P
+    A = projection_rows(uv)  # (n, 12, 2, 3) d e / d P
     AC = A @ R  # d e / d p (p in world axes, pelvis at the origin)
     eye = torch.eye(dim)
     phi = torch.zeros(n, F, 3)
@@ -321,10 +249,10 @@ def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig) -> Ten
         g = torch.einsum("npai,npa->ni", Jw, e)
         if imu_R is not None and cfg.imu > 0:
             r = matrix_to_axis_angle(glob[:, _IMU_AT] @ imu_R.transpose(-1, -2))  # (n, 5, 3) world
-            Ji = torch.zeros(n, len(IMU_JOINTS), F, 3, 3)
+            Ji = torch.zeros(n, len(NON_PELVIS_IMU_JOINTS), F, 3, 3)
             Ji[:, _IMU_B, _IMU_F] = glob[:, _FREE_AT[_IMU_F]]
             Ji = torch.cat([Ji.permute(0, 1, 3, 2, 4).reshape(n, -1, 3, 3 * F),
-                            torch.zeros(n, len(IMU_JOINTS), 3, 3)], -1)
+                            torch.zeros(n, len(NON_PELVIS_IMU_JOINTS), 3, 3)], -1)
             wi = (2.0 * cfg.imu * imu_ok)[..., None, None]  # ‖R1 - R2‖²_F ≈ 2 θ²
             H = H + torch.einsum("nbai,nbaj->nij", Ji * wi, Ji)
             g = g + torch.einsum("nbai,nba->ni", Ji * wi, r)
@@ -337,14 +265,3 @@ def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig) -> Ten
         phi = phi + step
         t = t + dx[:, 3 * F :]
     return phi
-
-
-def keypoints_z1(kp2d_px, K_inv) -> Tensor:
-    """Pixel detections (N, 33, 3) -> (x, y) on the camera's Z = 1 plane with confidence;
-    ``K_inv`` the inverse of the intrinsics."""
-    kp = torch.as_tensor(kp2d_px, dtype=torch.float64)
-    Kinv = torch.as_tensor(K_inv, dtype=torch.float64)
-    xy = kp[..., :2] @ Kinv[:2, :2].T + Kinv[:2, 2]
-    ok = torch.isfinite(xy).all(-1) & torch.isfinite(kp[..., 2])
-    conf = torch.where(ok, kp[..., 2], torch.zeros_like(kp[..., 2]))  # no position: not a detection
-    return torch.cat([torch.nan_to_num(xy), conf[..., None]], -1).float()

@@ -1,4 +1,4 @@
-"""Sliding windows with the paper's linear cross-fade (Sec. 3.3, REFERENCE "Sliding window").
+"""Sliding windows with the paper's linear cross-fade (DiffCap, Pan, Yi et al., Sec. 3.3 "Inference").
 
 One rule serves offline capture and the live stream, so that both give the same poses. Windows
 of ``W`` frames end every ``S`` frames (``stride``). The first window emits its frames up to

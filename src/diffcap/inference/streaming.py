@@ -5,51 +5,30 @@ the PDM over the last ``window`` (60) frames and cross-fades with the previous w
 (:class:`~diffcap.inference.sliding.CrossFader`). A frame's pose is emitted ``2 * stride - 1``
 frames after it arrived at the latest (19 frames = 0.32 s at 60 fps for stride 10). Memory is
 bounded: only the last ``window`` frames are kept. The output equals offline capture in
-``mode="window"`` with the same stride and seed (``tests/inference/test_streaming.py``).
+``mode="window"`` with the same stride and seed (``tests/inference/test_streaming.py``). Build
+one with :meth:`diffcap.inference.pipeline.Pipeline.stream`, which resolves its settings.
 """
 
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from diffcap.body.skeleton import Skeleton
-from diffcap.data.features import PELVIS_IMU, VIRTUAL_CAM_R, imu_features
+from diffcap.data.features import VIRTUAL_CAM_R, imu_features
 from diffcap.diffusion.ddim import DdimSampler
 from diffcap.geometry import sixd_to_matrix
+from diffcap.indices import PELVIS_IMU
 from diffcap.inference.offline import Capture, assemble, bf16_networks, sample_jdm, sample_pdm, window_noise
-from diffcap.inference.refine import resolve_refine
+from diffcap.inference.pipeline import CaptureConfig, latency_frames
+from diffcap.inference.refine import RefineConfig
 from diffcap.inference.sliding import CrossFader
 from diffcap.inference.translation import RootTracker, load_translation, tracker_imu
 from diffcap.models.config import JOINT_DIM, ROT_DIM
 from diffcap.models.two_stage import TwoStageModel
 from diffcap.sensors.normalize import normalize_keypoints
-
-PATHS = ("eager", "fast", "int8", "bf16")
-
-
-@dataclass
-class StreamConfig:
-    stride: int = 10
-    """Frames between two model runs (also the blend length)."""
-    use_camera: bool = True
-    """False: the keypoint condition is dropped (IMU-only, ``diffcap-no-camera``)."""
-    seed: int = 0
-    path: str = "eager"
-    """"eager" (PyTorch fp32, the reference), "fast" (the whole window as one ONNX Runtime
-    graph, fp32), "int8" (eager with int8 dynamic quantisation of every Linear layer,
-    :mod:`diffcap.models.quantize`) or "bf16" (eager under bfloat16 autocast); the accuracy of
-    the reduced-precision paths is measured in ``docs/realtime.md``."""
-    threads: int = 0
-    """ONNX Runtime intra-op threads for the fast path (0: its default)."""
-    translation: str = "learned"
-    """Root motion between camera fixes (:data:`~diffcap.inference.translation.TRANSLATION_MODES`)."""
-    refine: bool = True
-    """Apply the model's keypoint refinement (:mod:`diffcap.inference.refine`) when the camera is
-    used; every frame is refined on its own, so the stream still equals offline capture."""
 
 
 class StreamingEngine:
@@ -59,32 +38,37 @@ class StreamingEngine:
         self,
         model: TwoStageModel,
         K: np.ndarray | torch.Tensor,
-        config: StreamConfig | None = None,
+        config: CaptureConfig | None = None,
         offsets: torch.Tensor | None = None,
         sampler: DdimSampler | None = None,
         fps: float = 60.0,
         cam_R: np.ndarray | torch.Tensor | None = None,
         cam_t: np.ndarray | torch.Tensor | None = None,
+        *,
+        refine: RefineConfig | None = None,
+        net: torch.nn.Module | None = None,
     ):
+        """``config`` as :class:`~diffcap.inference.pipeline.Pipeline` resolved it (its method
+        ``diffcap`` or ``diffcap-no-camera``; stride, seed, path, threads, translation);
+        ``refine`` the keypoint refinement to apply (None: none); ``net`` the model the path
+        runs (the int8 copy). ``cam_R`` None: no camera calibration, the level virtual camera
+        stands in and the root is tracked without camera fixes, as offline capture does."""
         self.model = model.eval()
-        self.cfg = config or StreamConfig()
         self.window = model.config.window
-        if not 1 <= self.cfg.stride <= self.window // 2:
-            raise ValueError(f"stride must be in [1, {self.window // 2}], got {self.cfg.stride}")
+        self.cfg = (config or CaptureConfig(mode="stream")).resolved(self.window)
+        if self.cfg.method not in ("diffcap", "diffcap-no-camera"):
+            raise ValueError(f"the streaming engine runs diffcap or diffcap-no-camera, not {self.cfg.method}")
+        self.use_camera = self.cfg.use_camera
         self.K = torch.as_tensor(np.asarray(K), dtype=torch.float32)
-        # World -> camera rotation of the IMU-camera calibration; without a camera (or when the
+        # World -> camera rotation of the IMU-camera calibration; without one (or when the
         # camera is not used) the level virtual camera, exactly as offline capture.
-        if self.cfg.use_camera and cam_R is None:
-            raise ValueError("cam_R (world -> camera) is required when the camera is used")
-        use_cam = self.cfg.use_camera
-        self.cam_R = torch.as_tensor(np.asarray(cam_R), dtype=torch.float32) if use_cam else VIRTUAL_CAM_R
+        calibrated = self.use_camera and cam_R is not None
+        self.cam_R = torch.as_tensor(np.asarray(cam_R), dtype=torch.float32) if calibrated else VIRTUAL_CAM_R
         self.offsets = offsets if offsets is not None else Skeleton.smpl_neutral().offsets
         self.sampler = sampler or DdimSampler.from_config(model.config.sampler)
-        if self.cfg.path not in PATHS:
-            raise ValueError(f"path must be one of {PATHS}, got {self.cfg.path!r}")
         self.fast = None
-        self.net = self.model
-        if self.cfg.path == "int8":
+        self.net = net if net is not None else self.model
+        if self.cfg.path == "int8" and net is None:
             from diffcap.models.quantize import to_int8
 
             self.net = to_int8(self.model)
@@ -94,13 +78,13 @@ class StreamingEngine:
             # Without the camera every token is zero and guidance changes nothing: the unguided
             # graph does half the JDM work (the eager path skips guidance the same way).
             self.fast = OnnxWindowSampler(model, self.sampler, threads=self.cfg.threads,
-                                          guidance=None if use_cam else 1.0)
+                                          guidance=None if self.use_camera else 1.0)
         self.fps = fps
-        self.refine = resolve_refine(model, self.cfg.refine) if use_cam else None
+        self.refine = refine if calibrated else None
         # Root translation, causal, as offline capture computes it (camera_t: camera extrinsic
         # translation, metres; unknown live -> the camera sits at the world origin).
         self.tracker = RootTracker(self.K.numpy(), None if cam_R is None else np.asarray(cam_R),
-                                   None if cam_t is None else np.asarray(cam_t), use_camera=use_cam,
+                                   None if cam_t is None else np.asarray(cam_t), use_camera=calibrated,
                                    net=load_translation(self.cfg.translation), fps=fps)
         self.imu_raw: deque[tuple[np.ndarray, np.ndarray, np.ndarray]] = deque(maxlen=self.window)
         # Raw keypoints also for the refinement's jitter gate: its history before the oldest
@@ -119,7 +103,7 @@ class StreamingEngine:
     @property
     def latency_frames(self) -> int:
         """Algorithmic latency: the most frames a pose waits before it is emitted."""
-        return 2 * self.cfg.stride - 1
+        return latency_frames(self.cfg.stride)
 
     def push(self, imu_ori, imu_acc, imu_valid, kp2d) -> Capture | None:
         """Add one frame: imu_ori (6,3,3) world bone orientations, imu_acc (6,3) free acc m/s²,
@@ -164,12 +148,12 @@ class StreamingEngine:
         nz_j = window_noise(self.cfg.seed, k, JOINT_DIM, self.window)[None]
         nz_r = window_noise(self.cfg.seed + 1, k, ROT_DIM, self.window)[None]
         if self.fast is not None:
-            keep = torch.full((1,), float(self.cfg.use_camera))
+            keep = torch.full((1,), float(self.use_camera))
             joints_n, rot6d = self.fast(imu_n, kp_n, keep, nz_j, nz_r)
             rot = sixd_to_matrix(rot6d)[0][:n]
         else:
             with bf16_networks(self.cfg.path == "bf16"):
-                joints_n = sample_jdm(self.net, self.sampler, imu_n, kp_n, self.cfg.use_camera, nz_j)
+                joints_n = sample_jdm(self.net, self.sampler, imu_n, kp_n, self.use_camera, nz_j)
                 rot = sample_pdm(self.net, self.sampler, imu_n, joints_n, nz_r)[0][:n]
         joints = m.denorm_joints(joints_n)[0][:n]
         self.windows_run += 1

@@ -42,8 +42,8 @@ import numpy as np
 import torch
 from jaxtyping import Float
 
-from diffcap.models.translation_net import PELVIS_IMU, TranslationNet, translation_inputs
-from diffcap.sensors.keypoints import LANDMARK_JOINTS
+from diffcap.indices import LANDMARK_JOINTS, PELVIS_IMU
+from diffcap.models.translation_net import TranslationNet, translation_inputs
 
 LEFT_FOOT = (7, 10)  # SMPL left ankle, left foot
 RIGHT_FOOT = (8, 11)
@@ -124,7 +124,7 @@ def camera_root(
     in camera axes (metres) and ``uv`` the 12 limb keypoints on the Z = 1 plane: minimises
     sum w (u (X_z + t_z) - (X_x + t_x))^2 + (same for v), linear in t (normal equations, one
     3x3 system per frame). NaN where ill-posed or behind the camera."""
-    from diffcap.inference.refine import root_normal_equations
+    from diffcap.sensors.keypoint_geometry import root_normal_equations
 
     X = np.asarray(rel_cam, np.float64)[..., _JOINT, :]
     M, rhs = (a.numpy() for a in root_normal_equations(
@@ -173,7 +173,7 @@ class RootTracker:
     def _jitter(self, kp2d: np.ndarray) -> np.ndarray:
         """(N,) median noise of the confident limb keypoints of the frames ``kp2d`` (pixels), NaN
         while no frame-to-frame difference has been seen; continues the history of earlier calls."""
-        from diffcap.inference.refine import keypoint_jitter, keypoints_z1
+        from diffcap.sensors.keypoint_geometry import keypoint_jitter, keypoints_z1
 
         z1 = keypoints_z1(np.nan_to_num(np.asarray(kp2d, np.float64)[:, _LM]), self.K_inv).double().numpy()
         past = self.kp_hist if self.kp_hist is not None else np.zeros((0,) + z1.shape[1:])
@@ -186,7 +186,7 @@ class RootTracker:
     def _camera_estimates(self, rel: np.ndarray, kp2d: np.ndarray) -> np.ndarray:
         """(N, 3) world root positions from the camera, NaN where the keypoints are not
         confident enough (``conf_threshold``, ``min_points``) or the solve is ill-posed."""
-        from diffcap.inference.refine import keypoints_z1
+        from diffcap.sensors.keypoint_geometry import keypoints_z1
 
         z1 = keypoints_z1(kp2d[:, _LM], self.K_inv).double().numpy()
         conf = np.clip(z1[..., 2], 0.0, 1.0)

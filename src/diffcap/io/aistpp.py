@@ -22,10 +22,10 @@ import torch
 from jaxtyping import Float, Int
 from torch import Tensor
 
+from diffcap.body.motion import MotionSequence
 from diffcap.body.smpl import SmplModel
-from diffcap.data.motion import MotionSequence
-from diffcap.geometry import axis_angle_to_matrix
 from diffcap.errors import InputError
+from diffcap.geometry import axis_angle_to_matrix
 from diffcap.io.smpl_datasets import body_pose_24, get_array, read_pickle, smpl_motion
 
 AISTPP_FPS = 60.0

@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+from diffcap.body.motion import MotionSequence
 from diffcap.body.smpl import SmplModel
-from diffcap.data.motion import MotionSequence
 from diffcap.errors import InputError
 from diffcap.io.smpl_datasets import body_pose_24, get_array, read_npz, smpl_motion
 

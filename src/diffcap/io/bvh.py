@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from diffcap.geometry import axis_rotation
 from diffcap.errors import InputError
+from diffcap.geometry import axis_rotation
 
 _ROT = {"Xrotation": "X", "Yrotation": "Y", "Zrotation": "Z"}
 _POS = {"Xposition": 0, "Yposition": 1, "Zposition": 2}

@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Literal, get_args
 
 import torch
 
+from diffcap.body.motion import MotionSequence
 from diffcap.body.retarget import JOINT_MAPS, detect_joint_map, retarget, strip_namespace
-from diffcap.data.motion import TARGET_FPS, MotionSequence
-from diffcap.io.bvh import read_bvh
 from diffcap.errors import InputError
+from diffcap.indices import FPS
+from diffcap.io.bvh import read_bvh
 
 UNIT_TO_METRES = {"m": 1.0, "cm": 0.01, "mm": 0.001, "inch": 0.0254}
 
@@ -44,6 +46,7 @@ def detect_up_and_unit(names: list[str], glob_pos: torch.Tensor, map_name: str) 
 #: trained with), "rest" by the rig's rest configuration (the same for every clip of a rig; the
 #: next model will be trained with it). Changing it changes every bone frame the model sees.
 TWIST_REFERENCE = "frame0"
+TwistReference = Literal["frame0", "rest"]
 
 
 def load_bvh(
@@ -52,12 +55,12 @@ def load_bvh(
     joint_map: str | None = None,
     unit: str = "auto",
     up: str = "auto",
-    fps: float = TARGET_FPS,
+    fps: float = FPS,
     twist_reference: str | None = None,
 ) -> MotionSequence:
     """Read a BVH file and retarget it onto SMPL-24 (world Y up, metres), resampled to ``fps``."""
     twist = twist_reference or TWIST_REFERENCE
-    if twist not in ("frame0", "rest"):
+    if twist not in get_args(TwistReference):
         raise ValueError(f"twist_reference must be 'frame0' or 'rest', got {twist!r}")
     bvh = read_bvh(path)
     glob_rot, glob_pos = bvh.global_transforms()

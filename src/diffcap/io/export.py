@@ -1,4 +1,9 @@
-"""Export of a capture: BVH (SMPL-24 skeleton, opens in Blender) and AMASS-style ``.npz``.
+"""Output of a capture: the ``diffcap-capture`` ``.npz``, BVH (SMPL-24 skeleton, opens in
+Blender) and AMASS-style ``.npz``; every file written atomically.
+
+Capture npz (format version 1, read back by ``diffcap render`` and user scripts): ``local_rot``
+(N, 24, 3, 3), ``trans`` (N, 3) and ``joints`` (N, 24, 3) in world metres, ``timestamp`` (N,)
+seconds, ``fps``, ``meta`` (JSON).
 
 BVH: centimetres, Y up, the root with six channels and every joint with ``Zrotation Xrotation
 Yrotation``; the rest pose is the subject's T-pose (SMPL convention: facing +Z, left = +X).
@@ -11,16 +16,45 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 import torch
 
-from diffcap.body.skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS
-from diffcap.geometry import matrix_to_axis_angle
 from diffcap.atomic import save_npz_atomic
+from diffcap.errors import InputError
+from diffcap.geometry import matrix_to_axis_angle
+from diffcap.indices import JOINT_NAMES, NUM_JOINTS, PARENTS
 from diffcap.io.bvh import BvhJoint, BvhMotion, write_bvh
 
+CAPTURE_FORMAT = "diffcap-capture"
+CAPTURE_VERSION = 1
 ROT_CHANNELS = ["Zrotation", "Xrotation", "Yrotation"]
+
+
+class CaptureLike(Protocol):
+    """What :func:`save_capture` reads of a capture (:class:`diffcap.inference.offline.Capture`)."""
+
+    local_rot: torch.Tensor  # (N, 24, 3, 3)
+    trans: torch.Tensor  # (N, 3) metres, world
+    joints: torch.Tensor  # (N, 24, 3) metres, world
+    fps: float
+
+
+def save_capture(cap: CaptureLike, path: str | Path, meta: dict, timestamp: np.ndarray | None = None) -> Path:
+    """Write ``cap`` as a capture npz (see the module docstring); ``timestamp`` defaults to
+    frame / fps."""
+    path = Path(path)
+    n = cap.local_rot.shape[0]
+    ts = np.arange(n, dtype=np.float64) / cap.fps if timestamp is None else timestamp
+    arrays = {
+        "format": np.array(CAPTURE_FORMAT), "version": np.array(CAPTURE_VERSION), "fps": np.array(cap.fps),
+        "local_rot": cap.local_rot.numpy().astype(np.float32),
+        "trans": cap.trans.numpy().astype(np.float32),
+        "joints": (cap.joints).numpy().astype(np.float32),
+        "timestamp": ts, "meta": np.array(json.dumps(meta)),
+    }  # fmt: skip
+    return save_npz_atomic(path, arrays)
 
 
 def matrix_to_euler_zxy(R: torch.Tensor) -> torch.Tensor:
@@ -64,6 +98,36 @@ def capture_to_bvh(
 def export_bvh(path: str | Path, local_rot, trans, offsets, fps: float) -> Path:
     write_bvh(capture_to_bvh(local_rot, trans, offsets, fps), path)
     return Path(path)
+
+
+def check_capture_path(path: str | Path) -> Path:
+    """``path`` if :func:`write_capture` can write it (.npz capture format or .bvh), else InputError."""
+    path = Path(path)
+    if path.suffix.lower() not in (".npz", ".bvh"):
+        raise InputError(path, "output must end in .npz (capture format) or .bvh")
+    return path
+
+
+def write_capture(path: str | Path, cap: CaptureLike, meta: dict, offsets: torch.Tensor) -> Path:
+    """``cap`` as a capture npz with ``meta``, or for a ``.bvh`` path as BVH on the rest
+    ``offsets`` (24, 3) metres the capture was built on."""
+    path = check_capture_path(path)
+    if path.suffix.lower() == ".bvh":
+        return export_bvh(path, cap.local_rot, cap.trans, offsets, cap.fps)
+    return save_capture(cap, path, meta)
+
+
+def load_capture(path: str | Path) -> dict[str, np.ndarray]:
+    """Every array of a capture npz; InputError when ``path`` is not one."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if str(z["format"]) != CAPTURE_FORMAT:
+                raise InputError(path, "not a diffcap-capture file")
+            return {k: z[k] for k in z.files}
+    except InputError:
+        raise
+    except (OSError, KeyError, ValueError) as e:
+        raise InputError(path, f"cannot read capture ({e})") from None
 
 
 def export_amass_npz(path: str | Path, local_rot, trans, fps: float, meta: dict | None = None) -> Path:

@@ -18,10 +18,11 @@ from typing import Any
 import numpy as np
 import torch
 
+from diffcap.body.motion import MotionSequence
 from diffcap.body.smpl import SmplModel
-from diffcap.data.motion import TARGET_FPS, MotionSequence
-from diffcap.geometry import matrix_slerp
 from diffcap.errors import InputError
+from diffcap.geometry import matrix_slerp
+from diffcap.indices import FPS
 from diffcap.io.smpl_datasets import body_pose_24, get_array, read_pickle, smpl_motion
 
 PW3D_FPS = 30.0
@@ -40,7 +41,7 @@ def _per_person(data: dict[str, Any], key: str, where: Path) -> Sequence[Any]:
 
 def _resample_cameras(cam_poses: np.ndarray, n: int, src_fps: float) -> np.ndarray:
     """World -> camera transforms at frame times ``i / 60`` s: slerp rotations, lerp positions."""
-    t = np.minimum(np.arange(n) * (src_fps / TARGET_FPS), len(cam_poses) - 1)
+    t = np.minimum(np.arange(n) * (src_fps / FPS), len(cam_poses) - 1)
     i0 = np.floor(t).astype(int)
     i1 = np.minimum(i0 + 1, len(cam_poses) - 1)
     w = torch.as_tensor(t - i0)
@@ -76,7 +77,7 @@ def load_3dpw(path: str | Path, smpl_model: SmplModel | None = None) -> list[Mot
             body_pose_24(get_array(one, "poses", where, (None, None)), where),
             get_array(one, "trans", where, (None, 3)),
             betas=get_array(one, "betas", where, (None,)),
-            fps=TARGET_FPS if hi_rate else PW3D_FPS,
+            fps=FPS if hi_rate else PW3D_FPS,
             name=f"{path.stem}_{p}",
             where=where,
             model=smpl_model,

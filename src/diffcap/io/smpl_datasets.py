@@ -1,8 +1,8 @@
 """SMPL-parameter datasets -> :class:`MotionSequence` (world Y up, metres, pelvis position, 60 fps).
 
 The readers live in :mod:`~diffcap.io.amass`, :mod:`~diffcap.io.aistpp`, :mod:`~diffcap.io.pw3d`
-and :mod:`~diffcap.io.totalcapture`; this module holds what they share and the dispatcher
-:func:`load_motion_files`. All of them turn the SMPL *translation* into the *pelvis* position
+and :mod:`~diffcap.io.totalcapture`; this module holds what they share (the registry of formats is
+:mod:`~diffcap.io.formats`). All of them turn the SMPL *translation* into the *pelvis* position
 ``trans + J_rest[0]`` (rotated with the world when the source is not Y up), using the subject's
 own rest pelvis when an SMPL model file is given, else the neutral template's (recorded in meta).
 """
@@ -10,7 +10,7 @@ own rest pelvis when an SMPL model file is given, else the neutral template's (r
 from __future__ import annotations
 
 import zipfile
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -19,20 +19,12 @@ import numpy as np
 import torch
 from jaxtyping import Float
 
-from diffcap.body.skeleton import NUM_JOINTS, Skeleton
+from diffcap.body.motion import MotionSequence
+from diffcap.body.skeleton import Skeleton
 from diffcap.body.smpl import NEUTRAL_REST_PELVIS, SmplModel, restricted_load
-from diffcap.data.motion import TARGET_FPS, MotionSequence
-from diffcap.geometry import axis_angle_to_matrix
 from diffcap.errors import InputError
-
-#: Formats :func:`load_motion_files` reads, with the file extension it collects in a directory.
-FORMATS: dict[str, str] = {
-    "amass": ".npz",
-    "aistpp": ".pkl",
-    "3dpw": ".pkl",
-    "totalcapture": ".pkl",
-    "bvh": ".bvh",
-}
+from diffcap.geometry import axis_angle_to_matrix
+from diffcap.indices import FPS, NUM_JOINTS
 
 
 def read_pickle(path: Path) -> Mapping[str, Any]:
@@ -100,7 +92,7 @@ def body_pose_24(poses: np.ndarray, where: str | Path, key: str = "poses") -> np
 def to_target_fps(motion: MotionSequence) -> MotionSequence:
     """60 fps: integer multiples are decimated (120 -> every 2nd frame), 59-61 fps is taken as
     60 as the official preprocessing does (AMASS "59"), anything else is resampled (slerp)."""
-    ratio = motion.fps / TARGET_FPS
+    ratio = motion.fps / FPS
     meta = motion.meta | {"source_fps": motion.fps}
     if round(ratio) >= 1 and abs(ratio - round(ratio)) < 1e-3:
         step = round(ratio)
@@ -108,12 +100,12 @@ def to_target_fps(motion: MotionSequence) -> MotionSequence:
             motion,
             local_rot=motion.local_rot[::step],
             trans=motion.trans[::step],
-            fps=TARGET_FPS,
+            fps=FPS,
             meta=meta,
         )
-    if abs(motion.fps - TARGET_FPS) <= 1.0:
-        return replace(motion, fps=TARGET_FPS, meta=meta)
-    return replace(motion, meta=meta).resample(TARGET_FPS)
+    if abs(motion.fps - FPS) <= 1.0:
+        return replace(motion, fps=FPS, meta=meta)
+    return replace(motion, meta=meta).resample(FPS)
 
 
 def smpl_motion(
@@ -175,56 +167,3 @@ def smpl_motion(
         meta=meta,
     )
     return to_target_fps(motion)
-
-
-def _read_one(path: Path, fmt: str, model: SmplModel | None) -> Iterator[MotionSequence]:
-    # Reader modules import this one, so they are imported here, when first needed.
-    if fmt == "amass":
-        from diffcap.io.amass import load_amass
-
-        yield load_amass(path, model)
-    elif fmt == "aistpp":
-        from diffcap.io.aistpp import load_aistpp
-
-        yield load_aistpp(path, model)
-    elif fmt == "3dpw":
-        from diffcap.io.pw3d import load_3dpw
-
-        yield from load_3dpw(path, model)
-    elif fmt == "totalcapture":
-        from diffcap.io.totalcapture import load_totalcapture
-
-        motion, imu = load_totalcapture(path, model)
-        motion.meta["real_imu"] = imu
-        yield motion
-    else:
-        from diffcap.io.bvh_motion import load_bvh
-
-        yield load_bvh(path)
-
-
-def load_motion_files(
-    path: str | Path, format: str, smpl_model: SmplModel | str | Path | None = None
-) -> Iterator[tuple[Path, MotionSequence]]:
-    """Every motion in a file, or in a directory searched recursively, as ``(file, motion)``.
-
-    ``format`` is one of :data:`FORMATS`. ``smpl_model`` (a model or the path of the user's
-    SMPL file) gives each subject its own skeleton; 3DPW files yield one motion per person;
-    TotalCapture motions carry their real IMU streams in ``meta["real_imu"]``.
-    """
-    fmt = format.lower()
-    if fmt not in FORMATS:
-        raise ValueError(f"unknown motion format {format!r}; expected one of {sorted(FORMATS)}")
-    path = Path(path)
-    if not path.exists():
-        raise InputError(path, "no such file or directory")
-    model = SmplModel.load(smpl_model) if isinstance(smpl_model, (str, Path)) else smpl_model
-    ext = FORMATS[fmt]
-    files = [path] if path.is_file() else sorted(path.rglob(f"*{ext}"))
-    if fmt == "amass":  # AMASS keeps each subject's shape alone in shape.npz, next to the motions
-        files = [f for f in files if f.name != "shape.npz"]
-    if not files:
-        raise InputError(path, f"no {ext} files for format {fmt!r}")
-    for f in files:
-        for motion in _read_one(f, fmt, model):
-            yield f, motion

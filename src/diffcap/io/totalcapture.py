@@ -3,7 +3,7 @@
 Assumed layout (Python 2 pickle, latin1, 60 fps, world Y up, gravity -Y):
 - ``ori`` (N, 6, 3, 3) rotation matrices, or (N, 6, 4) quaternions taken as w, x, y, z: the
   *calibrated* bone orientations of the six Xsens sensors in the world (comparable to SMPL
-  global rotations of :data:`~diffcap.body.smpl.IMU_JOINT_IDS`);
+  global rotations of :data:`~diffcap.indices.IMU_JOINTS`);
 - ``acc`` (N, 6, 3): free acceleration (gravity removed), world frame, m/s²;
 - ``gt`` (or ``pose``) (N, 72): SMPL local axis-angles fitted to the Vicon capture;
 - ``tran`` (or ``trans``) (N, 3), optional: the *pelvis* position in metres. DIP's files have
@@ -26,10 +26,10 @@ import torch
 from jaxtyping import Float
 from torch import Tensor
 
+from diffcap.body.motion import MotionSequence
 from diffcap.body.smpl import SmplModel
-from diffcap.data.motion import MotionSequence
-from diffcap.geometry import quat_to_matrix
 from diffcap.errors import InputError
+from diffcap.geometry import quat_to_matrix
 from diffcap.io.smpl_datasets import body_pose_24, get_array, read_pickle, smpl_motion
 
 TOTALCAPTURE_FPS = 60.0

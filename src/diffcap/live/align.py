@@ -16,8 +16,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from jaxtyping import Bool, Float
 
-from diffcap.data.recording import NUM_IMUS, NUM_KPTS
-from diffcap.live.protocol import FPS, ImuSample, KpSample, ProtocolError
+from diffcap.indices import FPS, NUM_IMUS, NUM_KPTS
+from diffcap.live.protocol import ImuSample, KpSample, ProtocolError
 
 
 @dataclass(frozen=True)

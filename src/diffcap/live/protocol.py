@@ -3,7 +3,7 @@
 One UTF-8 JSON object per line, at most :data:`MAX_LINE` bytes; JSON escapes newlines inside
 strings, so the framing is safe for any payload. Every object has a ``"type"``. Fields a
 receiver does not know are ignored (later minor additions stay compatible); a changed meaning
-bumps :data:`VERSION`. Conventions, the same as the Recording (DESIGN interface 1):
+bumps :data:`VERSION`. Conventions, the same as the Recording (``docs/recording-format.md``):
 world frame Y up, metres, seconds; a 3×3 matrix is a list of its three rows; quaternions are
 w, x, y, z; IMU order [left forearm, right forearm, left lower leg, right lower leg, head, pelvis];
 keypoints in MediaPipe Pose order as (x pixels, y pixels, confidence in [0, 1]).
@@ -23,15 +23,12 @@ import numpy as np
 import torch
 from jaxtyping import Bool, Float
 
-from diffcap.data.recording import NUM_IMUS, NUM_KPTS
 from diffcap.geometry import matrix_to_quat, quat_to_matrix
+from diffcap.indices import FPS, NUM_IMUS, NUM_JOINTS, NUM_KPTS
 
 VERSION = 1
-FPS = 60.0
-"""The frame clock of every pose stream (the model's rate)."""
 MAX_LINE = 1 << 20
 """Longest accepted message in bytes, newline excluded."""
-NUM_JOINTS = 24
 ROLES = ("source", "subscriber")
 ROT_TOL = 1e-2
 """Largest |R Rᵀ − I| entry accepted for an orientation or camera rotation."""

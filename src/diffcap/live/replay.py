@@ -14,13 +14,17 @@ import logging
 import time
 from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
 
 from diffcap.data.features import VIRTUAL_CAM_R, has_camera
 from diffcap.data.recording import Recording
+from diffcap.errors import InputError
 from diffcap.inference.offline import Capture
+from diffcap.io.export import save_capture
 from diffcap.live.protocol import (
     FPS,
     MAX_LINE,
@@ -55,6 +59,12 @@ class ReplayResult:
     def missing(self) -> list[int]:
         got = {p.frame for p in self.poses}
         return [k for k in range(self.frames_sent) if k not in got]
+
+    def summary(self) -> str:
+        """Poses back, the server's stride and the latency, in one line."""
+        lat = self.latency_s
+        return (f"{len(self.poses)}/{self.frames_sent} poses back, server stride {self.server.get('stride')}"
+                + (f", latency mean {np.mean(lat):.3f} s, max {np.max(lat):.3f} s" if lat else ""))
 
 
 def parse_address(spec: str) -> tuple[str, int]:
@@ -162,3 +172,45 @@ def to_capture(poses: list[Pose], fps: float = FPS) -> tuple[Capture, np.ndarray
     # The JDM estimate is not part of the pose stream; the capture format does not store it.
     cap = Capture(local_rot=local, joints=joints, trans=trans, jdm_joints=torch.zeros_like(joints), fps=fps)
     return cap, np.array([p.timestamp for p in poses], dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class ReplayConfig:
+    """``diffcap replay``: a Recording streamed to a live server as simulated sensors."""
+
+    recording: str
+    """A Recording .npz."""
+    server: str = "127.0.0.1:8765"
+    """HOST:PORT of diffcap serve."""
+    speed: str = "1"
+    """1 = real time, 2 = twice as fast, max = as fast as served."""
+    method: Literal["diffcap", "diffcap-no-camera"] = "diffcap"
+    """diffcap-no-camera: the server ignores the keypoints (IMU only)."""
+    out: str | None = None
+    """Save the poses (.npz, diffcap-capture format)."""
+
+
+def replay_file(cfg: ReplayConfig) -> ReplayResult:
+    """Replay ``cfg.recording`` to ``cfg.server`` (summarised); the poses saved to ``cfg.out`` if given."""
+    try:
+        host, port = parse_address(cfg.server)
+        speed = None if cfg.speed == "max" else float(cfg.speed)
+        if speed is not None and not speed > 0:
+            raise ValueError(f"--speed must be positive or 'max', got {cfg.speed}")
+    except ValueError as e:
+        raise InputError("--server/--speed", str(e)) from None
+    rec = Recording.load(cfg.recording)
+    try:
+        res = asyncio.run(replay(rec, host, port, speed=speed, use_camera=cfg.method == "diffcap",
+                                 name=Path(cfg.recording).stem))
+    except (OSError, ValueError, ReplayError, asyncio.TimeoutError) as e:
+        raise InputError(cfg.server, f"replay failed: {e or type(e).__name__}") from None
+    print(res.summary())
+    if cfg.out and res.poses:
+        cap, ts = to_capture(res.poses)
+        meta = {"model": res.server.get("model", ""), "method": cfg.method, "mode": "live-replay",
+                "stride": res.server.get("stride"), "server": cfg.server, "speed": cfg.speed,
+                "source": cfg.recording, "missing_frames": res.missing}
+        save_capture(cap, cfg.out, meta, timestamp=ts)
+        print(f"wrote {cfg.out}")
+    return res

@@ -16,7 +16,6 @@ authentication and no encryption. Optionally it also speaks the same messages ov
 from __future__ import annotations
 
 import asyncio
-import importlib.util
 import ipaddress
 import logging
 from collections.abc import AsyncIterator, Awaitable, Callable
@@ -27,9 +26,9 @@ from importlib import resources
 from itertools import count
 
 import numpy as np
-import torch
 
-from diffcap.inference.streaming import PATHS, StreamConfig, StreamingEngine
+from diffcap.inference.pipeline import CaptureConfig, Pipeline, latency_frames
+from diffcap.inference.streaming import StreamingEngine
 from diffcap.live.align import AlignConfig, Frame, FrameAligner
 from diffcap.live.protocol import (
     FPS,
@@ -64,13 +63,10 @@ class ServerConfig:
     """Allow binding a non-loopback address (the protocol is unauthenticated, unencrypted)."""
     ws_port: int | None = None
     """Also serve WebSocket on this port (needs the ``websockets`` package); None: off."""
-    stride: int = 10
-    """Frames between two model runs: latency 2·stride − 1 frames (19 = 0.32 s at stride 10)."""
-    path: str = "eager"
-    """Model path of the streaming engine: "eager" (PyTorch fp32), "fast" (ONNX Runtime) or
-    "int8" (PyTorch, int8 Linear layers); see ``docs/realtime.md``."""
-    seed: int = 0
-    """Seed of the per-window DDIM noise (the same as offline capture's)."""
+    capture: CaptureConfig = field(default_factory=lambda: CaptureConfig(mode="stream"))
+    """How every source is captured (mode "stream"; stride 10 by default: latency 2·stride − 1
+    = 19 frames, 0.32 s). A source whose hello says ``use_camera: false`` is captured as
+    ``diffcap-no-camera``."""
     subscriber_queue: int = 512
     """Messages buffered per subscriber; beyond that it is too slow and dropped."""
     source_queue: int = 120
@@ -217,19 +213,25 @@ class _Session:
 class LiveServer:
     """``await start()``, then ``port``; ``await stop()`` ends every connection."""
 
-    def __init__(self, model: TwoStageModel, config: ServerConfig | None = None, model_name: str = ""):
-        if not isinstance(model, TwoStageModel):
-            raise ValueError(f"live capture needs a DiffCap two-stage model, got {type(model).__name__}")
-        self.model = model.eval()
+    def __init__(self, model: TwoStageModel | Pipeline, config: ServerConfig | None = None,
+                 model_name: str = ""):
+        """``model``: a DiffCap model, or a :class:`Pipeline` (its config then replaces
+        ``config.capture``). Settings are checked now, not at a source's hello."""
         self.cfg = config or ServerConfig()
-        self.model_name = model_name
         check_host(self.cfg.host, self.cfg.allow_remote)
-        if not 1 <= self.cfg.stride <= model.config.window // 2:  # found now, not at a source's hello
-            raise ValueError(f"stride must be in [1, {model.config.window // 2}], got {self.cfg.stride}")
-        if self.cfg.path not in PATHS:
-            raise ValueError(f"path must be one of {PATHS}, got {self.cfg.path!r}")
-        if self.cfg.path == "fast" and importlib.util.find_spec("onnxruntime") is None:
-            raise ValueError("path 'fast' needs onnxruntime (pip install 'diffcap[fast]')")
+        if isinstance(model, Pipeline):
+            self.pipeline = model
+        else:
+            if not isinstance(model, TwoStageModel):
+                raise ValueError(f"live capture needs a DiffCap two-stage model, got {type(model).__name__}")
+            self.pipeline = Pipeline(model, self.cfg.capture, name=model_name)
+        if self.pipeline.config.mode != "stream":
+            raise ValueError(f"live capture runs mode 'stream', not {self.pipeline.config.mode!r}")
+        if not isinstance(self.pipeline.model, TwoStageModel):
+            raise ValueError("live capture needs a DiffCap two-stage model, not a baseline")
+        self.model = self.pipeline.model.eval()
+        self.stride = self.pipeline.config.stride
+        self.model_name = model_name or self.pipeline.name
         self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="diffcap-model")
         self.clients: dict[int, _Client] = {}
         self.sessions: dict[int, _Session] = {}
@@ -244,8 +246,8 @@ class LiveServer:
     async def start(self) -> None:
         self._tcp = await asyncio.start_server(self._on_tcp, self.cfg.host, self.cfg.port)
         self.port = self._tcp.sockets[0].getsockname()[1]
-        log.info("serving on %s:%d (stride %d, %s path)", self.cfg.host, self.port, self.cfg.stride,
-                 self.cfg.path)
+        log.info("serving on %s:%d (stride %d, %s path)", self.cfg.host, self.port, self.stride,
+                 self.pipeline.config.path)
         if self.cfg.ws_port is not None:
             try:
                 import websockets
@@ -387,20 +389,17 @@ class LiveServer:
     async def _on_hello(self, c: _Client, h: Hello) -> None:
         if c.hello is not None:
             raise ProtocolError("type", "hello was already received on this connection")
-        info = dict(model=self.model_name, fps=FPS, stride=self.cfg.stride, window=self.model.config.window,
-                    latency_frames=2 * self.cfg.stride - 1)
+        info = dict(model=self.model_name, fps=FPS, stride=self.stride, window=self.model.config.window,
+                    latency_frames=latency_frames(self.stride))
         if h.role == "subscriber":
             c.hello, c.subscribed = h, True
             c.put(hello_msg("server", client=c.id, sources=sorted(self.sessions), **info))
             return
-        cfg = StreamConfig(stride=self.cfg.stride, use_camera=h.use_camera, seed=self.cfg.seed,
-                           path=self.cfg.path)
-        offsets = None if h.rest_offsets is None else torch.from_numpy(h.rest_offsets).float()
         K = h.K if h.K is not None else np.eye(3)
         loop = asyncio.get_running_loop()
         # Built in the worker thread: the fast path exports an ONNX graph, seconds of work.
-        engine = await loop.run_in_executor(self.executor, lambda: StreamingEngine(
-            self.model, K, cfg, offsets=offsets, fps=FPS, cam_R=h.cam_R, cam_t=h.cam_t))
+        engine = await loop.run_in_executor(self.executor, lambda: self.pipeline.stream(
+            K, h.cam_R, h.cam_t, fps=FPS, rest_offsets=h.rest_offsets, use_camera=h.use_camera))
         c.hello, c.subscribed = h, h.subscribe
         self.sessions[c.id] = _Session(self, c, h, engine)
         c.put(hello_msg("server", client=c.id, source=c.id, **info))

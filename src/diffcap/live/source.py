@@ -1,6 +1,6 @@
 """``diffcap source`` / ``diffcap record-imu``: real sensors into ``diffcap serve``.
 
-The IMU side listens for raw lines (:mod:`diffcap.live.imu_csv`) on a UDP port, as vendor
+The IMU side listens for raw lines (:mod:`diffcap.intake.imu_csv`) on a UDP port, as vendor
 bridges send them; each reading is calibrated (``diffcap calibrate``) into a bone orientation
 and a free acceleration in the project world and forwarded as a one-sensor ``imu`` message
 (protocol v1). The camera side runs MediaPipe Pose on a webcam or video in a thread and
@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import sys
 import threading
 import time
 from collections import Counter
@@ -25,10 +26,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from diffcap.errors import InputError
 from diffcap.geometry import quat_to_matrix
-from diffcap.live.imu_csv import ImuLineError, RawReading, format_line, parse_line
-from diffcap.live.protocol import FPS, MAX_LINE, encode, hello_msg, kp_msg
-from diffcap.sensors.calibration import ImuCalibration, free_acceleration_world
+from diffcap.indices import FPS
+from diffcap.intake.calibration import ImuCalibration, free_acceleration_world
+from diffcap.intake.detect import parse_intrinsics
+from diffcap.intake.imu_csv import ImuLineError, QuatOrder, RawReading, format_line, parse_line
+from diffcap.intake.rig import load_calibration
+from diffcap.live.protocol import MAX_LINE, encode, hello_msg, kp_msg
+from diffcap.live.replay import parse_address
 
 log = logging.getLogger("diffcap.source")
 MAX_DATAGRAM = 65507
@@ -128,7 +134,7 @@ def _camera_thread(
 ) -> None:
     """Detect keypoints on every frame of an opened cv2 capture; ``pace``: a video file is
     played at its own rate (a camera delivers frames in real time by itself)."""
-    from diffcap.live.detect import PoseDetector, frames
+    from diffcap.intake.detect import PoseDetector, frames
 
     def put(item) -> None:
         if not loop.is_closed():
@@ -176,7 +182,7 @@ async def run_source(
     """Bridge UDP IMU readings (and a camera or video) to the server until ``seconds`` pass,
     the video ends, or the task is cancelled (Ctrl-C). ``stats`` (optional) is filled in
     place, so a caller still has the counts after an interruption."""
-    from diffcap.live.detect import default_intrinsics, open_video
+    from diffcap.intake.detect import default_intrinsics, open_video
 
     use_camera = video is not None
     if use_camera and calib.R_CW is None:
@@ -284,4 +290,81 @@ async def run_source(
             except (asyncio.TimeoutError, ConnectionError, OSError):
                 pass
             writer.close()
+    return stats
+
+
+@dataclass(frozen=True)
+class RecordImuConfig:
+    """``diffcap record-imu``: raw IMU lines arriving over UDP, saved to a CSV (calibration takes)."""
+
+    udp: int
+    """UDP port the IMU bridge sends to."""
+    seconds: float
+    """How long to record."""
+    out: str
+    """Raw CSV to write (w-first quaternions)."""
+    host: str = "127.0.0.1"
+    """Address to listen on."""
+    quat_order: QuatOrder = "wxyz"
+    """Of the incoming lines."""
+    sender_clock: bool = False
+    """Keep the sender's timestamps, not the arrival times."""
+
+
+def record_imu_take(cfg: RecordImuConfig) -> BridgeStats:
+    """:func:`record_imu` with the settings of ``cfg``, announced on stderr and summarised."""
+    print(f"recording raw IMU lines from udp {cfg.host}:{cfg.udp} for {cfg.seconds:g} s ...", file=sys.stderr)
+    stats = asyncio.run(record_imu(cfg.udp, cfg.out, cfg.seconds, host=cfg.host, quat_order=cfg.quat_order,
+                                   arrival_clock=not cfg.sender_clock))
+    print(f"wrote {cfg.out}: {stats.summary()}")
+    return stats
+
+
+@dataclass(frozen=True)
+class SourceConfig:
+    """``diffcap source``: calibrated UDP IMUs (and a webcam or video) into ``diffcap serve``."""
+
+    imu_udp: int
+    """UDP port the IMU bridge sends raw lines to."""
+    calibration: str
+    """Calibration JSON of diffcap calibrate."""
+    server: str = "127.0.0.1:8765"
+    """HOST:PORT of diffcap serve."""
+    imu_host: str = "127.0.0.1"
+    """Address to listen on for IMU lines."""
+    quat_order: QuatOrder = "wxyz"
+    """Of the incoming UDP lines."""
+    camera: int | None = None
+    """Webcam index for keypoints (omit: IMU only)."""
+    video: str | None = None
+    """Or a video file played as the camera."""
+    intrinsics: str | None = None
+    """fx,fy,cx,cy pixels (default: a webcam-like guess)."""
+    seconds: float | None = None
+    """Stop after this long (default: Ctrl-C)."""
+
+    def __post_init__(self) -> None:
+        if self.camera is not None and self.video is not None:
+            raise ValueError("give --camera or --video, not both")
+
+
+def bridge(cfg: SourceConfig) -> BridgeStats:
+    """Run the live source of ``cfg`` until it ends (Ctrl-C, ``seconds``, end of the video); the
+    counts are printed."""
+    calib, _ = load_calibration(cfg.calibration)
+    try:
+        server = parse_address(cfg.server)
+    except ValueError as e:
+        raise InputError("--server", str(e)) from None
+    video = cfg.video if cfg.video is not None else cfg.camera
+    K = parse_intrinsics(cfg.intrinsics) if cfg.intrinsics else None
+    stats = BridgeStats()
+    try:
+        asyncio.run(run_source(server, cfg.imu_udp, calib, quat_order=cfg.quat_order, video=video, K=K,
+                               seconds=cfg.seconds, imu_host=cfg.imu_host, stats=stats))
+    except KeyboardInterrupt:
+        pass
+    except (ConnectionError, OSError, ValueError) as e:
+        raise InputError(cfg.server, f"source stopped: {e}") from None
+    print(stats.summary())
     return stats

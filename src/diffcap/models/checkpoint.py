@@ -1,4 +1,4 @@
-"""Checkpoint directories (DESIGN "Stable interface 4"): ``config.json`` + ``model.safetensors``.
+"""Checkpoint directories (a stable, versioned interface): ``config.json`` + ``model.safetensors``.
 
 ``config.json`` is ``{"format": "diffcap-checkpoint", "version": 1, "package_version": ...,
 "model": ModelConfig.to_dict()}`` (normalisation statistics included, as lists);
@@ -91,8 +91,27 @@ def write_checkpoint(
 
 
 def save_checkpoint(model: TwoStageModel, path: str | Path, overwrite: bool = False) -> Path:
-    """Write a DiffCap ``model`` to the directory ``path`` (see :func:`write_checkpoint`)."""
-    return write_checkpoint(model, path, {"model": model.config.to_dict()}, overwrite)
+    """Write a DiffCap ``model`` to the directory ``path`` (see :func:`write_checkpoint`), with
+    its ``capture_defaults`` (the capture settings it was made with, e.g. ``"refine"``)."""
+    extra: dict[str, Any] = {"model": model.config.to_dict()}
+    if getattr(model, "capture_defaults", None):
+        extra["capture"] = dict(model.capture_defaults)
+    return write_checkpoint(model, path, extra, overwrite)
+
+
+def read_capture_defaults(path: str | Path) -> dict[str, Any]:
+    """The capture settings a checkpoint was made with (``{"refine": {...}}`` or ``{}``): the
+    header's ``"capture"`` block, or the ``"refine"`` block older checkpoints kept in ``"model"``.
+    Values are checked where they are used (:class:`diffcap.inference.pipeline.Pipeline`)."""
+    header = _read_header(Path(path))
+    block = header.get("capture")
+    if block is None:
+        legacy = (header.get("model") or {}).get("refine")
+        block = {} if legacy is None else {"refine": legacy}
+    if not isinstance(block, dict):
+        raise InputError(Path(path) / CONFIG_FILE,
+                         f"capture block must be a JSON object, got {type(block).__name__}")
+    return block
 
 
 def _read_header(path: Path) -> dict[str, Any]:
@@ -157,4 +176,5 @@ def load_checkpoint(path: str | Path, device: torch.device | str = "cpu") -> Two
     if problems:
         raise InputError(weights_path, "weights do not match config.json; " + "; ".join(problems))
     model.load_state_dict(tensors)
+    model.capture_defaults = read_capture_defaults(path)
     return model.to(device).eval()

@@ -7,7 +7,7 @@ checkpoint's ``config.json`` (see :mod:`diffcap.models.checkpoint`) and read bac
 - joints: 23 SMPL joints (pelvis removed) x 3, metres, in the root (pelvis) frame;
 - rotations: 24 SMPL joints x 6D global rotation in the root frame (root = identity);
 - IMU: 72 values, the six sensors' 3x3 orientations (54) then their accelerations (18),
-  already expressed relative to the pelvis sensor (see REFERENCE "Inputs");
+  already expressed relative to the pelvis sensor (as the DiffCap paper feeds its networks);
 - keypoints: 33 MediaPipe landmarks x (u, v, confidence) after the Z = 1 / bbox / root steps.
 """
 
@@ -25,7 +25,7 @@ from jaxtyping import Float
 from torch import Tensor
 
 from diffcap.diffusion.ddim import SamplerConfig
-from diffcap.inference.refine import RefineConfig
+from diffcap.indices import NUM_KPTS
 
 __all__ = [
     "CONFIG_VERSION",
@@ -49,7 +49,6 @@ JOINT_DIM = NUM_POS_JOINTS * 3
 NUM_ROT_JOINTS = 24
 ROT_DIM = NUM_ROT_JOINTS * 6
 IMU_DIM = 72
-NUM_KPTS = 33
 KPT_CHANNELS = 3
 
 
@@ -187,9 +186,6 @@ class ModelConfig:
     serves IMU-only inference)."""
     stats: NormStats = field(default_factory=NormStats.identity)
     """Normalisation statistics of inputs and targets."""
-    refine: RefineConfig | None = None
-    """Keypoint refinement applied after sampling when the camera is used
-    (:mod:`diffcap.inference.refine`); None (older checkpoints): the diffusion output as is."""
 
     def __post_init__(self) -> None:
         if self.jdm.window != self.window or self.pdm.window != self.window:
@@ -229,7 +225,7 @@ class ModelConfig:
             "window": self.window,
             "cond_drop_prob": self.cond_drop_prob,
             "stats": self.stats.to_dict(),
-        } | ({} if self.refine is None else {"refine": self.refine.to_dict()})
+        }
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
@@ -241,6 +237,8 @@ class ModelConfig:
                 f"model config version {data.get('version')!r}, expected {CONFIG_VERSION}"
             )
         expected = {"version", "jdm", "pdm", "sampler", "window", "cond_drop_prob", "stats"}
+        # "refine": capture settings that earlier checkpoints kept here; the checkpoint now
+        # keeps them beside the model config (``capture_defaults``).
         if set(data) - {"refine"} != expected:
             raise ValueError(
                 f"model config: missing {sorted(expected - set(data))}, "
@@ -254,7 +252,6 @@ class ModelConfig:
                 window=int(data["window"]),
                 cond_drop_prob=float(data["cond_drop_prob"]),
                 stats=NormStats.from_dict(data["stats"]),
-                refine=None if data.get("refine") is None else RefineConfig(**data["refine"]),
             )
         except TypeError as err:
             raise ValueError(f"model config: {err}") from err

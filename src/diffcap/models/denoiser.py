@@ -26,11 +26,11 @@ import torch
 from jaxtyping import Bool, Float, Int
 from torch import Tensor, nn
 
+from diffcap.indices import NUM_KPTS
 from diffcap.models.config import (
     IMU_DIM,
     JOINT_DIM,
     KPT_CHANNELS,
-    NUM_KPTS,
     ROT_DIM,
     DenoiserConfig,
 )

@@ -35,6 +35,7 @@ from jaxtyping import Bool, Float
 from torch import Tensor, nn
 
 from diffcap.errors import InputError
+from diffcap.indices import PELVIS_IMU
 from diffcap.models.baselines.checkpoint import load_weights
 from diffcap.models.checkpoint import CONFIG_FILE, WEIGHTS_FILE, _read_header, write_checkpoint
 
@@ -47,7 +48,6 @@ __all__ = [
     "translation_inputs",
 ]
 
-PELVIS_IMU = 5
 TRANSLATION_IN_DIM = 45 + 18 + 3 + 69
 METHOD = "translation"
 

@@ -18,11 +18,11 @@ from jaxtyping import Bool, Float
 from torch import Tensor, nn
 
 from diffcap.diffusion.ddim import DdimSampler, DenoiseFn, classifier_free_guidance
+from diffcap.indices import NUM_KPTS
 from diffcap.models.config import (
     IMU_DIM,
     JOINT_DIM,
     KPT_CHANNELS,
-    NUM_KPTS,
     NUM_POS_JOINTS,
     NUM_ROT_JOINTS,
     ROT_DIM,
@@ -89,6 +89,9 @@ class TwoStageModel(Normalizer):
 
     def __init__(self, config: ModelConfig):
         super().__init__(config.stats)
+        #: Capture settings the checkpoint was made with (``{"refine": {...}}``), read by
+        #: :class:`diffcap.inference.pipeline.Pipeline`; the capture config decides whether they apply.
+        self.capture_defaults: dict = {}
         self.config = config
         self.jdm = JointDiffusionModel(config.jdm)
         self.pdm = PoseDiffusionModel(config.pdm)

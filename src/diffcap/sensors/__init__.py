@@ -1,4 +1,7 @@
-"""Virtual sensors: IMUs, the camera, MediaPipe-33 landmarks, capture conditions, normalisation."""
+"""Virtual sensors: IMUs, the camera, MediaPipe-33 landmarks, capture conditions, normalisation.
+
+Sensor and landmark orders live in :mod:`diffcap.indices`.
+"""
 
 from diffcap.sensors.camera import Camera, intrinsics, look_at_rotation, place_camera_looking_at
 from diffcap.sensors.conditions import (
@@ -12,9 +15,6 @@ from diffcap.sensors.conditions import (
     synthesize_keypoints,
 )
 from diffcap.sensors.imu import (
-    IMU_JOINTS,
-    IMU_NAMES,
-    NUM_IMUS,
     ImuNoiseModel,
     ImuSites,
     finite_difference_acceleration,
@@ -24,9 +24,6 @@ from diffcap.sensors.keypoints import (
     LEFT_HIP,
     LIMB_LANDMARKS,
     LIMBS,
-    MEDIAPIPE_INDEX,
-    MEDIAPIPE_NAMES,
-    NUM_LANDMARKS,
     landmarks_from_body,
 )
 from diffcap.sensors.normalize import ACC_SCALE, normalize_imu, normalize_keypoints
@@ -35,15 +32,9 @@ __all__ = [
     "ACC_SCALE",
     "CONDITIONS",
     "CONDITION_NAMES",
-    "IMU_JOINTS",
-    "IMU_NAMES",
     "LEFT_HIP",
     "LIMBS",
     "LIMB_LANDMARKS",
-    "MEDIAPIPE_INDEX",
-    "MEDIAPIPE_NAMES",
-    "NUM_IMUS",
-    "NUM_LANDMARKS",
     "Camera",
     "ImuNoiseModel",
     "ImuSites",

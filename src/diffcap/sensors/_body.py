@@ -11,7 +11,8 @@ import torch
 from jaxtyping import Float
 from torch import Tensor
 
-from diffcap.body.skeleton import NUM_JOINTS, PARENTS, SMPL_NEUTRAL_OFFSETS
+from diffcap.body.skeleton import SMPL_NEUTRAL_OFFSETS
+from diffcap.indices import NUM_JOINTS, PARENTS
 
 #: Sum of the SMPL neutral bone lengths over joints 1-21 (hand ends excluded), metres.
 _NEUTRAL_BONE_SUM = float(torch.tensor(SMPL_NEUTRAL_OFFSETS)[1:22].norm(dim=-1).sum())

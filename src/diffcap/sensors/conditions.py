@@ -16,6 +16,7 @@ import torch
 from jaxtyping import Bool, Float
 from torch import Tensor
 
+from diffcap.indices import FPS, NUM_KPTS
 from diffcap.sensors._signals import fill_nearest, smooth_in_time, smooth_normal, uniform
 from diffcap.sensors.camera import Camera
 from diffcap.sensors.keypoints import (
@@ -23,12 +24,10 @@ from diffcap.sensors.keypoints import (
     FOOT_LANDMARKS,
     HAND_LANDMARKS,
     LIMB_LANDMARKS,
-    NUM_LANDMARKS,
 )
 
 #: Depth (metres) below which a landmark is treated as behind the camera.
 MIN_DEPTH_M = 0.05
-FPS = 60.0
 
 
 @dataclass(frozen=True)
@@ -164,7 +163,7 @@ def _occlusion_mask(
     frames = uv.shape[0]
     centre, half = (lo + hi) / 2, ((hi - lo) / 2).clamp_min(1.0)
     scale = 2 * half.amax(-1)
-    hidden = torch.zeros(frames, NUM_LANDMARKS, dtype=torch.bool)
+    hidden = torch.zeros(frames, NUM_KPTS, dtype=torch.bool)
     # The first occluder arrives within the first 30 % of the clip, so short clips get one too.
     t = float(uniform(g, 0.0, min(cfg.gap_s[1], 0.3 * frames / fps))) * fps
     while t < frames:
@@ -203,7 +202,7 @@ def _out_of_view_mask(
     duration = frames / fps
     count = max(1, round(duration / cfg.period_s))
     segment = duration / count
-    seen = torch.ones(frames, NUM_LANDMARKS, dtype=torch.bool)
+    seen = torch.ones(frames, NUM_KPTS, dtype=torch.bool)
     width = hi[:, 0] - lo[:, 0]
     margin = 0.05 * (hi - lo).amax(-1)
     for i in range(count):
@@ -229,10 +228,10 @@ def _base_confidence(
     frames: int, cond: KeypointCondition, fps: float, g: torch.Generator
 ) -> Float[Tensor, "time 33"]:
     """Slowly wandering confidences, uniform over each landmark group's range."""
-    z = smooth_normal(frames, (NUM_LANDMARKS,), cond.conf_corr_s * fps, g)
+    z = smooth_normal(frames, (NUM_KPTS,), cond.conf_corr_s * fps, g)
     u = 0.5 * (1 + torch.erf(z / 2**0.5))  # normal CDF: marginally U(0, 1), still smooth
-    lo = torch.full((NUM_LANDMARKS,), cond.conf_limbs[0])
-    hi = torch.full((NUM_LANDMARKS,), cond.conf_limbs[1])
+    lo = torch.full((NUM_KPTS,), cond.conf_limbs[0])
+    hi = torch.full((NUM_KPTS,), cond.conf_limbs[1])
     other = list(FACE_LANDMARKS + HAND_LANDMARKS + FOOT_LANDMARKS)
     lo[other], hi[other] = cond.conf_extremities
     return lo + (hi - lo) * u
@@ -255,7 +254,7 @@ def synthesize_keypoints(
     uv_true = camera.z1_to_pixels(xy)
 
     conf = _base_confidence(frames, cond, fps, generator)
-    shape = (frames, NUM_LANDMARKS, 2)
+    shape = (frames, NUM_KPTS, 2)
     detector = torch.randn(*shape, generator=generator) * (cond.detector_noise * (1 - conf))[..., None]
     extra = torch.randn(*shape, generator=generator) * cond.noise_sigma
     uv = camera.z1_to_pixels(xy + detector + extra)
@@ -267,9 +266,9 @@ def synthesize_keypoints(
         occ = cond.occlusion
         hidden = _occlusion_mask(uv_true, lo, hi, occ, fps, generator) & in_view
         scale = (hi - lo).amax(-1)[:, None, None]
-        wander = smooth_normal(frames, (NUM_LANDMARKS, 2), occ.drift_s * fps, generator)
+        wander = smooth_normal(frames, (NUM_KPTS, 2), occ.drift_s * fps, generator)
         uv = torch.where(hidden[..., None], uv + wander * occ.hallucination * scale, uv)
-        low = uniform(generator, *occ.hidden_conf, frames, NUM_LANDMARKS)
+        low = uniform(generator, *occ.hidden_conf, frames, NUM_KPTS)
         conf = torch.where(hidden, low, conf)
     if cond.out_of_view is not None:
         in_view &= _out_of_view_mask(uv_true, lo, hi, cond.out_of_view, fps, generator)

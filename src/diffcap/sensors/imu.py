@@ -1,11 +1,11 @@
 """Virtual IMUs: bone orientations and free accelerations of six body-worn sensors, plus noise.
 
-Order (the lab's, kept by every DiffCap checkpoint): left forearm, right forearm, left lower
-leg, right lower leg, head, pelvis. All outputs are in the world frame (Y up, metres, gravity
--Y). The orientation is the *bone* orientation of the segment the sensor sits on (a calibrated
-IMU reports exactly that); the acceleration is the free acceleration of the sensor *site*
-(gravity removed), so a sensor on a rotating segment sees the site's tangential and
-centripetal terms, as a real one does.
+Order (the lab's, kept by every DiffCap checkpoint; :data:`~diffcap.indices.IMU_NAMES`): left
+forearm, right forearm, left lower leg, right lower leg, head, pelvis. All outputs are in the
+world frame (Y up, metres, gravity -Y). The orientation is the *bone* orientation of the
+segment the sensor sits on (a calibrated IMU reports exactly that); the acceleration is the free
+acceleration of the sensor *site* (gravity removed), so a sensor on a rotating segment sees the
+site's tangential and centripetal terms, as a real one does.
 """
 
 from __future__ import annotations
@@ -18,14 +18,9 @@ from torch import Tensor
 
 from diffcap.body.skeleton import Skeleton
 from diffcap.geometry import axis_angle_to_matrix, axis_rotation
+from diffcap.indices import IMU_JOINTS, NUM_IMUS
 from diffcap.sensors._body import body_scale, bone_points, offsets_from_pose
 
-IMU_NAMES: tuple[str, ...] = (
-    "left_forearm", "right_forearm", "left_lower_leg", "right_lower_leg", "head", "pelvis",
-)  # fmt: skip
-#: SMPL-24 joint whose frame each sensor is fixed to (elbows, knees, head, pelvis).
-IMU_JOINTS: tuple[int, ...] = (18, 19, 4, 5, 15, 0)
-NUM_IMUS = 6
 #: Standard gravity, m/s^2; used where an orientation error leaks gravity into free acceleration.
 GRAVITY = 9.81
 

@@ -12,23 +12,11 @@ import torch
 from jaxtyping import Float
 from torch import Tensor
 
+from diffcap.indices import LANDMARK_JOINTS, MEDIAPIPE_INDEX, NUM_KPTS
 from diffcap.sensors._body import body_scale, bone_points, offsets_from_pose
 
-MEDIAPIPE_NAMES: tuple[str, ...] = (
-    "nose", "left_eye_inner", "left_eye", "left_eye_outer", "right_eye_inner", "right_eye",
-    "right_eye_outer", "left_ear", "right_ear", "mouth_left", "mouth_right", "left_shoulder",
-    "right_shoulder", "left_elbow", "right_elbow", "left_wrist", "right_wrist", "left_pinky",
-    "right_pinky", "left_index", "right_index", "left_thumb", "right_thumb", "left_hip",
-    "right_hip", "left_knee", "right_knee", "left_ankle", "right_ankle", "left_heel",
-    "right_heel", "left_foot_index", "right_foot_index",
-)  # fmt: skip
-NUM_LANDMARKS = 33
-MEDIAPIPE_INDEX = {n: i for i, n in enumerate(MEDIAPIPE_NAMES)}
-LEFT_HIP = 23
-#: MediaPipe landmark -> the SMPL-24 joint that replaces it.
-LANDMARK_JOINTS: dict[int, int] = {
-    11: 16, 12: 17, 13: 18, 14: 19, 15: 20, 16: 21, 23: 1, 24: 2, 25: 4, 26: 5, 27: 7, 28: 8,
-}  # fmt: skip
+#: The keypoints' reference point (normalisation makes the others relative to it).
+LEFT_HIP = MEDIAPIPE_INDEX["left_hip"]
 #: Limb landmarks (shoulder/elbow/wrist, hip/knee/ankle of both sides), in MediaPipe order.
 LIMB_LANDMARKS: tuple[int, ...] = tuple(sorted(LANDMARK_JOINTS))
 #: The limbs as landmark triples: left arm, right arm, left leg, right leg.
@@ -91,7 +79,7 @@ def landmarks_from_body(
     else:
         ids, bones, offs = _fixed_table()
         scale = body_scale(offsets_from_pose(global_rot, joints))
-        out = joints.new_zeros(joints.shape[0], NUM_LANDMARKS, 3)
+        out = joints.new_zeros(joints.shape[0], NUM_KPTS, 3)
         out[:, ids] = bone_points(global_rot, joints, bones, offs.to(joints) * scale)
     lm = list(LANDMARK_JOINTS)
     out[:, lm] = joints[:, [LANDMARK_JOINTS[i] for i in lm]].to(out)

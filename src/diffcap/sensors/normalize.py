@@ -1,4 +1,5 @@
-"""The model's input normalisation of 2D keypoints and IMU readings (REFERENCE, "Inputs").
+"""The model's input normalisation of 2D keypoints and IMU readings (DiffCap, Pan, Yi et al.,
+Sec. 3.2.1, "Joint Diffusion Model"; the IMU part as in RobustCap).
 
 Keypoints: pixels -> camera Z=1 plane (K^-1) -> divided by the frame's bbox scale -> every
 point but LEFT_HIP made relative to LEFT_HIP. As in the official code the division comes

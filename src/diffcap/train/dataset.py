@@ -1,4 +1,4 @@
-"""Training windows drawn from preprocessed shards (see :mod:`diffcap.data.preprocess`)."""
+"""Training windows drawn from preprocessed shards (see :mod:`diffcap.train.preprocess`)."""
 
 from __future__ import annotations
 
@@ -29,7 +29,7 @@ class ShardDataset:
     ``exclude`` is a regular expression on shard names: matching sequences are held out (for
     example ``"_youthful_"`` holds out one Bandai-Namco style). ``conditions`` keeps only the
     synthesised variants whose capture condition (``meta["conditions"]``, written by
-    :func:`diffcap.data.preprocess.process_file`) is one of these names, e.g.
+    :func:`diffcap.train.preprocess.process_file`) is one of these names, e.g.
     ``("clean", "occluded", "out-of-view")`` to train without the ``noisy`` variants.
     """
 

@@ -1,32 +1,30 @@
-"""Training: the JDM first, then the PDM on the JDM's own estimates (paper, Sec. 4.1).
+"""DiffCap's training: the JDM first, then the PDM on the JDM's own estimates (paper, Sec. 4.1).
 
-Loss = MSE between predicted and true clean data (x0-prediction), uniform timesteps, the
-keypoint condition dropped with probability ``cond_drop_prob``. AdamW, lr 1e-4, batch 64 by
-default. Single process, or several under ``torchrun`` (DistributedDataParallel; gloo on CPU,
-nccl on GPU), each rank drawing its own batches. Rank 0 writes checkpoints, ``loss.jsonl`` and
-``train_state.pt`` (optimiser and step, loaded with ``weights_only=True``) for resume; the
-model itself is the checkpoint folder ``OUT/checkpoint`` (config.json + model.safetensors).
+Loss = MSE between predicted and true clean data (x0-prediction, :mod:`diffcap.train.losses`),
+uniform timesteps, the keypoint condition dropped with probability ``cond_drop_prob``. AdamW,
+lr 1e-4, batch 64 by default. The loop, logging, checkpoints, resume and ``torchrun`` are the
+:class:`~diffcap.train.engine.Engine`'s; the model itself is the checkpoint folder
+``OUT/checkpoint`` (config.json + model.safetensors).
 """
 
 from __future__ import annotations
 
-import json
-import os
-import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import torch
-import torch.distributed as dist
-from torch.nn.parallel import DistributedDataParallel
-from tqdm import tqdm
+from torch import Tensor, nn
+from torch.nn.functional import mse_loss
 
 from diffcap.diffusion.ddim import DdimSampler
-from diffcap.diffusion.schedule import cosine_schedule
 from diffcap.models.checkpoint import load_checkpoint, save_checkpoint
-from diffcap.models.config import ModelConfig
+from diffcap.models.config import JOINT_DIM, ModelConfig
 from diffcap.models.two_stage import TwoStageModel, jdm_denoiser
 from diffcap.train.dataset import ShardDataset, WindowBatch
+from diffcap.train.engine import Engine, LoopConfig, Method, Stage
+from diffcap.train.losses import alphas_cumprod, keep_mask, noised
+
+__all__ = ["DiffCapMethod", "TrainConfig", "Trainer"]
 
 
 @dataclass(frozen=True)
@@ -60,12 +58,14 @@ class TrainConfig:
     init: str | None = None
     """Start from this checkpoint's weights and normalisation (fine-tuning) instead of a fresh
     ``preset`` model; the optimiser and the step counter start afresh. Ignored when resuming."""
+    resume: bool = True
+    """Continue from ``OUT/train_state.pt`` when there is one; False: start afresh, replacing it."""
 
-
-def _rank() -> tuple[int, int]:
-    if dist.is_available() and dist.is_initialized():
-        return dist.get_rank(), dist.get_world_size()
-    return 0, 1
+    def loop(self) -> LoopConfig:
+        """The engine's part of this config."""
+        return LoopConfig(out=self.out, batch=self.batch, lr=self.lr, weight_decay=self.weight_decay,
+                          seed=self.seed, save_every=self.save_every, log_every=self.log_every,
+                          device=self.device, threads=self.threads)
 
 
 def _checkpoint_dir(path: Path) -> Path:
@@ -73,146 +73,61 @@ def _checkpoint_dir(path: Path) -> Path:
     return path / "checkpoint" if (path / "checkpoint" / "config.json").exists() else path
 
 
-def _state_path(out: Path) -> Path:
-    return out / "train_state.pt"
+class DiffCapMethod(Method):
+    """DiffCap's model (a ``preset``, an ``init`` checkpoint or the run's own) and its two losses."""
 
-
-class Trainer:
-    def __init__(self, cfg: TrainConfig, data: ShardDataset | None = None):
+    def __init__(self, cfg: TrainConfig):
         self.cfg = cfg
-        if cfg.threads:
-            torch.set_num_threads(cfg.threads)
-        if int(os.environ.get("WORLD_SIZE", "1")) > 1 and not dist.is_initialized():
-            backend = "nccl" if torch.cuda.is_available() and cfg.device != "cpu" else "gloo"
-            dist.init_process_group(backend)
-        self.rank, self.world = _rank()
-        torch.manual_seed(cfg.seed)  # initial weights and dropout follow cfg.seed (torch seeds randomly)
-        if cfg.device == "auto":
-            dev = f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu"
-        else:
-            dev = cfg.device
-        self.device = torch.device(dev)
-        self.out = Path(cfg.out)
-        self.data = data or ShardDataset(cfg.shards, exclude=cfg.exclude, conditions=cfg.conditions)
-        self.gen = torch.Generator().manual_seed(cfg.seed * 1000 + self.rank)
-        state = self._load_state()
-        if state is not None:
-            self.model = load_checkpoint(self.out / "checkpoint", self.device)
-            self.step = int(state["step"])
+
+    def dataset(self) -> ShardDataset:
+        return ShardDataset(self.cfg.shards, exclude=self.cfg.exclude, conditions=self.cfg.conditions)
+
+    def build(self, data: ShardDataset, device: torch.device, resume: Path | None) -> TwoStageModel:
+        cfg = self.cfg
+        if resume is not None:
+            model = load_checkpoint(resume, device)
         elif cfg.init:
-            self.model = load_checkpoint(_checkpoint_dir(Path(cfg.init)), self.device)
-            self.step = 0
+            model = load_checkpoint(_checkpoint_dir(Path(cfg.init)), device)
         else:
-            mcfg = ModelConfig.from_preset(cfg.preset, stats=self.data.stats())
-            self.model = TwoStageModel(mcfg).to(self.device)
-            self.step = 0
+            model = TwoStageModel(ModelConfig.from_preset(cfg.preset, stats=data.stats())).to(device)
         if cfg.guidance is not None:  # saved with the model; the PDM learns from guided joints
-            mc = self.model.config
-            self.model.config = replace(mc, sampler=replace(mc.sampler, guidance=cfg.guidance))
-        self.schedule = cosine_schedule(self.model.config.sampler.num_train_timesteps)
-        self.abar = self.schedule.alphas_cumprod.float().to(self.device)
-        self.sampler = DdimSampler.from_config(self.model.config.sampler)
-        self.jdm = self._wrap(self.model.jdm)
-        self.pdm = self._wrap(self.model.pdm)
-        opt = dict(lr=cfg.lr, weight_decay=cfg.weight_decay)
-        self.opt_jdm = torch.optim.AdamW(self.model.jdm.parameters(), **opt)
-        self.opt_pdm = torch.optim.AdamW(self.model.pdm.parameters(), **opt)
-        if state is not None:
-            self.opt_jdm.load_state_dict(state["opt_jdm"])
-            self.opt_pdm.load_state_dict(state["opt_pdm"])
+            mc = model.config
+            model.config = replace(mc, sampler=replace(mc.sampler, guidance=cfg.guidance))
+        self.model = model
+        self.abar = alphas_cumprod(model.config.sampler.num_train_timesteps, device)
+        self.sampler = DdimSampler.from_config(model.config.sampler)
+        return model
 
-    def _wrap(self, m: torch.nn.Module) -> torch.nn.Module:
-        return DistributedDataParallel(m) if self.world > 1 else m
+    def stages(self) -> tuple[Stage, ...]:
+        return (Stage("jdm", self.cfg.jdm_steps, self.model.jdm),
+                Stage("pdm", self.cfg.pdm_steps, self.model.pdm))
 
-    def _load_state(self) -> dict | None:
-        p = _state_path(self.out)
-        if not p.exists():
-            return None
-        return torch.load(p, map_location="cpu", weights_only=True)
-
-    def save(self) -> None:
-        if self.rank != 0:
-            return
-        save_checkpoint(self.model, self.out / "checkpoint", overwrite=True)
-        tmp = _state_path(self.out).with_suffix(".part")
-        torch.save({"step": self.step, "opt_jdm": self.opt_jdm.state_dict(),
-                    "opt_pdm": self.opt_pdm.state_dict()}, tmp)
-        tmp.replace(_state_path(self.out))
-        (self.out / "train_config.json").write_text(json.dumps(asdict(self.cfg), indent=2))
-
-    def _noised(self, x0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        t = torch.randint(0, len(self.abar), (x0.shape[0],), generator=self.gen).to(self.device)
-        noise = torch.randn(x0.shape, generator=self.gen).to(self.device)
-        a = self.abar[t].reshape(-1, 1, 1)
-        return a.sqrt() * x0 + (1 - a).sqrt() * noise, t
-
-    def _batch(self) -> tuple[WindowBatch, torch.Tensor]:
-        b = self.data.sample(self.cfg.batch, self.gen)
-        b = WindowBatch(*(x.to(self.device) for x in (b.imu, b.kp, b.joints_root, b.rot6d_root)))
-        keep = (torch.rand(self.cfg.batch, generator=self.gen) >= self.model.config.cond_drop_prob)
-        return b, keep.to(self.device)
-
-    def jdm_loss(self) -> torch.Tensor:
-        b, keep = self._batch()
+    def loss(self, stage: str, net: nn.Module, batch: WindowBatch, generator: torch.Generator) -> Tensor:
         m = self.model
-        x0 = m.norm_joints(b.joints_root)
-        x_t, t = self._noised(x0)
-        pred = self.jdm(x_t, t, m.norm_imu(b.imu), m.norm_kp(b.kp), keep)
-        return torch.nn.functional.mse_loss(pred, x0)
-
-    def pdm_loss(self) -> torch.Tensor:
-        b, keep = self._batch()
-        m = self.model
-        imu_n, kp_n = m.norm_imu(b.imu), m.norm_kp(b.kp)
+        keep = keep_mask(batch.imu.shape[0], m.config.cond_drop_prob, generator, batch.imu.device)
+        imu_n, kp_n = m.norm_imu(batch.imu), m.norm_kp(batch.kp)
+        if stage == "jdm":
+            x0 = m.norm_joints(batch.joints_root)
+            x_t, t = noised(x0, self.abar, generator)
+            return mse_loss(net(x_t, t, imu_n, kp_n, keep), x0)
         with torch.no_grad():  # the PDM learns from the JDM's own estimates
             m.jdm.eval()
             kp_emb = m.jdm.encode_keypoints(kp_n, keep)
-            x_T = torch.randn((imu_n.shape[0], imu_n.shape[1], 69), generator=self.gen).to(self.device)
+            x_T = torch.randn((*imu_n.shape[:2], JOINT_DIM), generator=generator).to(imu_n.device)
             # With the config's guidance, as inference will sample them (dropped windows unguided).
             joints_n = self.sampler.sample(jdm_denoiser(m, imu_n, kp_n, kp_emb, self.sampler.guidance),
                                            x_T.shape, x_T=x_T)
-        x0 = m.norm_rot6d(b.rot6d_root)
-        x_t, t = self._noised(x0)
-        pred = self.pdm(x_t, t, joints_n, imu_n)
-        return torch.nn.functional.mse_loss(pred, x0)
+        x0 = m.norm_rot6d(batch.rot6d_root)
+        x_t, t = noised(x0, self.abar, generator)
+        return mse_loss(net(x_t, t, joints_n, imu_n), x0)
 
-    def run(self) -> dict:
-        cfg = self.cfg
-        total = cfg.jdm_steps + cfg.pdm_steps
-        self.out.mkdir(parents=True, exist_ok=True)
-        log = open(self.out / "loss.jsonl", "a") if self.rank == 0 else None
-        bar = tqdm(total=total, initial=self.step, desc="train", disable=self.rank != 0,
-                   dynamic_ncols=True)
-        t0, run_loss, n = time.perf_counter(), 0.0, 0
-        history: dict[str, list[float]] = {"jdm": [], "pdm": []}
-        while self.step < total:
-            stage = "jdm" if self.step < cfg.jdm_steps else "pdm"
-            net, opt = (self.jdm, self.opt_jdm) if stage == "jdm" else (self.pdm, self.opt_pdm)
-            net.train()
-            loss = self.jdm_loss() if stage == "jdm" else self.pdm_loss()
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
-            opt.step()
-            self.step += 1
-            run_loss, n = run_loss + loss.item(), n + 1
-            bar.update(1)
-            if self.step % cfg.log_every == 0 or self.step == total:
-                avg = run_loss / n
-                history[stage].append(avg)
-                bar.set_postfix(stage=stage, loss=f"{avg:.4f}")
-                if log:
-                    log.write(json.dumps({"step": self.step, "stage": stage, "loss": avg,
-                                          "seconds": round(time.perf_counter() - t0, 1)}) + "\n")
-                    log.flush()
-                run_loss, n = 0.0, 0
-            if self.step % cfg.save_every == 0 or self.step == cfg.jdm_steps or self.step == total:
-                self.save()
-        bar.close()
-        if log:
-            log.close()
-        self.save()
-        if self.world > 1:
-            dist.barrier()
-            dist.destroy_process_group()
-        return history
+    def save(self, path: Path) -> None:
+        save_checkpoint(self.model, path, overwrite=True)
+
+
+class Trainer(Engine):
+    """DiffCap trained by the engine: ``Trainer(cfg).run()``; ``rank`` 0 writes the run folder."""
+
+    def __init__(self, cfg: TrainConfig, data: ShardDataset | None = None):
+        self.cfg = cfg
+        super().__init__(cfg.loop(), DiffCapMethod(cfg), asdict(cfg), data=data, resume=cfg.resume)

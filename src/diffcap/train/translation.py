@@ -24,20 +24,24 @@ from __future__ import annotations
 import json
 import re
 import time
-import zlib
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
 from torch.nn.functional import binary_cross_entropy_with_logits
 from tqdm import tqdm
 
+from diffcap.body.motion import MotionSequence
 from diffcap.data.features import fill_root_gaps
-from diffcap.data.motion import MotionSequence
+from diffcap.data.synthesize import sequence_seed
 from diffcap.errors import InputError
+from diffcap.indices import PELVIS_IMU
+from diffcap.io.bvh_motion import TwistReference
+from diffcap.io.formats import FORMATS, list_sources, load_sequences
 from diffcap.models.translation_net import (
-    PELVIS_IMU,
     TranslationNet,
     TranslationNetConfig,
     save_translation_net,
@@ -45,7 +49,8 @@ from diffcap.models.translation_net import (
 )
 from diffcap.sensors.imu import ImuNoiseModel, synthesize_imu
 
-__all__ = ["ClipTargets", "TranslationTrainConfig", "clip_targets", "shard_sources", "train_translation"]
+__all__ = ["ClipTargets", "TranslationData", "TranslationTrainConfig", "clip_targets", "shard_sources",
+           "train_on", "train_translation"]
 
 #: Foot points of the contact labels: (ankle, foot) joints of each side (SMPL-24 ids).
 FEET = ((7, 10), (8, 11))
@@ -103,16 +108,63 @@ def shard_sources(shards: str | Path, exclude: str | None = None) -> list[str]:
 @dataclass(frozen=True)
 class TranslationTrainConfig:
     out: str
+    """Checkpoint folder to write (its loss log beside it: OUT.loss.jsonl)."""
     steps: int = 4000
+    """AdamW steps (cosine learning-rate decay)."""
     batch: int = 32
+    """Windows per step."""
     window: int = 180
+    """Training window, frames (60 fps)."""
     lr: float = 1e-3
+    """AdamW learning rate."""
     seed: int = 0
+    """Seed of the IMU noise, the windows and the initialisation."""
     joint_noise_m: float = 0.02
+    """Std (metres) of the Gaussian noise on the input joints: tolerance of captured poses' errors."""
     contact_m: float = 0.008
+    """A foot moving less than this in one frame (metres) is in contact."""
     hidden: int = 128
+    """Width of the recurrent layers."""
     layers: int = 2
+    """Recurrent layers."""
     threads: int | None = None
+    """CPU threads (None or 0: torch's default)."""
+
+
+@dataclass(frozen=True)
+class TranslationData:
+    """The training motions: the source motions of a shard folder, or a dataset folder."""
+
+    shards: str | None = None
+    """Train on the source motions of these shards (a diffcap preprocess folder)."""
+    data: str | None = None
+    """Or: a dataset folder (with --format)."""
+    format: Literal[FORMATS] | None = None  # type: ignore[valid-type]
+    """Format of --data (with --shards: of their sources, default bvh)."""
+    exclude: str | None = None
+    """Regex of shard names to hold out (with --shards)."""
+    twist_reference: TwistReference | None = None
+    """BVH bone-twist rule (default frame0, as the shipped model; rest: per rig)."""
+    limit: int = 0
+    """Use only the first N source files (0: all)."""
+
+    def sources(self) -> tuple[list[Path], str]:
+        """The source files and their format."""
+        if self.shards:
+            files, fmt = [Path(s) for s in shard_sources(self.shards, self.exclude)], self.format or "bvh"
+        elif self.data and self.format:
+            files, fmt = list_sources(self.data, self.format), self.format
+        else:
+            raise InputError("train-translation",
+                             "give --shards (their source motions), or --data with --format")
+        return (files[: self.limit] if self.limit else files), fmt
+
+    def sequences(self, files: list[Path], fmt: str) -> Iterator[tuple[str, MotionSequence]]:
+        """(name, motion) of every sequence of ``files``, read as they are needed."""
+        for path in files:
+            if not path.exists():
+                raise InputError(path, "source motion of a shard is missing")
+            yield from load_sequences(path, fmt, twist_reference=self.twist_reference)
 
 
 def _windows(clips: list[ClipTargets], window: int, batch: int, gen: torch.Generator):
@@ -154,7 +206,7 @@ def train_translation(cfg: TranslationTrainConfig, sequences, progress: bool = T
     t0 = time.time()
     clips = []
     for name, seq in tqdm(sequences, desc="synthesising IMUs", unit="clip", disable=not progress):
-        clips.append(clip_targets(seq, zlib.crc32(name.encode()) ^ cfg.seed, cfg.contact_m))
+        clips.append(clip_targets(seq, sequence_seed(name, cfg.seed), cfg.contact_m))
     if not clips:
         raise InputError(cfg.out, "no training motion")
     frames = sum(len(c.inputs) for c in clips)
@@ -194,3 +246,13 @@ def train_translation(cfg: TranslationTrainConfig, sequences, progress: bool = T
                "seconds": round(time.time() - t0, 1), "config": asdict(cfg)}
     (out / "train_summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def train_on(data: TranslationData, cfg: TranslationTrainConfig) -> dict:
+    """:func:`train_translation` on the motions of ``data``, with what it does printed."""
+    files, fmt = data.sources()
+    print(f"train-translation: {len(files)} source files -> {cfg.out}", flush=True)
+    res = train_translation(cfg, data.sequences(files, fmt))
+    print(f"{res['clips']} clips, {res['frames']} frames, loss {res['first_loss']:.3f} -> "
+          f"{res['last_loss']:.3f} in {res['seconds']:.0f} s -> {cfg.out}")
+    return res

@@ -21,7 +21,9 @@ __all__ = [
     "BASELINE_METHODS",
     "DIFFUSION_METHODS",
     "LIVE_THRESHOLDS",
+    "METHOD_NAMES",
     "OFFLINE_THRESHOLDS",
+    "TRAINABLE_METHODS",
     "TWO_STAGE_METHODS",
     "BaselineConfig",
 ]
@@ -39,12 +41,16 @@ BASELINE_METHODS = (
     "both-as-condition",
     "both-as-sequence",
 )
+#: Every selectable method: DiffCap, DiffCap with its keypoint condition dropped, and the baselines.
+METHOD_NAMES = ("diffcap", "diffcap-no-camera", *BASELINE_METHODS)
+#: Methods with weights of their own to train (``diffcap-no-camera`` runs ``diffcap``'s model).
+TRAINABLE_METHODS = tuple(m for m in METHOD_NAMES if m != "diffcap-no-camera")
 #: Methods with a JDM-like first stage and DiffCap's PDM-like second stage.
 TWO_STAGE_METHODS = ("no-diffusion", "both-as-condition", "both-as-sequence")
 #: Methods sampled with DDIM (x0-prediction, MSE training, DiffCap's schedule).
 DIFFUSION_METHODS = ("one-stage", "both-as-condition", "both-as-sequence")
 
-#: RobustCap's pose switch on the mean keypoint confidence ``c`` (REFERENCE "Translation"):
+#: RobustCap's pose switch on the mean keypoint confidence ``c`` (the fusion DiffCap replaces):
 #: inertial only below the first value, visual only from the second, linear blend between.
 OFFLINE_THRESHOLDS = (0.7, 0.8)
 #: The live demo's stricter switch.

@@ -42,12 +42,12 @@ from jaxtyping import Bool, Float, Int
 from torch import Tensor, nn
 
 from diffcap.geometry import matrix_to_quat, quat_lerp_sign_checked, quat_to_matrix
+from diffcap.indices import NUM_KPTS
 from diffcap.models.baselines.config import BaselineConfig
 from diffcap.models.config import (
     IMU_DIM,
     JOINT_DIM,
     KPT_CHANNELS,
-    NUM_KPTS,
     ROT_DIM,
     DenoiserConfig,
 )

@@ -18,7 +18,7 @@ from diffcap.data.recording import Recording
 from diffcap.errors import InputError
 
 GRAVITY = 9.81
-#: A 640x480 webcam (REFERENCE: fx 623.8, fy 623.1, cx 313.7, cy 236.8); unused without keypoints.
+#: A 640x480 webcam (RobustCap's live demo: fx 623.8, fy 623.1, cx 313.7, cy 236.8); unused without keypoints.
 WEBCAM_K = np.array([[623.8, 0, 313.7], [0, 623.1, 236.8], [0, 0, 1]], dtype=np.float32)
 
 

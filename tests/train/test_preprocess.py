@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from bvh_factory import make_bvh
-from diffcap.data.preprocess import PreprocessConfig, preprocess
 from diffcap.io.bvh import format_bvh, write_bvh
 from diffcap.io.bvh_motion import load_bvh
+from diffcap.train.preprocess import PreprocessConfig, preprocess
 
 GOOD = ("walk_a", "walk_b", "walk_c")
 
@@ -111,7 +111,7 @@ def test_two_workers_write_the_same_shards(run1, sources, tmp_path):
 
 
 def test_twist_reference_reaches_the_bvh_loader(tmp_path):
-    from diffcap.data.preprocess import load_sequences
+    from diffcap.io.formats import load_sequences
 
     src = tmp_path / "take.bvh"
     write_bvh(make_bvh(frames=20, seed=3), src)

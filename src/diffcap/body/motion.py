@@ -8,10 +8,9 @@ import torch
 from jaxtyping import Bool, Float
 from torch import Tensor
 
-from diffcap.body.skeleton import NUM_JOINTS, Skeleton, forward_kinematics
+from diffcap.body.skeleton import Skeleton, forward_kinematics
 from diffcap.geometry import matrix_to_quat, quat_slerp, quat_to_matrix
-
-TARGET_FPS = 60.0
+from diffcap.indices import FPS, NUM_JOINTS
 
 
 @dataclass
@@ -52,7 +51,7 @@ class MotionSequence:
     def joints(self) -> Float[Tensor, "time joints 3"]:
         return self.fk()[1]
 
-    def resample(self, fps: float = TARGET_FPS) -> MotionSequence:
+    def resample(self, fps: float = FPS) -> MotionSequence:
         """Resample in time: slerp for rotations, linear for translation."""
         if abs(fps - self.fps) < 1e-6:
             return self

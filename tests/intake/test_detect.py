@@ -32,7 +32,7 @@ def video(tmp_path_factory):
 
 def test_detect_cli_finds_the_person_in_pixels_and_nobody_in_black_frames(video, tmp_path, capsys):
     from diffcap.cli import main
-    from diffcap.live.detect import KeypointTrack
+    from diffcap.intake.detect import KeypointTrack
 
     path, (w, h) = video
     out = tmp_path / "kp.npz"
@@ -55,7 +55,7 @@ def test_detect_cli_finds_the_person_in_pixels_and_nobody_in_black_frames(video,
 
 
 def test_detect_names_a_missing_or_broken_video(tmp_path):
-    from diffcap.live.detect import KeypointTrack, detect_video
+    from diffcap.intake.detect import KeypointTrack, detect_video
 
     with pytest.raises(InputError, match="cannot open video"):
         detect_video(tmp_path / "none.mp4")

@@ -1,6 +1,6 @@
 """From raw sensor files to calibrated data: ``diffcap calibrate`` and ``diffcap import-imu --raw``.
 
-A user's rig is six IMUs streaming raw lines (:mod:`diffcap.live.imu_csv`) and, optionally, a
+A user's rig is six IMUs streaming raw lines (:mod:`diffcap.intake.imu_csv`) and, optionally, a
 camera whose keypoints ``diffcap detect`` wrote. Calibration (``docs/calibration.md``) needs three
 or four short takes recorded as raw CSV: one sensor held along the body axes (``--align``), the
 subject standing still in a T- or A-pose (``--pose``), optionally the same sensor held along the
@@ -12,17 +12,17 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
 
 from diffcap.data.recording import Recording
 from diffcap.errors import InputError
-from diffcap.io.imu_import import check_free_acceleration
-from diffcap.live.detect import KeypointTrack
-from diffcap.live.imu_csv import ACC_FORMATS, RawImuStream, read_imu_csv
-from diffcap.sensors.calibration import (
+from diffcap.geometry import geodesic_angle
+from diffcap.intake.calibration import (
     ImuCalibration,
     a_pose_bone_rotations,
     apply_calibration,
@@ -31,6 +31,9 @@ from diffcap.sensors.calibration import (
     sensor_to_bone_offsets,
     time_offset_from_jump,
 )
+from diffcap.intake.detect import KeypointTrack
+from diffcap.intake.imu_csv import ACC_FORMATS, QuatOrder, RawImuStream, read_imu_csv
+from diffcap.intake.imu_import import check_free_acceleration, import_imu
 
 PELVIS = 5
 HIPS = (23, 24)  # MediaPipe left / right hip
@@ -191,3 +194,103 @@ def recording_from_raw(
     rec.validate(raw_csv)
     check_free_acceleration(rec.imu_acc, rec.imu_valid, str(raw_csv))
     return rec
+
+
+@dataclass(frozen=True)
+class CalibrateConfig:
+    """``diffcap calibrate``: the raw calibration takes (docs/calibration.md) and the output."""
+
+    align: str
+    """Raw CSV: one sensor held along the body axes."""
+    pose: str
+    """Raw CSV: six sensors on, standing still in the pose."""
+    out: str
+    """Calibration JSON to write."""
+    pose_kind: Literal["t", "a"] = "t"
+    """T-pose or A-pose (arms 70 deg down)."""
+    heading: float = 0.0
+    """Direction faced in the pose, degrees about up."""
+    align_sensor: int | None = None
+    """Index of the held sensor (default: the one that moved)."""
+    camera_align: str | None = None
+    """Raw CSV: the sensor held along the camera axes (camera rotation)."""
+    jump: str | None = None
+    """Raw CSV of a jump in view (video - IMU clock offset)."""
+    jump_keypoints: str | None = None
+    """diffcap detect output of the jump's video."""
+    acc_format: str = "free"
+    """Acceleration convention of the sensors: see docs/imu-input.md (free, noitom, ...)."""
+    quat_order: QuatOrder = "wxyz"
+    """Of the calibration CSVs (record-imu writes wxyz)."""
+    fps: float = 60.0
+    """Rate of the grid the takes are resampled to, frames per second."""
+
+
+def calibrate_takes(cfg: CalibrateConfig) -> ImuCalibration:
+    """:func:`calibrate` on the takes of ``cfg``, saved to ``cfg.out`` (and what it found printed)."""
+    calib = calibrate(cfg.align, cfg.pose, acc_format=cfg.acc_format, quat_order=cfg.quat_order,
+                      pose_kind=cfg.pose_kind, heading_deg=cfg.heading, align_sensor=cfg.align_sensor,
+                      camera_align=cfg.camera_align, jump=cfg.jump, jump_keypoints=cfg.jump_keypoints,
+                      fps=cfg.fps)
+    save_calibration(calib, cfg.out, acc_format_name=cfg.acc_format)
+    print(f"wrote {cfg.out}: {calibration_summary(calib)}")
+    return calib
+
+
+def calibration_summary(calib: ImuCalibration) -> str:
+    """What a calibration found, in one line for a person to read."""
+    tilt = float(torch.rad2deg(geodesic_angle(calib.R_WI, torch.eye(3))))
+    return (f"IMU world -> world {tilt:.1f} deg; acceleration bias (m/s^2) "
+            + " ".join(f"{float(b.norm()):.2f}" for b in calib.acc_bias)
+            + ("; camera calibrated" if calib.R_CW is not None else "; no camera")
+            + ("" if calib.time_offset_s is None
+               else f"; video - IMU clock {calib.time_offset_s * 1000:.1f} ms"))
+
+
+@dataclass(frozen=True)
+class ImportImuConfig:
+    """``diffcap import-imu``: calibrated IMU streams, or a raw take with its calibration."""
+
+    out: str
+    """Output Recording .npz."""
+    ori: str | None = None
+    """(N, 6, 3, 3) calibrated bone orientations, world (Y up), torch .pt or .npy."""
+    acc: str | None = None
+    """(N, 6, 3) FREE accelerations, world frame, torch .pt or .npy."""
+    raw: str | None = None
+    """Or: a raw IMU CSV (docs/imu-input.md), with --calibration."""
+    calibration: str | None = None
+    """Calibration JSON of diffcap calibrate (for --raw)."""
+    keypoints: str | None = None
+    """diffcap detect output of the same take (--raw)."""
+    quat_order: QuatOrder = "wxyz"
+    """Of the --raw file (record-imu writes wxyz)."""
+    acc_unit: Literal["m/s2", "g"] = "m/s2"
+    """Unit of --acc."""
+    fps: float = 60.0
+    """Frame rate of --ori/--acc, or of the grid a --raw take is resampled to."""
+
+
+def import_recording(cfg: ImportImuConfig) -> Recording:
+    """The Recording of ``cfg``'s streams, saved to ``cfg.out`` (and summarised)."""
+    if cfg.raw:
+        if cfg.ori or cfg.acc or not cfg.calibration:
+            raise InputError("import-imu", "--raw takes --calibration (and --keypoints), not --ori/--acc")
+        rec = recording_from_raw(cfg.raw, cfg.calibration, keypoints=cfg.keypoints, fps=cfg.fps,
+                                 quat_order=cfg.quat_order)
+    else:
+        if not (cfg.ori and cfg.acc):
+            raise InputError("import-imu", "give --ori and --acc (calibrated), or --raw with --calibration")
+        if cfg.keypoints:
+            raise InputError("--keypoints", "keypoints need a calibrated camera: --raw and --calibration")
+        rec = import_imu(cfg.ori, cfg.acc, fps=cfg.fps, acc_unit=cfg.acc_unit)
+    rec.save(cfg.out)
+    print(f"{cfg.out}: {recording_summary(rec)}")
+    return rec
+
+
+def recording_summary(rec: Recording) -> str:
+    """Frames, rate, valid sensor readings and camera of an imported Recording, in one line."""
+    cam = "no camera" if rec.meta.get("camera") is None else f"keypoints from {rec.meta['keypoints']}"
+    return (f"{rec.num_frames} frames at {rec.fps:g} fps, sensors valid {rec.imu_valid.mean() * 100:.1f} %, "
+            f"{cam}")

@@ -11,7 +11,7 @@ import torch
 
 from diffcap.data.procedural import procedural_walk
 from diffcap.geometry import axis_angle_to_matrix, axis_rotation, geodesic_angle, matrix_to_quat
-from diffcap.sensors.calibration import (
+from diffcap.intake.calibration import (
     AccelerationFormat,
     ImuCalibration,
     a_pose_bone_rotations,
@@ -285,7 +285,7 @@ def test_time_offset_from_jump(offset: float) -> None:
 def _write_csv(path, R_IS: torch.Tensor, acc: torch.Tensor, gen: torch.Generator, sensors=range(6),
                drop: tuple[int, int, int] | None = None) -> None:
     """Raw lines (x, y, z, w quaternion order), each sensor with its own small clock jitter."""
-    from diffcap.live.imu_csv import format_line
+    from diffcap.intake.imu_csv import format_line
 
     q = matrix_to_quat(R_IS)  # w, x, y, z
     lines = ["timestamp_s,sensor,qx,qy,qz,qw,ax,ay,az  (header: skipped)", "# a comment"]
@@ -328,7 +328,7 @@ def test_calibrate_and_import_raw_csv_through_the_cli(scene: Scene, tmp_path) ->
     assert float(err.max()) < 2.0  # noise-free take: what is left is the calibration error
     acc_err = (torch.from_numpy(rec.imu_acc[:n]) - scene.walk_acc[:n]).norm(dim=-1)[valid]
     assert float(acc_err.median()) < 0.5  # m/s^2
-    from diffcap.live.rig import load_calibration
+    from diffcap.intake.rig import load_calibration
 
     calib, _ = load_calibration(calib_path)
     assert float(_deg(calib.R_CW, scene.R_CW)) < 2.0
@@ -336,7 +336,7 @@ def test_calibrate_and_import_raw_csv_through_the_cli(scene: Scene, tmp_path) ->
 
 def test_raw_csv_errors_name_the_line_and_field(tmp_path) -> None:
     from diffcap.errors import InputError
-    from diffcap.live.imu_csv import read_imu_csv
+    from diffcap.intake.imu_csv import read_imu_csv
 
     good = "0.0,pelvis,1,0,0,0,0,0,0"
     for bad, expect in [("0.0,7,1,0,0,0,0,0,0", "sensor"), ("0.0,0,1,0,0,0,0,0", "9 comma"),
@@ -352,8 +352,8 @@ def test_calibrate_finds_the_clock_offset_from_a_jump_in_raw_files(scene: Scene,
     """IMU take from t = 100 s, a webcam video starting 1.3 s later at an uneven ~30 fps, its
     clock 0.137 s ahead: ``calibrate --jump`` recovers the offset within one video frame."""
     from diffcap.cli import main
-    from diffcap.live.detect import KeypointTrack
-    from diffcap.live.rig import load_calibration
+    from diffcap.intake.detect import KeypointTrack
+    from diffcap.intake.rig import load_calibration
 
     gen = torch.Generator().manual_seed(5)
     offset, n = 0.137, int(7 * FPS)

@@ -9,9 +9,9 @@ One reading of one sensor per line, nine comma-separated fields (``docs/imu-inpu
   left_lower_leg, right_lower_leg, head, pelvis``.
 - ``q``: the RAW orientation R_IS of the sensor case in the IMU inertial frame, a unit
   quaternion, w first (``quat_order="xyzw"`` reads x, y, z, w instead). Not yet calibrated:
-  :mod:`diffcap.sensors.calibration` turns it into a bone orientation in the project world.
+  :mod:`diffcap.intake.calibration` turns it into a bone orientation in the project world.
 - ``a``: the raw acceleration as the device gives it; its unit, kind (free or specific force),
-  frame and sign are an :class:`~diffcap.sensors.calibration.AccelerationFormat` (``ACC_FORMATS``).
+  frame and sign are an :class:`~diffcap.intake.calibration.AccelerationFormat` (``ACC_FORMATS``).
 
 Lines starting with ``#`` and a header line starting with ``timestamp`` are skipped; a UDP
 datagram may carry several lines. A bad line raises :class:`ImuLineError` naming the line and
@@ -23,15 +23,18 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 from jaxtyping import Bool, Float
 
 from diffcap.errors import InputError
-from diffcap.sensors.calibration import AccelerationFormat
+from diffcap.intake.calibration import AccelerationFormat
 
 SENSOR_NAMES = ("left_forearm", "right_forearm", "left_lower_leg", "right_lower_leg", "head", "pelvis")
 NUM_FIELDS = 9
+#: Component order of the quaternions in a raw line (``record-imu`` writes w first).
+QuatOrder = Literal["wxyz", "xyzw"]
 #: Named device conventions for ``--acc-format``.
 ACC_FORMATS: dict[str, AccelerationFormat] = {
     # free acceleration (gravity removed) in the IMU inertial frame, m/s^2 (Xsens / Movella "free acc")

@@ -16,22 +16,22 @@ import multiprocessing as mp
 import tarfile
 import time
 import zipfile
-import zlib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from diffcap.data.features import recording_features
-from diffcap.data.synthesize import synthesize_recording
 from diffcap.atomic import save_npz_atomic
+from diffcap.data.features import recording_features
+from diffcap.data.synthesize import sequence_seed, synthesize_recording
 from diffcap.errors import InputError
+from diffcap.io.bvh_motion import TwistReference
+from diffcap.io.formats import FORMATS, list_sources, load_sequences
 from diffcap.sensors.imu import ImuNoiseModel
 
-SUFFIX = {"bvh": (".bvh",), "amass": (".npz",), "aistpp": (".pkl",), "3dpw": (".pkl",),
-          "totalcapture": (".pkl",)}  # fmt: skip
 #: Condition mix of the training data: mostly a camera that sees, plus the failure cases.
 DEFAULT_MIX = (("clean", 0.4), ("noisy", 0.15), ("occluded", 0.25), ("out-of-view", 0.2))
 
@@ -39,17 +39,25 @@ DEFAULT_MIX = (("clean", 0.4), ("noisy", 0.15), ("occluded", 0.25), ("out-of-vie
 @dataclass(frozen=True)
 class PreprocessConfig:
     data: str
-    format: str
+    """Dataset folder (searched recursively) or archive (.tar.xz/.tar.gz/.zip, unpacked into
+    OUT/_source)."""
+    format: Literal[FORMATS]  # type: ignore[valid-type]
+    """The dataset format of the source files."""
     out: str
+    """Shard folder (existing shards are kept: resume)."""
     variants: int = 2
+    """Synthetic captures per sequence, each its own camera and capture condition."""
     seed: int = 0
+    """Seed of the captures (each sequence its own: :func:`~diffcap.data.synthesize.sequence_seed`)."""
     workers: int = 2
+    """Parallel processes."""
     imu_noise: bool = True
+    """Apply the IMU sensor noise model (False: ideal IMUs)."""
     smpl: str | None = None
     """The user's SMPL model file (.npz or .pkl): mesh-vertex sensor sites for SMPL datasets."""
     joint_map: str | None = None
     """JSON joint map for a BVH skeleton that no built-in map fits."""
-    twist_reference: str | None = None
+    twist_reference: TwistReference | None = None
     """BVH retargeting bone-twist rule: "frame0" (the default, what the shipped model was
     trained with) or "rest" (per rig, clip-independent); see :func:`diffcap.io.bvh_motion.load_bvh`."""
 
@@ -81,44 +89,6 @@ def unpack(archive: Path, dest: Path) -> Path:
     return dest
 
 
-def list_sources(data: str | Path, fmt: str) -> list[Path]:
-    root = Path(data)
-    if root.is_file():
-        return [root]
-    if not root.is_dir():
-        raise InputError(root, "no such file or directory")
-    return sorted(p for p in root.rglob("*") if p.suffix.lower() in SUFFIX[fmt] and p.is_file())
-
-
-def load_joint_map(path: str | Path | None) -> str | None:
-    """Register a user's JSON joint map (SMPL joint -> source joint) and return its name."""
-    if path is None:
-        return None
-    from diffcap.body.retarget import register_joint_map
-
-    try:
-        mapping = json.loads(Path(path).read_text())
-        register_joint_map(f"user:{path}", mapping)
-    except (OSError, json.JSONDecodeError, ValueError, AttributeError) as e:
-        raise InputError(path, f"bad joint map: {e}") from None
-    return f"user:{path}"
-
-
-def load_sequences(path: Path, fmt: str, smpl=None, joint_map: str | None = None,
-                   twist_reference: str | None = None):
-    """Yield (output stem, MotionSequence) for each sequence in one source file."""
-    if fmt == "bvh":
-        from diffcap.io.bvh_motion import load_bvh
-
-        yield path.stem, load_bvh(path, joint_map=load_joint_map(joint_map), twist_reference=twist_reference)
-        return
-    from diffcap.io.smpl_datasets import load_motion_files
-
-    seqs = list(load_motion_files(path, fmt, smpl_model=smpl))
-    for n, (_, seq) in enumerate(seqs):
-        yield (path.stem if len(seqs) == 1 else f"{path.stem}_{n}"), seq
-
-
 def _pick_condition(rng: np.random.Generator) -> str:
     names, p = zip(*DEFAULT_MIX, strict=True)
     return str(rng.choice(names, p=np.array(p) / sum(p)))
@@ -135,7 +105,7 @@ def process_file(cfg: PreprocessConfig, path: Path) -> tuple[str, int, str | Non
             dest = out / f"{stem}.npz"
             if dest.exists():
                 continue
-            file_seed = zlib.crc32(stem.encode()) ^ cfg.seed
+            file_seed = sequence_seed(stem, cfg.seed)
             rng = np.random.default_rng(file_seed)
             arrays: dict[str, np.ndarray] = {}
             conds = []

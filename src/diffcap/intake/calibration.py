@@ -33,10 +33,11 @@ import torch
 from jaxtyping import Float
 from torch import Tensor
 
-from diffcap.body.skeleton import JOINT_INDEX, NUM_JOINTS, local_to_global
+from diffcap.body.skeleton import local_to_global
 from diffcap.geometry import axis_rotation, geodesic_angle, quat_to_matrix
+from diffcap.indices import IMU_JOINTS, JOINT_INDEX, NUM_IMUS, NUM_JOINTS
 from diffcap.sensors._signals import smooth_in_time
-from diffcap.sensors.imu import GRAVITY, IMU_JOINTS, NUM_IMUS
+from diffcap.sensors.imu import GRAVITY
 
 __all__ = [
     "AccelerationFormat",

@@ -1,9 +1,10 @@
 """2D keypoints from video with the real MediaPipe Pose detector (``pip install -e ".[video]"``).
 
-REFERENCE settings: ``mp.solutions.pose``, all 33 landmarks, ``model_complexity=1``,
-``min_detection_confidence=0.0``, ``min_tracking_confidence=0.5``; a frame with no detection
-gets confidence 0 everywhere. MediaPipe 0.10.21 carries its Pose models inside the wheel, so
-nothing is downloaded (its 1.x releases need a separate model file and are not supported).
+RobustCap's settings (DiffCap, Pan, Yi et al., Sec. 4.1, uses its detector): ``mp.solutions.pose``,
+all 33 landmarks, ``model_complexity=1``, ``min_detection_confidence=0.0``,
+``min_tracking_confidence=0.5``; a frame with no detection gets confidence 0 everywhere.
+MediaPipe 0.10.21 carries its Pose models inside the wheel, so nothing is downloaded (its 1.x
+releases need a separate model file and are not supported).
 
 Output keypoints are in IMAGE PIXELS of the frame as decoded (x right, y down) with MediaPipe's
 per-landmark visibility as the confidence: the ``kp2d`` convention of the Recording.
@@ -21,9 +22,9 @@ from jaxtyping import Float
 
 from diffcap.atomic import save_npz_atomic
 from diffcap.errors import InputError
+from diffcap.indices import NUM_KPTS
 
-NUM_KPTS = 33
-#: Focal length / image width of a typical webcam (REFERENCE: 623.8 px at 640 px wide).
+#: Focal length / image width of a typical webcam (RobustCap's live demo: 623.8 px at 640 px wide).
 DEFAULT_FOCAL_PER_WIDTH = 623.8 / 640.0
 KEYPOINTS_FORMAT = "diffcap-keypoints"
 KEYPOINTS_VERSION = 1
@@ -94,6 +95,14 @@ class KeypointTrack:
     K: Float[np.ndarray, "3 3"]
     fps: float
     source: str = ""
+
+    def summary(self) -> str:
+        """Frames, rate, size and how often a person was found, for a person to read."""
+        conf = self.kp2d[..., 2]
+        found = float((conf.max(1) > 0).mean() * 100)
+        w, h = self.image_size
+        return (f"{len(conf)} frames at {self.fps:g} fps, {w}x{h}, person found in {found:.1f} % of "
+                f"frames, mean confidence {float(conf.mean()):.2f}")
 
     def save(self, path: str | Path) -> Path:
         return save_npz_atomic(path, {
@@ -210,3 +219,32 @@ def parse_intrinsics(spec: str) -> np.ndarray:
     if min(fx, fy) <= 0:
         raise InputError("--intrinsics", "focal lengths must be positive")
     return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float32)
+
+
+@dataclass(frozen=True)
+class DetectConfig:
+    """``diffcap detect``: the keypoints of a video file or a webcam, saved as a KeypointTrack."""
+
+    out: str
+    """Output keypoints .npz (diffcap-keypoints)."""
+    video: str | None = None
+    """A video file (or --camera)."""
+    camera: int | None = None
+    """A camera index (0 = the first webcam), stamped with the wall clock; stop with Ctrl-C."""
+    intrinsics: str | None = None
+    """fx,fy,cx,cy in pixels (default: a webcam-like guess)."""
+    max_frames: int | None = None
+    """Stop after this many frames."""
+
+    def __post_init__(self) -> None:
+        if (self.video is None) == (self.camera is None):
+            raise ValueError("give one of --video and --camera")
+
+
+def detect_to_file(cfg: DetectConfig) -> KeypointTrack:
+    """Detect the keypoints ``cfg`` asks for and write them to ``cfg.out`` (and say so)."""
+    K = parse_intrinsics(cfg.intrinsics) if cfg.intrinsics else None
+    track = detect_video(cfg.video if cfg.video is not None else cfg.camera, K=K, max_frames=cfg.max_frames)
+    track.save(cfg.out)
+    print(f"wrote {cfg.out}: {track.summary()}")
+    return track

@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from diffcap.errors import InputError
-from diffcap.io.imu_import import import_imu, recording_from_imu
+from diffcap.intake.imu_import import import_imu, recording_from_imu
 
 
 def streams(n=30):

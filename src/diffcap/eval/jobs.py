@@ -1,0 +1,118 @@
+"""The offline jobs on files, each through one :class:`~diffcap.inference.pipeline.Pipeline`:
+``diffcap capture`` (a Recording to a capture or BVH file, checked for plausibility), ``diffcap
+eval`` (the metrics of Recordings with ground truth, to a JSON) and ``diffcap bench`` (speed over
+a sweep of settings). Each prints what it did.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Literal
+
+from diffcap.data.features import has_camera
+from diffcap.data.recording import Recording
+from diffcap.data.synthesize import SynthConfig, synthesize_sources
+from diffcap.errors import InputError
+from diffcap.eval.metrics import metrics_summary
+from diffcap.eval.plausibility import plausibility, plausibility_summary
+from diffcap.eval.plots import skeleton_filmstrip
+from diffcap.eval.run import evaluate, iter_recordings
+from diffcap.inference.bench import BenchSpec, run_isolated
+from diffcap.inference.pipeline import CaptureConfig, PathName, Pipeline
+from diffcap.io.export import check_capture_path, write_capture
+
+
+@dataclass(frozen=True)
+class CaptureFiles:
+    """What ``diffcap capture`` reads and writes."""
+
+    inputs: str
+    """A Recording .npz."""
+    out: str
+    """Output .npz (diffcap-capture format) or .bvh (Blender)."""
+    picture: str | None = None
+    """Also write a PNG filmstrip of the capture."""
+
+    def __post_init__(self) -> None:
+        check_capture_path(self.out)  # before any model loads
+
+
+def capture_file(files: CaptureFiles, checkpoint: str | None, config: CaptureConfig) -> dict:
+    """Capture ``files.inputs`` with the checkpoint's pipeline and write ``files.out``: the
+    capture npz (meta: the settings applied and the source) or a BVH on the offsets the capture
+    was built on. Returns the plausibility checks (:func:`~diffcap.eval.plausibility.plausibility`)."""
+    pipe = Pipeline.load(checkpoint, config)
+    rec = Recording.load(files.inputs)
+    cap = pipe.capture(rec)
+    offsets, body = pipe.offsets(rec.rest_offsets)
+    meta = pipe.applied(camera=has_camera(rec), body=body) | {"source": files.inputs}
+    write_capture(files.out, cap, meta, offsets)
+    checks = plausibility(cap.local_rot, cap.joints, cap.trans, cap.fps)
+    print(f"captured {rec.num_frames} frames -> {files.out}\n  {plausibility_summary(checks)}")
+    if files.picture:
+        skeleton_filmstrip(cap.joints.numpy(), files.picture, cap.fps, trans=cap.trans.numpy(),
+                           title=f"{Path(files.inputs).name} ({pipe.config.method})")
+        print(f"  picture -> {files.picture}")
+    return checks
+
+
+@dataclass(frozen=True)
+class EvalFiles:
+    """What ``diffcap eval`` reads (or ``--data``, synthesised) and writes."""
+
+    json: str
+    """Output JSON: the metrics' means, the settings applied and per_sequence."""
+    inputs: str | None = None
+    """Recordings with ground truth: a .npz or a folder of them (or --data, synthesised)."""
+
+
+def evaluate_files(files: EvalFiles, checkpoint: str | None, config: CaptureConfig,
+                   data: SynthConfig | None = None) -> dict:
+    """The metrics of the checkpoint's pipeline on ``files.inputs`` (or on ``data`` synthesised),
+    written to ``files.json``."""
+    if not (files.inputs or data):
+        raise InputError("eval", "give --inputs, or --data with --format (and --condition)")
+    pipe = Pipeline.load(checkpoint, config)
+    res = evaluate(pipe, iter_recordings(files.inputs) if files.inputs else synthesize_sources(data))
+    out = Path(files.json)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(res, indent=2))
+    print(f"{metrics_summary(res)} -> {out}")
+    return res
+
+
+@dataclass(frozen=True)
+class BenchSweep:
+    """Which settings ``diffcap bench`` measures: every combination of the models, strides and
+    paths, each in its own process."""
+
+    kind: Literal["realtime", "offline"]
+    """realtime: the streaming engine window by window; offline: batched capture of a recording."""
+    preset: str | None = None
+    """"shipped" or a preset (paper, small, tiny: random weights); default: shipped and paper."""
+    stride: int | None = None
+    """Frames between windows (default: 10 and 30; offline: 30)."""
+    path: PathName | None = None
+    """Numerics (default: eager, fast and int8; offline: eager)."""
+    json: str | None = None
+    """Write the rows as a JSON list."""
+
+    def specs(self, base: BenchSpec) -> list[BenchSpec]:
+        live = self.kind == "realtime"
+        models = [self.preset] if self.preset else ["shipped", "paper"]
+        strides = [self.stride] if self.stride else [10, 30] if live else [30]
+        paths = [self.path] if self.path else ["eager", "fast", "int8"] if live else ["eager"]
+        return [replace(base, model=m, stride=s, path=p) for m in models for s in strides for p in paths]
+
+
+def bench(sweep: BenchSweep, base: BenchSpec) -> list[dict]:
+    """Measure every spec of ``sweep`` (the rest of the settings from ``base``); the rows, also
+    written to ``sweep.json`` when given."""
+    rows = run_isolated(sweep.kind, sweep.specs(base))
+    if sweep.json:
+        Path(sweep.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(sweep.json).write_text(json.dumps(rows, indent=2))
+        print(f"wrote {sweep.json}")
+    return rows

@@ -1,0 +1,307 @@
+"""One capture pipeline: a model (or a set of method models) and one :class:`CaptureConfig`.
+
+Every entry point captures through :class:`Pipeline`: ``diffcap capture``, ``eval``, ``serve``,
+``replay``'s server, ``demo``, ``bench`` and the paper benchmark. The config is validated once,
+when it is made, and resolved once against the model (:meth:`CaptureConfig.resolved`: the stride
+of the mode, the window's limits); the pipeline then decides, in one place each, the sampler
+(steps, classifier-free guidance), whether and how the keypoint refinement applies, the body
+the skeleton is posed with and the precision path. Two calls, in the spirit of TransPose's
+``forward_offline`` / ``forward_online`` on one class:
+
+- :meth:`Pipeline.capture` — a whole Recording, batched across windows (``mode`` "sequence",
+  the paper's offline inference, or "window"), or frame by frame through the streaming engine
+  (``mode`` "stream": exactly what ``diffcap serve`` computes for a live source);
+- :meth:`Pipeline.stream` — a :class:`~diffcap.inference.streaming.StreamingEngine` for a
+  live source.
+
+A new capture setting is one field here plus its use.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+from dataclasses import dataclass, fields, replace
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+
+from diffcap.body.skeleton import Skeleton
+from diffcap.data.features import has_camera
+from diffcap.data.recording import Recording
+from diffcap.diffusion.ddim import DdimSampler, check_guidance
+from diffcap.errors import InputError
+from diffcap.inference.methods import CAMERA_FREE, METHOD_NAMES, Models, capture_method, model_for
+from diffcap.inference.offline import Capture, bf16_networks
+from diffcap.inference.refine import RefineConfig
+from diffcap.inference.translation import TRANSLATION_MODES
+from diffcap.models.two_stage import TwoStageModel
+
+Method = Literal[METHOD_NAMES]  # type: ignore[valid-type]
+Mode = Literal["sequence", "window", "stream"]
+PathName = Literal["eager", "fast", "int8", "bf16"]
+Translation = Literal[TRANSLATION_MODES]  # type: ignore[valid-type]
+
+MODES: tuple[str, ...] = Mode.__args__  # type: ignore[attr-defined]
+PATHS: tuple[str, ...] = PathName.__args__  # type: ignore[attr-defined]
+#: The stride of each mode when none is given: offline windows every 30 frames (the paper's
+#: evaluation), the live stream every 10 (its demo: 0.32 s latency at 60 fps).
+DEFAULT_STRIDE = {"sequence": 30, "window": 30, "stream": 10}
+#: Stature (metres) of the neutral body: its head joint stands 1.536 m above its lowest joint
+#: in the rest pose, plus about 0.16 m from the head joint to the crown and the sole.
+NEUTRAL_STATURE_M = 1.70
+
+
+def parse_body(spec: str) -> tuple[str, float | None]:
+    """``"recording"`` | ``"neutral"`` | ``"height:M"`` -> (kind, stature in metres or None)."""
+    if spec in ("recording", "neutral"):
+        return spec, None
+    if spec.startswith("height:"):
+        try:
+            h = float(spec.split(":", 1)[1])
+        except ValueError:
+            h = float("nan")
+        if not 0.5 <= h <= 2.5:  # also refuses NaN
+            raise ValueError(f"body height must be metres in [0.5, 2.5], got {spec!r}")
+        return "height", h
+    raise ValueError(f"body must be 'recording', 'neutral' or 'height:METRES', got {spec!r}")
+
+
+def latency_frames(stride: int) -> int:
+    """The most frames a streamed pose waits before it is emitted: ``2 * stride - 1``."""
+    return 2 * stride - 1
+
+
+@dataclass(frozen=True)
+class CaptureConfig:
+    """How to capture: every setting of a capture, offline or live, in one frozen config."""
+
+    method: Method = "diffcap"
+    """DiffCap, DiffCap with the keypoint condition dropped (IMU only), or a baseline."""
+    body: str = "recording"
+    """Bones the pose is built on: "recording" (the Recording's or live source's rest offsets
+    where it has them, else the neutral body), "neutral" (the SMPL neutral body) or
+    "height:M" (the neutral body scaled to a stature of M metres). Metrics always score with
+    the subject's true bones."""
+    mode: Mode = "sequence"
+    """"sequence": the paper's offline inference (JDM windows blended, then the PDM over the
+    blended joints); "window": each window JDM then PDM, blended afterwards; "stream": frame by
+    frame through the streaming engine, exactly as ``diffcap serve`` computes a live source."""
+    stride: int | None = None
+    """Frames between windows, also the blend length (default: 30 offline, 10 for "stream")."""
+    steps: int | None = None
+    """DDIM steps (default: the checkpoint's, 5 in the paper)."""
+    guidance: float | None = None
+    """Classifier-free guidance scale w of the keypoint condition (default: the checkpoint's;
+    1 = plain conditional sampling, half the JDM's work)."""
+    refine: bool = True
+    """Fit every frame's limb chains to its keypoints after sampling, with the settings the
+    checkpoint was made with (``diffcap`` with a camera only; docs/refinement.md)."""
+    translation: Translation = "learned"
+    """Root motion between camera fixes: the learned foot-contact / velocity network or the
+    heuristic one (docs/translation.md)."""
+    path: PathName = "eager"
+    """Numerics: "eager" (PyTorch fp32), "fast" (the window as one ONNX Runtime graph; stream
+    mode only), "int8" (int8 Linear layers) or "bf16" (bfloat16 matrix products)."""
+    seed: int = 0
+    """Seed of the per-window DDIM noise (the same offline and live)."""
+    threads: int = 0
+    """CPU threads of PyTorch and ONNX Runtime (0: their defaults)."""
+
+    def __post_init__(self) -> None:
+        def one_of(name: str, allowed: tuple) -> None:
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} must be one of {list(allowed)}, got {getattr(self, name)!r}")
+
+        one_of("method", METHOD_NAMES)
+        one_of("mode", MODES)
+        one_of("path", PATHS)
+        one_of("translation", TRANSLATION_MODES)
+        parse_body(self.body)
+        for name, low in (("stride", 1), ("steps", 1), ("seed", None), ("threads", 0)):
+            v = getattr(self, name)
+            if v is None and name in ("stride", "steps"):
+                continue
+            if not isinstance(v, int) or isinstance(v, bool) or (low is not None and v < low):
+                raise ValueError(f"{name} must be an integer" + (f" >= {low}" if low is not None else "")
+                                 + f", got {v!r}")
+        if self.guidance is not None:
+            check_guidance(self.guidance)
+        if not isinstance(self.refine, bool):
+            raise ValueError(f"refine must be True or False, got {self.refine!r}")
+        if self.path == "fast" and self.mode != "stream":
+            raise ValueError("path 'fast' (ONNX Runtime) runs the streaming engine: use mode 'stream'")
+        if self.path == "fast" and importlib.util.find_spec("onnxruntime") is None:
+            raise ValueError("path 'fast' needs onnxruntime (pip install 'diffcap[fast]')")
+
+    @property
+    def use_camera(self) -> bool:
+        """Whether the method reads the camera (keypoints and calibration)."""
+        return self.method not in CAMERA_FREE
+
+    def resolved(self, window: int) -> CaptureConfig:
+        """This config with its stride filled in and checked against the model's ``window``."""
+        stride = self.stride if self.stride is not None else DEFAULT_STRIDE[self.mode]
+        if not 1 <= stride <= window // 2:
+            raise ValueError(f"stride must be in [1, {window // 2}] for a window of {window}, got {stride}")
+        return replace(self, stride=stride)
+
+    @classmethod
+    def field_names(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in fields(cls))
+
+
+def resolve_checkpoint(checkpoint: str | Path | None) -> Path:
+    """The checkpoint folder: the shipped model by default; a training run folder's ``checkpoint``."""
+    from diffcap.models.shipped import shipped_checkpoint
+
+    path = Path(checkpoint) if checkpoint else shipped_checkpoint()
+    if (path / "checkpoint" / "config.json").exists():
+        path = path / "checkpoint"
+    return path
+
+
+class Pipeline:
+    """A model (or method models) and a resolved :class:`CaptureConfig`.
+
+    ``refine_defaults`` are the refinement settings to apply when ``config.refine`` is on; None
+    takes the ones the checkpoint was made with (``model.capture_defaults["refine"]``), and a
+    checkpoint without them is not refined.
+    """
+
+    def __init__(self, models: Models, config: CaptureConfig | None = None, *, name: str = "",
+                 refine_defaults: RefineConfig | None = None):
+        cfg = config or CaptureConfig()
+        try:
+            self.model = model_for(cfg.method, models)
+        except ValueError as e:
+            raise InputError(name or "model", str(e)) from None
+        if cfg.mode == "stream" and not isinstance(self.model, TwoStageModel):
+            raise InputError(name or "model", f"mode 'stream' runs DiffCap models, not {cfg.method}")
+        self.models = models
+        try:
+            self.config = cfg.resolved(self.model.config.window)
+        except ValueError as e:
+            raise InputError(name or "capture", str(e)) from None
+        self.name = name
+        if cfg.threads:
+            torch.set_num_threads(cfg.threads)
+        self.sampler = self._sampler()
+        self.refine = self._refine(refine_defaults)
+        self.net = self.model
+        if cfg.path == "int8":
+            from diffcap.models.quantize import to_int8
+
+            self.net = to_int8(self.model)
+
+    @classmethod
+    def load(cls, checkpoint: str | Path | None, config: CaptureConfig | None = None) -> Pipeline:
+        """The pipeline of the checkpoint folder (the shipped model by default)."""
+        from diffcap.models.baselines import load_method
+
+        path = resolve_checkpoint(checkpoint)
+        try:
+            model = load_method(path)
+        except (ValueError, OSError) as e:
+            raise InputError(path, f"cannot load checkpoint: {e}") from None
+        return cls(model, config, name=str(path))
+
+    # -- decided once ---------------------------------------------------------------------------
+    def _sampler(self) -> DdimSampler:
+        cfg, sampler_cfg = self.config, self.model.config.sampler
+        is_diffcap = isinstance(self.model, TwoStageModel)
+        if cfg.guidance is not None and not is_diffcap:
+            raise InputError(self.name or "model", "guidance applies to DiffCap models, not to a baseline")
+        if cfg.guidance is not None:
+            sampler_cfg = replace(sampler_cfg, guidance=cfg.guidance)
+        if cfg.steps is not None:
+            sampler_cfg = replace(sampler_cfg, num_steps=cfg.steps)
+        return DdimSampler.from_config(sampler_cfg)
+
+    def _refine(self, defaults: RefineConfig | None) -> RefineConfig | None:
+        if not self.config.refine or self.config.method != "diffcap":
+            return None
+        if defaults is not None:
+            return defaults
+        block = getattr(self.model, "capture_defaults", {}).get("refine")
+        return None if block is None else RefineConfig(**block)
+
+    @property
+    def guidance(self) -> float:
+        """The guidance scale a capture with the camera applies (1 where guidance does not apply)."""
+        return self.sampler.guidance if self.config.method == "diffcap" else 1.0
+
+    def offsets(self, rest_offsets: np.ndarray | torch.Tensor | None) -> tuple[torch.Tensor, str]:
+        """The rest offsets (24, 3) metres the pose is built on, and what they are ("recording",
+        "neutral", "height:M"), from the source's own ``rest_offsets`` (None: it has none)."""
+        kind, stature = parse_body(self.config.body)
+        neutral = Skeleton.smpl_neutral().offsets
+        if kind == "recording" and rest_offsets is not None:
+            return torch.as_tensor(np.asarray(rest_offsets), dtype=torch.float32), "recording"
+        if kind == "height":
+            return neutral * (stature / NEUTRAL_STATURE_M), self.config.body
+        return neutral, "neutral"
+
+    def applied(self, camera: bool = True, body: str | None = None) -> dict:
+        """The settings a capture really used: recorded in eval JSON and capture meta."""
+        cfg = self.config
+        on_camera = camera and cfg.use_camera
+        return {
+            "model": self.name, "method": cfg.method, "mode": cfg.mode, "stride": cfg.stride,
+            "steps": self.sampler.num_steps, "guidance": self.guidance if on_camera else 1.0,
+            "refine": None if self.refine is None or not on_camera else self.refine.to_dict(),
+            "body": body or cfg.body, "translation": cfg.translation, "path": cfg.path, "seed": cfg.seed,
+        }  # fmt: skip
+
+    # -- the two calls --------------------------------------------------------------------------
+    def capture(self, rec: Recording) -> Capture:
+        """Capture a whole Recording (offline modes batched, "stream" frame by frame)."""
+        offsets, _ = self.offsets(rec.rest_offsets)
+        if self.config.mode == "stream":
+            return self._capture_stream(rec, offsets)
+        with bf16_networks(self.config.path == "bf16"):
+            return capture_method(
+                self.config.method, self._net_models(), rec, stride=self.config.stride,
+                mode=self.config.mode, seed=self.config.seed, sampler=self.sampler,
+                translation=self.config.translation, refine=self.refine, offsets=offsets,
+            )  # fmt: skip
+
+    def stream(self, K, cam_R=None, cam_t=None, fps: float = 60.0, rest_offsets=None,
+               use_camera: bool = True):
+        """A streaming engine for one live source: ``K`` its intrinsics (pixels), ``cam_R``,
+        ``cam_t`` its world -> camera extrinsics (None: uncalibrated), ``rest_offsets`` its
+        skeleton if it sent one (metres), ``use_camera`` False: an IMU-only source, captured as
+        ``diffcap-no-camera``."""
+        from diffcap.inference.streaming import StreamingEngine
+
+        if not isinstance(self.model, TwoStageModel):
+            raise InputError(self.name or "model", "live capture needs a DiffCap model, not a baseline")
+        cfg, refine = self.config, self.refine
+        if not use_camera and cfg.use_camera:
+            cfg, refine = replace(cfg, method="diffcap-no-camera"), None
+        offsets, _ = self.offsets(rest_offsets)
+        return StreamingEngine(self.model, K, cfg, refine=refine, sampler=self.sampler, offsets=offsets,
+                               fps=fps, cam_R=cam_R, cam_t=cam_t, net=self.net)
+
+    def _net_models(self) -> Models:
+        if self.net is self.model:
+            return self.models
+        return {self.config.method: self.net} | (dict(self.models) if isinstance(self.models, dict) else {})
+
+    def _capture_stream(self, rec: Recording, offsets: torch.Tensor) -> Capture:
+        camera = self.config.use_camera and has_camera(rec)
+        eng = self.stream(rec.K, rec.cam_R if camera else None, rec.cam_t if camera else None, rec.fps,
+                          rest_offsets=offsets)
+        outs = [eng.push(rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t], rec.kp2d[t])
+                for t in range(rec.num_frames)]
+        outs.append(eng.flush())
+        return concat_captures([o for o in outs if o is not None], rec.fps)
+
+
+def concat_captures(parts: list[Capture], fps: float) -> Capture:
+    """Consecutive capture slices (a stream's outputs) as one capture."""
+    if not parts:
+        raise ValueError("no poses to join")
+    return Capture(*(torch.cat([getattr(p, k) for p in parts]) for k in
+                     ("local_rot", "joints", "trans", "jdm_joints")), fps=fps)

@@ -1,0 +1,207 @@
+"""The training engine every method goes through: DiffCap (:mod:`diffcap.train.loop`) and the
+comparison methods (:mod:`diffcap.train.baselines`).
+
+A :class:`Method` contributes what differs: its windows, its model (fresh, or loaded to resume),
+its stages and the loss of one batch. The :class:`Engine` does the rest, the same for all:
+
+- one AdamW optimiser per stage (gradients clipped at norm 1), stages trained one after another
+  (DiffCap: the JDM, then the PDM on the JDM's own estimates);
+- batches of raw windows from :meth:`ShardDataset.sample`, drawn with the generator seeded
+  ``seed * 1000 + rank``; initial weights and dropout follow ``torch.manual_seed(seed)``;
+- ``OUT/loss.jsonl``: the mean loss of every ``log_every`` steps of a stage and of its last steps
+  (a mean never mixes two stages), with the global step and the seconds since the start;
+- ``OUT/train_config.json`` at the start; ``OUT/checkpoint`` (the method's checkpoint format) and
+  ``OUT/train_state.pt`` (the step and every optimiser's state, read with ``weights_only=True``)
+  every ``save_every`` steps, at the end of each stage and at the end; with ``resume`` a run folder
+  holding ``train_state.pt`` continues from it (the batch generator starts afresh from the seed);
+- several processes under ``torchrun``: DistributedDataParallel (nccl on GPU, gloo on CPU), each
+  rank drawing its own batches, rank 0 alone writing files and showing progress.
+"""
+
+from __future__ import annotations
+
+import atexit
+import json
+import os
+import time
+from abc import ABC, abstractmethod
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.distributed as dist
+from torch import Tensor, nn
+from torch.nn.parallel import DistributedDataParallel
+from tqdm import tqdm
+
+from diffcap.train.dataset import ShardDataset, WindowBatch
+
+__all__ = ["Engine", "LoopConfig", "Method", "Stage"]
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Settings of the engine, the same for every method."""
+
+    out: str
+    """Run folder: ``checkpoint/``, ``loss.jsonl``, ``train_state.pt``, ``train_config.json``."""
+    batch: int = 64
+    """Windows per optimiser step (per rank)."""
+    lr: float = 1e-4
+    weight_decay: float = 0.0
+    seed: int = 0
+    save_every: int = 1000
+    """Optimiser steps between checkpoints (also written at each stage's end)."""
+    log_every: int = 50
+    """Steps of a stage averaged into one ``loss.jsonl`` line."""
+    device: str = "auto"
+    """``auto``: this rank's GPU (``LOCAL_RANK``) when there is one, else the CPU."""
+    threads: int = 0
+    """torch CPU threads (0: leave torch's default)."""
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One stage of a method: ``steps`` optimiser steps on the parameters of ``module``."""
+
+    name: str
+    """``loss.jsonl``'s ``stage`` and the key of its losses (``jdm``, ``pdm``, ``net``)."""
+    steps: int
+    module: nn.Module
+    """The network this stage trains; its forward is what :meth:`Method.loss` calls as ``net``."""
+
+
+class Method(ABC):
+    """What one method adds to the engine."""
+
+    @abstractmethod
+    def dataset(self) -> ShardDataset:
+        """The training windows (used when the caller hands the engine none)."""
+
+    @abstractmethod
+    def build(self, data: ShardDataset, device: torch.device, resume: Path | None) -> nn.Module:
+        """The model to train on ``device``: loaded from the checkpoint folder ``resume``, or new."""
+
+    @abstractmethod
+    def stages(self) -> Sequence[Stage]:
+        """The stages of the model :meth:`build` returned, in training order."""
+
+    @abstractmethod
+    def loss(self, stage: str, net: nn.Module, batch: WindowBatch, generator: torch.Generator) -> Tensor:
+        """Loss of ``stage`` on ``batch`` (raw windows on the model's device); ``net`` is the
+        stage's module as the engine runs it (wrapped in DDP under ``torchrun``); random draws
+        come from ``generator``."""
+
+    @abstractmethod
+    def save(self, path: Path) -> None:
+        """Write the model to the checkpoint folder ``path``, replacing what is there."""
+
+
+def _state_path(out: Path) -> Path:
+    return out / "train_state.pt"
+
+
+class Engine:
+    """Trains ``method`` with ``cfg``; ``record`` is written to ``train_config.json``."""
+
+    def __init__(self, cfg: LoopConfig, method: Method, record: dict[str, Any],
+                 data: ShardDataset | None = None, resume: bool = True):
+        self.loop_config, self.method, self.record = cfg, method, record
+        if cfg.threads:
+            torch.set_num_threads(cfg.threads)
+        if int(os.environ.get("WORLD_SIZE", "1")) > 1 and not dist.is_initialized():
+            dist.init_process_group("nccl" if torch.cuda.is_available() and cfg.device != "cpu" else "gloo")
+            # One group for every run of this process (train-baselines trains several in a row):
+            # tearing it down and setting it up again between runs can hang.
+            atexit.register(dist.destroy_process_group)
+        distributed = dist.is_available() and dist.is_initialized()
+        self.rank, self.world = (dist.get_rank(), dist.get_world_size()) if distributed else (0, 1)
+        torch.manual_seed(cfg.seed)  # initial weights and dropout follow the seed (torch seeds randomly)
+        if cfg.device == "auto":
+            dev = f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu"
+        else:
+            dev = cfg.device
+        self.device = torch.device(dev)
+        self.out = Path(cfg.out)
+        self.data = data if data is not None else method.dataset()
+        self.gen = torch.Generator().manual_seed(cfg.seed * 1000 + self.rank)
+        state = self._load_state() if resume else None
+        self.model = method.build(self.data, self.device, self.out / "checkpoint" if state else None)
+        self.step = int(state["step"]) if state else 0
+        self.stages = tuple(method.stages())
+        self.nets = {s.name: self._wrap(s.module) for s in self.stages}
+        self.opts = {s.name: torch.optim.AdamW(s.module.parameters(), lr=cfg.lr,
+                                               weight_decay=cfg.weight_decay) for s in self.stages}
+        if state:
+            for name, opt in self.opts.items():
+                opt.load_state_dict(state[f"opt_{name}"])
+
+    def _wrap(self, m: nn.Module) -> nn.Module:
+        return DistributedDataParallel(m) if self.world > 1 else m
+
+    def _load_state(self) -> dict | None:
+        p = _state_path(self.out)
+        return torch.load(p, map_location="cpu", weights_only=True) if p.exists() else None
+
+    def save(self) -> None:
+        """Write the checkpoint and the resume state (rank 0 only)."""
+        if self.rank != 0:
+            return
+        self.method.save(self.out / "checkpoint")
+        tmp = _state_path(self.out).with_suffix(".part")
+        state = {"step": self.step, **{f"opt_{name}": opt.state_dict() for name, opt in self.opts.items()}}
+        torch.save(state, tmp)
+        tmp.replace(_state_path(self.out))
+
+    def _batch(self) -> WindowBatch:
+        b = self.data.sample(self.loop_config.batch, self.gen)
+        return WindowBatch(*(x.to(self.device) for x in (b.imu, b.kp, b.joints_root, b.rot6d_root)))
+
+    def run(self) -> dict[str, list[float]]:
+        """Train every stage to its end; the logged mean losses, per stage."""
+        cfg = self.loop_config
+        total = sum(s.steps for s in self.stages)
+        self.out.mkdir(parents=True, exist_ok=True)
+        log = None
+        if self.rank == 0:
+            (self.out / "train_config.json").write_text(json.dumps(self.record, indent=2))
+            log = open(self.out / "loss.jsonl", "a")
+        bar = tqdm(total=total, initial=self.step, desc="train", disable=self.rank != 0, dynamic_ncols=True)
+        t0 = time.perf_counter()
+        history: dict[str, list[float]] = {s.name: [] for s in self.stages}
+        start = 0
+        for stage in self.stages:
+            end = start + stage.steps
+            net, opt = self.nets[stage.name], self.opts[stage.name]
+            run_loss, n = 0.0, 0
+            while self.step < end:  # a resumed run skips the stages it has finished
+                net.train()
+                loss = self.method.loss(stage.name, net, self._batch(), self.gen)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
+                opt.step()
+                self.step += 1
+                run_loss, n = run_loss + loss.item(), n + 1
+                bar.update(1)
+                if (self.step - start) % cfg.log_every == 0 or self.step == end:
+                    avg = run_loss / n
+                    history[stage.name].append(avg)
+                    bar.set_postfix(stage=stage.name, loss=f"{avg:.4f}")
+                    if log:
+                        log.write(json.dumps({"step": self.step, "stage": stage.name, "loss": avg,
+                                              "seconds": round(time.perf_counter() - t0, 1)}) + "\n")
+                        log.flush()
+                    run_loss, n = 0.0, 0
+                if self.step < total and (self.step % cfg.save_every == 0 or self.step == end):
+                    self.save()
+            start = end
+        bar.close()
+        if log:
+            log.close()
+        self.save()
+        if self.world > 1:
+            dist.barrier()
+        return history

@@ -1,0 +1,38 @@
+"""The pieces of DiffCap's diffusion loss that the baselines share (paper, Sec. 4.1).
+
+x0-prediction: a network sees ``x_t`` at a uniformly drawn level of the cosine schedule and is
+trained with the MSE to the clean ``x0``; the keypoint condition of a window is dropped with
+probability ``cond_drop_prob`` (classifier-free guidance). Draws come from the caller's generator,
+in the order the functions are called.
+"""
+
+from __future__ import annotations
+
+import torch
+from jaxtyping import Bool, Float, Int
+from torch import Tensor
+
+from diffcap.diffusion.schedule import cosine_schedule
+
+__all__ = ["alphas_cumprod", "keep_mask", "noised"]
+
+
+def alphas_cumprod(num_train_timesteps: int, device: torch.device) -> Float[Tensor, " levels"]:
+    """``abar_t`` of the cosine schedule, float32 on ``device``."""
+    return cosine_schedule(num_train_timesteps).alphas_cumprod.float().to(device)
+
+
+def keep_mask(batch: int, cond_drop_prob: float, generator: torch.Generator,
+              device: torch.device) -> Bool[Tensor, " batch"]:
+    """Per window: keep the keypoint condition (True) or drop it, with ``cond_drop_prob``."""
+    return (torch.rand(batch, generator=generator) >= cond_drop_prob).to(device)
+
+
+def noised(
+    x0: Float[Tensor, "batch time dim"], abar: Float[Tensor, " levels"], generator: torch.Generator
+) -> tuple[Float[Tensor, "batch time dim"], Int[Tensor, " batch"]]:
+    """``x_t = sqrt(abar_t) x0 + sqrt(1 - abar_t) eps`` at uniformly drawn levels ``t``; ``(x_t, t)``."""
+    t = torch.randint(0, len(abar), (x0.shape[0],), generator=generator).to(x0.device)
+    noise = torch.randn(x0.shape, generator=generator).to(x0.device)
+    a = abar[t].reshape(-1, 1, 1)
+    return a.sqrt() * x0 + (1 - a).sqrt() * noise, t

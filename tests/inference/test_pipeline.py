@@ -1,0 +1,135 @@
+"""The one capture pipeline: its config checked once, its settings decided once, and its two
+calls (offline, stream) giving the same poses."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from diffcap.body.skeleton import Skeleton
+from diffcap.data.procedural import procedural_walk
+from diffcap.data.synthesize import synthesize_recording
+from diffcap.errors import InputError
+from diffcap.inference.pipeline import (
+    DEFAULT_STRIDE,
+    NEUTRAL_STATURE_M,
+    CaptureConfig,
+    Pipeline,
+    latency_frames,
+    parse_body,
+)
+from diffcap.inference.refine import RefineConfig
+from diffcap.models.checkpoint import load_checkpoint, save_checkpoint
+from diffcap.models.config import ModelConfig
+from diffcap.models.two_stage import TwoStageModel
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.manual_seed(0)
+    return TwoStageModel(ModelConfig.from_preset("tiny")).eval()
+
+
+@pytest.fixture(scope="module")
+def rec():
+    return synthesize_recording(procedural_walk(seconds=100 / 60, seed=1), "clean", seed=2)
+
+
+@pytest.mark.parametrize("bad, match", [
+    (dict(method="diffcap-2"), "method must be one of"),
+    (dict(mode="live"), "mode must be one of"),
+    (dict(path="fast"), "use mode 'stream'"),
+    (dict(stride=0), "stride must be an integer >= 1"),
+    (dict(steps=2.5), "steps must be an integer"),
+    (dict(guidance=-1.0), "guidance"),
+    (dict(body="tall"), "body must be"),
+    (dict(body="height:7"), r"\[0.5, 2.5\]"),
+    (dict(body="height:nan"), r"\[0.5, 2.5\]"),
+    (dict(refine="yes"), "refine must be True or False"),
+])
+def test_config_is_checked_when_made(bad, match):
+    with pytest.raises(ValueError, match=match):
+        CaptureConfig(**bad)
+
+
+def test_stride_is_resolved_once_per_mode_and_checked_against_the_window(model):
+    assert Pipeline(model).config.stride == DEFAULT_STRIDE["sequence"] == 30
+    assert Pipeline(model, CaptureConfig(mode="stream")).config.stride == DEFAULT_STRIDE["stream"] == 10
+    assert latency_frames(10) == 19  # 0.32 s at 60 fps: the paper's live latency
+    with pytest.raises(ValueError, match=r"stride must be in \[1, 30\]"):
+        Pipeline(model, CaptureConfig(stride=31))
+
+
+def test_body_options_pick_the_bones(model, rec):
+    neutral = Skeleton.smpl_neutral().offsets
+    own = torch.from_numpy(rec.rest_offsets)
+    off, label = Pipeline(model).offsets(rec.rest_offsets)
+    assert label == "recording" and torch.equal(off, own)
+    off, label = Pipeline(model).offsets(None)  # a Recording without a skeleton
+    assert label == "neutral" and torch.equal(off, neutral)
+    off, label = Pipeline(model, CaptureConfig(body="neutral")).offsets(rec.rest_offsets)
+    assert label == "neutral" and torch.equal(off, neutral)
+    off, label = Pipeline(model, CaptureConfig(body="height:1.87")).offsets(rec.rest_offsets)
+    assert label == "height:1.87" and torch.allclose(off, neutral * 1.87 / NEUTRAL_STATURE_M)
+    assert parse_body("height:1.6") == ("height", 1.6)
+    # A taller body: the same rotations, longer limbs (metres).
+    tall = Pipeline(model, CaptureConfig(body="height:2.0")).capture(rec)
+    base = Pipeline(model, CaptureConfig(body="neutral")).capture(rec)
+    reach = lambda c: (c.joints[:, 20] - c.joints[:, 0]).norm(dim=-1).mean()  # noqa: E731
+    assert torch.allclose(reach(tall) / reach(base), torch.tensor(2.0 / NEUTRAL_STATURE_M), rtol=1e-3)
+
+
+def test_refinement_defaults_come_from_the_checkpoint_and_the_config_decides(model, tmp_path):
+    m = TwoStageModel(model.config)
+    m.load_state_dict(model.state_dict())
+    m.capture_defaults = {"refine": RefineConfig(iters=3).to_dict()}
+    path = save_checkpoint(m, tmp_path / "ckpt")
+    assert json.loads((path / "config.json").read_text())["capture"]["refine"]["iters"] == 3
+    loaded = load_checkpoint(path)
+    assert Pipeline(loaded).refine == RefineConfig(iters=3)
+    assert Pipeline(loaded, CaptureConfig(refine=False)).refine is None
+    assert Pipeline(loaded, CaptureConfig(method="diffcap-no-camera")).refine is None
+    assert Pipeline(model).refine is None  # a checkpoint made without refinement settings
+    # Older checkpoints kept the block inside the model config: still read.
+    header = json.loads((path / "config.json").read_text())
+    header["model"]["refine"] = header.pop("capture")["refine"]
+    (path / "config.json").write_text(json.dumps(header))
+    assert Pipeline(load_checkpoint(path)).refine == RefineConfig(iters=3)
+    applied = Pipeline(load_checkpoint(path)).applied()
+    assert applied["refine"]["iters"] == 3 and applied["mode"] == "sequence" and applied["stride"] == 30
+
+
+def test_stream_mode_equals_window_mode_and_a_live_engine(model, rec):
+    off = Pipeline(model, CaptureConfig(mode="window", stride=10)).capture(rec)
+    streamed = Pipeline(model, CaptureConfig(mode="stream")).capture(rec)  # serve's stride 10
+    assert streamed.local_rot.shape == off.local_rot.shape
+    assert (streamed.local_rot - off.local_rot).abs().max() < 1e-4
+    assert (streamed.joints - off.joints).norm(dim=-1).max() < 1e-4  # metres
+    eng = Pipeline(model, CaptureConfig(mode="stream")).stream(rec.K, rec.cam_R, rec.cam_t, rec.fps,
+                                                              rest_offsets=rec.rest_offsets)
+    parts = [eng.push(rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t], rec.kp2d[t])
+             for t in range(rec.num_frames)] + [eng.flush()]
+    live = torch.cat([p.local_rot for p in parts if p is not None])
+    assert torch.equal(live, streamed.local_rot)
+
+
+def test_an_imu_only_source_streams_as_diffcap_no_camera(model, rec):
+    nocam_cfg = CaptureConfig(mode="window", stride=10, method="diffcap-no-camera")
+    nocam = Pipeline(model, nocam_cfg).capture(rec)
+    eng = Pipeline(model, CaptureConfig(mode="stream")).stream(rec.K, rec.cam_R, rec.cam_t, rec.fps,
+                                                              rest_offsets=rec.rest_offsets, use_camera=False)
+    assert eng.cfg.method == "diffcap-no-camera" and eng.refine is None
+    parts = [eng.push(rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t], rec.kp2d[t])
+             for t in range(rec.num_frames)] + [eng.flush()]
+    assert (torch.cat([p.local_rot for p in parts if p is not None]) - nocam.local_rot).abs().max() < 1e-4
+
+
+def test_settings_that_do_not_apply_are_refused(model):
+    with pytest.raises(InputError, match="no model for method|needs its own baseline"):
+        Pipeline(model, CaptureConfig(method="imu-only"))
+    assert Pipeline(model, CaptureConfig(guidance=3.0)).sampler.guidance == 3.0
+    assert Pipeline(model, CaptureConfig(steps=2)).sampler.num_steps == 2
+    nocam = Pipeline(model, CaptureConfig(method="diffcap-no-camera", guidance=3.0))
+    assert nocam.applied()["guidance"] == 1.0
+    assert np.isclose(Pipeline(model, CaptureConfig(guidance=3.0)).applied(camera=False)["guidance"], 1.0)

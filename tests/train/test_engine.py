@@ -1,0 +1,109 @@
+"""The training engine with a toy two-stage method: per-stage logs, checkpoints, resume."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from torch import nn
+from torch.nn.functional import mse_loss
+
+from diffcap.train.dataset import WindowBatch
+from diffcap.train.engine import Engine, LoopConfig, Method, Stage
+
+
+class _Windows:
+    """Random raw windows in place of a ShardDataset (only ``sample`` is used)."""
+
+    def sample(self, batch: int, generator: torch.Generator) -> WindowBatch:
+        def r(*shape: int) -> torch.Tensor:
+            return torch.randn((batch, 4, *shape), generator=generator)
+
+        return WindowBatch(r(72), r(33, 3), r(23, 3), r(24, 6))
+
+
+class _TwoLinears(Method):
+    """Stage ``a`` then stage ``b``, each a linear map from the IMU features to the joints."""
+
+    def __init__(self, steps: tuple[int, int]):
+        self.steps = steps
+        self.losses: list[float] = []
+        self.saved_after: list[int] = []  # steps of this run done at each save
+
+    def dataset(self):
+        raise AssertionError("the tests hand the engine its windows")
+
+    def build(self, data, device, resume):
+        torch.manual_seed(0)
+        self.model = nn.ModuleDict({"a": nn.Linear(72, 69), "b": nn.Linear(72, 69)}).to(device)
+        if resume is not None:
+            self.model.load_state_dict(torch.load(resume / "weights.pt", weights_only=True))
+        return self.model
+
+    def stages(self):
+        return (Stage("a", self.steps[0], self.model["a"]), Stage("b", self.steps[1], self.model["b"]))
+
+    def loss(self, stage, net, batch, generator):
+        loss = mse_loss(net(batch.imu), batch.joints_root.flatten(-2))
+        self.losses.append(loss.item())
+        return loss
+
+    def save(self, path: Path) -> None:
+        path.mkdir(parents=True, exist_ok=True)
+        torch.save(self.model.state_dict(), path / "weights.pt")
+        self.saved_after.append(len(self.losses))
+
+
+def _engine(out: Path, steps: tuple[int, int], resume: bool = True, **loop) -> Engine:
+    cfg = LoopConfig(out=str(out), batch=2, lr=1e-2, device="cpu", **loop)
+    return Engine(cfg, _TwoLinears(steps), {"toy": True}, data=_Windows(), resume=resume)
+
+
+def _log(out: Path) -> list[dict]:
+    return [json.loads(line) for line in (out / "loss.jsonl").read_text().splitlines()]
+
+
+def test_a_logged_mean_never_mixes_two_stages(tmp_path):
+    engine = _engine(tmp_path, (3, 2), log_every=2)
+    history = engine.run()
+    losses = engine.method.losses
+    logs = _log(tmp_path)
+    assert [(r["step"], r["stage"]) for r in logs] == [(2, "a"), (3, "a"), (5, "b")]
+    expected = [sum(losses[:2]) / 2, losses[2], sum(losses[3:]) / 2]
+    assert [r["loss"] for r in logs] == pytest.approx(expected)
+    assert history == {"a": pytest.approx(expected[:2]), "b": pytest.approx(expected[2:])}
+    assert json.loads((tmp_path / "train_config.json").read_text()) == {"toy": True}
+
+
+@pytest.mark.parametrize(("save_every", "saves"), [(2, [2, 3, 4, 5]), (100, [3, 5])])
+def test_checkpoints_every_save_every_steps_at_each_stage_end_and_at_the_end(tmp_path, save_every, saves):
+    engine = _engine(tmp_path, (3, 2), save_every=save_every)
+    engine.run()
+    assert engine.method.saved_after == saves
+    assert torch.load(tmp_path / "train_state.pt", weights_only=True)["step"] == 5
+
+
+def test_resume_skips_finished_stages_and_restores_the_optimisers(tmp_path):
+    first = _engine(tmp_path, (3, 0))
+    first.run()
+    after_a = {k: v.clone() for k, v in first.model.state_dict().items()}
+
+    again = _engine(tmp_path, (3, 2))
+    assert again.step == 3 and torch.equal(again.model["a"].weight, after_a["a.weight"])
+    again.run()
+    assert len(again.method.losses) == 2  # stage b only
+    state = again.model.state_dict()
+    assert torch.equal(state["a.weight"], after_a["a.weight"])
+    assert not torch.equal(state["b.weight"], after_a["b.weight"])
+    saved = torch.load(tmp_path / "train_state.pt", weights_only=True)
+    assert saved["step"] == 5
+    assert int(saved["opt_a"]["state"][0]["step"]) == 3 and int(saved["opt_b"]["state"][0]["step"]) == 2
+    assert [r["step"] for r in _log(tmp_path)] == [3, 5]
+
+    fresh = _engine(tmp_path, (3, 2), resume=False)
+    assert fresh.step == 0
+    fresh.run()
+    assert len(fresh.method.losses) == 5
+    assert torch.load(tmp_path / "train_state.pt", weights_only=True)["step"] == 5
