@@ -1,5 +1,6 @@
-"""The command line (DESIGN interfaces 2 and 3): outputs, exit codes and one-line errors; the
-options made from dataclasses (:mod:`diffcap.cliargs`)."""
+"""The command line (the stable CLI and capture-output interfaces, README and
+docs/recording-format.md): outputs, exit codes and one-line errors; the options made from
+dataclasses (:mod:`diffcap.cliargs`)."""
 
 from __future__ import annotations
 
@@ -26,7 +27,6 @@ from diffcap.io.bvh import BvhJoint, BvhMotion, write_bvh
 from diffcap.models.checkpoint import save_checkpoint
 from diffcap.models.config import ModelConfig
 from diffcap.models.two_stage import TwoStageModel
-
 
 
 @pytest.fixture(scope="module")
@@ -334,7 +334,7 @@ def test_capture_to_bvh_and_a_bad_output_suffix(tiny_ckpt, tmp_path, capsys):
     rec = _recording(tmp_path, 40)
     assert main(["capture", "--checkpoint", str(tiny_ckpt), "--inputs", str(rec), "--out",
                  str(tmp_path / "c.bvh")]) == 0
-    assert read_bvh(tmp_path / "c.bvh").motion.shape[0] == 40
+    assert read_bvh(tmp_path / "c.bvh").channels.shape[0] == 40
     missing = tmp_path / "no_such_ckpt"  # the suffix is refused before any model loads
     assert main(["capture", "--checkpoint", str(missing), "--inputs", str(rec), "--out",
                  str(tmp_path / "c.txt")]) == 2
@@ -363,17 +363,19 @@ DOCUMENTED = """
 demo --out DIR
 synth --data PATH --format bvh --condition occluded --seed 1 --out DIR
 preprocess --data /work/data/data --format bvh --out shards/bn2 --variants 2 --workers 2
-train --shards shards/all --out runs/small --preset small --jdm-steps 3000 --pdm-steps 1800 --batch 64 --lr 2e-4 \
-    --exclude _youthful_ --save-every 250 --threads 2
+train --shards shards/all --out runs/small --preset small --jdm-steps 3000 --pdm-steps 1800 --batch 64 \
+    --lr 2e-4 --exclude _youthful_ --save-every 250 --threads 2
 train --shards shards/all --out runs/ft1 --init runs/small --jdm-steps 3000 --seed 1 --guidance 6
 train --shards S --out CKPT --conditions clean,occluded,out-of-view
-eval --data DIR --format bvh --condition noisy:0.02 --method diffcap-no-camera --guidance 3 --no-refine --json OUT
-eval --checkpoint src/diffcap/assets/model --data DEV --format bvh --condition C --imu-noise --method imu-only \
-    --json out.json
+eval --data DIR --format bvh --condition noisy:0.02 --method diffcap-no-camera --guidance 3 --no-refine \
+    --json OUT
+eval --checkpoint src/diffcap/assets/model --data DEV --format bvh --condition clean --imu-noise \
+    --method imu-only --json out.json
 eval --inputs R --precision int8 --json o.json
 eval --inputs R --precision bf16 --translation heuristic --json o.json
 train-baselines --shards SHARDS --out DIR
-train-translation --shards /work/shards/allc --exclude _youthful_ --out /work/trans/v1 --steps 4000 --threads 1
+train-translation --shards /work/shards/allc --exclude _youthful_ --out /work/trans/v1 --steps 4000 \
+    --threads 1
 benchmark --suite paper --quick --data DIR --format bvh --checkpoints DIR --out DIR
 capture --inputs REC.npz --out OUT.bvh --picture X.png
 capture --inputs /tmp/real/noitom.npz --method diffcap-no-camera --out /tmp/c.npz --picture docs/x.png
@@ -392,8 +394,8 @@ bench realtime --json docs/bench_realtime.json
 bench offline --preset shipped --json docs/bench_offline.json
 bench realtime --preset paper --stride 10 --path int8
 serve --ws-port 8766
-serve --host 127.0.0.1 --port 8765 --checkpoint C --stride 10 --path fast --allow-remote --ws-port 9 --seed 0 \
-    --threads 0
+serve --host 127.0.0.1 --port 8765 --checkpoint C --stride 10 --path fast --allow-remote --ws-port 9 \
+    --seed 0 --threads 0
 serve --guidance 6 --no-refine --body height:1.7
 replay REC.npz --server 127.0.0.1:8765 --speed max --method diffcap-no-camera --out POSES.npz
 render take_capture.npz --out take.gif
@@ -419,7 +421,8 @@ def test_cli_module_stays_small():
 
 
 def test_python_dash_m_runs_the_command_line():
-    r = subprocess.run([sys.executable, "-m", "diffcap", "--help"], capture_output=True, text=True, check=True)
+    r = subprocess.run([sys.executable, "-m", "diffcap", "--help"], capture_output=True, text=True,
+                       check=True)
     assert r.stdout.startswith("usage: diffcap") and "capture" in r.stdout
 
 
@@ -471,7 +474,8 @@ def test_fields_become_typed_options_with_their_docstrings_as_help():
 def test_the_namespace_round_trips_to_the_dataclass():
     p = _toy_parser()
     assert from_args(Toy, p.parse_args(["--name", "a"])) == Toy(name="a")
-    a = p.parse_args(["--name", "b", "--mode", "slow", "--no-check", "--verbose", "--size", "7", "--rate", "2"])
+    a = p.parse_args(["--name", "b", "--mode", "slow", "--no-check", "--verbose", "--size", "7",
+                      "--rate", "2"])
     assert from_args(Toy, a) == Toy("b", "slow", False, True, 7, 2.0)
     assert from_args(Toy, a, count=9).count == 9  # fixed values win
     with pytest.raises(SystemExit):

@@ -85,8 +85,8 @@ def _train_options(p, only: tuple[str, ...] | None = None, **opts: Opt) -> None:
     from diffcap.sensors.conditions import check_condition_names
     from diffcap.train.loop import TrainConfig
     conditions = checked(lambda s: check_condition_names(n.strip() for n in s.split(",") if n.strip()))
-    add_options(p, TrainConfig, only=only, **({} if only else {"guidance": Opt(type=checked(_guidance)),
-                "conditions": Opt(type=conditions)}), preset=Opt(choices=tuple(PRESETS)), **opts)
+    add_options(p, TrainConfig, only=only, preset=Opt(choices=tuple(PRESETS)), guidance=Opt(type=checked(
+        _guidance)), conditions=Opt(type=conditions, metavar="NAME,..."), **opts)
 
 
 @command("train", "train the JDM, then the PDM on the JDM's estimates")
@@ -95,8 +95,7 @@ def _train(p):
     from diffcap.train.runs import MethodChoice, train_run
     _train_options(p)
     add_options(p, MethodChoice)
-    return lambda a: train_run(from_args(TrainConfig, a), from_args(MethodChoice, a)) and print(
-        f"checkpoint: {a.out}/checkpoint")
+    return lambda a: train_run(from_args(TrainConfig, a), from_args(MethodChoice, a))
 
 
 @command("train-baselines", "train every baseline and ablation: OUT/METHOD/checkpoint")
@@ -124,11 +123,11 @@ def _eval(p):
     from diffcap.eval.jobs import EvalFiles, evaluate_files
     from diffcap.inference.pipeline import CaptureConfig
     add_options(p, EvalFiles)
-    _capture_options(p, path=Opt(aliases=("--precision",)))
+    _capture_options(p, path=Opt(aliases=("--precision",), type=lambda s: "eager" if s == "fp32" else s))
     add_options(p, SynthConfig, skip=("seed", "out"), data=OPTIONAL, format=OPTIONAL,
                 condition=Opt(type=checked(condition_spec)))
     return lambda a: evaluate_files(from_args(EvalFiles, a), a.checkpoint, from_args(CaptureConfig, a),
-                                    from_args(SynthConfig, a) if a.data and a.format else None) and 0
+                                    from_args(SynthConfig, a) if a.data and a.format else None)
 
 
 @command("capture", "capture a Recording with the model")
@@ -156,7 +155,7 @@ def _bench(p):
     from diffcap.inference.bench import BenchSpec
     add_options(p, BenchSweep, kind=Opt(positional=True))
     add_options(p, BenchSpec, only=("steps", "seconds", "threads"))
-    return lambda a: bench(from_args(BenchSweep, a), from_args(BenchSpec, a, model="shipped")) and 0
+    return lambda a: bench(from_args(BenchSweep, a), from_args(BenchSpec, a, model="shipped"))
 
 
 @command("benchmark", "the paper's comparisons (Tables 1-7) as tables and plots")
@@ -222,8 +221,8 @@ def _replay(p):
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
-    """The parser of every command; only ``command``'s options when given (the other commands'
-    modules are then not imported)."""
+    """The parser of every command; only ``command``'s options when given, none for "" (the
+    modules of the commands left out are not imported)."""
     p = argparse.ArgumentParser(prog="diffcap", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
     for name, (help, setup) in COMMANDS.items():
@@ -236,10 +235,10 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    args = build_parser(argv[0] if argv and argv[0] in COMMANDS else None).parse_args(argv)
+    args = build_parser(argv[0] if argv and argv[0] in COMMANDS else "").parse_args(argv)
     try:
         rc = args.fn(args)
-        return rc if type(rc) is int else 0
+        return rc if type(rc) is int else 0  # a handler returns its exit status, or its result
     except InputError as e:
         print(f"diffcap {args.command}: error: {e}", file=sys.stderr)
         return 2

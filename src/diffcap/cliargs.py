@@ -43,6 +43,7 @@ class Opt:
     """Parses (and validates) the text; raise ``argparse.ArgumentTypeError`` (see :func:`checked`)."""
     choices: Sequence | None = None
     help: str | None = None
+    metavar: str | None = None
     positional: bool = False
 
 
@@ -72,13 +73,13 @@ def _plain(doc: str) -> str:
     return " ".join(doc.replace("``", "").split()).replace("%", "%%")
 
 
-def _unwrap(t: Any) -> tuple[Any, bool]:
-    """``X | None`` -> (X, True); anything else -> (t, False)."""
+def _unwrap(t: Any) -> Any:
+    """``X | None`` -> X (the None is the field's default); anything else as it is."""
     if typing.get_origin(t) in (typing.Union, types.UnionType):
         args = [a for a in typing.get_args(t) if a is not type(None)]
         if len(args) == 1:
-            return args[0], len(args) < len(typing.get_args(t))
-    return t, False
+            return args[0]
+    return t
 
 
 def checked(parse: Callable[[str], Any]) -> Callable[[str], Any]:
@@ -121,7 +122,7 @@ def add_options(parser: argparse.ArgumentParser, cls: type, /, only: Sequence[st
 
 def _option(cls: type, f: dataclasses.Field, hint: Any, o: Opt) -> tuple[list[str], dict[str, Any]]:
     """The option strings and ``add_argument`` keywords of field ``f``."""
-    t, _ = _unwrap(hint)
+    t = _unwrap(hint)
     default = o.default
     if default is _FROM_FIELD:
         default = f.default if f.default_factory is _MISSING else f.default_factory()
@@ -140,7 +141,7 @@ def _option(cls: type, f: dataclasses.Field, hint: Any, o: Opt) -> tuple[list[st
         t = type(choices[0])
     if o.type is None and t not in (int, float, str):
         raise TypeError(f"{cls.__name__}.{f.name}: {t} needs a type= parser (Opt(type=...))")
-    kw: dict[str, Any] = {"type": o.type or t, "choices": choices, "help": doc}
+    kw: dict[str, Any] = {"type": o.type or t, "choices": choices, "help": doc, "metavar": o.metavar}
     if o.positional:
         return [f.name], kw
     required = default is _MISSING if o.required is None else o.required

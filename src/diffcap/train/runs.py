@@ -16,6 +16,7 @@ from typing import Literal
 import torch
 
 from diffcap.errors import InputError
+from diffcap.inference.pipeline import resolve_checkpoint
 from diffcap.models.baselines import BASELINE_METHODS, TRAINABLE_METHODS
 from diffcap.models.config import PRESETS
 from diffcap.train.baselines import train_method
@@ -61,13 +62,17 @@ def _threads(n: int) -> None:
         torch.set_num_threads(n)
 
 
-def train_run(cfg: TrainConfig, choice: MethodChoice) -> bool:
-    """Train ``choice.method`` with ``cfg`` into ``cfg.out/checkpoint``; True in the process that
-    wrote it (rank 0 of a ``torchrun`` job)."""
+def train_run(cfg: TrainConfig, choice: MethodChoice) -> Path | None:
+    """Train ``choice.method`` with ``cfg``; the checkpoint folder written, printed (None in the
+    processes of a ``torchrun`` job other than rank 0)."""
+    ckpt = Path(cfg.out) / "checkpoint"
     if choice.method == "diffcap":
         trainer = Trainer(cfg)
         trainer.run()
-        return trainer.rank == 0
+        if trainer.rank != 0:
+            return None
+        print(f"checkpoint: {ckpt}")
+        return ckpt
     for flag, value in (("--conditions", cfg.conditions), ("--guidance", cfg.guidance)):
         if value is not None:
             raise InputError(flag, f"applies to --method diffcap only, not {choice.method}")
@@ -75,7 +80,8 @@ def train_run(cfg: TrainConfig, choice: MethodChoice) -> bool:
     train_method(choice.method, cfg.shards, cfg.out, steps=cfg.jdm_steps, batch=cfg.batch, lr=cfg.lr,
                  preset=cfg.preset, exclude=cfg.exclude, seed=cfg.seed, jdm_from=choice.jdm_from,
                  device=cfg.device, save_every=cfg.save_every, resume=cfg.resume)
-    return True
+    print(f"checkpoint: {ckpt}")
+    return ckpt
 
 
 def train_baselines(cfg: TrainConfig, sweep: BaselineSweep, jdm_from: str | None = None) -> None:
@@ -86,8 +92,8 @@ def train_baselines(cfg: TrainConfig, sweep: BaselineSweep, jdm_from: str | None
     data = ShardDataset(cfg.shards, window=PRESETS[cfg.preset].window, exclude=cfg.exclude)
     for m in names:
         dest = Path(cfg.out) / m
-        if (dest / "checkpoint" / "config.json").exists() and not sweep.overwrite:
-            print(f"{m}: {dest / 'checkpoint'} exists, skipped (--overwrite to retrain)")
+        if (done := resolve_checkpoint(dest)) != dest and not sweep.overwrite:  # a run folder: trained
+            print(f"{m}: {done} exists, skipped (--overwrite to retrain)")
             continue
         print(f"{m}: training {sweep.steps} steps per stage -> {dest}", flush=True)
         train_method(m, cfg.shards, dest, steps=sweep.steps, batch=cfg.batch, lr=cfg.lr, preset=cfg.preset,
