@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from diffcap.body.skeleton import Skeleton
 from diffcap.body.motion import MotionSequence
+from diffcap.body.skeleton import Skeleton
 from diffcap.data.procedural import procedural_walk
 from diffcap.errors import InputError
 from diffcap.geometry import axis_rotation

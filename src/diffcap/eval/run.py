@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import zlib
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
@@ -30,15 +29,15 @@ def iter_synthesized(
     data: str, fmt: str, condition: str, seed: int = 0, imu_noise: bool = False,
     twist_reference: str | None = None,
 ) -> Iterator[tuple[str, Recording]]:
+    from diffcap.data.synthesize import sequence_seed, synthesize_recording
     from diffcap.io.formats import list_sources, load_sequences
-    from diffcap.data.synthesize import synthesize_recording
     from diffcap.sensors.imu import ImuNoiseModel
 
     for path in list_sources(data, fmt):
         for stem, seq in load_sequences(path, fmt, twist_reference=twist_reference):
             # Each sequence its own camera and noise, as preprocessing does.
             noise = ImuNoiseModel() if imu_noise else None
-            yield stem, synthesize_recording(seq, condition, seed=zlib.crc32(stem.encode()) ^ seed,
+            yield stem, synthesize_recording(seq, condition, seed=sequence_seed(stem, seed),
                                              imu_noise=noise)
 
 

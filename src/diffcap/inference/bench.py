@@ -17,7 +17,7 @@ import torch
 from diffcap.data.procedural import procedural_walk
 from diffcap.data.recording import Recording
 from diffcap.data.synthesize import synthesize_recording
-from diffcap.inference.pipeline import CaptureConfig, Pipeline
+from diffcap.inference.pipeline import CaptureConfig, PathName, Pipeline
 from diffcap.models.config import ModelConfig
 from diffcap.models.two_stage import TwoStageModel
 
@@ -27,10 +27,15 @@ class BenchSpec:
     model: str
     """"shipped" or a preset name (random weights)."""
     stride: int = 10
+    """Frames between windows (the streaming latency is 2 * stride - 1 frames)."""
     steps: int = 5
-    path: str = "eager"
+    """DDIM steps."""
+    path: PathName = "eager"
+    """PyTorch fp32, ONNX Runtime, int8 or bf16 (docs/realtime.md)."""
     seconds: float = 20.0
+    """Length of the benchmark stream (seconds at 60 fps)."""
     threads: int = 2
+    """CPU threads."""
 
 
 def load_model(name: str) -> TwoStageModel:

@@ -154,12 +154,10 @@ class CaptureConfig:
 
 def resolve_checkpoint(checkpoint: str | Path | None) -> Path:
     """The checkpoint folder: the shipped model by default; a training run folder's ``checkpoint``."""
+    from diffcap.models.checkpoint import checkpoint_dir
     from diffcap.models.shipped import shipped_checkpoint
 
-    path = Path(checkpoint) if checkpoint else shipped_checkpoint()
-    if (path / "checkpoint" / "config.json").exists():
-        path = path / "checkpoint"
-    return path
+    return checkpoint_dir(checkpoint if checkpoint else shipped_checkpoint())
 
 
 class Pipeline:

@@ -114,6 +114,12 @@ def read_capture_defaults(path: str | Path) -> dict[str, Any]:
     return block
 
 
+def checkpoint_dir(path: str | Path) -> Path:
+    """A checkpoint folder as given, or the ``checkpoint/`` folder of a training run folder."""
+    path = Path(path)
+    return path / "checkpoint" if (path / "checkpoint" / CONFIG_FILE).exists() else path
+
+
 def _read_header(path: Path) -> dict[str, Any]:
     if not path.is_dir():
         raise InputError(path, "not a checkpoint directory (missing or not a directory)")

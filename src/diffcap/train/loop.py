@@ -17,7 +17,7 @@ from torch import Tensor, nn
 from torch.nn.functional import mse_loss
 
 from diffcap.diffusion.ddim import DdimSampler
-from diffcap.models.checkpoint import load_checkpoint, save_checkpoint
+from diffcap.models.checkpoint import checkpoint_dir, load_checkpoint, save_checkpoint
 from diffcap.models.config import JOINT_DIM, ModelConfig
 from diffcap.models.two_stage import TwoStageModel, jdm_denoiser
 from diffcap.train.dataset import ShardDataset, WindowBatch
@@ -40,8 +40,11 @@ class TrainConfig:
     pdm_steps: int = 20000
     """Optimiser steps of the Pose Diffusion Model (after the JDM)."""
     batch: int = 64
+    """Windows (60 frames each) per optimiser step."""
     lr: float = 1e-4
+    """AdamW learning rate."""
     weight_decay: float = 0.0
+    """AdamW weight decay."""
     exclude: str | None = None
     """Regex of shard names to hold out."""
     conditions: tuple[str, ...] | None = None
@@ -50,9 +53,13 @@ class TrainConfig:
     """Set the model's classifier-free guidance scale (saved in its sampler config); the PDM then
     trains on JDM joints sampled with it, as inference will produce them. None: keep the model's."""
     seed: int = 0
+    """Seed of the initial weights, the data order and the diffusion noise."""
     save_every: int = 1000
+    """Steps between checkpoints (and resumable training states)."""
     log_every: int = 50
+    """Steps averaged into one loss.jsonl line."""
     device: str = "auto"
+    """"auto" (CUDA when available, else CPU), "cpu", "cuda" or "cuda:N"."""
     threads: int = 0
     """torch CPU threads (0: leave torch's default)."""
     init: str | None = None
@@ -66,11 +73,6 @@ class TrainConfig:
         return LoopConfig(out=self.out, batch=self.batch, lr=self.lr, weight_decay=self.weight_decay,
                           seed=self.seed, save_every=self.save_every, log_every=self.log_every,
                           device=self.device, threads=self.threads)
-
-
-def _checkpoint_dir(path: Path) -> Path:
-    """A checkpoint folder, or a training run folder holding one in ``checkpoint/``."""
-    return path / "checkpoint" if (path / "checkpoint" / "config.json").exists() else path
 
 
 class DiffCapMethod(Method):
@@ -87,7 +89,7 @@ class DiffCapMethod(Method):
         if resume is not None:
             model = load_checkpoint(resume, device)
         elif cfg.init:
-            model = load_checkpoint(_checkpoint_dir(Path(cfg.init)), device)
+            model = load_checkpoint(checkpoint_dir(cfg.init), device)
         else:
             model = TwoStageModel(ModelConfig.from_preset(cfg.preset, stats=data.stats())).to(device)
         if cfg.guidance is not None:  # saved with the model; the PDM learns from guided joints
