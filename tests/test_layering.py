@@ -14,7 +14,7 @@ SRC = Path(__file__).resolve().parents[1] / "src"
 
 #: Lowest first. A unit may import from its own layer and from the layers below.
 LAYERS: tuple[tuple[str, ...], ...] = (
-    ("__init__", "errors", "atomic", "indices", "cliargs"),
+    ("__init__", "errors", "atomic", "indices"),
     ("geometry",),
     ("body",),
     ("sensors", "io"),
@@ -24,7 +24,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("models",),
     ("inference", "train"),
     ("eval", "live"),
-    ("demo", "cli", "__main__"),
+    ("demo", "cli", "cliargs", "__main__"),
 )
 
 #: Upward imports still to be fixed, as (importer, imported) modules, each with a comment saying

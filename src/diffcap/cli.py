@@ -151,8 +151,7 @@ def _demo(p):
 
 @command("bench", "speed: streaming (realtime) or batched offline capture")
 def _bench(p):
-    from diffcap.eval.jobs import BenchSweep, bench
-    from diffcap.inference.bench import BenchSpec
+    from diffcap.inference.bench import BenchSpec, BenchSweep, bench
     add_options(p, BenchSweep, kind=Opt(positional=True))
     add_options(p, BenchSpec, only=("steps", "seconds", "threads"))
     return lambda a: bench(from_args(BenchSweep, a), from_args(BenchSpec, a, model="shipped"))

@@ -74,6 +74,26 @@ def test_replay_cli_equals_offline_window_capture(model, ckpt, rec_path, tmp_pat
     assert f"{rec.num_frames}/{rec.num_frames} poses back" in capsys.readouterr().out
 
 
+def test_capture_mode_stream_reproduces_a_live_replay(model, ckpt, rec_path, tmp_path, capsys):
+    """``diffcap capture --mode stream`` with its defaults is what ``diffcap serve`` with its
+    defaults sends back for the same Recording, rotation by rotation."""
+    live, offline = tmp_path / "live.npz", tmp_path / "offline.npz"
+    from diffcap.live.server import ServerConfig
+
+    assert ServerConfig().capture.mode == "stream" and ServerConfig().capture.stride is None  # serve's defaults
+    with server_thread(model) as server:
+        assert main(["replay", str(rec_path), "--server", f"127.0.0.1:{server.port}", "--speed", "max",
+                     "--out", str(live)]) == 0, capsys.readouterr().err
+    assert main(["capture", "--inputs", str(rec_path), "--checkpoint", str(ckpt), "--mode", "stream",
+                 "--out", str(offline)]) == 0, capsys.readouterr().err
+    with np.load(live) as a, np.load(offline) as b:
+        assert a["local_rot"].shape == b["local_rot"].shape
+        assert np.abs(a["local_rot"] - b["local_rot"]).max() < 1e-4
+        assert np.abs(a["joints"] - b["joints"]).max() < 1e-4  # metres
+        meta = json.loads(str(b["meta"]))
+    assert meta["mode"] == "stream" and meta["stride"] == 10 == server.stride
+
+
 def test_malformed_messages_get_one_error_each_and_the_stream_goes_on(model, rec_path):
     rec = Recording.load(rec_path)
     n = 60  # one window: the first poses

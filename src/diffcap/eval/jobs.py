@@ -1,15 +1,13 @@
 """The offline jobs on files, each through one :class:`~diffcap.inference.pipeline.Pipeline`:
-``diffcap capture`` (a Recording to a capture or BVH file, checked for plausibility), ``diffcap
-eval`` (the metrics of Recordings with ground truth, to a JSON) and ``diffcap bench`` (speed over
-a sweep of settings). Each prints what it did.
+``diffcap capture`` (a Recording to a capture or BVH file, checked for plausibility) and ``diffcap
+eval`` (the metrics of Recordings with ground truth, to a JSON). Each prints what it did.
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
 
 from diffcap.data.features import has_camera
 from diffcap.data.recording import Recording
@@ -19,8 +17,7 @@ from diffcap.eval.metrics import metrics_summary
 from diffcap.eval.plausibility import plausibility, plausibility_summary
 from diffcap.eval.plots import skeleton_filmstrip
 from diffcap.eval.run import evaluate, iter_recordings
-from diffcap.inference.bench import BenchSpec, run_isolated
-from diffcap.inference.pipeline import CaptureConfig, PathName, Pipeline
+from diffcap.inference.pipeline import CaptureConfig, Pipeline
 from diffcap.io.export import check_capture_path, write_capture
 
 
@@ -81,38 +78,3 @@ def evaluate_files(files: EvalFiles, checkpoint: str | None, config: CaptureConf
     out.write_text(json.dumps(res, indent=2))
     print(f"{metrics_summary(res)} -> {out}")
     return res
-
-
-@dataclass(frozen=True)
-class BenchSweep:
-    """Which settings ``diffcap bench`` measures: every combination of the models, strides and
-    paths, each in its own process."""
-
-    kind: Literal["realtime", "offline"]
-    """realtime: the streaming engine window by window; offline: batched capture of a recording."""
-    preset: str | None = None
-    """"shipped" or a preset (paper, small, tiny: random weights); default: shipped and paper."""
-    stride: int | None = None
-    """Frames between windows (default: 10 and 30; offline: 30)."""
-    path: PathName | None = None
-    """Numerics (default: eager, fast and int8; offline: eager)."""
-    json: str | None = None
-    """Write the rows as a JSON list."""
-
-    def specs(self, base: BenchSpec) -> list[BenchSpec]:
-        live = self.kind == "realtime"
-        models = [self.preset] if self.preset else ["shipped", "paper"]
-        strides = [self.stride] if self.stride else [10, 30] if live else [30]
-        paths = [self.path] if self.path else ["eager", "fast", "int8"] if live else ["eager"]
-        return [replace(base, model=m, stride=s, path=p) for m in models for s in strides for p in paths]
-
-
-def bench(sweep: BenchSweep, base: BenchSpec) -> list[dict]:
-    """Measure every spec of ``sweep`` (the rest of the settings from ``base``); the rows, also
-    written to ``sweep.json`` when given."""
-    rows = run_isolated(sweep.kind, sweep.specs(base))
-    if sweep.json:
-        Path(sweep.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(sweep.json).write_text(json.dumps(rows, indent=2))
-        print(f"wrote {sweep.json}")
-    return rows

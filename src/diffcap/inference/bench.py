@@ -6,11 +6,14 @@ Each configuration runs in its own process, so its peak memory is its own.
 
 from __future__ import annotations
 
+import json
 import multiprocessing as mp
 import resource
 import statistics
 import time
 from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Literal
 
 import torch
 
@@ -122,4 +125,39 @@ def run_isolated(kind: str, specs: list[BenchSpec]) -> list[dict]:
             row = pool.apply(_child, ((kind, asdict(spec)),))
         print(" ".join(f"{k}={v}" for k, v in row.items()), flush=True)
         rows.append(row)
+    return rows
+
+
+@dataclass(frozen=True)
+class BenchSweep:
+    """Which settings ``diffcap bench`` measures: every combination of the models, strides and
+    paths, each in its own process."""
+
+    kind: Literal["realtime", "offline"]
+    """realtime: the streaming engine window by window; offline: batched capture of a recording."""
+    preset: str | None = None
+    """"shipped" or a preset (paper, small, tiny: random weights); default: shipped and paper."""
+    stride: int | None = None
+    """Frames between windows (default: 10 and 30; offline: 30)."""
+    path: PathName | None = None
+    """Numerics (default: eager, fast and int8; offline: eager)."""
+    json: str | None = None
+    """Write the rows as a JSON list."""
+
+    def specs(self, base: BenchSpec) -> list[BenchSpec]:
+        live = self.kind == "realtime"
+        models = [self.preset] if self.preset else ["shipped", "paper"]
+        strides = [self.stride] if self.stride else [10, 30] if live else [30]
+        paths = [self.path] if self.path else ["eager", "fast", "int8"] if live else ["eager"]
+        return [replace(base, model=m, stride=s, path=p) for m in models for s in strides for p in paths]
+
+
+def bench(sweep: BenchSweep, base: BenchSpec) -> list[dict]:
+    """Measure every spec of ``sweep`` (the rest of the settings from ``base``); the rows, also
+    written to ``sweep.json`` when given."""
+    rows = run_isolated(sweep.kind, sweep.specs(base))
+    if sweep.json:
+        Path(sweep.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(sweep.json).write_text(json.dumps(rows, indent=2))
+        print(f"wrote {sweep.json}")
     return rows
