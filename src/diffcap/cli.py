@@ -205,7 +205,8 @@ def _serve(p):
     from diffcap.inference.pipeline import CaptureConfig
     from diffcap.live.serve import serve
     from diffcap.live.server import ServerConfig
-    add_options(p, ServerConfig, only=("host", "port", "allow_remote", "ws_port"))
+    add_options(p, ServerConfig, only=("host", "port", "allow_remote", "ws_port", "allowed_origins"),
+                allowed_origins=Opt(type=lambda t: tuple(o for o in t.split(",") if o), metavar="O1,O2"))
     _capture_options(p, only=("stride", "path", "seed", "threads", "guidance", "refine", "translation",
                               "body", "steps"), stride=Opt(default=10))
     return lambda a: serve(from_args(ServerConfig, a, capture=from_args(CaptureConfig, a, mode="stream")),

@@ -16,10 +16,10 @@ from diffcap.inference.pipeline import (
     NEUTRAL_STATURE_M,
     CaptureConfig,
     Pipeline,
-    latency_frames,
     parse_body,
 )
 from diffcap.inference.refine import RefineConfig
+from diffcap.inference.sliding import latency_frames
 from diffcap.models.checkpoint import load_checkpoint, save_checkpoint
 from diffcap.models.config import ModelConfig
 from diffcap.models.two_stage import TwoStageModel
@@ -133,3 +133,10 @@ def test_settings_that_do_not_apply_are_refused(model):
     nocam = Pipeline(model, CaptureConfig(method="diffcap-no-camera", guidance=3.0))
     assert nocam.applied()["guidance"] == 1.0
     assert np.isclose(Pipeline(model, CaptureConfig(guidance=3.0)).applied(camera=False)["guidance"], 1.0)
+
+
+def test_a_recording_at_another_frame_rate_is_refused(model, rec):
+    from dataclasses import replace
+
+    with pytest.raises(InputError, match=r"take\.npz: recorded at 30 fps; the model runs at 60 fps"):
+        Pipeline(model).capture(replace(rec, fps=30.0), where="take.npz")

@@ -80,7 +80,7 @@ def test_capture_mode_stream_reproduces_a_live_replay(model, ckpt, rec_path, tmp
     live, offline = tmp_path / "live.npz", tmp_path / "offline.npz"
     from diffcap.live.server import ServerConfig
 
-    assert ServerConfig().capture.mode == "stream" and ServerConfig().capture.stride is None  # serve's defaults
+    assert ServerConfig().capture.mode == "stream" and ServerConfig().capture.stride is None  # defaults
     with server_thread(model) as server:
         assert main(["replay", str(rec_path), "--server", f"127.0.0.1:{server.port}", "--speed", "max",
                      "--out", str(live)]) == 0, capsys.readouterr().err
@@ -371,3 +371,34 @@ def test_fuzz_thousands_of_random_packets_then_the_server_still_answers_correctl
     offline = capture(model, rec, stride=10, mode="window")
     local = torch.stack([p.local_rot for p in res.poses])
     assert torch.allclose(local, offline.local_rot, atol=1e-4)
+
+
+def test_origin_allow_list_of_the_websocket_port():
+    from diffcap.live.server import origin_allowed
+
+    assert origin_allowed(None)  # not a browser: no Origin header
+    for ok in ("http://127.0.0.1:8766", "http://localhost:8766", "https://[::1]:9000", "http://127.0.0.2"):
+        assert origin_allowed(ok), ok
+    for bad in ("https://evil.example", "http://127.0.0.1.evil.example", "null", "file://", "ws://localhost",
+                "http://[zz", "http://192.168.1.5:8766"):
+        assert not origin_allowed(bad), bad
+    assert origin_allowed("https://dash.example/", ("https://dash.example",))
+
+
+def test_websocket_refuses_pages_of_other_origins_and_serves_loopback_ones(model):
+    websockets = pytest.importorskip("websockets")
+    from websockets.exceptions import InvalidStatus
+
+    async def hello(origin):
+        url = f"ws://127.0.0.1:{server.ws_port}"
+        async with websockets.connect(url, origin=origin, open_timeout=10) as ws:
+            await ws.send(json.dumps({"type": "hello", "version": 1, "role": "subscriber"}))
+            return json.loads(await asyncio.wait_for(ws.recv(), 10))
+
+    with server_thread(model, ws_port=0) as server:
+        with pytest.raises(InvalidStatus) as e:
+            asyncio.run(hello("https://evil.example"))
+        assert e.value.response.status_code == 403
+        reply = asyncio.run(hello(f"http://localhost:{server.ws_port}"))
+        assert reply["type"] == "hello" and "/" not in reply["model"]  # a name, no server path
+        assert asyncio.run(hello(None))["type"] == "hello"

@@ -94,3 +94,35 @@ def test_headless_chromium_draws_the_replayed_body(model, rec_path, tmp_path):
     assert _color_pixels(before, blue) == 0 and _color_pixels(before, orange) == 0
     assert _color_pixels(shot, blue) > 100, "no left-side bones on the screenshot"
     assert _color_pixels(shot, orange) > 100, "no right-side bones on the screenshot"
+
+
+def test_a_page_of_another_origin_cannot_open_the_websocket(model):
+    """The attack: any web page the user has open connects to ws://127.0.0.1:PORT. A page
+    served from another origin (here http://evil.test, answered by the browser's router) is
+    refused; the same script on the viewer's own loopback page connects."""
+    _need_browser()
+    from playwright.sync_api import sync_playwright
+
+    probe = """url => new Promise(done => {
+        const ws = new WebSocket(url);
+        ws.onopen = () => { ws.close(); done("open"); };
+        ws.onerror = () => done("error");
+        setTimeout(() => done("timeout"), 10000);
+    })"""
+    with server_thread(model, ws_port=0) as server, sync_playwright() as pw:
+        # Chromium's own local-network checks would also stop this page (newer versions only):
+        # off, to test the server's check, as an older or another browser would reach it.
+        lna_off = "--disable-features=LocalNetworkAccessChecks,BlockInsecurePrivateNetworkRequests," \
+                  "PrivateNetworkAccessSendPreflights,PrivateNetworkAccessRespectPreflightResults"
+        browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=[*CHROMIUM_ARGS, lna_off])
+        try:
+            page = browser.new_page()
+            page.route("http://evil.test/**", lambda route: route.fulfill(
+                status=200, content_type="text/html", body="<html><body>elsewhere</body></html>"))
+            page.goto("http://evil.test/")
+            foreign = page.evaluate(probe, f"ws://127.0.0.1:{server.ws_port}")
+            page.goto(f"http://127.0.0.1:{server.ws_port}/")
+            own = page.evaluate(probe, f"ws://127.0.0.1:{server.ws_port}")
+        finally:
+            browser.close()
+    assert foreign == "error" and own == "open"

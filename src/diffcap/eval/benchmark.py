@@ -34,6 +34,7 @@ from diffcap.errors import InputError
 from diffcap.eval.run import evaluate, iter_synthesized
 from diffcap.inference.pipeline import CaptureConfig, Pipeline
 from diffcap.inference.refine import RefineConfig
+from diffcap.inference.sliding import OFFLINE_STRIDE
 from diffcap.io.formats import FORMATS
 
 MAIN_METHODS = ("diffcap", "diffcap-no-camera", "imu-only", "vision-only", "robustcap-style")
@@ -95,7 +96,7 @@ class Run:
     method: str
     condition: str
     steps: int = 5
-    stride: int = 30
+    stride: int = OFFLINE_STRIDE
     refine: bool = False
     """DiffCap with the keypoint refinement after sampling (else the diffusion output as is)."""
     metrics: dict = field(default_factory=dict)
@@ -235,7 +236,7 @@ def benchmark(cfg: BenchmarkConfig) -> dict:
 
 
 def _get(
-    result: dict, table: str, method: str, condition: str, steps: int = 5, stride: int = 30,
+    result: dict, table: str, method: str, condition: str, steps: int = 5, stride: int = OFFLINE_STRIDE,
     refine: bool = False,
 ):
     for r in result["runs"]:

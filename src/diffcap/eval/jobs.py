@@ -42,7 +42,7 @@ def capture_file(files: CaptureFiles, checkpoint: str | None, config: CaptureCon
     was built on. Returns the plausibility checks (:func:`~diffcap.eval.plausibility.plausibility`)."""
     pipe = Pipeline.load(checkpoint, config)
     rec = Recording.load(files.inputs)
-    cap = pipe.capture(rec)
+    cap = pipe.capture(rec, where=files.inputs)
     offsets, body = pipe.offsets(rec.rest_offsets)
     meta = pipe.applied(camera=has_camera(rec), body=body) | {"source": files.inputs}
     write_capture(files.out, cap, meta, offsets)

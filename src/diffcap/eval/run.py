@@ -55,7 +55,7 @@ def evaluate(
     for name, rec in tqdm(recordings, desc=f"eval {method}", disable=not progress, unit="seq"):
         if not rec.has_ground_truth or rec.rest_offsets is None:
             raise InputError(name, "evaluation needs ground truth (gt_local_rot, gt_trans, rest_offsets)")
-        cap = pipeline.capture(rec)
+        cap = pipeline.capture(rec, where=name)
         body = pipeline.offsets(rec.rest_offsets)[1]
         applied = applied or pipeline.applied(camera=has_camera(rec), body=body)
         offsets = torch.from_numpy(rec.rest_offsets).float()

@@ -21,6 +21,7 @@ from diffcap.data.procedural import procedural_walk
 from diffcap.data.recording import Recording
 from diffcap.data.synthesize import synthesize_recording
 from diffcap.inference.pipeline import CaptureConfig, PathName, Pipeline
+from diffcap.inference.sliding import LIVE_STRIDE
 from diffcap.models.config import ModelConfig
 from diffcap.models.two_stage import TwoStageModel
 
@@ -29,7 +30,7 @@ from diffcap.models.two_stage import TwoStageModel
 class BenchSpec:
     model: str
     """"shipped" or a preset name (random weights)."""
-    stride: int = 10
+    stride: int = LIVE_STRIDE
     """Frames between windows (the streaming latency is 2 * stride - 1 frames)."""
     steps: int = 5
     """DDIM steps."""

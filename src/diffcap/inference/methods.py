@@ -43,7 +43,7 @@ from diffcap.inference.offline import (
     window_noise,
 )
 from diffcap.inference.refine import RefineConfig
-from diffcap.inference.sliding import cross_fade, window_ends
+from diffcap.inference.sliding import OFFLINE_STRIDE, cross_fade, window_ends
 from diffcap.models.baselines import (
     METHOD_NAMES,
     BaselineModel,
@@ -157,7 +157,7 @@ def predict(
     method: str,
     models: Models,
     features: Features,
-    stride: int = 30,
+    stride: int = OFFLINE_STRIDE,
     seed: int = 0,
     *,
     mode: str = "sequence",
@@ -235,7 +235,7 @@ def capture_method(
     models: Models,
     rec: Recording,
     *,
-    stride: int = 30,
+    stride: int = OFFLINE_STRIDE,
     mode: str = "sequence",
     seed: int = 0,
     sampler: DdimSampler | None = None,

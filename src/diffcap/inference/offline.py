@@ -28,7 +28,7 @@ from diffcap.data.recording import Recording
 from diffcap.diffusion.ddim import DdimSampler
 from diffcap.geometry import sixd_to_matrix
 from diffcap.inference.refine import RefineConfig, refine_pose
-from diffcap.inference.sliding import cross_fade, window_ends
+from diffcap.inference.sliding import OFFLINE_STRIDE, cross_fade, window_ends
 from diffcap.inference.translation import RootTracker, load_translation, tracker_imu
 from diffcap.models.config import JOINT_DIM, ROT_DIM
 from diffcap.models.two_stage import TwoStageModel, jdm_denoiser
@@ -106,7 +106,7 @@ def run_model(
     f: Features,
     *,
     use_camera: bool = True,
-    stride: int = 30,
+    stride: int = OFFLINE_STRIDE,
     mode: str = "sequence",
     sampler: DdimSampler | None = None,
     batch_windows: int = 64,

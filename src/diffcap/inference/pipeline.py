@@ -32,9 +32,11 @@ from diffcap.data.features import has_camera
 from diffcap.data.recording import Recording
 from diffcap.diffusion.ddim import DdimSampler, check_guidance
 from diffcap.errors import InputError
+from diffcap.indices import FPS
 from diffcap.inference.methods import CAMERA_FREE, METHOD_NAMES, Models, capture_method, model_for
 from diffcap.inference.offline import Capture, bf16_networks
 from diffcap.inference.refine import RefineConfig
+from diffcap.inference.sliding import LIVE_STRIDE, OFFLINE_STRIDE, check_stride
 from diffcap.inference.translation import TRANSLATION_MODES
 from diffcap.models.two_stage import TwoStageModel
 
@@ -45,9 +47,8 @@ Translation = Literal[TRANSLATION_MODES]  # type: ignore[valid-type]
 
 MODES: tuple[str, ...] = Mode.__args__  # type: ignore[attr-defined]
 PATHS: tuple[str, ...] = PathName.__args__  # type: ignore[attr-defined]
-#: The stride of each mode when none is given: offline windows every 30 frames (the paper's
-#: evaluation), the live stream every 10 (its demo: 0.32 s latency at 60 fps).
-DEFAULT_STRIDE = {"sequence": 30, "window": 30, "stream": 10}
+#: The stride of each mode when none is given.
+DEFAULT_STRIDE = {"sequence": OFFLINE_STRIDE, "window": OFFLINE_STRIDE, "stream": LIVE_STRIDE}
 #: Stature (metres) of the neutral body: its head joint stands 1.536 m above its lowest joint
 #: in the rest pose, plus about 0.16 m from the head joint to the crown and the sole.
 NEUTRAL_STATURE_M = 1.70
@@ -66,11 +67,6 @@ def parse_body(spec: str) -> tuple[str, float | None]:
             raise ValueError(f"body height must be metres in [0.5, 2.5], got {spec!r}")
         return "height", h
     raise ValueError(f"body must be 'recording', 'neutral' or 'height:METRES', got {spec!r}")
-
-
-def latency_frames(stride: int) -> int:
-    """The most frames a streamed pose waits before it is emitted: ``2 * stride - 1``."""
-    return 2 * stride - 1
 
 
 @dataclass(frozen=True)
@@ -143,9 +139,7 @@ class CaptureConfig:
     def resolved(self, window: int) -> CaptureConfig:
         """This config with its stride filled in and checked against the model's ``window``."""
         stride = self.stride if self.stride is not None else DEFAULT_STRIDE[self.mode]
-        if not 1 <= stride <= window // 2:
-            raise ValueError(f"stride must be in [1, {window // 2}] for a window of {window}, got {stride}")
-        return replace(self, stride=stride)
+        return replace(self, stride=check_stride(stride, window))
 
     @classmethod
     def field_names(cls) -> tuple[str, ...]:
@@ -253,8 +247,12 @@ class Pipeline:
         }  # fmt: skip
 
     # -- the two calls --------------------------------------------------------------------------
-    def capture(self, rec: Recording) -> Capture:
-        """Capture a whole Recording (offline modes batched, "stream" frame by frame)."""
+    def capture(self, rec: Recording, where: str = "recording") -> Capture:
+        """Capture a whole Recording (offline modes batched, "stream" frame by frame); ``where``
+        names it in errors (its file)."""
+        if abs(rec.fps - FPS) > 1e-3:  # the networks, the blend and the translation are 60 fps
+            raise InputError(where, f"recorded at {rec.fps:g} fps; the model runs at {FPS:g} fps "
+                             "(resample the streams to 60 fps first)")
         offsets, _ = self.offsets(rec.rest_offsets)
         if self.config.mode == "stream":
             return self._capture_stream(rec, offsets)

@@ -20,11 +20,26 @@ import torch
 
 from diffcap.geometry import matrix_to_quat, quat_lerp_sign_checked, quat_to_matrix
 
+#: Frames between windows offline (the paper's evaluation: every frame in two windows) and live
+#: (the paper's demo: 0.32 s latency at 60 fps).
+OFFLINE_STRIDE, LIVE_STRIDE = 30, 10
 
-def window_ends(n: int, window: int = 60, stride: int = 30) -> list[int]:
-    """Exclusive end frames of the windows over ``n`` frames (one end ``n`` when ``n <= window``)."""
+
+def check_stride(stride: int, window: int) -> int:
+    """``stride`` if windows of ``window`` frames can slide by it (1 to half a window), else ValueError."""
     if not 1 <= stride <= window // 2:
-        raise ValueError(f"stride must be in [1, {window // 2}] for windows of {window}, got {stride}")
+        raise ValueError(f"stride must be in [1, {window // 2}] for a window of {window}, got {stride}")
+    return stride
+
+
+def latency_frames(stride: int) -> int:
+    """The most frames a streamed pose waits before it is emitted: ``2 * stride - 1``."""
+    return 2 * stride - 1
+
+
+def window_ends(n: int, window: int = 60, stride: int = OFFLINE_STRIDE) -> list[int]:
+    """Exclusive end frames of the windows over ``n`` frames (one end ``n`` when ``n <= window``)."""
+    check_stride(stride, window)
     if n <= window:
         return [n]
     ends = list(range(window, n + 1, stride))

@@ -22,9 +22,9 @@ from diffcap.diffusion.ddim import DdimSampler
 from diffcap.geometry import sixd_to_matrix
 from diffcap.indices import PELVIS_IMU
 from diffcap.inference.offline import Capture, assemble, bf16_networks, sample_jdm, sample_pdm, window_noise
-from diffcap.inference.pipeline import CaptureConfig, latency_frames
+from diffcap.inference.pipeline import CaptureConfig
 from diffcap.inference.refine import RefineConfig
-from diffcap.inference.sliding import CrossFader
+from diffcap.inference.sliding import CrossFader, latency_frames
 from diffcap.inference.translation import RootTracker, load_translation, tracker_imu
 from diffcap.models.config import JOINT_DIM, ROT_DIM
 from diffcap.models.two_stage import TwoStageModel

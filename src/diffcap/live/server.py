@@ -16,6 +16,7 @@ authentication and no encryption. Optionally it also speaks the same messages ov
 from __future__ import annotations
 
 import asyncio
+import functools
 import ipaddress
 import logging
 from collections.abc import AsyncIterator, Awaitable, Callable
@@ -24,10 +25,13 @@ from dataclasses import dataclass, field
 from http import HTTPStatus
 from importlib import resources
 from itertools import count
+from pathlib import PurePath
+from urllib.parse import urlsplit
 
 import numpy as np
 
-from diffcap.inference.pipeline import CaptureConfig, Pipeline, latency_frames
+from diffcap.inference.pipeline import CaptureConfig, Pipeline
+from diffcap.inference.sliding import latency_frames
 from diffcap.inference.streaming import StreamingEngine
 from diffcap.live.align import AlignConfig, Frame, FrameAligner
 from diffcap.live.protocol import (
@@ -72,15 +76,39 @@ class ServerConfig:
     source_queue: int = 120
     """Aligned frames buffered per source before its socket stops being read."""
     align: AlignConfig = field(default_factory=AlignConfig)
+    allowed_origins: tuple[str, ...] = ()
+    """Web page origins (``scheme://host[:port]``) besides loopback pages that may open the
+    WebSocket; any other page a browser has open is refused (HTTP 403), so it can neither read
+    the motion stream nor act as a source. Clients that send no Origin (not browsers) pass."""
 
 
 VIEWER_PATHS = ("/", "/index.html", "/viewer")
 
 
-def _serve_viewer(connection, request):
+def origin_allowed(origin: str | None, extra: tuple[str, ...] = ()) -> bool:
+    """Whether a WebSocket upgrade with this ``Origin`` header may connect: none (not a browser),
+    a page served from a loopback address over http(s), or one of ``extra``."""
+    if origin is None:
+        return True
+    if origin.rstrip("/") in {o.rstrip("/") for o in extra}:
+        return True
+    try:
+        url = urlsplit(origin)
+        host = url.hostname
+    except ValueError:
+        return False
+    return url.scheme in ("http", "https") and host is not None and is_loopback(host)
+
+
+def _serve_viewer(connection, request, allowed_origins: tuple[str, ...] = ()):
     """Plain HTTP GETs on the WebSocket port: the browser viewer page at ``/`` (anything else
-    404); WebSocket upgrades pass through to the protocol."""
+    404); WebSocket upgrades from an allowed origin (:func:`origin_allowed`) pass through to the
+    protocol, others get 403."""
     if request.headers.get("Upgrade", "").lower() == "websocket":
+        origin = request.headers.get("Origin")
+        if not origin_allowed(origin, allowed_origins):
+            log.warning("WebSocket from origin %r refused", origin)
+            return connection.respond(HTTPStatus.FORBIDDEN, "origin not allowed\n")
         return None
     path = request.path.split("?", 1)[0]
     if path not in VIEWER_PATHS:
@@ -231,7 +259,8 @@ class LiveServer:
             raise ValueError("live capture needs a DiffCap two-stage model, not a baseline")
         self.model = self.pipeline.model.eval()
         self.stride = self.pipeline.config.stride
-        self.model_name = model_name or self.pipeline.name
+        # Clients learn the model's name, never a path on this machine.
+        self.model_name = PurePath(model_name or self.pipeline.name).name
         self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="diffcap-model")
         self.clients: dict[int, _Client] = {}
         self.sessions: dict[int, _Session] = {}
@@ -255,7 +284,8 @@ class LiveServer:
                 await self.stop()
                 raise RuntimeError("WebSocket needs the 'websockets' package") from None
             self._ws = await websockets.serve(self._on_ws, self.cfg.host, self.cfg.ws_port, max_size=MAX_LINE,
-                                              process_request=_serve_viewer)
+                                              process_request=functools.partial(
+                                                  _serve_viewer, allowed_origins=self.cfg.allowed_origins))
             self.ws_port = next(iter(self._ws.sockets)).getsockname()[1]
             log.info("WebSocket on %s:%d", self.cfg.host, self.ws_port)
 
