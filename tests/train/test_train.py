@@ -162,3 +162,22 @@ def test_guidance_is_saved_with_the_model_and_used_for_the_pdm_inputs(tmp_path, 
     Trainer(cfg).run()
     assert seen == [2.5, 2.5]  # one guided JDM sampling per PDM step
     assert load_checkpoint(tmp_path / "run" / "checkpoint").config.sampler.guidance == 2.5
+
+
+def test_a_fine_tune_can_take_the_new_shards_statistics(trained, tmp_path):
+    """``init_stats="data"``: the init checkpoint's weights, normalised as the new shards are."""
+    cfg0, _, _ = trained
+    root = Path(cfg0.out)
+
+    shards = tmp_path / "other"
+    write_walk_shards(shards, range(10, 12), seconds=3.0)
+    stats = ShardDataset(str(shards)).stats()
+    runs = {}
+    for how in ("checkpoint", "data"):
+        cfg = TrainConfig(shards=str(shards), out=str(tmp_path / how), init=str(root), jdm_steps=1,
+                          pdm_steps=1, batch=2, save_every=10, init_stats=how)
+        runs[how] = Trainer(cfg)
+    old, new = runs["checkpoint"].model, runs["data"].model
+    assert torch.equal(new.rot6d_std, stats.rot6d_std) and not torch.equal(old.rot6d_std, stats.rot6d_std)
+    assert all(torch.equal(a, b) for a, b in zip(old.state_dict().values(), new.state_dict().values(),
+                                                  strict=True))  # the same weights

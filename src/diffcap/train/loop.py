@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import Literal
 
 import torch
 from torch import Tensor, nn
@@ -67,6 +68,10 @@ class TrainConfig:
     ``preset`` model; the optimiser and the step counter start afresh. Ignored when resuming."""
     resume: bool = True
     """Continue from ``OUT/train_state.pt`` when there is one; False: start afresh, replacing it."""
+    init_stats: Literal["checkpoint", "data"] = "checkpoint"
+    """With ``init``: keep the checkpoint's normalisation statistics, or take these shards' (when
+    the data path changed what the features look like, e.g. another bone-twist rule: with the
+    old rotation statistics a fine-tune's PDM loss starts near 70 instead of 0.1)."""
 
     def loop(self) -> LoopConfig:
         """The engine's part of this config."""
@@ -90,6 +95,11 @@ class DiffCapMethod(Method):
             model = load_checkpoint(resume, device)
         elif cfg.init:
             model = load_checkpoint(checkpoint_dir(cfg.init), device)
+            if cfg.init_stats == "data":  # the same weights, normalised as these shards are
+                fresh = TwoStageModel(replace(model.config, stats=data.stats()))
+                fresh.load_state_dict(model.state_dict())
+                fresh.capture_defaults = model.capture_defaults
+                model = fresh.to(device)
         else:
             model = TwoStageModel(ModelConfig.from_preset(cfg.preset, stats=data.stats())).to(device)
         if cfg.guidance is not None:  # saved with the model; the PDM learns from guided joints
