@@ -48,7 +48,7 @@ def test_camera_root_recovers_the_exact_root_from_perfect_keypoints():
 def _seen_walk():
     """A clean camera's Recording of a 4 s walk, its true pelvis path (world, metres) and its
     true joints relative to the pelvis (world axes)."""
-    rec = synthesize_recording(procedural_walk(seconds=4.0, seed=4), "clean", seed=3)
+    rec = synthesize_recording(procedural_walk(seconds=4.0, seed=4), "oracle", seed=3)
     gt = torch.from_numpy(rec.gt_trans).float()
     _, gt_joints = forward_kinematics(torch.from_numpy(rec.gt_local_rot).float(),
                                       torch.from_numpy(rec.rest_offsets).float(), gt)

@@ -1,4 +1,5 @@
-"""Capture conditions on a 20 s procedural walk seen by a fixed camera."""
+"""Capture conditions on a 20 s procedural walk seen by a fixed camera (the detector model's
+statistics: tests/sensors/test_detector.py)."""
 
 from __future__ import annotations
 
@@ -46,20 +47,27 @@ def test_shared_rules(landmarks, camera, condition):
     assert not torch.equal(kp, _kp(landmarks, camera, condition, seed=1))
 
 
-def test_clean_is_confident_and_accurate(landmarks, camera):
-    kp = _kp(landmarks, camera, "clean")
+@pytest.mark.parametrize("condition", ["oracle", "clean"])
+def test_in_view_conditions_are_confident(landmarks, camera, condition):
+    kp = _kp(landmarks, camera, condition)
     stats = condition_stats(kp, SIZE)
     assert stats["limb_hidden"] == 0.0 and stats["out_of_view"] == 0.0
     limbs = kp[:, list(LIMB_LANDMARKS), 2]
     face = kp[:, list(FACE_LANDMARKS), 2]
     assert limbs.min() >= 0.85 and face.min() >= 0.75 and face.max() <= 0.95
     assert face.mean() < limbs.mean()
-    true_uv, _ = camera.project(landmarks)
-    err = (kp[..., :2] - true_uv).norm(dim=-1)
-    # N(0, 0.003 (1 - c)) on Z=1 is under a pixel of std at f = 1200 px.
-    assert err.mean() < 1.0 and err.max() < 6.0
     # Confidences wander slowly rather than flicker.
     assert (conf_step := (kp[1:, :, 2] - kp[:-1, :, 2]).abs().max()) < 0.05, conf_step
+
+
+def test_oracle_is_joint_exact_and_clean_is_not(landmarks, camera):
+    true_uv, _ = camera.project(landmarks)
+    err = (_kp(landmarks, camera, "oracle")[..., :2] - true_uv).norm(dim=-1)
+    # N(0, 0.003 (1 - c)) on Z=1 is under a pixel of std at f = 1200 px.
+    assert err.mean() < 1.0 and err.max() < 6.0
+    # The detector model: a few cm at ~8 m, several pixels (docs/detector.md).
+    clean = (_kp(landmarks, camera, "clean")[..., :2] - true_uv).norm(dim=-1)
+    assert 3.0 < float(clean.median()) < 15.0
 
 
 def test_noisy_adds_gaussian_noise_on_the_z1_plane(landmarks, camera):
@@ -72,13 +80,12 @@ def test_noisy_adds_gaussian_noise_on_the_z1_plane(landmarks, camera):
         assert abs(std - sigma) < 0.1 * sigma, (spec, std)
         assert torch.equal(noisy[..., 2][both], clean[..., 2][both])  # same confidences
     assert get_condition("noisy:0.2").noise_sigma == 0.2
-    for bad in ("foggy", "noisy:x", "clean:0.1", "noisy:-1"):
+    for bad in ("foggy", "noisy:x", "clean:0.1", "noisy:-1", "oracle:1"):
         with pytest.raises(ValueError):
             get_condition(bad)
 
 
 def test_occluded_hides_limbs_for_stretches(landmarks, camera):
-    true_uv, _ = camera.project(landmarks)
     for seed in range(4):
         kp = _kp(landmarks, camera, "occluded", seed)
         stats = condition_stats(kp, SIZE)
@@ -88,8 +95,11 @@ def test_occluded_hides_limbs_for_stretches(landmarks, camera):
         assert _longest_run(hidden_frames) >= 60  # occluders stay for seconds, not frames
         low = (kp[..., 2] < 0.5) & (kp[..., 2] > 0)
         assert kp[..., 2][low].max() <= 0.4
-        err = (kp[..., :2] - true_uv).norm(dim=-1)
-        assert err[low].mean() > 10 * err[kp[..., 2] >= 0.5].mean()  # guessed, wrong positions
+        # Occluded is clean (the same detector draws) with guessed, wrong positions where hidden.
+        clean = _kp(landmarks, camera, "clean", seed)
+        seen = kp[..., 2] >= 0.5
+        assert torch.equal(kp[seen], clean[seen])
+        assert (kp[..., :2] - clean[..., :2]).norm(dim=-1)[low].mean() > 20.0
 
 
 def test_out_of_view_removes_the_subject_for_stretches(landmarks, camera):

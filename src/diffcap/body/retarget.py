@@ -83,6 +83,25 @@ JOINT_MAPS: dict[str, JointMap] = {
         "{side}_foot": "{S}ToeBase", "{side}_collar": "{S}Shoulder", "{side}_shoulder": "{S}Arm",
         "{side}_elbow": "{S}ForeArm", "{side}_wrist": "{S}Hand", "{side}_hand": "{S}HandIndex1",
     }, "Left", "Right"),
+    # ACCAD (MotionBuilder naming without finger joints; ToSpine, a lumbar joint that never
+    # turns, is passed over: the SMPL spine starts at Spine, about as high above the hips).
+    "accad": _sided({
+        "pelvis": "Hips", "spine1": "Spine", "spine2": "Spine1", "spine3": ("Spine1", "Neck", 0.5),
+        "neck": "Neck", "head": "Head",
+        "{side}_hip": "{S}UpLeg", "{side}_knee": "{S}Leg", "{side}_ankle": "{S}Foot",
+        "{side}_foot": "{S}ToeBase", "{side}_collar": "{S}Shoulder", "{side}_shoulder": "{S}Arm",
+        "{side}_elbow": "{S}ForeArm", "{side}_wrist": "{S}Hand", "{side}_hand": None,
+    }, "Left", "Right"),
+    # CMU on the Daz gen3/gen4 rig (cgspeed's Daz-friendly release). The rig's hip joint sits at
+    # the level of the thighs; the SMPL pelvis is put halfway up to the abdomen (about 8 cm above
+    # the thighs, as on SMPL). The rig has no toe joint: the foot's End Site is the toe.
+    "cmu_daz": _sided({
+        "pelvis": ("hip", "abdomen", 0.5), "spine1": "abdomen", "spine2": "chest",
+        "spine3": ("chest", "neck", 0.5), "neck": "neck", "head": "head",
+        "{side}_hip": "{S}Thigh", "{side}_knee": "{S}Shin", "{side}_ankle": "{S}Foot",
+        "{side}_foot": "{S}Foot_End", "{side}_collar": "{S}Collar", "{side}_shoulder": "{S}Shldr",
+        "{side}_elbow": "{S}ForeArm", "{side}_wrist": "{S}Hand", "{side}_hand": "{S}Mid1",
+    }, "l", "r"),
     # Mixamo (the "mixamorig:" namespace is stripped before matching).
     "mixamo": _sided({
         "pelvis": "Hips", "spine1": "Spine", "spine2": "Spine1", "spine3": "Spine2",

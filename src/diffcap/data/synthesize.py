@@ -26,11 +26,10 @@ from diffcap.indices import NUM_JOINTS
 from diffcap.io.bvh_motion import TwistReference
 from diffcap.io.formats import FORMATS, list_sources, load_sequences
 from diffcap.sensors.camera import Camera, place_camera_looking_at
-from diffcap.sensors.conditions import get_condition, synthesize_keypoints
+from diffcap.sensors.conditions import detect, get_condition
+from diffcap.sensors.detector import calibrated_camera
 from diffcap.sensors.imu import ImuNoiseModel, synthesize_imu
 from diffcap.sensors.keypoints import landmarks_from_body
-
-CONDITIONS = ("clean", "noisy", "occluded", "out-of-view")
 
 
 def mesh_sites(smpl: SmplModel, seq: MotionSequence) -> tuple[torch.Tensor, torch.Tensor]:
@@ -53,6 +52,9 @@ def synthesize_recording(
     With an SMPL model (and a motion from an SMPL dataset), IMUs sit on the lab's mesh vertices
     and keypoints come from mesh vertices; otherwise both use bone-fixed offsets. A motion that
     carries real IMU streams (TotalCapture, ``meta["real_imu"]``) keeps them instead of virtual ones.
+    ``camera`` (else a random one) is the true camera; under every condition but ``oracle`` the
+    Recording stores it as a calibration leaves it (``K`` / ``cam_R`` / ``cam_t`` slightly off)
+    and the video runs a clock offset behind or ahead of the IMUs (``meta["detector"]``).
     """
     if abs(seq.fps - 60.0) > 1e-6:
         seq = seq.resample(60.0)
@@ -73,21 +75,24 @@ def synthesize_recording(
     valid = torch.ones(ori.shape[:2], dtype=torch.bool)
     if imu_noise is not None and real is None:
         ori, acc, valid = imu_noise.apply(ori, acc, seq.fps, gen)
-    cam = camera or place_camera_looking_at(joints, gen, keep_in_view=condition != "out-of-view")
+    cond = get_condition(condition)
+    cam = camera or place_camera_looking_at(joints, gen, keep_in_view=cond.out_of_view is None)
     landmarks = landmarks_from_body(glob, joints, vertex_positions=kp_sites)
-    kp2d = synthesize_keypoints(landmarks, cam, condition, gen)
+    kp2d, draw = detect(landmarks, cam, cond, gen)
+    stored = cam if draw is None else calibrated_camera(cam, draw)
     meta.update(condition=condition, seed=seed, name=seq.name, sensor_placement=placement,
-                imu_noise=None if imu_noise is None else repr(imu_noise))
+                imu_noise=None if imu_noise is None else repr(imu_noise),
+                detector={"model": "oracle"} if draw is None else draw.summary())
     json.dumps(meta)  # meta must be JSON; fail here rather than on save
     return Recording(
         imu_ori=ori.numpy().astype(np.float32),
         imu_acc=acc.numpy().astype(np.float32),
         imu_valid=valid.numpy(),
         kp2d=kp2d.numpy().astype(np.float32),
-        K=cam.K.numpy().astype(np.float32),
-        image_size=np.array([cam.width, cam.height], dtype=np.int64),
-        cam_R=cam.R.numpy().astype(np.float32),
-        cam_t=cam.t.numpy().astype(np.float32),
+        K=stored.K.numpy().astype(np.float32),
+        image_size=np.array([stored.width, stored.height], dtype=np.int64),
+        cam_R=stored.R.numpy().astype(np.float32),
+        cam_t=stored.t.numpy().astype(np.float32),
         fps=float(seq.fps),
         gt_local_rot=seq.local_rot.numpy().astype(np.float32),
         gt_trans=seq.trans.numpy().astype(np.float32),
@@ -119,7 +124,8 @@ class SynthConfig:
     format: Literal[FORMATS]  # type: ignore[valid-type]
     """The dataset format of the source files."""
     condition: str = "clean"
-    """Capture condition: clean | noisy[:sigma] | occluded | out-of-view."""
+    """Capture condition: oracle | clean | noisy[:sigma] | occluded | out-of-view |
+    wrong-person[:fraction] | swap-legs[:fraction] (``docs/detector.md``)."""
     seed: int = 0
     """Seed of camera placement and noise (each sequence its own: :func:`sequence_seed`)."""
     imu_noise: bool = False

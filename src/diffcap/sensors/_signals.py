@@ -1,9 +1,10 @@
-"""Small seeded signal helpers for the capture conditions: smooth noise, gap filling, smoothing."""
+"""Small seeded signal helpers for the capture conditions: smooth and AR(1) noise, gap filling, smoothing."""
 
 from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from jaxtyping import Bool, Float
 from torch import Tensor
@@ -25,6 +26,22 @@ def smooth_normal(
     white = torch.randn(width, 1, frames + k.numel() - 1, generator=generator)
     out = torch.nn.functional.conv1d(white, k.view(1, 1, -1)) / k.square().sum().sqrt()
     return out[:, 0].T.reshape(frames, *shape)
+
+
+def ar1_normal(
+    frames: int, corr_frames: Float[Tensor, " *shape"], generator: torch.Generator
+) -> Float[Tensor, " time *shape"]:
+    """Stationary AR(1) (discrete Ornstein-Uhlenbeck) noise, unit std, one channel per element of
+    ``corr_frames``: autocorrelation ``exp(-lag / corr_frames)``, so it falls to 1/e at that lag."""
+    phi = torch.exp(-1.0 / corr_frames.double().clamp_min(1e-6)).numpy()
+    white = torch.randn(frames, *corr_frames.shape, generator=generator, dtype=torch.float64).numpy()
+    gain = np.sqrt(1.0 - phi**2)
+    out = np.empty_like(white)
+    if frames:
+        out[0] = white[0]
+    for t in range(1, frames):  # a recursion: 1e4 frames take milliseconds
+        out[t] = phi * out[t - 1] + gain * white[t]
+    return torch.from_numpy(out).float()
 
 
 def smooth_in_time(x: Float[Tensor, " time *rest"], sigma_frames: float) -> Float[Tensor, " time *rest"]:

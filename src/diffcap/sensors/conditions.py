@@ -1,16 +1,23 @@
-"""Capture conditions: what a MediaPipe-like detector reports for 3D landmarks seen by a camera.
+"""Capture conditions: what a 2D keypoint detector reports for 3D landmarks seen by a camera.
 
-Four named conditions (``clean``, ``noisy``, ``occluded``, ``out-of-view``), each a frozen
-:class:`KeypointCondition`; ``noisy:SIGMA`` picks another noise level. Rules shared by all:
-a point behind the camera or outside the image has confidence 0; when fewer than
-``min_visible`` landmarks are in view the detector finds no one and all 33 are 0 (a missed
-detection); a confidence-0 point has pixel (0, 0). All randomness comes from the generator,
-and draws common to every condition come first, so ``noisy`` is ``clean`` plus noise.
+Every condition but ``oracle`` starts from the detector model of :mod:`diffcap.sensors.detector`
+(measured on real MediaPipe detections, ``docs/detector.md``): ``clean`` is that detector on a
+camera that sees the subject; ``noisy[:SIGMA]`` adds white noise, ``occluded`` moving occluders,
+``out-of-view`` the subject leaving the image; the faults ``wrong-person[:FRACTION]`` and
+``swap-legs[:FRACTION]`` force a stretch where someone else is detected, or where left and right
+leg are swapped. ``oracle`` is the paper's synthesis protocol: the skeleton's own joints with
+the official N(0, 0.003 (1 - conf)) noise, and an exact camera (what ``clean`` was before the
+detector model). Rules shared by all: a point behind the camera or outside the image has
+confidence 0; when fewer than ``min_visible`` landmarks are in view the detector finds no one
+and all 33 are 0 (a missed detection); a confidence-0 point has pixel (0, 0). All randomness
+comes from the generator, and draws common to every condition come first, so ``noisy`` is
+``clean`` plus noise and ``clean`` is ``oracle``'s draws plus the detector's.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from typing import NamedTuple
 
 import torch
 from jaxtyping import Bool, Float
@@ -19,6 +26,17 @@ from torch import Tensor
 from diffcap.indices import FPS, NUM_KPTS
 from diffcap.sensors._signals import fill_nearest, smooth_in_time, smooth_normal, uniform
 from diffcap.sensors.camera import Camera
+from diffcap.sensors.detector import (
+    MEDIAPIPE_STUDIO,
+    DetectorDraw,
+    DetectorModel,
+    Stretches,
+    delayed,
+    detector_errors,
+    draw_detector,
+    other_person,
+    swap_legs,
+)
 from diffcap.sensors.keypoints import (
     FACE_LANDMARKS,
     FOOT_LANDMARKS,
@@ -87,22 +105,49 @@ class KeypointCondition:
     """Correlation time of the confidences' slow wandering inside their range, seconds."""
     min_visible: int = 8
     """Fewer landmarks than this in view means no detection at all."""
+    detector: DetectorModel | None = None
+    """The detector's errors (bias, drift, gross errors, misses, clock, calibration); None: the
+    landmarks themselves (``oracle``)."""
     occlusion: OcclusionConfig | None = None
     out_of_view: OutOfViewConfig | None = None
     description: str = field(default="", compare=False)
 
 
+#: Fault stretches the ``wrong-person`` and ``swap-legs`` conditions force (FRACTION: share of the clip).
+WRONG_PERSON = Stretches(chance=1.0, fraction=(0.4, 0.4))
+SWAP_LEGS = Stretches(chance=1.0, fraction=(0.3, 0.3), per_min=6.0)
+
 CONDITIONS: dict[str, KeypointCondition] = {
-    "clean": KeypointCondition("clean", description="detector-like noise, high confidence"),
-    "noisy": KeypointCondition("noisy", noise_sigma=0.05, description="Gaussian noise, Z=1 plane"),
+    "oracle": KeypointCondition(
+        "oracle", description="the skeleton's own joints, ~0.3 px noise, exact camera (paper protocol)"
+    ),
+    "clean": KeypointCondition(
+        "clean", detector=MEDIAPIPE_STUDIO, description="a real detector's errors, subject in view"
+    ),
+    "noisy": KeypointCondition(
+        "noisy", detector=MEDIAPIPE_STUDIO, noise_sigma=0.05, description="clean + Gaussian noise, Z=1 plane"
+    ),
     "occluded": KeypointCondition(
-        "occluded", occlusion=OcclusionConfig(), description="moving occluders hide body parts"
+        "occluded", detector=MEDIAPIPE_STUDIO, occlusion=OcclusionConfig(),
+        description="clean + moving occluders hide body parts",
     ),
     "out-of-view": KeypointCondition(
-        "out-of-view", out_of_view=OutOfViewConfig(), description="subject leaves the image"
+        "out-of-view", detector=MEDIAPIPE_STUDIO, out_of_view=OutOfViewConfig(),
+        description="clean + the subject leaves the image",
+    ),
+    "wrong-person": KeypointCondition(
+        "wrong-person", detector=replace(MEDIAPIPE_STUDIO, wrong_person=WRONG_PERSON),
+        description="clean + someone else takes the detection for 40 % of the clip",
+    ),
+    "swap-legs": KeypointCondition(
+        "swap-legs", detector=replace(MEDIAPIPE_STUDIO, swap_legs=SWAP_LEGS),
+        description="clean + left and right leg swapped for 30 % of the clip",
     ),
 }
 CONDITION_NAMES: tuple[str, ...] = tuple(CONDITIONS)
+#: Conditions that take a parameter after a colon, and what it sets.
+PARAMETERS = {"noisy": "noise std on the Z=1 plane", "wrong-person": "share of the clip",
+              "swap-legs": "share of the clip"}
 
 
 def check_condition_names(names) -> tuple[str, ...]:
@@ -115,7 +160,8 @@ def check_condition_names(names) -> tuple[str, ...]:
 
 
 def get_condition(spec: str | KeypointCondition) -> KeypointCondition:
-    """A condition by name; ``"noisy:0.1"`` sets the noise std on the Z=1 plane."""
+    """A condition by name; ``"noisy:0.1"`` sets the noise std on the Z=1 plane,
+    ``"wrong-person:0.6"`` / ``"swap-legs:0.6"`` the share of the clip the fault covers."""
     if isinstance(spec, KeypointCondition):
         return spec
     name, _, arg = spec.partition(":")
@@ -124,15 +170,22 @@ def get_condition(spec: str | KeypointCondition) -> KeypointCondition:
     cond = CONDITIONS[name]
     if not arg:
         return cond
-    if name != "noisy":
+    if name not in PARAMETERS:
         raise ValueError(f"condition {name!r} takes no parameter (got {spec!r})")
     try:
-        sigma = float(arg)
+        value = float(arg)
     except ValueError as e:
-        raise ValueError(f"noise level in {spec!r} is not a number") from e
-    if sigma < 0:
-        raise ValueError(f"noise level in {spec!r} must be >= 0")
-    return replace(cond, name=spec, noise_sigma=sigma)
+        raise ValueError(f"{PARAMETERS[name]} in {spec!r} is not a number") from e
+    if name == "noisy":
+        if not value >= 0:
+            raise ValueError(f"noise level in {spec!r} must be >= 0")
+        return replace(cond, name=spec, noise_sigma=value)
+    if not 0 < value <= 1:
+        raise ValueError(f"share of the clip in {spec!r} must be in (0, 1]")
+    assert cond.detector is not None
+    field_name = name.replace("-", "_")
+    stretches = replace(getattr(cond.detector, field_name), fraction=(value, value))
+    return replace(cond, name=spec, detector=replace(cond.detector, **{field_name: stretches}))
 
 
 def _subject_box(
@@ -237,27 +290,56 @@ def _base_confidence(
     return lo + (hi - lo) * u
 
 
-def synthesize_keypoints(
+class Detections(NamedTuple):
+    """What :func:`detect` returns: the detections and the detector's draw behind them."""
+
+    kp2d: Float[Tensor, "time 33 3"]
+    """Pixel x, pixel y, confidence in [0, 1]."""
+    draw: DetectorDraw | None
+    """The sequence's detector errors (clock offset, calibration, ...); None under ``oracle``."""
+
+
+def detect(
     landmarks_world: Float[Tensor, "time 33 3"],
     camera: Camera,
     condition: str | KeypointCondition,
     generator: torch.Generator,
     fps: float = FPS,
-) -> Float[Tensor, "time 33 3"]:
-    """MediaPipe-like detections of world landmarks (metres): pixel x, pixel y, conf in [0, 1]."""
+) -> Detections:
+    """Detections of world landmarks (metres) by ``camera`` (the true one) under ``condition``."""
     cond = get_condition(condition)
     frames = landmarks_world.shape[0]
     # Synthesis runs on the CPU, where the generator lives.
-    cam = camera.to_camera(landmarks_world.detach().to("cpu", torch.float32))
+    truth = landmarks_world.detach().to("cpu", torch.float32)
+    conf = _base_confidence(frames, cond, fps, generator)
+    shape = (frames, NUM_KPTS, 2)
+    jitter = torch.randn(*shape, generator=generator) * (cond.detector_noise * (1 - conf))[..., None]
+    extra = torch.randn(*shape, generator=generator) * cond.noise_sigma
+    draw = None
+    points = truth
+    if cond.detector is not None:
+        # The detector draws from a generator of its own: its parts can change without moving
+        # the draws of the occluders that follow.
+        seed = int(torch.randint(0, 2**62, (), generator=generator))
+        draw = draw_detector(cond.detector, frames, fps, torch.Generator().manual_seed(seed))
+        truth = delayed(truth, draw.clock_offset_frames)
+        if bool(draw.wrong_person.any()):
+            wrong = draw.wrong_person[:, None, None]
+            truth = torch.where(wrong, other_person(truth, draw, camera), truth)
+        points = truth + detector_errors(draw, truth, camera)
+        if bool(draw.swap_legs.any()):
+            truth, points = swap_legs(truth, draw.swap_legs), swap_legs(points, draw.swap_legs)
+    cam = camera.to_camera(truth)
     front = cam[..., 2] > MIN_DEPTH_M
     xy = cam[..., :2] / cam[..., 2:].clamp_min(MIN_DEPTH_M)
     uv_true = camera.z1_to_pixels(xy)
-
-    conf = _base_confidence(frames, cond, fps, generator)
-    shape = (frames, NUM_KPTS, 2)
-    detector = torch.randn(*shape, generator=generator) * (cond.detector_noise * (1 - conf))[..., None]
-    extra = torch.randn(*shape, generator=generator) * cond.noise_sigma
-    uv = camera.z1_to_pixels(xy + detector + extra)
+    if points is not truth:
+        seen = camera.to_camera(points)
+        front_seen = seen[..., 2] > MIN_DEPTH_M
+        xy_seen = seen[..., :2] / seen[..., 2:].clamp_min(MIN_DEPTH_M)
+    else:
+        front_seen, xy_seen = front, xy
+    uv = camera.z1_to_pixels(xy_seen + jitter + extra)
     in_view = front & camera.in_image(uv_true)
 
     if cond.occlusion is not None or cond.out_of_view is not None:
@@ -274,10 +356,23 @@ def synthesize_keypoints(
         in_view &= _out_of_view_mask(uv_true, lo, hi, cond.out_of_view, fps, generator)
 
     detected = in_view.sum(-1) >= cond.min_visible
-    keep = in_view & detected[:, None] & camera.in_image(uv)
+    if draw is not None:
+        detected &= ~draw.missed
+    keep = in_view & front_seen & detected[:, None] & camera.in_image(uv)
     conf = torch.where(keep, conf, 0.0)
     uv = torch.where((conf > 0)[..., None], uv, 0.0)
-    return torch.cat([uv, conf[..., None]], -1).to(torch.float32)
+    return Detections(torch.cat([uv, conf[..., None]], -1).to(torch.float32), draw)
+
+
+def synthesize_keypoints(
+    landmarks_world: Float[Tensor, "time 33 3"],
+    camera: Camera,
+    condition: str | KeypointCondition,
+    generator: torch.Generator,
+    fps: float = FPS,
+) -> Float[Tensor, "time 33 3"]:
+    """MediaPipe-like detections of world landmarks (metres): pixel x, pixel y, conf in [0, 1]."""
+    return detect(landmarks_world, camera, condition, generator, fps).kp2d
 
 
 def condition_stats(
