@@ -23,6 +23,30 @@ FORMAT = "diffcap-recording"
 VERSION = 1
 
 
+#: Magnitudes beyond which a value is a unit or export error, not a motion: (key, limit, unit);
+#: kp2d's limit is in image sizes. Sensors saturate near 16 g; people move within kilometres.
+LIMITS: tuple[tuple[str, float, str], ...] = (
+    ("imu_acc", 2000.0, "m/s^2"),
+    ("kp2d", 100.0, "image sizes (pixels)"),
+    ("cam_t", 1e4, "m"),
+    ("gt_trans", 1e4, "m"),
+    ("gt_joints", 1e4, "m"),
+    ("rest_offsets", 10.0, "m"),
+)
+
+
+def _check_rotations(where, key: str, R: np.ndarray) -> None:
+    """InputError unless every matrix of ``R`` (..., 3, 3) is a proper rotation (det +1)."""
+    R = R.astype(np.float64)
+    err = np.abs(R @ np.swapaxes(R, -1, -2) - np.eye(3)).max()
+    if err > 1e-2:
+        raise InputError(where, f"key '{key}' holds non-rotation matrices (|R R^T - I| = {err:.3g})")
+    det = np.linalg.det(R)
+    if (det < 0).any():
+        raise InputError(where, f"key '{key}' holds a reflection (determinant {det.min():.3g}), "
+                         "not a rotation")
+
+
 @dataclass
 class Recording:
     """Sensor streams of one take (N frames at ``fps``), optionally with ground truth.
@@ -90,8 +114,8 @@ class Recording:
                 if v.dtype != np.bool_:
                     raise InputError(where, f"key '{key}' must be bool, got {v.dtype}")
                 continue
-            if not np.issubdtype(v.dtype, np.number):
-                raise InputError(where, f"key '{key}' must be numeric, got {v.dtype}")
+            if not np.issubdtype(v.dtype, np.number) or np.issubdtype(v.dtype, np.complexfloating):
+                raise InputError(where, f"key '{key}' must be real numbers, got {v.dtype}")
             if key in ("imu_ori", "imu_acc"):
                 bad = ~np.isfinite(v).reshape(n, NUM_IMUS, -1).all(-1) & self.imu_valid
                 if bad.any():
@@ -112,11 +136,22 @@ class Recording:
             raise InputError(where, f"key 'image_size' must be positive, got {self.image_size}")
         ori = np.nan_to_num(self.imu_ori[self.imu_valid])
         if ori.size:
-            err = np.abs(ori @ np.swapaxes(ori, -1, -2) - np.eye(3)).max()
-            if err > 1e-2:
-                raise InputError(
-                    where, f"key 'imu_ori' holds non-rotation matrices (|R R^T - I| = {err:.3g})"
-                )
+            _check_rotations(where, "imu_ori", ori)
+        _check_rotations(where, "cam_R", self.cam_R[None])
+        K = self.K.astype(np.float64)
+        if not (K[0, 0] > 0 and K[1, 1] > 0 and np.allclose(K[2], [0, 0, 1]) and K[1, 0] == 0):
+            raise InputError(where, "key 'K' must be intrinsics [[fx, s, cx], [0, fy, cy], [0, 0, 1]] "
+                             f"with fx, fy > 0, got {K.tolist()}")
+        for key, limit, unit in LIMITS:
+            v = getattr(self, key)
+            if v is None:
+                continue
+            v = np.abs(np.nan_to_num(v[..., :2] if key == "kp2d" else v, nan=0.0))
+            lim = limit * float(max(self.image_size)) if key == "kp2d" else limit
+            if v.size and v.max() > lim:
+                idx = np.unravel_index(int(v.argmax()), v.shape)
+                raise InputError(where, f"key '{key}' has {v.max():.3g} at index {list(map(int, idx))}, "
+                                 f"beyond the plausible {lim:g} {unit}")
         return self
 
     # -- file I/O ---------------------------------------------------------------------------
@@ -155,6 +190,8 @@ class Recording:
             raise InputError(path, "file not found") from None
         except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
             raise InputError(path, f"not a readable .npz file ({e})") from None
+        except MemoryError:
+            raise InputError(path, "an array's header claims more data than fits in memory") from None
         if str(data.get("format", "")) != FORMAT:
             raise InputError(path, f"key 'format' must be {FORMAT!r}, got {data.get('format')!r}")
         try:
@@ -169,8 +206,10 @@ class Recording:
                 raise InputError(path, f"missing key '{key}'")
         try:
             meta = json.loads(str(data["meta"])) if "meta" in data else {}
-        except json.JSONDecodeError as e:
-            raise InputError(path, f"key 'meta' is not JSON ({e})") from None
+        except (json.JSONDecodeError, RecursionError) as e:
+            raise InputError(path, f"key 'meta' is not JSON ({type(e).__name__}: {e})"[:300]) from None
+        if not isinstance(meta, dict):
+            raise InputError(path, f"key 'meta' must be a JSON object, got a JSON {type(meta).__name__}")
         kw = {f.name: data[f.name] for f in fields(Recording)
               if f.name in data and f.name not in ("fps", "meta")}
         try:

@@ -18,7 +18,7 @@ from diffcap.eval.plausibility import plausibility, plausibility_summary
 from diffcap.eval.plots import skeleton_filmstrip
 from diffcap.eval.run import evaluate, iter_recordings
 from diffcap.inference.pipeline import CaptureConfig, Pipeline
-from diffcap.io.export import check_capture_path, write_capture
+from diffcap.io.export import check_capture_path, check_output_path, write_capture
 
 
 @dataclass(frozen=True)
@@ -34,14 +34,16 @@ class CaptureFiles:
 
     def __post_init__(self) -> None:
         check_capture_path(self.out)  # before any model loads
+        if self.picture is not None:
+            check_output_path(self.picture, (".png", ".jpg", ".pdf", ".svg"))
 
 
 def capture_file(files: CaptureFiles, checkpoint: str | None, config: CaptureConfig) -> dict:
     """Capture ``files.inputs`` with the checkpoint's pipeline and write ``files.out``: the
     capture npz (meta: the settings applied and the source) or a BVH on the offsets the capture
     was built on. Returns the plausibility checks (:func:`~diffcap.eval.plausibility.plausibility`)."""
+    rec = Recording.load(files.inputs)  # a bad file is refused before the model loads
     pipe = Pipeline.load(checkpoint, config)
-    rec = Recording.load(files.inputs)
     cap = pipe.capture(rec, where=files.inputs)
     offsets, body = pipe.offsets(rec.rest_offsets)
     meta = pipe.applied(camera=has_camera(rec), body=body) | {"source": files.inputs}
@@ -49,6 +51,7 @@ def capture_file(files: CaptureFiles, checkpoint: str | None, config: CaptureCon
     checks = plausibility(cap.local_rot, cap.joints, cap.trans, cap.fps)
     print(f"captured {rec.num_frames} frames -> {files.out}\n  {plausibility_summary(checks)}")
     if files.picture:
+        Path(files.picture).parent.mkdir(parents=True, exist_ok=True)
         skeleton_filmstrip(cap.joints.numpy(), files.picture, cap.fps, trans=cap.trans.numpy(),
                            title=f"{Path(files.inputs).name} ({pipe.config.method})")
         print(f"  picture -> {files.picture}")

@@ -96,22 +96,47 @@ def capture_to_bvh(
 
 
 def export_bvh(path: str | Path, local_rot, trans, offsets, fps: float) -> Path:
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
     write_bvh(capture_to_bvh(local_rot, trans, offsets, fps), path)
     return Path(path)
 
 
+def check_output_path(path: str | Path, suffixes: tuple[str, ...]) -> Path:
+    """``path`` if a file with one of ``suffixes`` can be written there (checked before any work;
+    missing folders are made when it is written), else InputError: another suffix, an existing
+    folder, or a file standing where a folder of the path must be."""
+    path = Path(path)
+    if path.suffix.lower() not in suffixes:
+        raise InputError(path, f"output must end in {' or '.join(suffixes)}")
+    if path.is_dir():
+        raise InputError(path, "is an existing folder, not a file name")
+    above = path.parent
+    while not above.exists() and above != above.parent:
+        above = above.parent
+    if not above.is_dir():
+        raise InputError(path, f"{str(above)!r} is a file, not a folder")
+    return path
+
+
 def check_capture_path(path: str | Path) -> Path:
     """``path`` if :func:`write_capture` can write it (.npz capture format or .bvh), else InputError."""
-    path = Path(path)
-    if path.suffix.lower() not in (".npz", ".bvh"):
-        raise InputError(path, "output must end in .npz (capture format) or .bvh")
-    return path
+    return check_output_path(path, (".npz", ".bvh"))
+
+
+def check_finite(where: str | Path, **arrays) -> None:
+    """InputError naming the first array with a NaN or infinite value: nothing is written then."""
+    for name, a in arrays.items():
+        bad = ~np.isfinite(np.asarray(a, dtype=np.float64))
+        if bad.any():
+            raise InputError(where, f"the result is not finite ({int(bad.sum())} bad values in {name}); "
+                             "nothing was written")
 
 
 def write_capture(path: str | Path, cap: CaptureLike, meta: dict, offsets: torch.Tensor) -> Path:
     """``cap`` as a capture npz with ``meta``, or for a ``.bvh`` path as BVH on the rest
     ``offsets`` (24, 3) metres the capture was built on."""
     path = check_capture_path(path)
+    check_finite(path, local_rot=cap.local_rot, trans=cap.trans, joints=cap.joints)
     if path.suffix.lower() == ".bvh":
         return export_bvh(path, cap.local_rot, cap.trans, offsets, cap.fps)
     return save_capture(cap, path, meta)

@@ -154,6 +154,17 @@ def read_checkpoint_config(path: str | Path) -> ModelConfig:
         raise InputError(path / CONFIG_FILE, str(err)) from err
 
 
+def check_weights(where: Path, tensors: dict[str, torch.Tensor], expected: dict[str, torch.Tensor]) -> None:
+    """InputError unless every tensor has its parameter's floating dtype and finite values: an
+    integer or NaN weight would otherwise load (cast or as is) and capture garbage."""
+    for k, v in expected.items():
+        t = tensors[k]
+        if t.dtype != v.dtype:
+            raise InputError(where, f"tensor {k} is {t.dtype}, expected {v.dtype}")
+        if t.is_floating_point() and not torch.isfinite(t).all():
+            raise InputError(where, f"tensor {k} has {int((~torch.isfinite(t)).sum())} non-finite values")
+
+
 def load_checkpoint(path: str | Path, device: torch.device | str = "cpu") -> TwoStageModel:
     """Rebuild the model saved at ``path`` on ``device``, in ``eval()`` mode."""
     path = Path(path)
@@ -181,6 +192,7 @@ def load_checkpoint(path: str | Path, device: torch.device | str = "cpu") -> Two
             problems.append(f"{label} tensors: {shown}")
     if problems:
         raise InputError(weights_path, "weights do not match config.json; " + "; ".join(problems))
+    check_weights(weights_path, tensors, expected)
     model.load_state_dict(tensors)
     model.capture_defaults = read_capture_defaults(path)
     return model.to(device).eval()

@@ -22,6 +22,7 @@ from diffcap.models.checkpoint import (
     CONFIG_FILE,
     WEIGHTS_FILE,
     _read_header,
+    check_weights,
     load_checkpoint,
     write_checkpoint,
 )
@@ -77,8 +78,10 @@ def load_method(path: str | Path, device: torch.device | str = "cpu") -> TwoStag
     if read_method(path) == "diffcap":
         return load_checkpoint(path, device)
     model = build_baseline(read_method_config(path))
+    tensors = load_weights(path)
     try:
-        model.load_state_dict(load_weights(path))
+        model.load_state_dict(tensors)
     except RuntimeError as err:
         raise InputError(path / WEIGHTS_FILE, f"weights do not match config.json; {err}") from err
+    check_weights(path / WEIGHTS_FILE, tensors, model.state_dict())
     return model.to(device).eval()

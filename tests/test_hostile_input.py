@@ -1,0 +1,145 @@
+"""Hostile input to ``diffcap capture``: each refusal is exit 2 with one line naming the file and
+the problem, no traceback, nothing written, no existing file changed."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file, save_file
+
+from diffcap.cli import main
+from diffcap.data.procedural import procedural_walk
+from diffcap.data.synthesize import synthesize_recording
+from diffcap.models.checkpoint import save_checkpoint
+from diffcap.models.config import ModelConfig
+from diffcap.models.two_stage import TwoStageModel
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory) -> Path:
+    torch.manual_seed(0)
+    model = TwoStageModel(ModelConfig.from_preset("tiny"))
+    return save_checkpoint(model, tmp_path_factory.mktemp("c") / "tiny")
+
+
+@pytest.fixture(scope="module")
+def rec_path(tmp_path_factory) -> Path:
+    rec = synthesize_recording(procedural_walk(seconds=1.2, seed=0), "clean", seed=0)
+    return rec.save(tmp_path_factory.mktemp("r") / "walk.npz")
+
+
+def _refused(capsys, argv: list[str], *needles: str) -> str:
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
+    for n in needles:
+        assert n in err, err
+    return err
+
+
+def _files(folder: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in folder.iterdir() if p.is_file()}
+
+
+def test_output_paths_are_checked_before_any_work(ckpt, rec_path, tmp_path, capsys):
+    (tmp_path / "x.bvh").mkdir()
+    keep = tmp_path / "keep.npz"
+    keep.write_bytes(b"precious")
+    before = _files(tmp_path)
+    base = ["capture", "--inputs", str(rec_path), "--checkpoint", str(ckpt)]
+    _refused(capsys, [*base, "--out", str(tmp_path / "x.bvh")], "x.bvh", "existing folder")
+    _refused(capsys, [*base, "--out", str(tmp_path / "keep.npz" / "x.bvh")], "keep.npz", "is a file")
+    picture = str(tmp_path / "keep.npz" / "p.png")
+    _refused(capsys, [*base, "--out", str(tmp_path / "y.npz"), "--picture", picture], "p.png", "is a file")
+    _refused(capsys, [*base, "--out", str(tmp_path / "y.txt")], "y.txt", ".npz or .bvh")
+    assert _files(tmp_path) == before and not list(tmp_path.glob("*.part"))
+    assert not (tmp_path / "y.npz").exists()
+    # Folders that do not exist yet are made, for every output.
+    new, picture = tmp_path / "new" / "x.bvh", tmp_path / "p" / "x.png"
+    assert main([*base, "--out", str(new), "--picture", str(picture)]) == 0
+    assert (tmp_path / "new" / "x.bvh").is_file() and (tmp_path / "p" / "x.png").is_file()
+
+
+@pytest.mark.parametrize("corrupt, needle", [
+    (lambda t: {k: (v * 1000).to(torch.int64) for k, v in t.items()}, "torch.int64, expected torch.float32"),
+    (lambda t: {k: v.clone().fill_(float("nan")) if i == 3 else v for i, (k, v) in enumerate(t.items())},
+     "non-finite values"),
+])
+def test_checkpoint_weights_of_the_wrong_kind_are_refused(ckpt, rec_path, tmp_path, capsys, corrupt, needle):
+    bad = tmp_path / "bad"
+    shutil.copytree(ckpt, bad)
+    save_file(corrupt(load_file(str(bad / "model.safetensors"))), str(bad / "model.safetensors"))
+    _refused(capsys, ["capture", "--inputs", str(rec_path), "--checkpoint", str(bad), "--out",
+                      str(tmp_path / "o.npz")], "model.safetensors", needle)
+    assert not (tmp_path / "o.npz").exists()
+
+
+def test_a_result_that_is_not_finite_is_not_written(ckpt, rec_path, tmp_path, capsys):
+    with np.load(rec_path) as z:
+        data = {k: z[k] for k in z.files}
+    data["imu_acc"] = (data["imu_acc"] * 1e30).astype(np.float32)  # finite, and absurd
+    huge = tmp_path / "huge.npz"
+    np.savez(huge, **data)
+    out = tmp_path / "o.npz"
+    code = main(["capture", "--inputs", str(huge), "--checkpoint", str(ckpt), "--out", str(out)])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and "Traceback" not in err and len(err.splitlines()) == 1, err
+    assert str(huge) in err or str(out) in err
+    assert not out.exists() and not list(tmp_path.glob("*.part"))
+
+
+def test_a_recording_at_30_fps_is_refused_naming_the_file(ckpt, rec_path, tmp_path, capsys):
+    with np.load(rec_path) as z:
+        data = {k: z[k] for k in z.files}
+    data["fps"] = np.array(30.0, dtype=np.float32)
+    slow = tmp_path / "slow.npz"
+    np.savez(slow, **data)
+    _refused(capsys, ["capture", "--inputs", str(slow), "--checkpoint", str(ckpt), "--out",
+                      str(tmp_path / "o.npz")], "slow.npz", "30 fps")
+
+
+def test_npz_outputs_follow_the_umask(ckpt, rec_path, tmp_path, capsys):
+    old = os.umask(0o022)
+    try:
+        out = tmp_path / "o.npz"
+        assert main(["capture", "--inputs", str(rec_path), "--checkpoint", str(ckpt), "--out", str(out)]) == 0
+    finally:
+        os.umask(old)
+    assert out.stat().st_mode & 0o777 == 0o644
+    assert json.loads(str(np.load(out)["meta"]))["method"] == "diffcap"
+
+
+def _flip(a):
+    a = a.copy()
+    a[5, 2] = -a[5, 2]  # one sensor's matrix mirrored: determinant -1
+    return a
+
+
+@pytest.mark.parametrize("key, change, needle", [
+    ("imu_ori", _flip, "reflection"),
+    ("cam_R", lambda a: np.zeros_like(a), "non-rotation"),
+    ("K", lambda a: np.zeros_like(a), "intrinsics"),
+    ("imu_acc", lambda a: a.astype(np.complex64), "real numbers"),
+    ("imu_acc", lambda a: a * 1e7, "beyond the plausible"),
+    ("kp2d", lambda a: np.concatenate([a[..., :2] * 1e6, a[..., 2:]], -1), "beyond the plausible"),
+    ("meta", lambda a: np.array(json.dumps([1, 2])), "JSON object"),
+    ("meta", lambda a: np.array("[" * 100000 + "]" * 100000), "not JSON"),
+    ("gt_trans", lambda a: a + 1e7, "beyond the plausible"),
+])
+def test_a_recording_with_impossible_values_is_refused_before_the_model_loads(
+        ckpt, rec_path, tmp_path, capsys, key, change, needle):
+    with np.load(rec_path) as z:
+        data = {k: z[k] for k in z.files}
+    data[key] = change(data[key])
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, **data)
+    err = _refused(capsys, ["capture", "--inputs", str(bad), "--checkpoint", str(tmp_path / "none"),
+                            "--out", str(tmp_path / "o.npz")], "bad.npz", needle)
+    assert key in err
+    assert not (tmp_path / "o.npz").exists()
