@@ -143,3 +143,21 @@ def test_a_recording_with_impossible_values_is_refused_before_the_model_loads(
                             "--out", str(tmp_path / "o.npz")], "bad.npz", needle)
     assert key in err
     assert not (tmp_path / "o.npz").exists()
+
+
+def test_eval_on_a_folder_scores_every_good_file_and_reports_each_bad_one(ckpt, rec_path, tmp_path, capsys):
+    folder = tmp_path / "recs"
+    folder.mkdir()
+    shutil.copy(rec_path, folder / "a_good.npz")
+    (folder / "b_corrupt.npz").write_bytes(b"PK\x03\x04 not really a zip")
+    with np.load(rec_path) as z:
+        data = {k: z[k] for k in z.files}
+    np.savez(folder / "c_slow.npz", **(data | {"fps": np.array(30.0, dtype=np.float32)}))
+    out = tmp_path / "eval.json"
+    code = main(["eval", "--inputs", str(folder), "--checkpoint", str(ckpt), "--json", str(out)])
+    err = capsys.readouterr().err
+    assert code == 1 and "Traceback" not in err
+    assert "b_corrupt.npz" in err and "c_slow" in err and "30 fps" in err
+    res = json.loads(out.read_text())
+    assert res["sequences"] == 1 and [s["name"] for s in res["per_sequence"]] == ["a_good"]
+    assert len(res["failed"]) == 2

@@ -126,8 +126,9 @@ def _eval(p):
     _capture_options(p, path=Opt(aliases=("--precision",), type=lambda s: "eager" if s == "fp32" else s))
     add_options(p, SynthConfig, skip=("seed", "out"), data=OPTIONAL, format=OPTIONAL,
                 condition=Opt(type=checked(condition_spec)))
-    return lambda a: evaluate_files(from_args(EvalFiles, a), a.checkpoint, from_args(CaptureConfig, a),
-                                    from_args(SynthConfig, a) if a.data and a.format else None)
+    return lambda a: 1 if evaluate_files(from_args(EvalFiles, a), a.checkpoint, from_args(CaptureConfig, a),
+                                         from_args(SynthConfig, a) if a.data and a.format else None
+                                         )["failed"] else 0  # some files failed: exit 1, the rest scored
 
 
 @command("capture", "capture a Recording with the model")

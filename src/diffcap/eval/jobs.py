@@ -6,6 +6,7 @@ eval`` (the metrics of Recordings with ground truth, to a JSON). Each prints wha
 from __future__ import annotations
 
 import json
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -71,13 +72,22 @@ class EvalFiles:
 def evaluate_files(files: EvalFiles, checkpoint: str | None, config: CaptureConfig,
                    data: SynthConfig | None = None) -> dict:
     """The metrics of the checkpoint's pipeline on ``files.inputs`` (or on ``data`` synthesised),
-    written to ``files.json``."""
+    written to ``files.json``. A file that cannot be read or scored is reported on stderr, listed
+    under ``"failed"`` and left out; the others are still scored (none scored: InputError)."""
     if not (files.inputs or data):
         raise InputError("eval", "give --inputs, or --data with --format (and --condition)")
     pipe = Pipeline.load(checkpoint, config)
-    res = evaluate(pipe, iter_recordings(files.inputs) if files.inputs else synthesize_sources(data))
+    failed: list[InputError] = []
+
+    def skip(e: InputError) -> None:
+        failed.append(e)
+        print(f"skipped {e}", file=sys.stderr, flush=True)
+
+    recs = iter_recordings(files.inputs, skip) if files.inputs else synthesize_sources(data, skip)
+    res = evaluate(pipe, recs, on_error=skip)
+    res["failed"] = [{"where": e.where, "problem": e.problem} for e in failed]
     out = Path(files.json)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=2))
-    print(f"{metrics_summary(res)} -> {out}")
+    print(f"{metrics_summary(res)} -> {out}" + (f"; {len(failed)} failed" if failed else ""))
     return res

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
 import torch
@@ -16,13 +16,24 @@ from diffcap.eval.metrics import pose_metrics, translation_metrics
 from diffcap.inference.pipeline import Pipeline
 
 
-def iter_recordings(inputs: str | Path) -> Iterator[tuple[str, Recording]]:
+def iter_recordings(
+    inputs: str | Path, on_error: Callable[[InputError], None] | None = None
+) -> Iterator[tuple[str, Recording]]:
+    """(stem, Recording) of a file or of every ``*.npz`` below a folder; a bad file raises its
+    InputError, or is passed to ``on_error`` and skipped."""
     p = Path(inputs)
     files = sorted(p.rglob("*.npz")) if p.is_dir() else [p]
     if not files:
         raise InputError(p, "no Recordings (*.npz) found")
     for f in files:
-        yield f.stem, Recording.load(f)
+        try:
+            rec = Recording.load(f)
+        except InputError as e:
+            if on_error is None:
+                raise
+            on_error(e)
+            continue
+        yield f.stem, rec
 
 
 def iter_synthesized(
@@ -46,16 +57,24 @@ def evaluate(
     recordings: Iterable[tuple[str, Recording]],
     *,
     progress: bool = True,
+    on_error: Callable[[InputError], None] | None = None,
 ) -> dict:
     """Capture each Recording with ``pipeline`` and score it against its ground truth (FK with
-    the subject's true bones, whatever body the capture was built on)."""
+    the subject's true bones, whatever body the capture was built on). A Recording that cannot
+    be scored raises its InputError, or is passed to ``on_error`` and left out of the means."""
     per_seq = []
     method = pipeline.config.method
     applied = None
     for name, rec in tqdm(recordings, desc=f"eval {method}", disable=not progress, unit="seq"):
-        if not rec.has_ground_truth or rec.rest_offsets is None:
-            raise InputError(name, "evaluation needs ground truth (gt_local_rot, gt_trans, rest_offsets)")
-        cap = pipeline.capture(rec, where=name)
+        try:
+            if not rec.has_ground_truth or rec.rest_offsets is None:
+                raise InputError(name, "evaluation needs ground truth (gt_local_rot, gt_trans, rest_offsets)")
+            cap = pipeline.capture(rec, where=name)
+        except InputError as e:
+            if on_error is None:
+                raise
+            on_error(e)
+            continue
         body = pipeline.offsets(rec.rest_offsets)[1]
         applied = applied or pipeline.applied(camera=has_camera(rec), body=body)
         offsets = torch.from_numpy(rec.rest_offsets).float()
