@@ -285,6 +285,10 @@ def parse(line: bytes | str) -> Message:
         raise ProtocolError("message", f"not UTF-8 ({e.reason} at byte {e.start})") from None
     except json.JSONDecodeError as e:
         raise ProtocolError("message", f"bad JSON: {e.msg} at column {e.colno}") from None
+    except RecursionError:
+        raise ProtocolError("message", "bad JSON: nested too deeply") from None
+    except ValueError as e:  # e.g. an integer of more digits than Python converts
+        raise ProtocolError("message", f"bad JSON: {e}"[:300]) from None
     if not isinstance(d, dict):
         raise ProtocolError("message", f"expected a JSON object, got {type(d).__name__}")
     kind = d.get("type")

@@ -54,6 +54,8 @@ from diffcap.models.two_stage import TwoStageModel
 
 log = logging.getLogger("diffcap.live")
 CLOSE_TIMEOUT_S = 5.0
+WS_MAX_FRAME = 8 * MAX_LINE
+"""Largest WebSocket message read at all; between MAX_LINE and this it is skipped with an error."""
 """Seconds a closing connection may take to write its last messages."""
 
 
@@ -76,6 +78,12 @@ class ServerConfig:
     source_queue: int = 120
     """Aligned frames buffered per source before its socket stops being read."""
     align: AlignConfig = field(default_factory=AlignConfig)
+    max_connections: int = 64
+    """Connections served at once (sources and subscribers); one more is told so and closed."""
+    hello_timeout_s: float = 10.0
+    """Seconds a new connection has to send its hello."""
+    line_timeout_s: float = 10.0
+    """Seconds a line may stay half-sent before the connection is closed."""
     allowed_origins: tuple[str, ...] = ()
     """Web page origins (``scheme://host[:port]``) besides loopback pages that may open the
     WebSocket; any other page a browser has open is refused (HTTP 403), so it can neither read
@@ -283,9 +291,9 @@ class LiveServer:
             except ImportError:
                 await self.stop()
                 raise RuntimeError("WebSocket needs the 'websockets' package") from None
-            self._ws = await websockets.serve(self._on_ws, self.cfg.host, self.cfg.ws_port, max_size=MAX_LINE,
-                                              process_request=functools.partial(
-                                                  _serve_viewer, allowed_origins=self.cfg.allowed_origins))
+            viewer = functools.partial(_serve_viewer, allowed_origins=self.cfg.allowed_origins)
+            self._ws = await websockets.serve(self._on_ws, self.cfg.host, self.cfg.ws_port,
+                                              max_size=WS_MAX_FRAME, process_request=viewer)
             self.ws_port = next(iter(self._ws.sockets)).getsockname()[1]
             log.info("WebSocket on %s:%d", self.cfg.host, self.ws_port)
 
@@ -322,7 +330,16 @@ class LiveServer:
 
         async def lines() -> AsyncIterator[bytes | ProtocolError]:
             framer = LineFramer()
-            while data := await reader.read(1 << 16):
+            while True:
+                # A subscriber may stay silent for good; a line once begun must be finished.
+                wait = self.cfg.line_timeout_s if framer.buf else None
+                try:
+                    data = await asyncio.wait_for(reader.read(1 << 16), wait)
+                except asyncio.TimeoutError:
+                    yield ProtocolError("message", f"line not finished within {wait:g} s", fatal=True)
+                    return
+                if not data:
+                    return
                 for line in framer.feed(data):
                     yield line
 
@@ -347,18 +364,36 @@ class LiveServer:
         async def lines() -> AsyncIterator[bytes | ProtocolError]:
             try:
                 async for m in ws:
-                    yield m.encode() if isinstance(m, str) else m
+                    m = m.encode() if isinstance(m, str) else m
+                    # Skipped with an error, as an over-long TCP line is; the connection goes on.
+                    yield m if len(m) <= MAX_LINE else ProtocolError(
+                        "message", f"message longer than {MAX_LINE} bytes (skipped)")
             except ConnectionClosed:
                 return
 
         await self._serve(f"ws {ws.remote_address}", send, ws.close, lines())
 
+    def _no_hello(self, c: _Client) -> None:
+        log.warning("client %d (%s): no hello within %g s, closed", c.id, c.peer, self.cfg.hello_timeout_s)
+        c.put(error_msg("hello", f"no hello within {self.cfg.hello_timeout_s:g} s", fatal=True))
+        c.close()
+
     async def _serve(self, peer: str, send, shutdown, lines: AsyncIterator[bytes | ProtocolError]) -> None:
         task = asyncio.current_task()
         self._handlers.add(task)  # type: ignore[arg-type]
         c = _Client(next(self._ids), peer, send, shutdown, self.cfg.subscriber_queue)
+        if len(self.clients) >= self.cfg.max_connections:
+            log.warning("client from %s refused: %d connections already", peer, len(self.clients))
+            limit = self.cfg.max_connections
+            c.put(error_msg("server", f"too many connections (at most {limit})", fatal=True))
+            c.close()
+            await asyncio.wait_for(c.writer, CLOSE_TIMEOUT_S)
+            self._handlers.discard(task)  # type: ignore[arg-type]
+            return
         self.clients[c.id] = c
         log.info("client %d connected from %s", c.id, peer)
+        hello_due = asyncio.get_running_loop().call_later(
+            self.cfg.hello_timeout_s, lambda: c.hello is None and self._no_hello(c))
         try:
             async for line in lines:
                 if c.closing:
@@ -378,6 +413,7 @@ class LiveServer:
             c.put(error_msg("server", f"internal error: {e}", fatal=True))
             c.close()
         finally:
+            hello_due.cancel()
             c.subscribed = False
             session = self.sessions.pop(c.id, None)
             if session is not None and self._stopping:
