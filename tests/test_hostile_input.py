@@ -161,3 +161,27 @@ def test_eval_on_a_folder_scores_every_good_file_and_reports_each_bad_one(ckpt, 
     res = json.loads(out.read_text())
     assert res["sequences"] == 1 and [s["name"] for s in res["per_sequence"]] == ["a_good"]
     assert len(res["failed"]) == 2
+
+
+def test_a_checkpoint_config_that_is_hostile_is_one_error(ckpt, rec_path, tmp_path, capsys):
+    out = ["--inputs", str(rec_path), "--out", str(tmp_path / "o.npz")]
+    deep = tmp_path / "deep"
+    shutil.copytree(ckpt, deep)
+    (deep / "config.json").write_text("[" * 100_000 + "]" * 100_000)
+    _refused(capsys, ["capture", "--checkpoint", str(deep), *out], "config.json", "nested too deeply")
+    huge = tmp_path / "huge"
+    shutil.copytree(ckpt, huge)
+    header = json.loads((huge / "config.json").read_text())
+    header["model"]["jdm"]["latent_dim"] = 10**9
+    (huge / "config.json").write_text(json.dumps(header))
+    _refused(capsys, ["capture", "--checkpoint", str(huge), *out], "config.json",
+             "latent_dim must be an integer in")
+    assert not (tmp_path / "o.npz").exists()
+
+
+def test_render_of_an_empty_or_foreign_file_is_one_error(tmp_path, capsys):
+    empty = tmp_path / "empty.npz"
+    empty.write_bytes(b"")
+    _refused(capsys, ["render", str(empty), "--out", str(tmp_path / "x.gif")], "empty.npz",
+             "cannot read capture")
+    assert not (tmp_path / "x.gif").exists()

@@ -107,3 +107,23 @@ def test_resume_skips_finished_stages_and_restores_the_optimisers(tmp_path):
     fresh.run()
     assert len(fresh.method.losses) == 5
     assert torch.load(tmp_path / "train_state.pt", weights_only=True)["step"] == 5
+
+
+def test_a_foreign_training_state_is_refused_unrun(tmp_path):
+    """A ``train_state.pt`` that would run code when unpickled: refused by ``weights_only``,
+    reported as one InputError naming the file; the code never ran."""
+    import os
+    import pickle
+
+    from diffcap.errors import InputError
+
+    class Boom:
+        def __reduce__(self):
+            return (os.system, (f"touch {tmp_path / 'pwned'}",))
+
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "train_state.pt").write_bytes(pickle.dumps({"step": Boom()}))
+    with pytest.raises(InputError, match=r"train_state\.pt: not a training state of this code"):
+        _engine(out, (2, 2)).run()
+    assert not (tmp_path / "pwned").exists()

@@ -15,6 +15,7 @@ to get there), ``mocap_framerate``.
 from __future__ import annotations
 
 import json
+import zipfile
 from pathlib import Path
 from typing import Protocol
 
@@ -151,8 +152,8 @@ def load_capture(path: str | Path) -> dict[str, np.ndarray]:
             return {k: z[k] for k in z.files}
     except InputError:
         raise
-    except (OSError, KeyError, ValueError) as e:
-        raise InputError(path, f"cannot read capture ({e})") from None
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as e:
+        raise InputError(path, f"cannot read capture ({type(e).__name__}: {e})"[:300]) from None
 
 
 def export_amass_npz(path: str | Path, local_rot, trans, fps: float, meta: dict | None = None) -> Path:

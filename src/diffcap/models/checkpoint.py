@@ -39,6 +39,8 @@ __all__ = [
 CHECKPOINT_FORMAT = "diffcap-checkpoint"
 CHECKPOINT_VERSION = 1
 CONFIG_FILE = "config.json"
+MAX_CONFIG_BYTES = 16 << 20
+"""A config.json is a few kB of settings plus the normalisation statistics."""
 WEIGHTS_FILE = "model.safetensors"
 
 
@@ -126,10 +128,14 @@ def _read_header(path: Path) -> dict[str, Any]:
     config_path = path / CONFIG_FILE
     if not config_path.is_file():
         raise InputError(path, f"no {CONFIG_FILE}")
+    if config_path.stat().st_size > MAX_CONFIG_BYTES:
+        raise InputError(config_path, f"larger than {MAX_CONFIG_BYTES >> 20} MiB: not a checkpoint config")
     try:
         header = json.loads(config_path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise InputError(config_path, f"unreadable JSON ({err})") from err
+    except RecursionError:
+        raise InputError(config_path, "unreadable JSON (nested too deeply)") from None
+    except (OSError, UnicodeDecodeError, ValueError) as err:
+        raise InputError(config_path, f"unreadable JSON ({err})"[:300]) from None
     if not isinstance(header, dict):
         raise InputError(config_path, "not a JSON object")
     if header.get("format") != CHECKPOINT_FORMAT:

@@ -77,14 +77,17 @@ class DenoiserConfig:
     while the smaller presets use pre-norm, which trains more stably in short CPU runs."""
 
     def __post_init__(self) -> None:
+        for name, low, high in (("latent_dim", 2, 4096), ("num_layers", 1, 64), ("num_heads", 1, 64),
+                                ("ff_dim", 1, 16384), ("window", 2, 1024)):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or not low <= v <= high:
+                raise ValueError(f"{name} must be an integer in [{low}, {high}], got {v!r}")
         if self.latent_dim % self.num_heads != 0:
             raise ValueError(f"num_heads {self.num_heads} must divide latent_dim {self.latent_dim}")
         if self.latent_dim % 2 != 0:
             raise ValueError(
                 f"latent_dim must be even for sinusoidal embeddings, got {self.latent_dim}"
             )
-        if min(self.num_layers, self.ff_dim, self.window) < 1:
-            raise ValueError("num_layers, ff_dim and window must be >= 1")
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
         if self.activation not in ("gelu", "relu"):

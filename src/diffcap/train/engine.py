@@ -23,6 +23,7 @@ from __future__ import annotations
 import atexit
 import json
 import os
+import pickle
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
@@ -36,6 +37,7 @@ from torch import Tensor, nn
 from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
+from diffcap.errors import InputError
 from diffcap.train.dataset import ShardDataset, WindowBatch
 
 __all__ = ["Engine", "LoopConfig", "Method", "Stage"]
@@ -143,7 +145,17 @@ class Engine:
 
     def _load_state(self) -> dict | None:
         p = _state_path(self.out)
-        return torch.load(p, map_location="cpu", weights_only=True) if p.exists() else None
+        if not p.exists():
+            return None
+        try:  # weights_only: plain tensors and containers; anything else is refused unrun
+            state = torch.load(p, map_location="cpu", weights_only=True)
+        except (pickle.UnpicklingError, RuntimeError, EOFError, OSError, ValueError) as e:
+            first = str(e).splitlines()[0][:200] if str(e) else ""
+            raise InputError(p, f"not a training state of this code ({type(e).__name__}: {first}); "
+                             "remove it or use --no-resume") from None
+        if not isinstance(state, dict) or "step" not in state:
+            raise InputError(p, "not a training state of this code (no step); remove it or use --no-resume")
+        return state
 
     def save(self) -> None:
         """Write the checkpoint and the resume state (rank 0 only)."""
