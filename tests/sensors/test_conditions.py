@@ -3,6 +3,8 @@ statistics: tests/sensors/test_detector.py)."""
 
 from __future__ import annotations
 
+import hashlib
+
 import pytest
 import torch
 
@@ -68,6 +70,20 @@ def test_oracle_is_joint_exact_and_clean_is_not(landmarks, camera):
     # The detector model: a few cm at ~8 m, several pixels (docs/detector.md).
     clean = (_kp(landmarks, camera, "clean")[..., :2] - true_uv).norm(dim=-1)
     assert 3.0 < float(clean.median()) < 15.0
+
+
+def test_oracle_keypoints_are_the_old_clean_ones_bit_for_bit():
+    """``oracle`` is exactly what ``clean`` was before the detector model (commit 3d4bc6c)."""
+    t = torch.arange(240, dtype=torch.float32)[:, None] / 60
+    k = torch.arange(33, dtype=torch.float32)[None]
+    lm = torch.stack([0.3 * torch.sin(0.7 * k + 2 * t) + 0.02 * k - 0.3, 0.05 * k * torch.cos(t),
+                      0.1 * torch.cos(k + t)], -1)
+    eye = torch.tensor([0.0, 1.0, 5.0])
+    R = look_at_rotation(eye, torch.tensor([0.0, 0.5, 0.0]))
+    cam = Camera(intrinsics(1300.0, *SIZE), R, -(R @ eye), *SIZE)
+    kp = synthesize_keypoints(lm, cam, "oracle", torch.Generator().manual_seed(7))
+    digest = hashlib.sha256(kp.numpy().tobytes()).hexdigest()
+    assert digest == "538f777e2724bf38cf294a2013fda916031cf125be40ea31514ed0f191414b70"
 
 
 def test_noisy_adds_gaussian_noise_on_the_z1_plane(landmarks, camera):

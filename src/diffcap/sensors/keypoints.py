@@ -4,6 +4,8 @@ As in the official synthesis, shoulders, elbows, wrists, hips, knees and ankles 
 joints (the detector's are trained to sit there); the other 21 points (face, hands, feet) are
 fixed in the frame of the bone that carries them. The offsets below are for the SMPL neutral
 body in its rest frames (+Y up, +Z forward, +X the subject's left) and scale with the subject.
+These are where the landmarks really are; what a detector reports of them (its bias, drift and
+faults) is :mod:`diffcap.sensors.detector`'s.
 """
 
 from __future__ import annotations
