@@ -60,6 +60,8 @@ _PLAIN_GLOBALS = {
     ("builtins", "slice"), ("copyreg", "_reconstructor"), ("_codecs", "encode"),
 }  # fmt: skip
 _SPARSE_KINDS = ("csc", "csr", "coo")
+MAX_DENSE = 10_000_000
+"""Most entries a sparse matrix of a body model may have once dense (SMPL's: 165,360)."""
 
 
 class PickledObject:
@@ -123,21 +125,30 @@ def _dense_sparse(obj: PickledObject, where: str, key: str) -> np.ndarray:
     s = obj.state if isinstance(obj.state, dict) else {}
     shape = tuple(int(n) for n in s.get("_shape", s.get("shape", ())))
     kind = type(obj).__name__[:3]
-    if len(shape) != 2:
+    if len(shape) != 2 or min(shape) < 1:
         raise InputError(where, f"{key}: sparse matrix {obj.source} has no 2D shape")
-    if kind == "coo":
-        rows, cols = s["coords"] if "coords" in s else (s["row"], s["col"])
-    else:
-        ptr = np.asarray(s["indptr"])
-        outer = np.repeat(np.arange(len(ptr) - 1), np.diff(ptr))
-        rows, cols = (s["indices"], outer) if kind == "csc" else (outer, s["indices"])
-    dense = np.zeros(shape, dtype=np.float64)
-    np.add.at(dense, (np.asarray(rows), np.asarray(cols)), np.asarray(s["data"]))
+    if shape[0] * shape[1] > MAX_DENSE:  # SMPL's largest, the joint regressor, is 24 x 6890
+        raise InputError(where, f"{key}: sparse matrix claims {shape[0]} x {shape[1]}, "
+                         f"more than a body model's {MAX_DENSE:.0e} entries")
+    try:
+        if kind == "coo":
+            rows, cols = s["coords"] if "coords" in s else (s["row"], s["col"])
+        else:
+            ptr = np.asarray(s["indptr"], dtype=np.int64)
+            outer = np.repeat(np.arange(len(ptr) - 1), np.diff(ptr))
+            rows, cols = (s["indices"], outer) if kind == "csc" else (outer, s["indices"])
+        dense = np.zeros(shape, dtype=np.float64)
+        np.add.at(dense, (np.asarray(rows), np.asarray(cols)), np.asarray(s["data"], dtype=np.float64))
+    except (KeyError, ValueError, TypeError, IndexError) as e:
+        problem = f"{key}: sparse matrix {obj.source} is malformed ({type(e).__name__}: {e})"
+        raise InputError(where, problem[:300]) from None
     return dense
 
 
-def _to_array(value: Any, where: str, key: str) -> np.ndarray:
+def _to_array(value: Any, where: str, key: str, depth: int = 0) -> np.ndarray:
     """Numpy array from a loaded value: arrays, 0-d object arrays, chumpy ``Ch`` or sparse."""
+    if depth > 8:  # chumpy wraps an array once or twice; a cycle would never end
+        raise InputError(where, f"{key}: chumpy objects nested more than 8 deep (a cycle?)")
     if isinstance(value, np.ndarray) and value.dtype == object and value.ndim == 0:
         value = value.item()
     if isinstance(value, PickledObject):
@@ -150,7 +161,7 @@ def _to_array(value: Any, where: str, key: str) -> np.ndarray:
                 f"{key}: chumpy expression {value.source} holds no array 'x'; "
                 "re-save the model as .npz with plain arrays",
             )
-        return _to_array(state["x"], where, key)
+        return _to_array(state["x"], where, key, depth + 1)
     return np.asarray(value)
 
 
