@@ -61,7 +61,7 @@ def _capture_options(p: argparse.ArgumentParser, only: tuple[str, ...] | None = 
 def _synth(p):
     from diffcap.data.synthesize import SynthConfig, condition_spec, synthesize_folder
     run = _job(p, SynthConfig, synthesize_folder, condition=Opt(type=checked(condition_spec)), out=REQUIRED)
-    return lambda a: 0 if run(a) else 1
+    return lambda a: 0 if (written_skipped := run(a))[0] and not written_skipped[1] else 1
 
 
 @command("preprocess", "turn a dataset folder into training shards")
@@ -74,7 +74,7 @@ def _preprocess(p):
     def report(a):
         s = run(a)
         print(json.dumps(s, indent=2))
-        return 0 if s["errors"] < s["files"] else 1
+        return 1 if s["errors"] else 0  # a bad file: exit 1, every good one still written
 
     return report
 

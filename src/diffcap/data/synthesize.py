@@ -158,6 +158,7 @@ def synthesize_sources(
                 seed = sequence_seed(stem, cfg.seed)
                 rec = synthesize_recording(seq, cfg.condition, seed=seed, imu_noise=noise, smpl=smpl)
                 rec.meta.update(seed=cfg.seed, sequence_seed=seed)
+                rec.validate(path)  # impossible values are the source file's fault: name it
                 yield stem, rec
         except InputError as e:
             if on_error is None:
@@ -165,9 +166,9 @@ def synthesize_sources(
             on_error(e)
 
 
-def synthesize_folder(cfg: SynthConfig) -> int:
+def synthesize_folder(cfg: SynthConfig) -> tuple[int, int]:
     """Write each sequence of ``cfg.data`` as ``cfg.out/<stem>.npz`` (bad files reported and
-    skipped); returns how many were written."""
+    skipped, the good ones all written); returns how many were written and how many skipped."""
     if cfg.out is None:
         raise InputError("synth", "no output folder")
     out = Path(cfg.out)
@@ -184,4 +185,4 @@ def synthesize_folder(cfg: SynthConfig) -> int:
         n += 1
         print(f"{out / (stem + '.npz')}: {rec.num_frames} frames, {cfg.condition}")
     print(f"wrote {n} recording(s) to {out}" + (f", {len(bad)} file(s) skipped" if bad else ""))
-    return n
+    return n, len(bad)
