@@ -190,7 +190,6 @@ def test_render_of_an_empty_or_foreign_file_is_one_error(tmp_path, capsys):
 @pytest.mark.parametrize("frame_time", ["0", "-0.01", "nan", "inf", "1e6", "1e-9"])
 def test_synth_and_preprocess_on_a_folder_write_every_good_file_and_exit_1(tmp_path, capsys, frame_time):
     from bvh_factory import make_bvh
-
     from diffcap.io.bvh import write_bvh
 
     src = tmp_path / "mocap"
@@ -201,19 +200,20 @@ def test_synth_and_preprocess_on_a_folder_write_every_good_file_and_exit_1(tmp_p
     text = [f"Frame Time: {frame_time}" if line.startswith("Frame Time:") else line for line in text]
     (src / "b_bad.bvh").write_text("\n".join(text) + "\n")
     out = tmp_path / "recs"
-    assert main(["synth", "--data", str(src), "--format", "bvh", "--condition", "oracle", "--out", str(out)]) == 1
+    synth = ["synth", "--data", str(src), "--format", "bvh", "--condition", "oracle"]
+    assert main([*synth, "--out", str(out)]) == 1
     err = capsys.readouterr().err
     assert "b_bad.bvh" in err and "Traceback" not in err
     assert sorted(p.name for p in out.glob("*.npz")) == ["a_good.npz", "c_good.npz"]
     shards = tmp_path / "shards"
-    assert main(["preprocess", "--data", str(src), "--format", "bvh", "--out", str(shards), "--workers", "1"]) == 1
+    assert main(["preprocess", "--data", str(src), "--format", "bvh", "--out", str(shards),
+                 "--workers", "1"]) == 1
     assert "b_bad.bvh" in (shards / "errors.txt").read_text()
     assert sorted(p.stem for p in shards.glob("*.npz")) == ["a_good", "c_good"]
 
 
 def test_absurd_bvh_values_are_reported_under_the_bvh_name(tmp_path, capsys):
     from bvh_factory import make_bvh
-
     from diffcap.io.bvh import write_bvh
 
     src = tmp_path / "mocap"
@@ -222,7 +222,8 @@ def test_absurd_bvh_values_are_reported_under_the_bvh_name(tmp_path, capsys):
     m.channels[:, :3] = 1e300  # the root's position channels
     write_bvh(m, src / "far.bvh")
     out = tmp_path / "recs"
-    assert main(["synth", "--data", str(src), "--format", "bvh", "--condition", "oracle", "--out", str(out)]) == 1
+    synth = ["synth", "--data", str(src), "--format", "bvh", "--condition", "oracle"]
+    assert main([*synth, "--out", str(out)]) == 1
     err = capsys.readouterr().err
     assert "far.bvh" in err and "far.npz" not in err and "Traceback" not in err, err
     assert not list(out.glob("*.npz"))
