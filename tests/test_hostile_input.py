@@ -227,3 +227,65 @@ def test_absurd_bvh_values_are_reported_under_the_bvh_name(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "far.bvh" in err and "far.npz" not in err and "Traceback" not in err, err
     assert not list(out.glob("*.npz"))
+
+
+JUNK_COMMANDS = {  # every command that reads a file, given random bytes under the right name
+    "capture": ["capture", "--inputs", "{j}.npz", "--out", "{o}/o.npz"],
+    "eval": ["eval", "--inputs", "{j}.npz", "--json", "{o}/o.json"],
+    "render": ["render", "{j}.npz", "--out", "{o}/o.gif"],
+    "replay": ["replay", "{j}.npz", "--server", "127.0.0.1:9"],
+    "import-imu": ["import-imu", "--ori", "{j}.pt", "--acc", "{j}.pt", "--out", "{o}/o.npz"],
+    "import-imu-raw": ["import-imu", "--raw", "{j}.csv", "--calibration", "{j}.json", "--out", "{o}/o.npz"],
+    "calibrate": ["calibrate", "--align", "{j}.csv", "--pose", "{j}.csv", "--out", "{o}/o.json"],
+    "synth": ["synth", "--data", "{j}.bvh", "--format", "bvh", "--out", "{o}/recs"],
+    "synth-3dpw": ["synth", "--data", "{j}.pkl", "--format", "3dpw", "--out", "{o}/recs"],
+    "synth-amass": ["synth", "--data", "{j}.npz", "--format", "amass", "--out", "{o}/recs"],
+    "synth-smpl": ["synth", "--data", "{j}.bvh", "--format", "bvh", "--smpl", "{j}.pkl", "--out", "{o}/recs"],
+    "preprocess": ["preprocess", "--data", "{j}.bvh", "--format", "bvh", "--out", "{o}/shards"],
+    "train": ["train", "--shards", "{d}", "--out", "{o}/run", "--jdm-steps", "1", "--pdm-steps", "1"],
+    "train-baselines": ["train-baselines", "--shards", "{d}", "--out", "{o}/tb", "--steps", "1"],
+    "train-translation": ["train-translation", "--data", "{j}.bvh", "--format", "bvh", "--out", "{o}/tr"],
+    "benchmark": ["benchmark", "--data", "{j}.bvh", "--format", "bvh", "--out", "{o}/bm", "--quick"],
+    "demo": ["demo", "--checkpoint", "{d}/ckpt", "--out", "{o}/demo"],
+    "source": ["source", "--imu-udp", "9", "--calibration", "{j}.json", "--seconds", "1"],
+}
+
+
+@pytest.mark.parametrize("name", sorted(JUNK_COMMANDS))
+def test_every_command_refuses_a_junk_file_with_one_error_naming_it(name, tmp_path, capsys):
+    junk = tmp_path / "in" / "junk"
+    junk.parent.mkdir()
+    noise = np.random.default_rng(0).bytes(3000)
+    for ext in ("npz", "pt", "csv", "json", "bvh", "pkl"):
+        junk.with_suffix(f".{ext}").write_bytes(noise)
+    (junk.parent / "ckpt").mkdir()
+    (junk.parent / "ckpt" / "config.json").write_bytes(noise)
+    out = tmp_path / "out"
+    out.mkdir()
+    argv = [a.format(j=junk, o=out, d=junk.parent) for a in JUNK_COMMANDS[name]]
+    code = main(argv)
+    err = capsys.readouterr().err
+    assert code in (1, 2) and "Traceback" not in err, err
+    named = str(junk.parent / "ckpt" / "config.json") if name == "demo" else "junk."
+    assert named in err, err
+    # Nothing but error reports, summaries and empty folders was written.
+    written = [p for p in out.rglob("*") if p.is_file() and p.name not in ("errors.txt", "preprocess.json")]
+    assert not written, written
+
+
+def test_an_npz_member_claiming_a_huge_array_is_one_error(ckpt, rec_path, tmp_path, capsys):
+    import io
+    import zipfile
+
+    bad = tmp_path / "claims.npz"
+    with zipfile.ZipFile(rec_path) as src, zipfile.ZipFile(bad, "w") as dst:
+        for item in src.infolist():
+            if item.filename == "imu_ori.npy":
+                head = io.BytesIO()
+                np.lib.format.write_array_header_1_0(
+                    head, {"descr": "<f4", "fortran_order": False, "shape": (10**12, 6, 3, 3)})
+                dst.writestr(item.filename, head.getvalue() + b"\0" * 64)
+            else:
+                dst.writestr(item, src.read(item.filename))
+    _refused(capsys, ["capture", "--inputs", str(bad), "--checkpoint", str(ckpt), "--out",
+                      str(tmp_path / "o.npz")], "claims.npz")

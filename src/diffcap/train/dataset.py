@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import re
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,6 +23,17 @@ class WindowBatch:
     kp: torch.Tensor  # (B, N, 33, 3)
     joints_root: torch.Tensor  # (B, N, 23, 3) metres, pelvis frame
     rot6d_root: torch.Tensor  # (B, N, 24, 6)
+
+
+@contextlib.contextmanager
+def _shard_errors(path: Path):
+    """A shard missing a key or holding foreign data is one InputError naming it."""
+    try:
+        yield
+    except InputError:
+        raise
+    except (KeyError, ValueError, TypeError, IndexError, json.JSONDecodeError, zipfile.BadZipFile) as e:
+        raise InputError(path, f"not a shard of diffcap preprocess ({type(e).__name__}: {e})"[:300]) from None
 
 
 class ShardDataset:
@@ -49,7 +62,12 @@ class ShardDataset:
         offset = 0
         self.names: list[str] = []
         for f in files:
-            with np.load(f) as z:
+            try:
+                z = np.load(f)
+                z.files  # noqa: B018  (a bare .npy under an .npz name has none)
+            except (OSError, ValueError, AttributeError, EOFError, zipfile.BadZipFile) as e:
+                raise InputError(f, f"not a readable shard ({type(e).__name__}: {e})"[:300]) from None
+            with z, _shard_errors(f):
                 n = z["joints_root"].shape[0]
                 if n < window:
                     continue
@@ -62,10 +80,16 @@ class ShardDataset:
                                          "cannot filter by --conditions")
                     variants = [v for v in variants if names[v] in conditions]
                 for v in variants:
-                    imu.append(z[f"imu_{v}"])
-                    kp.append(z[f"kp_{v}"])
-                    joints.append(z["joints_root"])
-                    rot.append(z["rot6d_root"])
+                    parts = {"imu": z[f"imu_{v}"], "kp": z[f"kp_{v}"], "joints_root": z["joints_root"],
+                             "rot6d_root": z["rot6d_root"]}
+                    for key, a in parts.items():
+                        if a.shape[0] != n or not np.isfinite(a).all():
+                            raise InputError(f, f"'{key}' of variant {v}: {a.shape[0]} frames for {n}, "
+                                             "or not finite")
+                    imu.append(parts["imu"])
+                    kp.append(parts["kp"])
+                    joints.append(parts["joints_root"])
+                    rot.append(parts["rot6d_root"])
                     starts.append(np.arange(offset, offset + n - window + 1))
                     offset += n
                 if variants:

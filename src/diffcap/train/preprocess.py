@@ -13,6 +13,7 @@ import dataclasses
 import functools
 import json
 import multiprocessing as mp
+import sys
 import tarfile
 import time
 import zipfile
@@ -169,7 +170,7 @@ def preprocess(cfg: PreprocessConfig) -> dict:
             frames += n
             if err:
                 errors.append(err)
-                tqdm.write(f"skipped {err}")
+                tqdm.write(f"skipped {err}", file=sys.stderr)
             bar.update(1)
             bar.set_postfix(fps=f"{frames / (time.perf_counter() - t0):.0f}")
     bar.close()
