@@ -248,6 +248,8 @@ JUNK_COMMANDS = {  # every command that reads a file, given random bytes under t
     "benchmark": ["benchmark", "--data", "{j}.bvh", "--format", "bvh", "--out", "{o}/bm", "--quick"],
     "demo": ["demo", "--checkpoint", "{d}/ckpt", "--out", "{o}/demo"],
     "source": ["source", "--imu-udp", "9", "--calibration", "{j}.json", "--seconds", "1"],
+    "detect": ["detect", "--video", "{j}.mp4", "--out", "{o}/kp.npz"],
+    "serve": ["serve", "--checkpoint", "{d}/ckpt", "--port", "0"],
 }
 
 
@@ -256,7 +258,7 @@ def test_every_command_refuses_a_junk_file_with_one_error_naming_it(name, tmp_pa
     junk = tmp_path / "in" / "junk"
     junk.parent.mkdir()
     noise = np.random.default_rng(0).bytes(3000)
-    for ext in ("npz", "pt", "csv", "json", "bvh", "pkl"):
+    for ext in ("npz", "pt", "csv", "json", "bvh", "pkl", "mp4"):
         junk.with_suffix(f".{ext}").write_bytes(noise)
     (junk.parent / "ckpt").mkdir()
     (junk.parent / "ckpt" / "config.json").write_bytes(noise)
@@ -266,7 +268,7 @@ def test_every_command_refuses_a_junk_file_with_one_error_naming_it(name, tmp_pa
     code = main(argv)
     err = capsys.readouterr().err
     assert code in (1, 2) and "Traceback" not in err, err
-    named = str(junk.parent / "ckpt" / "config.json") if name == "demo" else "junk."
+    named = str(junk.parent / "ckpt" / "config.json") if name in ("demo", "serve") else "junk."
     assert named in err, err
     # Nothing but error reports, summaries and empty folders was written.
     written = [p for p in out.rglob("*") if p.is_file() and p.name not in ("errors.txt", "preprocess.json")]
