@@ -103,7 +103,9 @@ def translation_metrics(
 
 def metrics_summary(res: dict) -> str:
     """The means of an evaluation (:func:`diffcap.eval.run.evaluate`) in one line."""
-    return (f"{res['method']}: {res['sequences']} sequences, {res['frames']} frames, "
+    basis = (f" [{'/'.join(res['conditions'])}, keypoints {'/'.join(res['keypoints'])}, "
+             f"body {'/'.join(res['body'])}]" if "keypoints" in res else "")
+    return (f"{res['method']}{basis}: {res['sequences']} sequences, {res['frames']} frames, "
             f"MPJPE {res['mpjpe_mm']:.1f} mm, PA-MPJPE {res['pa_mpjpe_mm']:.1f} mm, "
             f"JDM {res['jdm_mpjpe_mm']:.1f} mm, jitter {res['jitter']:.2f} km/s^3, "
             f"root {res['root_err_m']:.3f} m (1 s drift {res['root_err_1s_m'] or float('nan'):.3f} m), "

@@ -84,13 +84,19 @@ def evaluate(
         gt_trans = torch.from_numpy(rec.gt_trans).float()
         _, gt_joints = forward_kinematics(gt_local, offsets, gt_trans)
         m.update(translation_metrics(cap.trans, gt_trans, cap.joints, gt_joints, rec.fps))
-        m.update(name=name, frames=rec.num_frames, condition=rec.meta.get("condition"))
+        m.update(name=name, frames=rec.num_frames, condition=rec.meta.get("condition"),
+                 keypoints=(rec.meta.get("detector") or {}).get("model", "recorded"), body=body)
         per_seq.append(m)
     if not per_seq:
         raise InputError("eval", "nothing to evaluate")
     frames = sum(s["frames"] for s in per_seq)
-    out: dict = {"method": method, "sequences": len(per_seq), "frames": frames}
-    out.update({k: v for k, v in applied.items() if k not in ("method", "model")})
+    out: dict = {"method": method, "sequences": len(per_seq), "frames": frames,
+                 # What every figure rests on: the capture condition and keypoint model of the
+                 # Recordings (a real detection says "recorded") and the bones the pose was built on.
+                 "conditions": sorted({str(s["condition"]) for s in per_seq}),
+                 "keypoints": sorted({s["keypoints"] for s in per_seq})}
+    out.update({k: v for k, v in applied.items() if k not in ("method", "model", "body")})
+    out["body"] = sorted({s["body"] for s in per_seq})
     out["checkpoint"] = pipeline.name
     for k in ("mpjpe_mm", "pa_mpjpe_mm", "jdm_mpjpe_mm", "jitter", "gt_jitter", "root_err_m",
               "foot_skate_mm", "gt_foot_skate_mm"):
