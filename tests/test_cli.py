@@ -128,7 +128,8 @@ def test_synth_on_a_malformed_bvh_fails_cleanly(tmp_path, capsys, kind):
 def test_synth_folder_with_one_bad_file_writes_the_good_ones(tmp_path, capsys):
     write_bvh(make_bvh(frames=30, seed=1), tmp_path / "good.bvh")
     (tmp_path / "bad.bvh").write_text("garbage")
-    assert main(["synth", "--data", str(tmp_path), "--format", "bvh", "--out", str(tmp_path / "o")]) == 1  # a file failed
+    # A file failed: exit 1, and the good one is still written.
+    assert main(["synth", "--data", str(tmp_path), "--format", "bvh", "--out", str(tmp_path / "o")]) == 1
     assert [p.name for p in (tmp_path / "o").glob("*.npz")] == ["good.npz"]
     cap = capsys.readouterr()
     assert "bad.bvh" in cap.err and "1 file(s) skipped" in cap.out
