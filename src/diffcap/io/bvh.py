@@ -185,8 +185,8 @@ def parse_bvh(text: str, path: str | Path = "<memory>") -> BvhMotion:
         frame_time = float(lines[1].split(":")[1])
     except (IndexError, ValueError) as e:
         raise InputError(path, "MOTION section lacks 'Frames:' / 'Frame Time:'") from e
-    if frame_time <= 0:
-        raise InputError(path, f"Frame Time must be positive, got {frame_time}")
+    if not 1e-3 <= frame_time <= 1.0:  # 1000 fps to 1 fps; also refuses NaN and inf
+        raise InputError(path, f"Frame Time must be 0.001 to 1 second per frame, got {frame_time}")
     n_ch = sum(len(j.channels) for j in joints)
     body = lines[2] if len(lines) > 2 else ""
     try:
