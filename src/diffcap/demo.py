@@ -44,9 +44,12 @@ def run_demo(out: str | Path = "demo_out", checkpoint: str | None = None, second
         if condition == "occluded":
             shade = (rec.kp2d[..., 2] < 0.5).sum(-1) >= 3
         for method in ("diffcap", "diffcap-no-camera"):
+            pipe = Pipeline(model, replace(config, method=method), name=str(ckpt))
             t0 = time.perf_counter()
-            cap = Pipeline(model, replace(config, method=method), name=str(ckpt)).capture(rec)
+            cap = pipe.capture(rec)
             dt = time.perf_counter() - t0
+            report["keypoints"] = rec.meta.get("detector", {}).get("model", "recorded")
+            report["body"] = pipe.offsets(rec.rest_offsets)[1]
             pj = root_aligned_joints(cap.local_rot, offsets)
             e = mpjpe_mm(pj, gt).numpy()
             pa = float(pa_mpjpe_mm(pj, gt).mean())
@@ -58,6 +61,8 @@ def run_demo(out: str | Path = "demo_out", checkpoint: str | None = None, second
             if condition == "occluded":
                 errors[method] = e
                 keep[method] = pj.numpy()
+    print(f"keypoints: the {report['keypoints']} detector model under each condition; body: "
+          + ("the motion's own skeleton" if report["body"] == "recording" else report["body"]))
     print(f"{'condition':<10} {'method':<18} {'MPJPE mm':>9} {'PA-MPJPE mm':>12} {'x real time':>11}")
     for r in rows:
         print(f"{r['condition']:<10} {r['method']:<18} {r['mpjpe_mm']:>9.1f} {r['pa_mpjpe_mm']:>12.1f}"
