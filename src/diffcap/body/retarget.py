@@ -1,16 +1,18 @@
 """Retargeting a BVH skeleton onto SMPL-24 through joint-name maps.
 
 Each SMPL joint is *anchored* on a source joint (or on a point part-way along a source bone,
-or, when the source lacks it, on a default offset) and takes its orientation from that source
-joint. A per-joint constant correction ``T_j`` makes the SMPL local frames follow SMPL's own
-convention (T-pose = identity, facing +Z, left = +X): each bone's direction (measured on a
-reference frame, it is rigid) is turned onto the SMPL template's, and the twist about the bone
-is fixed by the body's forward axis *of the rig's rest (all-zero-rotation) configuration*, so
-every clip of one rig gets the same correction (without rest positions, the forward axis of the
-reference frame is used, which makes the twist depend on that frame's pose).
-Because the correction is constant and the rest offsets are measured in the same frames,
-forward kinematics of the result reproduces the source joint positions exactly wherever the
-source chain between two anchors is rigid.
+or, when the source lacks it, on a default offset) and turns with that source joint (its
+*driver*). A constant per-joint rotation ``Q_j`` (the SMPL bone frame in the driver's local
+frame, a property of the rig) makes the SMPL frames follow SMPL's own convention (T-pose =
+identity, facing +Z, left = +X): ``R_smpl = R_driver Q``. With a rest configuration (the
+``"rest"`` rule) Q comes from the T-pose convention of :mod:`diffcap.body.bone_frames`, or from
+the rig's frames measured over its clips (:mod:`diffcap.body.rig_frames`); without, from the
+legacy per-clip rule (:func:`_frame0_corrections`). Because Q is constant and the rest offsets
+are measured in the same frames, forward kinematics of the result reproduces the source joint
+positions exactly wherever the source chain between two anchors is rigid.
+
+A twist bone that carries part of a segment's twist is handled by anchoring on the joint but
+driving with the twist bone below it, e.g. ``("UpperArmTwist_L", "UpperArm_L", 1.0)``.
 
 Adding a skeleton: call :func:`register_joint_map` with a dict from every SMPL joint name to a
 source joint name, to ``(driver, other, fraction)`` for the point ``fraction`` of the way from
@@ -26,6 +28,13 @@ from dataclasses import dataclass
 
 import torch
 
+from diffcap.body.bone_frames import (
+    body_frame,
+    calibration_frame,
+    hinge_frames,
+    rest_is_body_pose,
+    tpose_frames,
+)
 from diffcap.body.skeleton import SMPL_NEUTRAL_OFFSETS, Skeleton, children_of, global_to_local
 from diffcap.errors import InputError
 from diffcap.indices import JOINT_INDEX, JOINT_NAMES, NUM_JOINTS, PARENTS
@@ -173,6 +182,11 @@ class Retargeted:
     joint_valid: torch.Tensor  # (24,) bool
     source_joints: torch.Tensor  # (F, 24, 3) anchor positions from the source FK, metres, world
     map_name: str
+    #: Where the bone frames were fixed: "frame0" (the legacy rule), "rig table" (the rig's
+    #: measured frames), "rest" (the rig's rest configuration) or "frame K" (the clip's
+    #: calibration frame K, at the source's frame rate), with " + hinges" when limbs took their
+    #: twist from the elbows and knees.
+    reference: str = "frame0"
 
 
 def _frame_from(v1: torch.Tensor, v2: torch.Tensor) -> torch.Tensor:
@@ -185,25 +199,51 @@ def _frame_from(v1: torch.Tensor, v2: torch.Tensor) -> torch.Tensor:
     return torch.stack([e1, e2, torch.linalg.cross(e1, e2)], dim=-1)
 
 
-def retarget(
-    names: list[str],
-    glob_rot: torch.Tensor,
-    glob_pos: torch.Tensor,
-    *,
-    joint_map: str | None = None,
-    scale: float = 0.01,
-    up: str = "y",
-    where: str = "<bvh>",
-    ref_frame: int = 0,
-    rest_pos: torch.Tensor | None = None,
-) -> Retargeted:
-    """Map a source skeleton's global rotations (F, J, 3, 3) and positions (F, J, 3) onto SMPL-24.
+def _frame0_corrections(
+    R_ref: torch.Tensor, pos_ref: torch.Tensor, valid: torch.Tensor, where: str
+) -> torch.Tensor:
+    """The legacy per-clip rule (what the shipped model was trained with): ``T`` (24, 3, 3).
 
-    ``scale`` converts the source unit to metres (0.01 for centimetres); ``up`` is the source's
-    up axis ("y" or "z"). ``rest_pos`` (J, 3): the source joints' positions with every rotation
-    zero (file units and axes), which fixes bone twists per rig. Returns SMPL-24 local rotations,
-    pelvis translation, the subject's rest offsets (metres) and which joints the source has.
+    Each bone's direction in the reference frame (the clip's first) is turned onto the SMPL
+    template's, the twist fixed by the body's forward axis in that frame. The pelvis "bone" is
+    pelvis -> spine1 and the head's is neck -> head, so both tilt with where a rig puts those
+    joints; :func:`diffcap.body.bone_frames.tpose_frames` replaces this for ``"rest"``.
     """
+    J = JOINT_INDEX
+    tmpl = torch.tensor(SMPL_NEUTRAL_OFFSETS, dtype=R_ref.dtype)
+    kids = children_of()
+    main_child = {j: (kids[j][0] if kids[j] else None) for j in range(NUM_JOINTS)}
+    main_child[0], main_child[9] = 3, 12  # pelvis -> spine1, spine3 -> neck
+    up_w = torch.tensor([0.0, 1, 0], dtype=R_ref.dtype)
+    lateral = pos_ref[J["left_hip"]] - pos_ref[J["right_hip"]]
+    lateral = lateral - (lateral @ up_w) * up_w
+    forward = torch.linalg.cross(lateral, up_w)
+    if forward.norm() < 1e-6:
+        raise InputError(where, "cannot find the body's facing (hips and spine are parallel)")
+    forward, lateral = forward / forward.norm(), lateral / lateral.norm()
+    ez, ex = torch.tensor([0.0, 0, 1], dtype=R_ref.dtype), torch.tensor([1.0, 0, 0], dtype=R_ref.dtype)
+    T = torch.zeros(NUM_JOINTS, 3, 3, dtype=R_ref.dtype)
+    for j in range(NUM_JOINTS):
+        if not valid[j]:  # a joint the source lacks turns with its parent (identity local rotation)
+            T[j] = T[PARENTS[j]]
+            continue
+        c = main_child[j]
+        if c is not None and valid[c]:
+            w1, c1 = pos_ref[c] - pos_ref[j], tmpl[c]
+        else:
+            w1, c1 = pos_ref[j] - pos_ref[PARENTS[j]], tmpl[j]
+        if w1.norm() < 1e-4:  # zero-length source bone: use the parent's bone
+            w1, c1 = pos_ref[j] - pos_ref[PARENTS[j]], tmpl[j]
+        c1 = c1 / c1.norm()
+        w2, c2 = (lateral, ex) if abs(float(c1[2])) > 0.7 else (forward, ez)
+        Rb = R_ref[j]
+        T[j] = _frame_from(c1, c2) @ _frame_from(Rb.T @ w1, Rb.T @ w2).T
+    return T
+
+
+def _anchored(names, glob_rot, glob_pos, joint_map, scale, up, where):
+    """The map's key, Y-up source rotations (F, J, 3, 3), anchor positions (F, 24, 3) in metres,
+    each SMPL joint's driver, which joints the source has, and the anchor function."""
     names = [strip_namespace(n) for n in names]
     key = joint_map or detect_joint_map(names, where)
     mp = JOINT_MAPS[key]
@@ -232,64 +272,109 @@ def retarget(
             drivers[j] = -1
         else:
             drivers[j] = idx[a if isinstance(a, str) else a[0]]
-    pos = anchor_positions(P_src)
     # A joint the source lacks inherits its parent's driver (it moves rigidly with the parent).
     for j in range(NUM_JOINTS):
         if drivers[j] < 0:
             drivers[j] = drivers[PARENTS[j]]
+    return key, R_src, anchor_positions(P_src), drivers, valid, anchor_positions
 
-    tmpl = torch.tensor(SMPL_NEUTRAL_OFFSETS, dtype=R_src.dtype)
-    kids = children_of()
-    main_child = {j: (kids[j][0] if kids[j] else None) for j in range(NUM_JOINTS)}
-    main_child[0], main_child[9] = 3, 12  # pelvis -> spine1, spine3 -> neck
 
-    r = ref_frame
-    J = JOINT_INDEX
-    if rest_pos is not None:
-        # Rest configuration: every global rotation is C (identity in the file's axes), so a
-        # direction d in it is C^T d in every joint's local frame.
-        pos0 = anchor_positions(scale * (rest_pos.to(R_src) @ C.T))
-        up_w = pos0[J["neck"]] - pos0[J["pelvis"]]
-        lateral = pos0[J["left_hip"]] - pos0[J["right_hip"]]
-        rest_R: torch.Tensor | None = C
+def _reference_frames(
+    R_drv: torch.Tensor, pos: torch.Tensor, valid: torch.Tensor, pos_rest: torch.Tensor, C: torch.Tensor
+) -> tuple[torch.Tensor, str, float]:
+    """Q (24, 3, 3) of one clip by the T-pose convention (:mod:`diffcap.body.bone_frames`).
+
+    Reference pose: the rig's rest when it is a body pose, else the clip's calibration frame.
+    Upper arms, forearms, thighs and shins whose elbow or knee bends enough take their twist
+    from the hinge instead (:func:`~diffcap.body.bone_frames.hinge_frames`), and their children
+    follow them. ``R_drv`` (F, 24, 3, 3): each SMPL joint's driver's rotation (Y up); ``pos``
+    (F, 24, 3) and ``pos_rest`` (24, 3): anchors in the clip and in the rest (metres, Y up);
+    ``C``: the file-to-Y-up rotation. Returns Q, where the reference was ("rest" or "frame K",
+    "+ hinges" when any hinge counted) and the calibration frame's distance from a T- or N-pose
+    (degrees; 0 for a rest).
+    """
+    body = rest_is_body_pose(pos_rest, valid)
+    if body is not None:
+        # In the rest configuration every global rotation is C (the identity in the file's axes).
+        ref_pos, R_ref, reference, cost = pos_rest, C.expand(NUM_JOINTS, 3, 3), "rest", 0.0
     else:
-        up_w = torch.tensor([0.0, 1, 0], dtype=R_src.dtype)
-        lateral = pos[r, J["left_hip"]] - pos[r, J["right_hip"]]
-        rest_R = None
-    up_w = up_w / up_w.norm().clamp_min(1e-9)
-    lateral = lateral - (lateral @ up_w) * up_w
-    forward = torch.linalg.cross(lateral, up_w)
-    if forward.norm() < 1e-6:
-        raise InputError(where, "cannot find the body's facing (hips and spine are parallel)")
-    forward, lateral = forward / forward.norm(), lateral / lateral.norm()
-    ez, ex = torch.tensor([0.0, 0, 1], dtype=R_src.dtype), torch.tensor([1.0, 0, 0], dtype=R_src.dtype)
+        k, cost = calibration_frame(pos)
+        up = torch.tensor([0.0, 1.0, 0.0], dtype=R_drv.dtype)
+        ref_pos, R_ref, reference, body = pos[k], R_drv[k], f"frame {k}", body_frame(pos[k], up)
+    prior = R_ref.transpose(-1, -2) @ tpose_frames(ref_pos, body, valid)
+    hinges = hinge_frames(R_drv, pos, valid, prior)
+    if hinges:
+        reference += " + hinges"
+    known = {j: R_ref[j] @ q for j, q in hinges.items()}
+    return R_ref.transpose(-1, -2) @ tpose_frames(ref_pos, body, valid, known), reference, cost
 
-    T = torch.zeros(NUM_JOINTS, 3, 3, dtype=R_src.dtype)
-    for j in range(NUM_JOINTS):
-        if not valid[j]:  # a joint the source lacks turns with its parent (identity local rotation)
-            T[j] = T[PARENTS[j]]
-            continue
-        c = main_child[j]
-        if c is not None and valid[c]:
-            w1, c1 = pos[r, c] - pos[r, j], tmpl[c]
-        else:
-            w1, c1 = pos[r, j] - pos[r, PARENTS[j]], tmpl[j]
-        if w1.norm() < 1e-4:  # zero-length source bone: use the parent's bone
-            w1, c1 = pos[r, j] - pos[r, PARENTS[j]], tmpl[j]
-        c1 = c1 / c1.norm()
-        w2, c2 = (lateral, ex) if abs(float(c1[2])) > 0.7 else (forward, ez)
-        Rb = R_src[r, drivers[j]]
-        R2 = rest_R if rest_R is not None else Rb
-        F_src = _frame_from(Rb.T @ w1, R2.T @ w2)
-        F_can = _frame_from(c1, c2)
-        T[j] = F_can @ F_src.T
 
-    R_smpl = R_src[:, drivers] @ T.transpose(-1, -2)[None]
+def calibrate_clip(
+    names: list[str],
+    glob_rot: torch.Tensor,
+    glob_pos: torch.Tensor,
+    rest_pos: torch.Tensor,
+    *,
+    joint_map: str | None = None,
+    scale: float = 0.01,
+    up: str = "y",
+) -> tuple[torch.Tensor, float]:
+    """One clip's estimate of its rig's bone frames, Q (24, 3, 3), as :func:`retarget` finds
+    them without a table, and the calibration frame's distance from a T- or N-pose (degrees)."""
+    _, R_src, pos, drivers, valid, anchor = _anchored(
+        names, glob_rot, glob_pos, joint_map, scale, up, "<bvh>"
+    )
+    C = UP_TO_Y[up].to(glob_rot)
+    pos_rest = anchor(scale * (rest_pos.to(R_src) @ C.T))
+    Q, _, cost = _reference_frames(R_src[:, drivers], pos, valid, pos_rest, C)
+    return Q, cost
+
+
+def retarget(
+    names: list[str],
+    glob_rot: torch.Tensor,
+    glob_pos: torch.Tensor,
+    *,
+    joint_map: str | None = None,
+    scale: float = 0.01,
+    up: str = "y",
+    where: str = "<bvh>",
+    rest_pos: torch.Tensor | None = None,
+    rig_frames: torch.Tensor | None = None,
+) -> Retargeted:
+    """Map a source skeleton's global rotations (F, J, 3, 3) and positions (F, J, 3) onto SMPL-24.
+
+    ``scale`` converts the source unit to metres (0.01 for centimetres); ``up`` is the source's
+    up axis ("y" or "z"). Bone frames: without ``rest_pos``, the legacy per-clip rule
+    (:func:`_frame0_corrections` on the first frame); with ``rest_pos`` (J, 3: the source joints
+    with every rotation zero, file units and axes), the rig's measured frames ``rig_frames``
+    when given (24, 3, 3: each SMPL bone frame in its driver's local frame,
+    :mod:`diffcap.body.rig_frames`), else the T-pose convention on this clip
+    (:func:`_reference_frames`). Returns SMPL-24 local rotations, pelvis translation, the
+    subject's rest offsets (metres) and which joints the source has.
+    """
+    key, R_src, pos, drivers, valid, anchor_positions = _anchored(
+        names, glob_rot, glob_pos, joint_map, scale, up, where
+    )
+    C = UP_TO_Y[up].to(glob_rot)
+    # Q[j]: the SMPL bone frame of joint j in its driver's local frame (a property of the rig),
+    # so that R_smpl = R_src[driver] Q.
+    if rest_pos is None:
+        Q = _frame0_corrections(R_src[0, drivers], pos[0], valid, where).transpose(-1, -2)
+        reference = "frame0"
+    elif rig_frames is not None:
+        Q, reference = rig_frames.to(R_src), "rig table"
+    else:
+        pos_rest = anchor_positions(scale * (rest_pos.to(R_src) @ C.T))
+        Q, reference, _ = _reference_frames(R_src[:, drivers], pos, valid, pos_rest, C)
+
+    R_smpl = R_src[:, drivers] @ Q[None]
+    tmpl = torch.tensor(SMPL_NEUTRAL_OFFSETS, dtype=R_src.dtype)
     offsets = torch.zeros(NUM_JOINTS, 3, dtype=R_src.dtype)
     for j in range(1, NUM_JOINTS):
         p = PARENTS[j]
         if valid[j]:
-            offsets[j] = R_smpl[r, p].T @ (pos[r, j] - pos[r, p])
+            offsets[j] = R_smpl[0, p].T @ (pos[0, j] - pos[0, p])
         else:
             # Scale the template offset to the subject by its parent bone's length.
             ratio = offsets[p].norm() / tmpl[p].norm().clamp_min(1e-6)
@@ -302,4 +387,5 @@ def retarget(
         joint_valid=valid,
         source_joints=pos,
         map_name=key,
+        reference=reference,
     )

@@ -79,10 +79,17 @@ class BvhMotion:
         return rot, trans
 
     def rest_positions(self) -> torch.Tensor:
-        """(J, 3) joint positions with every rotation zero and the hierarchy's OFFSETs (file units)."""
+        """(J, 3) joint positions with every rotation zero (file units): the rig's rest.
+
+        Bones are the hierarchy's OFFSETs, or the first frame's position channels on a joint
+        that has them (they replace the OFFSET in every frame).
+        """
+        if self.num_frames:
+            offsets = self.local_transforms()[1][0]
+        else:
+            offsets = torch.from_numpy(np.stack([j.offset for j in self.joints]))
         pos: list[torch.Tensor] = []
-        for joint in self.joints:
-            off = torch.from_numpy(joint.offset)
+        for joint, off in zip(self.joints, offsets, strict=True):
             pos.append(off if joint.parent < 0 else pos[joint.parent] + off)
         return torch.stack(pos)
 
@@ -214,13 +221,20 @@ def read_bvh(path: str | Path) -> BvhMotion:
 
 
 def format_bvh(m: BvhMotion) -> str:
-    """BVH text for a :class:`BvhMotion` (round-trips through :func:`parse_bvh`)."""
+    """BVH text for a :class:`BvhMotion` (round-trips through :func:`parse_bvh`).
+
+    Joints are written depth first, and each frame's values in that order, whatever the order
+    of ``m.joints`` (a hierarchy built by hand need not list each subtree contiguously).
+    """
     out = ["HIERARCHY"]
     kids: dict[int, list[int]] = {}
     for ji, j in enumerate(m.joints):
         kids.setdefault(j.parent, []).append(ji)
+    starts = np.cumsum([0] + [len(j.channels) for j in m.joints])
+    columns: list[int] = []
 
     def emit(ji: int, depth: int) -> None:
+        columns.extend(range(starts[ji], starts[ji + 1]))
         j, pad = m.joints[ji], "  " * depth
         if j.is_end_site:
             out.append(f"{pad}End Site")
@@ -237,7 +251,7 @@ def format_bvh(m: BvhMotion) -> str:
     for root in kids.get(-1, []):
         emit(root, 0)
     out += ["MOTION", f"Frames: {m.num_frames}", f"Frame Time: {m.frame_time:.6f}"]
-    out += [" ".join(f"{v:.6f}" for v in row) for row in m.channels]
+    out += [" ".join(f"{v:.6f}" for v in row) for row in m.channels[:, columns]]
     return "\n".join(out) + "\n"
 
 

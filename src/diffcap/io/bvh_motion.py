@@ -10,6 +10,7 @@ import torch
 
 from diffcap.body.motion import MotionSequence
 from diffcap.body.retarget import JOINT_MAPS, detect_joint_map, retarget, strip_namespace
+from diffcap.body.rig_frames import bone_directions, find_rig
 from diffcap.errors import InputError
 from diffcap.indices import FPS
 from diffcap.io.bvh import read_bvh
@@ -17,19 +18,51 @@ from diffcap.io.bvh import read_bvh
 UNIT_TO_METRES = {"m": 1.0, "cm": 0.01, "mm": 0.001, "inch": 0.0254}
 
 
-def detect_up_and_unit(names: list[str], glob_pos: torch.Tensor, map_name: str) -> tuple[str, float]:
-    """Up axis ("y"/"z") from head-above-ankles, unit from the body's size (assumes an adult)."""
+#: A frame is upright along an axis when head-minus-ankles is within this angle of it, degrees.
+_UPRIGHT_DEG = 30.0
+
+
+def _upright_axis(v: torch.Tensor) -> torch.Tensor:
+    """Per row of head-minus-ankles vectors: 1 (Y), 2 (Z) where upright along +Y / +Z, else -1."""
+    axis = v.abs().argmax(-1)
+    along = v.gather(-1, axis[..., None])[..., 0]
+    upright = (along > math.cos(math.radians(_UPRIGHT_DEG)) * v.norm(dim=-1)) & (axis > 0)
+    return torch.where(upright, axis, torch.full_like(axis, -1))
+
+
+def detect_up_and_unit(
+    names: list[str], glob_pos: torch.Tensor, map_name: str, rest_pos: torch.Tensor | None = None
+) -> tuple[str, float]:
+    """Up axis ("y"/"z") and unit (metres per file unit) of a BVH motion (assumes an adult).
+
+    Up: the axis, +Y or +Z, that the rig's rest configuration (``rest_pos``) stands along when
+    it stands (a clip of someone lying along +Z is otherwise indistinguishable from standing);
+    else the one along which the head is clearly above the ankles in most frames that have it
+    clearly above them along either. Unit: from the body's size.
+    """
     mp = JOINT_MAPS[map_name]
     idx = {strip_namespace(n): i for i, n in enumerate(names)}
 
-    def at(j: str) -> torch.Tensor:
+    def at(j: str, pos: torch.Tensor = glob_pos) -> torch.Tensor:
         a = mp[j]
-        return glob_pos[:, idx[a if isinstance(a, str) else a[0]]]
+        return pos[..., idx[a if isinstance(a, str) else a[0]], :]
 
-    v = (at("head") - 0.5 * (at("left_ankle") + at("right_ankle"))).mean(0)
-    axis = int(v.abs().argmax())
-    if axis == 0 or v[axis] < 0:
-        raise ValueError(f"head is not above the ankles along +Y or +Z (mean head-ankle {v.tolist()})")
+    def head_over_ankles(pos: torch.Tensor) -> torch.Tensor:
+        return at("head", pos) - 0.5 * (at("left_ankle", pos) + at("right_ankle", pos))
+
+    votes = _upright_axis(head_over_ankles(glob_pos))
+    n_y, n_z = int((votes == 1).sum()), int((votes == 2).sum())
+    rest_axis = int(_upright_axis(head_over_ankles(rest_pos))) if rest_pos is not None else -1
+    if rest_axis > 0:
+        axis = rest_axis
+    elif n_y + n_z > 0:
+        axis = 1 if n_y >= n_z else 2
+    else:
+        v = head_over_ankles(glob_pos).mean(0)
+        raise ValueError(
+            f"the head is never above the ankles along +Y or +Z, nor in the rest pose "
+            f"(mean head-ankle {[round(float(x), 2) for x in v]}); give the up axis"
+        )
     # Unit from the body's size, not its pose: ankle-knee-hip-pelvis bone lengths plus the pelvis
     # to head distance is about 1.5 m for an adult; take the unit that comes closest to that.
     chain = sum(
@@ -41,10 +74,16 @@ def detect_up_and_unit(names: list[str], glob_pos: torch.Tensor, map_name: str) 
     return ("y" if axis == 1 else "z"), unit
 
 
-#: How bone twists are fixed when retargeting (see :func:`diffcap.body.retarget.retarget`):
-#: "frame0" by the body's forward axis in the clip's first frame (what the shipped model was
-#: trained with), "rest" by the rig's rest configuration (the same for every clip of a rig; the
-#: next model will be trained with it). Changing it changes every bone frame the model sees.
+#: How bone frames are fixed when retargeting (see :func:`diffcap.body.retarget.retarget`):
+#: "rest", the SMPL T-pose convention of :mod:`diffcap.body.bone_frames` (the rig's measured
+#: frames where :mod:`diffcap.body.rig_frames` has them, else the rig's rest when it is a body
+#: pose, else the clip's calibration frame; limb twists from the elbows and knees): what a
+#: T-pose-calibrated suit measures, the same on every rig. "frame0": the legacy rule, bone
+#: directions against the SMPL template in the clip's first frame, which tilts the pelvis and
+#: head frames with the rig's build (-50 to +30 degrees). The default stays "frame0" while the
+#: shipped model is the one trained with it (its figures and its synthesized evaluations hold);
+#: new shards are made with ``--twist-reference rest`` (docs/data.md), and the default moves
+#: to "rest" with the first model trained on them.
 TWIST_REFERENCE = "frame0"
 TwistReference = Literal["frame0", "rest"]
 
@@ -66,11 +105,17 @@ def load_bvh(
     glob_rot, glob_pos = bvh.global_transforms()
     key = joint_map or detect_joint_map(bvh.names, str(path))
     try:
-        up_d, scale_d = detect_up_and_unit(bvh.names, glob_pos, key)
+        rest = bvh.rest_positions()
+        up_d, scale_d = detect_up_and_unit(bvh.names, glob_pos, key, rest)
         scale = scale_d if unit == "auto" else UNIT_TO_METRES[unit]
         up_axis = up_d if up == "auto" else up.lower()
+        rig = None
+        if twist == "rest":
+            rig = find_rig([strip_namespace(n) for n in bvh.names],
+                           bone_directions(bvh.local_transforms()[1]), key)
         rt = retarget(bvh.names, glob_rot, glob_pos, joint_map=key, scale=scale, up=up_axis,
-                      where=str(path), rest_pos=bvh.rest_positions() if twist == "rest" else None)
+                      where=str(path), rest_pos=rest if twist == "rest" else None,
+                      rig_frames=None if rig is None else rig.frames)
     except (KeyError, ValueError) as e:
         if isinstance(e, InputError):
             raise
@@ -83,6 +128,7 @@ def load_bvh(
         name=Path(path).stem,
         joint_valid=rt.joint_valid,
         meta={"source": str(path), "format": "bvh", "joint_map": key, "unit_scale": scale,
-              "up": up_axis, "source_fps": 1.0 / bvh.frame_time, "twist_reference": twist},
+              "up": up_axis, "source_fps": 1.0 / bvh.frame_time, "twist_reference": twist,
+              "bone_frames_from": rt.reference + (f" {rig.name}" if rt.reference == "rig table" else "")},
     )
     return seq.resample(fps)
