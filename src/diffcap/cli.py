@@ -59,8 +59,9 @@ def _capture_options(p: argparse.ArgumentParser, only: tuple[str, ...] | None = 
 
 @command("synth", "synthesise Recordings (IMU + 2D keypoints + ground truth) from mocap")
 def _synth(p):
-    from diffcap.data.synthesize import SynthConfig, condition_spec, synthesize_folder
-    run = _job(p, SynthConfig, synthesize_folder, condition=Opt(type=checked(condition_spec)), out=REQUIRED)
+    from diffcap.data.synthesize import SynthConfig, synthesize_folder
+    from diffcap.sensors.conditions import get_condition
+    run = _job(p, SynthConfig, synthesize_folder, condition=Opt(type=validated(get_condition)), out=REQUIRED)
     return lambda a: 0 if (written_skipped := run(a))[0] and not written_skipped[1] else 1
 
 
@@ -119,13 +120,14 @@ def _train_translation(p):
 
 @command("eval", "metrics of a method on Recordings with ground truth")
 def _eval(p):
-    from diffcap.data.synthesize import SynthConfig, condition_spec
+    from diffcap.data.synthesize import SynthConfig
     from diffcap.eval.jobs import EvalFiles, evaluate_files
     from diffcap.inference.pipeline import CaptureConfig
+    from diffcap.sensors.conditions import get_condition
     add_options(p, EvalFiles)
     _capture_options(p, path=Opt(aliases=("--precision",), type=lambda s: "eager" if s == "fp32" else s))
     add_options(p, SynthConfig, skip=("seed", "out"), data=OPTIONAL, format=OPTIONAL,
-                condition=Opt(type=checked(condition_spec)))
+                condition=Opt(type=validated(get_condition)))
     return lambda a: 1 if evaluate_files(from_args(EvalFiles, a), a.checkpoint, from_args(CaptureConfig, a),
                                          from_args(SynthConfig, a) if a.data and a.format else None
                                          )["failed"] else 0  # some files failed: exit 1, the rest scored

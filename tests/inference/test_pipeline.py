@@ -140,3 +140,9 @@ def test_a_recording_at_another_frame_rate_is_refused(model, rec):
 
     with pytest.raises(InputError, match=r"take\.npz: recorded at 30 fps; the model runs at 60 fps"):
         Pipeline(model).capture(replace(rec, fps=30.0), where="take.npz")
+
+
+def test_the_int8_path_runs_the_quantised_copy_also_given_models_by_method(model):
+    for models in (model, {"diffcap": model}):
+        pipe = Pipeline(models, CaptureConfig(path="int8"))
+        assert pipe.net is not model and pipe._net_models()["diffcap"] is pipe.net

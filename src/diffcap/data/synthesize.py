@@ -109,12 +109,6 @@ def sequence_seed(stem: str, seed: int) -> int:
     return zlib.crc32(stem.encode()) ^ seed
 
 
-def condition_spec(spec: str) -> str:
-    """``spec`` itself if it names a capture condition (``noisy:0.02`` too), else ValueError."""
-    get_condition(spec)
-    return spec
-
-
 @dataclass(frozen=True)
 class SynthConfig:
     """Motion capture data synthesised into Recordings with ground truth."""
@@ -142,7 +136,7 @@ class SynthConfig:
     def __post_init__(self) -> None:
         if self.format not in FORMATS:
             raise ValueError(f"format must be one of {list(FORMATS)}, got {self.format!r}")
-        condition_spec(self.condition)
+        get_condition(self.condition)
 
 
 def synthesize_sources(

@@ -20,6 +20,7 @@ A new capture setting is one field here plus its use.
 from __future__ import annotations
 
 import importlib.util
+from collections.abc import Mapping
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Literal
@@ -269,6 +270,10 @@ class Pipeline:
         ``cam_t`` its world -> camera extrinsics (None: uncalibrated), ``rest_offsets`` its
         skeleton if it sent one (metres), ``use_camera`` False: an IMU-only source, captured as
         ``diffcap-no-camera``."""
+        return self._engine(K, cam_R, cam_t, fps, self.offsets(rest_offsets)[0], use_camera)
+
+    def _engine(self, K, cam_R, cam_t, fps: float, offsets: torch.Tensor, use_camera: bool):
+        """The streaming engine on already resolved ``offsets``."""
         from diffcap.inference.streaming import StreamingEngine
 
         if not isinstance(self.model, TwoStageModel):
@@ -276,19 +281,20 @@ class Pipeline:
         cfg, refine = self.config, self.refine
         if not use_camera and cfg.use_camera:
             cfg, refine = replace(cfg, method="diffcap-no-camera"), None
-        offsets, _ = self.offsets(rest_offsets)
         return StreamingEngine(self.model, K, cfg, refine=refine, sampler=self.sampler, offsets=offsets,
                                fps=fps, cam_R=cam_R, cam_t=cam_t, net=self.net)
 
     def _net_models(self) -> Models:
+        """The models the path runs: the int8 copy in place of the method's own model."""
         if self.net is self.model:
             return self.models
-        return {self.config.method: self.net} | (dict(self.models) if isinstance(self.models, dict) else {})
+        others = dict(self.models) if isinstance(self.models, Mapping) else {}
+        return others | {self.config.method: self.net}  # the right operand wins: the int8 net
 
     def _capture_stream(self, rec: Recording, offsets: torch.Tensor) -> Capture:
         camera = self.config.use_camera and has_camera(rec)
-        eng = self.stream(rec.K, rec.cam_R if camera else None, rec.cam_t if camera else None, rec.fps,
-                          rest_offsets=offsets)
+        eng = self._engine(rec.K, rec.cam_R if camera else None, rec.cam_t if camera else None, rec.fps,
+                           offsets, use_camera=True)
         outs = [eng.push(rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t], rec.kp2d[t])
                 for t in range(rec.num_frames)]
         outs.append(eng.flush())

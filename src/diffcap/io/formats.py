@@ -7,6 +7,7 @@ gives :class:`~diffcap.body.motion.MotionSequence` objects on SMPL-24, world Y u
 
 from __future__ import annotations
 
+import functools
 import json
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -73,9 +74,13 @@ def list_sources(data: str | Path, fmt: str) -> list[Path]:
 
 
 def load_joint_map(path: str | Path | None) -> str | None:
-    """Register a user's JSON joint map (SMPL joint -> source joint) and return its name."""
-    if path is None:
-        return None
+    """Register a user's JSON joint map (SMPL joint -> source joint) and return its name; read
+    once per path, not once per source file."""
+    return None if path is None else _load_joint_map(str(path))
+
+
+@functools.lru_cache(maxsize=16)
+def _load_joint_map(path: str) -> str:
     try:
         mapping = json.loads(Path(path).read_text())
         register_joint_map(f"user:{path}", mapping)

@@ -105,14 +105,16 @@ def read_capture_defaults(path: str | Path) -> dict[str, Any]:
     """The capture settings a checkpoint was made with (``{"refine": {...}}`` or ``{}``): the
     header's ``"capture"`` block, or the ``"refine"`` block older checkpoints kept in ``"model"``.
     Values are checked where they are used (:class:`diffcap.inference.pipeline.Pipeline`)."""
-    header = _read_header(Path(path))
+    return _capture_block(_read_header(Path(path)), Path(path) / CONFIG_FILE)
+
+
+def _capture_block(header: dict[str, Any], where: Path) -> dict[str, Any]:
     block = header.get("capture")
     if block is None:
         legacy = (header.get("model") or {}).get("refine")
         block = {} if legacy is None else {"refine": legacy}
     if not isinstance(block, dict):
-        raise InputError(Path(path) / CONFIG_FILE,
-                         f"capture block must be a JSON object, got {type(block).__name__}")
+        raise InputError(where, f"capture block must be a JSON object, got {type(block).__name__}")
     return block
 
 
@@ -152,12 +154,14 @@ def _read_header(path: Path) -> dict[str, Any]:
 
 def read_checkpoint_config(path: str | Path) -> ModelConfig:
     """The :class:`ModelConfig` of the checkpoint at ``path``, without loading weights."""
-    path = Path(path)
-    header = _read_header(path)
+    return _model_config(_read_header(Path(path)), Path(path) / CONFIG_FILE)
+
+
+def _model_config(header: dict[str, Any], where: Path) -> ModelConfig:
     try:
         return ModelConfig.from_dict(header.get("model"))  # type: ignore[arg-type]
     except ValueError as err:
-        raise InputError(path / CONFIG_FILE, str(err)) from err
+        raise InputError(where, str(err)) from err
 
 
 def check_weights(where: Path, tensors: dict[str, torch.Tensor], expected: dict[str, torch.Tensor]) -> None:
@@ -174,7 +178,8 @@ def check_weights(where: Path, tensors: dict[str, torch.Tensor], expected: dict[
 def load_checkpoint(path: str | Path, device: torch.device | str = "cpu") -> TwoStageModel:
     """Rebuild the model saved at ``path`` on ``device``, in ``eval()`` mode."""
     path = Path(path)
-    config = read_checkpoint_config(path)
+    header = _read_header(path)  # config.json read once, for the model and its capture settings
+    config = _model_config(header, path / CONFIG_FILE)
     weights_path = path / WEIGHTS_FILE
     if not weights_path.is_file():
         raise InputError(path, f"no {WEIGHTS_FILE}")
@@ -200,5 +205,5 @@ def load_checkpoint(path: str | Path, device: torch.device | str = "cpu") -> Two
         raise InputError(weights_path, "weights do not match config.json; " + "; ".join(problems))
     check_weights(weights_path, tensors, expected)
     model.load_state_dict(tensors)
-    model.capture_defaults = read_capture_defaults(path)
+    model.capture_defaults = _capture_block(header, path / CONFIG_FILE)
     return model.to(device).eval()

@@ -18,6 +18,7 @@ error of their own, so a hand follows its wrist's error as a real detector's doe
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -177,6 +178,7 @@ def group_of(landmark: int) -> str:
     return next(g for g, names in _GROUPS.items() if name in names)
 
 
+@functools.cache  # the model is frozen: its table is built once, not per sequence
 def _table(model: DetectorModel) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Per-landmark median (33, 3), spread (33, 3), sd (33,), correlation time (33,): metres, frames."""
     errs = [getattr(model, group_of(i)) for i in range(NUM_KPTS)]
