@@ -183,12 +183,14 @@ def train_method(
     log_every: int = 50,
     save_every: int = 1000,
     resume: bool = False,
+    threads: int = 0,
 ) -> dict[str, list[float]]:
     """Train method ``name`` on the shards in ``shards`` (or ``data``); write ``out/checkpoint``.
 
     ``steps`` optimiser steps per stage (a two-stage method: JDM then PDM), batches of
     ``batch`` windows, AdamW at ``lr``; ``exclude`` is a regex of shard names held out;
-    ``resume`` continues from ``out/train_state.pt`` when there is one.
+    ``resume`` continues from ``out/train_state.pt`` when there is one; ``threads``: torch CPU
+    threads (0: torch's default).
     Returns the mean loss of every ``log_every`` steps, per stage.
     """
     if name == "diffcap-no-camera":
@@ -200,10 +202,11 @@ def train_method(
     if name == "diffcap":
         cfg = TrainConfig(shards=str(shards), out=str(out), preset=preset, jdm_steps=steps, pdm_steps=steps,
                           batch=batch, lr=lr, weight_decay=weight_decay, exclude=exclude, seed=seed,
-                          save_every=save_every, log_every=log_every, device=device, resume=resume)
+                          save_every=save_every, log_every=log_every, device=device, resume=resume,
+                          threads=threads)
         return Trainer(cfg, data).run()
     loop = LoopConfig(out=str(out), batch=batch, lr=lr, weight_decay=weight_decay, seed=seed,
-                      save_every=save_every, log_every=log_every, device=device)
+                      save_every=save_every, log_every=log_every, device=device, threads=threads)
     record = dict(method=name, shards=str(shards), steps=steps, batch=batch, lr=lr, preset=preset,
                   exclude=exclude, seed=seed, jdm_from=None if jdm_from is None else str(jdm_from),
                   weight_decay=weight_decay)

@@ -13,11 +13,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-import torch
-
 from diffcap.errors import InputError
-from diffcap.inference.pipeline import resolve_checkpoint
 from diffcap.models.baselines import BASELINE_METHODS, TRAINABLE_METHODS
+from diffcap.models.checkpoint import checkpoint_dir
 from diffcap.models.config import PRESETS
 from diffcap.train.baselines import train_method
 from diffcap.train.dataset import ShardDataset
@@ -57,11 +55,6 @@ class BaselineSweep:
         return names
 
 
-def _threads(n: int) -> None:
-    if n:
-        torch.set_num_threads(n)
-
-
 def train_run(cfg: TrainConfig, choice: MethodChoice) -> Path | None:
     """Train ``choice.method`` with ``cfg``; the checkpoint folder written, printed (None in the
     processes of a ``torchrun`` job other than rank 0)."""
@@ -76,10 +69,9 @@ def train_run(cfg: TrainConfig, choice: MethodChoice) -> Path | None:
     for flag, value in (("--conditions", cfg.conditions), ("--guidance", cfg.guidance)):
         if value is not None:
             raise InputError(flag, f"applies to --method diffcap only, not {choice.method}")
-    _threads(cfg.threads)
     train_method(choice.method, cfg.shards, cfg.out, steps=cfg.jdm_steps, batch=cfg.batch, lr=cfg.lr,
                  preset=cfg.preset, exclude=cfg.exclude, seed=cfg.seed, jdm_from=choice.jdm_from,
-                 device=cfg.device, save_every=cfg.save_every, resume=cfg.resume)
+                 device=cfg.device, save_every=cfg.save_every, resume=cfg.resume, threads=cfg.threads)
     print(f"checkpoint: {ckpt}")
     return ckpt
 
@@ -87,15 +79,15 @@ def train_run(cfg: TrainConfig, choice: MethodChoice) -> Path | None:
 def train_baselines(cfg: TrainConfig, sweep: BaselineSweep, jdm_from: str | None = None) -> None:
     """Train each method of ``sweep`` into ``cfg.out/METHOD`` (``jdm_from``: no-diffusion's JDM)."""
     names = sweep.names
-    _threads(cfg.threads)
     # Loaded once and shared by every method (the windows train_method would load itself).
     data = ShardDataset(cfg.shards, window=PRESETS[cfg.preset].window, exclude=cfg.exclude)
     for m in names:
         dest = Path(cfg.out) / m
-        if (done := resolve_checkpoint(dest)) != dest and not sweep.overwrite:  # a run folder: trained
+        if (done := checkpoint_dir(dest)) != dest and not sweep.overwrite:  # a run folder: trained
             print(f"{m}: {done} exists, skipped (--overwrite to retrain)")
             continue
         print(f"{m}: training {sweep.steps} steps per stage -> {dest}", flush=True)
         train_method(m, cfg.shards, dest, steps=sweep.steps, batch=cfg.batch, lr=cfg.lr, preset=cfg.preset,
                      exclude=cfg.exclude, seed=cfg.seed, data=data, device=cfg.device,
-                     save_every=cfg.save_every, jdm_from=jdm_from if m == "no-diffusion" else None)
+                     save_every=cfg.save_every, jdm_from=jdm_from if m == "no-diffusion" else None,
+                     threads=cfg.threads)
