@@ -30,14 +30,6 @@ class Model:
     """Checkpoint folder, or a training run folder holding one (default: the shipped model)."""
 
 
-@dataclass(frozen=True)
-class Demo:
-    out: str = "demo_out"
-    """Output folder: report.json, capture.gif, error.png."""
-    seconds: float = 12.0
-    """Length of the generated motion, seconds."""
-
-
 def _job(p: argparse.ArgumentParser, cls: type, call: Callable, **opts: Opt) -> Callable:
     """The options of dataclass ``cls``; the handler runs ``call`` on it (which says what it did)."""
     add_options(p, cls, **opts)
@@ -143,13 +135,14 @@ def _capture(p):
                                        from_args(CaptureConfig, a))["finite"] else 1
 
 
-@command("demo", "the main job: capture a generated motion with the shipped model")
+@command("demo", "the main job: capture a real motion (shipped CMU clip) with the shipped model")
 def _demo(p):
-    from diffcap.demo import run_demo
+    from diffcap.demo import DemoOptions, run_demo
     from diffcap.inference.pipeline import CaptureConfig
-    add_options(p, Demo)
+    add_options(p, DemoOptions)
     _capture_options(p, only=("body", "refine", "guidance", "seed"))
-    return lambda a: run_demo(a.out, a.checkpoint, a.seconds, a.seed, config=from_args(CaptureConfig, a))
+    return lambda a: run_demo(a.out, a.checkpoint, a.seconds, a.seed, config=from_args(CaptureConfig, a),
+                              procedural=a.procedural)
 
 
 @command("bench", "speed: streaming (realtime) or batched offline capture")

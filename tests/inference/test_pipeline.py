@@ -64,9 +64,12 @@ def test_stride_is_resolved_once_per_mode_and_checked_against_the_window(model):
 def test_body_options_pick_the_bones(model, rec):
     neutral = Skeleton.smpl_neutral().offsets
     own = torch.from_numpy(rec.rest_offsets)
-    off, label = Pipeline(model).offsets(rec.rest_offsets)
+    off, label = Pipeline(model).offsets(rec.rest_offsets)  # the default never reads them
+    assert label == "estimate" and off is None
+    recording = CaptureConfig(body="recording")
+    off, label = Pipeline(model, recording).offsets(rec.rest_offsets)
     assert label == "recording" and torch.equal(off, own)
-    off, label = Pipeline(model).offsets(None)  # a Recording without a skeleton
+    off, label = Pipeline(model, recording).offsets(None)  # a Recording without a skeleton
     assert label == "neutral" and torch.equal(off, neutral)
     off, label = Pipeline(model, CaptureConfig(body="neutral")).offsets(rec.rest_offsets)
     assert label == "neutral" and torch.equal(off, neutral)
@@ -101,13 +104,15 @@ def test_refinement_defaults_come_from_the_checkpoint_and_the_config_decides(mod
 
 
 def test_stream_mode_equals_window_mode_and_a_live_engine(model, rec):
-    off = Pipeline(model, CaptureConfig(mode="window", stride=10)).capture(rec)
-    streamed = Pipeline(model, CaptureConfig(mode="stream")).capture(rec)  # serve's stride 10
+    # On the Recording's bones (the estimated body: tests/inference/test_body_estimate.py).
+    off = Pipeline(model, CaptureConfig(mode="window", stride=10, body="recording")).capture(rec)
+    live_cfg = CaptureConfig(mode="stream", body="recording")
+    streamed = Pipeline(model, live_cfg).capture(rec)  # serve's stride 10
     assert streamed.local_rot.shape == off.local_rot.shape
     assert (streamed.local_rot - off.local_rot).abs().max() < 1e-4
     assert (streamed.joints - off.joints).norm(dim=-1).max() < 1e-4  # metres
-    eng = Pipeline(model, CaptureConfig(mode="stream")).stream(rec.K, rec.cam_R, rec.cam_t, rec.fps,
-                                                              rest_offsets=rec.rest_offsets)
+    eng = Pipeline(model, live_cfg).stream(rec.K, rec.cam_R, rec.cam_t, rec.fps,
+                                           rest_offsets=rec.rest_offsets)
     parts = [eng.push(rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t], rec.kp2d[t])
              for t in range(rec.num_frames)] + [eng.flush()]
     live = torch.cat([p.local_rot for p in parts if p is not None])
@@ -115,10 +120,11 @@ def test_stream_mode_equals_window_mode_and_a_live_engine(model, rec):
 
 
 def test_an_imu_only_source_streams_as_diffcap_no_camera(model, rec):
-    nocam_cfg = CaptureConfig(mode="window", stride=10, method="diffcap-no-camera")
+    nocam_cfg = CaptureConfig(mode="window", stride=10, method="diffcap-no-camera", body="recording")
     nocam = Pipeline(model, nocam_cfg).capture(rec)
-    eng = Pipeline(model, CaptureConfig(mode="stream")).stream(rec.K, rec.cam_R, rec.cam_t, rec.fps,
-                                                              rest_offsets=rec.rest_offsets, use_camera=False)
+    live_cfg = CaptureConfig(mode="stream", body="recording")
+    eng = Pipeline(model, live_cfg).stream(rec.K, rec.cam_R, rec.cam_t, rec.fps,
+                                           rest_offsets=rec.rest_offsets, use_camera=False)
     assert eng.cfg.method == "diffcap-no-camera" and eng.refine is None
     parts = [eng.push(rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t], rec.kp2d[t])
              for t in range(rec.num_frames)] + [eng.flush()]

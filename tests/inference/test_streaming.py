@@ -11,7 +11,10 @@ from diffcap.models.two_stage import TwoStageModel
 
 
 def capture(model, rec, method="diffcap", **settings):
-    """Offline capture through the one pipeline (``settings``: :class:`CaptureConfig` fields)."""
+    """Offline capture through the one pipeline (``settings``: :class:`CaptureConfig` fields; on
+    the Recording's skeleton unless told, as :func:`engine`: stream and offline on the same bones.
+    The estimated body, which the stream builds causally, is tested in test_body_estimate.py)."""
+    settings.setdefault("body", "recording")
     return Pipeline(model, CaptureConfig(method=method, **settings)).capture(rec)
 
 
@@ -23,6 +26,7 @@ def model():
 
 def engine(model, rec, **settings):
     """The streaming engine of ``rec``'s camera and skeleton (``settings``: CaptureConfig fields)."""
+    settings.setdefault("body", "recording")
     pipe = Pipeline(model, CaptureConfig(mode="stream", **settings))
     return pipe.stream(rec.K, rec.cam_R, rec.cam_t, rec.fps, rest_offsets=rec.rest_offsets)
 

@@ -40,12 +40,13 @@ def rec_path(tmp_path_factory) -> Path:
 
 
 @contextmanager
-def server_thread(model, stride: int = 10, **cfg):
-    """A LiveServer on an ephemeral loopback port, its event loop in a background thread."""
+def server_thread(model, stride: int = 10, body: str | None = None, **cfg):
+    """A LiveServer on an ephemeral loopback port, its event loop in a background thread
+    (``body``: its CaptureConfig body, None: the default, estimated)."""
     loop = asyncio.new_event_loop()
     thread = threading.Thread(target=loop.run_forever, daemon=True)
     thread.start()
-    capture = CaptureConfig(mode="stream", stride=stride)
+    capture = CaptureConfig(mode="stream", stride=stride, **({} if body is None else {"body": body}))
     server = LiveServer(model, ServerConfig(port=0, capture=capture, **cfg), model_name="tiny")
     asyncio.run_coroutine_threadsafe(server.start(), loop).result(10)
     try:

@@ -56,12 +56,14 @@ def capture(model, rec, method="diffcap", **settings):
 
 def test_replay_cli_equals_offline_window_capture(model, ckpt, rec_path, tmp_path, capsys):
     out = tmp_path / "poses.npz"
-    with server_thread(model, stride=10) as server:
+    # Both on the skeleton the source sent (the estimated body the stream builds causally, the
+    # offline capture from the whole sequence: tests/inference/test_body_estimate.py).
+    with server_thread(model, stride=10, body="recording") as server:
         rc = main(["replay", str(rec_path), "--server", f"127.0.0.1:{server.port}", "--speed", "max",
                    "--out", str(out)])
     assert rc == 0, capsys.readouterr().err
     rec = Recording.load(rec_path)
-    offline = capture(model, rec, stride=10, mode="window")
+    offline = capture(model, rec, stride=10, mode="window", body="recording")
     with np.load(out) as z:
         assert str(z["format"]) == "diffcap-capture" and int(z["version"]) == 1 and float(z["fps"]) == 60
         assert z["local_rot"].shape == (rec.num_frames, 24, 3, 3)

@@ -109,4 +109,6 @@ def metrics_summary(res: dict) -> str:
             f"MPJPE {res['mpjpe_mm']:.1f} mm, PA-MPJPE {res['pa_mpjpe_mm']:.1f} mm, "
             f"JDM {res['jdm_mpjpe_mm']:.1f} mm, jitter {res['jitter']:.2f} km/s^3, "
             f"root {res['root_err_m']:.3f} m (1 s drift {res['root_err_1s_m'] or float('nan'):.3f} m), "
-            f"foot skate {res['foot_skate_mm']:.1f} mm/frame (truth {res['gt_foot_skate_mm']:.1f})")
+            f"foot skate {res['foot_skate_mm']:.1f} mm/frame (truth {res['gt_foot_skate_mm']:.1f})"
+            + (f", bones {res['bone_err_mm']:.0f} mm off (max {res['bone_err_max_mm']:.0f})"
+               if "bone_err_mm" in res else ""))

@@ -13,6 +13,7 @@ from diffcap.data.features import has_camera
 from diffcap.data.recording import Recording
 from diffcap.errors import InputError
 from diffcap.eval.metrics import pose_metrics, translation_metrics
+from diffcap.inference.body_estimate import body_summary
 from diffcap.inference.pipeline import Pipeline
 
 
@@ -84,6 +85,11 @@ def evaluate(
         gt_trans = torch.from_numpy(rec.gt_trans).float()
         _, gt_joints = forward_kinematics(gt_local, offsets, gt_trans)
         m.update(translation_metrics(cap.trans, gt_trans, cap.joints, gt_joints, rec.fps))
+        if cap.body is not None:
+            m.update(body_estimate=body_summary(cap.body))
+        bones = cap.offsets.norm(dim=-1)[1:] - offsets.norm(dim=-1)[1:]  # built on vs true (m)
+        m.update(bone_err_mm=float(bones.abs().mean() * 1000),
+                 bone_err_max_mm=float(bones.abs().max() * 1000))
         m.update(name=name, frames=rec.num_frames, condition=rec.meta.get("condition"),
                  keypoints=(rec.meta.get("detector") or {}).get("model", "recorded"), body=body)
         per_seq.append(m)
@@ -99,8 +105,9 @@ def evaluate(
     out["body"] = sorted({s["body"] for s in per_seq})
     out["checkpoint"] = pipeline.name
     for k in ("mpjpe_mm", "pa_mpjpe_mm", "jdm_mpjpe_mm", "jitter", "gt_jitter", "root_err_m",
-              "foot_skate_mm", "gt_foot_skate_mm"):
+              "foot_skate_mm", "gt_foot_skate_mm", "bone_err_mm"):
         out[k] = sum(s[k] * s["frames"] for s in per_seq) / frames
+    out["bone_err_max_mm"] = max(s["bone_err_max_mm"] for s in per_seq)
     long = [s for s in per_seq if s["root_err_1s_m"] is not None]
     n_long = sum(s["frames"] for s in long)
     out["root_err_1s_m"] = sum(s["root_err_1s_m"] * s["frames"] for s in long) / n_long if long else None

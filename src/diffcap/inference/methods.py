@@ -32,6 +32,7 @@ from diffcap.data.features import Features, sensor_features
 from diffcap.data.recording import Recording
 from diffcap.diffusion.ddim import DdimSampler
 from diffcap.geometry import sixd_to_matrix
+from diffcap.inference.body_estimate import BodyEstimator
 from diffcap.inference.offline import (
     Capture,
     _windows,
@@ -243,20 +244,30 @@ def capture_method(
     translation: str = "learned",
     refine: RefineConfig | None = None,
     offsets: Float[Tensor, "24 3"] | None = None,
+    body: BodyEstimator | None = None,
 ) -> Capture:
     """Capture ``rec`` with any method of :data:`METHOD_NAMES` on the rest ``offsets`` (metres;
-    SMPL neutral when not given); the root translation uses the camera for the methods that see
-    it (:func:`~diffcap.inference.offline.root_tracker`); ``refine`` (``diffcap`` only) fits the
-    pose to the keypoints after sampling. :class:`~diffcap.inference.pipeline.Pipeline` decides
-    these settings; call it rather than this."""
+    SMPL neutral when not given), or with ``body`` on the bones it estimates from this capture's
+    joint estimate (and the keypoints when it was given the camera); the root translation uses
+    the camera for the methods that see it (:func:`~diffcap.inference.offline.root_tracker`);
+    ``refine`` (``diffcap`` only) fits the pose to the keypoints after sampling.
+    :class:`~diffcap.inference.pipeline.Pipeline` decides these settings; call it rather than this."""
     if refine is not None and method != "diffcap":
         raise ValueError(f"the keypoint refinement applies to diffcap, not {method}")
     f = method_features(rec, method)
-    offsets = offsets if offsets is not None else Skeleton.smpl_neutral().offsets
+    if offsets is None and body is None:
+        offsets = Skeleton.smpl_neutral().offsets
     joints_root, glob_root = predict(
         method, models, f, stride, seed, mode=mode, sampler=sampler, batch_windows=batch_windows,
-        offsets=offsets,
+        offsets=offsets,  # one-stage without: the neutral body's joints (the estimate reads those)
     )
-    return assemble(joints_root, glob_root, f.root_ori, offsets, rec.fps,
-                    tracker=root_tracker(rec, method not in CAMERA_FREE, translation), kp2d=rec.kp2d,
-                    imu=recording_tracker_imu(rec, f.root_ori), refine=refine)
+    estimate = None
+    if body is not None:
+        body.update(joints_root, f.root_ori, rec.kp2d)
+        estimate = body.estimate()
+        offsets = estimate.offsets
+    cap = assemble(joints_root, glob_root, f.root_ori, offsets, rec.fps,
+                   tracker=root_tracker(rec, method not in CAMERA_FREE, translation), kp2d=rec.kp2d,
+                   imu=recording_tracker_imu(rec, f.root_ori), refine=refine)
+    cap.body = estimate
+    return cap

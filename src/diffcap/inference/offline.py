@@ -27,6 +27,7 @@ from diffcap.data.features import Features, has_camera
 from diffcap.data.recording import Recording
 from diffcap.diffusion.ddim import DdimSampler
 from diffcap.geometry import sixd_to_matrix
+from diffcap.inference.body_estimate import BodyEstimate
 from diffcap.inference.refine import RefineConfig, refine_pose
 from diffcap.inference.sliding import OFFLINE_STRIDE, cross_fade, window_ends
 from diffcap.inference.translation import RootTracker, load_translation, tracker_imu
@@ -46,6 +47,8 @@ class Capture:
     trans: torch.Tensor  # (N, 3) metres, world
     jdm_joints: torch.Tensor  # (N, 24, 3) JDM estimate, world orientation, pelvis at origin
     fps: float
+    offsets: torch.Tensor | None = None  # (24, 3) metres, parent frames: the rest skeleton it is built on
+    body: BodyEstimate | None = None  # the estimated body (body "estimate"), else None
 
 
 def window_noise(seed: int, index: int, dim: int, window: int) -> torch.Tensor:
@@ -166,7 +169,7 @@ def assemble(
     joints = rel + trans[:, None]
     jdm = torch.cat([torch.zeros(len(local), 1, 3), joints_root], 1)
     jdm = (root_ori[:, None] @ jdm[..., None])[..., 0]
-    return Capture(local_rot=local, joints=joints, trans=trans, jdm_joints=jdm, fps=fps)
+    return Capture(local_rot=local, joints=joints, trans=trans, jdm_joints=jdm, fps=fps, offsets=offsets)
 
 
 def root_tracker(rec: Recording, use_camera: bool, translation: str = "learned") -> RootTracker:

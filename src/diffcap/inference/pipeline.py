@@ -34,6 +34,7 @@ from diffcap.data.recording import Recording
 from diffcap.diffusion.ddim import DdimSampler, check_guidance
 from diffcap.errors import InputError
 from diffcap.indices import FPS
+from diffcap.inference.body_estimate import BodyEstimator
 from diffcap.inference.methods import CAMERA_FREE, METHOD_NAMES, Models, capture_method, model_for
 from diffcap.inference.offline import Capture, bf16_networks
 from diffcap.inference.refine import RefineConfig
@@ -56,8 +57,9 @@ NEUTRAL_STATURE_M = 1.70
 
 
 def parse_body(spec: str) -> tuple[str, float | None]:
-    """``"recording"`` | ``"neutral"`` | ``"height:M"`` -> (kind, stature in metres or None)."""
-    if spec in ("recording", "neutral"):
+    """``"estimate"`` | ``"recording"`` | ``"neutral"`` | ``"height:M"`` -> (kind, stature in
+    metres or None)."""
+    if spec in ("estimate", "recording", "neutral"):
         return spec, None
     if spec.startswith("height:"):
         try:
@@ -67,7 +69,7 @@ def parse_body(spec: str) -> tuple[str, float | None]:
         if not 0.5 <= h <= 2.5:  # also refuses NaN
             raise ValueError(f"body height must be metres in [0.5, 2.5], got {spec!r}")
         return "height", h
-    raise ValueError(f"body must be 'recording', 'neutral' or 'height:METRES', got {spec!r}")
+    raise ValueError(f"body must be 'estimate', 'recording', 'neutral' or 'height:METRES', got {spec!r}")
 
 
 @dataclass(frozen=True)
@@ -76,11 +78,12 @@ class CaptureConfig:
 
     method: Method = "diffcap"
     """DiffCap, DiffCap with the keypoint condition dropped (IMU only), or a baseline."""
-    body: str = "recording"
-    """Bones the pose is built on: "recording" (the Recording's or live source's rest offsets
-    where it has them, else the neutral body), "neutral" (the SMPL neutral body) or
-    "height:M" (the neutral body scaled to a stature of M metres). Metrics always score with
-    the subject's true bones."""
+    body: str = "estimate"
+    """Bones the pose is built on: "estimate" (estimated from the capture's own data, causally
+    in the stream, the neutral body as the prior: docs/body.md), "recording" (the Recording's or
+    live source's rest offsets where it has them, else the neutral body: only for a skeleton
+    that was really measured), "neutral" (the SMPL neutral body) or "height:M" (the neutral
+    body scaled to a stature of M metres). Metrics always score with the subject's true bones."""
     mode: Mode = "sequence"
     """"sequence": the paper's offline inference (JDM windows blended, then the PDM over the
     blended joints); "window": each window JDM then PDM, blended afterwards; "stream": frame by
@@ -225,10 +228,14 @@ class Pipeline:
         """The guidance scale a capture with the camera applies (1 where guidance does not apply)."""
         return self.sampler.guidance if self.config.method == "diffcap" else 1.0
 
-    def offsets(self, rest_offsets: np.ndarray | torch.Tensor | None) -> tuple[torch.Tensor, str]:
+    def offsets(self, rest_offsets: np.ndarray | torch.Tensor | None) -> tuple[torch.Tensor | None, str]:
         """The rest offsets (24, 3) metres the pose is built on, and what they are ("recording",
-        "neutral", "height:M"), from the source's own ``rest_offsets`` (None: it has none)."""
+        "neutral", "height:M"), from the source's own ``rest_offsets`` (None: it has none);
+        (None, "estimate") when they are estimated from the capture's data (never from
+        ``rest_offsets``)."""
         kind, stature = parse_body(self.config.body)
+        if kind == "estimate":
+            return None, "estimate"
         neutral = Skeleton.smpl_neutral().offsets
         if kind == "recording" and rest_offsets is not None:
             return torch.as_tensor(np.asarray(rest_offsets), dtype=torch.float32), "recording"
@@ -257,23 +264,27 @@ class Pipeline:
         offsets, _ = self.offsets(rec.rest_offsets)
         if self.config.mode == "stream":
             return self._capture_stream(rec, offsets)
+        body = None
+        if offsets is None:
+            camera = self.config.method not in CAMERA_FREE and has_camera(rec)
+            body = BodyEstimator(*((rec.K, rec.cam_R, rec.cam_t) if camera else ()))
         with bf16_networks(self.config.path == "bf16"):
             return capture_method(
                 self.config.method, self._net_models(), rec, stride=self.config.stride,
                 mode=self.config.mode, seed=self.config.seed, sampler=self.sampler,
-                translation=self.config.translation, refine=self.refine, offsets=offsets,
+                translation=self.config.translation, refine=self.refine, offsets=offsets, body=body,
             )  # fmt: skip
 
     def stream(self, K, cam_R=None, cam_t=None, fps: float = 60.0, rest_offsets=None,
                use_camera: bool = True):
         """A streaming engine for one live source: ``K`` its intrinsics (pixels), ``cam_R``,
         ``cam_t`` its world -> camera extrinsics (None: uncalibrated), ``rest_offsets`` its
-        skeleton if it sent one (metres), ``use_camera`` False: an IMU-only source, captured as
-        ``diffcap-no-camera``."""
+        skeleton if it sent one (metres; used only with body "recording"), ``use_camera``
+        False: an IMU-only source, captured as ``diffcap-no-camera``."""
         return self._engine(K, cam_R, cam_t, fps, self.offsets(rest_offsets)[0], use_camera)
 
-    def _engine(self, K, cam_R, cam_t, fps: float, offsets: torch.Tensor, use_camera: bool):
-        """The streaming engine on already resolved ``offsets``."""
+    def _engine(self, K, cam_R, cam_t, fps: float, offsets: torch.Tensor | None, use_camera: bool):
+        """The streaming engine on already resolved ``offsets`` (None: estimated as it streams)."""
         from diffcap.inference.streaming import StreamingEngine
 
         if not isinstance(self.model, TwoStageModel):
@@ -281,8 +292,12 @@ class Pipeline:
         cfg, refine = self.config, self.refine
         if not use_camera and cfg.use_camera:
             cfg, refine = replace(cfg, method="diffcap-no-camera"), None
+        body = None
+        if offsets is None:
+            camera = use_camera and cfg.use_camera and cam_R is not None and cam_t is not None
+            body = BodyEstimator(*((K, cam_R, cam_t) if camera else ()))
         return StreamingEngine(self.model, K, cfg, refine=refine, sampler=self.sampler, offsets=offsets,
-                               fps=fps, cam_R=cam_R, cam_t=cam_t, net=self.net)
+                               fps=fps, cam_R=cam_R, cam_t=cam_t, net=self.net, body=body)
 
     def _net_models(self) -> Models:
         """The models the path runs: the int8 copy in place of the method's own model."""
@@ -291,7 +306,7 @@ class Pipeline:
         others = dict(self.models) if isinstance(self.models, Mapping) else {}
         return others | {self.config.method: self.net}  # the right operand wins: the int8 net
 
-    def _capture_stream(self, rec: Recording, offsets: torch.Tensor) -> Capture:
+    def _capture_stream(self, rec: Recording, offsets: torch.Tensor | None) -> Capture:
         camera = self.config.use_camera and has_camera(rec)
         eng = self._engine(rec.K, rec.cam_R if camera else None, rec.cam_t if camera else None, rec.fps,
                            offsets, use_camera=True)
@@ -306,4 +321,5 @@ def concat_captures(parts: list[Capture], fps: float) -> Capture:
     if not parts:
         raise ValueError("no poses to join")
     return Capture(*(torch.cat([getattr(p, k) for p in parts]) for k in
-                     ("local_rot", "joints", "trans", "jdm_joints")), fps=fps)
+                     ("local_rot", "joints", "trans", "jdm_joints")), fps=fps,
+                   offsets=parts[-1].offsets, body=parts[-1].body)

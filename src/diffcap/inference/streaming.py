@@ -21,6 +21,7 @@ from diffcap.data.features import VIRTUAL_CAM_R, imu_features
 from diffcap.diffusion.ddim import DdimSampler
 from diffcap.geometry import sixd_to_matrix
 from diffcap.indices import PELVIS_IMU
+from diffcap.inference.body_estimate import BodyEstimator
 from diffcap.inference.offline import Capture, assemble, bf16_networks, sample_jdm, sample_pdm, window_noise
 from diffcap.inference.pipeline import CaptureConfig
 from diffcap.inference.refine import RefineConfig
@@ -47,12 +48,15 @@ class StreamingEngine:
         *,
         refine: RefineConfig | None = None,
         net: torch.nn.Module | None = None,
+        body: BodyEstimator | None = None,
     ):
         """``config`` as :class:`~diffcap.inference.pipeline.Pipeline` resolved it (its method
         ``diffcap`` or ``diffcap-no-camera``; stride, seed, path, threads, translation);
         ``refine`` the keypoint refinement to apply (None: none); ``net`` the model the path
         runs (the int8 copy). ``cam_R`` None: no camera calibration, the level virtual camera
-        stands in and the root is tracked without camera fixes, as offline capture does."""
+        stands in and the root is tracked without camera fixes, as offline capture does.
+        ``body``: estimate the bones as the stream goes (each window's new frames update it;
+        the poses emitted after it are built on its estimate so far) instead of ``offsets``."""
         self.model = model.eval()
         self.window = model.config.window
         self.cfg = (config or CaptureConfig(mode="stream")).resolved(self.window)
@@ -64,7 +68,9 @@ class StreamingEngine:
         # camera is not used) the level virtual camera, exactly as offline capture.
         calibrated = self.use_camera and cam_R is not None
         self.cam_R = torch.as_tensor(np.asarray(cam_R), dtype=torch.float32) if calibrated else VIRTUAL_CAM_R
+        self.body = body if offsets is None else None
         self.offsets = offsets if offsets is not None else Skeleton.smpl_neutral().offsets
+        self.body_estimate = None
         self.sampler = sampler or DdimSampler.from_config(model.config.sampler)
         self.fast = None
         self.net = net if net is not None else self.model
@@ -156,6 +162,12 @@ class StreamingEngine:
                 joints_n = sample_jdm(self.net, self.sampler, imu_n, kp_n, self.use_camera, nz_j)
                 rot = sample_pdm(self.net, self.sampler, imu_n, joints_n, nz_r)[0][:n]
         joints = m.denorm_joints(joints_n)[0][:n]
+        if self.body is not None:  # the frames this window adds, causally
+            new = min(self.count - self.last_end, n)
+            kps = list(self.kp_raw)[-new:]
+            self.body.update(joints[n - new :], torch.stack(list(self.root)[-new:]), np.stack(kps))
+            self.body_estimate = self.body.estimate()
+            self.offsets = self.body_estimate.offsets
         self.windows_run += 1
         self.last_end = self.count
         first, joints = self.f_joints.push(joints, self.count, last)
@@ -179,5 +191,6 @@ class StreamingEngine:
         imu = tuple(np.concatenate(parts) for parts in zip(*list(self.imu_raw)[sel], strict=True))
         cap = assemble(joints, rot, root, self.offsets, self.fps, tracker=self.tracker, kp2d=kp, imu=imu,
                        refine=self.refine, kp2d_history=hist)
+        cap.body = self.body_estimate
         cap.first_frame = first  # type: ignore[attr-defined]
         return cap

@@ -1,5 +1,7 @@
 """Output of a capture: the ``diffcap-capture`` ``.npz``, BVH (SMPL-24 skeleton, opens in
-Blender) and AMASS-style ``.npz``; every file written atomically.
+Blender), glTF 2.0 (``.glb`` / ``.gltf``: an animated, skinned SMPL-24 skeleton, with the SMPL
+mesh when a model file is given; :mod:`diffcap.io.gltf`) and AMASS-style ``.npz``; every file
+written atomically. :func:`write_capture` picks the format by the output's suffix.
 
 Capture npz (format version 1, read back by ``diffcap render`` and user scripts): ``local_rot``
 (N, 24, 3, 3), ``trans`` (N, 3) and ``joints`` (N, 24, 3) in world metres, ``timestamp`` (N,)
@@ -23,13 +25,17 @@ import numpy as np
 import torch
 
 from diffcap.atomic import save_npz_atomic
+from diffcap.body.smpl import SmplModel
 from diffcap.errors import InputError
 from diffcap.geometry import matrix_to_axis_angle
 from diffcap.indices import JOINT_NAMES, NUM_JOINTS, PARENTS
 from diffcap.io.bvh import BvhJoint, BvhMotion, write_bvh
+from diffcap.io.gltf import GLTF_SUFFIXES, export_gltf
 
 CAPTURE_FORMAT = "diffcap-capture"
 CAPTURE_VERSION = 1
+#: The outputs :func:`write_capture` writes, by suffix.
+CAPTURE_SUFFIXES = (".npz", ".bvh", *GLTF_SUFFIXES)
 ROT_CHANNELS = ["Zrotation", "Xrotation", "Yrotation"]
 
 
@@ -120,8 +126,9 @@ def check_output_path(path: str | Path, suffixes: tuple[str, ...]) -> Path:
 
 
 def check_capture_path(path: str | Path) -> Path:
-    """``path`` if :func:`write_capture` can write it (.npz capture format or .bvh), else InputError."""
-    return check_output_path(path, (".npz", ".bvh"))
+    """``path`` if :func:`write_capture` can write it (.npz capture format, .bvh, .glb or .gltf),
+    else InputError."""
+    return check_output_path(path, CAPTURE_SUFFIXES)
 
 
 def check_finite(where: str | Path, **arrays) -> None:
@@ -133,13 +140,21 @@ def check_finite(where: str | Path, **arrays) -> None:
                              "nothing was written")
 
 
-def write_capture(path: str | Path, cap: CaptureLike, meta: dict, offsets: torch.Tensor) -> Path:
-    """``cap`` as a capture npz with ``meta``, or for a ``.bvh`` path as BVH on the rest
-    ``offsets`` (24, 3) metres the capture was built on."""
+def write_capture(
+    path: str | Path, cap: CaptureLike, meta: dict, offsets: torch.Tensor, smpl: SmplModel | None = None
+) -> Path:
+    """``cap`` as a capture npz with ``meta``, or by the suffix of ``path`` as BVH or glTF
+    (``.glb``, ``.gltf``) on the rest ``offsets`` (24, 3) metres the capture was built on; glTF
+    also carries ``smpl``'s mesh, skinned, when given (another format: InputError)."""
     path = check_capture_path(path)
+    suffix = path.suffix.lower()
+    if smpl is not None and suffix not in GLTF_SUFFIXES:
+        raise InputError(path, f"an SMPL mesh is written to {' or '.join(GLTF_SUFFIXES)} only")
     check_finite(path, local_rot=cap.local_rot, trans=cap.trans, joints=cap.joints)
-    if path.suffix.lower() == ".bvh":
+    if suffix == ".bvh":
         return export_bvh(path, cap.local_rot, cap.trans, offsets, cap.fps)
+    if suffix in GLTF_SUFFIXES:
+        return export_gltf(path, cap.local_rot, cap.trans, offsets, cap.fps, smpl=smpl, meta=meta)
     return save_capture(cap, path, meta)
 
 

@@ -11,7 +11,9 @@ kernels). Inference only: the trained checkpoint itself is never changed.
 from __future__ import annotations
 
 import copy
+import tempfile
 import warnings
+from pathlib import Path
 
 import torch
 import torch.nn.functional as F
@@ -85,3 +87,30 @@ def to_int8(model: nn.Module) -> nn.Module:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
         return torch.ao.quantization.quantize_dynamic(plain_encoder(model), {nn.Linear}, dtype=torch.qint8)
+
+
+def ort_int8(src: str | Path, dst: str | Path, per_channel: bool = False) -> Path:
+    """ONNX Runtime's own dynamic int8 quantisation of the exported graph ``src`` (written to
+    ``dst``): int8 weights (per tensor, or per output channel), activations quantised on the
+    fly (``MatMulInteger``). Export the :func:`plain_encoder` copy: its attention projections
+    are plain MatMuls the quantiser recognises. The graph is first pre-processed
+    (``quant_pre_process``: ONNX Runtime's basic optimisations and shape inference), which
+    removes the Identity nodes the exporter puts between a weight shared by the unrolled DDIM
+    steps and its MatMuls; without it most products stay fp32. Needs ``onnx`` and
+    ``onnxruntime`` (``pip install 'diffcap[fast]'``)."""
+    import logging
+
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    dst = Path(dst)
+    with tempfile.TemporaryDirectory(prefix="diffcap-ortq-") as tmp:
+        pre = Path(tmp) / "pre.onnx"
+        quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)
+        level = logging.getLogger().level
+        logging.getLogger().setLevel(logging.ERROR)  # the quantiser logs per-node notes at WARNING
+        try:
+            quantize_dynamic(str(pre), str(dst), weight_type=QuantType.QInt8, per_channel=per_channel)
+        finally:
+            logging.getLogger().setLevel(level)
+    return dst

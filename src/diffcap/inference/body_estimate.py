@@ -1,0 +1,200 @@
+"""``--body estimate``: the subject's bones from the capture's own data, causally, with the neutral
+body as the prior. Nothing here reads ground truth or a Recording's ``rest_offsets``.
+
+Two cues, accumulated frame by frame (the stream feeds each window's new frames; offline capture
+feeds the whole sequence at once):
+
+1. **Proportions from the JDM.** Each bone's length is the running mean of the distance between
+   its two joints in the JDM's estimate (root frame, metres). The JDM reads the IMUs and the
+   keypoints, but with no metric cue for size it answers in the size of the bodies it was trained
+   on; its *proportions* are what is kept: the lengths are normalised to the neutral body's total
+   bone length.
+2. **Size from the camera and the floor** (calibrated cameras only). On each frame the lower
+   ankle (of the JDM's pose) is taken as standing: its keypoint's ray meets the floor plane ``y = ankle_m``
+   (the world is Y up, floor at 0, as the root translation assumes): that fixes the ankle's
+   position in metres; the other confident limb keypoints then fix the body's size along their
+   rays (one linear unknown per frame). Frames vote into a weighted histogram (weight
+   ``tan² θ``, θ the ray's angle below the horizon: a grazing ray fixes nothing); the cue is its
+   weighted median. Its uncertainty is the calibration's pitch error over the rays' slope plus
+   the spread of the votes; a camera at or below ankle height gives no cue. Frames
+   where the lower foot is off the floor (a jump, a chair) vote wrong; the median outvotes them
+   while they are a minority.
+
+The size is the precision-weighted mean of the prior (the neutral body's size, ``prior_sd``:
+adult stature varies by about 4 %) and the camera cue. Bone directions are the neutral body's
+(the rest pose every rig is retargeted to); the offsets are neutral directions times the
+estimated lengths (metres, each in its parent's frame).
+
+Why not the accelerometers: fitting the IMUs' free accelerations to the JDM joints' second
+derivatives (site offsets as free unknowns) gave the size within 1 % on running but 12 % short
+on walking and 30–90 % short on arm gestures on the same clips, because the JDM's joint
+accelerations are smoother than the truth (docs/body.md).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from jaxtyping import Float
+
+from diffcap.body.skeleton import Skeleton
+from diffcap.indices import LANDMARK_JOINTS, PARENTS
+
+_LEFT_ANKLE, _RIGHT_ANKLE = 7, 8
+_ANKLE_LANDMARK = {_LEFT_ANKLE: 27, _RIGHT_ANKLE: 28}
+_LIMB = [(lm, j) for lm, j in LANDMARK_JOINTS.items()]
+_BODY_BONES = slice(1, 22)  # the bones whose total is the body's size (hands excluded)
+_BINS = np.linspace(0.5, 2.0, 601)  # size votes, relative to the JDM's body
+
+
+@dataclass(frozen=True)
+class BodyEstimateConfig:
+    prior_sd: float = 0.10
+    """Standard deviation of the size prior, relative to the neutral body."""
+    ankle_m: float = 0.08
+    """Height of the ankle joint above the floor when the foot stands (metres)."""
+    pitch_sd_deg: float = 1.5
+    """Camera pitch error a calibration leaves (degrees): the camera cue's floor."""
+    min_slope: float = 0.1
+    """Smallest tan of the ankle ray's angle below the horizon a frame votes with."""
+    min_conf: float = 0.6
+    """Smallest keypoint confidence used (ankle and the other limb landmarks)."""
+    min_points: int = 4
+    """Limb keypoints besides the ankle a frame needs to vote."""
+
+
+@dataclass(frozen=True)
+class BodyEstimate:
+    offsets: Float[torch.Tensor, "24 3"]
+    """Rest offsets (metres, each joint in its parent's frame)."""
+    size: float
+    """Total body bone length relative to the neutral body's (1: the neutral size)."""
+    size_sd: float
+    """Its standard deviation (the prior's when no camera cue)."""
+    camera_size: float | None
+    """The camera cue alone (None: no frame voted)."""
+    frames: int
+    """Frames the proportions are averaged over."""
+    camera_frames: int
+    """Frames that voted for the size."""
+
+    @property
+    def stature_m(self) -> float:
+        """Stature of the estimated body (metres), on the neutral body's 1.70 m."""
+        return 1.70 * self.size
+
+
+class BodyEstimator:
+    """Accumulates the cues frame by frame; :meth:`estimate` at any time gives the body so far."""
+
+    def __init__(self, K=None, cam_R=None, cam_t=None, config: BodyEstimateConfig | None = None):
+        """``K`` intrinsics (pixels), ``cam_R``, ``cam_t`` the world -> camera extrinsics (metres);
+        any of them None: no camera cue."""
+        self.cfg = config or BodyEstimateConfig()
+        neutral = Skeleton.smpl_neutral().offsets.double()
+        self._neutral_len = neutral.norm(dim=-1).numpy()
+        self._neutral_dir = (neutral / neutral.norm(dim=-1, keepdim=True).clamp(min=1e-9)).numpy()
+        self._len_sum = np.zeros(len(PARENTS))
+        self.frames = 0
+        self._votes = np.zeros(len(_BINS) + 1)
+        self._slope_sum = 0.0
+        self.camera_frames = 0
+        self._cam = None
+        if K is not None and cam_R is not None and cam_t is not None:
+            R = np.asarray(cam_R, np.float64)
+            t = np.asarray(cam_t, np.float64).reshape(3)
+            self._cam = (np.linalg.inv(np.asarray(K, np.float64)), R, t, -R.T @ t)
+
+    def update(
+        self,
+        joints_root: Float[torch.Tensor, "frames 23 3"],
+        root_ori: Float[torch.Tensor, "frames 3 3"],
+        kp2d: np.ndarray | None = None,
+    ) -> None:
+        """Add frames: the JDM's joints in the ROOT frame (metres, pelvis removed), the pelvis's
+        world orientation, and the frames' keypoints (33, 3) in pixels + confidence (None: none)."""
+        J = torch.cat([torch.zeros(len(joints_root), 1, 3), joints_root.float()], 1).double()
+        bones = (J[:, 1:] - J[:, list(PARENTS[1:])]).norm(dim=-1).numpy()  # (n, 23)
+        ok = np.isfinite(bones).all(1)
+        self._len_sum[1:] += bones[ok].sum(0)
+        self.frames += int(ok.sum())
+        if self._cam is None or kp2d is None:
+            return
+        world = (root_ori.double()[:, None] @ J[..., None])[..., 0].numpy()  # world orientation
+        kp = np.asarray(kp2d, np.float64)
+        for f in np.flatnonzero(ok & np.isfinite(world).all((1, 2))):
+            self._vote(world[f], kp[f])
+
+    def _vote(self, j: np.ndarray, kp: np.ndarray) -> None:
+        cfg = self.cfg
+        K_inv, R, t, centre = self._cam
+        low = _LEFT_ANKLE if j[_LEFT_ANKLE, 1] <= j[_RIGHT_ANKLE, 1] else _RIGHT_ANKLE
+        u = kp[_ANKLE_LANDMARK[low]]
+        if not np.isfinite(u).all() or u[2] < cfg.min_conf:
+            return
+        ray = R.T @ (K_inv @ np.array([u[0], u[1], 1.0]))
+        ray /= np.linalg.norm(ray)
+        slope = -ray[1] / max(np.hypot(ray[0], ray[2]), 1e-9)  # tan of the angle below the horizon
+        drop = centre[1] - cfg.ankle_m
+        if slope < cfg.min_slope or drop <= 0:
+            return
+        ankle_cam = R @ (centre + ray * (drop / -ray[1])) + t
+        num = den = 0.0
+        used = 0
+        for lm, jt in _LIMB:
+            v = kp[lm]
+            if jt == low or not np.isfinite(v).all() or v[2] < cfg.min_conf:
+                continue
+            ray_i = K_inv @ np.array([v[0], v[1], 1.0])
+            a = np.cross(R @ (j[jt] - j[low]), ray_i)
+            b = -np.cross(ankle_cam, ray_i)
+            num, den, used = num + a @ b, den + a @ a, used + 1
+        if used < cfg.min_points or den <= 0:
+            return
+        w = slope * slope
+        self._votes[np.searchsorted(_BINS, num / den)] += w
+        self._slope_sum += w
+        self.camera_frames += 1
+
+    def _camera_cue(self) -> tuple[float, float] | None:
+        """(size relative to the JDM's body, its sd) from the votes, or None."""
+        inner = self._votes[1:-1]
+        total = inner.sum()
+        if self.camera_frames < 30 or total <= 0:
+            return None
+        centres = 0.5 * (_BINS[1:] + _BINS[:-1])
+        cdf = np.cumsum(inner) / total
+        q25, med, q75 = (centres[np.searchsorted(cdf, q)] for q in (0.25, 0.5, 0.75))
+        slope = np.sqrt(self._slope_sum / self.camera_frames)  # rms slope
+        systematic = np.deg2rad(self.cfg.pitch_sd_deg) / slope
+        spread = (q75 - q25) / 1.35 / np.sqrt(max(self.camera_frames / 30.0, 1.0))
+        return float(med), float(np.hypot(systematic, spread) * med)
+
+    def estimate(self) -> BodyEstimate:
+        """The body so far (the neutral body before any frame)."""
+        cfg = self.cfg
+        if self.frames == 0:
+            lengths = self._neutral_len.copy()
+        else:
+            lengths = self._len_sum / self.frames
+        jdm_size = lengths[_BODY_BONES].sum() / self._neutral_len[_BODY_BONES].sum()
+        proportions = lengths / max(jdm_size, 1e-6)  # the JDM's body at the neutral's size
+        size, sd, cam = 1.0, cfg.prior_sd, None
+        cue = self._camera_cue()
+        if cue is not None:
+            cam, cam_sd = cue[0] * jdm_size, cue[1] * jdm_size
+            w0, w1 = 1 / cfg.prior_sd**2, 1 / cam_sd**2
+            size, sd = (w0 + w1 * cam) / (w0 + w1), (w0 + w1) ** -0.5
+        offsets = torch.as_tensor(self._neutral_dir * (proportions * size)[:, None], dtype=torch.float32)
+        return BodyEstimate(offsets=offsets, size=float(size), size_sd=float(sd), camera_size=cam,
+                            frames=self.frames, camera_frames=self.camera_frames)
+
+
+def body_summary(est: BodyEstimate) -> dict:
+    """What a capture's meta and reports record of an estimated body."""
+    return {"stature_m": round(est.stature_m, 3), "size": round(est.size, 4),
+            "size_sd": round(est.size_sd, 4),
+            "camera_size": None if est.camera_size is None else round(est.camera_size, 4),
+            "frames": est.frames, "camera_frames": est.camera_frames}

@@ -1,0 +1,137 @@
+"""``--body estimate``: the bones from the capture's own data. Known cases pin the camera cue
+(metres, world Y up, floor y = 0), the prior and the JDM proportions; captures show it never
+reads a Recording's ground truth or skeleton, and that the stream estimates causally."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from diffcap.body.skeleton import Skeleton, forward_kinematics
+from diffcap.data.procedural import procedural_walk
+from diffcap.data.synthesize import synthesize_recording
+from diffcap.indices import LANDMARK_JOINTS, NUM_KPTS
+from diffcap.inference.body_estimate import BodyEstimateConfig, BodyEstimator, body_summary
+from diffcap.inference.pipeline import CaptureConfig, Pipeline
+from diffcap.models.config import ModelConfig
+from diffcap.models.two_stage import TwoStageModel
+from diffcap.sensors.camera import Camera, intrinsics, look_at_rotation
+
+NEUTRAL = Skeleton.smpl_neutral().offsets
+
+
+def standing_case(size: float, eye=(0.0, 1.5, 4.0), frames: int = 60):
+    """A subject of ``size`` x the neutral body standing in the rest pose, its lower ankle
+    ``ankle_m`` above the floor, seen by a camera at ``eye`` (world metres): (JDM joints at the NEUTRAL size
+    in the root frame, root orientations, pixel keypoints, camera)."""
+    rest = forward_kinematics(torch.eye(3).expand(1, 24, 3, 3), NEUTRAL)[1][0]  # pelvis at 0
+    lift = BodyEstimateConfig().ankle_m - size * rest[[7, 8], 1].min()
+    world = size * rest + torch.tensor([0.0, lift, 0.0])
+    eye_t = torch.tensor(eye)
+    R = look_at_rotation(eye_t, world[0])
+    cam = Camera(intrinsics(1200.0, 1920, 1080), R, -R @ eye_t, 1920, 1080)
+    uv, depth = cam.project(world)
+    assert (depth > 0).all()
+    kp = np.zeros((frames, NUM_KPTS, 3))
+    for lm, j in LANDMARK_JOINTS.items():
+        kp[:, lm, :2], kp[:, lm, 2] = uv[j].numpy(), 0.95
+    joints_root = rest[1:].expand(frames, 23, 3)
+    return joints_root, torch.eye(3).expand(frames, 3, 3), kp, cam
+
+
+@pytest.mark.parametrize("size", [0.85, 1.0, 1.2])
+@pytest.mark.parametrize("eye, share", [((0.0, 1.5, 4.0), 0.5), ((0.0, 3.0, 3.0), 0.2)])
+def test_the_camera_and_the_floor_measure_the_size(size, eye, share):
+    joints_root, root, kp, cam = standing_case(size, eye)
+    est = BodyEstimator(cam.K, cam.R, cam.t)
+    est.update(joints_root, root, kp)
+    e = est.estimate()
+    assert e.camera_frames == 60 and e.camera_size == pytest.approx(size, abs=0.003)
+    # The posterior lies between the prior (1) and the cue, nearer the cue the steeper the
+    # camera looks down at the ankles (its pitch error, 1.5 deg, over the rays' slope: 7 % sd
+    # from 1.5 m high and 4 m away, 2.6 % from 3 m high and 3 m away; the prior's sd is 10 %).
+    tol = 0.003  # the cue's histogram bin
+    assert min(1.0, size) - tol <= e.size <= max(1.0, size) + tol
+    assert abs(e.size - size) <= share * abs(1.0 - size) + tol
+    assert e.size_sd < BodyEstimateConfig().prior_sd
+    lengths = e.offsets.norm(dim=-1)
+    assert torch.allclose(lengths, NEUTRAL.norm(dim=-1) * e.size, atol=1e-5)  # neutral proportions
+    assert e.stature_m == pytest.approx(1.70 * e.size)
+
+
+def test_a_camera_at_the_feet_or_an_uncalibrated_one_gives_no_size():
+    joints_root, root, kp, low = standing_case(1.2, eye=(0.0, 0.05, 4.0))  # at ankle height
+    for est in (BodyEstimator(low.K, low.R, low.t), BodyEstimator()):
+        est.update(joints_root, root, kp)
+        e = est.estimate()
+        assert e.camera_size is None and e.size == 1.0 and e.size_sd == BodyEstimateConfig().prior_sd
+
+
+def test_proportions_come_from_the_jdm_at_the_neutral_size():
+    # A JDM whose forearms are 20 % longer than the neutral's and everything else 10 % shorter.
+    scale = torch.full((24,), 0.9)
+    scale[[20, 21]] = 1.2
+    offsets = NEUTRAL * scale[:, None]
+    J = forward_kinematics(torch.eye(3).expand(1, 24, 3, 3), offsets)[1][0]
+    est = BodyEstimator()
+    est.update(J[1:].expand(5, 23, 3), torch.eye(3).expand(5, 3, 3))
+    got = est.estimate().offsets.norm(dim=-1)[1:]
+    want = offsets.norm(dim=-1)[1:]
+    want = want * NEUTRAL.norm(dim=-1)[1:22].sum() / want[:21].sum()  # brought to the neutral size
+    assert torch.allclose(got, want, atol=1e-5)
+    assert BodyEstimator().estimate().frames == 0  # before any frame: the neutral body
+    assert torch.allclose(BodyEstimator().estimate().offsets, NEUTRAL, atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.manual_seed(0)
+    return TwoStageModel(ModelConfig.from_preset("tiny")).eval()
+
+
+@pytest.fixture(scope="module")
+def rec():
+    return synthesize_recording(procedural_walk(seconds=150 / 60, seed=3), "clean", seed=4)
+
+
+def stripped(rec):
+    """The Recording with no ground truth and no skeleton, as a real one arrives."""
+    return replace(rec, gt_local_rot=None, gt_trans=None, gt_joints=None, rest_offsets=None, joint_valid=None)
+
+
+@pytest.mark.parametrize("mode", ["sequence", "stream"])
+def test_estimate_reads_neither_ground_truth_nor_the_recorded_skeleton(model, rec, mode):
+    pipe = Pipeline(model, CaptureConfig(mode=mode))  # the default body: estimate
+    assert pipe.config.body == "estimate"
+    full, bare = pipe.capture(rec), pipe.capture(stripped(rec))
+    for k in ("local_rot", "joints", "trans", "jdm_joints", "offsets"):
+        assert torch.equal(getattr(full, k), getattr(bare, k)), k
+    assert body_summary(full.body) == body_summary(bare.body) and full.body.frames == rec.num_frames
+    # ... and it is not the recorded skeleton either.
+    assert not torch.allclose(full.offsets, torch.from_numpy(rec.rest_offsets), atol=1e-3)
+    recorded = Pipeline(model, CaptureConfig(mode=mode, body="recording")).capture(rec)
+    assert torch.equal(recorded.offsets, torch.from_numpy(rec.rest_offsets).float())
+
+
+def test_the_stream_estimates_causally(model, rec):
+    """Poses a stream has emitted do not change when later frames differ: the estimate they
+    were built on saw only the frames before them."""
+    pipe = Pipeline(model, CaptureConfig(mode="stream"))
+
+    def emitted(r, frames):
+        eng = pipe.stream(r.K, r.cam_R, r.cam_t, r.fps)
+        outs = [eng.push(r.imu_ori[t], r.imu_acc[t], r.imu_valid[t], r.kp2d[t]) for t in range(frames)]
+        return torch.cat([o.joints for o in outs if o is not None]), eng
+
+    cut = 110
+    other = replace(rec, imu_acc=rec.imu_acc.copy(), kp2d=rec.kp2d.copy())
+    other.imu_acc[cut:] += 3.0  # the future differs
+    other.kp2d[cut:, :, :2] += 40.0
+    a, eng_a = emitted(rec, rec.num_frames)
+    b, eng_b = emitted(other, rec.num_frames)
+    before = emitted(rec, cut)[0].shape[0]  # the poses emitted before frame `cut`
+    assert before > 0 and torch.equal(a[:before], b[:before])
+    assert not torch.equal(eng_a.offsets, eng_b.offsets)  # later windows did update it
+    assert eng_a.body_estimate.frames <= rec.num_frames
+

@@ -1,0 +1,90 @@
+"""How well does ``--body estimate`` measure a subject's bones? A benchmark command, not a test.
+
+For each clip of a dataset folder, and each stature scale of its skeleton (the motion's bones
+and root path multiplied by it), it synthesises a Recording under a capture condition, captures
+it with the body estimated (never reading the Recording's skeleton) and compares the estimated
+bone lengths with the true ones; the neutral body's error is printed beside it.
+
+    python tools/body_check.py --data DIR --format bvh --every 4 --scales 0.85,1,1.15 \\
+        --condition clean --imu-noise [--checkpoint CKPT] [--json OUT]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from diffcap.body.skeleton import Skeleton
+from diffcap.data.synthesize import sequence_seed, synthesize_recording
+from diffcap.inference.pipeline import CaptureConfig, Pipeline
+from diffcap.io.formats import FORMATS, list_sources, load_sequences
+from diffcap.sensors.imu import ImuNoiseModel
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", required=True)
+    p.add_argument("--format", default="bvh", choices=FORMATS)
+    p.add_argument("--every", type=int, default=1, help="take every N-th source file (sorted)")
+    p.add_argument("--frames", type=int, default=900, help="frames per clip at most")
+    p.add_argument("--scales", default="1", help="comma-separated stature scales")
+    p.add_argument("--condition", default="clean")
+    p.add_argument("--imu-noise", action="store_true")
+    p.add_argument("--twist-reference", default=None, choices=("frame0", "rest"))
+    p.add_argument("--checkpoint", default=None)
+    p.add_argument("--json", default=None)
+    a = p.parse_args(argv)
+    torch.set_num_threads(1)
+    pipe = Pipeline.load(a.checkpoint, CaptureConfig(body="estimate", refine=False))
+    neutral = Skeleton.smpl_neutral().offsets.norm(dim=-1)[1:]
+    rows = []
+    for path in list_sources(Path(a.data), a.format)[:: a.every]:
+        for stem, seq in load_sequences(path, a.format, None, None, a.twist_reference):
+            seq = seq.slice(0, min(len(seq), a.frames))
+            for s in (float(x) for x in a.scales.split(",")):
+                sq = replace(seq, skeleton=replace(seq.skeleton, offsets=seq.skeleton.offsets * s),
+                             trans=seq.trans * s)
+                rec = synthesize_recording(sq, a.condition, seed=sequence_seed(stem, 0),
+                                           imu_noise=ImuNoiseModel() if a.imu_noise else None)
+                true = torch.from_numpy(rec.rest_offsets).float().norm(dim=-1)[1:]
+                cap = pipe.capture(replace(rec, rest_offsets=None, gt_local_rot=None, gt_trans=None,
+                                           gt_joints=None))
+                est = cap.offsets.norm(dim=-1)[1:]
+                err, nerr = (est - true).abs() * 100, (neutral - true).abs() * 100  # cm
+                size_true = float(true[:21].sum() / neutral[:21].sum())
+                rows.append({"name": stem, "scale": s, "true_size": size_true, "size": cap.body.size,
+                             "camera_size": cap.body.camera_size, "camera_frames": cap.body.camera_frames,
+                             "err_cm": err.tolist(), "neutral_err_cm": nerr.tolist()})
+                cam = "-" if cap.body.camera_size is None else f"{cap.body.camera_size:.3f}"
+                print(f"{stem[:40]:40s} x{s:.2f} size true {size_true:.3f} est {cap.body.size:.3f} "
+                      f"(camera {cam}, {cap.body.camera_frames} frames)  bones mean {err.mean():.1f} "
+                      f"max {err.max():.1f} cm  [neutral {nerr.mean():.1f} / {nerr.max():.1f}]", flush=True)
+    if not rows:
+        print("no clips", file=sys.stderr)
+        return 1
+    e = np.array([r["err_cm"] for r in rows])
+    n = np.array([r["neutral_err_cm"] for r in rows])
+    summary = {"clips": len(rows), "mean_cm": float(e.mean()), "max_cm": float(e.max()),
+               "within_2cm": float((e <= 2).mean()), "neutral_mean_cm": float(n.mean()),
+               "neutral_max_cm": float(n.max()), "neutral_within_2cm": float((n <= 2).mean()),
+               "size_abs_err": float(np.mean([abs(r["size"] - r["true_size"]) for r in rows])),
+               "with_camera_cue": float(np.mean([r["camera_size"] is not None for r in rows]))}
+    print(f"{len(rows)} captures: bone error mean {summary['mean_cm']:.2f} cm, max {summary['max_cm']:.1f}, "
+          f"{100 * summary['within_2cm']:.0f} % of bones within 2 cm; size off by "
+          f"{100 * summary['size_abs_err']:.1f} % on average, camera cue on "
+          f"{100 * summary['with_camera_cue']:.0f} %"
+          f" | neutral body: mean {summary['neutral_mean_cm']:.2f} cm, max {summary['neutral_max_cm']:.1f}, "
+          f"{100 * summary['neutral_within_2cm']:.0f} % within 2 cm")
+    if a.json:
+        Path(a.json).write_text(json.dumps({"summary": summary, "rows": rows}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
