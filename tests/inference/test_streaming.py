@@ -6,6 +6,7 @@ from diffcap.data.procedural import procedural_walk
 from diffcap.data.synthesize import synthesize_recording
 from diffcap.inference.pipeline import CaptureConfig, Pipeline
 from diffcap.inference.sliding import cross_fade, window_ends
+from diffcap.inference.smoothing import SMOOTH_FRAMES
 from diffcap.models.config import ModelConfig
 from diffcap.models.two_stage import TwoStageModel
 
@@ -86,9 +87,11 @@ def test_stream_refines_on_the_keypoints_as_offline_capture_does(model):
     assert torch.equal(nocam.local_rot, nocam_plain.local_rot)
 
 
-def test_latency_of_stride_10_is_the_papers_0_32_s(model):
-    eng = Pipeline(model, CaptureConfig(mode="stream")).stream(np.eye(3), np.eye(3))  # serve's default
+def test_latency_of_stride_10_is_the_papers_0_32_s_plus_the_smoothing(model):
+    eng = Pipeline(model, CaptureConfig(mode="stream", smooth=0)).stream(np.eye(3), np.eye(3))
     assert eng.latency_frames == 19 and abs(eng.latency_frames / 60 - 0.32) < 0.01
+    eng = Pipeline(model, CaptureConfig(mode="stream")).stream(np.eye(3), np.eye(3))  # serve's default
+    assert eng.latency_frames == 19 + SMOOTH_FRAMES == 21  # 0.35 s
 
 
 def test_memory_is_bounded(model):
@@ -99,6 +102,7 @@ def test_memory_is_bounded(model):
             eng.push(rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t], rec.kp2d[t])
     assert len(eng.imu) == eng.window and len(eng.root) == eng.window
     assert eng.f_joints.pending.shape[0] == 30
+    assert eng.smoother.q.shape[0] == 2 * SMOOTH_FRAMES  # context + the poses held back
 
 
 def test_cross_fade_weights_and_coverage():

@@ -16,6 +16,7 @@ from live_helpers import server_thread
 from diffcap.cli import build_parser, main
 from diffcap.data.recording import Recording
 from diffcap.inference.pipeline import CaptureConfig, Pipeline
+from diffcap.inference.smoothing import SMOOTH_FRAMES
 from diffcap.live.protocol import VERSION, Hello, encode, imu_msg, kp_msg
 from diffcap.live.replay import replay, source_hello
 from diffcap.live.server import LiveServer, ServerConfig, _Client, check_host
@@ -108,7 +109,7 @@ def test_malformed_messages_get_one_error_each_and_the_stream_goes_on(model, rec
         assert err["field"] == "type" and "first message must be 'hello'" in err["problem"]
         c.send(source_hello(rec, name="bad-client"))
         hello = c.recv()
-        assert hello["type"] == "hello" and hello["role"] == "server" and hello["latency_frames"] == 19
+        assert hello["type"] == "hello" and hello["role"] == "server" and hello["latency_frames"] == 19 + SMOOTH_FRAMES
         nan_acc = json.loads(encode(good[0][0]))
         nan_acc["sensors"][4]["acc"][1] = float("nan")
         bad = [

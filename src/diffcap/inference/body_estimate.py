@@ -7,8 +7,7 @@ feeds the whole sequence at once):
 1. **Proportions from the JDM.** Each bone's length is the running mean of the distance between
    its two joints in the JDM's estimate (root frame, metres). The JDM reads the IMUs and the
    keypoints, but with no metric cue for size it answers in the size of the bodies it was trained
-   on; its *proportions* are what is kept: the lengths are normalised to the neutral body's total
-   bone length.
+   on: its proportions, and that size as the prior's mean.
 2. **Size from the camera and the floor** (calibrated cameras only). On each frame the lower
    ankle (of the JDM's pose) is taken as standing: its keypoint's ray meets the floor plane ``y = ankle_m``
    (the world is Y up, floor at 0, as the root translation assumes): that fixes the ankle's
@@ -20,8 +19,14 @@ feeds the whole sequence at once):
    where the lower foot is off the floor (a jump, a chair) vote wrong; the median outvotes them
    while they are a minority.
 
-The size is the precision-weighted mean of the prior (the neutral body's size, ``prior_sd``:
-adult stature varies by about 4 %) and the camera cue. Bone directions are the neutral body's
+The size is the precision-weighted mean of the prior and the camera cue. The prior's mean is
+the JDM's own size (``prior="jdm"``, sd ``prior_sd``: adult stature varies by about 4 %), not
+the neutral body's: rigs place joints differently (Bandai-Namco's bones total 0.85 of the
+neutral's with legs as long, its shoulder joints 0.20 m apart against 0.39), so the neutral's
+total bone length put on Bandai proportions made the legs 18 % too long, and the camera fix of
+the root translation put the subject about 1 m too far on clips without a camera cue. The
+neutral body stays the prior of everything else: the bone directions and the body before any
+frame. Bone directions are the neutral body's
 (the rest pose every rig is retargeted to); the offsets are neutral directions times the
 estimated lengths (metres, each in its parent's frame).
 
@@ -51,6 +56,9 @@ _BINS = np.linspace(0.5, 2.0, 601)  # size votes, relative to the JDM's body
 
 @dataclass(frozen=True)
 class BodyEstimateConfig:
+    prior: str = "jdm"
+    """Mean of the size prior: "jdm" (the size the JDM answers in: the bodies it was trained
+    on) or "neutral" (the neutral body's)."""
     prior_sd: float = 0.10
     """Standard deviation of the size prior, relative to the neutral body."""
     ankle_m: float = 0.08
@@ -70,7 +78,7 @@ class BodyEstimate:
     offsets: Float[torch.Tensor, "24 3"]
     """Rest offsets (metres, each joint in its parent's frame)."""
     size: float
-    """Total body bone length relative to the neutral body's (1: the neutral size)."""
+    """Total body bone length relative to the neutral body's (1: the neutral's total)."""
     size_sd: float
     """Its standard deviation (the prior's when no camera cue)."""
     camera_size: float | None
@@ -181,12 +189,13 @@ class BodyEstimator:
             lengths = self._len_sum / self.frames
         jdm_size = lengths[_BODY_BONES].sum() / self._neutral_len[_BODY_BONES].sum()
         proportions = lengths / max(jdm_size, 1e-6)  # the JDM's body at the neutral's size
-        size, sd, cam = 1.0, cfg.prior_sd, None
+        prior = jdm_size if cfg.prior == "jdm" else 1.0
+        size, sd, cam = prior, cfg.prior_sd * prior, None
         cue = self._camera_cue()
         if cue is not None:
             cam, cam_sd = cue[0] * jdm_size, cue[1] * jdm_size
-            w0, w1 = 1 / cfg.prior_sd**2, 1 / cam_sd**2
-            size, sd = (w0 + w1 * cam) / (w0 + w1), (w0 + w1) ** -0.5
+            w0, w1 = 1 / sd**2, 1 / cam_sd**2
+            size, sd = (w0 * prior + w1 * cam) / (w0 + w1), (w0 + w1) ** -0.5
         offsets = torch.as_tensor(self._neutral_dir * (proportions * size)[:, None], dtype=torch.float32)
         return BodyEstimate(offsets=offsets, size=float(size), size_sd=float(sd), camera_size=cam,
                             frames=self.frames, camera_frames=self.camera_frames)

@@ -39,6 +39,7 @@ from diffcap.inference.methods import CAMERA_FREE, METHOD_NAMES, Models, capture
 from diffcap.inference.offline import Capture, bf16_networks
 from diffcap.inference.refine import RefineConfig
 from diffcap.inference.sliding import LIVE_STRIDE, OFFLINE_STRIDE, check_stride
+from diffcap.inference.smoothing import SMOOTH_FRAMES, rebuilt_joints, smooth_rotations
 from diffcap.inference.translation import TRANSLATION_MODES
 from diffcap.models.two_stage import TwoStageModel
 
@@ -95,6 +96,10 @@ class CaptureConfig:
     guidance: float | None = None
     """Classifier-free guidance scale w of the keypoint condition (default: the checkpoint's;
     1 = plain conditional sampling, half the JDM's work)."""
+    smooth: int = SMOOTH_FRAMES
+    """Half-width (frames) of the Gaussian smoothing of the output rotations (sigma: half of
+    it; 0: off). Takes the per-window sampling noise out of the motion; a stream waits this many
+    frames more (docs/refinement.md)."""
     refine: bool = True
     """Fit every frame's limb chains to its keypoints after sampling, with the settings the
     checkpoint was made with (``diffcap`` with a camera only; docs/refinement.md)."""
@@ -119,13 +124,15 @@ class CaptureConfig:
         one_of("path", PATHS)
         one_of("translation", TRANSLATION_MODES)
         parse_body(self.body)
-        for name, low in (("stride", 1), ("steps", 1), ("seed", None), ("threads", 0)):
+        for name, low in (("stride", 1), ("steps", 1), ("seed", None), ("threads", 0), ("smooth", 0)):
             v = getattr(self, name)
             if v is None and name in ("stride", "steps"):
                 continue
             if not isinstance(v, int) or isinstance(v, bool) or (low is not None and v < low):
                 raise ValueError(f"{name} must be an integer" + (f" >= {low}" if low is not None else "")
                                  + f", got {v!r}")
+        if self.smooth > 30:
+            raise ValueError(f"smooth must be at most 30 frames, got {self.smooth}")
         if self.guidance is not None:
             check_guidance(self.guidance)
         if not isinstance(self.refine, bool):
@@ -252,6 +259,7 @@ class Pipeline:
             "steps": self.sampler.num_steps, "guidance": self.guidance if on_camera else 1.0,
             "refine": None if self.refine is None or not on_camera else self.refine.to_dict(),
             "body": body or cfg.body, "translation": cfg.translation, "path": cfg.path, "seed": cfg.seed,
+            "smooth": cfg.smooth,
         }  # fmt: skip
 
     # -- the two calls --------------------------------------------------------------------------
@@ -269,11 +277,15 @@ class Pipeline:
             camera = self.config.method not in CAMERA_FREE and has_camera(rec)
             body = BodyEstimator(*((rec.K, rec.cam_R, rec.cam_t) if camera else ()))
         with bf16_networks(self.config.path == "bf16"):
-            return capture_method(
+            cap = capture_method(
                 self.config.method, self._net_models(), rec, stride=self.config.stride,
                 mode=self.config.mode, seed=self.config.seed, sampler=self.sampler,
                 translation=self.config.translation, refine=self.refine, offsets=offsets, body=body,
             )  # fmt: skip
+        if self.config.smooth:
+            cap.local_rot = smooth_rotations(cap.local_rot, self.config.smooth)
+            cap.joints = rebuilt_joints(cap.local_rot, cap.offsets, cap.trans)
+        return cap
 
     def stream(self, K, cam_R=None, cam_t=None, fps: float = 60.0, rest_offsets=None,
                use_camera: bool = True):

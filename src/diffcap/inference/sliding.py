@@ -32,9 +32,10 @@ def check_stride(stride: int, window: int) -> int:
     return stride
 
 
-def latency_frames(stride: int) -> int:
-    """The most frames a streamed pose waits before it is emitted: ``2 * stride - 1``."""
-    return 2 * stride - 1
+def latency_frames(stride: int, smooth: int = 0) -> int:
+    """The most frames a streamed pose waits before it is emitted: ``2 * stride - 1``, plus the
+    ``smooth`` frames the output smoothing waits for (:mod:`diffcap.inference.smoothing`)."""
+    return 2 * stride - 1 + smooth
 
 
 def window_ends(n: int, window: int = 60, stride: int = OFFLINE_STRIDE) -> list[int]:

@@ -23,9 +23,10 @@ from diffcap.geometry import sixd_to_matrix
 from diffcap.indices import PELVIS_IMU
 from diffcap.inference.body_estimate import BodyEstimator
 from diffcap.inference.offline import Capture, assemble, bf16_networks, sample_jdm, sample_pdm, window_noise
-from diffcap.inference.pipeline import CaptureConfig
+from diffcap.inference.pipeline import CaptureConfig, concat_captures
 from diffcap.inference.refine import RefineConfig
 from diffcap.inference.sliding import CrossFader, latency_frames
+from diffcap.inference.smoothing import StreamSmoother, rebuilt_joints
 from diffcap.inference.translation import RootTracker, load_translation, tracker_imu
 from diffcap.models.config import JOINT_DIM, ROT_DIM
 from diffcap.models.two_stage import TwoStageModel
@@ -105,11 +106,13 @@ class StreamingEngine:
         self.last_end = 0
         self.f_joints = CrossFader(self.cfg.stride)
         self.f_rot = CrossFader(self.cfg.stride, rotations=True)
+        self.smoother = StreamSmoother(self.cfg.smooth)
+        self.emitted = 0
 
     @property
     def latency_frames(self) -> int:
         """Algorithmic latency: the most frames a pose waits before it is emitted."""
-        return latency_frames(self.cfg.stride)
+        return latency_frames(self.cfg.stride, self.cfg.smooth)
 
     def push(self, imu_ori, imu_acc, imu_valid, kp2d) -> Capture | None:
         """Add one frame: imu_ori (6,3,3) world bone orientations, imu_acc (6,3) free acc m/s²,
@@ -137,10 +140,18 @@ class StreamingEngine:
         if self.count == 0:
             return None
         if self.last_end < self.count:
-            return self._run(last=True)
-        first, joints = self.f_joints.flush()
-        _, rot = self.f_rot.flush()
-        return self._emit(first, joints, rot)
+            out = self._run(last=True)
+        else:
+            first, joints = self.f_joints.flush()
+            _, rot = self.f_rot.flush()
+            out = self._emit(first, joints, rot)
+        rest = self._smoothed(self.smoother.flush())
+        parts = [c for c in (out, rest) if c is not None]
+        if len(parts) < 2:
+            return parts[0] if parts else None
+        cap = concat_captures(parts, self.fps)
+        cap.first_frame = parts[0].first_frame  # type: ignore[attr-defined]
+        return cap
 
     @torch.no_grad()
     def _run(self, last: bool) -> Capture:
@@ -191,6 +202,16 @@ class StreamingEngine:
         imu = tuple(np.concatenate(parts) for parts in zip(*list(self.imu_raw)[sel], strict=True))
         cap = assemble(joints, rot, root, self.offsets, self.fps, tracker=self.tracker, kp2d=kp, imu=imu,
                        refine=self.refine, kp2d_history=hist)
-        cap.body = self.body_estimate
-        cap.first_frame = first  # type: ignore[attr-defined]
+        return self._smoothed(self.smoother.push(cap.local_rot, cap.trans, cap.jdm_joints))
+
+    def _smoothed(self, out: tuple[torch.Tensor, ...] | None) -> Capture | None:
+        """The smoother's output as the capture slice of the frames it emits (joints rebuilt on
+        the bones of now)."""
+        if out is None:
+            return None
+        local, trans, jdm = out
+        cap = Capture(local_rot=local, joints=rebuilt_joints(local, self.offsets, trans), trans=trans,
+                      jdm_joints=jdm, fps=self.fps, offsets=self.offsets, body=self.body_estimate)
+        cap.first_frame = self.emitted  # type: ignore[attr-defined]
+        self.emitted += local.shape[0]
         return cap

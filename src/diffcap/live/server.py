@@ -456,7 +456,7 @@ class LiveServer:
         if c.hello is not None:
             raise ProtocolError("type", "hello was already received on this connection")
         info = dict(model=self.model_name, fps=FPS, stride=self.stride, window=self.model.config.window,
-                    latency_frames=latency_frames(self.stride))
+                    latency_frames=latency_frames(self.stride, self.pipeline.config.smooth))
         if h.role == "subscriber":
             c.hello, c.subscribed = h, True
             c.put(hello_msg("server", client=c.id, sources=sorted(self.sessions), **info))

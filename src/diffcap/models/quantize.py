@@ -5,7 +5,9 @@ place: its fused fast path reads attributes of the quantised weights, and its at
 its input projection as a bare parameter. :func:`plain_encoder` rebuilds each encoder with the
 same arithmetic from plain ``nn.Linear`` modules (tested equal to 1e-5 in fp32), then every
 Linear layer gets int8 weights and activations quantised on the fly (per-tensor, fbgemm / VNNI
-kernels). Inference only: the trained checkpoint itself is never changed.
+kernels). Inference only: the trained checkpoint itself is never changed. :func:`ort_int8`
+quantises the fast path's exported ONNX graph with ONNX Runtime's own quantiser instead
+(compared in ``docs/realtime.md``, measured by ``tools/ort_int8.py``).
 """
 
 from __future__ import annotations
