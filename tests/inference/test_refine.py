@@ -1,5 +1,7 @@
 """Keypoint refinement (diffcap.inference.refine): known cases in metres / camera frame."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -166,3 +168,30 @@ def test_edge_cases_empty_nan_positions_and_a_single_frame(rec):
     assert torch.equal(z1[..., 2], torch.zeros_like(z1[..., 2])) and torch.isfinite(z1).all()
     start = _perturbed(truth, 10.0)
     assert torch.equal(refine_pose(start, offsets, R, z1, ori, valid), start)
+
+
+def test_drifting_biased_keypoints_never_make_it_worse_where_the_ungated_fit_does():
+    """Keypoints of the ``mediapipe-studio`` detector model (a constant bias of 1-2 cm per
+    landmark, 2.4 cm of slowly drifting error, calibration error: docs/detector.md) on a 3 s
+    walk, the pose started 2 degrees off on every limb joint (16 mm). The fit without its
+    kernel and jitter gate follows the detector's errors (about 70 mm), and so, less, did the
+    settings chosen on exact keypoints until session 6 (17 mm); the shipped ones improve it."""
+    import json
+
+    from diffcap.inference.pipeline import resolve_checkpoint
+
+    rec = synthesize_recording(procedural_walk(seconds=3.0, seed=8), "clean", seed=9)
+    assert rec.meta["detector"]["model"] == "mediapipe-studio"
+    truth = _world_local(rec)
+    offsets, R, kp, ori, valid = _inputs(rec)
+    header = json.loads((resolve_checkpoint(None) / "config.json").read_text())
+    shipped = RefineConfig(**header["capture"]["refine"])
+    ungated = replace(shipped, kernel_m=1.0, jitter_ref=1e3)
+    oracle_tuned = RefineConfig(kernel_m=0.02, prior=0.005, jitter_ref=0.005)
+    for seed in range(3):
+        start = _perturbed(truth, 2.0, seed=seed)
+        none = _err_m(start, truth, offsets)
+        fit = {name: _err_m(refine_pose(start, offsets, R, kp, ori, valid, cfg), truth, offsets)
+               for name, cfg in (("shipped", shipped), ("ungated", ungated), ("oracle-tuned", oracle_tuned))}
+        assert fit["ungated"] > 2 * none and fit["oracle-tuned"] > none, (seed, none, fit)
+        assert fit["shipped"] < 0.8 * none, (seed, none, fit)
