@@ -140,7 +140,7 @@ def _demo(p):
     from diffcap.demo import DemoOptions, run_demo
     from diffcap.inference.pipeline import CaptureConfig
     add_options(p, DemoOptions)
-    _capture_options(p, only=("body", "refine", "guidance", "seed"))
+    _capture_options(p, only=("body", "refine", "guidance", "seed", "smooth"))
     return lambda a: run_demo(a.out, a.checkpoint, a.seconds, a.seed, config=from_args(CaptureConfig, a),
                               procedural=a.procedural)
 
@@ -204,7 +204,7 @@ def _serve(p):
     add_options(p, ServerConfig, only=("host", "port", "allow_remote", "ws_port", "allowed_origins"),
                 allowed_origins=Opt(type=lambda t: tuple(o for o in t.split(",") if o), metavar="O1,O2"))
     _capture_options(p, only=("stride", "path", "seed", "threads", "guidance", "refine", "translation",
-                              "body", "steps"), stride=Opt(default=10))
+                              "body", "steps", "smooth"), stride=Opt(default=10))
     return lambda a: serve(from_args(ServerConfig, a, capture=from_args(CaptureConfig, a, mode="stream")),
                            a.checkpoint)
 

@@ -12,6 +12,8 @@ from diffcap.data.procedural import procedural_walk
 from diffcap.data.synthesize import synthesize_recording
 from diffcap.inference.translation import RootTracker, TranslationConfig, camera_root
 
+SLIDING = TranslationConfig(pull=0.05)
+
 
 def test_foot_contact_follows_a_planted_walk_without_camera():
     seq, joints, rel = _walk()
@@ -57,7 +59,9 @@ def _seen_walk():
 
 def test_tracker_with_a_clean_camera_lands_on_the_true_world_position():
     rec, gt, gt_rel = _seen_walk()
-    tr = RootTracker(rec.K, rec.cam_R, rec.cam_t, use_camera=True)
+    # This walk's feet slide 14 mm a frame: a track drifting 0.8 m/s needs RobustCap's pull of
+    # 0.05 (the default 0.02 is chosen for the learned tracker's 0.07 m/s: docs/translation.md).
+    tr = RootTracker(rec.K, rec.cam_R, rec.cam_t, use_camera=True, config=SLIDING)
     # Per frame, the camera alone (clean keypoints, true pose) puts the root within a few cm.
     cam = [tr._camera_estimate(gt_rel[t].double().numpy(), rec.kp2d[t]) for t in range(rec.num_frames)]
     ok = [t for t, c in enumerate(cam) if c is not None]
@@ -83,7 +87,7 @@ def test_first_camera_fix_after_a_blind_start_anchors_without_a_jump():
     rec, gt, gt_rel = _seen_walk()
     kp = rec.kp2d.copy()
     kp[:40] = 0.0  # the camera misses the first 40 frames
-    trans = RootTracker(rec.K, rec.cam_R, rec.cam_t, use_camera=True).run(gt_rel, kp)
+    trans = RootTracker(rec.K, rec.cam_R, rec.cam_t, use_camera=True, config=SLIDING).run(gt_rel, kp)
     steps = (trans[1:, [0, 2]] - trans[:-1, [0, 2]]).norm(dim=-1)
     assert float(steps.max()) < 0.1  # metres per frame: no jump at frame 40
     # Relative to its start the track follows the truth (first frame aligned) better than foot
@@ -115,3 +119,24 @@ def test_jittery_keypoints_give_no_camera_fix_and_chunks_agree():
     chunked = RootTracker(rec.K, rec.cam_R, rec.cam_t, use_camera=True)
     b = torch.cat([chunked.run(gt_rel[s:s + 37], kp[s:s + 37]) for s in range(0, rec.num_frames, 37)])
     assert torch.allclose(a, b, atol=1e-5) and chunked.camera_frames == noisy.camera_frames
+
+
+def test_someone_else_detected_does_not_drag_the_root():
+    """A wrong-person stretch (the detection taken by someone else for half the clip): the
+    pose-fit and distance gates refuse those fixes, so the track stays near the camera-free
+    one, where RobustCap's rule (pull 0.05, snap beyond 1 m, every fix) follows the stranger.
+    The planted walk (its root moves so the standing foot stays put), heuristic tracker."""
+    from dataclasses import replace
+
+    seq, joints, rel = _walk(4.0)
+    rec = synthesize_recording(replace(seq, trans=joints[:, 0]), "wrong-person:0.5", seed=5)
+    assert rec.meta["detector"]["wrong_person_frames"] > 0.4 * rec.num_frames
+    gt = torch.from_numpy(rec.gt_trans).float()
+
+    def err(config, use_camera=True):
+        p = RootTracker(rec.K, rec.cam_R, rec.cam_t, use_camera=use_camera, config=config).run(rel, rec.kp2d)
+        return float(((p - p[:1]) - (gt - gt[:1])).norm(dim=-1).mean())  # metres
+
+    robustcap = TranslationConfig(pull=0.05, reset_m=1.0, gate_m=float("inf"), max_fit_m=float("inf"))
+    blind, ours, theirs = err(None, use_camera=False), err(None), err(robustcap)
+    assert ours < blind + 0.1 and theirs > ours + 0.2, (blind, ours, theirs)

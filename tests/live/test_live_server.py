@@ -109,7 +109,8 @@ def test_malformed_messages_get_one_error_each_and_the_stream_goes_on(model, rec
         assert err["field"] == "type" and "first message must be 'hello'" in err["problem"]
         c.send(source_hello(rec, name="bad-client"))
         hello = c.recv()
-        assert hello["type"] == "hello" and hello["role"] == "server" and hello["latency_frames"] == 19 + SMOOTH_FRAMES
+        assert hello["type"] == "hello" and hello["role"] == "server"
+        assert hello["latency_frames"] == 19 + SMOOTH_FRAMES
         nan_acc = json.loads(encode(good[0][0]))
         nan_acc["sensors"][4]["acc"][1] = float("nan")
         bad = [

@@ -7,7 +7,8 @@ feeds the whole sequence at once):
 1. **Proportions from the JDM.** Each bone's length is the running mean of the distance between
    its two joints in the JDM's estimate (root frame, metres). The JDM reads the IMUs and the
    keypoints, but with no metric cue for size it answers in the size of the bodies it was trained
-   on: its proportions, and that size as the prior's mean.
+   on: its proportions (blended half and half with the neutral body's: ``jdm_proportions``),
+   and that size as the prior's mean.
 2. **Size from the camera and the floor** (calibrated cameras only). On each frame the lower
    ankle (of the JDM's pose) is taken as standing: its keypoint's ray meets the floor plane ``y = ankle_m``
    (the world is Y up, floor at 0, as the root translation assumes): that fixes the ankle's
@@ -59,6 +60,11 @@ class BodyEstimateConfig:
     prior: str = "jdm"
     """Mean of the size prior: "jdm" (the size the JDM answers in: the bodies it was trained
     on) or "neutral" (the neutral body's)."""
+    jdm_proportions: float = 0.5
+    """Weight of the JDM's proportions against the neutral body's (1: the JDM's alone). The
+    JDM's are those of the rigs it was trained on: alone they fit Bandai-Namco's bodies (1.3 cm
+    mean bone error) but not ACCAD's or CMU's (3.9 / 3.0 cm, the neutral's 3.3 / 3.0); half and
+    half gives 2.3 / 2.9 / 2.7 cm (docs/body.md)."""
     prior_sd: float = 0.10
     """Standard deviation of the size prior, relative to the neutral body."""
     ankle_m: float = 0.08
@@ -189,6 +195,8 @@ class BodyEstimator:
             lengths = self._len_sum / self.frames
         jdm_size = lengths[_BODY_BONES].sum() / self._neutral_len[_BODY_BONES].sum()
         proportions = lengths / max(jdm_size, 1e-6)  # the JDM's body at the neutral's size
+        w = cfg.jdm_proportions
+        proportions = w * proportions + (1.0 - w) * self._neutral_len
         prior = jdm_size if cfg.prior == "jdm" else 1.0
         size, sd, cam = prior, cfg.prior_sd * prior, None
         cue = self._camera_cue()

@@ -18,7 +18,11 @@ Per frame, causally (the same code runs offline and live, so the stream equals o
    position that best reprojects the captured joints onto them is solved in closed form
    (translation-only PnP: two linear equations per point, weighted by confidence), taken to the
    world with the camera extrinsics, and the horizontal position is pulled towards it by
-   ``pull`` per frame (RobustCap: lerp 0.05) — snapped to it when further than ``reset_m``.
+   ``pull`` per frame (RobustCap: lerp 0.05; here 0.02). A fix is not taken where the captured
+   pose at its solved root misses the keypoints by more than ``max_fit_m`` (rms), nor where it
+   lies further than ``gate_m`` (plus ``gate_growth_m_s`` per second since the last fix taken)
+   from the track: someone else detected, legs swapped. None snaps the track (RobustCap snaps
+   at 1 m: ``reset_m``). Measured in docs/translation.md.
    Not while the keypoints jitter (``max_jitter``), nor, after the first fix, before their
    jitter is known.
    The track's origin is fixed by the first frame: the camera's position of the subject when
@@ -59,10 +63,21 @@ class TranslationConfig:
     """Mean limb-keypoint confidence from which the camera estimate is used (RobustCap: 0.8)."""
     min_points: int = 6
     """Fewest limb keypoints (confidence >= 0.5) for a camera estimate."""
-    pull: float = 0.05
-    """Per-frame lerp towards the camera's horizontal root position."""
-    reset_m: float = 1.0
-    """Snap to the camera estimate when further than this (metres)."""
+    pull: float = 0.02
+    """Per-frame lerp towards the camera's horizontal root position (RobustCap: 0.05; under a
+    real detector's drifting keypoints 0.02 passes less of their noise into the track)."""
+    reset_m: float = float("inf")
+    """Snap to the camera estimate when further than this (metres; inf: never). RobustCap
+    snaps at 1 m; under a real detector the snaps made the track jump (docs/translation.md)."""
+    max_fit_m: float = 0.08
+    """No camera fix where the captured pose, placed at its solved root, misses the keypoints by
+    more than this (rms, metres at their depth): someone else detected, legs swapped."""
+    gate_m: float = 0.5
+    """Ignore a camera fix further than this from the track (metres): someone else detected,
+    a gross error (inf: take every fix) ..."""
+    gate_growth_m_s: float = 1.0
+    """... plus this much per second since the last fix taken: the longer the track ran on the
+    IMUs alone, the further it may have drifted, so a persistent fix is taken in the end."""
     foot_choice: str = "contact-and-height"
     """Which foot's displacement moves the root (with a network): "contact", the foot the
     network thinks more likely planted (RobustCap), or "contact-and-height", its contact
@@ -162,6 +177,7 @@ class RootTracker:
         self.prev_feet: np.ndarray | None = None
         self.xz: np.ndarray | None = None
         self.y: float | None = None
+        self.since_fix = 0
         self.cam_offset: np.ndarray | None = None
         """Camera position minus tracked position at the first fix (zero when the camera saw the
         first frame): the camera's root is used relative to it, so the track never jumps to the
@@ -191,8 +207,14 @@ class RootTracker:
         z1 = keypoints_z1(kp2d[:, _LM], self.K_inv).double().numpy()
         conf = np.clip(z1[..., 2], 0.0, 1.0)
         ok = conf >= 0.5
-        t = camera_root(rel @ self.cam_R.T, z1[..., :2], np.where(ok, conf, 0.0))
-        t[(conf.mean(-1) < self.cfg.conf_threshold) | (ok.sum(-1) < self.cfg.min_points)] = np.nan
+        w = np.where(ok, conf, 0.0)
+        X = (rel @ self.cam_R.T)[..., _JOINT, :]
+        t = camera_root(rel @ self.cam_R.T, z1[..., :2], w)
+        P = X + t[..., None, :]
+        e = P[..., :2] - z1[..., :2] * P[..., 2:]  # metres at each point's depth
+        fit = np.sqrt((w * (e * e).sum(-1)).sum(-1) / np.maximum(w.sum(-1), 1e-9))
+        bad = (conf.mean(-1) < self.cfg.conf_threshold) | (ok.sum(-1) < self.cfg.min_points)
+        t[bad | ~(fit <= self.cfg.max_fit_m)] = np.nan
         return (t - self.cam_t) @ self.cam_R  # cam_R^T (t - cam_t), row vectors
 
     def _camera_estimate(self, rel: np.ndarray, kp2d: np.ndarray) -> np.ndarray | None:
@@ -275,7 +297,11 @@ class RootTracker:
                     self.cam_offset = cam[t, [0, 2]] - self.xz
                 target = cam[t, [0, 2]] - self.cam_offset
                 gap = target - self.xz
-                self.xz = target if np.linalg.norm(gap) > cfg.reset_m else self.xz + cfg.pull * gap
+                dist = np.linalg.norm(gap)
+                if dist <= cfg.gate_m + cfg.gate_growth_m_s * self.since_fix / self.fps:
+                    self.xz = target if dist > cfg.reset_m else self.xz + cfg.pull * gap
+                    self.since_fix = 0
+            self.since_fix += 1  # frames since the last fix taken
             self.prev_feet = feet[t]
             out[t, 0], out[t, 2] = self.xz
             out[t, 1] = self.y
