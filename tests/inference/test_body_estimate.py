@@ -65,21 +65,28 @@ def test_a_camera_at_the_feet_or_an_uncalibrated_one_gives_no_size():
     for est in (BodyEstimator(low.K, low.R, low.t), BodyEstimator()):
         est.update(joints_root, root, kp)
         e = est.estimate()
-        assert e.camera_size is None and e.size == 1.0 and e.size_sd == BodyEstimateConfig().prior_sd
+        assert e.camera_size is None and e.size == pytest.approx(1.0)  # the JDM's (here the neutral's)
+        assert e.size_sd == pytest.approx(BodyEstimateConfig().prior_sd)
 
 
-def test_proportions_come_from_the_jdm_at_the_neutral_size():
+def test_proportions_blend_the_jdm_and_the_neutral_body_at_the_jdm_size():
     # A JDM whose forearms are 20 % longer than the neutral's and everything else 10 % shorter.
     scale = torch.full((24,), 0.9)
     scale[[20, 21]] = 1.2
     offsets = NEUTRAL * scale[:, None]
     J = forward_kinematics(torch.eye(3).expand(1, 24, 3, 3), offsets)[1][0]
-    est = BodyEstimator()
-    est.update(J[1:].expand(5, 23, 3), torch.eye(3).expand(5, 3, 3))
-    got = est.estimate().offsets.norm(dim=-1)[1:]
-    want = offsets.norm(dim=-1)[1:]
-    want = want * NEUTRAL.norm(dim=-1)[1:22].sum() / want[:21].sum()  # brought to the neutral size
-    assert torch.allclose(got, want, atol=1e-5)
+    neutral = NEUTRAL.norm(dim=-1)[1:]
+    jdm = offsets.norm(dim=-1)[1:]
+    jdm_size = float(jdm[:21].sum() / neutral[:21].sum())
+    for w in (1.0, 0.5, 0.0):
+        est = BodyEstimator(config=BodyEstimateConfig(jdm_proportions=w))
+        est.update(J[1:].expand(5, 23, 3), torch.eye(3).expand(5, 3, 3))
+        e = est.estimate()
+        # No camera: the size is the JDM's; the proportions its and the neutral body's, blended.
+        assert e.size == pytest.approx(jdm_size, rel=1e-5)
+        want = (w * jdm / jdm_size + (1 - w) * neutral) * jdm_size
+        assert torch.allclose(e.offsets.norm(dim=-1)[1:], want, atol=1e-5)
+    assert BodyEstimateConfig().jdm_proportions == 0.5
     assert BodyEstimator().estimate().frames == 0  # before any frame: the neutral body
     assert torch.allclose(BodyEstimator().estimate().offsets, NEUTRAL, atol=1e-6)
 
