@@ -14,8 +14,6 @@ from diffcap.data.synthesize import synthesize_recording
 from diffcap.indices import LANDMARK_JOINTS, NUM_KPTS
 from diffcap.inference.body_estimate import BodyEstimateConfig, BodyEstimator, body_summary
 from diffcap.inference.pipeline import CaptureConfig, Pipeline
-from diffcap.models.config import ModelConfig
-from diffcap.models.two_stage import TwoStageModel
 from diffcap.sensors.camera import Camera, intrinsics, look_at_rotation
 
 NEUTRAL = Skeleton.smpl_neutral().offsets
@@ -89,12 +87,6 @@ def test_proportions_blend_the_jdm_and_the_neutral_body_at_the_jdm_size():
     assert BodyEstimateConfig().jdm_proportions == 0.5
     assert BodyEstimator().estimate().frames == 0  # before any frame: the neutral body
     assert torch.allclose(BodyEstimator().estimate().offsets, NEUTRAL, atol=1e-6)
-
-
-@pytest.fixture(scope="module")
-def model():
-    torch.manual_seed(0)
-    return TwoStageModel(ModelConfig.from_preset("tiny")).eval()
 
 
 @pytest.fixture(scope="module")

@@ -21,14 +21,7 @@ from diffcap.inference.pipeline import (
 from diffcap.inference.refine import RefineConfig
 from diffcap.inference.sliding import latency_frames
 from diffcap.models.checkpoint import load_checkpoint, save_checkpoint
-from diffcap.models.config import ModelConfig
 from diffcap.models.two_stage import TwoStageModel
-
-
-@pytest.fixture(scope="module")
-def model():
-    torch.manual_seed(0)
-    return TwoStageModel(ModelConfig.from_preset("tiny")).eval()
 
 
 @pytest.fixture(scope="module")

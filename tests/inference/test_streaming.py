@@ -7,7 +7,6 @@ from diffcap.data.synthesize import synthesize_recording
 from diffcap.inference.pipeline import CaptureConfig, Pipeline
 from diffcap.inference.sliding import cross_fade, window_ends
 from diffcap.inference.smoothing import SMOOTH_FRAMES
-from diffcap.models.config import ModelConfig
 from diffcap.models.two_stage import TwoStageModel
 
 
@@ -17,12 +16,6 @@ def capture(model, rec, method="diffcap", **settings):
     The estimated body, which the stream builds causally, is tested in test_body_estimate.py)."""
     settings.setdefault("body", "recording")
     return Pipeline(model, CaptureConfig(method=method, **settings)).capture(rec)
-
-
-@pytest.fixture(scope="module")
-def model():
-    torch.manual_seed(0)
-    return TwoStageModel(ModelConfig.from_preset("tiny")).eval()
 
 
 def engine(model, rec, **settings):
