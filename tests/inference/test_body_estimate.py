@@ -67,7 +67,7 @@ def test_a_camera_at_the_feet_or_an_uncalibrated_one_gives_no_size():
         assert e.size_sd == pytest.approx(BodyEstimateConfig().prior_sd)
 
 
-def test_proportions_blend_the_jdm_and_the_neutral_body_at_the_jdm_size():
+def test_bones_blend_the_jdm_and_the_neutral_body():
     # A JDM whose forearms are 20 % longer than the neutral's and everything else 10 % shorter.
     scale = torch.full((24,), 0.9)
     scale[[20, 21]] = 1.2
@@ -75,15 +75,14 @@ def test_proportions_blend_the_jdm_and_the_neutral_body_at_the_jdm_size():
     J = forward_kinematics(torch.eye(3).expand(1, 24, 3, 3), offsets)[1][0]
     neutral = NEUTRAL.norm(dim=-1)[1:]
     jdm = offsets.norm(dim=-1)[1:]
-    jdm_size = float(jdm[:21].sum() / neutral[:21].sum())
     for w in (1.0, 0.5, 0.0):
         est = BodyEstimator(config=BodyEstimateConfig(jdm_proportions=w))
         est.update(J[1:].expand(5, 23, 3), torch.eye(3).expand(5, 3, 3))
         e = est.estimate()
-        # No camera: the size is the JDM's; the proportions its and the neutral body's, blended.
-        assert e.size == pytest.approx(jdm_size, rel=1e-5)
-        want = (w * jdm / jdm_size + (1 - w) * neutral) * jdm_size
+        # No camera: bone by bone the JDM's lengths and the neutral body's, blended (metres).
+        want = w * jdm + (1 - w) * neutral
         assert torch.allclose(e.offsets.norm(dim=-1)[1:], want, atol=1e-5)
+        assert e.size == pytest.approx(float(want[:21].sum() / neutral[:21].sum()), rel=1e-5)
     assert BodyEstimateConfig().jdm_proportions == 0.5
     assert BodyEstimator().estimate().frames == 0  # before any frame: the neutral body
     assert torch.allclose(BodyEstimator().estimate().offsets, NEUTRAL, atol=1e-6)

@@ -58,13 +58,12 @@ _BINS = np.linspace(0.5, 2.0, 601)  # size votes, relative to the JDM's body
 @dataclass(frozen=True)
 class BodyEstimateConfig:
     prior: str = "jdm"
-    """Mean of the size prior: "jdm" (the size the JDM answers in: the bodies it was trained
-    on) or "neutral" (the neutral body's)."""
+    """Mean of the size prior: "jdm" (the blended body's: the JDM answers in the size of the
+    bodies it was trained on) or "neutral" (the neutral body's)."""
     jdm_proportions: float = 0.5
-    """Weight of the JDM's proportions against the neutral body's (1: the JDM's alone). The
-    JDM's are those of the rigs it was trained on: alone they fit Bandai-Namco's bodies (1.3 cm
-    mean bone error) but not ACCAD's or CMU's (3.9 / 3.0 cm, the neutral's 3.3 / 3.0); half and
-    half gives 2.3 / 2.9 / 2.7 cm (docs/body.md)."""
+    """Weight of the JDM's bone lengths against the neutral body's, bone by bone (1: the JDM's
+    alone). The JDM's are those of the rigs it was trained on: alone they fit Bandai-Namco's
+    bodies but not ACCAD's or CMU's as well as the neutral's (docs/body.md)."""
     prior_sd: float = 0.10
     """Standard deviation of the size prior, relative to the neutral body."""
     ankle_m: float = 0.08
@@ -193,18 +192,19 @@ class BodyEstimator:
             lengths = self._neutral_len.copy()
         else:
             lengths = self._len_sum / self.frames
-        jdm_size = lengths[_BODY_BONES].sum() / self._neutral_len[_BODY_BONES].sum()
-        proportions = lengths / max(jdm_size, 1e-6)  # the JDM's body at the neutral's size
-        w = cfg.jdm_proportions
-        proportions = w * proportions + (1.0 - w) * self._neutral_len
-        prior = jdm_size if cfg.prior == "jdm" else 1.0
+        total = self._neutral_len[_BODY_BONES].sum()
+        jdm_size = lengths[_BODY_BONES].sum() / total  # the camera cue measures the JDM's body
+        w = cfg.jdm_proportions  # bone by bone, metres: the JDM's body and the neutral one blended
+        body = w * lengths + (1.0 - w) * self._neutral_len
+        body_size = body[_BODY_BONES].sum() / total
+        prior = body_size if cfg.prior == "jdm" else 1.0
         size, sd, cam = prior, cfg.prior_sd * prior, None
         cue = self._camera_cue()
         if cue is not None:
             cam, cam_sd = cue[0] * jdm_size, cue[1] * jdm_size
             w0, w1 = 1 / sd**2, 1 / cam_sd**2
             size, sd = (w0 * prior + w1 * cam) / (w0 + w1), (w0 + w1) ** -0.5
-        offsets = torch.as_tensor(self._neutral_dir * (proportions * size)[:, None], dtype=torch.float32)
+        offsets = torch.as_tensor(self._neutral_dir * (body * size / body_size)[:, None], dtype=torch.float32)
         return BodyEstimate(offsets=offsets, size=float(size), size_sd=float(sd), camera_size=cam,
                             frames=self.frames, camera_frames=self.camera_frames)
 
