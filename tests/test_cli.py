@@ -257,6 +257,16 @@ def test_the_cli_choices_are_the_librarys():
     assert _choices("serve", "--path") == PATHS
 
 
+def test_the_cli_accepts_path_fast_int8_and_bench_lists_it():
+    from diffcap.inference.bench import BenchSpec, BenchSweep
+
+    for line in ("capture --inputs REC.npz --out OUT.npz --mode stream --path fast-int8",
+                 "serve --path fast-int8", "bench realtime --preset tiny --stride 10 --path fast-int8"):
+        assert build_parser().parse_args(shlex.split(line)).path == "fast-int8"
+    paths = [s.path for s in BenchSweep("realtime", preset="tiny", stride=10).specs(BenchSpec("tiny"))]
+    assert paths == ["eager", "fast", "fast-int8"]  # int8: --path int8
+
+
 def test_train_rejects_an_unknown_condition_before_loading_anything(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:  # a usage error, found while parsing
         main(["train", "--shards", str(tmp_path / "missing"), "--out", str(tmp_path / "run"),

@@ -8,7 +8,8 @@ Four numerics of the streaming engine (``mode="stream"``), side by side in one p
 - ``fast``: the whole two-stage DDIM window as one ONNX Runtime graph, fp32 (``--path fast``);
 - ``fast-int8``: the same graph, exported from the plain-Linear copy of the model and quantised
   by ONNX Runtime's ``quantize_dynamic`` (``models/quantize.py``, ``ort_int8``: int8 weights per
-  tensor, activations on the fly); ``fast-int8-pc``: weights per output channel.
+  tensor, activations on the fly; ``--path fast-int8``); ``fast-int8-pc``: weights per output
+  channel (this script only). Both are ``inference/fast.py``'s ``OnnxWindowSampler(int8=True)``.
 
 Accuracy: MPJPE / PA-MPJPE / JDM error / jitter of every variant on the same synthesised
 Recordings (``--data``: BVH files, ``clean`` condition with the IMU noise model, as the model
@@ -20,7 +21,7 @@ alike; ms per window (median, p99) and the real-time factor (stream seconds / se
     .venv/bin/python tools/ort_int8.py --data /tmp/dev5 --json /tmp/ort_int8.json
 
 The ``fast-*`` variants are set on the engine the way ``diffcap bench`` warms it (its ``fast``
-attribute): ``diffcap`` has no ``--path fast-int8``; this script measures whether it should.
+attribute), so that every variant shares one graph per model across the engines of a run.
 """
 
 from __future__ import annotations
@@ -28,7 +29,6 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import tempfile
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -37,28 +37,10 @@ import torch
 
 from diffcap.data.synthesize import SynthConfig, synthesize_sources
 from diffcap.inference.bench import _recording, load_model
-from diffcap.inference.fast import OnnxWindowSampler, export_onnx
+from diffcap.inference.fast import OnnxWindowSampler
 from diffcap.inference.pipeline import CaptureConfig, Pipeline, concat_captures
-from diffcap.models.quantize import ort_int8, plain_encoder
 
 FAST = ("fast", "fast-int8", "fast-int8-pc")
-
-
-class OrtInt8WindowSampler(OnnxWindowSampler):
-    """:class:`OnnxWindowSampler` over the ORT-quantised graph of the plain-Linear model."""
-
-    def __init__(self, model, sampler, threads: int = 0, guidance: float | None = None,
-                 per_channel: bool = False):
-        import onnxruntime as ort
-
-        self._tmp = tempfile.TemporaryDirectory(prefix="diffcap-ortq-")
-        fp32 = export_onnx(plain_encoder(model), sampler, Path(self._tmp.name) / "fp32.onnx", guidance)
-        self.path = ort_int8(fp32, Path(self._tmp.name) / "int8.onnx", per_channel=per_channel)
-        opts = ort.SessionOptions()
-        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        if threads:
-            opts.intra_op_num_threads, opts.inter_op_num_threads = threads, 1
-        self.session = ort.InferenceSession(str(self.path), opts, providers=["CPUExecutionProvider"])
 
 
 def samplers(model, pipe: Pipeline, threads: int, variants: list[str]) -> dict:
@@ -69,7 +51,8 @@ def samplers(model, pipe: Pipeline, threads: int, variants: list[str]) -> dict:
         if v == "fast":
             out[v] = OnnxWindowSampler(model, pipe.sampler, threads=threads)
         elif v.startswith("fast-int8"):
-            out[v] = OrtInt8WindowSampler(model, pipe.sampler, threads, per_channel=v.endswith("-pc"))
+            out[v] = OnnxWindowSampler(model, pipe.sampler, threads=threads, int8=True,
+                                       per_channel=v.endswith("-pc"))
         else:
             continue
         mb = out[v].path.stat().st_size / 2**20

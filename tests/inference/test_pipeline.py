@@ -33,6 +33,8 @@ def rec():
     (dict(method="diffcap-2"), "method must be one of"),
     (dict(mode="live"), "mode must be one of"),
     (dict(path="fast"), "use mode 'stream'"),
+    (dict(path="fast-int8"), "use mode 'stream'"),
+    (dict(path="fast-int8", mode="window"), "fast-int8.*use mode 'stream'"),
     (dict(stride=0), "stride must be an integer >= 1"),
     (dict(steps=2.5), "steps must be an integer"),
     (dict(guidance=-1.0), "guidance"),

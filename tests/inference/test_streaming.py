@@ -1,3 +1,5 @@
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -121,6 +123,34 @@ def test_fast_path_matches_eager_stream(model):
         outs[path] = torch.cat([c.joints for c in caps if c is not None])
     assert outs["fast"].shape == outs["eager"].shape
     assert (outs["fast"] - outs["eager"]).norm(dim=-1).max() < 1e-3  # metres: <= 1 mm
+
+
+def test_fast_int8_path_stays_close_to_the_eager_stream(model):
+    """ONNX Runtime's own int8 graph (``--path fast-int8``), built in a temporary folder when the
+    engine starts. Measured on this tiny untrained model (stream of 1.5 s, stride 10): JDM joints
+    at most 2.7 cm from eager, the pose (joints about the root) 4.4 mm median, 7.6 mm mean; single
+    joints of the untrained PDM's near-degenerate 6D rotations can flip (0.5 m at worst), so the
+    pose is bounded by its median and mean, the JDM joints by their maximum (bounds ~2x)."""
+    pytest.importorskip("onnxruntime.quantization")
+    pytest.importorskip("onnx")
+    import diffcap
+
+    rec = synthesize_recording(procedural_walk(seconds=1.5, seed=3), "clean", seed=1)
+    outs, jdm = {}, {}
+    for path in ("eager", "fast-int8"):
+        eng = engine(model, rec, stride=10, path=path)
+        if path == "fast-int8":
+            assert eng.fast.int8 and eng.fast.path.name == "int8.onnx"
+            assert Path(diffcap.__file__).parent not in eng.fast.path.parents  # nothing in the package
+        caps = [eng.push(rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t], rec.kp2d[t])
+                for t in range(rec.num_frames)] + [eng.flush()]
+        caps = [c for c in caps if c is not None]
+        joints = torch.cat([c.joints for c in caps])
+        outs[path], jdm[path] = joints - joints[:, :1], torch.cat([c.jdm_joints for c in caps])
+    assert outs["fast-int8"].shape == outs["eager"].shape
+    assert 0 < float((jdm["fast-int8"] - jdm["eager"]).norm(dim=-1).max()) < 0.05  # metres
+    pose = (outs["fast-int8"] - outs["eager"]).norm(dim=-1)
+    assert float(pose.median()) < 0.01 and float(pose.mean()) < 0.015  # metres
 
 
 def test_bf16_path_runs_and_stays_close_to_the_fp32_reference(model):

@@ -35,7 +35,7 @@ class BenchSpec:
     steps: int = 5
     """DDIM steps."""
     path: PathName = "eager"
-    """PyTorch fp32, ONNX Runtime, int8 or bf16 (docs/realtime.md)."""
+    """PyTorch fp32, ONNX Runtime (fp32 or its own int8), int8 or bf16 (docs/realtime.md)."""
     seconds: float = 20.0
     """Length of the benchmark stream (seconds at 60 fps)."""
     threads: int = 2
@@ -141,7 +141,7 @@ class BenchSweep:
     stride: int | None = None
     """Frames between windows (default: 10 and 30; offline: 30)."""
     path: PathName | None = None
-    """Numerics (default: eager, fast and int8; offline: eager)."""
+    """Numerics (default: eager, fast, fast-int8 and int8; offline: eager)."""
     json: str | None = None
     """Write the rows as a JSON list."""
 
@@ -149,7 +149,7 @@ class BenchSweep:
         live = self.kind == "realtime"
         models = [self.preset] if self.preset else ["shipped", "paper"]
         strides = [self.stride] if self.stride else [10, 30] if live else [30]
-        paths = [self.path] if self.path else ["eager", "fast", "int8"] if live else ["eager"]
+        paths = [self.path] if self.path else ["eager", "fast", "fast-int8"] if live else ["eager"]
         return [replace(base, model=m, stride=s, path=p) for m in models for s in strides for p in paths]
 
 

@@ -74,16 +74,34 @@ def export_onnx(model: TwoStageModel, sampler: DdimSampler, path: str | Path,
 
 
 class OnnxWindowSampler:
-    """ONNX Runtime session over an exported :class:`WindowSampler`, same call as the module."""
+    """ONNX Runtime session over an exported :class:`WindowSampler`, same call as the module.
+
+    ``int8`` (``--path fast-int8``): the graph is exported from the plain-Linear copy of the model
+    (:func:`~diffcap.models.quantize.plain_encoder`) and quantised by ONNX Runtime's own dynamic
+    int8 quantiser (:func:`~diffcap.models.quantize.ort_int8`: int8 weights per tensor, or per
+    output channel with ``per_channel``; activations quantised on the fly), in a temporary folder
+    unless ``path`` is given (then the int8 graph is written there). Needs ``onnx``.
+    """
 
     def __init__(self, model: TwoStageModel, sampler: DdimSampler, threads: int = 0,
-                 path: str | Path | None = None, guidance: float | None = None):
+                 path: str | Path | None = None, guidance: float | None = None,
+                 int8: bool = False, per_channel: bool = False):
         import onnxruntime as ort
 
-        if path is None:
+        if per_channel and not int8:
+            raise ValueError("per_channel applies to the int8 graph only (int8=True)")
+        if path is None or int8:
             self._tmp = tempfile.TemporaryDirectory(prefix="diffcap-onnx-")
-            path = Path(self._tmp.name) / "window_sampler.onnx"
-        export_onnx(model, sampler, path, guidance)
+        if int8:
+            from diffcap.models.quantize import ort_int8, plain_encoder
+
+            fp32 = export_onnx(plain_encoder(model), sampler, Path(self._tmp.name) / "fp32.onnx", guidance)
+            path = ort_int8(fp32, Path(self._tmp.name) / "int8.onnx" if path is None else path,
+                            per_channel=per_channel)
+        else:
+            if path is None:
+                path = Path(self._tmp.name) / "window_sampler.onnx"
+            export_onnx(model, sampler, path, guidance)
         opts = ort.SessionOptions()
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         if threads:
@@ -91,6 +109,7 @@ class OnnxWindowSampler:
             opts.inter_op_num_threads = 1
         self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
         self.path = Path(path)
+        self.int8 = int8
 
     def __call__(self, imu_n, kp_n, keep, noise_joints, noise_rot) -> tuple[torch.Tensor, torch.Tensor]:
         feeds = dict(zip(INPUTS, (imu_n, kp_n, keep, noise_joints, noise_rot), strict=True))

@@ -45,11 +45,13 @@ from diffcap.models.two_stage import TwoStageModel
 
 Method = Literal[METHOD_NAMES]  # type: ignore[valid-type]
 Mode = Literal["sequence", "window", "stream"]
-PathName = Literal["eager", "fast", "int8", "bf16"]
+PathName = Literal["eager", "fast", "fast-int8", "int8", "bf16"]
 Translation = Literal[TRANSLATION_MODES]  # type: ignore[valid-type]
 
 MODES: tuple[str, ...] = Mode.__args__  # type: ignore[attr-defined]
 PATHS: tuple[str, ...] = PathName.__args__  # type: ignore[attr-defined]
+#: The paths that run the window as one ONNX Runtime graph (the streaming engine only).
+ONNX_PATHS: tuple[str, ...] = ("fast", "fast-int8")
 #: The stride of each mode when none is given.
 DEFAULT_STRIDE = {"sequence": OFFLINE_STRIDE, "window": OFFLINE_STRIDE, "stream": LIVE_STRIDE}
 #: Stature (metres) of the neutral body: its head joint stands 1.536 m above its lowest joint
@@ -108,7 +110,8 @@ class CaptureConfig:
     heuristic one (docs/translation.md)."""
     path: PathName = "eager"
     """Numerics: "eager" (PyTorch fp32), "fast" (the window as one ONNX Runtime graph; stream
-    mode only), "int8" (int8 Linear layers) or "bf16" (bfloat16 matrix products)."""
+    mode only), "fast-int8" (that graph quantised to int8 by ONNX Runtime, built at start;
+    stream mode only), "int8" (int8 Linear layers) or "bf16" (bfloat16 matrix products)."""
     seed: int = 0
     """Seed of the per-window DDIM noise (the same offline and live)."""
     threads: int = 0
@@ -137,10 +140,13 @@ class CaptureConfig:
             check_guidance(self.guidance)
         if not isinstance(self.refine, bool):
             raise ValueError(f"refine must be True or False, got {self.refine!r}")
-        if self.path == "fast" and self.mode != "stream":
-            raise ValueError("path 'fast' (ONNX Runtime) runs the streaming engine: use mode 'stream'")
-        if self.path == "fast" and importlib.util.find_spec("onnxruntime") is None:
-            raise ValueError("path 'fast' needs onnxruntime (pip install 'diffcap[fast]')")
+        if self.path in ONNX_PATHS and self.mode != "stream":
+            raise ValueError(f"path {self.path!r} (ONNX Runtime) runs the streaming engine: "
+                             "use mode 'stream'")
+        if self.path in ONNX_PATHS:  # fast-int8 also quantises the graph: onnx's model tools
+            for need in ("onnxruntime",) + (("onnx",) if self.path == "fast-int8" else ()):
+                if importlib.util.find_spec(need) is None:
+                    raise ValueError(f"path {self.path!r} needs {need} (pip install 'diffcap[fast]')")
 
     @property
     def use_camera(self) -> bool:

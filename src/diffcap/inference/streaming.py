@@ -79,13 +79,15 @@ class StreamingEngine:
             from diffcap.models.quantize import to_int8
 
             self.net = to_int8(self.model)
-        if self.cfg.path == "fast":
+        if self.cfg.path in ("fast", "fast-int8"):
             from diffcap.inference.fast import OnnxWindowSampler
 
             # Without the camera every token is zero and guidance changes nothing: the unguided
             # graph does half the JDM work (the eager path skips guidance the same way).
+            # fast-int8: the graph quantised by ONNX Runtime, built here in a temporary folder.
             self.fast = OnnxWindowSampler(model, self.sampler, threads=self.cfg.threads,
-                                          guidance=None if self.use_camera else 1.0)
+                                          guidance=None if self.use_camera else 1.0,
+                                          int8=self.cfg.path == "fast-int8")
         self.fps = fps
         self.refine = refine if calibrated else None
         # Root translation, causal, as offline capture computes it (camera_t: camera extrinsic

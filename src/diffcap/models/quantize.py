@@ -7,7 +7,7 @@ same arithmetic from plain ``nn.Linear`` modules (tested equal to 1e-5 in fp32),
 Linear layer gets int8 weights and activations quantised on the fly (per-tensor, fbgemm / VNNI
 kernels). Inference only: the trained checkpoint itself is never changed. :func:`ort_int8`
 quantises the fast path's exported ONNX graph with ONNX Runtime's own quantiser instead
-(compared in ``docs/realtime.md``, measured by ``tools/ort_int8.py``).
+(``--path fast-int8``; compared in ``docs/realtime.md``, measured by ``tools/ort_int8.py``).
 """
 
 from __future__ import annotations
