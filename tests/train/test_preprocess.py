@@ -115,9 +115,9 @@ def test_twist_reference_reaches_the_bvh_loader(tmp_path):
 
     src = tmp_path / "take.bvh"
     write_bvh(make_bvh(frames=20, seed=3), src)
-    (_, a), = load_sequences(src, "bvh")
-    (_, b), = load_sequences(src, "bvh", twist_reference="rest")
-    assert a.meta["twist_reference"] == "frame0" and b.meta["twist_reference"] == "rest"
+    (_, a), = load_sequences(src, "bvh")  # the default: rest (the shipped model's, since session 7)
+    (_, b), = load_sequences(src, "bvh", twist_reference="frame0")
+    assert a.meta["twist_reference"] == "rest" and b.meta["twist_reference"] == "frame0"
     cfg = PreprocessConfig(data=str(src), format="bvh", out=str(tmp_path / "out"), workers=1,
-                           twist_reference="rest")
+                           twist_reference="frame0")
     assert preprocess(cfg)["errors"] == 0

@@ -125,7 +125,7 @@ class SynthConfig:
     imu_noise: bool = False
     """Apply the IMU sensor noise model."""
     twist_reference: TwistReference | None = None
-    """BVH bone-twist rule (default frame0, as the shipped model; rest: per rig)."""
+    """BVH bone-twist rule (default rest: per rig, as the shipped model; frame0: the legacy rule)."""
     smpl: str | None = None
     """Your SMPL model file (.npz/.pkl) for SMPL datasets: IMUs and keypoints on its mesh."""
     joint_map: str | None = None

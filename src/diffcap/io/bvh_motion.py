@@ -80,11 +80,10 @@ def detect_up_and_unit(
 #: pose, else the clip's calibration frame; limb twists from the elbows and knees): what a
 #: T-pose-calibrated suit measures, the same on every rig. "frame0": the legacy rule, bone
 #: directions against the SMPL template in the clip's first frame, which tilts the pelvis and
-#: head frames with the rig's build (-50 to +30 degrees). The default stays "frame0" while the
-#: shipped model is the one trained with it (its figures and its synthesized evaluations hold);
-#: new shards are made with ``--twist-reference rest`` (docs/data.md), and the default moves
-#: to "rest" with the first model trained on them.
-TWIST_REFERENCE = "frame0"
+#: head frames with the rig's build (-50 to +30 degrees). The default is "rest" since session 7,
+#: whose shipped model is the first trained on it; models and figures of sessions 1-6 were
+#: made with "frame0" (``--twist-reference frame0`` reproduces them).
+TWIST_REFERENCE = "rest"
 TwistReference = Literal["frame0", "rest"]
 
 

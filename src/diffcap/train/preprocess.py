@@ -59,8 +59,9 @@ class PreprocessConfig:
     joint_map: str | None = None
     """JSON joint map for a BVH skeleton that no built-in map fits."""
     twist_reference: TwistReference | None = None
-    """BVH retargeting bone-twist rule: "frame0" (the default, what the shipped model was
-    trained with) or "rest" (per rig, clip-independent); see :func:`diffcap.io.bvh_motion.load_bvh`."""
+    """BVH retargeting bone-twist rule: "rest" (the default: per rig, clip-independent, what the
+    shipped model was trained with) or "frame0" (the legacy rule of the models of sessions 1-6);
+    see :func:`diffcap.io.bvh_motion.load_bvh`."""
 
 
 ARCHIVES = (".tar.xz", ".tar.gz", ".tgz", ".tar.bz2", ".tar", ".zip")

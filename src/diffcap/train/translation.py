@@ -144,7 +144,7 @@ class TranslationData:
     exclude: str | None = None
     """Regex of shard names to hold out (with --shards)."""
     twist_reference: TwistReference | None = None
-    """BVH bone-twist rule (default frame0, as the shipped model; rest: per rig)."""
+    """BVH bone-twist rule (default rest: per rig, as the shipped model; frame0: the legacy rule)."""
     limit: int = 0
     """Use only the first N source files (0: all)."""
 
