@@ -32,9 +32,9 @@ frame. Bone directions are the neutral body's
 estimated lengths (metres, each in its parent's frame).
 
 Why not the accelerometers: fitting the IMUs' free accelerations to the JDM joints' second
-derivatives (site offsets as free unknowns) gave the size within 1 % on running but 12 % short
-on walking and 30–90 % short on arm gestures on the same clips, because the JDM's joint
-accelerations are smoother than the truth (docs/body.md).
+derivatives (site offsets as free unknowns) gave the size within 6 % on running and turning,
+10–15 % short on walking and anywhere from 25 % long to 92 % short on arm gestures, because
+the JDM's joint accelerations are not the truth's (docs/body.md).
 """
 
 from __future__ import annotations
