@@ -187,3 +187,15 @@ def test_fast_path_applies_guidance_like_the_eager_path(model):
         outs[name] = torch.cat([c.joints for c in caps if c is not None])
     assert (outs["fast"] - outs["eager"]).norm(dim=-1).max() < 1e-3  # metres
     assert (outs["eager"] - outs["w1"]).norm(dim=-1).max() > 1e-3  # guidance did change the pose
+
+
+def test_streams_of_one_pipeline_share_its_onnx_graph(model):
+    """The fast path's window graph is exported once per pipeline, not per live source: a
+    second source's engine (a server's next connection) reuses it; an IMU-only source gets the
+    unguided graph, also built once."""
+    pytest.importorskip("onnxruntime")
+    pipe = Pipeline(model, CaptureConfig(mode="stream", path="fast"))
+    a, b = pipe.stream(np.eye(3), np.eye(3)), pipe.stream(np.eye(3), np.eye(3))
+    assert a.fast is not None and a.fast is b.fast
+    c, d = (pipe.stream(np.eye(3), np.eye(3), use_camera=False) for _ in range(2))
+    assert c.fast is d.fast and c.fast is not a.fast

@@ -199,6 +199,7 @@ class Pipeline:
         self.sampler = self._sampler()
         self.refine = self._refine(refine_defaults)
         self.net = self.model
+        self._graphs: dict[bool, object] = {}  # the fast paths' ONNX window graph, by camera use
         if cfg.path == "int8":
             from diffcap.models.quantize import to_int8
 
@@ -314,8 +315,15 @@ class Pipeline:
         if offsets is None:
             camera = use_camera and cfg.use_camera and cam_R is not None and cam_t is not None
             body = BodyEstimator(*((K, cam_R, cam_t) if camera else ()))
+        fast = None
+        if cfg.path in ONNX_PATHS:  # exported (and quantised) once, shared by every stream
+            if cfg.use_camera not in self._graphs:
+                from diffcap.inference.streaming import window_graph
+
+                self._graphs[cfg.use_camera] = window_graph(self.model, self.sampler, cfg)
+            fast = self._graphs[cfg.use_camera]
         return StreamingEngine(self.model, K, cfg, refine=refine, sampler=self.sampler, offsets=offsets,
-                               fps=fps, cam_R=cam_R, cam_t=cam_t, net=self.net, body=body)
+                               fps=fps, cam_R=cam_R, cam_t=cam_t, net=self.net, body=body, fast=fast)
 
     def _net_models(self) -> Models:
         """The models the path runs: the int8 copy in place of the method's own model."""

@@ -23,7 +23,7 @@ from diffcap.geometry import sixd_to_matrix
 from diffcap.indices import PELVIS_IMU
 from diffcap.inference.body_estimate import BodyEstimator
 from diffcap.inference.offline import Capture, assemble, bf16_networks, sample_jdm, sample_pdm, window_noise
-from diffcap.inference.pipeline import CaptureConfig, concat_captures
+from diffcap.inference.pipeline import ONNX_PATHS, CaptureConfig, concat_captures
 from diffcap.inference.refine import RefineConfig
 from diffcap.inference.sliding import CrossFader, latency_frames
 from diffcap.inference.smoothing import StreamSmoother, rebuilt_joints
@@ -31,6 +31,16 @@ from diffcap.inference.translation import RootTracker, load_translation, tracker
 from diffcap.models.config import JOINT_DIM, ROT_DIM
 from diffcap.models.two_stage import TwoStageModel
 from diffcap.sensors.normalize import normalize_keypoints
+
+
+def window_graph(model: TwoStageModel, sampler: DdimSampler, cfg: CaptureConfig):
+    """The ONNX window sampler of ``cfg``'s "fast" / "fast-int8" path (the int8 one quantised
+    by ONNX Runtime in a temporary folder). Without the camera every token is zero and guidance
+    changes nothing: the unguided graph does half the JDM work (as the eager path)."""
+    from diffcap.inference.fast import OnnxWindowSampler
+
+    return OnnxWindowSampler(model, sampler, threads=cfg.threads, guidance=None if cfg.use_camera else 1.0,
+                             int8=cfg.path == "fast-int8")
 
 
 class StreamingEngine:
@@ -50,12 +60,15 @@ class StreamingEngine:
         refine: RefineConfig | None = None,
         net: torch.nn.Module | None = None,
         body: BodyEstimator | None = None,
+        fast=None,
     ):
         """``config`` as :class:`~diffcap.inference.pipeline.Pipeline` resolved it (its method
         ``diffcap`` or ``diffcap-no-camera``; stride, seed, path, threads, translation);
         ``refine`` the keypoint refinement to apply (None: none); ``net`` the model the path
         runs (the int8 copy). ``cam_R`` None: no camera calibration, the level virtual camera
         stands in and the root is tracked without camera fixes, as offline capture does.
+        ``fast``: the ONNX window graph of the "fast" paths when the caller already built it
+        (:meth:`Pipeline.stream` builds it once and shares it between streams).
         ``body``: estimate the bones as the stream goes (each window's new frames update it;
         the poses emitted after it are built on its estimate so far) instead of ``offsets``."""
         self.model = model.eval()
@@ -79,15 +92,8 @@ class StreamingEngine:
             from diffcap.models.quantize import to_int8
 
             self.net = to_int8(self.model)
-        if self.cfg.path in ("fast", "fast-int8"):
-            from diffcap.inference.fast import OnnxWindowSampler
-
-            # Without the camera every token is zero and guidance changes nothing: the unguided
-            # graph does half the JDM work (the eager path skips guidance the same way).
-            # fast-int8: the graph quantised by ONNX Runtime, built here in a temporary folder.
-            self.fast = OnnxWindowSampler(model, self.sampler, threads=self.cfg.threads,
-                                          guidance=None if self.use_camera else 1.0,
-                                          int8=self.cfg.path == "fast-int8")
+        if self.cfg.path in ONNX_PATHS:
+            self.fast = fast if fast is not None else window_graph(model, self.sampler, self.cfg)
         self.fps = fps
         self.refine = refine if calibrated else None
         # Root translation, causal, as offline capture computes it (camera_t: camera extrinsic
