@@ -50,9 +50,15 @@ from diffcap.indices import LANDMARK_JOINTS, PARENTS
 
 _LEFT_ANKLE, _RIGHT_ANKLE = 7, 8
 _ANKLE_LANDMARK = {_LEFT_ANKLE: 27, _RIGHT_ANKLE: 28}
-_LIMB = [(lm, j) for lm, j in LANDMARK_JOINTS.items()]
+_LIMB_LM = np.array(list(LANDMARK_JOINTS))  # the 12 limb landmarks and their joints
+_LIMB_JT = np.array(list(LANDMARK_JOINTS.values()))
 _BODY_BONES = slice(1, 22)  # the bones whose total is the body's size (hands excluded)
 _BINS = np.linspace(0.5, 2.0, 601)  # size votes, relative to the JDM's body
+
+
+def _rays(uv: np.ndarray, K_inv: np.ndarray) -> np.ndarray:
+    """Camera-frame rays (..., 3) of pixel keypoints (..., >=2)."""
+    return np.concatenate([uv[..., :2], np.ones_like(uv[..., :1])], -1) @ K_inv.T
 
 
 @dataclass(frozen=True)
@@ -136,40 +142,41 @@ class BodyEstimator:
         if self._cam is None or kp2d is None:
             return
         world = (root_ori.double()[:, None] @ J[..., None])[..., 0].numpy()  # world orientation
-        kp = np.asarray(kp2d, np.float64)
-        for f in np.flatnonzero(ok & np.isfinite(world).all((1, 2))):
-            self._vote(world[f], kp[f])
+        keep = ok & np.isfinite(world).all((1, 2))
+        self._vote(world[keep], np.asarray(kp2d, np.float64)[keep])
 
     def _vote(self, j: np.ndarray, kp: np.ndarray) -> None:
+        """Every frame's size vote at once: ``j`` (n, 24, 3) world-oriented JDM joints, ``kp``
+        (n, 33, 3) pixels + confidence."""
         cfg = self.cfg
         K_inv, R, t, centre = self._cam
-        low = _LEFT_ANKLE if j[_LEFT_ANKLE, 1] <= j[_RIGHT_ANKLE, 1] else _RIGHT_ANKLE
-        u = kp[_ANKLE_LANDMARK[low]]
-        if not np.isfinite(u).all() or u[2] < cfg.min_conf:
-            return
-        ray = R.T @ (K_inv @ np.array([u[0], u[1], 1.0]))
-        ray /= np.linalg.norm(ray)
-        slope = -ray[1] / max(np.hypot(ray[0], ray[2]), 1e-9)  # tan of the angle below the horizon
+        rows = np.arange(len(j))
+        low = np.where(j[:, _LEFT_ANKLE, 1] <= j[:, _RIGHT_ANKLE, 1], _LEFT_ANKLE, _RIGHT_ANKLE)
+        u = kp[rows, np.where(low == _LEFT_ANKLE, _ANKLE_LANDMARK[_LEFT_ANKLE],
+                              _ANKLE_LANDMARK[_RIGHT_ANKLE])]
+        seen = np.isfinite(u).all(-1) & (np.nan_to_num(u[:, 2]) >= cfg.min_conf)
+        ray = _rays(u, K_inv) @ R  # world, row vectors (R^T r)
+        ray /= np.linalg.norm(ray, axis=-1, keepdims=True)
+        slope = -ray[:, 1] / np.maximum(np.hypot(ray[:, 0], ray[:, 2]), 1e-9)  # tan below the horizon
         drop = centre[1] - cfg.ankle_m
-        if slope < cfg.min_slope or drop <= 0:
+        if drop <= 0:
             return
-        ankle_cam = R @ (centre + ray * (drop / -ray[1])) + t
-        num = den = 0.0
-        used = 0
-        for lm, jt in _LIMB:
-            v = kp[lm]
-            if jt == low or not np.isfinite(v).all() or v[2] < cfg.min_conf:
-                continue
-            ray_i = K_inv @ np.array([v[0], v[1], 1.0])
-            a = np.cross(R @ (j[jt] - j[low]), ray_i)
-            b = -np.cross(ankle_cam, ray_i)
-            num, den, used = num + a @ b, den + a @ a, used + 1
-        if used < cfg.min_points or den <= 0:
-            return
-        w = slope * slope
-        self._votes[np.searchsorted(_BINS, num / den)] += w
-        self._slope_sum += w
-        self.camera_frames += 1
+        seen &= slope >= cfg.min_slope
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ankle_cam = (centre + ray * (drop / -ray[:, 1:2])) @ R.T + t
+        v = kp[:, _LIMB_LM]  # (n, 12, 3)
+        use = np.isfinite(v).all(-1) & (np.nan_to_num(v[..., 2]) >= cfg.min_conf)
+        use &= _LIMB_JT[None] != low[:, None]  # the standing ankle itself fixed the position
+        ray_i = _rays(v, K_inv)
+        a = np.cross((j[:, _LIMB_JT] - j[rows, low][:, None]) @ R.T, ray_i)
+        b = -np.cross(ankle_cam[:, None], ray_i)
+        num = np.where(use, (a * b).sum(-1), 0.0).sum(-1)
+        den = np.where(use, (a * a).sum(-1), 0.0).sum(-1)
+        vote = seen & (use.sum(-1) >= cfg.min_points) & (den > 0)
+        w = slope[vote] ** 2
+        np.add.at(self._votes, np.searchsorted(_BINS, num[vote] / den[vote]), w)
+        self._slope_sum += float(w.sum())
+        self.camera_frames += int(vote.sum())
 
     def _camera_cue(self) -> tuple[float, float] | None:
         """(size relative to the JDM's body, its sd) from the votes, or None."""
