@@ -149,7 +149,7 @@ def _demo(p):
 def _bench(p):
     from diffcap.inference.bench import BenchSpec, BenchSweep, bench
     add_options(p, BenchSweep, kind=Opt(positional=True))
-    add_options(p, BenchSpec, only=("steps", "seconds", "threads"))
+    add_options(p, BenchSpec, only=("steps", "seconds", "threads", "busy"))
     return lambda a: bench(from_args(BenchSweep, a), from_args(BenchSpec, a, model="shipped"))
 
 

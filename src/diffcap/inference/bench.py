@@ -1,13 +1,18 @@
 """``diffcap bench``: speed of streaming (per window, real-time factor, latency, memory) and of
 batched offline capture. Timing does not need trained weights: presets run with random ones.
 
-Each configuration runs in its own process, so its peak memory is its own.
+Each configuration runs in its own process, so its peak memory is its own. ``--busy`` measures
+the stream while another process keeps one core busy, as live capture does: ``mediapipe`` runs
+the real MediaPipe Pose detector (the ``video`` extra) on a 640 x 480 video of a person as fast
+as it can, pinned to the machine's last core (its frame rate is reported as ``busy_fps``);
+``spin`` is a plain Python loop there instead.
 """
 
 from __future__ import annotations
 
 import json
 import multiprocessing as mp
+import os
 import resource
 import statistics
 import time
@@ -15,6 +20,7 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Literal
 
+import numpy as np
 import torch
 
 from diffcap.data.procedural import procedural_walk
@@ -24,6 +30,85 @@ from diffcap.inference.pipeline import CaptureConfig, PathName, Pipeline
 from diffcap.inference.sliding import LIVE_STRIDE
 from diffcap.models.config import ModelConfig
 from diffcap.models.two_stage import TwoStageModel
+
+Busy = Literal["none", "mediapipe", "spin"]
+BUSY = ("none", "mediapipe", "spin")
+
+
+def _busy_video() -> np.ndarray:
+    """640 x 480 RGB frame of a person (matplotlib's sample photograph of Grace Hopper, shipped
+    with every matplotlib install); the busy process shifts it sideways frame by frame."""
+    import matplotlib.cbook as cbook
+    from PIL import Image
+
+    with Image.open(cbook.get_sample_data("grace_hopper.jpg")) as img:
+        return np.asarray(img.convert("RGB").resize((640, 480)))
+
+
+def _busy_worker(kind: str, cpu: int, frames, stop) -> None:
+    """The other process: pinned to core ``cpu``, ``kind`` work until ``stop``; counts frames."""
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {cpu})
+    if kind == "spin":
+        while not stop.is_set():
+            sum(range(100_000))
+            with frames.get_lock():
+                frames.value += 1
+        return
+    from diffcap.intake.detect import PoseDetector
+
+    img = _busy_video()
+    with PoseDetector() as detect:
+        i = 0
+        while not stop.is_set():
+            detect(np.ascontiguousarray(np.roll(img, 4 * (i % 40) - 80, axis=1)))
+            i += 1
+            with frames.get_lock():
+                frames.value += 1
+
+
+class BusyCore:
+    """``with BusyCore(kind):`` another process keeps the last core busy inside the block (it
+    has done its first frame, the detector loaded, when the block starts); ``fps()`` its rate
+    over the block so far."""
+
+    def __init__(self, kind: Busy):
+        if kind not in BUSY:
+            raise ValueError(f"busy must be one of {list(BUSY)}, got {kind!r}")
+        self.kind = kind
+
+    def __enter__(self) -> BusyCore:
+        if self.kind == "none":
+            return self
+        if self.kind == "mediapipe":
+            from diffcap.intake.detect import _mediapipe
+
+            _mediapipe()  # a clear error here when the video extra is missing
+        ctx = mp.get_context("spawn")
+        self._frames, self._stop = ctx.Value("l", 0), ctx.Event()
+        cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else [0]
+        self._proc = ctx.Process(target=_busy_worker, args=(self.kind, cpus[-1], self._frames, self._stop),
+                                 daemon=True)
+        self._proc.start()
+        deadline = time.monotonic() + 120
+        while self._frames.value == 0:
+            if not self._proc.is_alive() or time.monotonic() > deadline:
+                raise RuntimeError(f"the busy process ({self.kind}) did not start")
+            time.sleep(0.05)
+        self._t0, self._n0 = time.perf_counter(), self._frames.value
+        return self
+
+    def fps(self) -> float:
+        if self.kind == "none":
+            return 0.0
+        return (self._frames.value - self._n0) / max(time.perf_counter() - self._t0, 1e-9)
+
+    def __exit__(self, *exc) -> None:
+        if self.kind != "none":
+            self._stop.set()
+            self._proc.join(10)
+            if self._proc.is_alive():
+                self._proc.kill()
 
 
 @dataclass(frozen=True)
@@ -38,8 +123,11 @@ class BenchSpec:
     """PyTorch fp32, ONNX Runtime (fp32 or its own int8), int8 or bf16 (docs/realtime.md)."""
     seconds: float = 20.0
     """Length of the benchmark stream (seconds at 60 fps)."""
-    threads: int = 2
-    """CPU threads."""
+    threads: int = 0
+    """CPU threads of the networks (0: one per core, the engine's default)."""
+    busy: Busy = "none"
+    """Other work on one core while the stream is measured: "mediapipe" (the real detector on a
+    video, in another process), "spin" (a Python loop) or "none"."""
 
 
 def load_model(name: str) -> TwoStageModel:
@@ -73,14 +161,16 @@ def measure_realtime(spec: BenchSpec) -> dict:
     for t in range(model.config.window + spec.stride):  # warm-up: first windows allocate
         warm.push(rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t], rec.kp2d[t])
     per_window, per_frame = [], []
-    t_all = time.perf_counter()
-    for t in range(rec.num_frames):
-        t0 = time.perf_counter()
-        runs = eng.windows_run
-        eng.push(rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t], rec.kp2d[t])
-        dt = time.perf_counter() - t0
-        (per_window if eng.windows_run > runs else per_frame).append(dt)
-    total = time.perf_counter() - t_all
+    with BusyCore(spec.busy) as busy:
+        t_all = time.perf_counter()
+        for t in range(rec.num_frames):
+            t0 = time.perf_counter()
+            runs = eng.windows_run
+            eng.push(rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t], rec.kp2d[t])
+            dt = time.perf_counter() - t0
+            (per_window if eng.windows_run > runs else per_frame).append(dt)
+        total = time.perf_counter() - t_all
+        busy_fps = busy.fps()
     med = statistics.median(per_window)
     p99 = sorted(per_window)[min(len(per_window) - 1, int(0.99 * len(per_window)))]
     algo = eng.latency_frames / rec.fps
@@ -95,7 +185,8 @@ def measure_realtime(spec: BenchSpec) -> dict:
         "latency_s": round(algo + med, 3),
         "latency_p99_s": round(algo + p99, 3),
         "peak_mem_mb": round(_peak_mb(), 1),
-        "threads": spec.threads,
+        "threads": eng.net_threads,
+        "busy": spec.busy, "busy_fps": round(busy_fps, 1),
     }  # fmt: skip
 
 
@@ -104,12 +195,15 @@ def measure_offline(spec: BenchSpec) -> dict:
                                                           threads=spec.threads))
     rec = _recording(spec.seconds)
     pipe.capture(rec)  # warm-up
-    t0 = time.perf_counter()
-    pipe.capture(rec)
-    dt = time.perf_counter() - t0
+    with BusyCore(spec.busy) as busy:
+        t0 = time.perf_counter()
+        pipe.capture(rec)
+        dt = time.perf_counter() - t0
+        busy_fps = busy.fps()
     return {"preset": spec.model, "stride": spec.stride, "steps": spec.steps, "path": "eager-batched",
             "frames": rec.num_frames, "seconds": round(dt, 3), "fps": round(rec.num_frames / dt, 1),
-            "realtime_factor": round(rec.num_frames / dt / rec.fps, 1), "peak_mem_mb": round(_peak_mb(), 1)}
+            "realtime_factor": round(rec.num_frames / dt / rec.fps, 1), "peak_mem_mb": round(_peak_mb(), 1),
+            "threads": torch.get_num_threads(), "busy": spec.busy, "busy_fps": round(busy_fps, 1)}
 
 
 def _child(args):
@@ -137,20 +231,24 @@ class BenchSweep:
     kind: Literal["realtime", "offline"]
     """realtime: the streaming engine window by window; offline: batched capture of a recording."""
     preset: str | None = None
-    """"shipped" or a preset (paper, small, tiny: random weights); default: shipped and paper."""
+    """"shipped" or a preset (paper, small, tiny: random weights); default: the shipped model
+    (and, for realtime, the paper's preset at stride 10 on the eager path)."""
     stride: int | None = None
-    """Frames between windows (default: 10 and 30; offline: 30)."""
+    """Frames between windows (default: 5 and 10, the live strides; offline: 30)."""
     path: PathName | None = None
-    """Numerics (default: eager, fast, fast-int8 and int8; offline: eager)."""
+    """Numerics (default: eager, fast and fast-int8; offline: eager)."""
     json: str | None = None
     """Write the rows as a JSON list."""
 
     def specs(self, base: BenchSpec) -> list[BenchSpec]:
         live = self.kind == "realtime"
-        models = [self.preset] if self.preset else ["shipped", "paper"]
-        strides = [self.stride] if self.stride else [10, 30] if live else [30]
+        models = [self.preset] if self.preset else ["shipped"]
+        strides = [self.stride] if self.stride else [5, 10] if live else [30]
         paths = [self.path] if self.path else ["eager", "fast", "fast-int8"] if live else ["eager"]
-        return [replace(base, model=m, stride=s, path=p) for m in models for s in strides for p in paths]
+        out = [replace(base, model=m, stride=s, path=p) for m in models for s in strides for p in paths]
+        if live and not (self.preset or self.stride or self.path):  # the paper's size, for scale
+            out.append(replace(base, model="paper", stride=10, path="eager"))
+        return out
 
 
 def bench(sweep: BenchSweep, base: BenchSpec) -> list[dict]:

@@ -85,7 +85,7 @@ class OnnxWindowSampler:
 
     def __init__(self, model: TwoStageModel, sampler: DdimSampler, threads: int = 0,
                  path: str | Path | None = None, guidance: float | None = None,
-                 int8: bool = False, per_channel: bool = False):
+                 int8: bool = False, per_channel: bool = False, spinning: bool = False):
         import onnxruntime as ort
 
         if per_channel and not int8:
@@ -107,6 +107,9 @@ class OnnxWindowSampler:
         if threads:
             opts.intra_op_num_threads = threads
             opts.inter_op_num_threads = 1
+        # Idle worker threads sleep instead of spinning (ONNX Runtime's default): a spinning pool
+        # takes the core the rest of the window's work (and a detector beside it) needs.
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
         self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
         self.path = Path(path)
         self.int8 = int8

@@ -20,7 +20,9 @@ A new capture setting is one field here plus its use.
 from __future__ import annotations
 
 import importlib.util
+import os
 from collections.abc import Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Literal
@@ -115,7 +117,10 @@ class CaptureConfig:
     seed: int = 0
     """Seed of the per-window DDIM noise (the same offline and live)."""
     threads: int = 0
-    """CPU threads of PyTorch and ONNX Runtime (0: their defaults)."""
+    """CPU threads of the networks (0: one per core this process may run on). A stream runs
+    everything else of a window (refinement, translation, body: small tensors) on one thread,
+    and the fast paths' ONNX Runtime threads sleep rather than spin when idle, so a busy core
+    (the detector, a browser) slows the stream down instead of stalling it (docs/realtime.md)."""
 
     def __post_init__(self) -> None:
         def one_of(name: str, allowed: tuple) -> None:
@@ -163,6 +168,26 @@ class CaptureConfig:
         return tuple(f.name for f in fields(cls))
 
 
+def network_threads(threads: int = 0) -> int:
+    """``threads``, or for 0 the number of cores this process may run on."""
+    if threads:
+        return threads
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+@contextmanager
+def torch_threads(n: int):
+    """PyTorch's intra-op threads set to ``n`` inside the block, restored after it."""
+    old = torch.get_num_threads()
+    if n != old:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        if n != old:
+            torch.set_num_threads(old)
+
+
 def resolve_checkpoint(checkpoint: str | Path | None) -> Path:
     """The checkpoint folder: the shipped model by default; a training run folder's ``checkpoint``."""
     from diffcap.models.checkpoint import checkpoint_dir
@@ -194,8 +219,9 @@ class Pipeline:
         except ValueError as e:
             raise InputError(name or "capture", str(e)) from None
         self.name = name
-        if cfg.threads:
-            torch.set_num_threads(cfg.threads)
+        # The stream's own work between the network calls is small-tensor code that loses from
+        # a second thread; its eager network calls take the threads back (StreamingEngine).
+        torch.set_num_threads(1 if cfg.mode == "stream" else network_threads(cfg.threads))
         self.sampler = self._sampler()
         self.refine = self._refine(refine_defaults)
         self.net = self.model

@@ -23,7 +23,13 @@ from diffcap.geometry import sixd_to_matrix
 from diffcap.indices import PELVIS_IMU
 from diffcap.inference.body_estimate import BodyEstimator
 from diffcap.inference.offline import Capture, assemble, bf16_networks, sample_jdm, sample_pdm, window_noise
-from diffcap.inference.pipeline import ONNX_PATHS, CaptureConfig, concat_captures
+from diffcap.inference.pipeline import (
+    ONNX_PATHS,
+    CaptureConfig,
+    concat_captures,
+    network_threads,
+    torch_threads,
+)
 from diffcap.inference.refine import RefineConfig
 from diffcap.inference.sliding import CrossFader, latency_frames
 from diffcap.inference.smoothing import StreamSmoother, rebuilt_joints
@@ -39,7 +45,8 @@ def window_graph(model: TwoStageModel, sampler: DdimSampler, cfg: CaptureConfig)
     changes nothing: the unguided graph does half the JDM work (as the eager path)."""
     from diffcap.inference.fast import OnnxWindowSampler
 
-    return OnnxWindowSampler(model, sampler, threads=cfg.threads, guidance=None if cfg.use_camera else 1.0,
+    return OnnxWindowSampler(model, sampler, threads=network_threads(cfg.threads),
+                             guidance=None if cfg.use_camera else 1.0,
                              int8=cfg.path == "fast-int8")
 
 
@@ -94,6 +101,7 @@ class StreamingEngine:
             self.net = to_int8(self.model)
         if self.cfg.path in ONNX_PATHS:
             self.fast = fast if fast is not None else window_graph(model, self.sampler, self.cfg)
+        self.net_threads = network_threads(self.cfg.threads)
         self.fps = fps
         self.refine = refine if calibrated else None
         # Root translation, causal, as offline capture computes it (camera_t: camera extrinsic
@@ -109,6 +117,7 @@ class StreamingEngine:
         self.imu: deque[torch.Tensor] = deque(maxlen=self.window)
         self.kp: deque[torch.Tensor] = deque(maxlen=self.window)
         self.root: deque[torch.Tensor] = deque(maxlen=self.window)
+        self.pending: list[tuple[np.ndarray, ...]] = []  # frames pushed since the last window
         self.count = 0
         self.windows_run = 0
         self.last_end = 0
@@ -124,24 +133,40 @@ class StreamingEngine:
 
     def push(self, imu_ori, imu_acc, imu_valid, kp2d) -> Capture | None:
         """Add one frame: imu_ori (6,3,3) world bone orientations, imu_acc (6,3) free acc m/s²,
-        imu_valid (6,) bool, kp2d (33,3) pixels + confidence. Returns newly final poses or None."""
-        valid = torch.as_tensor(np.asarray(imu_valid, dtype=bool))
-        imu, root = imu_features(torch.as_tensor(np.asarray(imu_ori, dtype=np.float32)),
-                                 torch.as_tensor(np.asarray(imu_acc, dtype=np.float32)), valid, self.cam_R)
-        if not valid[PELVIS_IMU]:  # hold the last pelvis orientation through a dropout
-            root = self.root[-1] if self.root else torch.eye(3)
-        self.imu.append(imu)
-        kp = torch.as_tensor(np.asarray(kp2d, dtype=np.float32))
-        self.kp.append(normalize_keypoints(kp[None], self.K)[0])
-        self.kp_raw.append(kp.numpy())
-        self.root.append(root)
-        self.imu_raw.append(tracker_imu(np.asarray(imu_ori, np.float32)[None],
-                                        np.asarray(imu_acc, np.float32)[None],
-                                        valid.numpy()[None], root.numpy()[None]))
+        imu_valid (6,) bool, kp2d (33,3) pixels + confidence. Returns newly final poses or None.
+
+        The frame is only stored here; its features are computed with the other new frames of
+        its window in one batch when the window runs (the same values as frame by frame)."""
+        self.pending.append((np.array(imu_ori, dtype=np.float32), np.array(imu_acc, dtype=np.float32),
+                             np.array(imu_valid, dtype=bool), np.array(kp2d, dtype=np.float32)))
         self.count += 1
         if self.count >= self.window and (self.count - self.window) % self.cfg.stride == 0:
             return self._run(last=False)
         return None
+
+    def _featurize(self) -> None:
+        """Model features, pelvis orientation and tracker inputs of the frames pushed since the
+        last window, in one batch, appended to the buffers."""
+        if not self.pending:
+            return
+        ori, acc, valid, kp = (np.stack(x) for x in zip(*self.pending, strict=True))
+        self.pending.clear()
+        valid_t = torch.from_numpy(valid)
+        imu, root = imu_features(torch.from_numpy(ori), torch.from_numpy(acc), valid_t, self.cam_R)
+        held = self.root[-1] if self.root else torch.eye(3)
+        roots = []
+        for r, ok in zip(root, valid_t[:, PELVIS_IMU].tolist(), strict=True):
+            held = r if ok else held  # hold the last pelvis orientation through a dropout
+            roots.append(held)
+        kp_t = torch.from_numpy(kp)
+        kp_n = normalize_keypoints(kp_t, self.K)
+        tr_ori, tr_acc, tr_valid = tracker_imu(ori, acc, valid, torch.stack(roots).numpy())
+        for i, r in enumerate(roots):
+            self.imu.append(imu[i])
+            self.kp.append(kp_n[i])
+            self.kp_raw.append(kp[i])
+            self.root.append(r)
+            self.imu_raw.append((tr_ori[i : i + 1], tr_acc[i : i + 1], tr_valid[i : i + 1]))
 
     def flush(self) -> Capture | None:
         """End of stream: run a last window if frames are uncovered, emit everything left."""
@@ -163,6 +188,7 @@ class StreamingEngine:
 
     @torch.no_grad()
     def _run(self, last: bool) -> Capture:
+        self._featurize()
         imu, kp = torch.stack(list(self.imu)), torch.stack(list(self.kp))
         n = imu.shape[0]
         if n < self.window:  # a stream shorter than one window: pad as offline does
@@ -177,7 +203,7 @@ class StreamingEngine:
             joints_n, rot6d = self.fast(imu_n, kp_n, keep, nz_j, nz_r)
             rot = sixd_to_matrix(rot6d)[0][:n]
         else:
-            with bf16_networks(self.cfg.path == "bf16"):
+            with bf16_networks(self.cfg.path == "bf16"), torch_threads(self.net_threads):
                 joints_n = sample_jdm(self.net, self.sampler, imu_n, kp_n, self.use_camera, nz_j)
                 rot = sample_pdm(self.net, self.sampler, imu_n, joints_n, nz_r)[0][:n]
         joints = m.denorm_joints(joints_n)[0][:n]

@@ -98,7 +98,11 @@ def ort_int8(src: str | Path, dst: str | Path, per_channel: bool = False) -> Pat
     are plain MatMuls the quantiser recognises. The graph is first pre-processed
     (``quant_pre_process``: ONNX Runtime's basic optimisations and shape inference), which
     removes the Identity nodes the exporter puts between a weight shared by the unrolled DDIM
-    steps and its MatMuls; without it most products stay fp32. Needs ``onnx`` and
+    steps and its MatMuls; without it most products stay fp32. Weights use 7 bits
+    (``reduce_range``): on x86 CPUs without VNNI (AVX2 only) ONNX Runtime multiplies uint8
+    activations by int8 weights with ``vpmaddubsw``, whose int16 pair sums saturate with full
+    8-bit weights; on such a CPU the full-range graph's joints came out up to 0.97 m from the
+    fp32 ones (``tests/inference/test_streaming.py``), 7 bits keep them within its bound. Needs ``onnx`` and
     ``onnxruntime`` (``pip install 'diffcap[fast]'``)."""
     import logging
 
@@ -112,7 +116,8 @@ def ort_int8(src: str | Path, dst: str | Path, per_channel: bool = False) -> Pat
         level = logging.getLogger().level
         logging.getLogger().setLevel(logging.ERROR)  # the quantiser logs per-node notes at WARNING
         try:
-            quantize_dynamic(str(pre), str(dst), weight_type=QuantType.QInt8, per_channel=per_channel)
+            quantize_dynamic(str(pre), str(dst), weight_type=QuantType.QInt8, per_channel=per_channel,
+                             reduce_range=True)
         finally:
             logging.getLogger().setLevel(level)
     return dst
