@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from diffcap.inference.bench import BenchSpec, BenchSweep, BusyCore, measure_realtime
+from diffcap.inference.bench import BenchSpec, BenchSweep, BusyCore, run_isolated
 
 
 def test_busy_spin_runs_in_another_process_on_one_core_and_stops():
@@ -33,8 +33,9 @@ def test_busy_rejects_unknown_work():
         BusyCore("browser")
 
 def test_a_realtime_row_names_its_threads_and_busy_work():
-    row = measure_realtime(BenchSpec(model="tiny", stride=10, seconds=2.0, threads=1, busy="spin"))
-    assert row["busy"] == "spin" and row["busy_fps"] > 0 and row["threads"] == 1
+    spec = BenchSpec(model="tiny", stride=10, seconds=2.0, threads=1, busy="spin")
+    (row,) = run_isolated("realtime", [spec])
+    assert row["busy"] == "spin" and row["busy_fps"] > 0 and row["threads"] == f"1:{row['windows']}"
     assert row["windows"] > 0 and row["realtime_factor"] > 0
 
 def test_the_default_realtime_sweep_is_the_live_strides_and_one_paper_run():
@@ -43,3 +44,41 @@ def test_the_default_realtime_sweep_is_the_live_strides_and_one_paper_run():
         ("shipped", 5, "eager"), ("shipped", 5, "fast"), ("shipped", 5, "fast-int8"),
         ("shipped", 10, "eager"), ("shipped", 10, "fast"), ("shipped", 10, "fast-int8"),
         ("paper", 10, "eager")]
+
+
+def test_the_thread_chooser_takes_the_faster_session_and_notices_a_change_of_load():
+    from diffcap.inference.fast import ThreadChooser
+
+    ch = ThreadChooser(2, probe_every=4)
+    cost = [0.05, 0.04]  # seconds a window takes on session 0 (1 thread) and 1 (all cores)
+    picks = []
+    for k in range(80):
+        if k == 40:
+            cost = [0.05, 0.065]  # a core became busy: the spinning pair is now the slower
+        i = ch.pick()
+        picks.append(i)
+        ch.report(i, cost[i])
+    assert picks[:2] == [0, 1]  # each tried once first
+    assert picks[10:40].count(1) >= 22  # idle: mostly all cores, probing one thread
+    assert picks[50:80].count(0) >= 25  # busy: mostly one thread, within a few probes
+    assert 0 < picks[50:80].count(1)  # and it keeps probing the other
+
+
+def test_auto_threads_keep_two_sessions_with_the_same_output(model):
+    pytest.importorskip("onnxruntime")
+    import torch
+
+    from diffcap.diffusion.ddim import DdimSampler
+    from diffcap.inference.fast import OnnxWindowSampler
+
+    fast = OnnxWindowSampler(model, DdimSampler.from_config(model.config.sampler), threads=0, cores=2)
+    assert fast.threads == [1, 2]
+    w = model.config.window
+    g = torch.Generator().manual_seed(0)
+    args = (torch.randn(1, w, 72, generator=g), torch.rand(1, w, 33, 3, generator=g), torch.ones(1),
+            torch.randn(1, w, 69, generator=g), torch.randn(1, w, 144, generator=g))
+    a, b = fast(*args), fast(*args)  # untried first: the 1-thread session, then the 2-thread one
+    assert fast.chooser.runs == [1, 1] and fast.usage() == "1:1 2:1"
+    assert torch.allclose(a[0], b[0], atol=1e-5) and torch.allclose(a[1], b[1], atol=1e-5)
+    single = OnnxWindowSampler(model, DdimSampler.from_config(model.config.sampler), threads=1)
+    assert single.threads == [1] and len(single.sessions) == 1

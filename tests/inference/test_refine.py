@@ -195,3 +195,67 @@ def test_drifting_biased_keypoints_never_make_it_worse_where_the_ungated_fit_doe
                for name, cfg in (("shipped", shipped), ("ungated", ungated), ("oracle-tuned", oracle_tuned))}
         assert fit["ungated"] > 2 * none and fit["oracle-tuned"] > none, (seed, none, fit)
         assert fit["shipped"] < 0.8 * none, (seed, none, fit)
+
+
+def test_direct_rotation_conversions_match_roma_at_every_angle():
+    """The few-operation conversions the refinement's loop uses agree with roma's, from 0 (and
+    sub-1e-7 rad) to exactly 180 degrees, where the log may return either sign of the axis."""
+    import math
+
+    from diffcap.geometry import matrix_to_axis_angle
+    from diffcap.geometry.rotations import axis_angle_to_matrix_direct, matrix_to_axis_angle_direct
+
+    g = torch.Generator().manual_seed(0)
+    axis = torch.nn.functional.normalize(torch.randn(4000, 3, generator=g, dtype=torch.float64), dim=-1)
+    near = math.pi - 1e-4
+    bands = ((0.0, 1e-7), (1e-7, 1e-3), (1e-3, 1.5), (1.5, 3.1), (3.1, near), (near, math.pi))
+    for lo, hi in bands:
+        aa = axis * (lo + (hi - lo) * torch.rand(4000, 1, generator=g, dtype=torch.float64))
+        truth = axis_angle_to_matrix(aa)  # float64 reference
+        R = axis_angle_to_matrix_direct(aa.float())
+        assert (R.double() - truth).abs().max() < 2e-6, (lo, hi)
+        assert (axis_angle_to_matrix_direct(aa) - truth).abs().max() < 1e-12  # float64 in, float64 out
+        back = matrix_to_axis_angle_direct(truth.float())
+        assert (axis_angle_to_matrix(back.double()) - truth).abs().max() < 2e-6, (lo, hi)
+        if hi < 3.0:  # away from 180 degrees the axis-angle itself is unique
+            assert (back.double() - matrix_to_axis_angle(truth)).abs().max() < 2e-6, (lo, hi)
+    half_turns = torch.diag_embed(torch.tensor([[1.0, -1, -1], [-1.0, 1, -1], [-1.0, -1, 1]]))
+    back = matrix_to_axis_angle_direct(half_turns)
+    assert torch.allclose(back.norm(dim=-1), torch.full((3,), math.pi))
+    assert torch.allclose(axis_angle_to_matrix_direct(back), half_turns, atol=1e-6)
+    assert torch.equal(matrix_to_axis_angle_direct(torch.eye(3).expand(2, 5, 3, 3)), torch.zeros(2, 5, 3))
+    assert torch.equal(axis_angle_to_matrix_direct(torch.zeros(7, 3)), torch.eye(3).expand(7, 3, 3))
+
+
+def test_gated_frames_leave_the_others_as_refining_them_all_does(rec):
+    """Each frame is solved on its own: switching the first frames off (no confident keypoints)
+    leaves them as given and every frame beyond their reach in the jitter gate (history + 2)
+    as refined with all frames on."""
+    truth = _world_local(rec)
+    offsets, R, kp, ori, valid = _inputs(rec)
+    start = _perturbed(truth, 10.0)
+    cfg = RefineConfig()
+    full = refine_pose(start, offsets, R, kp, ori, valid, cfg)
+    off = kp.clone()
+    off[:10, :, 2] = 0.0
+    part = refine_pose(start, offsets, R, off, ori, valid, cfg)
+    assert torch.equal(part[:10], start[:10])
+    reach = 10 + cfg.history + 2
+    assert (part[reach:] - full[reach:]).abs().max() < 1e-5
+
+
+def test_a_failed_cholesky_factorisation_falls_back_to_a_general_solve(rec, monkeypatch):
+    truth = _world_local(rec)
+    offsets, R, kp, ori, valid = _inputs(rec)
+    start = _perturbed(truth[:12], 10.0)
+    args = (start, offsets, R, kp[:12], ori[:12], valid[:12])
+    fast = refine_pose(*args)
+    cholesky_ex = torch.linalg.cholesky_ex
+
+    def failing(H, *a, **k):
+        L, info = cholesky_ex(H, *a, **k)
+        return L, torch.ones_like(info)
+
+    monkeypatch.setattr(torch.linalg, "cholesky_ex", failing)
+    slow = refine_pose(*args)
+    assert not torch.equal(slow, start) and (slow - fast).abs().max() < 1e-4

@@ -18,8 +18,10 @@ from torch import Tensor
 
 __all__ = [
     "axis_angle_to_matrix",
+    "axis_angle_to_matrix_direct",
     "axis_rotation",
     "matrix_to_axis_angle",
+    "matrix_to_axis_angle_direct",
     "matrix_to_quat",
     "quat_to_matrix",
     "matrix_to_6d",
@@ -42,6 +44,88 @@ def axis_angle_to_matrix(aa: Float[Tensor, "*batch 3"]) -> Float[Tensor, "*batch
 def matrix_to_axis_angle(R: Float[Tensor, "*batch 3 3"]) -> Float[Tensor, "*batch 3"]:
     """Rotation matrix to axis-angle (radians, angle in [0, pi])."""
     return roma.rotmat_to_rotvec(R)
+
+
+def _vee_trace() -> Tensor:
+    """(9, 4): ``R.flatten(-2) @ _vee_trace()`` = (R21 − R12, R02 − R20, R10 − R01, tr R), the skew
+    part of ``R`` (``2 sin θ`` times the axis, for a rotation) and its trace (``1 + 2 cos θ``)
+    as one product."""
+    m = torch.zeros(3, 3, 4)
+    for k, (i, j) in enumerate(((2, 1), (0, 2), (1, 0))):
+        m[i, j, k], m[j, i, k], m[k, k, 3] = 1.0, -1.0, 1.0
+    return m.view(9, 4)
+
+
+def _quat_outer_to_matrix() -> Tensor:
+    """(16, 9): the rotation matrix (flattened) of the unit quaternion (w, x, y, z) as a linear
+    map of the outer product of ``(w, 2x, 2y, 2z)`` with itself (flattened)."""
+    K = torch.zeros(4, 4, 3, 3)
+    for r, signs in enumerate(((1, -1, -1), (-1, 1, -1), (-1, -1, 1))):  # w² + x² − y² − z² ...
+        K[0, 0, r, r] = 1.0
+        for i, sgn in enumerate(signs):
+            K[i + 1, i + 1, r, r] = sgn / 4
+    # 2 (xy ∓ wz), 2 (xz ± wy), 2 (yz ∓ wx): (row, column, the product's two components, the
+    # one w multiplies, its sign)
+    for r, c, i, j, k, sgn in ((0, 1, 1, 2, 3, -1), (1, 0, 1, 2, 3, 1), (0, 2, 1, 3, 2, 1),
+                               (2, 0, 1, 3, 2, -1), (1, 2, 2, 3, 1, -1), (2, 1, 2, 3, 1, 1)):
+        K[i, j, r, c] = 0.5
+        K[0, k, r, c] = float(sgn)
+    return K.view(16, 9)
+
+
+def _direct_constants(dtype: torch.dtype) -> tuple[Tensor, ...]:
+    """The constants of the direct conversions in ``dtype``, 0-dim ones too (a Python number in
+    an operation costs a conversion each time): 1/2, 1/pi, 1, the quaternion map, vee/trace."""
+    scalars = (torch.tensor(c, dtype=torch.float64).to(dtype) for c in (0.5, 1 / torch.pi, 1.0))
+    return (*scalars, _quat_outer_to_matrix().to(dtype), _vee_trace().to(dtype))
+
+
+_DIRECT = {dt: _direct_constants(dt) for dt in (torch.float32, torch.float64)}
+
+
+def _direct(dtype: torch.dtype) -> tuple[Tensor, ...]:
+    return _DIRECT[dtype] if dtype in _DIRECT else _direct_constants(dtype)
+
+
+def axis_angle_to_matrix_direct(aa: Float[Tensor, "*batch 3"]) -> Float[Tensor, "*batch 3 3"]:
+    """Axis-angle (radians, axis times angle) to rotation matrix in nine small operations (for
+    tiny batches, where the per-operation overhead of :func:`axis_angle_to_matrix` dominates):
+    the unit quaternion ``(cos(θ/2), sinc(θ/2) aa / 2)`` (``sinc(x) = sin x / x``: exact at
+    θ = 0, free of cancellation at small angles), whose outer product maps linearly onto the
+    matrix. The same rotation as :func:`axis_angle_to_matrix` to float rounding."""
+    half, inv_pi, _, quat_outer, _ = _direct(aa.dtype)
+    half_angle = torch.linalg.vector_norm(aa, dim=-1, keepdim=True) * half
+    q = torch.cat([torch.cos(half_angle), aa * torch.sinc(half_angle * inv_pi)], -1)  # (w, 2x, 2y, 2z)
+    outer = (q[..., :, None] * q[..., None, :]).view(*aa.shape[:-1], 16)
+    return (outer @ quat_outer).view(*aa.shape[:-1], 3, 3)
+
+
+def matrix_to_axis_angle_direct(R: Float[Tensor, "*batch 3 3"]) -> Float[Tensor, "*batch 3"]:
+    """Rotation matrix to axis-angle (radians, angle in [0, pi]) directly from its trace and
+    skew part, in about ten small operations (see :func:`axis_angle_to_matrix_direct`); the
+    same as :func:`matrix_to_axis_angle` to float rounding (either sign at exactly 180 degrees).
+    The angle is ``atan2(|v|, tr R − 1)`` with ``v = 2 sin θ · axis`` read from ``R − Rᵀ``
+    (accurate at every angle). Up to 90 degrees the axis is ``v / |v|`` (``θ / |v|`` stays finite
+    as θ -> 0). Beyond, where ``v`` vanishes towards 180 degrees, it is the largest column of the
+    symmetric part ``R + Rᵀ − (tr R − 1) I = 2 (1 − cos θ) axis axisᵀ``, signed by ``v``: only
+    computed when some input needs it (a data-dependent branch)."""
+    _, _, one, _, vee_trace = _direct(R.dtype)
+    vt = R.flatten(-2) @ vee_trace
+    v = vt[..., :3]  # 2 sin θ · axis
+    tr1 = vt[..., 3:] - one  # 2 cos θ
+    s = torch.linalg.vector_norm(v, dim=-1, keepdim=True)  # 2 sin θ
+    theta = torch.atan2(s, tr1)
+    aa = v * (theta / s.clamp_min(1e-30))
+    wide = tr1 < 0
+    if not bool(wide.any()):
+        return aa
+    sym = R + R.transpose(-1, -2)
+    sym.diagonal(dim1=-2, dim2=-1).sub_(tr1)
+    k = sym.diagonal(dim1=-2, dim2=-1).argmax(-1, keepdim=True)
+    col = sym.gather(-1, k[..., None].expand(*k.shape[:-1], 3, 1))[..., 0]  # 2 (1 − cos θ) a_k axis
+    scale = torch.copysign(theta / torch.linalg.vector_norm(col, dim=-1, keepdim=True),
+                           torch.linalg.vecdot(col, v)[..., None])
+    return torch.where(wide, col * scale, aa)
 
 
 def matrix_to_quat(R: Float[Tensor, "*batch 3 3"]) -> Float[Tensor, "*batch 4"]:

@@ -161,16 +161,14 @@ def measure_realtime(spec: BenchSpec) -> dict:
     for t in range(model.config.window + spec.stride):  # warm-up: first windows allocate
         warm.push(rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t], rec.kp2d[t])
     per_window, per_frame = [], []
-    with BusyCore(spec.busy) as busy:
-        t_all = time.perf_counter()
-        for t in range(rec.num_frames):
-            t0 = time.perf_counter()
-            runs = eng.windows_run
-            eng.push(rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t], rec.kp2d[t])
-            dt = time.perf_counter() - t0
-            (per_window if eng.windows_run > runs else per_frame).append(dt)
-        total = time.perf_counter() - t_all
-        busy_fps = busy.fps()
+    t_all = time.perf_counter()
+    for t in range(rec.num_frames):
+        t0 = time.perf_counter()
+        runs = eng.windows_run
+        eng.push(rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t], rec.kp2d[t])
+        dt = time.perf_counter() - t0
+        (per_window if eng.windows_run > runs else per_frame).append(dt)
+    total = time.perf_counter() - t_all
     med = statistics.median(per_window)
     p99 = sorted(per_window)[min(len(per_window) - 1, int(0.99 * len(per_window)))]
     algo = eng.latency_frames / rec.fps
@@ -185,25 +183,22 @@ def measure_realtime(spec: BenchSpec) -> dict:
         "latency_s": round(algo + med, 3),
         "latency_p99_s": round(algo + p99, 3),
         "peak_mem_mb": round(_peak_mb(), 1),
-        "threads": eng.net_threads,
-        "busy": spec.busy, "busy_fps": round(busy_fps, 1),
+        "threads": eng.thread_usage(),
     }  # fmt: skip
 
 
 def measure_offline(spec: BenchSpec) -> dict:
     pipe = Pipeline(load_model(spec.model), CaptureConfig(stride=spec.stride, steps=spec.steps,
-                                                          threads=spec.threads))
+                                                          threads=spec.threads, path=spec.path))
     rec = _recording(spec.seconds)
     pipe.capture(rec)  # warm-up
-    with BusyCore(spec.busy) as busy:
-        t0 = time.perf_counter()
-        pipe.capture(rec)
-        dt = time.perf_counter() - t0
-        busy_fps = busy.fps()
-    return {"preset": spec.model, "stride": spec.stride, "steps": spec.steps, "path": "eager-batched",
+    t0 = time.perf_counter()
+    pipe.capture(rec)
+    dt = time.perf_counter() - t0
+    return {"preset": spec.model, "stride": spec.stride, "steps": spec.steps, "path": f"{spec.path}-batched",
             "frames": rec.num_frames, "seconds": round(dt, 3), "fps": round(rec.num_frames / dt, 1),
             "realtime_factor": round(rec.num_frames / dt / rec.fps, 1), "peak_mem_mb": round(_peak_mb(), 1),
-            "threads": torch.get_num_threads(), "busy": spec.busy, "busy_fps": round(busy_fps, 1)}
+            "threads": torch.get_num_threads()}
 
 
 def _child(args):
@@ -212,12 +207,14 @@ def _child(args):
 
 
 def run_isolated(kind: str, specs: list[BenchSpec]) -> list[dict]:
-    """Measure each spec in a fresh process, one after another (never two at once)."""
+    """Measure each spec in a fresh process, one after another (never two at once), with its
+    busy work (:class:`BusyCore`) running beside it from before the process starts."""
     rows = []
     ctx = mp.get_context("spawn")
     for spec in specs:
-        with ctx.Pool(1) as pool:
+        with BusyCore(spec.busy) as busy, ctx.Pool(1) as pool:
             row = pool.apply(_child, ((kind, asdict(spec)),))
+            row.update(busy=spec.busy, busy_fps=round(busy.fps(), 1))
         print(" ".join(f"{k}={v}" for k, v in row.items()), flush=True)
         rows.append(row)
     return rows

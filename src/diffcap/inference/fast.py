@@ -10,6 +10,7 @@ the reference, and ``tests/inference/test_fast.py`` checks both agree.
 from __future__ import annotations
 
 import tempfile
+import time
 import warnings
 from pathlib import Path
 
@@ -73,6 +74,70 @@ def export_onnx(model: TwoStageModel, sampler: DdimSampler, path: str | Path,
     return path
 
 
+class ThreadChooser:
+    """Which of several options (thread counts) runs the next window: the one whose recent
+    windows were fastest (exponential average of its times); now and then the other one, so a
+    change of load (a detector starting beside the stream, a browser) is noticed. A probe that
+    loses doubles the wait before the next (``probe_every`` up to ``max_every`` windows: a
+    stalled probe costs several windows' time); one that wins resets it. Untried options go
+    first."""
+
+    def __init__(self, n: int, probe_every: int = 12, max_every: int = 96, alpha: float = 0.3):
+        self.seconds: list[float | None] = [None] * n
+        self.runs = [0] * n
+        self.base, self.max_every, self.alpha = probe_every, max_every, alpha
+        self.every = probe_every
+        self._since = 0
+        self._probe: int | None = None
+
+    def _best(self) -> int:
+        return min(range(len(self.seconds)), key=lambda i: self.seconds[i])
+
+    def pick(self) -> int:
+        untried = [i for i, t in enumerate(self.seconds) if t is None]
+        if untried:
+            return untried[0]
+        best = self._best()
+        self._since += 1
+        if len(self.seconds) > 1 and self._since >= self.every:
+            self._since = 0
+            self._probe = (best + 1) % len(self.seconds)
+            return self._probe
+        return best
+
+    def report(self, i: int, seconds: float) -> None:
+        old = self.seconds[i]
+        self.seconds[i] = seconds if old is None else (1 - self.alpha) * old + self.alpha * seconds
+        self.runs[i] += 1
+        if self._probe == i:
+            self._probe = None
+            won = self._best() == i
+            self.every = self.base if won else min(2 * self.every, self.max_every)
+
+    def usage(self, threads: list[int]) -> str:
+        """Windows run per option, e.g. ``"1:12 2:97"`` for ``threads`` [1, 2]."""
+        return " ".join(f"{t}:{r}" for t, r in zip(threads, self.runs, strict=True))
+
+
+def _session(path: Path, threads: int, spinning: bool):
+    """An ONNX Runtime CPU session of ``path`` with ``threads`` intra-op threads. ``spinning``:
+    its threads spin between the graph's nodes (fast on idle cores, and stopped when the run
+    ends, so they do not take the core from the work after it, with work handed out in small
+    blocks to whichever thread is free); otherwise they sleep between nodes (each node then
+    pays the wake-up, but a busy core costs nothing more)."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    opts.intra_op_num_threads = threads
+    opts.inter_op_num_threads = 1
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
+    if spinning:
+        opts.add_session_config_entry("session.force_spinning_stop", "1")
+        opts.add_session_config_entry("session.dynamic_block_base", "4")
+    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+
+
 class OnnxWindowSampler:
     """ONNX Runtime session over an exported :class:`WindowSampler`, same call as the module.
 
@@ -81,13 +146,17 @@ class OnnxWindowSampler:
     int8 quantiser (:func:`~diffcap.models.quantize.ort_int8`: int8 weights per tensor, or per
     output channel with ``per_channel``; activations quantised on the fly), in a temporary folder
     unless ``path`` is given (then the int8 graph is written there). Needs ``onnx``.
+
+    Threads: ``threads`` > 0 runs one session with that many sleeping threads. ``threads`` = 0
+    (auto) on a machine with several cores keeps two sessions of the same graph, one thread and
+    every core (spinning), and a :class:`ThreadChooser` runs each window on the faster one as
+    measured: on 2 idle cores the spinning pair is about 25 % faster, with one core busy it is
+    about 25 % slower than one thread (docs/realtime.md). Their outputs are the same.
     """
 
     def __init__(self, model: TwoStageModel, sampler: DdimSampler, threads: int = 0,
                  path: str | Path | None = None, guidance: float | None = None,
-                 int8: bool = False, per_channel: bool = False, spinning: bool = False):
-        import onnxruntime as ort
-
+                 int8: bool = False, per_channel: bool = False, cores: int | None = None):
         if per_channel and not int8:
             raise ValueError("per_channel applies to the int8 graph only (int8=True)")
         if path is None or int8:
@@ -102,20 +171,28 @@ class OnnxWindowSampler:
             if path is None:
                 path = Path(self._tmp.name) / "window_sampler.onnx"
             export_onnx(model, sampler, path, guidance)
-        opts = ort.SessionOptions()
-        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        if threads:
-            opts.intra_op_num_threads = threads
-            opts.inter_op_num_threads = 1
-        # Idle worker threads sleep instead of spinning (ONNX Runtime's default): a spinning pool
-        # takes the core the rest of the window's work (and a detector beside it) needs.
-        opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
-        self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
         self.path = Path(path)
         self.int8 = int8
+        if threads:
+            self.sessions = [_session(self.path, threads, spinning=False)]
+            self.threads = [threads]
+        else:
+            from diffcap.inference.pipeline import network_threads
+
+            n = cores or network_threads()
+            self.threads = [1, n] if n > 1 else [1]
+            self.sessions = [_session(self.path, t, spinning=t > 1) for t in self.threads]
+        self.chooser = ThreadChooser(len(self.sessions))
 
     def __call__(self, imu_n, kp_n, keep, noise_joints, noise_rot) -> tuple[torch.Tensor, torch.Tensor]:
         feeds = dict(zip(INPUTS, (imu_n, kp_n, keep, noise_joints, noise_rot), strict=True))
         feeds = {k: np.ascontiguousarray(v.numpy(), dtype=np.float32) for k, v in feeds.items()}
-        joints_n, rot6d = self.session.run(list(OUTPUTS), feeds)
+        i = self.chooser.pick()
+        t0 = time.perf_counter()
+        joints_n, rot6d = self.sessions[i].run(list(OUTPUTS), feeds)
+        self.chooser.report(i, time.perf_counter() - t0)
         return torch.from_numpy(joints_n), torch.from_numpy(rot6d)
+
+    def usage(self) -> str:
+        """Windows run per thread count, e.g. ``"1:12 2:97"``."""
+        return self.chooser.usage(self.threads)

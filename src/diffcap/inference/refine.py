@@ -36,13 +36,14 @@ Units: metres, radians; frames named per argument.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import asdict, dataclass
 
 import torch
 from jaxtyping import Float
 from torch import Tensor
 
-from diffcap.geometry import axis_angle_to_matrix, matrix_to_axis_angle
+from diffcap.geometry.rotations import axis_angle_to_matrix_direct, matrix_to_axis_angle_direct
 from diffcap.indices import LANDMARK_JOINTS, NON_PELVIS_IMU_JOINTS, PARENTS
 from diffcap.sensors.keypoint_geometry import keypoint_jitter, projection_rows, solve_root
 
@@ -122,6 +123,27 @@ _ORDER = [j for joints, _ in _LEVELS for j in joints]
 _LM_AT = [_ORDER.index(j) for j in _LM_JOINTS]
 _IMU_AT = [_ORDER.index(j) for j in NON_PELVIS_IMU_JOINTS]
 _FREE_AT = torch.tensor([_ORDER.index(j) for j in FREE_JOINTS])
+#: ``_ORDER`` positions read after forward kinematics: free joints, limb keypoints, sensed bones.
+_GATHER = torch.tensor([*_FREE_AT.tolist(), *_LM_AT, *_IMU_AT])
+_ORDER_T = torch.tensor(_ORDER)
+_FREE_T = torch.tensor(FREE_JOINTS)
+_LANDMARKS_T = torch.tensor(_LANDMARKS)
+
+
+def _span(idx: list[int]) -> slice | Tensor:
+    """``idx`` as a slice where it is one (a run of consecutive indices, or one index repeated,
+    which broadcasts), else as an index tensor: a slice is a view, an index a copy."""
+    if idx == list(range(idx[0], idx[0] + len(idx))):
+        return slice(idx[0], idx[0] + len(idx))
+    if len(set(idx)) == 1:
+        return slice(idx[0], idx[0] + 1)
+    return torch.tensor(idx)
+
+
+#: Per tree level below the pelvis: its joints' span in ``_ORDER`` and their parents' in the
+#: level above (slices for this skeleton).
+_STEPS = [(slice(_ORDER.index(joints[0]), _ORDER.index(joints[0]) + len(joints)), _span(parent))
+          for joints, parent in _LEVELS[1:]]
 
 
 def _pairs(targets, with_self: bool) -> tuple[Tensor, Tensor]:
@@ -136,20 +158,59 @@ _KP_I, _KP_F = _pairs(_LM_JOINTS, with_self=False)
 _IMU_B, _IMU_F = _pairs(NON_PELVIS_IMU_JOINTS, with_self=True)
 
 
-def _fk_level_batched(local: Tensor, offsets: Tensor) -> tuple[Tensor, Tensor]:
-    """Global rotations (..., J, 3, 3) and positions (..., J, 3), pelvis at the origin, of the
-    needed joints in ``_ORDER``: one batched product per tree level instead of one per joint
-    (the optimisation loop is dominated by per-operation overhead)."""
-    rot = local[..., :1, :, :]
-    pos = torch.zeros_like(local[..., :1, :, 0])
-    rots, poss = [rot], [pos]
-    for joints, parent in _LEVELS[1:]:
-        p_rot, p_pos = rot[..., parent, :, :], pos[..., parent, :]
-        pos = p_pos + (p_rot @ offsets[joints, :, None])[..., 0]
-        rot = p_rot @ local[..., joints, :, :]
-        rots.append(rot)
-        poss.append(pos)
-    return torch.cat(rots, -3), torch.cat(poss, -2)
+def _jacobian_mask() -> Tensor:
+    """(2 · 12 + 3 · 5, 3 F + 3): ones where the stacked Jacobian (rows: x, y per limb keypoint,
+    then x, y, z per sensed bone; columns: phi per free joint, then the root ``t``) may be
+    non-zero, i.e. the blocks of :func:`_pairs` and ``t`` for every keypoint."""
+    nk, F = 2 * len(_LM_JOINTS), len(FREE_JOINTS)
+    m = torch.zeros(nk + 3 * len(NON_PELVIS_IMU_JOINTS), 3 * F + 3)
+    for i, f in zip(_KP_I.tolist(), _KP_F.tolist(), strict=True):
+        m[2 * i : 2 * i + 2, 3 * f : 3 * f + 3] = 1.0
+    m[:nk, 3 * F :] = 1.0
+    for b, f in zip(_IMU_B.tolist(), _IMU_F.tolist(), strict=True):
+        m[nk + 3 * b : nk + 3 * b + 3, 3 * f : 3 * f + 3] = 1.0
+    return m
+
+
+_JAC_MASK = _jacobian_mask()
+
+
+@functools.lru_cache(maxsize=8)
+def _step_constants(prior: float, max_step: float) -> tuple[Tensor, Tensor, Tensor]:
+    """Per-config constants of a Gauss-Newton step, made once (never modified): the damping
+    added to the normal matrix (``prior`` + 1e-6 on phi, 1e-6 on ``t``), the prior's weight per
+    unknown (F + 1, 1), and the largest step per joint (F + 1, 1, 1), none for ``t``."""
+    F = len(FREE_JOINTS)
+    with torch.inference_mode(False):  # ordinary tensors, wherever the first call comes from
+        damp = torch.diag(torch.tensor([prior + 1e-6] * (3 * F) + [1e-6] * 3))
+        weight = torch.tensor([prior] * F + [0.0])[:, None]
+        lim = torch.tensor([max_step] * F + [1e30])[:, None, None]  # max_step / max(|dx|, 1e30) = 1 for t
+    return damp, weight, lim
+
+
+def _fk_plan(local: Tensor, glob: Tensor) -> list[tuple[Tensor, Tensor | None, Tensor, Tensor]]:
+    """Forward kinematics of the needed joints in ``_ORDER`` as one batched product per tree level
+    (instead of one per joint: the optimisation loop is dominated by per-operation overhead),
+    planned once on joint-major buffers: ``local`` (J, ..., 4, 4) the local transforms (the
+    pelvis's its orientation, no offset; the others' their local rotation and rest offset from
+    the parent, metres), ``glob`` (J, ..., 4, 4) the global ones, its pelvis set by the caller.
+    Per level: (parents' globals, their index where not a slice, locals, output), views of the
+    buffers; :func:`_fk_level_batched` runs it."""
+    plan = []
+    above = slice(0, 1)
+    for joints, parent in _STEPS:
+        if isinstance(parent, slice):
+            plan.append((glob[above][parent], None, local[joints], glob[joints]))
+        else:
+            plan.append((glob[above], parent, local[joints], glob[joints]))
+        above = joints
+    return plan
+
+
+def _fk_level_batched(plan: list[tuple[Tensor, Tensor | None, Tensor, Tensor]]) -> None:
+    """Run a :func:`_fk_plan`: fill its ``glob`` from its ``local``, level by level."""
+    for parents, index, local, out in plan:
+        torch.matmul(parents if index is None else parents.index_select(0, index), local, out=out)
 
 
 def refine_pose(
@@ -172,96 +233,149 @@ def refine_pose(
     a stream passes them, offline capture starts at the sequence's first frame).
     """
     cfg = config or RefineConfig()
-    local0 = local_rot.detach().float()
-    kp = torch.nan_to_num(kp_z1.float())[:, list(_LANDMARKS)]
+    kp = torch.nan_to_num(kp_z1.float()).index_select(1, _LANDMARKS_T)
     conf = kp[..., 2].clamp(0.0, 1.0)
     w = torch.where(conf >= cfg.min_conf, conf, torch.zeros_like(conf))
     todo = (w > 0).sum(-1) >= cfg.min_points
     if local_rot.shape[0] == 0 or not bool(todo.any()) or cfg.iters <= 0:
         return local_rot.clone()
     past = (torch.zeros(0, len(_LANDMARKS), 3) if kp_history is None
-            else torch.nan_to_num(kp_history.float())[:, list(_LANDMARKS)])
+            else torch.nan_to_num(kp_history.float()).index_select(1, _LANDMARKS_T))
     jitter = keypoint_jitter(torch.cat([past, kp]), cfg.min_conf, cfg.history)[len(past):]
     w = w / (1.0 + (jitter / cfg.jitter_ref) ** 2)
-    sel = todo.nonzero()[:, 0]
-    base, uv, w = local0[sel], kp[sel, :, :2], w[sel]
-    R = cam_R.float()
-    offs = offsets.float()
+    every = bool(todo.all())
+    sel = slice(None) if every else todo.nonzero()[:, 0]
+    base, uv, w = local_rot.detach().float()[sel], kp[sel, :, :2], w[sel]
     imu_R = imu_ok = None
     if imu_ori is not None:
-        imu_R = torch.nan_to_num(imu_ori.float()[sel][:, : len(NON_PELVIS_IMU_JOINTS)])
-        ok = torch.isfinite(imu_ori[sel][:, : len(NON_PELVIS_IMU_JOINTS)]).flatten(-2).all(-1)
+        ori = imu_ori[sel][:, : len(NON_PELVIS_IMU_JOINTS)]
+        imu_R = torch.nan_to_num(ori.float())
+        ok = torch.isfinite(ori).flatten(-2).all(-1)
         if imu_valid is not None:
             ok = ok & torch.as_tensor(imu_valid)[sel][:, : len(NON_PELVIS_IMU_JOINTS)].bool()
         imu_ok = ok.float()
-    phi = _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg)
+    with torch.inference_mode():
+        free = _gauss_newton(base, offsets.float(), cam_R.float(), uv, w, imu_R, imu_ok, cfg)
     out = local_rot.clone()
-    out[sel] = _corrected(base, phi).to(out.dtype)
+    if every:
+        out.index_copy_(1, _FREE_T, free.to(out.dtype))
+    else:
+        out[sel[:, None], _FREE_T] = free.to(out.dtype)
     return out
 
 
 def _corrected(base: Tensor, phi: Tensor) -> Tensor:
-    """``base`` (n, 24, 3, 3) with the free joints' local rotations right-multiplied by exp(phi)."""
-    local = base.clone()
-    local[:, list(FREE_JOINTS)] = base[:, list(FREE_JOINTS)] @ axis_angle_to_matrix(phi)
-    return local
+    """Local rotations ``base`` (..., 3, 3) right-multiplied by exp(phi), ``phi`` (..., 3)
+    axis-angle in radians (the joints' local frames)."""
+    return base @ axis_angle_to_matrix_direct(phi)
 
 
-def _skew(v: Tensor) -> Tensor:
-    z = torch.zeros_like(v[..., 0])
-    return torch.stack([torch.stack([z, -v[..., 2], v[..., 1]], -1),
-                        torch.stack([v[..., 2], z, -v[..., 0]], -1),
-                        torch.stack([-v[..., 1], v[..., 0], z], -1)], -2)
-
-
-@torch.no_grad()
 def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig) -> Tensor:
-    """Corrections phi (n, F, 3) minimising, per frame,
+    """The free joints' refined local rotations (n, F, 3, 3): ``base``'s right-multiplied by
+    exp(phi), the corrections phi (n, F, 3) minimising, per frame,
     Σ w ρ(|e|²) + imu Σ ‖R_bone − R_imu‖²_F + prior |phi|², ρ(s) = k² s / (s + k²) (Geman-McClure),
     by Gauss-Newton with iteratively re-weighted keypoints and the camera-frame root ``t`` as
     three more unknowns (started at its closed-form solve). Jacobians are analytic: turning
     joint j by a small delta (its local frame) moves a point p below it by
-    ``-[p - p_j]x G_j delta`` and turns a bone below it by ``G_j delta`` (world frame)."""
+    ``-[p - p_j]x G_j delta`` and turns a bone below it by ``G_j delta``.
+
+    Built for tiny batches (a live stream's 5-10 frames), where each PyTorch operation costs its
+    overhead, not its arithmetic: every tensor of the loop is allocated (and its views taken)
+    once and written with ``out=``. Everything is in CAMERA axes (the pelvis's orientation is
+    turned by ``R``, so FK gives camera-axes joints ``X`` and orientations ``G``; the sensors'
+    residuals and Jacobian rows turn with them, which leaves their normal equations unchanged),
+    transforms are homogeneous 4x4 and joint-major (:func:`_fk_plan`), and both Jacobians come
+    from ONE product per iteration, ``J = (B @ C) ⊙ mask``: row (i, a) of ``B`` (keypoint i,
+    image axis a, ``A_a`` the row of d e / d X) is ``[X_i × A_a, A_a, A_a]``, column block j of
+    ``C`` ``[G_j; [X_j]x G_j; 0]`` (free joint j; the root's ``[0; 0; I]``), so that
+    ``B_i C_j = A [X_j − X_i]x G_j`` is the keypoint block above; a sensor row of ``B`` is
+    ``[I, 0, 0]``, its block ``G_j``. ``mask`` (:func:`_jacobian_mask`) zeroes the pairs that do
+    not move each other. The damped normal equations ``H dx = g`` (H positive definite) are
+    solved by Cholesky, by a general solve where a factorisation fails; each joint's step
+    ``-dx`` is then clamped to ``max_step`` (radians), the root's is not."""
     n, F = base.shape[0], len(FREE_JOINTS)
-    dim = 3 * F + 3
+    nj, nl, ns = len(_ORDER), len(_LM_JOINTS), len(NON_PELVIS_IMU_JOINTS)
+    nk, dim = 2 * nl, 3 * F + 3
+    use_imu = imu_R is not None and cfg.imu > 0
+    rows = nk + (3 * ns if use_imu else 0)
     k2 = cfg.kernel_m**2
-    A = projection_rows(uv)  # (n, 12, 2, 3) d e / d P
-    AC = A @ R  # d e / d p (p in world axes, pelvis at the origin)
-    eye = torch.eye(dim)
-    phi = torch.zeros(n, F, 3)
-    t = None
-    for _ in range(cfg.iters):
-        glob, pos = _fk_level_batched(_corrected(base, phi), offs)
-        p = pos[:, _LM_AT]
-        X = p @ R.T
-        if t is None:
-            t = solve_root(X, uv, w)
-        P = X + t[:, None]
-        e = P[..., :2] - uv * P[..., 2:]  # (n, 12, 2) metres at the point's depth
-        s = (e * e).sum(-1)
-        omega = w * k2 * k2 / (s + k2) ** 2  # IRLS weight of the Geman-McClure kernel
-        Jp = -_skew(p[:, _KP_I] - pos[:, _FREE_AT[_KP_F]]) @ glob[:, _FREE_AT[_KP_F]]  # (n, pairs, 3, 3)
-        J = torch.zeros(n, len(_LM_JOINTS), F, 2, 3)
-        J[:, _KP_I, _KP_F] = AC[:, _KP_I] @ Jp
-        J = torch.cat([J.permute(0, 1, 3, 2, 4).reshape(n, -1, 2, 3 * F), A], -1)  # (n, 12, 2, dim)
-        Jw = J * omega[..., None, None]
-        H = torch.einsum("npai,npaj->nij", Jw, J)
-        g = torch.einsum("npai,npa->ni", Jw, e)
-        if imu_R is not None and cfg.imu > 0:
-            r = matrix_to_axis_angle(glob[:, _IMU_AT] @ imu_R.transpose(-1, -2))  # (n, 5, 3) world
-            Ji = torch.zeros(n, len(NON_PELVIS_IMU_JOINTS), F, 3, 3)
-            Ji[:, _IMU_B, _IMU_F] = glob[:, _FREE_AT[_IMU_F]]
-            Ji = torch.cat([Ji.permute(0, 1, 3, 2, 4).reshape(n, -1, 3, 3 * F),
-                            torch.zeros(n, len(NON_PELVIS_IMU_JOINTS), 3, 3)], -1)
-            wi = (2.0 * cfg.imu * imu_ok)[..., None, None]  # ‖R1 - R2‖²_F ≈ 2 θ²
-            H = H + torch.einsum("nbai,nbaj->nij", Ji * wi, Ji)
-            g = g + torch.einsum("nbai,nba->ni", Ji * wi, r)
-        H[:, : 3 * F, : 3 * F] += cfg.prior * torch.eye(3 * F)
-        g[:, : 3 * F] += cfg.prior * phi.reshape(n, -1)
-        dx = -torch.linalg.solve(H + 1e-6 * eye, g)
-        step = dx[:, : 3 * F].reshape(n, F, 3)
-        norm = step.norm(dim=-1, keepdim=True)
-        step = step * (cfg.max_step / norm.clamp_min(cfg.max_step))
-        phi = phi + step
-        t = t + dx[:, 3 * F :]
-    return phi
+    A = projection_rows(uv)  # (n, 12, 2, 3) d e / d X
+    wk = (w * (k2 * k2))[..., None]
+    # Forward kinematics, joint-major in _ORDER: the pelvis's orientation in camera axes.
+    local = torch.zeros(nj, n, 4, 4)
+    rot = local[..., :3, :3]
+    rot.copy_(base.index_select(1, _ORDER_T).transpose(0, 1))
+    rot[0] = R @ base[:, 0]
+    local[1:, :, :3, 3] = offs.index_select(0, _ORDER_T[1:])[:, None]
+    local[..., 3, 3] = 1.0
+    glob = torch.empty(nj, n, 4, 4)
+    glob[0] = local[0]
+    plan = _fk_plan(local, glob)
+    base_free = base.index_select(1, _FREE_T).transpose(0, 1).contiguous()  # (F, n, 3, 3)
+    # What each iteration reads of the global transforms: free joints, limb keypoints, sensed bones.
+    got = torch.empty(len(_GATHER), n, 4, 4)
+    G, X_free = got[:F, :, :3, :3], got[:F, :, :3, 3:]  # (F, n, 3, 3), (F, n, 3, 1)
+    X = got[F : F + nl, :, :3, 3].transpose(0, 1)  # (n, 12, 3) camera axes, pelvis at the origin
+    X_row = X[:, :, None]
+    # The stacked system (above): B, C, residuals E (keypoints: metres at the point's depth;
+    # sensors: radians), their weights W; J, J ⊙ W, the normal equations H dx = g.
+    B = torch.zeros(n, rows, 9)
+    Bk = B[:, :nk].view(n, nl, 2, 9)
+    Bk[..., 3:6] = A
+    Bk[..., 6:9] = A
+    BX = Bk[..., :3]
+    C = torch.zeros(n, 9, dim)
+    C4 = C.view(n, 9, F + 1, 3)
+    C4[:, 6:9, F] = torch.eye(3)
+    CG, CS = C4[:, 0:3, :F].permute(2, 0, 1, 3), C4[:, 3:6, :F].permute(2, 0, 1, 3)  # (F, n, 3, 3)
+    E, W = torch.zeros(n, rows, 1), torch.zeros(n, rows, 1)
+    Ek, Wk = E[:, :nk].view(n, nl, 2), W[:, :nk].view(n, nl, 2)
+    P = torch.empty(n, nl, 3)
+    omega = torch.empty(n, nl, 1)
+    mask = _JAC_MASK[:rows]
+    if use_imu:
+        B[:, nk:].view(n, ns, 3, 9)[..., :3] = torch.eye(3)
+        W[:, nk:].view(n, ns, 3).copy_((2.0 * cfg.imu * imu_ok)[..., None])  # ‖R1 - R2‖²_F ≈ 2 θ²
+        imu_t = (R @ imu_R).transpose(-1, -2).transpose(0, 1).contiguous()  # (5, n, 3, 3)
+        G_imu = got[F + nl :, :, :3, :3]
+        E_imu = E[:, nk:].view(n, ns, 3).transpose(0, 1)
+        M = torch.empty(ns, n, 3, 3)
+    J, Jw, JwE = torch.empty(n, rows, dim), torch.empty(n, rows, dim), torch.empty(n, rows, dim)
+    H, g = torch.empty(n, dim, dim), torch.empty(n, 1, dim)
+    damp, prior, lim = _step_constants(cfg.prior, cfg.max_step)
+    # The unknowns, joint-major: phi per free joint (radians), then t (metres, camera axes).
+    x = torch.zeros(F + 1, n, 3)
+    phi, t = x[:F], x[F]
+    dx = torch.empty(n, dim, 1)
+    dx_j = dx.view(n, F + 1, 3).transpose(0, 1)
+    scale = torch.empty(F + 1, n, 1)
+    for it in range(cfg.iters):
+        if it:
+            rot.index_copy_(0, _FREE_AT, _corrected(base_free, phi))
+        _fk_level_batched(plan)
+        torch.index_select(glob, 0, _GATHER, out=got)
+        if not it:
+            t.copy_(solve_root(X, uv, w))
+        torch.add(X, t[:, None], out=P)
+        torch.addcmul(P[..., :2], uv, P[..., 2:], value=-1.0, out=Ek)  # e = P_xy - uv P_z
+        torch.linalg.vecdot(Ek, Ek, out=omega[..., 0])
+        Wk.copy_(torch.div(wk, omega.add_(k2).square_(), out=omega))  # IRLS weight, Geman-McClure
+        torch.linalg.cross(X_row, A, out=BX)
+        CG.copy_(G)
+        torch.linalg.cross(X_free, G, dim=-2, out=CS)
+        if use_imu:
+            E_imu.copy_(matrix_to_axis_angle_direct(torch.matmul(G_imu, imu_t, out=M)))  # camera axes
+        torch.bmm(B, C, out=J).mul_(mask)
+        torch.mul(J, W, out=Jw)
+        torch.bmm(Jw.transpose(1, 2), J, out=H).add_(damp)
+        torch.sum(torch.mul(Jw, E, out=JwE), 1, keepdim=True, out=g)  # cheaper than a 1-column product
+        g.view(n, F + 1, 3).addcmul_(prior, x.transpose(0, 1))
+        L, info = torch.linalg.cholesky_ex(H)
+        if bool(info.any()):
+            dx.copy_(torch.linalg.solve(H, g.transpose(1, 2)))
+        else:
+            torch.cholesky_solve(g.transpose(1, 2), L, out=dx)
+        torch.linalg.vector_norm(dx_j, dim=-1, keepdim=True, out=scale)
+        torch.div(lim, torch.maximum(scale, lim, out=scale), out=scale)
+        x.addcmul_(dx_j, scale, value=-1.0)
+    return _corrected(base_free, phi).transpose(0, 1)

@@ -11,6 +11,7 @@ one with :meth:`diffcap.inference.pipeline.Pipeline.stream`, which resolves its 
 
 from __future__ import annotations
 
+import time
 from collections import deque
 
 import numpy as np
@@ -22,6 +23,7 @@ from diffcap.diffusion.ddim import DdimSampler
 from diffcap.geometry import sixd_to_matrix
 from diffcap.indices import PELVIS_IMU
 from diffcap.inference.body_estimate import BodyEstimator
+from diffcap.inference.fast import ThreadChooser
 from diffcap.inference.offline import Capture, assemble, bf16_networks, sample_jdm, sample_pdm, window_noise
 from diffcap.inference.pipeline import (
     ONNX_PATHS,
@@ -45,7 +47,7 @@ def window_graph(model: TwoStageModel, sampler: DdimSampler, cfg: CaptureConfig)
     changes nothing: the unguided graph does half the JDM work (as the eager path)."""
     from diffcap.inference.fast import OnnxWindowSampler
 
-    return OnnxWindowSampler(model, sampler, threads=network_threads(cfg.threads),
+    return OnnxWindowSampler(model, sampler, threads=cfg.threads,
                              guidance=None if cfg.use_camera else 1.0,
                              int8=cfg.path == "fast-int8")
 
@@ -101,7 +103,13 @@ class StreamingEngine:
             self.net = to_int8(self.model)
         if self.cfg.path in ONNX_PATHS:
             self.fast = fast if fast is not None else window_graph(model, self.sampler, self.cfg)
-        self.net_threads = network_threads(self.cfg.threads)
+        # Network threads of the eager paths: ``threads``, or (auto) one or every core, window
+        # by window whichever was faster lately (a second thread helps a large model on idle
+        # cores and stalls PyTorch when a core is busy: docs/realtime.md). The fast paths'
+        # graph chooses the same way for itself (OnnxWindowSampler).
+        cores = network_threads()
+        self.net_threads = [self.cfg.threads] if self.cfg.threads else [1, cores] if cores > 1 else [1]
+        self.chooser = ThreadChooser(len(self.net_threads))
         self.fps = fps
         self.refine = refine if calibrated else None
         # Root translation, causal, as offline capture computes it (camera_t: camera extrinsic
@@ -125,6 +133,10 @@ class StreamingEngine:
         self.f_rot = CrossFader(self.cfg.stride, rotations=True)
         self.smoother = StreamSmoother(self.cfg.smooth)
         self.emitted = 0
+
+    def thread_usage(self) -> str:
+        """Windows run per network thread count, e.g. ``"1:12 2:97"``."""
+        return self.fast.usage() if self.fast is not None else self.chooser.usage(self.net_threads)
 
     @property
     def latency_frames(self) -> int:
@@ -203,9 +215,12 @@ class StreamingEngine:
             joints_n, rot6d = self.fast(imu_n, kp_n, keep, nz_j, nz_r)
             rot = sixd_to_matrix(rot6d)[0][:n]
         else:
-            with bf16_networks(self.cfg.path == "bf16"), torch_threads(self.net_threads):
+            i = self.chooser.pick()
+            t0 = time.perf_counter()
+            with bf16_networks(self.cfg.path == "bf16"), torch_threads(self.net_threads[i]):
                 joints_n = sample_jdm(self.net, self.sampler, imu_n, kp_n, self.use_camera, nz_j)
                 rot = sample_pdm(self.net, self.sampler, imu_n, joints_n, nz_r)[0][:n]
+            self.chooser.report(i, time.perf_counter() - t0)
         joints = m.denorm_joints(joints_n)[0][:n]
         if self.body is not None:  # the frames this window adds, causally
             new = min(self.count - self.last_end, n)
