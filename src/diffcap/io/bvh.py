@@ -78,14 +78,15 @@ class BvhMotion:
                     trans[:, ji, _POS[c]] = block[:, k]
         return rot, trans
 
-    def rest_positions(self) -> torch.Tensor:
+    def rest_positions(self, local: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
         """(J, 3) joint positions with every rotation zero (file units): the rig's rest.
 
         Bones are the hierarchy's OFFSETs, or the first frame's position channels on a joint
-        that has them (they replace the OFFSET in every frame).
+        that has them (they replace the OFFSET in every frame). ``local``: this motion's
+        :meth:`local_transforms` when the caller already has them.
         """
         if self.num_frames:
-            offsets = self.local_transforms()[1][0]
+            offsets = (local or self.local_transforms())[1][0]
         else:
             offsets = torch.from_numpy(np.stack([j.offset for j in self.joints]))
         pos: list[torch.Tensor] = []
@@ -93,9 +94,11 @@ class BvhMotion:
             pos.append(off if joint.parent < 0 else pos[joint.parent] + off)
         return torch.stack(pos)
 
-    def global_transforms(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """Global rotations (F, J, 3, 3) and positions (F, J, 3) in the file's world frame and unit."""
-        local_r, local_t = self.local_transforms()
+    def global_transforms(self, local: tuple[torch.Tensor, torch.Tensor] | None = None
+                          ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Global rotations (F, J, 3, 3) and positions (F, J, 3) in the file's world frame and unit
+        (``local``: this motion's :meth:`local_transforms` when the caller already has them)."""
+        local_r, local_t = local or self.local_transforms()
         J = len(self.joints)
         glob_r: list[torch.Tensor] = [None] * J  # type: ignore[list-item]
         glob_p: list[torch.Tensor] = [None] * J  # type: ignore[list-item]

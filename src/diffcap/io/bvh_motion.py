@@ -101,17 +101,18 @@ def load_bvh(
     if twist not in get_args(TwistReference):
         raise ValueError(f"twist_reference must be 'frame0' or 'rest', got {twist!r}")
     bvh = read_bvh(path)
-    glob_rot, glob_pos = bvh.global_transforms()
+    local = bvh.local_transforms()  # once: the globals, the rest pose and the rig's bones read it
+    glob_rot, glob_pos = bvh.global_transforms(local)
     key = joint_map or detect_joint_map(bvh.names, str(path))
     try:
-        rest = bvh.rest_positions()
+        rest = bvh.rest_positions(local)
         up_d, scale_d = detect_up_and_unit(bvh.names, glob_pos, key, rest)
         scale = scale_d if unit == "auto" else UNIT_TO_METRES[unit]
         up_axis = up_d if up == "auto" else up.lower()
         rig = None
         if twist == "rest":
             rig = find_rig([strip_namespace(n) for n in bvh.names],
-                           bone_directions(bvh.local_transforms()[1]), key)
+                           bone_directions(local[1]), key)
         rt = retarget(bvh.names, glob_rot, glob_pos, joint_map=key, scale=scale, up=up_axis,
                       where=str(path), rest_pos=rest if twist == "rest" else None,
                       rig_frames=None if rig is None else rig.frames)
