@@ -3,8 +3,8 @@ bit; every other condition stores the camera as a calibration leaves it."""
 
 from __future__ import annotations
 
-import hashlib
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,16 +15,17 @@ from diffcap.data.synthesize import synthesize_recording
 from diffcap.geometry import matrix_to_axis_angle
 from diffcap.sensors.camera import Camera
 
-# sha256 of kp2d, K, cam_R, cam_t of synthesize_recording(procedural_walk(3.0, seed=1), "clean",
-# seed=2) before the detector model (commit 3d4bc6c): what "oracle" must reproduce.
-OLD_CLEAN_SHA256 = "876ea78be4b387a1daeafad3ee4fa7703af47d65cc13588f033fecef03d3c35b"
+# kp2d, K, cam_R, cam_t of synthesize_recording(procedural_walk(3.0, seed=1), "clean", seed=2)
+# before the detector model (commit 3d4bc6c; tools/old_clean_fixture.py): what "oracle" must
+# reproduce. Bit for bit on one CPU (checked on two); the bits differ between CPUs, so 1e-3 px.
+OLD_CLEAN = Path(__file__).parents[1] / "fixtures" / "old_clean_3d4bc6c.npz"
 
 
-def _digest(rec) -> str:
-    h = hashlib.sha256()
-    for a in (rec.kp2d, rec.K, rec.cam_R, rec.cam_t):
-        h.update(np.ascontiguousarray(a).tobytes())
-    return h.hexdigest()
+def _matches_old_clean(rec) -> bool:
+    with np.load(OLD_CLEAN) as old:
+        return (np.allclose(rec.kp2d, old["walk_kp2d"], rtol=0, atol=1e-3)
+                and all(np.allclose(getattr(rec, k), old[f"walk_{k}"], rtol=1e-6, atol=1e-7)
+                        for k in ("K", "cam_R", "cam_t")))
 
 
 @pytest.fixture(scope="module")
@@ -34,9 +35,9 @@ def walk():
 
 def test_oracle_is_the_old_clean_bit_for_bit(walk):
     rec = synthesize_recording(walk, "oracle", seed=2)
-    assert _digest(rec) == OLD_CLEAN_SHA256
+    assert _matches_old_clean(rec)
     assert rec.meta["detector"] == {"model": "oracle"}
-    assert _digest(synthesize_recording(walk, "clean", seed=2)) != OLD_CLEAN_SHA256
+    assert not _matches_old_clean(synthesize_recording(walk, "clean", seed=2))
 
 
 def test_clean_stores_the_camera_as_a_calibration_leaves_it(walk):

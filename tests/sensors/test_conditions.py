@@ -3,8 +3,9 @@ statistics: tests/sensors/test_detector.py)."""
 
 from __future__ import annotations
 
-import hashlib
+from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -82,8 +83,11 @@ def test_oracle_keypoints_are_the_old_clean_ones_bit_for_bit():
     R = look_at_rotation(eye, torch.tensor([0.0, 0.5, 0.0]))
     cam = Camera(intrinsics(1300.0, *SIZE), R, -(R @ eye), *SIZE)
     kp = synthesize_keypoints(lm, cam, "oracle", torch.Generator().manual_seed(7))
-    digest = hashlib.sha256(kp.numpy().tobytes()).hexdigest()
-    assert digest == "538f777e2724bf38cf294a2013fda916031cf125be40ea31514ed0f191414b70"
+    # tools/old_clean_fixture.py; bit for bit on one CPU, but the bits differ between CPUs
+    with np.load(Path(__file__).parents[1] / "fixtures" / "old_clean_3d4bc6c.npz") as old:
+        assert np.allclose(kp.numpy(), old["synthetic_kp"], rtol=0, atol=1e-3)
+        clean = synthesize_keypoints(lm, cam, "clean", torch.Generator().manual_seed(7))
+        assert not np.allclose(clean.numpy(), old["synthetic_kp"], rtol=0, atol=1e-3)
 
 
 def test_noisy_adds_gaussian_noise_on_the_z1_plane(landmarks, camera):
