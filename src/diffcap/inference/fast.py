@@ -157,6 +157,7 @@ class OnnxWindowSampler:
     def __init__(self, model: TwoStageModel, sampler: DdimSampler, threads: int = 0,
                  path: str | Path | None = None, guidance: float | None = None,
                  int8: bool = False, per_channel: bool = False, cores: int | None = None):
+        """``cores``: the machine's cores to plan for on auto (default: this process's)."""
         if per_channel and not int8:
             raise ValueError("per_channel applies to the int8 graph only (int8=True)")
         if path is None or int8:
@@ -173,15 +174,11 @@ class OnnxWindowSampler:
             export_onnx(model, sampler, path, guidance)
         self.path = Path(path)
         self.int8 = int8
-        if threads:
-            self.sessions = [_session(self.path, threads, spinning=False)]
-            self.threads = [threads]
-        else:
-            from diffcap.inference.pipeline import network_threads
+        from diffcap.inference.pipeline import thread_options
 
-            n = cores or network_threads()
-            self.threads = [1, n] if n > 1 else [1]
-            self.sessions = [_session(self.path, t, spinning=t > 1) for t in self.threads]
+        self.threads = thread_options(threads, cores)
+        # Auto's all-core session spins (stopped after each run); pinned threads sleep.
+        self.sessions = [_session(self.path, t, spinning=not threads and t > 1) for t in self.threads]
         self.chooser = ThreadChooser(len(self.sessions))
 
     def __call__(self, imu_n, kp_n, keep, noise_joints, noise_rot) -> tuple[torch.Tensor, torch.Tensor]:

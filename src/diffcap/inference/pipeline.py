@@ -117,10 +117,11 @@ class CaptureConfig:
     seed: int = 0
     """Seed of the per-window DDIM noise (the same offline and live)."""
     threads: int = 0
-    """CPU threads of the networks (0: one per core this process may run on). A stream runs
-    everything else of a window (refinement, translation, body: small tensors) on one thread,
-    and the fast paths' ONNX Runtime threads sleep rather than spin when idle, so a busy core
-    (the detector, a browser) slows the stream down instead of stalling it (docs/realtime.md)."""
+    """CPU threads of the networks (0: auto). Offline, auto is one per core. A stream runs
+    everything else of a window (refinement, translation, body: small tensors) on one thread
+    and, on auto, each window's network on 1 thread or every core, whichever was faster lately
+    (:func:`thread_options`), so a busy core (the detector, a browser) slows the stream down
+    instead of stalling it (docs/realtime.md)."""
 
     def __post_init__(self) -> None:
         def one_of(name: str, allowed: tuple) -> None:
@@ -173,6 +174,15 @@ def network_threads(threads: int = 0) -> int:
     if threads:
         return threads
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def thread_options(threads: int = 0, cores: int | None = None) -> list[int]:
+    """The network thread counts a stream chooses between window by window: ``[threads]`` when
+    set, else 1 and every core (``cores``, default this process's; only 1 on one core)."""
+    if threads:
+        return [threads]
+    cores = cores or network_threads()
+    return [1, cores] if cores > 1 else [1]
 
 
 @contextmanager

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from diffcap.body.skeleton import Skeleton
-from diffcap.data.features import VIRTUAL_CAM_R, imu_features
+from diffcap.data.features import VIRTUAL_CAM_R, fill_root_gaps, imu_features
 from diffcap.diffusion.ddim import DdimSampler
 from diffcap.geometry import sixd_to_matrix
 from diffcap.indices import PELVIS_IMU
@@ -29,7 +29,7 @@ from diffcap.inference.pipeline import (
     ONNX_PATHS,
     CaptureConfig,
     concat_captures,
-    network_threads,
+    thread_options,
     torch_threads,
 )
 from diffcap.inference.refine import RefineConfig
@@ -107,8 +107,7 @@ class StreamingEngine:
         # by window whichever was faster lately (a second thread helps a large model on idle
         # cores and stalls PyTorch when a core is busy: docs/realtime.md). The fast paths'
         # graph chooses the same way for itself (OnnxWindowSampler).
-        cores = network_threads()
-        self.net_threads = [self.cfg.threads] if self.cfg.threads else [1, cores] if cores > 1 else [1]
+        self.net_threads = thread_options(self.cfg.threads)
         self.chooser = ThreadChooser(len(self.net_threads))
         self.fps = fps
         self.refine = refine if calibrated else None
@@ -165,14 +164,13 @@ class StreamingEngine:
         self.pending.clear()
         valid_t = torch.from_numpy(valid)
         imu, root = imu_features(torch.from_numpy(ori), torch.from_numpy(acc), valid_t, self.cam_R)
+        # Hold the last pelvis orientation through a dropout, the one before this batch included.
         held = self.root[-1] if self.root else torch.eye(3)
-        roots = []
-        for r, ok in zip(root, valid_t[:, PELVIS_IMU].tolist(), strict=True):
-            held = r if ok else held  # hold the last pelvis orientation through a dropout
-            roots.append(held)
+        roots = fill_root_gaps(torch.cat([held[None], root]),
+                               torch.cat([torch.ones(1, dtype=torch.bool), valid_t[:, PELVIS_IMU]]))[1:]
         kp_t = torch.from_numpy(kp)
         kp_n = normalize_keypoints(kp_t, self.K)
-        tr_ori, tr_acc, tr_valid = tracker_imu(ori, acc, valid, torch.stack(roots).numpy())
+        tr_ori, tr_acc, tr_valid = tracker_imu(ori, acc, valid, roots.numpy())
         for i, r in enumerate(roots):
             self.imu.append(imu[i])
             self.kp.append(kp_n[i])
