@@ -199,3 +199,18 @@ def test_streams_of_one_pipeline_share_its_onnx_graph(model):
     assert a.fast is not None and a.fast is b.fast
     c, d = (pipe.stream(np.eye(3), np.eye(3), use_camera=False) for _ in range(2))
     assert c.fast is d.fast and c.fast is not a.fast
+
+
+def test_a_pelvis_dropout_across_a_window_boundary_holds_the_last_orientation(model):
+    """Frames are featurised per window: a dropout that starts in one window's frames and goes
+    on in the next holds the orientation of the last valid frame before it."""
+    rec = synthesize_recording(procedural_walk(seconds=2.0, seed=3), "clean", seed=1)
+    valid = rec.imu_valid.copy()
+    valid[65:78, 5] = False  # the pelvis sensor (index 5), frames 65-77; windows end at 60, 70, 80
+    eng = engine(model, rec)
+    for t in range(80):
+        eng.push(rec.imu_ori[t], rec.imu_acc[t], valid[t], rec.kp2d[t])
+    roots = torch.stack(list(eng.root))  # frames 20-79
+    held = torch.as_tensor(rec.imu_ori[64, 5]).float()
+    assert torch.equal(roots[65 - 20 : 78 - 20], held.expand(13, 3, 3))
+    assert torch.equal(roots[78 - 20], torch.as_tensor(rec.imu_ori[78, 5]).float())
