@@ -109,6 +109,17 @@ def test_resume_skips_finished_stages_and_restores_the_optimisers(tmp_path):
     assert torch.load(tmp_path / "train_state.pt", weights_only=True)["step"] == 5
 
 
+def test_a_resumed_run_trains_at_the_lr_it_is_given_now(tmp_path):
+    """AdamW's saved state carries its lr; a resume with another ``--lr`` (e.g. a later stage at a
+    lower rate) must use the new one, with the moments kept."""
+    _engine(tmp_path, (3, 0)).run()
+    cfg = LoopConfig(out=str(tmp_path), batch=2, lr=1e-3, weight_decay=0.5, device="cpu")
+    again = Engine(cfg, _TwoLinears((3, 2)), {"toy": True}, data=_Windows())
+    for opt in again.opts.values():
+        assert [(g["lr"], g["weight_decay"]) for g in opt.param_groups] == [(1e-3, 0.5)]
+    assert int(again.opts["a"].state_dict()["state"][0]["step"]) == 3
+
+
 def test_a_foreign_training_state_is_refused_unrun(tmp_path):
     """A ``train_state.pt`` that would run code when unpickled: refused by ``weights_only``,
     reported as one InputError naming the file; the code never ran."""

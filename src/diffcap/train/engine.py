@@ -139,6 +139,8 @@ class Engine:
         if state:
             for name, opt in self.opts.items():
                 opt.load_state_dict(state[f"opt_{name}"])
+                for group in opt.param_groups:  # the lr asked for now, not the one saved with it
+                    group["lr"], group["weight_decay"] = cfg.lr, cfg.weight_decay
 
     def _wrap(self, m: nn.Module) -> nn.Module:
         return DistributedDataParallel(m) if self.world > 1 else m
