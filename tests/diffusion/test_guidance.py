@@ -124,3 +124,43 @@ def test_a_dropped_token_is_left_unguided_by_the_formula_itself(tiny):
         guided = jdm_denoiser(tiny, imu_n, kp_n, zero, 7.0)(x, t)
         plain = jdm_denoiser(tiny, imu_n, kp_n, zero, 1.0)(x, t)
     torch.testing.assert_close(guided, plain, atol=1e-5, rtol=0)
+
+
+def test_the_jdm_can_take_its_own_steps_and_guide_only_the_first(tiny, monkeypatch):
+    """``jdm_steps`` / ``guided_steps``: the JDM samples K' steps, the first G of them guided
+    (two network passes each, one otherwise); the PDM keeps ``num_steps``. Counted on the
+    network's calls: batch 2 is a guided pass of one window, batch 1 a plain one."""
+    cfg = replace(tiny.config.sampler, num_steps=5, jdm_steps=2, guided_steps=1, guidance=3.0)
+    s = DdimSampler.from_config(cfg)
+    assert s.num_steps == 5 and s.jdm.num_steps == 2
+    assert s.jdm.timesteps.tolist() == [500, 0] and s.jdm.guided_at(500) and not s.jdm.guided_at(0)
+    assert DdimSampler.from_config(replace(cfg, jdm_steps=None)).jdm.num_steps == 5
+    calls = {"jdm": [], "pdm": []}
+    def counting(name, real):
+        def counted(x, t, *a):
+            calls[name].append(x.shape[0])
+            return real(x, t, *a)
+        return counted
+
+    monkeypatch.setattr(tiny.jdm, "denoise", counting("jdm", tiny.jdm.denoise))
+    monkeypatch.setattr(tiny.pdm, "forward", counting("pdm", tiny.pdm.forward))
+    imu, kp = torch.randn(1, 60, 72), _kp_with_confidence(1.0)
+    sample_window(tiny, imu, kp, None, s, torch.Generator().manual_seed(0))
+    assert calls == {"jdm": [2, 1], "pdm": [1] * 5}
+    # G = 0 is plain conditional sampling; G >= K' guides every step.
+    g = torch.Generator
+    for guided, same_as in ((0, 1.0), (7, 3.0)):
+        two = replace(cfg, guided_steps=guided)
+        ref = DdimSampler.from_config(replace(two, guided_steps=None, guidance=same_as))
+        a = sample_window(tiny, imu, kp, None, DdimSampler.from_config(two), g().manual_seed(0))
+        b = sample_window(tiny, imu, kp, None, ref, g().manual_seed(0))
+        torch.testing.assert_close(a[0], b[0])
+    # Saved with a checkpoint's config and read back; a config from before them has neither.
+    d = replace(tiny.config, sampler=cfg).to_dict()
+    assert ModelConfig.from_dict(d).sampler == cfg
+    del d["sampler"]["jdm_steps"], d["sampler"]["guided_steps"]
+    old = ModelConfig.from_dict(d).sampler
+    assert old.jdm_steps is None and old.guided_steps is None
+    for bad in ({"jdm_steps": 0}, {"guided_steps": -1}, {"guided_steps": True}):
+        with pytest.raises(ValueError):
+            replace(cfg, **bad)

@@ -171,13 +171,16 @@ def test_bf16_path_runs_and_stays_close_to_the_fp32_reference(model):
         CaptureConfig(mode="stream", path="int3")
 
 
-def test_fast_path_applies_guidance_like_the_eager_path(model):
+@pytest.mark.parametrize("sampling", [{}, {"jdm_steps": 2, "guided_steps": 1}])
+def test_fast_path_applies_guidance_like_the_eager_path(model, sampling):
+    """Also with the JDM's own steps and guidance on its first step only (the graph unrolls
+    the JDM's 2 steps, the first on the doubled batch, then the PDM's 5)."""
     pytest.importorskip("onnxruntime")
     from dataclasses import replace
 
     guided = TwoStageModel(model.config).eval()
     guided.load_state_dict(model.state_dict())
-    guided.config = replace(model.config, sampler=replace(model.config.sampler, guidance=3.0))
+    guided.config = replace(model.config, sampler=replace(model.config.sampler, guidance=3.0, **sampling))
     rec = synthesize_recording(procedural_walk(seconds=1.5, seed=3), "clean", seed=1)
     outs = {}
     for name, m, path in (("eager", guided, "eager"), ("fast", guided, "fast"), ("w1", model, "eager")):

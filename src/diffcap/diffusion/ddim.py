@@ -33,7 +33,7 @@ flag is read by no model). :func:`classifier_free_guidance` applies it.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import torch
@@ -74,6 +74,12 @@ class SamplerConfig:
     guidance: float = 1.0
     """``w``: classifier-free guidance scale of the condition (the JDM's keypoints); 1 is plain
     conditional sampling as in the authors' code, larger values lean harder on the camera."""
+    jdm_steps: int | None = None
+    """DDIM steps of the JDM when they differ from ``num_steps`` (then the PDM's only); None:
+    ``num_steps`` for both, as in the paper."""
+    guided_steps: int | None = None
+    """How many of the JDM's first (noisiest) steps apply ``guidance``; the later ones are plain
+    conditional steps, one network pass instead of two. None: every step."""
 
     def __post_init__(self) -> None:
         if self.spacing not in ("official", "trailing"):
@@ -82,6 +88,15 @@ class SamplerConfig:
             raise ValueError(f"eta must be >= 0, got {self.eta}")
         check_guidance(self.guidance)
         ddim_timesteps(self.num_steps, self.num_train_timesteps, self.spacing)
+        if self.jdm_steps is not None:
+            ddim_timesteps(self.jdm_steps, self.num_train_timesteps, self.spacing)
+        g = self.guided_steps
+        if g is not None and (isinstance(g, bool) or not isinstance(g, int) or g < 0):
+            raise ValueError(f"guided_steps must be an integer >= 0 or None, got {self.guided_steps!r}")
+
+    def for_jdm(self) -> SamplerConfig:
+        """The JDM's sampling: ``jdm_steps`` steps (``num_steps`` without them)."""
+        return replace(self, num_steps=self.jdm_steps or self.num_steps, jdm_steps=None)
 
 
 def ddim_timesteps(
@@ -122,9 +137,13 @@ class DdimSampler:
 
     guidance: float
     """``w`` of :func:`classifier_free_guidance` for denoisers that have a condition to drop."""
+    guided_min_t: int
+    """The lowest timestep whose step is guided (0: every step; above the first: none)."""
+    jdm: DdimSampler
+    """The sampler of the JDM's stage: this one, or one with the config's ``jdm_steps``."""
 
     def __init__(self, schedule: NoiseSchedule, timesteps: Sequence[int], eta: float = 0.0,
-                 guidance: float = 1.0):
+                 guidance: float = 1.0, guided_steps: int | None = None):
         steps = [int(t) for t in timesteps]
         if not steps or any(a <= b for a, b in zip(steps, steps[1:], strict=False)):
             raise ValueError(f"timesteps must be non-empty and strictly decreasing, got {steps}")
@@ -134,6 +153,9 @@ class DdimSampler:
             raise ValueError(f"eta must be >= 0, got {eta}")
         self.eta = float(eta)
         self.guidance = check_guidance(guidance)
+        g = len(steps) if guided_steps is None else min(int(guided_steps), len(steps))
+        self.guided_min_t = steps[g - 1] if g > 0 else steps[0] + 1
+        self.jdm = self
         self.timesteps = torch.tensor(steps, dtype=torch.long)
         abar = schedule.alphas_cumprod.to(torch.float64)[self.timesteps]
         abar_prev = torch.cat([abar[1:], abar.new_ones(1)])
@@ -151,7 +173,15 @@ class DdimSampler:
         """The sampler over the cosine schedule that ``config`` describes."""
         schedule = cosine_schedule(config.num_train_timesteps)
         steps = ddim_timesteps(config.num_steps, config.num_train_timesteps, config.spacing)
-        return cls(schedule, steps, eta=config.eta, guidance=config.guidance)
+        sampler = cls(schedule, steps, eta=config.eta, guidance=config.guidance,
+                      guided_steps=config.guided_steps)
+        if config.jdm_steps not in (None, config.num_steps):
+            sampler.jdm = cls.from_config(config.for_jdm())
+        return sampler
+
+    def guided_at(self, t: int) -> bool:
+        """Whether the step at timestep ``t`` applies the guidance (``guided_steps``)."""
+        return t >= self.guided_min_t
 
     @property
     def num_steps(self) -> int:

@@ -117,8 +117,12 @@ class BenchSpec:
     """"shipped" or a preset name (random weights)."""
     stride: int = LIVE_STRIDE
     """Frames between windows (the streaming latency is 2 * stride - 1 frames)."""
-    steps: int = 5
-    """DDIM steps."""
+    steps: int | None = None
+    """DDIM steps of both models (default: the checkpoint's; a preset's: 5)."""
+    jdm_steps: int | None = None
+    """DDIM steps of the JDM alone (default: the checkpoint's)."""
+    guided_steps: int | None = None
+    """The JDM's steps that apply the guidance (default: the checkpoint's)."""
     path: PathName = "eager"
     """PyTorch fp32, ONNX Runtime (fp32 or its own int8), int8 or bf16 (docs/realtime.md)."""
     seconds: float = 20.0
@@ -150,12 +154,23 @@ def _peak_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
+def _sampling(spec: BenchSpec) -> dict:
+    return {"steps": spec.steps, "jdm_steps": spec.jdm_steps, "guided_steps": spec.guided_steps}
+
+
+def _sampled(pipe: Pipeline) -> dict:
+    """The sampling a bench row really ran (the checkpoint's unless overridden)."""
+    applied = pipe.applied()
+    return {k: applied[k] for k in ("steps", "jdm_steps", "guided_steps")}
+
+
 def measure_realtime(spec: BenchSpec) -> dict:
     model = load_model(spec.model)
     rec = _recording(spec.seconds)
-    cfg = CaptureConfig(mode="stream", stride=spec.stride, steps=spec.steps, path=spec.path,
-                        threads=spec.threads)
-    eng = Pipeline(model, cfg).stream(rec.K, rec.cam_R, rec.cam_t, rec.fps)
+    cfg = CaptureConfig(mode="stream", stride=spec.stride, path=spec.path, threads=spec.threads,
+                        **_sampling(spec))
+    pipe = Pipeline(model, cfg)
+    eng = pipe.stream(rec.K, rec.cam_R, rec.cam_t, rec.fps)
     warm = Pipeline(model, replace(cfg, path="eager")).stream(rec.K, rec.cam_R, rec.cam_t, rec.fps)
     warm.fast, warm.net = eng.fast, eng.net  # warm the path being measured
     for t in range(model.config.window + spec.stride):  # warm-up: first windows allocate
@@ -173,7 +188,7 @@ def measure_realtime(spec: BenchSpec) -> dict:
     p99 = sorted(per_window)[min(len(per_window) - 1, int(0.99 * len(per_window)))]
     algo = eng.latency_frames / rec.fps
     return {
-        "preset": spec.model, "stride": spec.stride, "steps": spec.steps, "path": spec.path,
+        "preset": spec.model, "stride": spec.stride, **_sampled(pipe), "path": spec.path,
         "windows": len(per_window), "frames": rec.num_frames,
         "ms_per_window_median": round(1000 * med, 2), "ms_per_window_p99": round(1000 * p99, 2),
         "ms_per_frame_overhead": round(1000 * statistics.median(per_frame), 3) if per_frame else 0.0,
@@ -188,14 +203,14 @@ def measure_realtime(spec: BenchSpec) -> dict:
 
 
 def measure_offline(spec: BenchSpec) -> dict:
-    pipe = Pipeline(load_model(spec.model), CaptureConfig(stride=spec.stride, steps=spec.steps,
-                                                          threads=spec.threads, path=spec.path))
+    pipe = Pipeline(load_model(spec.model), CaptureConfig(stride=spec.stride, threads=spec.threads,
+                                                          path=spec.path, **_sampling(spec)))
     rec = _recording(spec.seconds)
     pipe.capture(rec)  # warm-up
     t0 = time.perf_counter()
     pipe.capture(rec)
     dt = time.perf_counter() - t0
-    return {"preset": spec.model, "stride": spec.stride, "steps": spec.steps, "path": f"{spec.path}-batched",
+    return {"preset": spec.model, "stride": spec.stride, **_sampled(pipe), "path": f"{spec.path}-batched",
             "frames": rec.num_frames, "seconds": round(dt, 3), "fps": round(rec.num_frames / dt, 1),
             "realtime_factor": round(rec.num_frames / dt / rec.fps, 1), "peak_mem_mb": round(_peak_mb(), 1),
             "threads": torch.get_num_threads()}

@@ -37,21 +37,25 @@ class WindowSampler(nn.Module):
         if sampler.eta != 0.0:
             raise ValueError("the fast path supports deterministic DDIM (eta = 0) only")
         self.model = model.eval()
-        self.steps = [(int(t), float(a), float(b)) for t, a, b, _ in sampler._steps]
-        self.guidance = float(sampler.guidance if guidance is None else guidance)
+        self.jdm_steps = [(int(t), float(a), float(b)) for t, a, b, _ in sampler.jdm._steps]
+        self.pdm_steps = [(int(t), float(a), float(b)) for t, a, b, _ in sampler._steps]
+        self.guided_at = sampler.jdm.guided_at
+        self.guidance = float(sampler.jdm.guidance if guidance is None else guidance)
         """Fixed in the exported graph: the sampler's, unless given (1 when no camera is used)."""
 
-    def _loop(self, fn, x: torch.Tensor) -> torch.Tensor:
+    @staticmethod
+    def _loop(fn, x: torch.Tensor, steps: list[tuple[int, float, float]]) -> torch.Tensor:
         batch = x.shape[0]
-        for t, a, b in self.steps:
+        for t, a, b in steps:
             x = a * fn(x, torch.full((batch,), t, dtype=torch.long)) + b * x
         return x
 
     def forward(self, imu_n, kp_n, keep, noise_joints, noise_rot):
         m = self.model
         emb = m.jdm.kp_proj(kp_n.flatten(1)) * keep[:, None]
-        joints_n = self._loop(jdm_denoiser(m, imu_n, kp_n, emb, self.guidance), noise_joints)
-        rot = self._loop(lambda x, t: m.pdm(x, t, joints_n, imu_n), noise_rot)
+        jdm = jdm_denoiser(m, imu_n, kp_n, emb, self.guidance, self.guided_at)
+        joints_n = self._loop(jdm, noise_joints, self.jdm_steps)
+        rot = self._loop(lambda x, t: m.pdm(x, t, joints_n, imu_n), noise_rot, self.pdm_steps)
         return joints_n, m.denorm_rot6d(rot)
 
 

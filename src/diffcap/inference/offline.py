@@ -92,8 +92,9 @@ def _sample_jdm(model, sampler, imu_n, kp_n, use_camera: bool, noise: torch.Tens
     keep = torch.full((imu_n.shape[0],), use_camera)
     emb = model.jdm.encode_keypoints(kp_n, keep).float()
     # Without the camera there is nothing to guide by: w = 1 also halves the work.
-    fn = jdm_denoiser(model, imu_n, kp_n, emb, sampler.guidance if use_camera else 1.0)
-    return sampler.sample(fn, noise.shape, x_T=noise)
+    s = sampler.jdm
+    fn = jdm_denoiser(model, imu_n, kp_n, emb, s.guidance if use_camera else 1.0, s.guided_at)
+    return s.sample(fn, noise.shape, x_T=noise)
 
 
 def sample_pdm(model, sampler, imu_n, joints_n, noise: torch.Tensor) -> torch.Tensor:

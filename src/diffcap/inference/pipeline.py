@@ -96,7 +96,12 @@ class CaptureConfig:
     stride: int | None = None
     """Frames between windows, also the blend length (default: 30 offline, 10 for "stream")."""
     steps: int | None = None
-    """DDIM steps (default: the checkpoint's, 5 in the paper)."""
+    """DDIM steps of both models (default: the checkpoint's, 5 in the paper)."""
+    jdm_steps: int | None = None
+    """DDIM steps of the JDM alone (default: the checkpoint's; ``steps`` when it has none)."""
+    guided_steps: int | None = None
+    """How many of the JDM's first steps apply the guidance, the rest one plain pass each
+    (default: the checkpoint's; every step when it says nothing)."""
     guidance: float | None = None
     """Classifier-free guidance scale w of the keypoint condition (default: the checkpoint's;
     1 = plain conditional sampling, half the JDM's work)."""
@@ -133,9 +138,10 @@ class CaptureConfig:
         one_of("path", PATHS)
         one_of("translation", TRANSLATION_MODES)
         parse_body(self.body)
-        for name, low in (("stride", 1), ("steps", 1), ("seed", None), ("threads", 0), ("smooth", 0)):
+        for name, low in (("stride", 1), ("steps", 1), ("jdm_steps", 1), ("guided_steps", 0), ("seed", None),
+                          ("threads", 0), ("smooth", 0)):
             v = getattr(self, name)
-            if v is None and name in ("stride", "steps"):
+            if v is None and name in ("stride", "steps", "jdm_steps", "guided_steps"):
                 continue
             if not isinstance(v, int) or isinstance(v, bool) or (low is not None and v < low):
                 raise ValueError(f"{name} must be an integer" + (f" >= {low}" if low is not None else "")
@@ -261,8 +267,12 @@ class Pipeline:
             raise InputError(self.name or "model", "guidance applies to DiffCap models, not to a baseline")
         if cfg.guidance is not None:
             sampler_cfg = replace(sampler_cfg, guidance=cfg.guidance)
-        if cfg.steps is not None:
-            sampler_cfg = replace(sampler_cfg, num_steps=cfg.steps)
+        if cfg.steps is not None:  # both models, as the paper's K
+            sampler_cfg = replace(sampler_cfg, num_steps=cfg.steps, jdm_steps=None)
+        if cfg.jdm_steps is not None:
+            sampler_cfg = replace(sampler_cfg, jdm_steps=cfg.jdm_steps)
+        if cfg.guided_steps is not None:
+            sampler_cfg = replace(sampler_cfg, guided_steps=cfg.guided_steps)
         return DdimSampler.from_config(sampler_cfg)
 
     def _refine(self, defaults: RefineConfig | None) -> RefineConfig | None:
@@ -277,6 +287,12 @@ class Pipeline:
     def guidance(self) -> float:
         """The guidance scale a capture with the camera applies (1 where guidance does not apply)."""
         return self.sampler.guidance if self.config.method == "diffcap" else 1.0
+
+    @property
+    def guided_steps(self) -> int:
+        """How many of the JDM's steps apply the guidance (two network passes each)."""
+        s = self.sampler.jdm
+        return sum(s.guided_at(int(t)) for t in s.timesteps) if self.guidance != 1.0 else 0
 
     def offsets(self, rest_offsets: np.ndarray | torch.Tensor | None) -> tuple[torch.Tensor | None, str]:
         """The rest offsets (24, 3) metres the pose is built on, and what they are ("recording",
@@ -299,7 +315,9 @@ class Pipeline:
         on_camera = camera and cfg.use_camera
         return {
             "model": self.name, "method": cfg.method, "mode": cfg.mode, "stride": cfg.stride,
-            "steps": self.sampler.num_steps, "guidance": self.guidance if on_camera else 1.0,
+            "steps": self.sampler.num_steps, "jdm_steps": self.sampler.jdm.num_steps,
+            "guided_steps": self.guided_steps if on_camera else 0,
+            "guidance": self.guidance if on_camera else 1.0,
             "refine": None if self.refine is None or not on_camera else self.refine.to_dict(),
             "body": body or cfg.body, "translation": cfg.translation, "path": cfg.path, "seed": cfg.seed,
             "smooth": cfg.smooth,

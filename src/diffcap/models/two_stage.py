@@ -13,6 +13,8 @@ training must feed them too.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from jaxtyping import Bool, Float
 from torch import Tensor, nn
@@ -109,6 +111,7 @@ def jdm_denoiser(
     kp_n: Float[Tensor, "batch time kpts 3"],
     kp_emb: Float[Tensor, "batch dim"],
     guidance: float = 1.0,
+    guided_at: Callable[[int], bool] | None = None,
 ) -> DenoiseFn:
     """The JDM as a DDIM ``x0`` predictor for normalised IMU windows and their keypoint token.
 
@@ -118,14 +121,23 @@ def jdm_denoiser(
     windows' normalised keypoints ``kp_n``: ``w' = 1 + (w - 1) c`` with ``c`` the window's mean
     keypoint confidence (:func:`window_confidence`): a window the subject is out of is sampled
     plainly, as RobustCap trusts its visual branch by mean confidence. Windows whose token is
-    zero come out as with ``w = 1`` either way. The output is float32 even under bf16 autocast,
+    zero come out as with ``w = 1`` either way. ``guided_at(t)`` (the sampler's
+    :meth:`~diffcap.diffusion.ddim.DdimSampler.guided_at`) says which steps are guided; the
+    others take one plain conditional pass. The output is float32 even under bf16 autocast,
     so the sampler's arithmetic stays fp32.
     """
+    def plain(x_t: Tensor, t: Tensor) -> Tensor:
+        return model.jdm.denoise(x_t, t, imu_n, kp_emb).float()
+
     if guidance == 1.0:
-        return lambda x_t, t: model.jdm.denoise(x_t, t, imu_n, kp_emb).float()
+        return plain
     scale = 1.0 + (guidance - 1.0) * window_confidence(model, kp_n)
     emb2, imu2 = torch.cat([kp_emb, torch.zeros_like(kp_emb)]), torch.cat([imu_n, imu_n])
-    return classifier_free_guidance(lambda x_t, t: model.jdm.denoise(x_t, t, imu2, emb2).float(), scale)
+    guided = classifier_free_guidance(lambda x_t, t: model.jdm.denoise(x_t, t, imu2, emb2).float(), scale)
+    if guided_at is None:
+        return guided
+    # One timestep per call (the sampler's): a constant when the loop is traced for ONNX.
+    return lambda x_t, t: guided(x_t, t) if guided_at(int(t[0])) else plain(x_t, t)
 
 
 @torch.no_grad()
@@ -157,8 +169,8 @@ def sample_window(
         sampler = DdimSampler.from_config(model.config.sampler)
     imu_n, kp_n = model.norm_imu(imu), model.norm_kp(kp)
     kp_emb = model.jdm.encode_keypoints(kp_n, cond_mask)
-    joints_n = sampler.sample(
-        jdm_denoiser(model, imu_n, kp_n, kp_emb, sampler.guidance),
+    joints_n = sampler.jdm.sample(
+        jdm_denoiser(model, imu_n, kp_n, kp_emb, sampler.jdm.guidance, sampler.jdm.guided_at),
         (batch, time, JOINT_DIM),
         generator,
         device=imu.device,

@@ -127,8 +127,9 @@ class DiffCapMethod(Method):
             kp_emb = m.jdm.encode_keypoints(kp_n, keep)
             x_T = torch.randn((*imu_n.shape[:2], JOINT_DIM), generator=generator).to(imu_n.device)
             # With the config's guidance, as inference will sample them (dropped windows unguided).
-            joints_n = self.sampler.sample(jdm_denoiser(m, imu_n, kp_n, kp_emb, self.sampler.guidance),
-                                           x_T.shape, x_T=x_T)
+            s = self.sampler.jdm
+            fn = jdm_denoiser(m, imu_n, kp_n, kp_emb, s.guidance, s.guided_at)
+            joints_n = s.sample(fn, x_T.shape, x_T=x_T)
         x0 = m.norm_rot6d(batch.rot6d_root)
         x_t, t = noised(x0, self.abar, generator)
         return mse_loss(net(x_t, t, joints_n, imu_n), x0)
