@@ -127,14 +127,14 @@ def test_a_dropped_token_is_left_unguided_by_the_formula_itself(tiny):
 
 
 def test_the_jdm_can_take_its_own_steps_and_guide_only_the_first(tiny, monkeypatch):
-    """``jdm_steps`` / ``guided_steps``: the JDM samples K' steps, the first G of them guided
+    """``jdm_ddim_steps`` / ``guided_steps``: the JDM samples K' steps, the first G of them guided
     (two network passes each, one otherwise); the PDM keeps ``num_steps``. Counted on the
     network's calls: batch 2 is a guided pass of one window, batch 1 a plain one."""
-    cfg = replace(tiny.config.sampler, num_steps=5, jdm_steps=2, guided_steps=1, guidance=3.0)
+    cfg = replace(tiny.config.sampler, num_steps=5, jdm_ddim_steps=2, guided_steps=1, guidance=3.0)
     s = DdimSampler.from_config(cfg)
     assert s.num_steps == 5 and s.jdm.num_steps == 2
     assert s.jdm.timesteps.tolist() == [500, 0] and s.jdm.guided_at(500) and not s.jdm.guided_at(0)
-    assert DdimSampler.from_config(replace(cfg, jdm_steps=None)).jdm.num_steps == 5
+    assert DdimSampler.from_config(replace(cfg, jdm_ddim_steps=None)).jdm.num_steps == 5
     calls = {"jdm": [], "pdm": []}
     def counting(name, real):
         def counted(x, t, *a):
@@ -158,9 +158,9 @@ def test_the_jdm_can_take_its_own_steps_and_guide_only_the_first(tiny, monkeypat
     # Saved with a checkpoint's config and read back; a config from before them has neither.
     d = replace(tiny.config, sampler=cfg).to_dict()
     assert ModelConfig.from_dict(d).sampler == cfg
-    del d["sampler"]["jdm_steps"], d["sampler"]["guided_steps"]
+    del d["sampler"]["jdm_ddim_steps"], d["sampler"]["guided_steps"]
     old = ModelConfig.from_dict(d).sampler
-    assert old.jdm_steps is None and old.guided_steps is None
-    for bad in ({"jdm_steps": 0}, {"guided_steps": -1}, {"guided_steps": True}):
+    assert old.jdm_ddim_steps is None and old.guided_steps is None
+    for bad in ({"jdm_ddim_steps": 0}, {"guided_steps": -1}, {"guided_steps": True}):
         with pytest.raises(ValueError):
             replace(cfg, **bad)

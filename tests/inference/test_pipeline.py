@@ -136,29 +136,29 @@ def test_settings_that_do_not_apply_are_refused(model):
     assert np.isclose(Pipeline(model, CaptureConfig(guidance=3.0)).applied(camera=False)["guidance"], 1.0)
 
 
-def test_the_jdm_steps_and_guided_steps_come_from_the_checkpoint_unless_overridden(model):
+def test_the_jdm_ddim_steps_and_guided_steps_come_from_the_checkpoint_unless_overridden(model):
     """A checkpoint's sampler may give the JDM fewer steps than the PDM and guide only its
-    first ones; ``steps`` sets both models' K (the paper's), ``jdm_steps`` / ``guided_steps``
+    first ones; ``steps`` sets both models' K (the paper's), ``jdm_ddim_steps`` / ``guided_steps``
     each part; what a capture ran is in ``applied()``."""
     from dataclasses import replace
 
     m = TwoStageModel(model.config).eval()
     m.load_state_dict(model.state_dict())
-    m.config = replace(model.config, sampler=replace(model.config.sampler, guidance=4.0, jdm_steps=2,
+    m.config = replace(model.config, sampler=replace(model.config.sampler, guidance=4.0, jdm_ddim_steps=2,
                                                      guided_steps=1))
 
     def ran(**over):
         a = Pipeline(m, CaptureConfig(**over)).applied()
-        return a["steps"], a["jdm_steps"], a["guided_steps"]
+        return a["steps"], a["jdm_ddim_steps"], a["guided_steps"]
 
     assert ran() == (5, 2, 1)
     assert ran(steps=5) == (5, 5, 1)  # both models at K = 5, still guided on the first step
-    assert ran(jdm_steps=3, guided_steps=3) == (5, 3, 3)
+    assert ran(jdm_ddim_steps=3, guided_steps=3) == (5, 3, 3)
     assert ran(guided_steps=9) == (5, 2, 2)
     assert ran(guidance=1.0) == (5, 2, 0)  # nothing to guide
     assert ran(method="diffcap-no-camera")[2] == 0
-    with pytest.raises(ValueError, match="jdm_steps must be an integer >= 1"):
-        CaptureConfig(jdm_steps=0)
+    with pytest.raises(ValueError, match="jdm_ddim_steps must be an integer >= 1"):
+        CaptureConfig(jdm_ddim_steps=0)
 
 
 def test_a_recording_at_another_frame_rate_is_refused(model, rec):

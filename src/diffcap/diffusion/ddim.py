@@ -74,7 +74,7 @@ class SamplerConfig:
     guidance: float = 1.0
     """``w``: classifier-free guidance scale of the condition (the JDM's keypoints); 1 is plain
     conditional sampling as in the authors' code, larger values lean harder on the camera."""
-    jdm_steps: int | None = None
+    jdm_ddim_steps: int | None = None
     """DDIM steps of the JDM when they differ from ``num_steps`` (then the PDM's only); None:
     ``num_steps`` for both, as in the paper."""
     guided_steps: int | None = None
@@ -88,15 +88,15 @@ class SamplerConfig:
             raise ValueError(f"eta must be >= 0, got {self.eta}")
         check_guidance(self.guidance)
         ddim_timesteps(self.num_steps, self.num_train_timesteps, self.spacing)
-        if self.jdm_steps is not None:
-            ddim_timesteps(self.jdm_steps, self.num_train_timesteps, self.spacing)
+        if self.jdm_ddim_steps is not None:
+            ddim_timesteps(self.jdm_ddim_steps, self.num_train_timesteps, self.spacing)
         g = self.guided_steps
         if g is not None and (isinstance(g, bool) or not isinstance(g, int) or g < 0):
             raise ValueError(f"guided_steps must be an integer >= 0 or None, got {self.guided_steps!r}")
 
     def for_jdm(self) -> SamplerConfig:
-        """The JDM's sampling: ``jdm_steps`` steps (``num_steps`` without them)."""
-        return replace(self, num_steps=self.jdm_steps or self.num_steps, jdm_steps=None)
+        """The JDM's sampling: ``jdm_ddim_steps`` steps (``num_steps`` without them)."""
+        return replace(self, num_steps=self.jdm_ddim_steps or self.num_steps, jdm_ddim_steps=None)
 
 
 def ddim_timesteps(
@@ -140,7 +140,7 @@ class DdimSampler:
     guided_min_t: int
     """The lowest timestep whose step is guided (0: every step; above the first: none)."""
     jdm: DdimSampler
-    """The sampler of the JDM's stage: this one, or one with the config's ``jdm_steps``."""
+    """The sampler of the JDM's stage: this one, or one with the config's ``jdm_ddim_steps``."""
 
     def __init__(self, schedule: NoiseSchedule, timesteps: Sequence[int], eta: float = 0.0,
                  guidance: float = 1.0, guided_steps: int | None = None):
@@ -175,7 +175,7 @@ class DdimSampler:
         steps = ddim_timesteps(config.num_steps, config.num_train_timesteps, config.spacing)
         sampler = cls(schedule, steps, eta=config.eta, guidance=config.guidance,
                       guided_steps=config.guided_steps)
-        if config.jdm_steps not in (None, config.num_steps):
+        if config.jdm_ddim_steps not in (None, config.num_steps):
             sampler.jdm = cls.from_config(config.for_jdm())
         return sampler
 

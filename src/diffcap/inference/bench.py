@@ -119,7 +119,7 @@ class BenchSpec:
     """Frames between windows (the streaming latency is 2 * stride - 1 frames)."""
     steps: int | None = None
     """DDIM steps of both models (default: the checkpoint's; a preset's: 5)."""
-    jdm_steps: int | None = None
+    jdm_ddim_steps: int | None = None
     """DDIM steps of the JDM alone (default: the checkpoint's)."""
     guided_steps: int | None = None
     """The JDM's steps that apply the guidance (default: the checkpoint's)."""
@@ -155,13 +155,13 @@ def _peak_mb() -> float:
 
 
 def _sampling(spec: BenchSpec) -> dict:
-    return {"steps": spec.steps, "jdm_steps": spec.jdm_steps, "guided_steps": spec.guided_steps}
+    return {"steps": spec.steps, "jdm_ddim_steps": spec.jdm_ddim_steps, "guided_steps": spec.guided_steps}
 
 
 def _sampled(pipe: Pipeline) -> dict:
     """The sampling a bench row really ran (the checkpoint's unless overridden)."""
     applied = pipe.applied()
-    return {k: applied[k] for k in ("steps", "jdm_steps", "guided_steps")}
+    return {k: applied[k] for k in ("steps", "jdm_ddim_steps", "guided_steps")}
 
 
 def measure_realtime(spec: BenchSpec) -> dict:

@@ -37,8 +37,8 @@ class WindowSampler(nn.Module):
         if sampler.eta != 0.0:
             raise ValueError("the fast path supports deterministic DDIM (eta = 0) only")
         self.model = model.eval()
-        self.jdm_steps = [(int(t), float(a), float(b)) for t, a, b, _ in sampler.jdm._steps]
-        self.pdm_steps = [(int(t), float(a), float(b)) for t, a, b, _ in sampler._steps]
+        self.jdm_plan = [(int(t), float(a), float(b)) for t, a, b, _ in sampler.jdm._steps]
+        self.pdm_plan = [(int(t), float(a), float(b)) for t, a, b, _ in sampler._steps]
         self.guided_at = sampler.jdm.guided_at
         self.guidance = float(sampler.jdm.guidance if guidance is None else guidance)
         """Fixed in the exported graph: the sampler's, unless given (1 when no camera is used)."""
@@ -54,8 +54,8 @@ class WindowSampler(nn.Module):
         m = self.model
         emb = m.jdm.kp_proj(kp_n.flatten(1)) * keep[:, None]
         jdm = jdm_denoiser(m, imu_n, kp_n, emb, self.guidance, self.guided_at)
-        joints_n = self._loop(jdm, noise_joints, self.jdm_steps)
-        rot = self._loop(lambda x, t: m.pdm(x, t, joints_n, imu_n), noise_rot, self.pdm_steps)
+        joints_n = self._loop(jdm, noise_joints, self.jdm_plan)
+        rot = self._loop(lambda x, t: m.pdm(x, t, joints_n, imu_n), noise_rot, self.pdm_plan)
         return joints_n, m.denorm_rot6d(rot)
 
 

@@ -97,7 +97,7 @@ class CaptureConfig:
     """Frames between windows, also the blend length (default: 30 offline, 10 for "stream")."""
     steps: int | None = None
     """DDIM steps of both models (default: the checkpoint's, 5 in the paper)."""
-    jdm_steps: int | None = None
+    jdm_ddim_steps: int | None = None
     """DDIM steps of the JDM alone (default: the checkpoint's; ``steps`` when it has none)."""
     guided_steps: int | None = None
     """How many of the JDM's first steps apply the guidance, the rest one plain pass each
@@ -138,10 +138,10 @@ class CaptureConfig:
         one_of("path", PATHS)
         one_of("translation", TRANSLATION_MODES)
         parse_body(self.body)
-        for name, low in (("stride", 1), ("steps", 1), ("jdm_steps", 1), ("guided_steps", 0), ("seed", None),
+        for name, low in (("stride", 1), ("steps", 1), ("jdm_ddim_steps", 1), ("guided_steps", 0), ("seed", None),
                           ("threads", 0), ("smooth", 0)):
             v = getattr(self, name)
-            if v is None and name in ("stride", "steps", "jdm_steps", "guided_steps"):
+            if v is None and name in ("stride", "steps", "jdm_ddim_steps", "guided_steps"):
                 continue
             if not isinstance(v, int) or isinstance(v, bool) or (low is not None and v < low):
                 raise ValueError(f"{name} must be an integer" + (f" >= {low}" if low is not None else "")
@@ -268,9 +268,9 @@ class Pipeline:
         if cfg.guidance is not None:
             sampler_cfg = replace(sampler_cfg, guidance=cfg.guidance)
         if cfg.steps is not None:  # both models, as the paper's K
-            sampler_cfg = replace(sampler_cfg, num_steps=cfg.steps, jdm_steps=None)
-        if cfg.jdm_steps is not None:
-            sampler_cfg = replace(sampler_cfg, jdm_steps=cfg.jdm_steps)
+            sampler_cfg = replace(sampler_cfg, num_steps=cfg.steps, jdm_ddim_steps=None)
+        if cfg.jdm_ddim_steps is not None:
+            sampler_cfg = replace(sampler_cfg, jdm_ddim_steps=cfg.jdm_ddim_steps)
         if cfg.guided_steps is not None:
             sampler_cfg = replace(sampler_cfg, guided_steps=cfg.guided_steps)
         return DdimSampler.from_config(sampler_cfg)
@@ -315,7 +315,7 @@ class Pipeline:
         on_camera = camera and cfg.use_camera
         return {
             "model": self.name, "method": cfg.method, "mode": cfg.mode, "stride": cfg.stride,
-            "steps": self.sampler.num_steps, "jdm_steps": self.sampler.jdm.num_steps,
+            "steps": self.sampler.num_steps, "jdm_ddim_steps": self.sampler.jdm.num_steps,
             "guided_steps": self.guided_steps if on_camera else 0,
             "guidance": self.guidance if on_camera else 1.0,
             "refine": None if self.refine is None or not on_camera else self.refine.to_dict(),

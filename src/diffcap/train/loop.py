@@ -53,6 +53,11 @@ class TrainConfig:
     guidance: float | None = None
     """Set the model's classifier-free guidance scale (saved in its sampler config); the PDM then
     trains on JDM joints sampled with it, as inference will produce them. None: keep the model's."""
+    jdm_ddim_steps: int | None = None
+    """Set the DDIM steps the JDM samples with (saved in the sampler config, like ``guidance``;
+    the PDM trains on joints sampled so). None: keep the model's."""
+    guided_steps: int | None = None
+    """Set how many of the JDM's first steps are guided (saved likewise). None: keep the model's."""
     seed: int = 0
     """Seed of the initial weights, the data order and the diffusion noise."""
     save_every: int = 1000
@@ -102,9 +107,11 @@ class DiffCapMethod(Method):
                 model = fresh.to(device)
         else:
             model = TwoStageModel(ModelConfig.from_preset(cfg.preset, stats=data.stats())).to(device)
-        if cfg.guidance is not None:  # saved with the model; the PDM learns from guided joints
+        sampling = {k: v for k in ("guidance", "jdm_ddim_steps", "guided_steps")
+                    if (v := getattr(cfg, k)) is not None}
+        if sampling:  # saved with the model; the PDM learns from joints sampled as inference will
             mc = model.config
-            model.config = replace(mc, sampler=replace(mc.sampler, guidance=cfg.guidance))
+            model.config = replace(mc, sampler=replace(mc.sampler, **sampling))
         self.model = model
         self.abar = alphas_cumprod(model.config.sampler.num_train_timesteps, device)
         self.sampler = DdimSampler.from_config(model.config.sampler)

@@ -66,7 +66,8 @@ def train_run(cfg: TrainConfig, choice: MethodChoice) -> Path | None:
             return None
         print(f"checkpoint: {ckpt}")
         return ckpt
-    for flag, value in (("--conditions", cfg.conditions), ("--guidance", cfg.guidance)):
+    for flag, value in (("--conditions", cfg.conditions), ("--guidance", cfg.guidance),
+                        ("--jdm-ddim-steps", cfg.jdm_ddim_steps), ("--guided-steps", cfg.guided_steps)):
         if value is not None:
             raise InputError(flag, f"applies to --method diffcap only, not {choice.method}")
     train_method(choice.method, cfg.shards, cfg.out, steps=cfg.jdm_steps, batch=cfg.batch, lr=cfg.lr,
