@@ -138,8 +138,8 @@ class CaptureConfig:
         one_of("path", PATHS)
         one_of("translation", TRANSLATION_MODES)
         parse_body(self.body)
-        for name, low in (("stride", 1), ("steps", 1), ("jdm_ddim_steps", 1), ("guided_steps", 0), ("seed", None),
-                          ("threads", 0), ("smooth", 0)):
+        for name, low in (("stride", 1), ("steps", 1), ("jdm_ddim_steps", 1), ("guided_steps", 0),
+                          ("seed", None), ("threads", 0), ("smooth", 0)):
             v = getattr(self, name)
             if v is None and name in ("stride", "steps", "jdm_ddim_steps", "guided_steps"):
                 continue
