@@ -153,15 +153,23 @@ def test_guidance_is_saved_with_the_model_and_used_for_the_pdm_inputs(tmp_path, 
     write_walk_shards(tmp_path / "shards", range(1), seconds=1.5)
     cfg = TrainConfig(shards=str(tmp_path / "shards"), out=str(tmp_path / "run"), preset="tiny",
                       jdm_steps=1, pdm_steps=2, batch=4, save_every=1000, device="cpu", threads=1,
-                      guidance=2.5)
+                      guidance=2.5, jdm_ddim_steps=2, guided_steps=1)
     import diffcap.train.loop as loop
 
-    seen = []
+    seen, passes = [], []
     real = loop.jdm_denoiser
-    monkeypatch.setattr(loop, "jdm_denoiser", lambda *a: seen.append(a[4]) or real(*a))
+
+    def spy(*a):
+        seen.append(a[4])
+        fn = real(*a)
+        return lambda x_t, t: passes.append(int(t[0])) or fn(x_t, t)
+
+    monkeypatch.setattr(loop, "jdm_denoiser", spy)
     Trainer(cfg).run()
     assert seen == [2.5, 2.5]  # one guided JDM sampling per PDM step
-    assert load_checkpoint(tmp_path / "run" / "checkpoint").config.sampler.guidance == 2.5
+    assert passes == [500, 0] * 2  # with the JDM's 2 DDIM steps, as inference will sample
+    sampler = load_checkpoint(tmp_path / "run" / "checkpoint").config.sampler
+    assert (sampler.guidance, sampler.jdm_ddim_steps, sampler.guided_steps) == (2.5, 2, 1)
 
 
 def test_a_fine_tune_can_take_the_new_shards_statistics(trained, tmp_path):
