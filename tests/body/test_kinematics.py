@@ -45,3 +45,16 @@ def test_root_rotation_turns_whole_body():
     _, joints = forward_kinematics(local, sk.offsets)
     # Turning 90 deg about +Y takes the left arm (+X) to -Z.
     assert joints[0, JOINT_INDEX["left_wrist"], 2] < -0.6
+
+
+def test_fk_is_differentiable_for_any_batch_shape():
+    """The level-by-level FK writes each level over the locals in place; its gradients must
+    still be right (float64 gradcheck) with no batch, a batch of 1 and a batch of 2, and for
+    the offsets as well as the rotations."""
+    sk = Skeleton.smpl_neutral()
+    for batch in ((), (1,), (2,)):
+        local = random_pose(max(1, int(torch.tensor(batch).prod())), 3).double().reshape(*batch, 24, 3, 3)
+        local.requires_grad_(True)
+        off = (sk.offsets.double() + 0.01 * torch.randn(24, 3, dtype=torch.float64)).requires_grad_(True)
+        assert torch.autograd.gradcheck(lambda r, o: forward_kinematics(r, o), (local, off))
+        assert torch.autograd.gradcheck(lambda r: local_to_global(r), (local,))

@@ -340,3 +340,14 @@ def test_no_diffusion_reuses_a_diffcap_jdm(walk_data, tmp_path):
             device="cpu",
             jdm_from=tmp_path / "diffcap",
         )
+
+
+@pytest.mark.parametrize("setting", [{"guidance": 3.0}, {"jdm_ddim_steps": 2}, {"guided_steps": 1}])
+def test_diffcap_only_sampling_settings_are_refused_for_a_baseline(setting):
+    """A baseline samples its stages with one sampler and no guidance: a setting it would
+    ignore (while the capture's settings record it) is refused, naming the setting."""
+    from diffcap.inference.pipeline import CaptureConfig, Pipeline
+
+    name = next(iter(setting))
+    with pytest.raises(InputError, match=f"{name} applies to DiffCap models"):
+        Pipeline(_baseline("both-as-condition"), CaptureConfig(method="both-as-condition", **setting))

@@ -67,33 +67,12 @@ class Skeleton:
         return self.offsets.norm(dim=-1)
 
 
-def _tree_levels() -> list[tuple[slice, slice | list[int]]]:
-    """The SMPL-24 tree below the pelvis by depth: (joints, their parents) per level, 8 levels
-    for 23 joints, so forward kinematics takes one batched product per level. Each level's
-    joints are a run of indices, and so are most levels' parents (slices: views, no copies)."""
-    depth = [0] * NUM_JOINTS
-    for j in range(1, NUM_JOINTS):
-        depth[j] = depth[PARENTS[j]] + 1
-
-    def run(idx: list[int]) -> slice | list[int]:
-        return slice(idx[0], idx[-1] + 1) if idx == list(range(idx[0], idx[-1] + 1)) else idx
-
-    levels = []
-    for d in range(1, max(depth) + 1):
-        joints = [j for j in range(NUM_JOINTS) if depth[j] == d]
-        joint_run = run(joints)
-        if not isinstance(joint_run, slice):
-            raise AssertionError(f"tree level {d} is not a run of joints: {joints}")
-        levels.append((joint_run, run([PARENTS[j] for j in joints])))
-    return levels
-
-
-_LEVELS = _tree_levels()
-
-
 def local_to_global(local_rot: Float[Tensor, "*batch joints 3 3"]) -> Float[Tensor, "*batch joints 3 3"]:
     """Chain local rotations down the SMPL-24 tree into global ones (same frame as the root's)."""
-    return _chain(local_rot, None)[0]
+    glob = [local_rot[..., 0, :, :]]
+    for j in range(1, NUM_JOINTS):
+        glob.append(glob[PARENTS[j]] @ local_rot[..., j, :, :])
+    return torch.stack(glob, dim=-3)
 
 
 def global_to_local(global_rot: Float[Tensor, "*batch joints 3 3"]) -> Float[Tensor, "*batch joints 3 3"]:
@@ -113,25 +92,16 @@ def forward_kinematics(
     Positions are in the root rotation's frame (world when the root rotation is world), metres,
     with the pelvis at ``root_pos`` (zero when not given).
     """
-    glob, joints = _chain(local_rot, offsets)
+    batch = local_rot.shape[:-3]
+    offsets = offsets.expand(*batch, NUM_JOINTS, 3)
+    rots = [local_rot[..., 0, :, :]]
+    pos = [torch.zeros(*batch, 3, dtype=local_rot.dtype, device=local_rot.device)]
+    for j in range(1, NUM_JOINTS):
+        p = PARENTS[j]
+        rots.append(rots[p] @ local_rot[..., j, :, :])
+        pos.append(pos[p] + (rots[p] @ offsets[..., j, :, None])[..., 0])
+    glob = torch.stack(rots, dim=-3)
+    joints = torch.stack(pos, dim=-2)
     if root_pos is not None:
         joints = joints + root_pos[..., None, :]
     return glob, joints
-
-
-def _chain(local_rot: Tensor, offsets: Tensor | None) -> tuple[Tensor, Tensor | None]:
-    """Globals and (with ``offsets``) joint positions, one batched product per tree level, on
-    joint-major copies (each level's joints and parents are then contiguous blocks)."""
-    batch = local_rot.shape[:-3]
-    local = local_rot.movedim(-3, 0)
-    glob = local.clone()  # each level's globals are written over its locals, parents first
-    joints = None
-    if offsets is not None:
-        off = offsets.expand(*batch, NUM_JOINTS, 3).movedim(-2, 0)[..., None]
-        joints = local_rot.new_zeros(NUM_JOINTS, *batch, 3)
-    for js, ps in _LEVELS:
-        parent = glob[ps]
-        glob[js] = parent @ local[js]
-        if joints is not None:
-            joints[js] = joints[ps] + (parent @ off[js])[..., 0]
-    return glob.movedim(0, -3), None if joints is None else joints.movedim(0, -2)

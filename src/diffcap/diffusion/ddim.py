@@ -138,7 +138,8 @@ class DdimSampler:
     guidance: float
     """``w`` of :func:`classifier_free_guidance` for denoisers that have a condition to drop."""
     guided_min_t: int
-    """The lowest timestep whose step is guided (0: every step; above the first: none)."""
+    """The lowest timestep whose step is guided (the last one's: every step; above the first
+    one's: none)."""
     jdm: DdimSampler
     """The sampler of the JDM's stage: this one, or one with the config's ``jdm_ddim_steps``."""
 

@@ -1,7 +1,8 @@
 """The fast CPU path: the whole two-stage DDIM sampling of a batch of windows as ONE graph.
 
-:class:`WindowSampler` unrolls the ``K`` deterministic DDIM steps of the JDM and then of the
-PDM with the sampler's precomputed coefficients baked in as constants, and computes the
+:class:`WindowSampler` unrolls the deterministic DDIM steps of the JDM (its own count, the
+first ``guided_steps`` of them guided) and then the PDM's ``K``, with the sampler's precomputed
+coefficients baked in as constants, and computes the
 keypoint condition once. Exported to ONNX and run by ONNX Runtime it has no per-step Python
 overhead; the eager path (:func:`diffcap.inference.offline.sample_jdm` / ``sample_pdm``) stays
 the reference, and ``tests/inference/test_fast.py`` checks both agree.

@@ -263,8 +263,9 @@ class Pipeline:
     def _sampler(self) -> DdimSampler:
         cfg, sampler_cfg = self.config, self.model.config.sampler
         is_diffcap = isinstance(self.model, TwoStageModel)
-        if cfg.guidance is not None and not is_diffcap:
-            raise InputError(self.name or "model", "guidance applies to DiffCap models, not to a baseline")
+        for name in ("guidance", "jdm_ddim_steps", "guided_steps"):
+            if getattr(cfg, name) is not None and not is_diffcap:
+                raise InputError(self.name or "model", f"{name} applies to DiffCap models, not to a baseline")
         if cfg.guidance is not None:
             sampler_cfg = replace(sampler_cfg, guidance=cfg.guidance)
         if cfg.steps is not None:  # both models, as the paper's K
