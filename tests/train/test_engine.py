@@ -120,6 +120,73 @@ def test_a_resumed_run_trains_at_the_lr_it_is_given_now(tmp_path):
     assert int(again.opts["a"].state_dict()["state"][0]["step"]) == 3
 
 
+class _Recorded(_TwoLinears):
+    """Records each stage's weight before every step; ``crash_at``: raise at that loss call."""
+
+    def __init__(self, steps, crash_at: int | None = None):
+        super().__init__(steps)
+        self.seen: dict[str, list[torch.Tensor]] = {"a": [], "b": []}
+        self.crash_at = crash_at
+
+    def loss(self, stage, net, batch, generator):
+        if self.crash_at is not None and len(self.losses) == self.crash_at:
+            raise KeyboardInterrupt("the session ended")
+        self.seen[stage].append(net.weight.detach().clone())
+        return super().loss(stage, net, batch, generator)
+
+
+def _fold(weights: list[torch.Tensor], decay: float) -> torch.Tensor:
+    e = weights[0]
+    for w in weights[1:]:
+        e = decay * e + (1 - decay) * w
+    return e
+
+
+def test_ema_checkpoints_hold_the_average_of_the_raw_trajectory(tmp_path):
+    """``ema``: the raw weights move exactly as without it (the stages are separate modules);
+    the checkpoint holds, per stage, the average of the weights after every step, starting from
+    the initial ones."""
+    decay = 0.6
+    raw_run = _Recorded((3, 2))
+    Engine(LoopConfig(out=str(tmp_path / "raw"), batch=2, lr=1e-2, device="cpu"), raw_run, {},
+           data=_Windows()).run()
+    final = raw_run.model.state_dict()
+    ema_run = _Recorded((3, 2))
+    Engine(LoopConfig(out=str(tmp_path / "ema"), batch=2, lr=1e-2, device="cpu", ema=decay), ema_run, {},
+           data=_Windows()).run()
+    for name in "ab":
+        assert all(torch.equal(x, y) for x, y in zip(raw_run.seen[name], ema_run.seen[name], strict=True))
+    saved = torch.load(tmp_path / "ema" / "checkpoint" / "weights.pt", weights_only=True)
+    for name in "ab":
+        want = _fold([*raw_run.seen[name], final[f"{name}.weight"]], decay)
+        torch.testing.assert_close(saved[f"{name}.weight"], want)
+        assert not torch.allclose(saved[f"{name}.weight"], final[f"{name}.weight"])
+    with pytest.raises(ValueError, match="ema must be in"):
+        LoopConfig(out=str(tmp_path), ema=1.0)
+
+
+def test_a_run_with_ema_resumes_from_its_raw_weights_and_its_average(tmp_path):
+    """Cut mid-stage (the last save at step 2 of stage a's 4): the checkpoint holds the average,
+    ``train_state.pt`` the raw weights; the resumed engine trains the raw ones on and keeps
+    averaging from the saved average."""
+    cfg = LoopConfig(out=str(tmp_path), batch=2, lr=1e-2, device="cpu", ema=0.5, save_every=1)
+    with pytest.raises(KeyboardInterrupt):
+        Engine(cfg, _Recorded((4, 0), crash_at=2), {}, data=_Windows()).run()
+    state = torch.load(tmp_path / "train_state.pt", weights_only=True)
+    saved = torch.load(tmp_path / "checkpoint" / "weights.pt", weights_only=True)
+    assert state["step"] == 2
+    again = Engine(cfg, _Recorded((4, 0)), {}, data=_Windows())
+    raw_a = state["raw_a"][0]
+    assert not torch.allclose(raw_a, saved["a.weight"])
+    assert torch.equal(again.model["a"].weight, raw_a)
+    assert torch.equal(again.ema["a"][0], saved["a.weight"])
+    again.run()
+    assert len(again.method.losses) == 2
+    # The stage ended: it goes on as its average, which the checkpoint holds.
+    final = torch.load(tmp_path / "checkpoint" / "weights.pt", weights_only=True)
+    assert torch.equal(again.model["a"].weight, final["a.weight"])
+
+
 def test_a_foreign_training_state_is_refused_unrun(tmp_path):
     """A ``train_state.pt`` that would run code when unpickled: refused by ``weights_only``,
     reported as one InputError naming the file; the code never ran."""

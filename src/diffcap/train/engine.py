@@ -14,6 +14,8 @@ its stages and the loss of one batch. The :class:`Engine` does the rest, the sam
   ``OUT/train_state.pt`` (the step and every optimiser's state, read with ``weights_only=True``)
   every ``save_every`` steps, at the end of each stage and at the end; with ``resume`` a run folder
   holding ``train_state.pt`` continues from it (the batch generator starts afresh from the seed);
+- with ``ema``, an exponential moving average of every stage's weights: the checkpoints hold the
+  average (smoother from save to save than the raw weights), ``train_state.pt`` the raw weights;
 - several processes under ``torchrun``: DistributedDataParallel (nccl on GPU, gloo on CPU), each
   rank drawing its own batches, rank 0 alone writing files and showing progress.
 """
@@ -62,6 +64,14 @@ class LoopConfig:
     """``auto``: this rank's GPU (``LOCAL_RANK``) when there is one, else the CPU."""
     threads: int = 0
     """torch CPU threads (0: leave torch's default)."""
+    ema: float = 0.0
+    """Decay of an exponential moving average of each stage's weights, updated after every
+    optimiser step (0.995: about the last 200 steps); the checkpoints hold the average, and
+    ``train_state.pt`` the raw weights to resume from. 0: off, the checkpoints hold the raw weights."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.ema < 1.0:
+            raise ValueError(f"ema must be in [0, 1), got {self.ema}")
 
 
 @dataclass(frozen=True)
@@ -141,6 +151,17 @@ class Engine:
                 opt.load_state_dict(state[f"opt_{name}"])
                 for group in opt.param_groups:  # the lr asked for now, not the one saved with it
                     group["lr"], group["weight_decay"] = cfg.lr, cfg.weight_decay
+        # The average starts from the weights as loaded: a resumed checkpoint holds the average
+        # when the run kept one, and then the raw weights come from the state.
+        self.ema = {s.name: [p.detach().clone() for p in s.module.parameters()]
+                    for s in self.stages} if cfg.ema else {}
+        if state:
+            for s in self.stages:
+                raw = state.get(f"raw_{s.name}")
+                if raw is not None:
+                    with torch.no_grad():
+                        for p, r in zip(s.module.parameters(), raw, strict=True):
+                            p.copy_(r.to(p.device))
 
     def _wrap(self, m: nn.Module) -> nn.Module:
         return DistributedDataParallel(m) if self.world > 1 else m
@@ -159,13 +180,38 @@ class Engine:
             raise InputError(p, "not a training state of this code (no step); remove it or use --no-resume")
         return state
 
+    def _update_ema(self, stage: Stage) -> None:
+        if self.ema:
+            with torch.no_grad():
+                torch._foreach_lerp_(self.ema[stage.name], [p.detach() for p in stage.module.parameters()],
+                                     1.0 - self.loop_config.ema)
+
+    def _save_checkpoint(self) -> dict[str, list[Tensor]]:
+        """The method's checkpoint, of the averaged weights with ``ema``; the raw weights back."""
+        if not self.ema:
+            self.method.save(self.out / "checkpoint")
+            return {}
+        raw = {s.name: [p.detach().clone() for p in s.module.parameters()] for s in self.stages}
+        with torch.no_grad():
+            for s in self.stages:
+                for p, e in zip(s.module.parameters(), self.ema[s.name], strict=True):
+                    p.copy_(e)
+            try:
+                self.method.save(self.out / "checkpoint")
+            finally:
+                for s in self.stages:
+                    for p, r in zip(s.module.parameters(), raw[s.name], strict=True):
+                        p.copy_(r)
+        return {f"raw_{name}": [r.cpu() for r in tensors] for name, tensors in raw.items()}
+
     def save(self) -> None:
         """Write the checkpoint and the resume state (rank 0 only)."""
         if self.rank != 0:
             return
-        self.method.save(self.out / "checkpoint")
+        raw = self._save_checkpoint()
         tmp = _state_path(self.out).with_suffix(".part")
-        state = {"step": self.step, **{f"opt_{name}": opt.state_dict() for name, opt in self.opts.items()}}
+        opts = {f"opt_{name}": opt.state_dict() for name, opt in self.opts.items()}
+        state = {"step": self.step, **raw, **opts}
         torch.save(state, tmp)
         tmp.replace(_state_path(self.out))
 
@@ -197,6 +243,7 @@ class Engine:
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
                 opt.step()
+                self._update_ema(stage)
                 self.step += 1
                 run_loss, n = run_loss + loss.item(), n + 1
                 bar.update(1)
@@ -211,6 +258,10 @@ class Engine:
                     run_loss, n = 0.0, 0
                 if self.step < total and (self.step % cfg.save_every == 0 or self.step == end):
                     self.save()
+            if self.ema:  # a finished stage goes on as its average (the PDM learns from that JDM)
+                with torch.no_grad():
+                    for p, e in zip(stage.module.parameters(), self.ema[stage.name], strict=True):
+                        p.copy_(e)
             start = end
         bar.close()
         if log:

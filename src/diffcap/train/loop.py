@@ -68,6 +68,9 @@ class TrainConfig:
     """"auto" (CUDA when available, else CPU), "cpu", "cuda" or "cuda:N"."""
     threads: int = 0
     """torch CPU threads (0: leave torch's default)."""
+    ema: float = 0.0
+    """Decay of the exponential moving average of the weights the checkpoints hold (e.g. 0.995;
+    0: the raw weights). A stage that ends goes on as its average."""
     init: str | None = None
     """Start from this checkpoint's weights and normalisation (fine-tuning) instead of a fresh
     ``preset`` model; the optimiser and the step counter start afresh. Ignored when resuming."""
@@ -82,7 +85,7 @@ class TrainConfig:
         """The engine's part of this config."""
         return LoopConfig(out=self.out, batch=self.batch, lr=self.lr, weight_decay=self.weight_decay,
                           seed=self.seed, save_every=self.save_every, log_every=self.log_every,
-                          device=self.device, threads=self.threads)
+                          device=self.device, threads=self.threads, ema=self.ema)
 
 
 class DiffCapMethod(Method):

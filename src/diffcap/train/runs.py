@@ -67,7 +67,8 @@ def train_run(cfg: TrainConfig, choice: MethodChoice) -> Path | None:
         print(f"checkpoint: {ckpt}")
         return ckpt
     for flag, value in (("--conditions", cfg.conditions), ("--guidance", cfg.guidance),
-                        ("--jdm-ddim-steps", cfg.jdm_ddim_steps), ("--guided-steps", cfg.guided_steps)):
+                        ("--jdm-ddim-steps", cfg.jdm_ddim_steps), ("--guided-steps", cfg.guided_steps),
+                        ("--ema", cfg.ema or None)):
         if value is not None:
             raise InputError(flag, f"applies to --method diffcap only, not {choice.method}")
     train_method(choice.method, cfg.shards, cfg.out, steps=cfg.jdm_steps, batch=cfg.batch, lr=cfg.lr,
