@@ -11,7 +11,8 @@
 # Held out (docs/data.md): Bandai-2 youthful, ACCAD Female1, CMU-Daz subject 14; Bandai-1 part
 # is never trained on. Shards: detector model (mediapipe-studio) under the capture conditions,
 # --twist-reference rest, 2 variants per clip (about 3 min for 3,029 files on 2 cores, 2.5 GB).
-# Fine-tunes start from the shipped model with the shards' normalisation (--init-stats data).
+# Fine-tunes start from the shipped model with the shards' normalisation (--init-stats data);
+# the checkpoints hold an exponential moving average of the weights (EMA=0.995, 0: the raw ones).
 # A checkpoint is committed to the repository only when it beats the shipped one on the
 # held-out clips (docs/MODEL_CARD.md); the runs themselves stay in WORK, outside the repository.
 set -euo pipefail
@@ -40,7 +41,7 @@ done
 echo "== train $NAME $(date +%T)"
 $D train --shards "$WORK/shards/all" --out "$WORK/runs/$NAME" --init "$SHIPPED" --init-stats data \
   --jdm-steps "$JDM" --pdm-steps "$PDM" --batch 64 --lr 1e-4 \
-  --exclude '_youthful_|^Female1|^14_' --save-every 250 --threads "$THREADS"
+  --exclude '_youthful_|^Female1|^14_' --save-every 250 --threads "$THREADS" --ema "${EMA:-0.995}"
 echo "== held out $(date +%T)"
 for set in "youthful:$WORK/data/bn2:_youthful_:9" "accad-female1:$WORK/data/accad:Female1:3" \
            "cmu-daz-14:$WORK/data/cmudaz:/14/:2"; do  # label:folder:pattern:every Nth
