@@ -5,7 +5,7 @@ first ``guided_steps`` of them guided) and then the PDM's ``K``, with the sample
 coefficients baked in as constants, and computes the
 keypoint condition once. Exported to ONNX and run by ONNX Runtime it has no per-step Python
 overhead; the eager path (:func:`diffcap.inference.offline.sample_jdm` / ``sample_pdm``) stays
-the reference, and ``tests/inference/test_fast.py`` checks both agree.
+the reference, and ``tests/inference/test_streaming.py`` checks both agree.
 """
 
 from __future__ import annotations

@@ -115,6 +115,13 @@ def _state_path(out: Path) -> Path:
     return out / "train_state.pt"
 
 
+@torch.no_grad()
+def _set_weights(module: nn.Module, tensors: list[Tensor]) -> None:
+    """Copy ``tensors`` (one per parameter, in order) into ``module``'s parameters."""
+    for p, t in zip(module.parameters(), tensors, strict=True):
+        p.copy_(t.to(p.device))
+
+
 class Engine:
     """Trains ``method`` with ``cfg``; ``record`` is written to ``train_config.json``."""
 
@@ -157,11 +164,8 @@ class Engine:
                     for s in self.stages} if cfg.ema else {}
         if state:
             for s in self.stages:
-                raw = state.get(f"raw_{s.name}")
-                if raw is not None:
-                    with torch.no_grad():
-                        for p, r in zip(s.module.parameters(), raw, strict=True):
-                            p.copy_(r.to(p.device))
+                if (raw := state.get(f"raw_{s.name}")) is not None:
+                    _set_weights(s.module, raw)
 
     def _wrap(self, m: nn.Module) -> nn.Module:
         return DistributedDataParallel(m) if self.world > 1 else m
@@ -192,16 +196,13 @@ class Engine:
             self.method.save(self.out / "checkpoint")
             return {}
         raw = {s.name: [p.detach().clone() for p in s.module.parameters()] for s in self.stages}
-        with torch.no_grad():
+        for s in self.stages:
+            _set_weights(s.module, self.ema[s.name])
+        try:
+            self.method.save(self.out / "checkpoint")
+        finally:
             for s in self.stages:
-                for p, e in zip(s.module.parameters(), self.ema[s.name], strict=True):
-                    p.copy_(e)
-            try:
-                self.method.save(self.out / "checkpoint")
-            finally:
-                for s in self.stages:
-                    for p, r in zip(s.module.parameters(), raw[s.name], strict=True):
-                        p.copy_(r)
+                _set_weights(s.module, raw[s.name])
         return {f"raw_{name}": [r.cpu() for r in tensors] for name, tensors in raw.items()}
 
     def save(self) -> None:
@@ -259,9 +260,7 @@ class Engine:
                 if self.step < total and (self.step % cfg.save_every == 0 or self.step == end):
                     self.save()
             if self.ema:  # a finished stage goes on as its average (the PDM learns from that JDM)
-                with torch.no_grad():
-                    for p, e in zip(stage.module.parameters(), self.ema[stage.name], strict=True):
-                        p.copy_(e)
+                _set_weights(stage.module, self.ema[stage.name])
             start = end
         bar.close()
         if log:
