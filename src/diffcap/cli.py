@@ -149,7 +149,8 @@ def _demo(p):
 def _bench(p):
     from diffcap.inference.bench import BenchSpec, BenchSweep, bench
     add_options(p, BenchSweep, kind=Opt(positional=True))
-    add_options(p, BenchSpec, only=("steps", "jdm_ddim_steps", "guided_steps", "seconds", "threads", "busy"))
+    add_options(p, BenchSpec, only=("steps", "jdm_ddim_steps", "guided_steps", "spacing", "jdm_spacing",
+                                    "seconds", "threads", "busy"))
     return lambda a: bench(from_args(BenchSweep, a), from_args(BenchSpec, a, model="shipped"))
 
 
@@ -204,7 +205,8 @@ def _serve(p):
     add_options(p, ServerConfig, only=("host", "port", "allow_remote", "ws_port", "allowed_origins"),
                 allowed_origins=Opt(type=lambda t: tuple(o for o in t.split(",") if o), metavar="O1,O2"))
     _capture_options(p, only=("stride", "path", "seed", "threads", "guidance", "refine", "translation",
-                              "body", "steps", "jdm_ddim_steps", "guided_steps", "smooth"),
+                              "body", "steps", "jdm_ddim_steps", "guided_steps", "spacing", "jdm_spacing",
+                              "smooth"),
                      stride=Opt(default=10))
     return lambda a: serve(from_args(ServerConfig, a, capture=from_args(CaptureConfig, a, mode="stream")),
                            a.checkpoint)

@@ -1,6 +1,6 @@
 """Classifier-free guidance: x0 = x0_u + w (x0_c - x0_u) on the JDM's keypoint condition."""
 
-from dataclasses import replace
+from dataclasses import asdict, replace
 
 import pytest
 import torch
@@ -164,3 +164,27 @@ def test_the_jdm_can_take_its_own_steps_and_guide_only_the_first(tiny, monkeypat
     for bad in ({"jdm_ddim_steps": 0}, {"guided_steps": -1}, {"guided_steps": True}):
         with pytest.raises(ValueError):
             replace(cfg, **bad)
+
+
+def test_each_model_can_have_its_own_timestep_spacing():
+    """``spacing`` is the PDM's (and the JDM's unless ``jdm_spacing``): trailing starts at T - 1,
+    the official (the paper's) at T - T/K, so 2 official steps start from pure noise at t = 500."""
+    cfg = SamplerConfig(num_steps=2, spacing="trailing", jdm_spacing="official", guided_steps=1)
+    s = DdimSampler.from_config(cfg)
+    assert s.timesteps.tolist() == [999, 499] and s.jdm.timesteps.tolist() == [500, 0]
+    assert s.jdm.guided_at(500) and not s.jdm.guided_at(0)
+    both = DdimSampler.from_config(replace(cfg, jdm_spacing=None))
+    assert both.jdm is both and both.timesteps.tolist() == [999, 499]
+    assert DdimSampler.from_config(replace(cfg, jdm_ddim_steps=1)).jdm.timesteps.tolist() == [0]
+    assert DdimSampler.from_config(replace(cfg, spacing="official", jdm_spacing="trailing",
+                                           num_steps=5)).jdm.timesteps.tolist() == [999, 799, 599, 399, 199]
+    # The last trailing step lands on abar = 1 like the official one: x_prev is x0_hat itself.
+    assert float(s.coef_x0[-1]) == pytest.approx(1.0) and float(s.coef_xt[-1]) == pytest.approx(0.0)
+    d = ModelConfig.from_preset("tiny").to_dict()
+    d["sampler"] = asdict(cfg)
+    assert ModelConfig.from_dict(d).sampler == cfg
+    del d["sampler"]["jdm_spacing"]  # a checkpoint from before it: both models on ``spacing``
+    assert ModelConfig.from_dict(d).sampler.jdm_spacing is None
+    for bad in ("leading", ""):
+        with pytest.raises(ValueError, match="jdm_spacing must be 'official' or 'trailing'"):
+            replace(cfg, jdm_spacing=bad)

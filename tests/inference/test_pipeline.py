@@ -161,6 +161,29 @@ def test_the_jdm_ddim_steps_and_guided_steps_come_from_the_checkpoint_unless_ove
         CaptureConfig(jdm_ddim_steps=0)
 
 
+def test_the_timestep_spacing_comes_from_the_checkpoint_unless_overridden(model):
+    """``spacing`` sets both models' spacing (clearing the checkpoint's ``jdm_spacing``),
+    ``jdm_spacing`` the JDM's; the timesteps a capture visited are in ``applied()``."""
+    from dataclasses import replace
+
+    m = TwoStageModel(model.config).eval()
+    m.load_state_dict(model.state_dict())
+    m.config = replace(model.config, sampler=replace(model.config.sampler, num_steps=2, spacing="trailing",
+                                                     jdm_spacing="official"))
+
+    def ran(**over):
+        a = Pipeline(m, CaptureConfig(**over)).applied()
+        return a["jdm_timesteps"], a["timesteps"]
+
+    assert ran() == ([500, 0], [999, 499])
+    assert ran(spacing="official") == ([500, 0], [500, 0])
+    assert ran(spacing="trailing") == ([999, 499], [999, 499])
+    assert ran(jdm_spacing="trailing") == ([999, 499], [999, 499])
+    assert ran(steps=5, spacing="official") == ([800, 600, 400, 200, 0],) * 2
+    with pytest.raises(ValueError, match="jdm_spacing must be one of"):
+        CaptureConfig(jdm_spacing="leading")
+
+
 def test_a_recording_at_another_frame_rate_is_refused(model, rec):
     from dataclasses import replace
 

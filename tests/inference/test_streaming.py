@@ -171,10 +171,13 @@ def test_bf16_path_runs_and_stays_close_to_the_fp32_reference(model):
         CaptureConfig(mode="stream", path="int3")
 
 
-@pytest.mark.parametrize("sampling", [{}, {"jdm_ddim_steps": 2, "guided_steps": 1}])
+@pytest.mark.parametrize("sampling", [{}, {"jdm_ddim_steps": 2, "guided_steps": 1},
+                                      {"num_steps": 2, "spacing": "trailing", "jdm_spacing": "official",
+                                       "guided_steps": 1}])
 def test_fast_path_applies_guidance_like_the_eager_path(model, sampling):
     """Also with the JDM's own steps and guidance on its first step only (the graph unrolls
-    the JDM's 2 steps, the first on the doubled batch, then the PDM's 5)."""
+    the JDM's 2 steps, the first on the doubled batch, then the PDM's 5), and with each model's
+    own timestep spacing (the PDM's 2 trailing steps at t = 999, 499)."""
     pytest.importorskip("onnxruntime")
     from dataclasses import replace
 

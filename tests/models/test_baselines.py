@@ -342,7 +342,8 @@ def test_no_diffusion_reuses_a_diffcap_jdm(walk_data, tmp_path):
         )
 
 
-@pytest.mark.parametrize("setting", [{"guidance": 3.0}, {"jdm_ddim_steps": 2}, {"guided_steps": 1}])
+@pytest.mark.parametrize("setting", [{"guidance": 3.0}, {"jdm_ddim_steps": 2}, {"guided_steps": 1},
+                                     {"jdm_spacing": "trailing"}])
 def test_diffcap_only_sampling_settings_are_refused_for_a_baseline(setting):
     """A baseline samples its stages with one sampler and no guidance: a setting it would
     ignore (while the capture's settings record it) is refused, naming the setting."""

@@ -153,7 +153,8 @@ def test_guidance_is_saved_with_the_model_and_used_for_the_pdm_inputs(tmp_path, 
     write_walk_shards(tmp_path / "shards", range(1), seconds=1.5)
     cfg = TrainConfig(shards=str(tmp_path / "shards"), out=str(tmp_path / "run"), preset="tiny",
                       jdm_steps=1, pdm_steps=2, batch=4, save_every=1000, device="cpu", threads=1,
-                      guidance=2.5, jdm_ddim_steps=2, guided_steps=1)
+                      guidance=2.5, jdm_ddim_steps=2, guided_steps=1, spacing="trailing",
+                      jdm_spacing="official")
     import diffcap.train.loop as loop
 
     seen, passes = [], []
@@ -170,6 +171,7 @@ def test_guidance_is_saved_with_the_model_and_used_for_the_pdm_inputs(tmp_path, 
     assert passes == [500, 0] * 2  # with the JDM's 2 DDIM steps, as inference will sample
     sampler = load_checkpoint(tmp_path / "run" / "checkpoint").config.sampler
     assert (sampler.guidance, sampler.jdm_ddim_steps, sampler.guided_steps) == (2.5, 2, 1)
+    assert (sampler.spacing, sampler.jdm_spacing) == ("trailing", "official")
 
 
 def test_a_fine_tune_can_take_the_new_shards_statistics(trained, tmp_path):

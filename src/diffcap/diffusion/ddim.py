@@ -68,7 +68,9 @@ class SamplerConfig:
     """``K``: DDIM steps at inference (the paper uses 5)."""
     spacing: Spacing = "official"
     """``"official"``: guided diffusion's ``ddimK`` respacing, ``{800, 600, 400, 200, 0}`` for K=5;
-    ``"trailing"``: ``{999, 799, 599, 399, 199}``, which starts from a truly noisy level."""
+    ``"trailing"``: ``{999, 799, 599, 399, 199}``, which starts from a truly noisy level (Lin et
+    al. 2024: sampling from pure noise at a level that still holds signal biases the first step;
+    with few steps the official spacing starts far from ``T``: ``{500, 0}`` for K=2)."""
     eta: float = 0.0
     """DDIM stochasticity: 0 is deterministic (the paper), 1 is DDPM-like ancestral noise."""
     guidance: float = 1.0
@@ -80,23 +82,30 @@ class SamplerConfig:
     guided_steps: int | None = None
     """How many of the JDM's first (noisiest) steps apply ``guidance``; the later ones are plain
     conditional steps, one network pass instead of two. None: every step."""
+    jdm_spacing: Spacing | None = None
+    """Timestep spacing of the JDM when it differs from ``spacing`` (then the PDM's only); None:
+    ``spacing`` for both."""
 
     def __post_init__(self) -> None:
-        if self.spacing not in ("official", "trailing"):
-            raise ValueError(f"spacing must be 'official' or 'trailing', got {self.spacing!r}")
+        for name in ("spacing", "jdm_spacing"):
+            v = getattr(self, name)
+            if v not in ("official", "trailing") and not (name == "jdm_spacing" and v is None):
+                raise ValueError(f"{name} must be 'official' or 'trailing', got {v!r}")
         if self.eta < 0.0:
             raise ValueError(f"eta must be >= 0, got {self.eta}")
         check_guidance(self.guidance)
         ddim_timesteps(self.num_steps, self.num_train_timesteps, self.spacing)
         if self.jdm_ddim_steps is not None:
-            ddim_timesteps(self.jdm_ddim_steps, self.num_train_timesteps, self.spacing)
+            ddim_timesteps(self.jdm_ddim_steps, self.num_train_timesteps, self.jdm_spacing or self.spacing)
         g = self.guided_steps
         if g is not None and (isinstance(g, bool) or not isinstance(g, int) or g < 0):
             raise ValueError(f"guided_steps must be an integer >= 0 or None, got {self.guided_steps!r}")
 
     def for_jdm(self) -> SamplerConfig:
-        """The JDM's sampling: ``jdm_ddim_steps`` steps (``num_steps`` without them)."""
-        return replace(self, num_steps=self.jdm_ddim_steps or self.num_steps, jdm_ddim_steps=None)
+        """The JDM's sampling: ``jdm_ddim_steps`` steps (``num_steps`` without them), spaced by
+        ``jdm_spacing`` (``spacing`` without it)."""
+        return replace(self, num_steps=self.jdm_ddim_steps or self.num_steps,
+                       spacing=self.jdm_spacing or self.spacing, jdm_ddim_steps=None, jdm_spacing=None)
 
 
 def ddim_timesteps(
@@ -176,7 +185,8 @@ class DdimSampler:
         steps = ddim_timesteps(config.num_steps, config.num_train_timesteps, config.spacing)
         sampler = cls(schedule, steps, eta=config.eta, guidance=config.guidance,
                       guided_steps=config.guided_steps)
-        if config.jdm_ddim_steps not in (None, config.num_steps):
+        if config.jdm_ddim_steps not in (None, config.num_steps) or \
+                config.jdm_spacing not in (None, config.spacing):
             sampler.jdm = cls.from_config(config.for_jdm())
         return sampler
 

@@ -184,11 +184,12 @@ def run_benchmark(
         if r.condition not in cache:
             cache[r.condition] = _recordings(data, fmt, r.condition, seed, imu_noise, suite.max_sequences)
         has_sampler = hasattr(getattr(models[r.method], "config", None), "sampler")
-        # The steps table samples K steps in both models, every JDM step guided (the paper's K);
-        # the other tables the checkpoint's own sampling (for DiffCap maybe fewer JDM steps).
+        # The steps table samples K steps in both models, every JDM step guided, spaced as the
+        # paper's; the other tables the checkpoint's own sampling (for DiffCap maybe fewer steps).
         k_rows = r.table == "steps" or (r.steps != 5 and has_sampler)
         capture = CaptureConfig(method=r.method, stride=r.stride, seed=seed, refine=r.refine,
                                 steps=r.steps if k_rows else None,
+                                spacing="official" if k_rows else None,
                                 guided_steps=r.steps if k_rows and r.method == "diffcap" else None)
         if progress:
             print(

@@ -26,6 +26,7 @@ import torch
 from diffcap.data.procedural import procedural_walk
 from diffcap.data.recording import Recording
 from diffcap.data.synthesize import synthesize_recording
+from diffcap.diffusion.ddim import Spacing
 from diffcap.inference.pipeline import CaptureConfig, PathName, Pipeline
 from diffcap.inference.sliding import LIVE_STRIDE
 from diffcap.models.config import ModelConfig
@@ -123,6 +124,10 @@ class BenchSpec:
     """DDIM steps of the JDM alone (default: the checkpoint's)."""
     guided_steps: int | None = None
     """The JDM's steps that apply the guidance (default: the checkpoint's)."""
+    spacing: Spacing | None = None
+    """Timestep spacing of both models (default: the checkpoint's)."""
+    jdm_spacing: Spacing | None = None
+    """Timestep spacing of the JDM alone (default: the checkpoint's)."""
     path: PathName = "eager"
     """PyTorch fp32, ONNX Runtime (fp32 or its own int8), int8 or bf16 (docs/realtime.md)."""
     seconds: float = 20.0
@@ -154,14 +159,18 @@ def _peak_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
+_SAMPLING = ("steps", "jdm_ddim_steps", "guided_steps", "spacing", "jdm_spacing")
+
+
 def _sampling(spec: BenchSpec) -> dict:
-    return {"steps": spec.steps, "jdm_ddim_steps": spec.jdm_ddim_steps, "guided_steps": spec.guided_steps}
+    return {k: getattr(spec, k) for k in _SAMPLING}
 
 
 def _sampled(pipe: Pipeline) -> dict:
     """The sampling a bench row really ran (the checkpoint's unless overridden)."""
     applied = pipe.applied()
-    return {k: applied[k] for k in ("steps", "jdm_ddim_steps", "guided_steps")}
+    row = {k: applied[k] for k in ("steps", "jdm_ddim_steps", "guided_steps")}
+    return row | {k: ",".join(map(str, applied[k])) for k in ("timesteps", "jdm_timesteps")}
 
 
 def measure_realtime(spec: BenchSpec) -> dict:

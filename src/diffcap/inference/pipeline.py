@@ -33,7 +33,7 @@ import torch
 from diffcap.body.skeleton import Skeleton
 from diffcap.data.features import has_camera
 from diffcap.data.recording import Recording
-from diffcap.diffusion.ddim import DdimSampler, check_guidance
+from diffcap.diffusion.ddim import DdimSampler, Spacing, check_guidance
 from diffcap.errors import InputError
 from diffcap.indices import FPS
 from diffcap.inference.body_estimate import BodyEstimator
@@ -102,6 +102,11 @@ class CaptureConfig:
     guided_steps: int | None = None
     """How many of the JDM's first steps apply the guidance, the rest one plain pass each
     (default: the checkpoint's; every step when it says nothing)."""
+    spacing: Spacing | None = None
+    """Timestep spacing of both models' DDIM steps: "official" (the paper's, ``{800, ..., 0}``
+    for 5 steps) or "trailing" (from ``T - 1``; default: the checkpoint's)."""
+    jdm_spacing: Spacing | None = None
+    """Timestep spacing of the JDM alone (default: the checkpoint's; ``spacing`` when it has none)."""
     guidance: float | None = None
     """Classifier-free guidance scale w of the keypoint condition (default: the checkpoint's;
     1 = plain conditional sampling, half the JDM's work)."""
@@ -137,6 +142,9 @@ class CaptureConfig:
         one_of("mode", MODES)
         one_of("path", PATHS)
         one_of("translation", TRANSLATION_MODES)
+        for name in ("spacing", "jdm_spacing"):
+            if getattr(self, name) is not None:
+                one_of(name, ("official", "trailing"))
         parse_body(self.body)
         for name, low in (("stride", 1), ("steps", 1), ("jdm_ddim_steps", 1), ("guided_steps", 0),
                           ("seed", None), ("threads", 0), ("smooth", 0)):
@@ -263,7 +271,7 @@ class Pipeline:
     def _sampler(self) -> DdimSampler:
         cfg, sampler_cfg = self.config, self.model.config.sampler
         is_diffcap = isinstance(self.model, TwoStageModel)
-        for name in ("guidance", "jdm_ddim_steps", "guided_steps"):
+        for name in ("guidance", "jdm_ddim_steps", "guided_steps", "jdm_spacing"):
             if getattr(cfg, name) is not None and not is_diffcap:
                 raise InputError(self.name or "model", f"{name} applies to DiffCap models, not to a baseline")
         if cfg.guidance is not None:
@@ -272,6 +280,10 @@ class Pipeline:
             sampler_cfg = replace(sampler_cfg, num_steps=cfg.steps, jdm_ddim_steps=None)
         if cfg.jdm_ddim_steps is not None:
             sampler_cfg = replace(sampler_cfg, jdm_ddim_steps=cfg.jdm_ddim_steps)
+        if cfg.spacing is not None:  # both models, like ``steps``
+            sampler_cfg = replace(sampler_cfg, spacing=cfg.spacing, jdm_spacing=None)
+        if cfg.jdm_spacing is not None:
+            sampler_cfg = replace(sampler_cfg, jdm_spacing=cfg.jdm_spacing)
         if cfg.guided_steps is not None:
             sampler_cfg = replace(sampler_cfg, guided_steps=cfg.guided_steps)
         return DdimSampler.from_config(sampler_cfg)
@@ -317,6 +329,8 @@ class Pipeline:
         return {
             "model": self.name, "method": cfg.method, "mode": cfg.mode, "stride": cfg.stride,
             "steps": self.sampler.num_steps, "jdm_ddim_steps": self.sampler.jdm.num_steps,
+            "timesteps": self.sampler.timesteps.tolist(),
+            "jdm_timesteps": self.sampler.jdm.timesteps.tolist(),
             "guided_steps": self.guided_steps if on_camera else 0,
             "guidance": self.guidance if on_camera else 1.0,
             "refine": None if self.refine is None or not on_camera else self.refine.to_dict(),

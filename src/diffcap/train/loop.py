@@ -17,7 +17,7 @@ import torch
 from torch import Tensor, nn
 from torch.nn.functional import mse_loss
 
-from diffcap.diffusion.ddim import DdimSampler
+from diffcap.diffusion.ddim import DdimSampler, Spacing
 from diffcap.models.checkpoint import checkpoint_dir, load_checkpoint, save_checkpoint
 from diffcap.models.config import JOINT_DIM, ModelConfig
 from diffcap.models.two_stage import TwoStageModel, jdm_denoiser
@@ -58,6 +58,11 @@ class TrainConfig:
     the PDM trains on joints sampled so). None: keep the model's."""
     guided_steps: int | None = None
     """Set how many of the JDM's first steps are guided (saved likewise). None: keep the model's."""
+    spacing: Spacing | None = None
+    """Set both models' timestep spacing (saved likewise; clears ``jdm_spacing``). None: keep the
+    model's."""
+    jdm_spacing: Spacing | None = None
+    """Set the JDM's own timestep spacing (saved likewise). None: keep the model's."""
     seed: int = 0
     """Seed of the initial weights, the data order and the diffusion noise."""
     save_every: int = 1000
@@ -110,8 +115,10 @@ class DiffCapMethod(Method):
                 model = fresh.to(device)
         else:
             model = TwoStageModel(ModelConfig.from_preset(cfg.preset, stats=data.stats())).to(device)
-        sampling = {k: v for k in ("guidance", "jdm_ddim_steps", "guided_steps")
+        sampling = {k: v for k in ("guidance", "jdm_ddim_steps", "guided_steps", "spacing", "jdm_spacing")
                     if (v := getattr(cfg, k)) is not None}
+        if cfg.spacing is not None:  # both models, as on the capture commands
+            sampling.setdefault("jdm_spacing", None)
         if sampling:  # saved with the model; the PDM learns from joints sampled as inference will
             mc = model.config
             model.config = replace(mc, sampler=replace(mc.sampler, **sampling))

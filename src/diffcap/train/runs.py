@@ -68,6 +68,7 @@ def train_run(cfg: TrainConfig, choice: MethodChoice) -> Path | None:
         return ckpt
     for flag, value in (("--conditions", cfg.conditions), ("--guidance", cfg.guidance),
                         ("--jdm-ddim-steps", cfg.jdm_ddim_steps), ("--guided-steps", cfg.guided_steps),
+                        ("--spacing", cfg.spacing), ("--jdm-spacing", cfg.jdm_spacing),
                         ("--ema", cfg.ema or None)):
         if value is not None:
             raise InputError(flag, f"applies to --method diffcap only, not {choice.method}")
