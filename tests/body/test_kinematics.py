@@ -48,9 +48,9 @@ def test_root_rotation_turns_whole_body():
 
 
 def test_fk_is_differentiable_for_any_batch_shape():
-    """The level-by-level FK writes each level over the locals in place; its gradients must
-    still be right (float64 gradcheck) with no batch, a batch of 1 and a batch of 2, and for
-    the offsets as well as the rotations."""
+    """FK's gradients are right (float64 gradcheck) with no batch, a batch of 1 and a batch of
+    2, for the offsets as well as the rotations (a tensor that wants a gradient never takes the
+    numpy path)."""
     sk = Skeleton.smpl_neutral()
     for batch in ((), (1,), (2,)):
         local = random_pose(max(1, int(torch.tensor(batch).prod())), 3).double().reshape(*batch, 24, 3, 3)
@@ -58,3 +58,4 @@ def test_fk_is_differentiable_for_any_batch_shape():
         off = (sk.offsets.double() + 0.01 * torch.randn(24, 3, dtype=torch.float64)).requires_grad_(True)
         assert torch.autograd.gradcheck(lambda r, o: forward_kinematics(r, o), (local, off))
         assert torch.autograd.gradcheck(lambda r: local_to_global(r), (local,))
+

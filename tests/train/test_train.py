@@ -149,6 +149,36 @@ def test_seed_decides_the_initial_weights(tmp_path):
     assert not all(torch.equal(a[k], c[k]) for k in a)
 
 
+def test_first_step_share_trains_the_pdm_at_its_samplers_first_level(tmp_path, monkeypatch):
+    """``first_step_share``: that share of the PDM's windows is noised to the sampler's first
+    timestep (here ``--steps 1 --spacing trailing``: t = 999, saved with the model), the rest
+    uniformly; the JDM's draw is untouched, and 0 draws exactly as before."""
+    write_walk_shards(tmp_path / "shards", range(1), seconds=1.5)
+    base = dict(shards=str(tmp_path / "shards"), preset="tiny", jdm_steps=1, pdm_steps=3, batch=8,
+                save_every=1000, device="cpu", threads=1)
+
+    def levels(name, **over):
+        seen = {"jdm": [], "pdm": []}
+        cfg = TrainConfig(out=str(tmp_path / name), **base, **over)
+        trainer = Trainer(cfg)
+        model = trainer.method.model
+        for stage, net in (("jdm", model.jdm), ("pdm", model.pdm)):
+            real = net.forward
+            monkeypatch.setattr(net, "forward", lambda x, t, *a, _r=real, _s=stage:
+                                seen[_s].append(t.tolist()) or _r(x, t, *a))
+        trainer.run()
+        return seen, load_checkpoint(tmp_path / name / "checkpoint").config.sampler
+
+    all_first, sampler = levels("all", steps=1, spacing="trailing", first_step_share=1.0)
+    assert (sampler.num_steps, sampler.spacing) == (1, "trailing")
+    assert all(t == [999] * 8 for t in all_first["pdm"][-3:])  # the PDM's 3 training steps
+    plain, _ = levels("plain", steps=1, spacing="trailing")
+    assert plain["jdm"][0] == all_first["jdm"][0]  # the JDM's levels as before
+    assert sum(t == 999 for step in plain["pdm"][-3:] for t in step) < 3
+    with pytest.raises(ValueError, match="first_step_share must be in"):
+        TrainConfig(out="x", **base, first_step_share=1.5)
+
+
 def test_guidance_is_saved_with_the_model_and_used_for_the_pdm_inputs(tmp_path, monkeypatch):
     write_walk_shards(tmp_path / "shards", range(1), seconds=1.5)
     cfg = TrainConfig(shards=str(tmp_path / "shards"), out=str(tmp_path / "run"), preset="tiny",

@@ -53,6 +53,9 @@ class TrainConfig:
     guidance: float | None = None
     """Set the model's classifier-free guidance scale (saved in its sampler config); the PDM then
     trains on JDM joints sampled with it, as inference will produce them. None: keep the model's."""
+    steps: int | None = None
+    """Set both models' DDIM steps (saved likewise; clears ``jdm_ddim_steps`` unless that is given
+    too), as ``--steps`` does on the capture commands. None: keep the model's."""
     jdm_ddim_steps: int | None = None
     """Set the DDIM steps the JDM samples with (saved in the sampler config, like ``guidance``;
     the PDM trains on joints sampled so). None: keep the model's."""
@@ -73,6 +76,10 @@ class TrainConfig:
     """"auto" (CUDA when available, else CPU), "cpu", "cuda" or "cuda:N"."""
     threads: int = 0
     """torch CPU threads (0: leave torch's default)."""
+    first_step_share: float = 0.0
+    """Share of the PDM's training windows noised to its sampler's first (noisiest) timestep
+    instead of a uniformly drawn one (0: the paper's uniform draw). For a PDM sampled in one
+    step (``--steps 1 --spacing trailing``: t = 999) that level is all inference asks of it."""
     ema: float = 0.0
     """Decay of the exponential moving average of the weights the checkpoints hold (e.g. 0.995;
     0: the raw weights). A stage that ends goes on as its average."""
@@ -85,6 +92,10 @@ class TrainConfig:
     """With ``init``: keep the checkpoint's normalisation statistics, or take these shards' (when
     the data path changed what the features look like, e.g. another bone-twist rule: with the
     old rotation statistics a fine-tune's PDM loss starts near 70 instead of 0.1)."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.first_step_share <= 1.0:
+            raise ValueError(f"first_step_share must be in [0, 1], got {self.first_step_share}")
 
     def loop(self) -> LoopConfig:
         """The engine's part of this config."""
@@ -117,7 +128,10 @@ class DiffCapMethod(Method):
             model = TwoStageModel(ModelConfig.from_preset(cfg.preset, stats=data.stats())).to(device)
         sampling = {k: v for k in ("guidance", "jdm_ddim_steps", "guided_steps", "spacing", "jdm_spacing")
                     if (v := getattr(cfg, k)) is not None}
-        if cfg.spacing is not None:  # both models, as on the capture commands
+        if cfg.steps is not None:  # both models, as on the capture commands
+            sampling["num_steps"] = cfg.steps
+            sampling.setdefault("jdm_ddim_steps", None)
+        if cfg.spacing is not None:
             sampling.setdefault("jdm_spacing", None)
         if sampling:  # saved with the model; the PDM learns from joints sampled as inference will
             mc = model.config
@@ -148,7 +162,7 @@ class DiffCapMethod(Method):
             fn = jdm_denoiser(m, imu_n, kp_n, kp_emb, s.guidance, s.guided_at)
             joints_n = s.sample(fn, x_T.shape, x_T=x_T)
         x0 = m.norm_rot6d(batch.rot6d_root)
-        x_t, t = noised(x0, self.abar, generator)
+        x_t, t = noised(x0, self.abar, generator, int(self.sampler.timesteps[0]), self.cfg.first_step_share)
         return mse_loss(net(x_t, t, joints_n, imu_n), x0)
 
     def save(self, path: Path) -> None:

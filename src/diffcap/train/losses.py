@@ -29,10 +29,19 @@ def keep_mask(batch: int, cond_drop_prob: float, generator: torch.Generator,
 
 
 def noised(
-    x0: Float[Tensor, "batch time dim"], abar: Float[Tensor, " levels"], generator: torch.Generator
+    x0: Float[Tensor, "batch time dim"], abar: Float[Tensor, " levels"], generator: torch.Generator,
+    first_step: int | None = None, first_step_share: float = 0.0,
 ) -> tuple[Float[Tensor, "batch time dim"], Int[Tensor, " batch"]]:
-    """``x_t = sqrt(abar_t) x0 + sqrt(1 - abar_t) eps`` at uniformly drawn levels ``t``; ``(x_t, t)``."""
-    t = torch.randint(0, len(abar), (x0.shape[0],), generator=generator).to(x0.device)
+    """``x_t = sqrt(abar_t) x0 + sqrt(1 - abar_t) eps`` at uniformly drawn levels ``t``; ``(x_t, t)``.
+
+    With ``first_step`` (a sampler's first, noisiest timestep) each window takes that level
+    instead with probability ``first_step_share``: the level a one-step sampler answers from,
+    trained more often than the uniform draw's 1 in ``len(abar)``."""
+    t = torch.randint(0, len(abar), (x0.shape[0],), generator=generator)
+    if first_step is not None and first_step_share > 0.0:
+        at_first = torch.rand(x0.shape[0], generator=generator) < first_step_share
+        t = torch.where(at_first, torch.full_like(t, int(first_step)), t)
+    t = t.to(x0.device)
     noise = torch.randn(x0.shape, generator=generator).to(x0.device)
     a = abar[t].reshape(-1, 1, 1)
     return a.sqrt() * x0 + (1 - a).sqrt() * noise, t
