@@ -1,0 +1,99 @@
+"""Probe: can the camera's root path and the pelvis IMU fix the body's size without a floor view?
+A benchmark command, not a test; the answer so far is no (docs/body.md, "Tried and rejected").
+
+Each frame's camera-frame root at unit size, ``r1``, solves ``r + J_i ∥ ray_i`` over the 12 limb
+keypoints (``J`` the body's joints relative to the root, world-oriented; here the TRUE shape
+scaled back to unit size, the best case). A body ``s`` times larger stands ``s`` times farther, so
+the true root is ``s r1`` and its world acceleration ``s R^T r1''`` should equal the pelvis IMU's
+free acceleration ``a``: ``s = Σ|a|² / Σ a · (R^T r1'')`` (noise sits in the camera side), both
+sides smoothed alike (Gaussian, ``--sigma`` frames).
+
+    python tools/size_probe.py --data DIR [--every 5] [--sigma 6] [--scales 0.85,1,1.15]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+from scipy.ndimage import gaussian_filter1d
+
+from diffcap.data.synthesize import sequence_seed, synthesize_recording
+from diffcap.indices import FPS, LANDMARK_JOINTS, PELVIS_IMU
+from diffcap.io.formats import list_sources, load_sequences
+from diffcap.sensors.imu import ImuNoiseModel
+
+_LM = np.array(list(LANDMARK_JOINTS))
+_JT = np.array(list(LANDMARK_JOINTS.values()))
+
+
+def unit_root(joints_rel_world: np.ndarray, kp2d: np.ndarray, K: np.ndarray, cam_R: np.ndarray) -> np.ndarray:
+    """(N, 3) camera-frame root (metres at the size of ``joints_rel_world``, (N, 24, 3)), NaN
+    where fewer than 4 limb keypoints are confident; least squares of ``[d]x r = J x d``."""
+    v = kp2d[:, _LM]
+    d = np.concatenate([v[..., :2], np.ones_like(v[..., :1])], -1) @ np.linalg.inv(K).T
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    J = joints_rel_world[:, _JT] @ cam_R.T
+    w = np.nan_to_num(np.where(np.isfinite(v).all(-1), v[..., 2], 0.0))
+    w = np.where(w >= 0.6, w, 0.0)
+    S = np.zeros(d.shape[:2] + (3, 3))  # [d]x
+    S[..., 0, 1], S[..., 0, 2], S[..., 1, 2] = -d[..., 2], d[..., 1], -d[..., 0]
+    S -= np.swapaxes(S, -1, -2)
+    A = np.einsum("npki,npkj,np->nij", S, S, w)
+    b = np.einsum("npki,npk,np->ni", S, np.cross(J, d), w)
+    out = np.linalg.solve(A + 1e-9 * np.eye(3), b[..., None])[..., 0]
+    out[(w > 0).sum(-1) < 4] = np.nan
+    return out
+
+
+def size_from_acceleration(r1_cam: np.ndarray, acc_world: np.ndarray, cam_R: np.ndarray,
+                           sigma: float) -> float:
+    ok = np.isfinite(r1_cam).all(1)
+    idx = np.arange(len(r1_cam))
+    r = np.stack([np.interp(idx, idx[ok], r1_cam[ok, k]) for k in range(3)], -1)
+    a1 = np.gradient(np.gradient(gaussian_filter1d(r, sigma, axis=0), axis=0), axis=0) * FPS**2 @ cam_R
+    a = gaussian_filter1d(acc_world, sigma, axis=0)
+    m = ok.copy()
+    edge = 3 * int(sigma)
+    m[:edge], m[len(m) - edge:] = False, False
+    return float((a[m] ** 2).sum() / (a[m] * a1[m]).sum())
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", required=True)
+    p.add_argument("--every", type=int, default=5)
+    p.add_argument("--sigma", type=float, default=6.0)
+    p.add_argument("--scales", default="0.85,1,1.15")
+    p.add_argument("--frames", type=int, default=900)
+    a = p.parse_args(argv)
+    ratios = []
+    for path in list_sources(Path(a.data), "bvh")[:: a.every]:
+        for stem, seq in load_sequences(path, "bvh", None, None, None):
+            seq = seq.slice(0, min(len(seq), a.frames))
+            for s in (float(x) for x in a.scales.split(",")):
+                sq = replace(seq, skeleton=replace(seq.skeleton, offsets=seq.skeleton.offsets * s),
+                             trans=seq.trans * s)
+                rec = synthesize_recording(sq, "clean", seed=sequence_seed(stem, 0),
+                                           imu_noise=ImuNoiseModel())
+                shape = (rec.gt_joints - rec.gt_joints[:, :1]) / s  # the true shape at unit size
+                r1 = unit_root(shape, rec.kp2d, rec.K, rec.cam_R)
+                est = size_from_acceleration(r1, rec.imu_acc[:, PELVIS_IMU], rec.cam_R, a.sigma)
+                acc = float(np.sqrt((rec.imu_acc[:, PELVIS_IMU] ** 2).sum(-1).mean()))
+                ratios.append(est / s)
+                print(f"{stem[:40]:40s} x{s:.2f}  size {est:7.3f}  ratio {est / s:7.3f}  "
+                      f"pelvis acc rms {acc:.2f} m/s²", flush=True)
+    if not ratios:
+        print("no clips", file=sys.stderr)
+        return 1
+    r = np.array(ratios)
+    print(f"{len(r)} captures: estimated / true size median {np.median(r):.3f}, "
+          f"within 10 %: {100 * np.mean(np.abs(r - 1) <= 0.1):.0f} %")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
