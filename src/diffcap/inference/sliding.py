@@ -11,7 +11,8 @@ last 20 frames are used and the algorithmic latency is ``2 S - 1`` frames (19 fr
 at 60 fps, the paper's figure). A sequence whose length is not on the grid gets a last window
 ending at its last frame, which blends the pending frames and emits the rest.
 
-Positions blend linearly; rotations as sign-checked quaternion lerp.
+Positions blend linearly; rotations as sign-checked quaternion lerp (only the blended frames
+pass through quaternions; the others leave as the window gave them).
 """
 
 from __future__ import annotations
@@ -73,18 +74,22 @@ class CrossFader:
 
     def _blend(self, old: torch.Tensor, new: torch.Tensor) -> torch.Tensor:
         c = blend_weights(old.shape[0]).reshape(-1, *([1] * (old.dim() - 1)))
-        if self.rotations:
-            return quat_lerp_sign_checked(old, new, c[..., 0].expand(old.shape[:-1]))
+        if self.rotations:  # matrices in and out; quaternions only for the blend itself
+            q = quat_lerp_sign_checked(matrix_to_quat(old), matrix_to_quat(new),
+                                       c[..., 0, 0].expand(old.shape[:-2]))
+            return quat_to_matrix(q)
         return new * c + old * (1 - c)
 
     def push(self, values: torch.Tensor, end: int, last: bool = False) -> tuple[int, torch.Tensor]:
-        v = matrix_to_quat(values) if self.rotations else values
-        start = end - v.shape[0]
+        start = end - values.shape[0]
+        if self.pending is not None and start > self.pending_start:
+            raise ValueError(f"window [{start}, {end}) leaves a gap after pending frame {self.pending_start}")
+        if self.pending is not None:  # frames before the pending ones are final already
+            values, start = values[self.pending_start - start :], self.pending_start
+        v = values
         out = []
         if self.pending is not None:
             p0, p1 = self.pending_start, self.pending_start + self.pending.shape[0]
-            if start > p0:
-                raise ValueError(f"window [{start}, {end}) leaves a gap after pending frame {p0}")
             out.append(self._blend(self.pending, v[p0 - start : p1 - start]))
             done = p1
         else:
@@ -96,7 +101,7 @@ class CrossFader:
         first = self.emitted
         frames = torch.cat(out) if out else v[:0]
         self.emitted = keep_from
-        return first, quat_to_matrix(frames) if self.rotations else frames
+        return first, frames
 
     def flush(self) -> tuple[int, torch.Tensor]:
         """Emit the pending frames as they are (end of a stream)."""
@@ -107,7 +112,7 @@ class CrossFader:
         frames = self.pending
         self.emitted += frames.shape[0]
         self.pending = None
-        return first, quat_to_matrix(frames) if self.rotations else frames
+        return first, frames
 
 
 def cross_fade(

@@ -1,0 +1,65 @@
+"""The sliding windows' cross-fade on known values: positions blend linearly with the paper's
+weights, rotations by sign-checked quaternion lerp, and the stream's one-window-at-a-time
+fader gives the offline merge's frames."""
+
+import math
+
+import torch
+
+from diffcap.geometry import axis_rotation
+from diffcap.inference.sliding import CrossFader, blend_weights, cross_fade, window_ends
+
+
+def _windows(n: int, window: int, stride: int, value):
+    ends = window_ends(n, window, stride)
+    return torch.stack([value(k, window) for k in range(len(ends))]), ends
+
+
+def test_positions_blend_linearly_between_the_windows_that_overlap():
+    """Window k says ``k`` for every frame (metres): a frame seen by windows k and k + 1 is
+    ``k + c`` with ``c`` the new window's weight 1/S .. 1; the first window's own frames are 0."""
+    n, window, stride = 150, 60, 30
+    wins, ends = _windows(n, window, stride, lambda k, w: torch.full((w, 3), float(k)))
+    out = cross_fade(wins, ends, n, stride)
+    assert out.shape == (n, 3)
+    torch.testing.assert_close(out[:30, 0], torch.zeros(30))
+    c = blend_weights(stride)
+    for k in range(len(ends) - 1):  # frames [end_k - S, end_k) are blended into window k + 1
+        lo = ends[k] - stride
+        torch.testing.assert_close(out[lo : ends[k], 0], k + c)
+    torch.testing.assert_close(out[-1], torch.full((3,), float(len(ends) - 1)))
+
+
+def test_rotations_blend_between_the_windows_angles():
+    """Window k turns every joint by 10k degrees about Y: a blended frame's angle lies between
+    its two windows', rising through the overlap, and is exact at the ends of the blend."""
+    n, window, stride = 120, 60, 30
+
+    def turn(k, w):
+        return axis_rotation("Y", torch.tensor(math.radians(10.0 * k))).expand(w, 2, 3, 3)
+
+    wins, ends = _windows(n, window, stride, turn)
+    out = cross_fade(wins, ends, n, stride, rotations=True)
+    angle = torch.rad2deg(torch.atan2(out[:, 0, 0, 2], out[:, 0, 0, 0]))
+    assert torch.allclose(angle[:30], torch.zeros(30), atol=1e-4)
+    blended = angle[30:60]
+    assert bool((blended[1:] > blended[:-1]).all()) and 0.0 < float(blended[0]) < 10.0
+    torch.testing.assert_close(blended[-1], torch.tensor(10.0), atol=1e-4, rtol=0)
+    assert torch.allclose(out @ out.transpose(-1, -2), torch.eye(3).expand_as(out), atol=1e-5)
+
+
+def test_the_streams_fader_gives_the_offline_merge_at_a_live_stride():
+    """A stream pushes each 60-frame window as it comes (stride 5: only the last 10 frames are
+    used); the frames it returns, in order, are the offline merge's, for rotations too."""
+    n, window, stride = 97, 60, 5
+    gen = torch.Generator().manual_seed(0)
+    angles = torch.rand(len(window_ends(n, window, stride)), window, 4, generator=gen)
+    wins = axis_rotation("X", angles)
+    ends = window_ends(n, window, stride)
+    offline = cross_fade(wins, ends, n, stride, rotations=True)
+    fader, parts = CrossFader(stride, rotations=True), []
+    for k, e in enumerate(ends):
+        first, frames = fader.push(wins[k][: min(window, e)], e, last=k == len(ends) - 1)
+        assert first == sum(p.shape[0] for p in parts)
+        parts.append(frames)
+    torch.testing.assert_close(torch.cat(parts), offline)
