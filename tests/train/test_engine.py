@@ -109,6 +109,20 @@ def test_resume_skips_finished_stages_and_restores_the_optimisers(tmp_path):
     assert torch.load(tmp_path / "train_state.pt", weights_only=True)["step"] == 5
 
 
+def test_the_log_holds_each_step_once_after_a_cut_run_is_resumed(tmp_path):
+    """A run cut after its last save has logged steps it will train again: resumed, those lines
+    (and a line cut mid-write) are dropped, so the log holds each step once; a fresh run
+    (``resume=False``) starts the log afresh."""
+    _engine(tmp_path, (2, 0), log_every=1).run()  # saved at step 2
+    with open(tmp_path / "loss.jsonl", "a") as f:  # what the cut run logged after it
+        f.write(json.dumps({"step": 3, "stage": "a", "loss": 9.0}) + "\n" + '{"step": 4, "sta')
+    _engine(tmp_path, (4, 0), log_every=1).run()
+    logs = _log(tmp_path)
+    assert [r["step"] for r in logs] == [1, 2, 3, 4] and logs[2]["loss"] != 9.0
+    _engine(tmp_path, (1, 0), log_every=1, resume=False).run()
+    assert [r["step"] for r in _log(tmp_path)] == [1]
+
+
 def test_a_resumed_run_trains_at_the_lr_it_is_given_now(tmp_path):
     """AdamW's saved state carries its lr; a resume with another ``--lr`` (e.g. a later stage at a
     lower rate) must use the new one, with the moments kept."""

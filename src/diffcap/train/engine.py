@@ -39,6 +39,7 @@ from torch import Tensor, nn
 from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
+from diffcap.atomic import write_bytes_atomic
 from diffcap.errors import InputError
 from diffcap.train.dataset import ShardDataset, WindowBatch
 
@@ -113,6 +114,23 @@ class Method(ABC):
 
 def _state_path(out: Path) -> Path:
     return out / "train_state.pt"
+
+
+def _trim_log(path: Path, step: int) -> None:
+    """Drop the lines of ``loss.jsonl`` after ``step``: what a run that was cut logged after its
+    last save (a resumed run logs those steps again; a fresh one starts the log afresh)."""
+    if not path.exists():
+        return
+    lines = path.read_text().splitlines()
+    keep = []
+    for line in lines:
+        try:
+            if int(json.loads(line)["step"]) <= step:
+                keep.append(line)
+        except (ValueError, KeyError, TypeError):
+            continue  # a line cut mid-write by the end of the run that wrote it
+    if len(keep) != len(lines):
+        write_bytes_atomic(path, "".join(line + "\n" for line in keep).encode())
 
 
 @torch.no_grad()
@@ -228,6 +246,7 @@ class Engine:
         log = None
         if self.rank == 0:
             (self.out / "train_config.json").write_text(json.dumps(self.record, indent=2))
+            _trim_log(self.out / "loss.jsonl", self.step)
             log = open(self.out / "loss.jsonl", "a")
         bar = tqdm(total=total, initial=self.step, desc="train", disable=self.rank != 0, dynamic_ncols=True)
         t0 = time.perf_counter()
