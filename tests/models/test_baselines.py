@@ -275,7 +275,7 @@ def test_a_baseline_run_resumes_only_when_asked(walk_data, tmp_path):
     assert state["step"] == 5 and int(state["opt_net"]["state"][0]["step"]) == 5
     assert len(run(2, resume=False)["net"]) == 2  # afresh, from step 0
     logs = [json.loads(line)["step"] for line in (tmp_path / "loss.jsonl").read_text().splitlines()]
-    assert logs == [1, 2, 3, 4, 5, 1, 2]
+    assert logs == [1, 2]  # a fresh run replaces the old run's log with its own
     assert torch.load(tmp_path / "train_state.pt", weights_only=True)["step"] == 2
 
 
