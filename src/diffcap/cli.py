@@ -150,7 +150,7 @@ def _bench(p):
     from diffcap.inference.bench import BenchSpec, BenchSweep, bench
     add_options(p, BenchSweep, kind=Opt(positional=True))
     add_options(p, BenchSpec, only=("steps", "jdm_ddim_steps", "guided_steps", "spacing", "jdm_spacing",
-                                    "seconds", "threads", "busy"))
+                                    "seconds", "threads", "busy", "repeats"))
     return lambda a: bench(from_args(BenchSweep, a), from_args(BenchSpec, a, model="shipped"))
 
 

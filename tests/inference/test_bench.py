@@ -32,6 +32,20 @@ def test_busy_rejects_unknown_work():
     with pytest.raises(ValueError, match="busy must be one of"):
         BusyCore("browser")
 
+def test_an_offline_row_is_the_median_of_its_repeats(monkeypatch):
+    """``bench offline`` times ``repeats`` captures after a warm-up and reports their median
+    (and the extremes): one run of a one-second job on a shared machine is noise."""
+    import diffcap.inference.bench as bench
+
+    clock = iter([0.0, 1.0, 1.0, 4.0, 4.0, 4.5])  # captures of 1.0, 3.0 and 0.5 s
+    monkeypatch.setattr(bench.time, "perf_counter", lambda: next(clock))
+    row = bench.measure_offline(BenchSpec(model="tiny", stride=30, seconds=2.0, threads=1, repeats=3))
+    assert (row["seconds"], row["seconds_min"], row["seconds_max"], row["repeats"]) == (1.0, 0.5, 3.0, 3)
+    assert row["realtime_factor"] == round(row["frames"] / 1.0 / 60.0, 1)
+    with pytest.raises(ValueError, match="repeats must be an integer >= 1"):
+        BenchSpec(model="tiny", repeats=0)
+
+
 def test_a_realtime_row_names_its_threads_and_busy_work():
     spec = BenchSpec(model="tiny", stride=10, seconds=2.0, threads=1, busy="spin")
     (row,) = run_isolated("realtime", [spec])

@@ -134,9 +134,15 @@ class BenchSpec:
     """Length of the benchmark stream (seconds at 60 fps)."""
     threads: int = 0
     """CPU threads of the networks (0: one per core, the engine's default)."""
+    repeats: int = 5
+    """Offline: captures of the recording timed after the warm-up (the median is reported)."""
     busy: Busy = "none"
     """Other work on one core while the stream is measured: "mediapipe" (the real detector on a
     video, in another process), "spin" (a Python loop) or "none"."""
+
+    def __post_init__(self) -> None:
+        if isinstance(self.repeats, bool) or not isinstance(self.repeats, int) or self.repeats < 1:
+            raise ValueError(f"repeats must be an integer >= 1, got {self.repeats!r}")
 
 
 def load_model(name: str) -> TwoStageModel:
@@ -216,11 +222,16 @@ def measure_offline(spec: BenchSpec) -> dict:
                                                           path=spec.path, **_sampling(spec)))
     rec = _recording(spec.seconds)
     pipe.capture(rec)  # warm-up
-    t0 = time.perf_counter()
-    pipe.capture(rec)
-    dt = time.perf_counter() - t0
+    times = []
+    for _ in range(spec.repeats):  # a 1 s job on a shared machine: the median of several runs
+        t0 = time.perf_counter()
+        pipe.capture(rec)
+        times.append(time.perf_counter() - t0)
+    dt = statistics.median(times)
     return {"preset": spec.model, "stride": spec.stride, **_sampled(pipe), "path": f"{spec.path}-batched",
-            "frames": rec.num_frames, "seconds": round(dt, 3), "fps": round(rec.num_frames / dt, 1),
+            "frames": rec.num_frames, "seconds": round(dt, 3), "seconds_min": round(min(times), 3),
+            "seconds_max": round(max(times), 3), "repeats": spec.repeats,
+            "fps": round(rec.num_frames / dt, 1),
             "realtime_factor": round(rec.num_frames / dt / rec.fps, 1), "peak_mem_mb": round(_peak_mb(), 1),
             "threads": torch.get_num_threads()}
 
