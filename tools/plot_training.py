@@ -51,6 +51,7 @@ def main() -> None:
     ap.add_argument("--loss", nargs="+", type=Path, required=True)
     ap.add_argument("--heldout", nargs="*", default=[])
     ap.add_argument("--title", default="DiffCap training campaign")
+    ap.add_argument("--panel", default="held out (clean, body estimated)", help="title of the MPJPE panel")
     ap.add_argument("--out", type=Path, required=True)
     a = ap.parse_args()
     losses, held = read_losses(a.loss), read_heldout(a.heldout)
@@ -67,7 +68,7 @@ def main() -> None:
     for label, pts in held.items():
         x, y = zip(*pts, strict=True)
         bx.plot(x, y, "o-", label=label)
-    bx.set(xlabel="optimiser step (lineage)", ylabel="MPJPE, mm", title="held out (clean, body estimated)")
+    bx.set(xlabel="optimiser step (lineage)", ylabel="MPJPE, mm", title=a.panel)
     bx.grid(alpha=0.3)
     if held:
         bx.legend(fontsize=8)
