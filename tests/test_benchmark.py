@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import torch
 
@@ -27,7 +28,13 @@ def _data(tmp_path, n=2, frames=90):
 def _checkpoints(tmp_path, skip=()):
     torch.manual_seed(0)
     root = tmp_path / "ck"
-    save_checkpoint(TwoStageModel(ModelConfig.from_preset("tiny")), root / "diffcap" / "checkpoint")
+    # Sampled like the shipped model (2 trailing PDM steps), not as the paper: the steps table
+    # must still run the paper's K official steps, K = 5 included.
+    tiny = ModelConfig.from_preset("tiny")
+    shipped_like = replace(tiny.sampler, num_steps=2, spacing="trailing", jdm_spacing="official",
+                           guidance=2.0, guided_steps=1)
+    tiny = replace(tiny, sampler=shipped_like)
+    save_checkpoint(TwoStageModel(tiny), root / "diffcap" / "checkpoint")
     for m in BASELINE_METHODS:
         if m not in skip:
             model = build_baseline(BaselineConfig.from_preset(m, "tiny"))
@@ -62,6 +69,10 @@ def test_quick_benchmark_writes_every_table_result_and_plot(tmp_path, capsys):
         assert ("methods", m, "clean", 5, 30) in runs and ("methods", m, "out-of-view", 5, 30) not in runs
     assert ("steps", "diffcap", "occluded", 1, 30) in runs and ("stride", "diffcap", "clean", 5, 10) in runs
     assert ("sigma", "robustcap-style", "noisy:0.1", 5, 30) in runs
+    assert runs[("methods", "diffcap", "clean", 5, 30)]["timesteps"] == [999, 499]
+    for k, ts in ((1, [0]), (5, [800, 600, 400, 200, 0])):
+        row = runs[("steps", "diffcap", "clean", k, 30)]
+        assert row["timesteps"] == row["jdm_timesteps"] == ts and row["guided_steps"] == k
     # DDIM steps change the result of the same model on the same data.
     assert runs[("steps", "diffcap", "clean", 1, 30)] != runs[("methods", "diffcap", "clean", 5, 30)]
     report = (out / "report.md").read_text()

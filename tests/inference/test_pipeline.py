@@ -182,6 +182,13 @@ def test_the_timestep_spacing_comes_from_the_checkpoint_unless_overridden(model)
     assert ran(steps=5, spacing="official") == ([800, 600, 400, 200, 0],) * 2
     with pytest.raises(ValueError, match="jdm_spacing must be one of"):
         CaptureConfig(jdm_spacing="leading")
+    # Steps and spacing are checked together: 37 trailing steps exist, 37 official ones do not.
+    m.config = replace(model.config, sampler=replace(model.config.sampler, spacing="official",
+                                                     jdm_spacing=None))
+    assert len(ran(steps=37, spacing="trailing")[1]) == 37
+    assert len(ran(jdm_ddim_steps=37, jdm_spacing="trailing")[0]) == 37
+    with pytest.raises(ValueError, match="no integer stride gives 37"):
+        Pipeline(m, CaptureConfig(steps=37))
 
 
 def test_a_recording_at_another_frame_rate_is_refused(model, rec):

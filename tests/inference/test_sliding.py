@@ -6,7 +6,7 @@ import math
 
 import torch
 
-from diffcap.geometry import axis_rotation
+from diffcap.geometry import axis_rotation, matrix_to_quat, quat_lerp_sign_checked, quat_to_matrix
 from diffcap.inference.sliding import CrossFader, blend_weights, cross_fade, window_ends
 
 
@@ -63,3 +63,15 @@ def test_the_streams_fader_gives_the_offline_merge_at_a_live_stride():
         assert first == sum(p.shape[0] for p in parts)
         parts.append(frames)
     torch.testing.assert_close(torch.cat(parts), offline)
+    # And both are the rule itself: frames [e_k - S, e_k) blend window k (old) into window k + 1
+    # (new) by sign-checked quaternion lerp; the rest come from one window unchanged.
+    c, expect = blend_weights(stride), torch.empty_like(offline)
+    expect[: ends[0] - stride] = wins[0][: ends[0] - stride]
+    for k in range(1, len(ends)):
+        lo, hi = ends[k - 1] - stride, ends[k - 1]
+        old, new = wins[k - 1][window - stride :], wins[k][lo - (ends[k] - window) : hi - (ends[k] - window)]
+        q = quat_lerp_sign_checked(matrix_to_quat(old), matrix_to_quat(new), c[:, None].expand(-1, 4))
+        expect[lo:hi] = quat_to_matrix(q)
+        expect[hi : ends[k] - (stride if k < len(ends) - 1 else 0)] = \
+            wins[k][hi - (ends[k] - window) : window - (stride if k < len(ends) - 1 else 0)]
+    torch.testing.assert_close(offline, expect, atol=1e-6, rtol=0)

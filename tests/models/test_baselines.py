@@ -342,6 +342,20 @@ def test_no_diffusion_reuses_a_diffcap_jdm(walk_data, tmp_path):
         )
 
 
+def test_a_baseline_samples_both_stages_with_one_sampler_whatever_its_config_says():
+    """A baseline built around a DiffCap JDM once inherited the JDM-only sampling fields; it
+    samples both stages with its one sampler, and ``applied()`` says so."""
+    from dataclasses import replace
+
+    from diffcap.inference.pipeline import CaptureConfig, Pipeline
+
+    m = _baseline("both-as-condition")
+    m.config = replace(m.config, sampler=replace(m.config.sampler, num_steps=2, spacing="trailing",
+                                                 jdm_spacing="official", jdm_ddim_steps=3, guided_steps=1))
+    a = Pipeline(m, CaptureConfig(method="both-as-condition")).applied()
+    assert a["timesteps"] == a["jdm_timesteps"] == [999, 499] and a["guided_steps"] == 0
+
+
 @pytest.mark.parametrize("setting", [{"guidance": 3.0}, {"jdm_ddim_steps": 2}, {"guided_steps": 1},
                                      {"jdm_spacing": "trailing"}])
 def test_diffcap_only_sampling_settings_are_refused_for_a_baseline(setting):

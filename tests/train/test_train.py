@@ -173,8 +173,20 @@ def test_first_step_share_trains_the_pdm_at_its_samplers_first_level(tmp_path, m
     assert (sampler.num_steps, sampler.spacing) == (1, "trailing")
     assert all(t == [999] * 8 for t in all_first["pdm"][-3:])  # the PDM's 3 training steps
     plain, _ = levels("plain", steps=1, spacing="trailing")
-    assert plain["jdm"][0] == all_first["jdm"][0]  # the JDM's levels as before
     assert sum(t == 999 for step in plain["pdm"][-3:] for t in step) < 3
+    # With a share of 0 (or no first step) the draws are those of the uniform rule alone.
+    from diffcap.train.losses import noised
+
+    abar, x0 = torch.linspace(0.99, 0.01, 1000), torch.randn(8, 4, 3)
+    ref_g = torch.Generator().manual_seed(5)
+    t_ref = torch.randint(0, 1000, (8,), generator=ref_g)
+    noise = torch.randn(x0.shape, generator=ref_g)
+    a = abar[t_ref].reshape(-1, 1, 1)
+    for args in ((999, 0.0), (None, 0.5)):
+        g = torch.Generator().manual_seed(5)
+        x_t, t = noised(x0, abar, g, *args)
+        assert torch.equal(t, t_ref) and torch.equal(x_t, a.sqrt() * x0 + (1 - a).sqrt() * noise)
+        assert torch.equal(g.get_state(), ref_g.get_state())
     with pytest.raises(ValueError, match="first_step_share must be in"):
         TrainConfig(out="x", **base, first_step_share=1.5)
 

@@ -160,8 +160,7 @@ def run_benchmark(
         plan += [
             Run("steps", "diffcap", c, steps=k)
             for c in suite.ablation_conditions
-            for k in suite.steps
-            if k != 5
+            for k in suite.steps  # K = 5 too: the methods table samples as the checkpoint does
         ]
         plan += [
             Run("stride", "diffcap", c, stride=s)
@@ -244,11 +243,14 @@ def _get(
     result: dict, table: str, method: str, condition: str, steps: int = 5, stride: int = OFFLINE_STRIDE,
     refine: bool = False,
 ):
-    for r in result["runs"]:
-        key = (r["method"], r["condition"], r["steps"], r["stride"], r.get("refine", False))
-        if key == (method, condition, steps, stride, refine) and (
-            r["table"] == table or (table != "methods" and r["table"] == "methods")
-        ):
+    rows = [r for r in result["runs"]
+            if (r["method"], r["condition"], r["steps"], r["stride"], r.get("refine", False))
+            == (method, condition, steps, stride, refine)]
+    for r in rows:  # the table's own run first; other tables share the methods table's runs,
+        if r["table"] == table:  # but the steps table's K = 5 is the paper's, not the checkpoint's
+            return r["metrics"]
+    for r in rows:
+        if table not in ("methods", "steps") and r["table"] == "methods":
             return r["metrics"]
     return None
 

@@ -274,18 +274,27 @@ class Pipeline:
         for name in ("guidance", "jdm_ddim_steps", "guided_steps", "jdm_spacing"):
             if getattr(cfg, name) is not None and not is_diffcap:
                 raise InputError(self.name or "model", f"{name} applies to DiffCap models, not to a baseline")
+        over: dict = {}
+        if not is_diffcap:  # a baseline samples both stages with one sampler, unguided
+            over.update(jdm_ddim_steps=None, jdm_spacing=None, guided_steps=None)
         if cfg.guidance is not None:
-            sampler_cfg = replace(sampler_cfg, guidance=cfg.guidance)
+            over["guidance"] = cfg.guidance
         if cfg.steps is not None:  # both models, as the paper's K
-            sampler_cfg = replace(sampler_cfg, num_steps=cfg.steps, jdm_ddim_steps=None)
+            over.update(num_steps=cfg.steps, jdm_ddim_steps=None)
         if cfg.jdm_ddim_steps is not None:
-            sampler_cfg = replace(sampler_cfg, jdm_ddim_steps=cfg.jdm_ddim_steps)
+            over["jdm_ddim_steps"] = cfg.jdm_ddim_steps
         if cfg.spacing is not None:  # both models, like ``steps``
-            sampler_cfg = replace(sampler_cfg, spacing=cfg.spacing, jdm_spacing=None)
+            over.update(spacing=cfg.spacing, jdm_spacing=None)
         if cfg.jdm_spacing is not None:
-            sampler_cfg = replace(sampler_cfg, jdm_spacing=cfg.jdm_spacing)
+            over["jdm_spacing"] = cfg.jdm_spacing
         if cfg.guided_steps is not None:
-            sampler_cfg = replace(sampler_cfg, guided_steps=cfg.guided_steps)
+            over["guided_steps"] = cfg.guided_steps
+        # One replace: steps and spacing are checked together (37 trailing steps exist, 37
+        # official ones do not).
+        try:
+            sampler_cfg = replace(sampler_cfg, **over)
+        except ValueError as e:
+            raise InputError(self.name or "model", f"sampling: {e}") from None
         return DdimSampler.from_config(sampler_cfg)
 
     def _refine(self, defaults: RefineConfig | None) -> RefineConfig | None:

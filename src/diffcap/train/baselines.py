@@ -76,8 +76,9 @@ def _reused_jdm(name: str, preset: str, path: Path) -> tuple[BaselineConfig, dic
     if PRESETS[preset] != net:
         raise ValueError(f"preset {preset!r} differs from the JDM of {path} ({net})")
     jdm = {k.removeprefix("jdm."): v for k, v in load_weights(path).items() if k.startswith("jdm.")}
-    # Baselines sample without guidance: a DiffCap checkpoint's scale does not carry over.
-    sampler = replace(sampler, guidance=1.0)
+    # Baselines sample without guidance and both stages with one sampler: a DiffCap
+    # checkpoint's scale and its JDM-only settings do not carry over.
+    sampler = replace(sampler, guidance=1.0, jdm_ddim_steps=None, jdm_spacing=None, guided_steps=None)
     return BaselineConfig.from_preset(name, preset, stats=stats, sampler=sampler), jdm
 
 

@@ -119,7 +119,7 @@ def _state_path(out: Path) -> Path:
 def _trim_log(path: Path, step: int) -> None:
     """Drop the lines of ``loss.jsonl`` after ``step``: what a run that was cut logged after its
     last save (a resumed run logs those steps again; a fresh one starts the log afresh)."""
-    if not path.exists():
+    if not path.exists() or path.stat().st_size == 0:
         return
     lines = path.read_text().splitlines()
     keep = []
@@ -129,7 +129,7 @@ def _trim_log(path: Path, step: int) -> None:
                 keep.append(line)
         except (ValueError, KeyError, TypeError):
             continue  # a line cut mid-write by the end of the run that wrote it
-    if len(keep) != len(lines):
+    if len(keep) != len(lines) or not path.read_text().endswith("\n"):
         write_bytes_atomic(path, "".join(line + "\n" for line in keep).encode())
 
 
