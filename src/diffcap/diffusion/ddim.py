@@ -96,8 +96,8 @@ class SamplerConfig:
         check_guidance(self.guidance)
         ddim_timesteps(self.num_steps, self.num_train_timesteps, self.spacing)
         if self.jdm_ddim_steps is not None or self.jdm_spacing is not None:
-            ddim_timesteps(self.jdm_ddim_steps or self.num_steps, self.num_train_timesteps,
-                           self.jdm_spacing or self.spacing)
+            steps = self.num_steps if self.jdm_ddim_steps is None else self.jdm_ddim_steps
+            ddim_timesteps(steps, self.num_train_timesteps, self.jdm_spacing or self.spacing)
         g = self.guided_steps
         if g is not None and (isinstance(g, bool) or not isinstance(g, int) or g < 0):
             raise ValueError(f"guided_steps must be an integer >= 0 or None, got {self.guided_steps!r}")
