@@ -28,6 +28,7 @@ from diffcap.data.recording import Recording
 from diffcap.diffusion.ddim import DdimSampler
 from diffcap.geometry import sixd_to_matrix
 from diffcap.inference.body_estimate import BodyEstimate
+from diffcap.inference.limb_fit import LimbFit
 from diffcap.inference.refine import RefineConfig, refine_pose
 from diffcap.inference.sliding import OFFLINE_STRIDE, cross_fade, window_ends
 from diffcap.inference.translation import RootTracker, load_translation, tracker_imu
@@ -148,6 +149,7 @@ def assemble(
     imu: tuple | None = None,
     refine: RefineConfig | None = None,
     kp2d_history: np.ndarray | None = None,
+    limb_fit: LimbFit | None = None,
 ) -> Capture:
     """World pose from root-frame estimates; the root orientation is the pelvis IMU's and the
     root translation comes from ``tracker`` (:mod:`diffcap.inference.translation`, fed the
@@ -155,7 +157,9 @@ def assemble(
     held, :func:`~diffcap.inference.translation.tracker_imu`), or stays at the origin without one.
     With ``refine`` and a tracker that uses the camera, the pose is first refined on the
     keypoints (:mod:`diffcap.inference.refine`; ``kp2d_history``: the pixel keypoints of the
-    frames just before ``kp2d``, for its jitter gate, when the sequence does not start here)."""
+    frames just before ``kp2d``, for its jitter gate, when the sequence does not start here;
+    ``limb_fit`` the static arm fit that sees these frames and corrects them first, when the
+    refinement's ``limb_fit`` is on: :mod:`diffcap.inference.limb_fit`)."""
     local = global_to_local(glob_root)
     local[:, 0] = root_ori
     if refine is not None and tracker is not None and tracker.use_camera and kp2d is not None:
@@ -163,8 +167,12 @@ def assemble(
         kp = keypoints_z1(kp2d, tracker.K_inv)
         past = (None if kp2d_history is None or len(kp2d_history) == 0
                 else keypoints_z1(kp2d_history, tracker.K_inv))
-        local = refine_pose(local, offsets, torch.as_tensor(tracker.cam_R).float(), kp, ori, valid, refine,
-                            kp_history=past)
+        cam_R = torch.as_tensor(tracker.cam_R).float()
+        fit_offsets = offsets
+        if limb_fit is not None:
+            limb_fit.update(local, offsets, cam_R, kp)
+            local, fit_offsets = limb_fit.apply(local, offsets)
+        local = refine_pose(local, fit_offsets, cam_R, kp, ori, valid, refine, kp_history=past)
     _, rel = forward_kinematics(local, offsets)  # world orientation, pelvis at the origin
     trans = tracker.run(rel, kp2d, imu=imu) if tracker is not None else torch.zeros(len(local), 3)
     joints = rel + trans[:, None]

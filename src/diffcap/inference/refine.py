@@ -77,6 +77,21 @@ class RefineConfig:
     jitter_ref: float = 0.005
     """Landmark jitter (standard deviation, fraction of the body's image size) at which a
     keypoint's weight is halved."""
+    limb_fit: bool = False
+    """Before the per-frame fit, correct each upper arm by a static rotation and fit the arm's
+    two lengths to all frames' elbow and wrist keypoints at once
+    (:mod:`diffcap.inference.limb_fit`; causal in a stream)."""
+    limb_prior: float = 1.0
+    """Weight of |psi|² of the static arm rotations (m² per rad²)."""
+    limb_length_prior: float = 1.0
+    """Weight of (L - L_body)² of the arms' fitted lengths (m² per m²)."""
+    limb_shift_prior: float = 1.0
+    """Weight of |d|² of the shoulder joint's fitted shift (m² per m²)."""
+    limb_kernel_m: float = 0.05
+    """Geman-McClure scale of the static fit's residuals (metres at the keypoint's depth)."""
+    limb_noise_m: float = 0.03
+    """Residual spread (metres) at which the static fit's priors have their nominal weight;
+    they scale with the residuals' variance over its square (a detector's noise is 2-3 cm)."""
 
     def __post_init__(self) -> None:
         for name in ("iters", "min_points"):
@@ -84,7 +99,9 @@ class RefineConfig:
                 raise ValueError(f"refine {name} must be a non-negative integer, got {getattr(self, name)!r}")
         if not isinstance(self.history, int) or self.history < 1:
             raise ValueError(f"refine history must be an integer >= 1, got {self.history!r}")
-        for name in ("max_step", "kernel_m", "jitter_ref"):
+        positive = ("max_step", "kernel_m", "jitter_ref", "limb_kernel_m", "limb_prior", "limb_length_prior",
+                    "limb_shift_prior", "limb_noise_m")
+        for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"refine {name} must be > 0, got {getattr(self, name)!r}")
         for name in ("prior", "imu"):

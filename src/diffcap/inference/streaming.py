@@ -24,6 +24,7 @@ from diffcap.geometry import sixd_to_matrix
 from diffcap.indices import PELVIS_IMU
 from diffcap.inference.body_estimate import BodyEstimator
 from diffcap.inference.fast import ThreadChooser
+from diffcap.inference.limb_fit import LimbFit
 from diffcap.inference.offline import Capture, assemble, bf16_networks, sample_jdm, sample_pdm, window_noise
 from diffcap.inference.pipeline import (
     ONNX_PATHS,
@@ -111,6 +112,7 @@ class StreamingEngine:
         self.chooser = ThreadChooser(len(self.net_threads))
         self.fps = fps
         self.refine = refine if calibrated else None
+        self.limb_fit = LimbFit(self.refine) if self.refine is not None and self.refine.limb_fit else None
         # Root translation, causal, as offline capture computes it (camera_t: camera extrinsic
         # translation, metres; unknown live -> the camera sits at the world origin).
         self.tracker = RootTracker(self.K.numpy(), None if cam_R is None else np.asarray(cam_R),
@@ -248,7 +250,7 @@ class StreamingEngine:
             hist = np.stack(kps[max(0, k0 - self.refine.history - 1) : k0])
         imu = tuple(np.concatenate(parts) for parts in zip(*list(self.imu_raw)[sel], strict=True))
         cap = assemble(joints, rot, root, self.offsets, self.fps, tracker=self.tracker, kp2d=kp, imu=imu,
-                       refine=self.refine, kp2d_history=hist)
+                       refine=self.refine, kp2d_history=hist, limb_fit=self.limb_fit)
         return self._smoothed(self.smoother.push(cap.local_rot, cap.trans, cap.jdm_joints))
 
     def _smoothed(self, out: tuple[torch.Tensor, ...] | None) -> Capture | None:

@@ -1,0 +1,217 @@
+"""Static arm calibration from the keypoints: one rotation offset per upper arm, and the arm's
+two segment lengths, fitted to every frame's elbow and wrist keypoints at once.
+
+Why: most of the captured pose's remaining error is static within a sequence. Removing each
+joint's constant rotation error per sequence (an oracle that reads the truth) takes the
+development clips from 25.6 to 16.1 mm (youthful) and from 58.9 to 43.3 mm (ACCAD Female1);
+the upper arms alone are worth 3.6 mm on youthful (docs/refinement.md, "Static errors"). The
+per-frame refinement cannot see a static error: every frame's keypoints carry a few
+centimetres of the detector's own slowly drifting error, so it keeps a firm prior and a tight
+kernel. Pooled over hundreds of frames, the same keypoints fix a constant offset well.
+
+The unknowns, per arm (left, right): ``psi`` (3, radians), a rotation right-multiplied onto the
+upper arm's local rotation, with the elbow's local rotation turned back by it so that the
+forearm keeps its orientation (the forearm IMU measures it); and the upper-arm and forearm
+lengths ``L`` (metres) the keypoints are fitted with. Turning the upper arm by ``psi`` moves the
+elbow and the wrist by ``-G [o_elbow]x psi`` (``G`` its orientation, ``o_elbow`` the elbow's rest
+offset); a length change moves the elbow (and the wrist) along its bone. The residual is the
+refinement's algebraic reprojection error in metres at the point's depth,
+``(X + t)_xy - uv (X + t)_z``, with the camera-frame root ``t`` of the frame's closed-form solve,
+under a Geman-McClure kernel of scale ``limb_kernel_m``; the problem is linear in the unknowns,
+so its normal equations simply add up over frames (two re-weighting passes per update, the
+second at the new estimate). Priors: ``limb_prior`` |psi|², ``limb_length_prior`` (L - L_body)².
+
+Causal, like the body estimate: the stream adds each window's new frames and corrects them with
+the estimate so far; offline capture adds the whole sequence and corrects every frame with the
+final estimate. The fitted lengths are used by the refinement only (they absorb the detector's
+landmark placement as much as the body's bones: docs/refinement.md); the capture's skeleton
+stays the body it was given. Units: metres, radians; camera axes where named.
+"""
+
+from __future__ import annotations
+
+import torch
+from jaxtyping import Float
+from torch import Tensor
+
+from diffcap.body.skeleton import forward_kinematics
+from diffcap.geometry.rotations import axis_angle_to_matrix_direct
+from diffcap.indices import LANDMARK_JOINTS, PARENTS
+from diffcap.sensors.keypoint_geometry import projection_rows, solve_root
+
+#: (upper-arm joint, elbow, wrist) of the left and right arm (SMPL-24 indices).
+ARM_CHAINS: tuple[tuple[int, int, int], ...] = ((16, 18, 20), (17, 19, 21))
+_JOINT_LANDMARK = {j: lm for lm, j in LANDMARK_JOINTS.items()}
+_LM = torch.tensor(list(LANDMARK_JOINTS))
+_LM_JOINTS = torch.tensor(list(LANDMARK_JOINTS.values()))
+_MIN_FRAMES = 30  # frames that saw an arm's elbow before it is corrected
+_ITERS = 3  # Gauss-Newton passes over each update's frames
+_BATCH = 30  # frames per fit in a stream
+_DIM = 8  # unknowns per arm: psi (3), two lengths, the shoulder's shift (3)
+
+
+def _skew(v: Tensor) -> Tensor:
+    """[v]x (..., 3, 3) of vectors v (..., 3)."""
+    z = torch.zeros_like(v[..., 0])
+    return torch.stack([torch.stack([z, -v[..., 2], v[..., 1]], -1),
+                        torch.stack([v[..., 2], z, -v[..., 0]], -1),
+                        torch.stack([-v[..., 1], v[..., 0], z], -1)], -2)  # fmt: skip
+
+
+class LimbFit:
+    """Accumulates the arms' normal equations frame by frame; :meth:`apply` corrects a pose
+    with the estimate so far (an arm stays as it is until ``_MIN_FRAMES`` frames saw its elbow)."""
+
+    def __init__(self, config) -> None:
+        """``config``: the :class:`~diffcap.inference.refine.RefineConfig` (its ``limb_*``
+        weights, ``min_conf`` and ``min_points``)."""
+        self.cfg = config
+        n = len(ARM_CHAINS)
+        self.H = torch.zeros(n, _DIM, _DIM, dtype=torch.float64)
+        """Normal matrix per arm of x = (psi, L_upper, L_fore, d_shoulder), summed over the frames so far."""
+        self.g = torch.zeros(n, _DIM, dtype=torch.float64)
+        self.frames = torch.zeros(n, dtype=torch.long)
+        """Frames that added an arm's elbow keypoint."""
+        self.sq = torch.zeros(n, 2, dtype=torch.float64)
+        """Per arm: the weighted sum of squared residuals (m²) at the estimate, and of the weights."""
+        self.version = 0
+        """Fits done so far (the estimate changes only with them)."""
+        self._cache: tuple[int, Tensor, Tensor] | None = None
+        self._pending: list[tuple[Tensor, Tensor]] = []
+        """Frames (local rotations, keypoints) added since the last fit: a stream's windows are
+        fitted ``_BATCH`` frames at a time (the fit's cost is per call, not per frame)."""
+
+    def _prior(self, sq: Tensor) -> Tensor:
+        """(arms, 5) prior weights: the configured ones times the residuals' variance over
+        ``limb_noise_m``² (from ``sq``, clamped to 0.1-100): where the keypoints disagree with
+        the pose far more than a detector's noise, its errors are not static, and the fit holds
+        back."""
+        c = self.cfg
+        var = sq[:, 0] / sq[:, 1].clamp(min=1e-12)
+        scale = torch.where(sq[:, 1] > 0, var / c.limb_noise_m**2, torch.ones_like(var)).clamp(0.1, 100.0)
+        base = torch.tensor([c.limb_prior] * 3 + [c.limb_length_prior] * 2 + [c.limb_shift_prior] * 3,
+                            dtype=torch.float64)
+        return scale[:, None] * base
+
+    def _solve(self, H: Tensor, g: Tensor, body_len: Tensor, sq: Tensor) -> Tensor:
+        """x (arms, 8) of normal equations ``H``, ``g`` with the priors (lengths toward
+        ``body_len``, rotations and the shoulder's shift toward 0)."""
+        prior = self._prior(sq)
+        rhs = g.double() + torch.cat([torch.zeros(len(body_len), 3, dtype=torch.float64),
+                                      prior[:, 3:5] * body_len.double(),
+                                      torch.zeros(len(body_len), 3, dtype=torch.float64)], -1)
+        return torch.linalg.solve(H.double() + torch.diag_embed(prior), rhs[..., None])[..., 0]
+
+    def estimate(self, offsets: Float[Tensor, "24 3"]) -> Tensor:
+        """x (arms, 8) so far: psi (radians), the upper-arm and forearm lengths (metres), the
+        shoulder joint's shift in its parent's frame (metres); the length priors centred on
+        ``offsets``' arm bones. An arm with too few frames gets (0, those lengths, 0)."""
+        body = _arm_lengths(offsets)
+        x = self._solve(self.H, self.g, body, self.sq)
+        few = self.frames < _MIN_FRAMES
+        x[few] = torch.cat([torch.zeros(int(few.sum()), 3, dtype=torch.float64), body[few].double(),
+                            torch.zeros(int(few.sum()), 3, dtype=torch.float64)], -1)
+        return x.float()
+
+    def update(
+        self,
+        local_rot: Float[Tensor, "frames 24 3 3"],
+        offsets: Float[Tensor, "24 3"],
+        cam_R: Float[Tensor, "3 3"],
+        kp_z1: Float[Tensor, "frames 33 3"],
+    ) -> None:
+        """Add frames: local rotations (root = the pelvis in the WORLD), the rest ``offsets`` the
+        pose is built on (metres), ``cam_R`` world -> camera, keypoints on the camera's Z = 1
+        plane with confidence. They are fitted once ``_BATCH`` frames are waiting (offline
+        capture passes them all at once); until then the estimate stays as it was."""
+        self._pending.append((local_rot, kp_z1))
+        if sum(len(p[0]) for p in self._pending) < _BATCH:
+            return
+        local_rot = torch.cat([p[0] for p in self._pending])
+        kp_z1 = torch.cat([torch.as_tensor(p[1]) for p in self._pending])
+        self._pending = []
+        self._fit(local_rot, offsets, cam_R, kp_z1)
+
+    def _fit(self, local_rot: Tensor, offsets: Tensor, cam_R: Tensor, kp_z1: Tensor) -> None:
+        """Gauss-Newton over the new frames (``_ITERS`` passes, one once an estimate exists):
+        each pass linearises them at the pose corrected by the estimate so far, takes the robust
+        weights there, and solves with every earlier frame's equations; the last pass's are kept."""
+        cfg = self.cfg
+        kp = torch.nan_to_num(kp_z1.float())
+        conf = kp[:, _LM, 2]
+        w_lm = torch.where(conf >= cfg.min_conf, conf, torch.zeros_like(conf))
+        ok = (w_lm > 0).sum(-1) >= cfg.min_points
+        if not bool(ok.any()):
+            return
+        local_rot, kp, w_lm = local_rot[ok].float(), kp[ok], w_lm[ok]
+        R = cam_R.float()
+        body = _arm_lengths(offsets)
+        w_kp = {i: torch.where(kp[:, lm, 2] >= cfg.min_conf, kp[:, lm, 2], torch.zeros(len(kp)))
+                for i, lm in _JOINT_LANDMARK.items()}
+        seen = torch.stack([w_kp[c] > 0 for _, c, _ in ARM_CHAINS])  # (arms, n): elbow seen
+        k2 = cfg.limb_kernel_m**2
+        x = self._solve(self.H, self.g, body, self.sq).float()  # (0, body's lengths) for an arm not seen
+        # Later batches start at an estimate that already fits: one pass refines it.
+        for _ in range(_ITERS if int(self.frames.max()) == 0 else 1):
+            local, offs = _corrected(local_rot, offsets, x)
+            glob, joints = forward_kinematics(local, offs)
+            X = joints @ R.T  # camera axes, pelvis at the origin
+            t = solve_root(X[:, _LM_JOINTS], kp[:, _LM, :2], w_lm)  # camera-frame root, metres
+            H_new, g_new = torch.zeros_like(self.H), torch.zeros_like(self.g)
+            sq_new = torch.zeros_like(self.sq)
+            for arm, (j, c, d) in enumerate(ARM_CHAINS):
+                G = R @ glob[:, j]
+                oc, od = offs[c], offs[d]
+                # d X / d (psi, L_upper, L_fore) of the elbow and of the wrist: (n, 3, 5) each
+                along = (G @ (oc / oc.norm()))[..., None]
+                shift = R @ glob[:, PARENTS[j]]  # d X / d d_shoulder of every arm point
+                m_j = torch.cat([torch.zeros(len(G), 3, 5), shift], -1)
+                m_c = torch.cat([-G @ _skew(oc), along, torch.zeros(len(G), 3, 1), shift], -1)
+                m_d = m_c.clone()
+                m_d[..., 4] = R @ glob[:, c] @ (od / od.norm())
+                for i, m in ((j, m_j), (c, m_c), (d, m_d)):
+                    A = projection_rows(kp[:, _JOINT_LANDMARK[i], :2])  # (n, 2, 3)
+                    AM = A @ m
+                    e = (A @ (X[:, i] + t)[..., None])[..., 0]  # (n, 2), metres at the depth
+                    wr = w_kp[i] * (k2 / (k2 + (e**2).sum(-1))) ** 2  # Geman-McClure weights
+                    # e(x') = e + AM (x' - x): the normal equations of x' itself
+                    H_new[arm] += torch.einsum("n,nai,naj->ij", wr, AM, AM).double()
+                    g_new[arm] += torch.einsum("n,nai,na->i", wr, AM, AM @ x[arm] - e).double()
+                    sq_new[arm, 0] += float((wr * (e**2).sum(-1)).sum())
+                    sq_new[arm, 1] += 2 * float(wr.sum())
+            x = self._solve(self.H + H_new, self.g + g_new, body, self.sq + sq_new).float()
+        self.H += H_new
+        self.g += g_new
+        self.sq += sq_new
+        self.version += 1
+        self.frames += seen.sum(-1)
+
+    def apply(
+        self, local_rot: Float[Tensor, "frames 24 3 3"], offsets: Float[Tensor, "24 3"]
+    ) -> tuple[Tensor, Tensor]:
+        """(corrected local rotations, ``offsets`` with the fitted arm lengths) of a pose built
+        on ``offsets``: each upper arm turned by its psi, its forearm's orientation kept."""
+        lengths = _arm_lengths(offsets)
+        if self._cache is None or self._cache[0] != self.version or not torch.equal(self._cache[1], lengths):
+            self._cache = (self.version, lengths, self.estimate(offsets))
+        return _corrected(local_rot, offsets, self._cache[2])
+
+
+def _corrected(local_rot: Tensor, offsets: Tensor, x: Tensor) -> tuple[Tensor, Tensor]:
+    """``local_rot`` with each upper arm right-multiplied by exp(psi) and its elbow turned back
+    (the forearm's orientation kept), and ``offsets`` with the arm bones at the fitted lengths
+    and the shoulder joint shifted, for the arms' ``x`` (:meth:`LimbFit.estimate`)."""
+    local, offs = local_rot.clone(), offsets.clone()
+    for arm, (j, c, d) in enumerate(ARM_CHAINS):
+        Rp = axis_angle_to_matrix_direct(x[arm, :3]).to(local.dtype)
+        local[:, j] = local[:, j] @ Rp
+        local[:, c] = Rp.T @ local[:, c]
+        offs[j] = offsets[j] + x[arm, 5:]
+        offs[c] = offsets[c] / offsets[c].norm() * x[arm, 3]
+        offs[d] = offsets[d] / offsets[d].norm() * x[arm, 4]
+    return local, offs
+
+
+def _arm_lengths(offsets: Float[Tensor, "24 3"]) -> Tensor:
+    """(arms, 2) upper-arm and forearm lengths of ``offsets`` (metres)."""
+    return torch.stack([offsets[[c, d]].float().norm(dim=-1) for _, c, d in ARM_CHAINS])

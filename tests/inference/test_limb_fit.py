@@ -1,0 +1,131 @@
+"""The static arm fit (diffcap.inference.limb_fit): known cases in metres / radians, world and
+camera frames as the module names them."""
+
+import numpy as np
+import pytest
+import torch
+
+from diffcap.body.skeleton import forward_kinematics
+from diffcap.data.procedural import procedural_walk
+from diffcap.data.synthesize import synthesize_recording
+from diffcap.geometry import axis_angle_to_matrix
+from diffcap.inference.limb_fit import ARM_CHAINS, LimbFit
+from diffcap.inference.refine import RefineConfig
+from diffcap.sensors.keypoint_geometry import keypoints_z1
+
+CFG = RefineConfig(limb_fit=True)
+ARM_JOINTS = [c for _, c, _ in ARM_CHAINS] + [d for _, _, d in ARM_CHAINS]  # elbows, wrists
+
+
+@pytest.fixture(scope="module")
+def rec():
+    # Keypoints on the skeleton's own joints (the paper's synthesis): the fit's known case.
+    return synthesize_recording(procedural_walk(seconds=3.0, seed=5), "oracle", seed=3)
+
+
+def _inputs(rec):
+    truth = torch.from_numpy(rec.gt_local_rot).float()  # root = the pelvis in the world
+    offsets = torch.from_numpy(rec.rest_offsets).float()  # metres, parent frames
+    kp = keypoints_z1(rec.kp2d, np.linalg.inv(rec.K))  # camera Z = 1 plane + confidence
+    return truth, offsets, torch.from_numpy(rec.cam_R).float(), kp
+
+
+def _turned_arms(local: torch.Tensor, deg: float) -> torch.Tensor:
+    """``local`` with each upper arm turned by a constant rotation (a different axis per arm,
+    both across the bone) and each elbow turned back, so the forearms keep their orientation."""
+    out = local.clone()
+    for axis, (j, c, _) in zip(([0.0, 0.6, 0.8], [0.0, -0.8, 0.6]), ARM_CHAINS, strict=True):
+        R = axis_angle_to_matrix(torch.tensor(axis) * np.deg2rad(deg))
+        out[:, j] = local[:, j] @ R
+        out[:, c] = R.T @ local[:, c]
+    return out
+
+
+def _arm_err_m(local, truth, offsets, truth_offsets=None) -> float:
+    """Mean elbow + wrist position error (metres, pelvis at the origin, world orientation)."""
+    a = forward_kinematics(local, offsets)[1][:, ARM_JOINTS]
+    b = forward_kinematics(truth, offsets if truth_offsets is None else truth_offsets)[1][:, ARM_JOINTS]
+    return float((a - b).norm(dim=-1).mean())
+
+
+def test_a_static_upper_arm_offset_is_recovered_from_the_keypoints(rec):
+    truth, offsets, R, kp = _inputs(rec)
+    start = _turned_arms(truth, 15.0)
+    fit = LimbFit(CFG)
+    fit.update(start, offsets, R, kp)
+    out, fit_offsets = fit.apply(start, offsets)
+    before, after = _arm_err_m(start, truth, offsets), _arm_err_m(out, truth, offsets)
+    assert before > 0.05 and after < 0.15 * before, (before, after)
+    # The lengths stay those of the body when the keypoints agree with them (within 1 cm).
+    lengths = fit.estimate(offsets)[:, 3:5]
+    true_len = torch.stack([offsets[[c, d]].norm(dim=-1) for _, c, d in ARM_CHAINS])
+    assert (lengths - true_len).abs().max() < 0.01, (lengths, true_len)
+    # The forearms (measured by their IMUs) keep their world orientation; nothing else moves.
+    g_start, g_out = forward_kinematics(start, offsets)[0], forward_kinematics(out, offsets)[0]
+    for _, c, _ in ARM_CHAINS:
+        assert torch.allclose(g_out[:, c], g_start[:, c], atol=1e-5)
+    turned = [j for j, _, _ in ARM_CHAINS] + [c for _, c, _ in ARM_CHAINS]
+    still = [k for k in range(24) if k not in turned]
+    assert torch.equal(out[:, still], start[:, still])
+    fitted = turned + [d for _, _, d in ARM_CHAINS]  # the shoulder's shift, the two lengths
+    assert torch.equal(fit_offsets[[k for k in range(24) if k not in fitted]],
+                       offsets[[k for k in range(24) if k not in fitted]])
+
+
+def test_arm_lengths_too_long_by_10_percent_are_fitted_back(rec):
+    truth, offsets, R, kp = _inputs(rec)
+    long = offsets.clone()
+    for _, c, d in ARM_CHAINS:
+        long[[c, d]] *= 1.10
+    fit = LimbFit(CFG)
+    fit.update(truth, long, R, kp)
+    _, fit_offsets = fit.apply(truth, long)
+    for _, c, d in ARM_CHAINS:
+        for k in (c, d):
+            assert abs(float(fit_offsets[k].norm() - offsets[k].norm())) < 0.01, k
+    assert _arm_err_m(truth, truth, fit_offsets, offsets) < 0.4 * _arm_err_m(truth, truth, long, offsets)
+
+
+def test_the_estimate_is_the_same_fed_in_chunks_as_at_once(rec):
+    # A stream adds each window's frames; offline capture adds them all: the normal equations add up.
+    truth, offsets, R, kp = _inputs(rec)
+    start = _turned_arms(truth, 10.0)
+    whole, parts = LimbFit(CFG), LimbFit(CFG)
+    whole.update(start, offsets, R, kp)
+    for s in range(0, len(start), 10):
+        parts.update(start[s : s + 10], offsets, R, kp[s : s + 10])
+    xw, xp = whole.estimate(offsets), parts.estimate(offsets)
+    assert torch.allclose(xw[:, :3], xp[:, :3], atol=np.deg2rad(1.0))  # radians
+    assert torch.allclose(xw[:, 3:], xp[:, 3:], atol=0.005)  # metres
+
+
+def test_a_wrong_person_stretch_still_leaves_most_of_the_offset_corrected(rec):
+    truth, offsets, R, kp = _inputs(rec)
+    start = _turned_arms(truth, 15.0)
+    bad = kp.clone()
+    n = len(bad)
+    # A fifth of the frames: someone else (another moment's pose) half a metre to the side.
+    bad[: n // 5, :, :2] = kp[n // 2 : n // 2 + n // 5, :, :2] + torch.tensor([0.12, 0.0])
+    fit = LimbFit(CFG)
+    fit.update(start, offsets, R, bad)
+    out, _ = fit.apply(start, offsets)
+    before, after = _arm_err_m(start, truth, offsets), _arm_err_m(out, truth, offsets)
+    assert after < 0.5 * before, (before, after)
+
+
+def test_without_confident_keypoints_nothing_changes(rec):
+    truth, offsets, R, kp = _inputs(rec)
+    none = kp.clone()
+    none[..., 2] = 0.1  # below min_conf
+    fit = LimbFit(CFG)
+    fit.update(truth, offsets, R, none)
+    out, offs = fit.apply(truth, offsets)
+    assert torch.equal(out, truth) and torch.equal(offs, offsets)
+    assert fit.frames.tolist() == [0, 0]
+
+
+def test_the_refine_config_validates_the_fit_weights():
+    with pytest.raises(ValueError, match="limb_kernel_m"):
+        RefineConfig(limb_kernel_m=0.0)
+    with pytest.raises(ValueError, match="limb_prior"):
+        RefineConfig(limb_prior=-1.0)
