@@ -1,31 +1,39 @@
-"""Static arm calibration from the keypoints: one rotation offset per upper arm, and the arm's
-two segment lengths, fitted to every frame's elbow and wrist keypoints at once.
+"""Static arm calibration from the keypoints: per arm one rotation offset of the upper arm, its
+two segment lengths and a shift of the shoulder joint, fitted to every frame's shoulder, elbow
+and wrist keypoints at once, before the per-frame refinement.
 
 Why: most of the captured pose's remaining error is static within a sequence. Removing each
-joint's constant rotation error per sequence (an oracle that reads the truth) takes the
-development clips from 25.6 to 16.1 mm (youthful) and from 58.9 to 43.3 mm (ACCAD Female1);
-the upper arms alone are worth 3.6 mm on youthful (docs/refinement.md, "Static errors"). The
-per-frame refinement cannot see a static error: every frame's keypoints carry a few
-centimetres of the detector's own slowly drifting error, so it keeps a firm prior and a tight
-kernel. Pooled over hundreds of frames, the same keypoints fix a constant offset well.
+joint's constant rotation error per sequence (an oracle that reads the truth,
+``tools/static_probe.py``) takes the development clips from 25.6 to 16.1 mm (youthful) and from
+58.9 to 43.3 mm (ACCAD Female1); the upper arms alone are worth 3.6 mm on youthful
+(docs/refinement.md, "Static errors"). The per-frame refinement cannot see a static error:
+every frame's keypoints carry a few centimetres of the detector's own slowly drifting error, so
+it keeps a firm prior and a tight kernel. Pooled over hundreds of frames, the same keypoints
+fix a constant offset.
 
-The unknowns, per arm (left, right): ``psi`` (3, radians), a rotation right-multiplied onto the
-upper arm's local rotation, with the elbow's local rotation turned back by it so that the
-forearm keeps its orientation (the forearm IMU measures it); and the upper-arm and forearm
-lengths ``L`` (metres) the keypoints are fitted with. Turning the upper arm by ``psi`` moves the
-elbow and the wrist by ``-G [o_elbow]x psi`` (``G`` its orientation, ``o_elbow`` the elbow's rest
-offset); a length change moves the elbow (and the wrist) along its bone. The residual is the
-refinement's algebraic reprojection error in metres at the point's depth,
-``(X + t)_xy - uv (X + t)_z``, with the camera-frame root ``t`` of the frame's closed-form solve,
-under a Geman-McClure kernel of scale ``limb_kernel_m``; the problem is linear in the unknowns,
-so its normal equations simply add up over frames (two re-weighting passes per update, the
-second at the new estimate). Priors: ``limb_prior`` |psi|², ``limb_length_prior`` (L - L_body)².
+The unknowns, per arm (left, right), ``x`` = (psi (3, radians), L_upper, L_fore (metres),
+d_shoulder (3, metres)): psi is right-multiplied onto the upper arm's local rotation, with the
+elbow's local rotation turned back by it so that the forearm keeps its orientation (the
+forearm IMU measures it); the lengths are those the keypoints are fitted with; d_shoulder moves
+the shoulder joint in its parent's frame (an estimated body places it wrongly: without it the
+fit turned the arm to make up for the shoulder and made CMU-Daz clips worse). Turning the upper
+arm by psi moves the elbow and the wrist by ``-G [o_elbow]x psi`` (``G`` its orientation,
+``o_elbow`` the elbow's rest offset); a length moves the elbow (and the wrist) along its bone;
+the shift moves all three. The residual is the refinement's algebraic reprojection error in
+metres at the point's depth, ``(X + t)_xy - uv (X + t)_z``, with the camera-frame root ``t`` of
+the frame's closed-form solve, under a Geman-McClure kernel of scale ``limb_kernel_m``. The
+problem is linear at a linearisation point, so its normal equations add up over frames: each
+fit takes ``_ITERS`` Gauss-Newton passes over its new frames at the pose corrected by the
+estimate so far (one pass once an estimate exists). Priors: ``limb_prior`` |psi|²,
+``limb_length_prior`` (L - L_body)², ``limb_shift_prior`` |d|², each scaled by the residuals'
+variance over ``limb_noise_m``².
 
-Causal, like the body estimate: the stream adds each window's new frames and corrects them with
-the estimate so far; offline capture adds the whole sequence and corrects every frame with the
-final estimate. The fitted lengths are used by the refinement only (they absorb the detector's
-landmark placement as much as the body's bones: docs/refinement.md); the capture's skeleton
-stays the body it was given. Units: metres, radians; camera axes where named.
+Causal, like the body estimate: a stream adds each window's new frames (fitted ``_BATCH`` at a
+time) and corrects them with the estimate so far; offline capture adds the whole sequence and
+corrects every frame with the final estimate. The fitted lengths and shift are used by the
+refinement only (they absorb the detector's landmark placement as much as the body's bones);
+the capture's skeleton stays the body it was given. Units: metres, radians; camera axes where
+named.
 """
 
 from __future__ import annotations
