@@ -66,6 +66,12 @@ def _skew(v: Tensor) -> Tensor:
                         torch.stack([-v[..., 1], v[..., 0], z], -1)], -2)  # fmt: skip
 
 
+def limb_fit_for(refine) -> LimbFit | None:
+    """A fresh fit for one capture or stream when the refinement ``refine`` (a
+    :class:`~diffcap.inference.refine.RefineConfig`, or None) has ``limb_fit`` on, else None."""
+    return LimbFit(refine) if refine is not None and refine.limb_fit else None
+
+
 class LimbFit:
     """Accumulates the arms' normal equations frame by frame; :meth:`apply` corrects a pose
     with the estimate so far (an arm stays as it is until ``_MIN_FRAMES`` frames saw its elbow)."""
@@ -82,15 +88,12 @@ class LimbFit:
         """Frames that added an arm's elbow keypoint."""
         self.sq = torch.zeros(n, 2, dtype=torch.float64)
         """Per arm: the weighted sum of squared residuals (m²) at the estimate, and of the weights."""
-        self.version = 0
-        """Fits done so far (the estimate changes only with them)."""
-        self._cache: tuple[int, Tensor, Tensor] | None = None
         self._pending: list[tuple[Tensor, Tensor]] = []
         """Frames (local rotations, keypoints) added since the last fit: a stream's windows are
         fitted ``_BATCH`` frames at a time (the fit's cost is per call, not per frame)."""
 
     def _prior(self, sq: Tensor) -> Tensor:
-        """(arms, 5) prior weights: the configured ones times the residuals' variance over
+        """(arms, 8) prior weights: the configured ones times the residuals' variance over
         ``limb_noise_m``² (from ``sq``, clamped to 0.1-100): where the keypoints disagree with
         the pose far more than a detector's noise, its errors are not static, and the fit holds
         back."""
@@ -170,7 +173,7 @@ class LimbFit:
             for arm, (j, c, d) in enumerate(ARM_CHAINS):
                 G = R @ glob[:, j]
                 oc, od = offs[c], offs[d]
-                # d X / d (psi, L_upper, L_fore) of the elbow and of the wrist: (n, 3, 5) each
+                # d X / d x of the shoulder, the elbow and the wrist: (n, 3, 8) each
                 along = (G @ (oc / oc.norm()))[..., None]
                 shift = R @ glob[:, PARENTS[j]]  # d X / d d_shoulder of every arm point
                 m_j = torch.cat([torch.zeros(len(G), 3, 5), shift], -1)
@@ -191,7 +194,6 @@ class LimbFit:
         self.H += H_new
         self.g += g_new
         self.sq += sq_new
-        self.version += 1
         self.frames += seen.sum(-1)
 
     def apply(
@@ -199,10 +201,7 @@ class LimbFit:
     ) -> tuple[Tensor, Tensor]:
         """(corrected local rotations, ``offsets`` with the fitted arm lengths) of a pose built
         on ``offsets``: each upper arm turned by its psi, its forearm's orientation kept."""
-        lengths = _arm_lengths(offsets)
-        if self._cache is None or self._cache[0] != self.version or not torch.equal(self._cache[1], lengths):
-            self._cache = (self.version, lengths, self.estimate(offsets))
-        return _corrected(local_rot, offsets, self._cache[2])
+        return _corrected(local_rot, offsets, self.estimate(offsets))
 
 
 def _corrected(local_rot: Tensor, offsets: Tensor, x: Tensor) -> tuple[Tensor, Tensor]:

@@ -33,7 +33,7 @@ from diffcap.data.recording import Recording
 from diffcap.diffusion.ddim import DdimSampler
 from diffcap.geometry import sixd_to_matrix
 from diffcap.inference.body_estimate import BodyEstimator
-from diffcap.inference.limb_fit import LimbFit
+from diffcap.inference.limb_fit import limb_fit_for
 from diffcap.inference.offline import (
     Capture,
     _windows,
@@ -270,6 +270,6 @@ def capture_method(
     cap = assemble(joints_root, glob_root, f.root_ori, offsets, rec.fps,
                    tracker=root_tracker(rec, method not in CAMERA_FREE, translation), kp2d=rec.kp2d,
                    imu=recording_tracker_imu(rec, f.root_ori), refine=refine,
-                   limb_fit=LimbFit(refine) if refine is not None and refine.limb_fit else None)
+                   limb_fit=limb_fit_for(refine))
     cap.body = estimate
     return cap

@@ -78,9 +78,9 @@ class RefineConfig:
     """Landmark jitter (standard deviation, fraction of the body's image size) at which a
     keypoint's weight is halved."""
     limb_fit: bool = False
-    """Before the per-frame fit, correct each upper arm by a static rotation and fit the arm's
-    two lengths to all frames' elbow and wrist keypoints at once
-    (:mod:`diffcap.inference.limb_fit`; causal in a stream)."""
+    """Before the per-frame fit, correct each upper arm by a static rotation, fitted with the
+    arm's two lengths and a shift of its shoulder to all frames' shoulder, elbow and wrist
+    keypoints at once (:mod:`diffcap.inference.limb_fit`; causal in a stream)."""
     limb_prior: float = 1.0
     """Weight of |psi|² of the static arm rotations (m² per rad²)."""
     limb_length_prior: float = 1.0

@@ -24,7 +24,7 @@ from diffcap.geometry import sixd_to_matrix
 from diffcap.indices import PELVIS_IMU
 from diffcap.inference.body_estimate import BodyEstimator
 from diffcap.inference.fast import ThreadChooser
-from diffcap.inference.limb_fit import LimbFit
+from diffcap.inference.limb_fit import limb_fit_for
 from diffcap.inference.offline import Capture, assemble, bf16_networks, sample_jdm, sample_pdm, window_noise
 from diffcap.inference.pipeline import (
     ONNX_PATHS,
@@ -112,7 +112,7 @@ class StreamingEngine:
         self.chooser = ThreadChooser(len(self.net_threads))
         self.fps = fps
         self.refine = refine if calibrated else None
-        self.limb_fit = LimbFit(self.refine) if self.refine is not None and self.refine.limb_fit else None
+        self.limb_fit = limb_fit_for(self.refine)
         # Root translation, causal, as offline capture computes it (camera_t: camera extrinsic
         # translation, metres; unknown live -> the camera sits at the world origin).
         self.tracker = RootTracker(self.K.numpy(), None if cam_R is None else np.asarray(cam_R),
