@@ -9,7 +9,7 @@ from diffcap.body.skeleton import forward_kinematics
 from diffcap.data.procedural import procedural_walk
 from diffcap.data.synthesize import synthesize_recording
 from diffcap.geometry import axis_angle_to_matrix
-from diffcap.inference.limb_fit import ARM_CHAINS, LimbFit
+from diffcap.inference.limb_fit import ARM_CHAINS, LEG_CHAINS, LimbFit
 from diffcap.inference.refine import RefineConfig
 from diffcap.sensors.keypoint_geometry import keypoints_z1
 
@@ -129,3 +129,38 @@ def test_the_refine_config_validates_the_fit_weights():
         RefineConfig(limb_kernel_m=0.0)
     with pytest.raises(ValueError, match="limb_prior"):
         RefineConfig(limb_prior=-1.0)
+
+
+def test_a_static_thigh_offset_is_recovered_with_the_legs_on(rec):
+    # limb_fit_legs: each thigh turned by a constant 10 degrees (the shin keeps its IMU-measured
+    # orientation), exact keypoints: the knees and ankles come back by more than 40 % (the legs'
+    # priors grow with the frames, limb_leg_corr_frames, so the fit holds back by design), each
+    # thigh turned back about the axis it was turned by.
+    truth, offsets, R, kp = _inputs(rec)
+    legs = [c for _, c, _ in LEG_CHAINS] + [d for _, _, d in LEG_CHAINS]  # knees, ankles
+    start = truth.clone()
+    for axis, (j, c, _) in zip(([0.8, 0.0, 0.6], [0.6, 0.0, -0.8]), LEG_CHAINS, strict=True):
+        Rm = axis_angle_to_matrix(torch.tensor(axis) * np.deg2rad(10.0))
+        start[:, j] = truth[:, j] @ Rm
+        start[:, c] = Rm.T @ truth[:, c]
+    fit = LimbFit(RefineConfig(limb_fit=True, limb_fit_legs=True))
+    fit.update(start, offsets, R, kp)
+    out, _ = fit.apply(start, offsets)
+
+    def err(local):  # metres, pelvis at the origin
+        return float((forward_kinematics(local, offsets)[1][:, legs]
+                      - forward_kinematics(truth, offsets)[1][:, legs]).norm(dim=-1).mean())
+
+    assert err(start) > 0.05 and err(out) < 0.6 * err(start), (err(start), err(out))
+    psi = fit.estimate(offsets)[len(ARM_CHAINS):, :3]  # radians, the thighs' own frames
+    for p, axis in zip(psi, ([0.8, 0.0, 0.6], [0.6, 0.0, -0.8]), strict=True):
+        # (the part of it that moves the knee in depth is held back most)
+        assert float(torch.nn.functional.cosine_similarity(p, -torch.tensor(axis), dim=0)) > 0.85, p
+    g_start, g_out = forward_kinematics(start, offsets)[0], forward_kinematics(out, offsets)[0]
+    for _, c, _ in LEG_CHAINS:  # the shins keep their world orientation
+        assert torch.allclose(g_out[:, c], g_start[:, c], atol=1e-5)
+    # Without the legs on, the fit has the two arms only and leaves the legs alone.
+    arms = LimbFit(CFG)
+    arms.update(start, offsets, R, kp)
+    untouched = arms.apply(start, offsets)[0][:, [1, 2, 4, 5]]
+    assert len(arms.chains) == 2 and torch.equal(untouched, start[:, [1, 2, 4, 5]])

@@ -28,6 +28,16 @@ estimate so far (one pass once an estimate exists). Priors: ``limb_prior`` |psi|
 ``limb_length_prior`` (L - L_body)², ``limb_shift_prior`` |d|², each scaled by the residuals'
 variance over ``limb_noise_m``².
 
+The legs (``limb_fit_legs``): the same unknowns per thigh (its shin keeps its IMU orientation),
+the hip joint's shift in the pelvis frame, from the hip, knee and ankle keypoints. Their normal
+equations sum frames as if each frame's errors were independent; the pose's own errors stay
+correlated over a fraction of a second, and a leg seen from the side has its sideways swing in
+depth, where only those errors speak. Fitted that way, the thighs turned sideways by 4-9 degrees
+on standing clips seen from the side and made the development clips worse even with exact
+keypoints and the true bones (26.0 -> 27.6 mm without the per-frame refinement). So a leg's
+priors grow with its frames beyond ``limb_leg_corr_frames``: the data count one sample per that
+many frames (docs/refinement.md, "Session 12").
+
 Causal, like the body estimate: a stream adds each window's new frames (fitted ``_BATCH`` at a
 time) and corrects them with the estimate so far; offline capture adds the whole sequence and
 corrects every frame with the final estimate. The fitted lengths and shift are used by the
@@ -49,6 +59,8 @@ from diffcap.sensors.keypoint_geometry import projection_rows, solve_root
 
 #: (upper-arm joint, elbow, wrist) of the left and right arm (SMPL-24 indices).
 ARM_CHAINS: tuple[tuple[int, int, int], ...] = ((16, 18, 20), (17, 19, 21))
+#: (thigh joint, knee, ankle) of the left and right leg: fitted too with ``limb_fit_legs``.
+LEG_CHAINS: tuple[tuple[int, int, int], ...] = ((1, 4, 7), (2, 5, 8))
 _JOINT_LANDMARK = {j: lm for lm, j in LANDMARK_JOINTS.items()}
 _LM = torch.tensor(list(LANDMARK_JOINTS))
 _LM_JOINTS = torch.tensor(list(LANDMARK_JOINTS.values()))
@@ -80,7 +92,9 @@ class LimbFit:
         """``config``: the :class:`~diffcap.inference.refine.RefineConfig` (its ``limb_*``
         weights, ``min_conf`` and ``min_points``)."""
         self.cfg = config
-        n = len(ARM_CHAINS)
+        self.chains = ARM_CHAINS + (LEG_CHAINS if getattr(config, "limb_fit_legs", False) else ())
+        """The fitted limbs: (upper joint, middle joint, end joint) each."""
+        n = len(self.chains)
         self.H = torch.zeros(n, _DIM, _DIM, dtype=torch.float64)
         """Normal matrix per arm of x = (psi, L_upper, L_fore, d_shoulder), summed over the frames so far."""
         self.g = torch.zeros(n, _DIM, dtype=torch.float64)
@@ -102,6 +116,11 @@ class LimbFit:
         scale = torch.where(sq[:, 1] > 0, var / c.limb_noise_m**2, torch.ones_like(var)).clamp(0.1, 100.0)
         base = torch.tensor([c.limb_prior] * 3 + [c.limb_length_prior] * 2 + [c.limb_shift_prior] * 3,
                             dtype=torch.float64)
+        # A leg's priors grow with its frames beyond limb_leg_corr_frames (sq[:, 1] / 6: the
+        # frames at full weight, 3 points x 2 rows each): see the module's docstring.
+        legs = torch.tensor([(j, c, d) in LEG_CHAINS for j, c, d in self.chains])
+        grow = (sq[:, 1] / 6.0 / c.limb_leg_corr_frames).clamp(min=1.0)
+        scale = torch.where(legs, scale * grow, scale)
         return scale[:, None] * base
 
     def _solve(self, H: Tensor, g: Tensor, body_len: Tensor, sq: Tensor) -> Tensor:
@@ -117,7 +136,7 @@ class LimbFit:
         """x (arms, 8) so far: psi (radians), the upper-arm and forearm lengths (metres), the
         shoulder joint's shift in its parent's frame (metres); the length priors centred on
         ``offsets``' arm bones. An arm with too few frames gets (0, those lengths, 0)."""
-        body = _arm_lengths(offsets)
+        body = _lengths(offsets, self.chains)
         x = self._solve(self.H, self.g, body, self.sq)
         few = self.frames < _MIN_FRAMES
         x[few] = torch.cat([torch.zeros(int(few.sum()), 3, dtype=torch.float64), body[few].double(),
@@ -156,21 +175,21 @@ class LimbFit:
             return
         local_rot, kp, w_lm = local_rot[ok].float(), kp[ok], w_lm[ok]
         R = cam_R.float()
-        body = _arm_lengths(offsets)
+        body = _lengths(offsets, self.chains)
         w_kp = {i: torch.where(kp[:, lm, 2] >= cfg.min_conf, kp[:, lm, 2], torch.zeros(len(kp)))
                 for i, lm in _JOINT_LANDMARK.items()}
-        seen = torch.stack([w_kp[c] > 0 for _, c, _ in ARM_CHAINS])  # (arms, n): elbow seen
+        seen = torch.stack([w_kp[c] > 0 for _, c, _ in self.chains])  # (arms, n): elbow seen
         k2 = cfg.limb_kernel_m**2
         x = self._solve(self.H, self.g, body, self.sq).float()  # (0, body's lengths) for an arm not seen
         # Later batches start at an estimate that already fits: one pass refines it.
         for _ in range(_ITERS if int(self.frames.max()) == 0 else 1):
-            local, offs = _corrected(local_rot, offsets, x)
+            local, offs = _corrected(local_rot, offsets, x, self.chains)
             glob, joints = forward_kinematics(local, offs)
             X = joints @ R.T  # camera axes, pelvis at the origin
             t = solve_root(X[:, _LM_JOINTS], kp[:, _LM, :2], w_lm)  # camera-frame root, metres
             H_new, g_new = torch.zeros_like(self.H), torch.zeros_like(self.g)
             sq_new = torch.zeros_like(self.sq)
-            for arm, (j, c, d) in enumerate(ARM_CHAINS):
+            for arm, (j, c, d) in enumerate(self.chains):
                 G = R @ glob[:, j]
                 oc, od = offs[c], offs[d]
                 # d X / d x of the shoulder, the elbow and the wrist: (n, 3, 8) each
@@ -201,15 +220,15 @@ class LimbFit:
     ) -> tuple[Tensor, Tensor]:
         """(corrected local rotations, ``offsets`` with the fitted arm lengths) of a pose built
         on ``offsets``: each upper arm turned by its psi, its forearm's orientation kept."""
-        return _corrected(local_rot, offsets, self.estimate(offsets))
+        return _corrected(local_rot, offsets, self.estimate(offsets), self.chains)
 
 
-def _corrected(local_rot: Tensor, offsets: Tensor, x: Tensor) -> tuple[Tensor, Tensor]:
+def _corrected(local_rot: Tensor, offsets: Tensor, x: Tensor, chains=ARM_CHAINS) -> tuple[Tensor, Tensor]:
     """``local_rot`` with each upper arm right-multiplied by exp(psi) and its elbow turned back
     (the forearm's orientation kept), and ``offsets`` with the arm bones at the fitted lengths
     and the shoulder joint shifted, for the arms' ``x`` (:meth:`LimbFit.estimate`)."""
     local, offs = local_rot.clone(), offsets.clone()
-    for arm, (j, c, d) in enumerate(ARM_CHAINS):
+    for arm, (j, c, d) in enumerate(chains):
         Rp = axis_angle_to_matrix_direct(x[arm, :3]).to(local.dtype)
         local[:, j] = local[:, j] @ Rp
         local[:, c] = Rp.T @ local[:, c]
@@ -219,6 +238,6 @@ def _corrected(local_rot: Tensor, offsets: Tensor, x: Tensor) -> tuple[Tensor, T
     return local, offs
 
 
-def _arm_lengths(offsets: Float[Tensor, "24 3"]) -> Tensor:
-    """(arms, 2) upper-arm and forearm lengths of ``offsets`` (metres)."""
-    return torch.stack([offsets[[c, d]].float().norm(dim=-1) for _, c, d in ARM_CHAINS])
+def _lengths(offsets: Float[Tensor, "24 3"], chains=ARM_CHAINS) -> Tensor:
+    """(limbs, 2) upper and lower segment lengths of ``offsets`` (metres) for each chain."""
+    return torch.stack([offsets[[c, d]].float().norm(dim=-1) for _, c, d in chains])

@@ -81,6 +81,12 @@ class RefineConfig:
     """Before the per-frame fit, correct each upper arm by a static rotation, fitted with the
     arm's two lengths and a shift of its shoulder to all frames' shoulder, elbow and wrist
     keypoints at once (:mod:`diffcap.inference.limb_fit`; causal in a stream)."""
+    limb_fit_legs: bool = False
+    """With ``limb_fit``, also each thigh (its shin's IMU orientation kept), with the leg's two
+    lengths and a shift of its hip joint, from the hip, knee and ankle keypoints."""
+    limb_leg_corr_frames: float = 8.0
+    """Frames over which a leg's residuals count as one independent sample in the static fit:
+    the legs' priors grow with the frames beyond it (the pose's own errors are correlated in time)."""
     limb_prior: float = 1.0
     """Weight of |psi|² of the static arm rotations (m² per rad²)."""
     limb_length_prior: float = 1.0
@@ -100,7 +106,7 @@ class RefineConfig:
         if not isinstance(self.history, int) or self.history < 1:
             raise ValueError(f"refine history must be an integer >= 1, got {self.history!r}")
         positive = ("max_step", "kernel_m", "jitter_ref", "limb_kernel_m", "limb_prior", "limb_length_prior",
-                    "limb_shift_prior", "limb_noise_m")
+                    "limb_shift_prior", "limb_noise_m", "limb_leg_corr_frames")
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"refine {name} must be > 0, got {getattr(self, name)!r}")
