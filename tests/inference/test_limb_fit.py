@@ -154,8 +154,10 @@ def test_a_static_thigh_offset_is_recovered_with_the_legs_on(rec):
     assert err(start) > 0.05 and err(out) < 0.6 * err(start), (err(start), err(out))
     psi = fit.estimate(offsets)[len(ARM_CHAINS):, :3]  # radians, the thighs' own frames
     for p, axis in zip(psi, ([0.8, 0.0, 0.6], [0.6, 0.0, -0.8]), strict=True):
-        # (the part of it that moves the knee in depth is held back most)
-        assert float(torch.nn.functional.cosine_similarity(p, -torch.tensor(axis), dim=0)) > 0.85, p
+        # Flexion (about the thigh's X) moves the knee in the image and comes back within 25 %;
+        # the sideways part is held back more (its knee moves partly in depth): right sign only.
+        want = -torch.tensor(axis) * np.deg2rad(10.0)
+        assert abs(float(p[0] - want[0])) < 0.25 * abs(float(want[0])) and float(p[2] * want[2]) > 0, p
     g_start, g_out = forward_kinematics(start, offsets)[0], forward_kinematics(out, offsets)[0]
     for _, c, _ in LEG_CHAINS:  # the shins keep their world orientation
         assert torch.allclose(g_out[:, c], g_start[:, c], atol=1e-5)
