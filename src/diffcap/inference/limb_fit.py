@@ -205,8 +205,11 @@ class LimbFit:
                     e = (A @ (X[:, i] + t)[..., None])[..., 0]  # (n, 2), metres at the depth
                     wr = w_kp[i] * (k2 / (k2 + (e**2).sum(-1))) ** 2  # Geman-McClure weights
                     # e(x') = e + AM (x' - x): the normal equations of x' itself
-                    H_new[arm] += torch.einsum("n,nai,naj->ij", wr, AM, AM).double()
-                    g_new[arm] += torch.einsum("n,nai,na->i", wr, AM, AM @ x[arm] - e).double()
+                    # sum_n w_n AM_n^T AM_n and sum_n w_n AM_n^T (AM_n x - e_n), as two matmuls
+                    # (an einsum spends more on planning its contraction than on doing it here)
+                    wAM = (wr[:, None, None] * AM).reshape(-1, _DIM)
+                    H_new[arm] += (wAM.T @ AM.reshape(-1, _DIM)).double()
+                    g_new[arm] += (wAM.T @ (AM @ x[arm] - e).reshape(-1)).double()
                     sq_new[arm, 0] += float((wr * (e**2).sum(-1)).sum())
                     sq_new[arm, 1] += 2 * float(wr.sum())
             x = self._solve(self.H + H_new, self.g + g_new, body, self.sq + sq_new).float()

@@ -69,34 +69,47 @@ class CrossFader:
         self.stride = stride
         self.rotations = rotations
         self.pending: torch.Tensor | None = None
+        self.pending_q: torch.Tensor | None = None
+        """The pending frames as quaternions, where the window came with them."""
         self.pending_start = 0
         self.emitted = 0  # frames [0, emitted) are final
 
-    def _blend(self, old: torch.Tensor, new: torch.Tensor) -> torch.Tensor:
+    def _blend(self, old: torch.Tensor, new: torch.Tensor, old_q: torch.Tensor | None = None,
+               new_q: torch.Tensor | None = None) -> torch.Tensor:
         c = blend_weights(old.shape[0]).reshape(-1, *([1] * (old.dim() - 1)))
         if self.rotations:  # matrices in and out; quaternions only for the blend itself
-            q = quat_lerp_sign_checked(matrix_to_quat(old), matrix_to_quat(new),
+            q = quat_lerp_sign_checked(matrix_to_quat(old) if old_q is None else old_q,
+                                       matrix_to_quat(new) if new_q is None else new_q,
                                        c[..., 0, 0].expand(old.shape[:-2]))
             return quat_to_matrix(q)
         return new * c + old * (1 - c)
 
-    def push(self, values: torch.Tensor, end: int, last: bool = False) -> tuple[int, torch.Tensor]:
+    def push(self, values: torch.Tensor, end: int, last: bool = False,
+             quats: torch.Tensor | None = None) -> tuple[int, torch.Tensor]:
+        """See the class. ``quats``: the window's rotations as quaternions (..., 4) when the
+        caller has them already (offline capture converts all windows at once: the same
+        numbers, without a conversion per blend)."""
         start = end - values.shape[0]
         if self.pending is not None and start > self.pending_start:
             raise ValueError(f"window [{start}, {end}) leaves a gap after pending frame {self.pending_start}")
         if self.pending is not None:  # frames before the pending ones are final already
-            values, start = values[self.pending_start - start :], self.pending_start
+            cut = self.pending_start - start
+            values, start = values[cut:], self.pending_start
+            quats = None if quats is None else quats[cut:]
         v = values
         out = []
         if self.pending is not None:
             p0, p1 = self.pending_start, self.pending_start + self.pending.shape[0]
-            out.append(self._blend(self.pending, v[p0 - start : p1 - start]))
+            both = quats is not None and self.pending_q is not None
+            out.append(self._blend(self.pending, v[p0 - start : p1 - start], self.pending_q if both else None,
+                                   quats[p0 - start : p1 - start] if both else None))
             done = p1
         else:
             done = start
         keep_from = end if last else max(done, end - self.stride)
         out.append(v[done - start : keep_from - start])
         self.pending = None if last else v[keep_from - start :]
+        self.pending_q = None if last or quats is None else quats[keep_from - start :]
         self.pending_start = keep_from
         first = self.emitted
         frames = torch.cat(out) if out else v[:0]
@@ -111,7 +124,7 @@ class CrossFader:
             return first, empty
         frames = self.pending
         self.emitted += frames.shape[0]
-        self.pending = None
+        self.pending = self.pending_q = None
         return first, frames
 
 
@@ -120,12 +133,14 @@ def cross_fade(
 ) -> torch.Tensor:
     """Merge per-window outputs (W, window, ...) ending at ``ends`` into (n, ...)."""
     fader = CrossFader(stride, rotations)
+    quats = matrix_to_quat(windows) if rotations and len(ends) > 1 else None  # once, not per blend
     parts = []
     for k, e in enumerate(ends):
         w = windows[k]
+        q = None if quats is None else quats[k]
         if e < w.shape[0]:  # a padded window over a short sequence
-            w = w[:e]
-        parts.append(fader.push(w, e, last=k == len(ends) - 1)[1])
+            w, q = w[:e], None if q is None else q[:e]
+        parts.append(fader.push(w, e, last=k == len(ends) - 1, quats=q)[1])
     out = torch.cat(parts)
     if out.shape[0] != n:
         raise AssertionError(f"cross-fade produced {out.shape[0]} frames for {n}")
