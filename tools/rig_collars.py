@@ -72,7 +72,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{label:10s} no files match {pattern}")
             continue
         m = np.mean(rows, 0)
-        print(f"{label:10s} {ref:24s} {m[0]:6.1f} / {m[2]:5.1f}{'':16s}{m[1]:6.1f} / {m[3]:5.1f}{'':17s}{m[4]:6.1f}")
+        rot, elev = f"{m[0]:6.1f} / {m[2]:5.1f}", f"{m[1]:6.1f} / {m[3]:5.1f}"
+        print(f"{label:10s} {ref:24s} {rot}{'':16s}{elev}{'':17s}{m[4]:6.1f}")
     return 0
 
 
