@@ -134,7 +134,7 @@ def test_the_refine_config_validates_the_fit_weights():
 def test_a_static_thigh_offset_is_recovered_with_the_legs_on(rec):
     # limb_fit_legs: each thigh turned by a constant 10 degrees (the shin keeps its IMU-measured
     # orientation), exact keypoints: the knees and ankles come back by more than 40 % (the legs'
-    # priors grow with the frames, limb_leg_corr_frames, so the fit holds back by design), each
+    # priors grow with the frames, limb_corr_frames, so the fit holds back by design), each
     # thigh turned back about the axis it was turned by.
     truth, offsets, R, kp = _inputs(rec)
     legs = [c for _, c, _ in LEG_CHAINS] + [d for _, _, d in LEG_CHAINS]  # knees, ankles
@@ -166,3 +166,33 @@ def test_a_static_thigh_offset_is_recovered_with_the_legs_on(rec):
     arms.update(start, offsets, R, kp)
     untouched = arms.apply(start, offsets)[0][:, [1, 2, 4, 5]]
     assert len(arms.chains) == 2 and torch.equal(untouched, start[:, [1, 2, 4, 5]])
+
+
+def test_a_static_torso_lean_is_recovered_with_the_torso_on(rec):
+    # limb_fit_torso: the upper body turned 8 degrees about spine1 (a lean forward and to one
+    # side, in the pelvis frame), every orientation above spine3 kept, exact keypoints: the
+    # shoulders come back by more than 45 % (the torso's prior grows with the frames, as the
+    # legs'), about the axis they were turned by; the pelvis, the legs and every orientation
+    # from the neck and the collars up stay as they were.
+    from diffcap.inference.limb_fit import _leaned
+
+    truth, offsets, R, kp = _inputs(rec)
+    lean = torch.tensor([0.8, 0.0, 0.6]) * np.deg2rad(8.0)  # radians, pelvis frame
+    start = _leaned(truth, lean)
+    g_truth, g_start = forward_kinematics(truth, offsets)[0], forward_kinematics(start, offsets)[0]
+    above = [12, 13, 14, 15, 16, 17, 18, 19, 20, 21]
+    assert torch.allclose(g_start[:, above], g_truth[:, above], atol=1e-5)
+    assert torch.equal(start[:, [0, 1, 2, 4, 5]], truth[:, [0, 1, 2, 4, 5]])
+    fit = LimbFit(RefineConfig(limb_fit=True, limb_fit_torso=True))
+    fit.update(start, offsets, R, kp)
+    out, _ = fit.apply(start, offsets)
+    shoulders = [16, 17]
+
+    def err(local):  # metres, pelvis at the origin
+        return float((forward_kinematics(local, offsets)[1][:, shoulders]
+                      - forward_kinematics(truth, offsets)[1][:, shoulders]).norm(dim=-1).mean())
+
+    assert err(start) > 0.04 and err(out) < 0.55 * err(start), (err(start), err(out))
+    assert float(torch.nn.functional.cosine_similarity(fit.torso_estimate(), -lean, dim=0)) > 0.9
+    # Off (the shipped default before session 12): no lean.
+    assert torch.equal(LimbFit(CFG).torso_estimate(), torch.zeros(3))

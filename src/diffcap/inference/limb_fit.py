@@ -35,7 +35,7 @@ correlated over a fraction of a second, and a leg seen from the side has its sid
 depth, where only those errors speak. Fitted that way, the thighs turned sideways by 4-9 degrees
 on standing clips seen from the side and made the development clips worse even with exact
 keypoints and the true bones (26.0 -> 27.6 mm without the per-frame refinement). So a leg's
-priors grow with its frames beyond ``limb_leg_corr_frames``: the data count one sample per that
+priors grow with its frames beyond ``limb_corr_frames``: the data count one sample per that
 many frames (docs/refinement.md, "Session 12").
 
 Causal, like the body estimate: a stream adds each window's new frames (fitted ``_BATCH`` at a
@@ -61,6 +61,10 @@ from diffcap.sensors.keypoint_geometry import projection_rows, solve_root
 ARM_CHAINS: tuple[tuple[int, int, int], ...] = ((16, 18, 20), (17, 19, 21))
 #: (thigh joint, knee, ankle) of the left and right leg: fitted too with ``limb_fit_legs``.
 LEG_CHAINS: tuple[tuple[int, int, int], ...] = ((1, 4, 7), (2, 5, 8))
+#: The torso lean (``limb_fit_torso``) turns the upper body about spine1 (SMPL-24 index 3) and is
+#: seen by the two shoulder joints (16, 17); spine3's children (neck, collars) keep their world
+#: orientation, and so does everything above them.
+_SPINE1, _SPINE3, _TORSO_POINTS, _ABOVE_SPINE3 = 3, 9, (16, 17), (12, 13, 14)
 _JOINT_LANDMARK = {j: lm for lm, j in LANDMARK_JOINTS.items()}
 _LM = torch.tensor(list(LANDMARK_JOINTS))
 _LM_JOINTS = torch.tensor(list(LANDMARK_JOINTS.values()))
@@ -102,6 +106,16 @@ class LimbFit:
         """Frames that added an arm's elbow keypoint."""
         self.sq = torch.zeros(n, 2, dtype=torch.float64)
         """Per arm: the weighted sum of squared residuals (m²) at the estimate, and of the weights."""
+        self.torso = bool(getattr(config, "limb_fit_torso", False))
+        """Whether the torso's lean is fitted too (3 unknowns shared by every frame)."""
+        self.Ht = torch.zeros(3, 3, dtype=torch.float64)
+        """Normal matrix of the torso's lean (an axis-angle in the pelvis frame), summed over
+        the frames so far."""
+        self.gt = torch.zeros(3, dtype=torch.float64)
+        self.sqt = torch.zeros(2, dtype=torch.float64)
+        """As :attr:`sq`, for the torso's shoulder residuals."""
+        self.torso_frames = 0
+        """Frames that added both shoulder keypoints."""
         self._pending: list[tuple[Tensor, Tensor]] = []
         """Frames (local rotations, keypoints) added since the last fit: a stream's windows are
         fitted ``_BATCH`` frames at a time (the fit's cost is per call, not per frame)."""
@@ -116,12 +130,31 @@ class LimbFit:
         scale = torch.where(sq[:, 1] > 0, var / c.limb_noise_m**2, torch.ones_like(var)).clamp(0.1, 100.0)
         base = torch.tensor([c.limb_prior] * 3 + [c.limb_length_prior] * 2 + [c.limb_shift_prior] * 3,
                             dtype=torch.float64)
-        # A leg's priors grow with its frames beyond limb_leg_corr_frames (sq[:, 1] / 6: the
+        # A leg's priors grow with its frames beyond limb_corr_frames (sq[:, 1] / 6: the
         # frames at full weight, 3 points x 2 rows each): see the module's docstring.
         legs = torch.tensor([(j, c, d) in LEG_CHAINS for j, c, d in self.chains])
-        grow = (sq[:, 1] / 6.0 / c.limb_leg_corr_frames).clamp(min=1.0)
+        grow = (sq[:, 1] / 6.0 / c.limb_corr_frames).clamp(min=1.0)
         scale = torch.where(legs, scale * grow, scale)
         return scale[:, None] * base
+
+    def _torso_solve(self, H: Tensor, g: Tensor, sq: Tensor) -> Tensor:
+        """The torso's lean (3,) of normal equations ``H``, ``g``: its prior ``limb_torso_prior``
+        scaled like a leg's (the residuals' variance, the frames beyond ``limb_corr_frames``;
+        ``sq[1] / 4``: the frames at full weight, 2 shoulders x 2 rows)."""
+        c = self.cfg
+        var = float(sq[0] / sq[1].clamp(min=1e-12))
+        scale = min(max(var / c.limb_noise_m**2, 0.1), 100.0) if float(sq[1]) > 0 else 1.0
+        grow = max(1.0, float(sq[1]) / 4.0 / c.limb_corr_frames)
+        prior = c.limb_torso_prior * scale * grow * torch.eye(3, dtype=torch.float64)
+        return torch.linalg.solve(H.double() + prior, g.double())
+
+    def torso_estimate(self) -> Tensor:
+        """The torso's lean so far (3,): an axis-angle (radians) in the pelvis frame, applied
+        about spine1; zero without ``limb_fit_torso`` or before ``_MIN_FRAMES`` frames saw
+        both shoulders."""
+        if not self.torso or self.torso_frames < _MIN_FRAMES:
+            return torch.zeros(3)
+        return self._torso_solve(self.Ht, self.gt, self.sqt).float()
 
     def _solve(self, H: Tensor, g: Tensor, body_len: Tensor, sq: Tensor) -> Tensor:
         """x (arms, 8) of normal equations ``H``, ``g`` with the priors (lengths toward
@@ -181,49 +214,106 @@ class LimbFit:
         seen = torch.stack([w_kp[c] > 0 for _, c, _ in self.chains])  # (arms, n): elbow seen
         k2 = cfg.limb_kernel_m**2
         x = self._solve(self.H, self.g, body, self.sq).float()  # (0, body's lengths) for an arm not seen
-        # Later batches start at an estimate that already fits: one pass refines it.
-        for _ in range(_ITERS if int(self.frames.max()) == 0 else 1):
-            local, offs = _corrected(local_rot, offsets, x, self.chains)
-            glob, joints = forward_kinematics(local, offs)
-            X = joints @ R.T  # camera axes, pelvis at the origin
-            t = solve_root(X[:, _LM_JOINTS], kp[:, _LM, :2], w_lm)  # camera-frame root, metres
-            H_new, g_new = torch.zeros_like(self.H), torch.zeros_like(self.g)
-            sq_new = torch.zeros_like(self.sq)
-            for arm, (j, c, d) in enumerate(self.chains):
-                G = R @ glob[:, j]
-                oc, od = offs[c], offs[d]
-                # d X / d x of the shoulder, the elbow and the wrist: (n, 3, 8) each
-                along = (G @ (oc / oc.norm()))[..., None]
-                shift = R @ glob[:, PARENTS[j]]  # d X / d d_shoulder of every arm point
-                m_j = torch.cat([torch.zeros(len(G), 3, 5), shift], -1)
-                m_c = torch.cat([-G @ _skew(oc), along, torch.zeros(len(G), 3, 1), shift], -1)
-                m_d = m_c.clone()
-                m_d[..., 4] = R @ glob[:, c] @ (od / od.norm())
-                for i, m in ((j, m_j), (c, m_c), (d, m_d)):
-                    A = projection_rows(kp[:, _JOINT_LANDMARK[i], :2])  # (n, 2, 3)
-                    AM = A @ m
-                    e = (A @ (X[:, i] + t)[..., None])[..., 0]  # (n, 2), metres at the depth
-                    wr = w_kp[i] * (k2 / (k2 + (e**2).sum(-1))) ** 2  # Geman-McClure weights
-                    # e(x') = e + AM (x' - x): the normal equations of x' itself
-                    # sum_n w_n AM_n^T AM_n and sum_n w_n AM_n^T (AM_n x - e_n), as two matmuls
-                    # (an einsum spends more on planning its contraction than on doing it here)
-                    wAM = (wr[:, None, None] * AM).reshape(-1, _DIM)
-                    H_new[arm] += (wAM.T @ AM.reshape(-1, _DIM)).double()
-                    g_new[arm] += (wAM.T @ (AM @ x[arm] - e).reshape(-1)).double()
-                    sq_new[arm, 0] += float((wr * (e**2).sum(-1)).sum())
-                    sq_new[arm, 1] += 2 * float(wr.sum())
-            x = self._solve(self.H + H_new, self.g + g_new, body, self.sq + sq_new).float()
+        lean = self._torso_solve(self.Ht, self.gt, self.sqt).float()  # zero before any frame
+        both = (w_kp[_TORSO_POINTS[0]] > 0) & (w_kp[_TORSO_POINTS[1]] > 0)
+        # The torso first, on the pose as it came (its lean and the shoulders' shifts move the
+        # same points: fitted together, the shifts, which the output never gets, took half of a
+        # lean), then the limbs on the leaned pose. Later batches start at an estimate that
+        # already fits: one pass refines it.
+        passes = _ITERS if int(self.frames.max()) == 0 else 1
+        H_new, g_new, sq_new = (torch.zeros_like(a) for a in (self.H, self.g, self.sq))
+        Ht_new, gt_new, sqt_new = (torch.zeros_like(a) for a in (self.Ht, self.gt, self.sqt))
+        for phase in (("torso",) if self.torso else ()) + ("limbs",):
+            for _ in range(passes):
+                leaned = _leaned(local_rot, lean) if self.torso else local_rot
+                local, offs = ((leaned, offsets) if phase == "torso"
+                               else _corrected(leaned, offsets, x, self.chains))
+                glob, joints = forward_kinematics(local, offs)
+                X = joints @ R.T  # camera axes, pelvis at the origin
+                t = solve_root(X[:, _LM_JOINTS], kp[:, _LM, :2], w_lm)  # camera-frame root, metres
+                if phase == "torso":
+                    Ht_new, gt_new, sqt_new = self._torso_equations(joints, glob, X, t, R, kp, w_kp, lean)
+                    lean = self._torso_solve(self.Ht + Ht_new, self.gt + gt_new, self.sqt + sqt_new).float()
+                    continue
+                H_new, g_new = torch.zeros_like(self.H), torch.zeros_like(self.g)
+                sq_new = torch.zeros_like(self.sq)
+                for arm, (j, c, d) in enumerate(self.chains):
+                    G = R @ glob[:, j]
+                    oc, od = offs[c], offs[d]
+                    # d X / d x of the shoulder, the elbow and the wrist: (n, 3, 8) each
+                    along = (G @ (oc / oc.norm()))[..., None]
+                    shift = R @ glob[:, PARENTS[j]]  # d X / d d_shoulder of every arm point
+                    m_j = torch.cat([torch.zeros(len(G), 3, 5), shift], -1)
+                    m_c = torch.cat([-G @ _skew(oc), along, torch.zeros(len(G), 3, 1), shift], -1)
+                    m_d = m_c.clone()
+                    m_d[..., 4] = R @ glob[:, c] @ (od / od.norm())
+                    for i, m in ((j, m_j), (c, m_c), (d, m_d)):
+                        A = projection_rows(kp[:, _JOINT_LANDMARK[i], :2])  # (n, 2, 3)
+                        AM = A @ m
+                        e = (A @ (X[:, i] + t)[..., None])[..., 0]  # (n, 2), metres at the depth
+                        wr = w_kp[i] * (k2 / (k2 + (e**2).sum(-1))) ** 2  # Geman-McClure weights
+                        # e(x') = e + AM (x' - x): the normal equations of x' itself
+                        # sum_n w_n AM_n^T AM_n and sum_n w_n AM_n^T (AM_n x - e_n), as two matmuls
+                        # (an einsum spends more on planning its contraction than on doing it here)
+                        wAM = (wr[:, None, None] * AM).reshape(-1, _DIM)
+                        H_new[arm] += (wAM.T @ AM.reshape(-1, _DIM)).double()
+                        g_new[arm] += (wAM.T @ (AM @ x[arm] - e).reshape(-1)).double()
+                        sq_new[arm, 0] += float((wr * (e**2).sum(-1)).sum())
+                        sq_new[arm, 1] += 2 * float(wr.sum())
+                x = self._solve(self.H + H_new, self.g + g_new, body, self.sq + sq_new).float()
         self.H += H_new
         self.g += g_new
         self.sq += sq_new
         self.frames += seen.sum(-1)
+        if self.torso:
+            self.Ht += Ht_new
+            self.gt += gt_new
+            self.sqt += sqt_new
+            self.torso_frames += int(both.sum())
+
+    def _torso_equations(self, joints, glob, X, t, R, kp, w_kp, lean):
+        """The torso's normal equations (3 x 3, 3) and residual sums (2,) over these frames, at
+        the pose whose joints (world axes, pelvis at the origin), global rotations and
+        camera-frame points ``X`` are given, its root ``t`` and the current ``lean``."""
+        k2 = self.cfg.limb_kernel_m**2
+        H, g, sq = torch.zeros_like(self.Ht), torch.zeros_like(self.gt), torch.zeros_like(self.sqt)
+        for i in _TORSO_POINTS:
+            # d X / d lean of a shoulder: the upper body turned about spine1 (world axes, the
+            # lean in the pelvis frame), then camera axes: (n, 3, 3)
+            m = R @ -_skew(joints[:, i] - joints[:, _SPINE1]) @ glob[:, 0]
+            A = projection_rows(kp[:, _JOINT_LANDMARK[i], :2])
+            AM = A @ m
+            e = (A @ (X[:, i] + t)[..., None])[..., 0]
+            wr = w_kp[i] * (k2 / (k2 + (e**2).sum(-1))) ** 2
+            wAM = (wr[:, None, None] * AM).reshape(-1, 3)
+            H += (wAM.T @ AM.reshape(-1, 3)).double()
+            g += (wAM.T @ (AM @ lean - e).reshape(-1)).double()
+            sq += torch.tensor([float((wr * (e**2).sum(-1)).sum()), 2 * float(wr.sum())], dtype=torch.float64)
+        return H, g, sq
 
     def apply(
         self, local_rot: Float[Tensor, "frames 24 3 3"], offsets: Float[Tensor, "24 3"]
     ) -> tuple[Tensor, Tensor]:
         """(corrected local rotations, ``offsets`` with the fitted arm lengths) of a pose built
-        on ``offsets``: each upper arm turned by its psi, its forearm's orientation kept."""
+        on ``offsets``: the torso leaned (with ``limb_fit_torso``), then each upper arm turned by
+        its psi, its forearm's orientation kept."""
+        if self.torso:
+            local_rot = _leaned(local_rot, self.torso_estimate())
         return _corrected(local_rot, offsets, self.estimate(offsets), self.chains)
+
+
+def _leaned(local_rot: Tensor, lean: Tensor) -> Tensor:
+    """``local_rot`` with the upper body turned about spine1 by ``lean`` (an axis-angle in the
+    pelvis frame): spine1's local rotation left-multiplied by exp(lean), and the neck's and the
+    collars' turned back so that they, and everything above them, keep their world orientation."""
+    E = axis_angle_to_matrix_direct(lean).to(local_rot.dtype)
+    out = local_rot.clone()
+    out[:, _SPINE1] = E @ local_rot[:, _SPINE1]
+    B = local_rot[:, _SPINE1] @ local_rot[:, 6] @ local_rot[:, _SPINE3]  # spine3 in the pelvis frame
+    back = B.transpose(-1, -2) @ E.T @ B  # spine3's new frame to its old one
+    for k in _ABOVE_SPINE3:
+        out[:, k] = back @ local_rot[:, k]
+    return out
 
 
 def _corrected(local_rot: Tensor, offsets: Tensor, x: Tensor, chains=ARM_CHAINS) -> tuple[Tensor, Tensor]:

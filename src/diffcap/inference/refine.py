@@ -84,9 +84,15 @@ class RefineConfig:
     limb_fit_legs: bool = False
     """With ``limb_fit``, also each thigh (its shin's IMU orientation kept), with the leg's two
     lengths and a shift of its hip joint, from the hip, knee and ankle keypoints."""
-    limb_leg_corr_frames: float = 8.0
-    """Frames over which a leg's residuals count as one independent sample in the static fit:
-    the legs' priors grow with the frames beyond it (the pose's own errors are correlated in time)."""
+    limb_fit_torso: bool = False
+    """With ``limb_fit``, also a static lean of the torso (the upper body turned about spine1,
+    every orientation above it kept), from the shoulder keypoints, before the limbs."""
+    limb_torso_prior: float = 3.0
+    """Weight of |lean|² of the torso's static lean (m² per rad²), scaled like a leg's priors."""
+    limb_corr_frames: float = 8.0
+    """Frames over which the legs' and the torso's residuals count as one independent sample in
+    the static fit: their priors grow with the frames beyond it (the pose's own errors are
+    correlated in time)."""
     limb_prior: float = 1.0
     """Weight of |psi|² of the static arm rotations (m² per rad²)."""
     limb_length_prior: float = 1.0
@@ -106,7 +112,8 @@ class RefineConfig:
         if not isinstance(self.history, int) or self.history < 1:
             raise ValueError(f"refine history must be an integer >= 1, got {self.history!r}")
         positive = ("max_step", "kernel_m", "jitter_ref", "limb_kernel_m", "limb_prior", "limb_length_prior",
-                    "limb_shift_prior", "limb_noise_m", "limb_leg_corr_frames")
+                    "limb_shift_prior", "limb_noise_m", "limb_corr_frames",
+                    "limb_torso_prior")
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"refine {name} must be > 0, got {getattr(self, name)!r}")
