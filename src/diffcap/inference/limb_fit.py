@@ -1,6 +1,7 @@
-"""Static arm calibration from the keypoints: per arm one rotation offset of the upper arm, its
-two segment lengths and a shift of the shoulder joint, fitted to every frame's shoulder, elbow
-and wrist keypoints at once, before the per-frame refinement.
+"""Static calibration from the keypoints, before the per-frame refinement: per arm one rotation
+offset of the upper arm, its two segment lengths and a shift of the shoulder joint, fitted to
+every frame's shoulder, elbow and wrist keypoints at once; optionally the same per thigh
+(``limb_fit_legs``) and a lean of the torso (``limb_fit_torso``).
 
 Why: most of the captured pose's remaining error is static within a sequence. Removing each
 joint's constant rotation error per sequence (an oracle that reads the truth,
@@ -37,6 +38,14 @@ on standing clips seen from the side and made the development clips worse even w
 keypoints and the true bones (26.0 -> 27.6 mm without the per-frame refinement). So a leg's
 priors grow with its frames beyond ``limb_corr_frames``: the data count one sample per that
 many frames (docs/refinement.md, "Session 12").
+
+The torso (``limb_fit_torso``): one more static unknown, a lean (an axis-angle in the pelvis
+frame) that turns the upper body about spine1 with every orientation from the neck and the
+collars up kept (the head's and the forearms' IMUs measure them), from the two shoulder
+keypoints; its prior ``limb_torso_prior`` |lean|² grows like a leg's. It is fitted first, on the
+pose as it came, and the limbs after it on the leaned pose: the arms' shoulder shifts move the
+same points, and fitted in the same passes they took half of a known lean, which the output
+never gets (the shifts feed only the refinement).
 
 Causal, like the body estimate: a stream adds each window's new frames (fitted ``_BATCH`` at a
 time) and corrects them with the estimate so far; offline capture adds the whole sequence and
