@@ -329,14 +329,15 @@ def _corrected(local_rot: Tensor, offsets: Tensor, x: Tensor, chains=ARM_CHAINS)
     """``local_rot`` with each upper arm right-multiplied by exp(psi) and its elbow turned back
     (the forearm's orientation kept), and ``offsets`` with the arm bones at the fitted lengths
     and the shoulder joint shifted, for the arms' ``x`` (:meth:`LimbFit.estimate`)."""
+    # Every chain at once: a stream calls this once a window.
+    j, c, d = (list(k) for k in zip(*chains, strict=True))
+    Rp = axis_angle_to_matrix_direct(x[:, :3]).to(local_rot.dtype)  # (chains, 3, 3)
     local, offs = local_rot.clone(), offsets.clone()
-    for arm, (j, c, d) in enumerate(chains):
-        Rp = axis_angle_to_matrix_direct(x[arm, :3]).to(local.dtype)
-        local[:, j] = local[:, j] @ Rp
-        local[:, c] = Rp.T @ local[:, c]
-        offs[j] = offsets[j] + x[arm, 5:]
-        offs[c] = offsets[c] / offsets[c].norm() * x[arm, 3]
-        offs[d] = offsets[d] / offsets[d].norm() * x[arm, 4]
+    local[:, j] = local_rot[:, j] @ Rp
+    local[:, c] = Rp.transpose(-1, -2) @ local_rot[:, c]
+    offs[j] = offsets[j] + x[:, 5:].to(offsets.dtype)
+    offs[c] = offsets[c] / offsets[c].norm(dim=-1, keepdim=True) * x[:, 3:4].to(offsets.dtype)
+    offs[d] = offsets[d] / offsets[d].norm(dim=-1, keepdim=True) * x[:, 4:5].to(offsets.dtype)
     return local, offs
 
 
