@@ -20,26 +20,15 @@ import argparse
 import sys
 
 import numpy as np
+import roma
 import torch
 
 from diffcap.body.skeleton import EVAL_JOINTS, global_to_local, local_to_global
 from diffcap.eval.metrics import mpjpe_mm, root_aligned_joints
 from diffcap.eval.run import iter_synthesized
 from diffcap.geometry.rotations import matrix_to_axis_angle_direct
+from diffcap.indices import JOINT_NAMES
 from diffcap.inference.pipeline import CaptureConfig, Pipeline
-
-NAMES = ("pelvis", "l_hip", "r_hip", "spine1", "l_knee", "r_knee", "spine2", "l_ankle", "r_ankle",
-         "spine3", "l_foot", "r_foot", "neck", "l_collar", "r_collar", "head", "l_shoulder",
-         "r_shoulder", "l_elbow", "r_elbow", "l_wrist", "r_wrist", "l_hand", "r_hand")
-
-
-def _project(M: torch.Tensor) -> torch.Tensor:
-    """The nearest rotation (SVD) of each 3x3 matrix."""
-    u, _, vt = torch.linalg.svd(M)
-    d = torch.det(u @ vt)
-    u = u.clone()
-    u[..., -1] *= d[..., None]
-    return u @ vt
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -63,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
         Rp = Gp[:, :1].transpose(-1, -2) @ Gp  # root frame
         Rt = Gt[:, :1].transpose(-1, -2) @ Gt
         E = Rp.transpose(-1, -2) @ Rt  # per frame and joint: the correction the pose needed
-        S = _project(E.mean(0))  # its constant part
+        S = roma.special_procrustes(E.mean(0))  # its constant part: the nearest rotation
         static.append(matrix_to_axis_angle_direct(S).norm(dim=-1).rad2deg().numpy())
         rest = matrix_to_axis_angle_direct(S.transpose(-1, -2) @ E)
         varying.append(rest.norm(dim=-1).rad2deg().mean(0).numpy())
@@ -79,10 +68,10 @@ def main(argv: list[str] | None = None) -> int:
         print("no clips", file=sys.stderr)
         return 1
     st, va = np.mean(static, 0), np.mean(varying, 0)
-    print(f"{'joint':11s} constant deg  varying deg")
+    print(f"{'joint':14s} constant deg  varying deg")
     for j in EVAL_JOINTS:
         if j:
-            print(f"{NAMES[j]:11s} {st[j]:12.1f} {va[j]:12.1f}")
+            print(f"{JOINT_NAMES[j]:14s} {st[j]:9.1f} {va[j]:12.1f}")
     print(f"MPJPE {err / frames:.1f} mm; with the constant error of joints {a.joints} removed: "
           f"{fixed / frames:.1f} mm")
     return 0

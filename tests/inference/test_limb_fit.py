@@ -194,5 +194,11 @@ def test_a_static_torso_lean_is_recovered_with_the_torso_on(rec):
 
     assert err(start) > 0.04 and err(out) < 0.55 * err(start), (err(start), err(out))
     assert float(torch.nn.functional.cosine_similarity(fit.torso_estimate(), -lean, dim=0)) > 0.9
-    # Off (the shipped default before session 12): no lean.
-    assert torch.equal(LimbFit(CFG).torso_estimate(), torch.zeros(3))
+    # Off (RefineConfig's default): no lean, even after seeing the leaned frames, and the
+    # spine, neck and collars leave apply() as they came.
+    off = LimbFit(CFG)
+    assert torch.equal(off.torso_estimate(), torch.zeros(3))
+    off.update(start, offsets, R, kp)
+    assert torch.equal(off.torso_estimate(), torch.zeros(3))
+    spine = [3, 6, 9, 12, 13, 14]
+    assert torch.equal(off.apply(start, offsets)[0][:, spine], start[:, spine])

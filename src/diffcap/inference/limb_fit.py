@@ -91,6 +91,29 @@ def _skew(v: Tensor) -> Tensor:
                         torch.stack([-v[..., 1], v[..., 0], z], -1)], -2)  # fmt: skip
 
 
+def _point_equations(
+    uv: Tensor, X: Tensor, t: Tensor, m: Tensor, w: Tensor, k2: float, x: Tensor
+) -> tuple[Tensor, Tensor, float, float]:
+    """One keypoint's robust normal equations over its frames, for unknowns ``x`` (k,) at
+    their current value: the residual is the algebraic reprojection error in metres at the
+    point's depth, ``e = A (X + t)`` (``A`` the projection rows of the keypoints ``uv`` (n, 2) on
+    the Z = 1 plane, ``X`` (n, 3) the camera-frame point, ``t`` (n, 3) the root), linear in the
+    unknowns through ``m`` = d X / d x (n, 3, k): ``e(x') = e + A m (x' - x)``. Geman-McClure
+    weights of scale² ``k2`` times the keypoints' weights ``w`` (n,). Returns the normal
+    equations of ``x'`` itself, ``sum w (Am)^T (Am)`` and ``sum w (Am)^T (Am x - e)`` (float64;
+    two matmuls: an einsum spent more on planning its contraction than on doing it), and the
+    weighted sum of squared residuals (m²) and twice the sum of the weights (one per row)."""
+    A = projection_rows(uv)  # (n, 2, 3)
+    AM = A @ m
+    e = (A @ (X + t)[..., None])[..., 0]  # (n, 2)
+    r2 = (e**2).sum(-1)
+    wr = w * (k2 / (k2 + r2)) ** 2
+    wAM = (wr[:, None, None] * AM).reshape(-1, m.shape[-1])
+    H = (wAM.T @ AM.reshape(-1, m.shape[-1])).double()
+    g = (wAM.T @ (AM @ x - e).reshape(-1)).double()
+    return H, g, float((wr * r2).sum()), 2 * float(wr.sum())
+
+
 def limb_fit_for(refine) -> LimbFit | None:
     """A fresh fit for one capture or stream when the refinement ``refine`` (a
     :class:`~diffcap.inference.refine.RefineConfig`, or None) has ``limb_fit`` on, else None."""
@@ -98,15 +121,19 @@ def limb_fit_for(refine) -> LimbFit | None:
 
 
 class LimbFit:
-    """Accumulates the arms' normal equations frame by frame; :meth:`apply` corrects a pose
-    with the estimate so far (an arm stays as it is until ``_MIN_FRAMES`` frames saw its elbow)."""
+    """Accumulates the static fit's normal equations (arms, legs with ``limb_fit_legs``, the
+    torso's lean with ``limb_fit_torso``) frame by frame; :meth:`apply` corrects a pose with the
+    estimate so far (a limb stays as it is until ``_MIN_FRAMES`` frames saw its middle joint, the
+    torso until as many saw both shoulders)."""
 
     def __init__(self, config) -> None:
         """``config``: the :class:`~diffcap.inference.refine.RefineConfig` (its ``limb_*``
         weights, ``min_conf`` and ``min_points``)."""
         self.cfg = config
-        self.chains = ARM_CHAINS + (LEG_CHAINS if getattr(config, "limb_fit_legs", False) else ())
+        self.chains = ARM_CHAINS + (LEG_CHAINS if config.limb_fit_legs else ())
         """The fitted limbs: (upper joint, middle joint, end joint) each."""
+        self._legs = torch.tensor([chain in LEG_CHAINS for chain in self.chains])
+        """Which of :attr:`chains` are legs (their priors grow with the frames)."""
         n = len(self.chains)
         self.H = torch.zeros(n, _DIM, _DIM, dtype=torch.float64)
         """Normal matrix per arm of x = (psi, L_upper, L_fore, d_shoulder), summed over the frames so far."""
@@ -115,7 +142,9 @@ class LimbFit:
         """Frames that added an arm's elbow keypoint."""
         self.sq = torch.zeros(n, 2, dtype=torch.float64)
         """Per arm: the weighted sum of squared residuals (m²) at the estimate, and of the weights."""
-        self.torso = bool(getattr(config, "limb_fit_torso", False))
+        self.torso = bool(config.limb_fit_torso)
+        self._k2 = config.limb_kernel_m**2
+        """The Geman-McClure scale² of the fit's residuals (m²)."""
         """Whether the torso's lean is fitted too (3 unknowns shared by every frame)."""
         self.Ht = torch.zeros(3, 3, dtype=torch.float64)
         """Normal matrix of the torso's lean (an axis-angle in the pelvis frame), summed over
@@ -129,32 +158,34 @@ class LimbFit:
         """Frames (local rotations, keypoints) added since the last fit: a stream's windows are
         fitted ``_BATCH`` frames at a time (the fit's cost is per call, not per frame)."""
 
-    def _prior(self, sq: Tensor) -> Tensor:
-        """(arms, 8) prior weights: the configured ones times the residuals' variance over
-        ``limb_noise_m``² (from ``sq``, clamped to 0.1-100): where the keypoints disagree with
-        the pose far more than a detector's noise, its errors are not static, and the fit holds
-        back."""
+    def _prior_scale(self, sq: Tensor, rows_per_frame: int) -> tuple[Tensor, Tensor]:
+        """The factors of a static fit's priors from its residual sums ``sq`` (..., 2), see
+        :attr:`sq`: the residuals' variance over ``limb_noise_m``² (clamped to 0.1-100; 1
+        before any frame): where the keypoints disagree with the pose far more than a
+        detector's noise, its errors are not static, and the fit holds back; and the growth
+        with the frames beyond ``limb_corr_frames`` (``sq[..., 1] / rows_per_frame``: the frames
+        at full weight), which the legs and the torso take (see the module's docstring)."""
         c = self.cfg
-        var = sq[:, 0] / sq[:, 1].clamp(min=1e-12)
-        scale = torch.where(sq[:, 1] > 0, var / c.limb_noise_m**2, torch.ones_like(var)).clamp(0.1, 100.0)
+        var = sq[..., 0] / sq[..., 1].clamp(min=1e-12)
+        scale = torch.where(sq[..., 1] > 0, var / c.limb_noise_m**2, torch.ones_like(var)).clamp(0.1, 100.0)
+        grow = (sq[..., 1] / rows_per_frame / c.limb_corr_frames).clamp(min=1.0)
+        return scale, grow
+
+    def _prior(self, sq: Tensor) -> Tensor:
+        """(limbs, 8) prior weights: the configured ones times :meth:`_prior_scale`'s variance
+        factor, and for a leg its growth too (3 points x 2 rows a frame)."""
+        c = self.cfg
         base = torch.tensor([c.limb_prior] * 3 + [c.limb_length_prior] * 2 + [c.limb_shift_prior] * 3,
                             dtype=torch.float64)
-        # A leg's priors grow with its frames beyond limb_corr_frames (sq[:, 1] / 6: the
-        # frames at full weight, 3 points x 2 rows each): see the module's docstring.
-        legs = torch.tensor([(j, c, d) in LEG_CHAINS for j, c, d in self.chains])
-        grow = (sq[:, 1] / 6.0 / c.limb_corr_frames).clamp(min=1.0)
-        scale = torch.where(legs, scale * grow, scale)
+        scale, grow = self._prior_scale(sq, 6)
+        scale = torch.where(self._legs, scale * grow, scale)
         return scale[:, None] * base
 
     def _torso_solve(self, H: Tensor, g: Tensor, sq: Tensor) -> Tensor:
         """The torso's lean (3,) of normal equations ``H``, ``g``: its prior ``limb_torso_prior``
-        scaled like a leg's (the residuals' variance, the frames beyond ``limb_corr_frames``;
-        ``sq[1] / 4``: the frames at full weight, 2 shoulders x 2 rows)."""
-        c = self.cfg
-        var = float(sq[0] / sq[1].clamp(min=1e-12))
-        scale = min(max(var / c.limb_noise_m**2, 0.1), 100.0) if float(sq[1]) > 0 else 1.0
-        grow = max(1.0, float(sq[1]) / 4.0 / c.limb_corr_frames)
-        prior = c.limb_torso_prior * scale * grow * torch.eye(3, dtype=torch.float64)
+        scaled like a leg's (:meth:`_prior_scale`; 2 shoulders x 2 rows a frame)."""
+        scale, grow = self._prior_scale(sq, 4)
+        prior = self.cfg.limb_torso_prior * scale * grow * torch.eye(3, dtype=torch.float64)
         return torch.linalg.solve(H.double() + prior, g.double())
 
     def torso_estimate(self) -> Tensor:
@@ -221,7 +252,6 @@ class LimbFit:
         w_kp = {i: torch.where(kp[:, lm, 2] >= cfg.min_conf, kp[:, lm, 2], torch.zeros(len(kp)))
                 for i, lm in _JOINT_LANDMARK.items()}
         seen = torch.stack([w_kp[c] > 0 for _, c, _ in self.chains])  # (arms, n): elbow seen
-        k2 = cfg.limb_kernel_m**2
         x = self._solve(self.H, self.g, body, self.sq).float()  # (0, body's lengths) for an arm not seen
         lean = self._torso_solve(self.Ht, self.gt, self.sqt).float()  # zero before any frame
         both = (w_kp[_TORSO_POINTS[0]] > 0) & (w_kp[_TORSO_POINTS[1]] > 0)
@@ -233,10 +263,12 @@ class LimbFit:
         H_new, g_new, sq_new = (torch.zeros_like(a) for a in (self.H, self.g, self.sq))
         Ht_new, gt_new, sqt_new = (torch.zeros_like(a) for a in (self.Ht, self.gt, self.sqt))
         for phase in (("torso",) if self.torso else ()) + ("limbs",):
+            leaned = _leaned(local_rot, lean) if self.torso and phase == "limbs" else local_rot
             for _ in range(passes):
-                leaned = _leaned(local_rot, lean) if self.torso else local_rot
-                local, offs = ((leaned, offsets) if phase == "torso"
-                               else _corrected(leaned, offsets, x, self.chains))
+                if phase == "torso":
+                    local, offs = _leaned(local_rot, lean), offsets
+                else:
+                    local, offs = _corrected(leaned, offsets, x, self.chains)
                 glob, joints = forward_kinematics(local, offs)
                 X = joints @ R.T  # camera axes, pelvis at the origin
                 t = solve_root(X[:, _LM_JOINTS], kp[:, _LM, :2], w_lm)  # camera-frame root, metres
@@ -257,18 +289,12 @@ class LimbFit:
                     m_d = m_c.clone()
                     m_d[..., 4] = R @ glob[:, c] @ (od / od.norm())
                     for i, m in ((j, m_j), (c, m_c), (d, m_d)):
-                        A = projection_rows(kp[:, _JOINT_LANDMARK[i], :2])  # (n, 2, 3)
-                        AM = A @ m
-                        e = (A @ (X[:, i] + t)[..., None])[..., 0]  # (n, 2), metres at the depth
-                        wr = w_kp[i] * (k2 / (k2 + (e**2).sum(-1))) ** 2  # Geman-McClure weights
-                        # e(x') = e + AM (x' - x): the normal equations of x' itself
-                        # sum_n w_n AM_n^T AM_n and sum_n w_n AM_n^T (AM_n x - e_n), as two matmuls
-                        # (an einsum spends more on planning its contraction than on doing it here)
-                        wAM = (wr[:, None, None] * AM).reshape(-1, _DIM)
-                        H_new[arm] += (wAM.T @ AM.reshape(-1, _DIM)).double()
-                        g_new[arm] += (wAM.T @ (AM @ x[arm] - e).reshape(-1)).double()
-                        sq_new[arm, 0] += float((wr * (e**2).sum(-1)).sum())
-                        sq_new[arm, 1] += 2 * float(wr.sum())
+                        Hi, gi, e2, w2 = _point_equations(kp[:, _JOINT_LANDMARK[i], :2], X[:, i], t, m,
+                                                          w_kp[i], self._k2, x[arm])
+                        H_new[arm] += Hi
+                        g_new[arm] += gi
+                        sq_new[arm, 0] += e2
+                        sq_new[arm, 1] += w2
                 x = self._solve(self.H + H_new, self.g + g_new, body, self.sq + sq_new).float()
         self.H += H_new
         self.g += g_new
@@ -284,20 +310,16 @@ class LimbFit:
         """The torso's normal equations (3 x 3, 3) and residual sums (2,) over these frames, at
         the pose whose joints (world axes, pelvis at the origin), global rotations and
         camera-frame points ``X`` are given, its root ``t`` and the current ``lean``."""
-        k2 = self.cfg.limb_kernel_m**2
         H, g, sq = torch.zeros_like(self.Ht), torch.zeros_like(self.gt), torch.zeros_like(self.sqt)
         for i in _TORSO_POINTS:
             # d X / d lean of a shoulder: the upper body turned about spine1 (world axes, the
             # lean in the pelvis frame), then camera axes: (n, 3, 3)
             m = R @ -_skew(joints[:, i] - joints[:, _SPINE1]) @ glob[:, 0]
-            A = projection_rows(kp[:, _JOINT_LANDMARK[i], :2])
-            AM = A @ m
-            e = (A @ (X[:, i] + t)[..., None])[..., 0]
-            wr = w_kp[i] * (k2 / (k2 + (e**2).sum(-1))) ** 2
-            wAM = (wr[:, None, None] * AM).reshape(-1, 3)
-            H += (wAM.T @ AM.reshape(-1, 3)).double()
-            g += (wAM.T @ (AM @ lean - e).reshape(-1)).double()
-            sq += torch.tensor([float((wr * (e**2).sum(-1)).sum()), 2 * float(wr.sum())], dtype=torch.float64)
+            Hi, gi, e2, w2 = _point_equations(kp[:, _JOINT_LANDMARK[i], :2], X[:, i], t, m, w_kp[i],
+                                              self._k2, lean)
+            H += Hi
+            g += gi
+            sq += torch.tensor([e2, w2], dtype=torch.float64)
         return H, g, sq
 
     def apply(
@@ -325,10 +347,11 @@ def _leaned(local_rot: Tensor, lean: Tensor) -> Tensor:
     return out
 
 
-def _corrected(local_rot: Tensor, offsets: Tensor, x: Tensor, chains=ARM_CHAINS) -> tuple[Tensor, Tensor]:
-    """``local_rot`` with each upper arm right-multiplied by exp(psi) and its elbow turned back
-    (the forearm's orientation kept), and ``offsets`` with the arm bones at the fitted lengths
-    and the shoulder joint shifted, for the arms' ``x`` (:meth:`LimbFit.estimate`)."""
+def _corrected(local_rot: Tensor, offsets: Tensor, x: Tensor, chains) -> tuple[Tensor, Tensor]:
+    """``local_rot`` with each chain's upper joint (upper arm, thigh) right-multiplied by
+    exp(psi) and its middle joint turned back (the IMU-measured forearm or shin keeps its
+    orientation), and ``offsets`` with the chain's bones at the fitted lengths and its upper
+    joint shifted, for the ``chains``' ``x`` (:meth:`LimbFit.estimate`)."""
     # Every chain at once: a stream calls this once a window.
     j, c, d = (list(k) for k in zip(*chains, strict=True))
     Rp = axis_angle_to_matrix_direct(x[:, :3]).to(local_rot.dtype)  # (chains, 3, 3)
@@ -341,6 +364,6 @@ def _corrected(local_rot: Tensor, offsets: Tensor, x: Tensor, chains=ARM_CHAINS)
     return local, offs
 
 
-def _lengths(offsets: Float[Tensor, "24 3"], chains=ARM_CHAINS) -> Tensor:
+def _lengths(offsets: Float[Tensor, "24 3"], chains) -> Tensor:
     """(limbs, 2) upper and lower segment lengths of ``offsets`` (metres) for each chain."""
     return torch.stack([offsets[[c, d]].float().norm(dim=-1) for _, c, d in chains])

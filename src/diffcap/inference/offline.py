@@ -158,7 +158,7 @@ def assemble(
     With ``refine`` and a tracker that uses the camera, the pose is first refined on the
     keypoints (:mod:`diffcap.inference.refine`; ``kp2d_history``: the pixel keypoints of the
     frames just before ``kp2d``, for its jitter gate, when the sequence does not start here;
-    ``limb_fit`` the static arm fit that sees these frames and corrects them first, when the
+    ``limb_fit`` the static fit (arms, legs, torso) that sees these frames and corrects them first, when the
     refinement's ``limb_fit`` is on: :mod:`diffcap.inference.limb_fit`)."""
     local = global_to_local(glob_root)
     local[:, 0] = root_ori
