@@ -144,6 +144,9 @@ class LimbFit:
         """Per arm: the weighted sum of squared residuals (m²) at the estimate, and of the weights."""
         self.torso = bool(config.limb_fit_torso)
         self._k2 = config.limb_kernel_m**2
+        self._prior_base = torch.tensor([config.limb_prior] * 3 + [config.limb_length_prior] * 2
+                                        + [config.limb_shift_prior] * 3, dtype=torch.float64)
+        """The configured prior weights of a limb's x = (psi, two lengths, shift)."""
         """The Geman-McClure scale² of the fit's residuals (m²)."""
         """Whether the torso's lean is fitted too (3 unknowns shared by every frame)."""
         self.Ht = torch.zeros(3, 3, dtype=torch.float64)
@@ -174,12 +177,9 @@ class LimbFit:
     def _prior(self, sq: Tensor) -> Tensor:
         """(limbs, 8) prior weights: the configured ones times :meth:`_prior_scale`'s variance
         factor, and for a leg its growth too (3 points x 2 rows a frame)."""
-        c = self.cfg
-        base = torch.tensor([c.limb_prior] * 3 + [c.limb_length_prior] * 2 + [c.limb_shift_prior] * 3,
-                            dtype=torch.float64)
         scale, grow = self._prior_scale(sq, 6)
         scale = torch.where(self._legs, scale * grow, scale)
-        return scale[:, None] * base
+        return scale[:, None] * self._prior_base
 
     def _torso_solve(self, H: Tensor, g: Tensor, sq: Tensor) -> Tensor:
         """The torso's lean (3,) of normal equations ``H``, ``g``: its prior ``limb_torso_prior``
