@@ -19,6 +19,10 @@ PARENTS: tuple[int, ...] = (
     -1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19, 20, 21,
 )  # fmt: skip
 NUM_JOINTS = 24
+#: Each SMPL-24 joint's left/right counterpart (itself on the spine): the mirror image of a body.
+MIRROR_JOINTS: tuple[int, ...] = (
+    0, 2, 1, 3, 5, 4, 6, 8, 7, 9, 11, 10, 12, 14, 13, 15, 17, 16, 19, 18, 21, 20, 23, 22,
+)  # fmt: skip
 JOINT_INDEX: dict[str, int] = {n: i for i, n in enumerate(JOINT_NAMES)}
 
 IMU_NAMES: tuple[str, ...] = (

@@ -121,3 +121,19 @@ def test_twist_reference_reaches_the_bvh_loader(tmp_path):
     cfg = PreprocessConfig(data=str(src), format="bvh", out=str(tmp_path / "out"), workers=1,
                            twist_reference="frame0")
     assert preprocess(cfg)["errors"] == 0
+
+
+def test_mirror_writes_each_sequence_and_its_image(tmp_path):
+    src = tmp_path / "take.bvh"
+    write_bvh(make_bvh(frames=90, seed=3), src)
+    out = tmp_path / "out"
+    cfg = PreprocessConfig(data=str(src), format="bvh", out=str(out), workers=1, mirror=True)
+    assert preprocess(cfg)["errors"] == 0
+    assert _shards(out) == ["take.npz", "take_mirror.npz"]
+    with np.load(out / "take.npz") as a, np.load(out / "take_mirror.npz") as b:
+        assert json.loads(str(b["meta"]))["name"] == "take_mirror"
+        # pelvis-frame joints 1..23 (m): the image's are the counterpart joints' reflected in x
+        from diffcap.indices import MIRROR_JOINTS
+        perm = [k - 1 for k in MIRROR_JOINTS[1:]]
+        ja, jb = (z["joints_root"].reshape(len(z["joints_root"]), 23, 3) for z in (a, b))
+        np.testing.assert_allclose(jb, ja[:, perm] * [-1, 1, 1], atol=1e-4)

@@ -10,7 +10,7 @@ from torch import Tensor
 
 from diffcap.body.skeleton import Skeleton, forward_kinematics
 from diffcap.geometry import matrix_to_quat, quat_slerp, quat_to_matrix
-from diffcap.indices import FPS, NUM_JOINTS
+from diffcap.indices import FPS, MIRROR_JOINTS, NUM_JOINTS
 
 
 @dataclass
@@ -68,6 +68,28 @@ class MotionSequence:
         rot = quat_to_matrix(quat_slerp(q[i0], q[i1], wq))
         trans = self.trans[i0] * (1 - w[:, None]) + self.trans[i1] * w[:, None]
         return replace(self, local_rot=rot, trans=trans, fps=fps)
+
+    def mirrored(self) -> MotionSequence:
+        """The mirror image across the body's sagittal plane: a new, physically valid motion.
+
+        With ``M = diag(-1, 1, 1)`` (world and SMPL rest frames share their x axis, the subject's
+        left) every joint takes its left/right counterpart's local rotation conjugated by ``M``
+        (still a rotation), the translation and bone offsets flip x, and world joint positions
+        become ``M p`` of the counterpart joint. The rest pose must be the SMPL frames' (every
+        reader retargets to them). SMPL shape coefficients are not mirrored, so ``betas`` is
+        dropped (the mirrored body is the skeleton's, not a mesh's).
+        """
+        if self.meta.get("real_imu") is not None:
+            raise ValueError(f"{self.name}: a real IMU recording cannot be mirrored")
+        perm = list(MIRROR_JOINTS)
+        flip = torch.tensor([-1.0, 1.0, 1.0], dtype=self.local_rot.dtype)
+        sign = flip[:, None] * flip[None, :]  # M R M flips the entries (0, 1), (0, 2), (1, 0), (2, 0)
+        offsets = self.skeleton.offsets[perm] * flip.to(self.skeleton.offsets.dtype)
+        return replace(self, local_rot=self.local_rot[:, perm] * sign,
+                       trans=self.trans * flip.to(self.trans.dtype),
+                       skeleton=replace(self.skeleton, offsets=offsets),
+                       joint_valid=self.joint_valid[perm], betas=None,
+                       name=f"{self.name}_mirror", meta={**self.meta, "mirrored": True})
 
     def slice(self, start: int, stop: int) -> MotionSequence:
         return replace(self, local_rot=self.local_rot[start:stop], trans=self.trans[start:stop])

@@ -2,6 +2,9 @@
 
 One shard per source sequence (``<stem>.npz``, or ``<stem>_<n>.npz``), holding ``variants``
 synthetic captures of it (each its own camera and capture condition), as model features.
+With ``mirror`` each sequence also gets ``<stem>_mirror.npz``: its left/right mirror image
+(:meth:`~diffcap.body.motion.MotionSequence.mirrored`), captured afresh, which doubles the
+kinds of motion and removes the sources' handedness.
 A shard that exists is skipped (resume); a shard is written atomically; a bad source file is
 reported by name and reason in ``errors.txt`` and the rest carry on.
 """
@@ -62,6 +65,9 @@ class PreprocessConfig:
     """BVH retargeting bone-twist rule: "rest" (the default: per rig, clip-independent, what the
     shipped model was trained with) or "frame0" (the legacy rule of the models of sessions 1-6);
     see :func:`diffcap.io.bvh_motion.load_bvh`."""
+    mirror: bool = False
+    """Also write each sequence's left/right mirror image as ``<stem>_mirror.npz`` (its own
+    cameras and conditions): augmentation, a new motion on the mirrored skeleton."""
 
 
 ARCHIVES = (".tar.xz", ".tar.gz", ".tgz", ".tar.bz2", ".tar", ".zip")
@@ -103,7 +109,9 @@ def process_file(cfg: PreprocessConfig, path: Path) -> tuple[str, int, str | Non
     frames = 0
     try:
         smpl = smpl_model(cfg.smpl)
-        for stem, seq in load_sequences(path, cfg.format, smpl, cfg.joint_map, cfg.twist_reference):
+        for stem, seq in _with_mirrors(
+            load_sequences(path, cfg.format, smpl, cfg.joint_map, cfg.twist_reference), cfg.mirror
+        ):
             dest = out / f"{stem}.npz"
             if dest.exists():
                 continue
@@ -131,6 +139,14 @@ def process_file(cfg: PreprocessConfig, path: Path) -> tuple[str, int, str | Non
     except (InputError, ValueError, KeyError, OSError) as e:
         return str(path), frames, str(e) if isinstance(e, InputError) else f"{path}: {e}"
     return str(path), frames, None
+
+
+def _with_mirrors(sequences, mirror: bool):
+    """The (stem, sequence) pairs, each followed by its mirror image when ``mirror``."""
+    for stem, seq in sequences:
+        yield stem, seq
+        if mirror:
+            yield f"{stem}_mirror", seq.mirrored()
 
 
 @functools.lru_cache(maxsize=2)
