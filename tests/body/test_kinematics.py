@@ -59,3 +59,28 @@ def test_fk_is_differentiable_for_any_batch_shape():
         assert torch.autograd.gradcheck(lambda r, o: forward_kinematics(r, o), (local, off))
         assert torch.autograd.gradcheck(lambda r: local_to_global(r), (local,))
 
+
+
+def test_numpy_forward_kinematics_matches_the_torch_chain():
+    """Small batches (a streaming window) run the chain in NumPy; it must be torch's chain."""
+    import diffcap.body.skeleton as sk
+
+    gen = torch.Generator().manual_seed(3)
+    q = torch.linalg.qr(torch.randn(2, 60, 24, 3, 3, generator=gen))[0]
+    local = q * torch.linalg.det(q)[..., None, None]
+    offsets = Skeleton.smpl_neutral().offsets
+    root = torch.randn(2, 60, 3, generator=gen)
+    assert sk._numpy_path(local, offsets.expand(2, 60, 24, 3))
+    fast = sk.forward_kinematics(local, offsets, root)
+    limit = sk._NUMPY_FK_MAX_POSES
+    try:
+        sk._NUMPY_FK_MAX_POSES = 0
+        assert not sk._numpy_path(local, offsets.expand(2, 60, 24, 3))
+        slow = sk.forward_kinematics(local, offsets, root)
+    finally:
+        sk._NUMPY_FK_MAX_POSES = limit
+    for a, b in zip(fast, slow, strict=True):
+        assert a.shape == b.shape and a.dtype == b.dtype
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=0)
+    # a tensor that needs gradients keeps torch's chain
+    assert not sk._numpy_path(local.clone().requires_grad_(), offsets)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from jaxtyping import Float
 from torch import Tensor
@@ -82,6 +83,33 @@ def global_to_local(global_rot: Float[Tensor, "*batch joints 3 3"]) -> Float[Ten
     return torch.cat([global_rot[..., :1, :, :], local[..., 1:, :, :]], dim=-3)
 
 
+#: Up to this many poses, forward kinematics runs in NumPy: its per-operation cost is a few
+#: times lower than torch's, and a streaming window (60 poses) is all per-operation cost.
+_NUMPY_FK_MAX_POSES = 128
+
+
+def _numpy_path(local_rot: Tensor, offsets: Tensor) -> bool:
+    return (local_rot.device.type == "cpu" and offsets.device.type == "cpu"
+            and not (local_rot.requires_grad or offsets.requires_grad)
+            and local_rot.dtype == offsets.dtype
+            and local_rot[..., 0, 0, 0].numel() <= _NUMPY_FK_MAX_POSES)
+
+
+def _forward_kinematics_numpy(local_rot: Tensor, offsets: Tensor) -> tuple[Tensor, Tensor]:
+    """The same chain as :func:`forward_kinematics` (no gradient, CPU), in NumPy."""
+    rot = local_rot.detach().numpy()
+    off = offsets.detach().numpy()
+    glob = np.empty_like(rot)
+    pos = np.zeros((*rot.shape[:-3], NUM_JOINTS, 3), dtype=rot.dtype)
+    glob[..., 0, :, :] = rot[..., 0, :, :]
+    for j in range(1, NUM_JOINTS):
+        p = PARENTS[j]
+        rp = glob[..., p, :, :]
+        np.matmul(rp, rot[..., j, :, :], out=glob[..., j, :, :])
+        pos[..., j, :] = pos[..., p, :] + (rp @ off[..., j, :, None])[..., 0]
+    return torch.from_numpy(glob), torch.from_numpy(pos)
+
+
 def forward_kinematics(
     local_rot: Float[Tensor, "*batch joints 3 3"],
     offsets: Float[Tensor, "*#batch joints 3"],
@@ -94,6 +122,9 @@ def forward_kinematics(
     """
     batch = local_rot.shape[:-3]
     offsets = offsets.expand(*batch, NUM_JOINTS, 3)
+    if _numpy_path(local_rot, offsets):
+        glob, joints = _forward_kinematics_numpy(local_rot, offsets)
+        return glob, joints if root_pos is None else joints + root_pos[..., None, :]
     rots = [local_rot[..., 0, :, :]]
     pos = [torch.zeros(*batch, 3, dtype=local_rot.dtype, device=local_rot.device)]
     for j in range(1, NUM_JOINTS):
