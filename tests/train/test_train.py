@@ -73,6 +73,17 @@ def test_shards_load_as_windows(tmp_path):
     assert ShardDataset(tmp_path, exclude="_01").names == ["walk_00"]
 
 
+def test_oversample_draws_the_matching_shards_more_often(tmp_path):
+    write_walk_shards(tmp_path, range(2), seconds=1.5)  # 31 window starts each
+    data = ShardDataset(tmp_path, oversample="_01$", oversample_times=3)
+    assert data.frames == 180 and len(data.starts) == 31 + 3 * 31
+    # walk_01's frames are 90..179; sample() draws uniformly over the starts: 3 in 4 land there
+    assert float((data.starts >= 90).float().mean()) == 0.75
+    assert len(ShardDataset(tmp_path, oversample="nothing", oversample_times=3).starts) == 62
+    with pytest.raises(ValueError, match="at least 1"):
+        ShardDataset(tmp_path, oversample="_01$", oversample_times=0)
+
+
 def test_conditions_keep_only_the_named_variants(tmp_path):
     write_walk_shards(tmp_path, range(1), seconds=1.5)  # walk_00: one variant, "clean"
     rec = synthesize_recording(procedural_walk(2.0, seed=5), "noisy", seed=5)

@@ -44,13 +44,18 @@ class ShardDataset:
     synthesised variants whose capture condition (``meta["conditions"]``, written by
     :func:`diffcap.train.preprocess.process_file`) is one of these names, e.g.
     ``("clean", "occluded", "out-of-view")`` to train without the ``noisy`` variants.
+    ``oversample`` (a regular expression on shard names) draws the windows of matching shards
+    ``oversample_times`` times as often as the others, e.g. the smaller sources of a mix.
     """
 
     def __init__(self, folder: str | Path, window: int = 60, exclude: str | None = None,
-                 include: str | None = None, conditions: tuple[str, ...] | None = None):
+                 include: str | None = None, conditions: tuple[str, ...] | None = None,
+                 oversample: str | None = None, oversample_times: int = 1):
         folder = Path(folder)
         if conditions is not None:
             conditions = check_condition_names(conditions)
+        if oversample_times < 1:
+            raise ValueError(f"oversample_times must be at least 1, not {oversample_times}")
         files = sorted(folder.glob("*.npz"))
         if exclude:
             files = [f for f in files if not re.search(exclude, f.stem)]
@@ -90,7 +95,8 @@ class ShardDataset:
                     kp.append(parts["kp"])
                     joints.append(parts["joints_root"])
                     rot.append(parts["rot6d_root"])
-                    starts.append(np.arange(offset, offset + n - window + 1))
+                    reps = oversample_times if oversample and re.search(oversample, f.stem) else 1
+                    starts.append(np.tile(np.arange(offset, offset + n - window + 1), reps))
                     offset += n
                 if variants:
                     self.names.append(meta["name"])

@@ -50,6 +50,11 @@ class TrainConfig:
     """Regex of shard names to hold out."""
     conditions: tuple[str, ...] | None = None
     """Train only on shard variants synthesised under these capture conditions (None: all)."""
+    oversample: str | None = None
+    """Regex of shard names whose windows are drawn ``oversample_times`` times as often as the
+    others (e.g. the smaller sources of a mix)."""
+    oversample_times: int = 2
+    """How many times as often ``oversample``'s windows are drawn."""
     guidance: float | None = None
     """Set the model's classifier-free guidance scale (saved in its sampler config); the PDM then
     trains on JDM joints sampled with it, as inference will produce them. None: keep the model's."""
@@ -111,7 +116,9 @@ class DiffCapMethod(Method):
         self.cfg = cfg
 
     def dataset(self) -> ShardDataset:
-        return ShardDataset(self.cfg.shards, exclude=self.cfg.exclude, conditions=self.cfg.conditions)
+        c = self.cfg
+        return ShardDataset(c.shards, exclude=c.exclude, conditions=c.conditions,
+                            oversample=c.oversample, oversample_times=c.oversample_times)
 
     def build(self, data: ShardDataset, device: torch.device, resume: Path | None) -> TwoStageModel:
         cfg = self.cfg
