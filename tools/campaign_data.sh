@@ -7,7 +7,8 @@
 #   e.g. PYTHON=.venv/bin/python tools/campaign_data.sh ../shared/data /work/campaign
 #
 # Shards: the mediapipe-studio detector model under the capture conditions, --twist-reference
-# rest, 2 variants per clip (about 3 min for 3,029 files on 2 cores, 2.5 GB); hold-outs are not
+# rest, 2 variants per clip, and each clip's mirror image (--mirror; about 6 min for 3,029 files
+# and their images on 2 cores, 5 GB); hold-outs are not
 # removed from the shards, the train command excludes them (--exclude '_youthful_|^Female1|^14_').
 # Held out (reported; docs/MODEL_CARD.md): WORK/heldout/{youthful, bn1-6, bn1-77, accad-female1,
 # cmu-daz-14}. Development (choosing settings and checkpoints, never reported as held out):
@@ -25,11 +26,13 @@ unpack "$SHARED/accad/accad-bvh.tar.xz" "$WORK/data/accad"
 unpack "$SHARED/cmu-daz-08-14/cmu-daz-08-14.tar.xz" "$WORK/data/cmudaz"
 unpack "$SHARED/bandai-namco-1-part/bandai-namco-1-part.tar.xz" "$WORK/data/bn1"
 for src in bn2 cmu accad cmudaz; do
-  [ -e "$WORK/shards/$src/.done" ] && continue
+  # --mirror (session 13): each clip's left/right mirror image too, as <stem>_mirror.npz; a
+  # folder made before it gets only the images added (existing shards are skipped)
+  [ -e "$WORK/shards/$src/.mirrored" ] && continue
   echo "== shards $src $(date +%T)"
   $PY -m diffcap preprocess --data "$WORK/data/$src" --format bvh --out "$WORK/shards/$src" \
-    --variants 2 --workers 2 --twist-reference rest
-  touch "$WORK/shards/$src/.done"
+    --variants 2 --workers 2 --twist-reference rest --mirror
+  touch "$WORK/shards/$src/.done" "$WORK/shards/$src/.mirrored"
 done
 mkdir -p "$WORK/shards/all"
 for src in bn2 cmu accad cmudaz; do  # one folder of links (the train command reads one folder)
