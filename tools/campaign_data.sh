@@ -7,8 +7,8 @@
 #   e.g. PYTHON=.venv/bin/python tools/campaign_data.sh ../shared/data /work/campaign
 #
 # Shards: the mediapipe-studio detector model under the capture conditions, --twist-reference
-# rest, 2 variants per clip, and each clip's mirror image (--mirror; about 6 min for 3,029 files
-# and their images on 2 cores, 5 GB); hold-outs are not
+# rest, 2 variants per clip, and each clip's mirror image (--mirror; the 3,029 images took
+# 189 s on 2 cores and 2.4 GB, beside the originals' 2.4 GB); hold-outs are not
 # removed from the shards, the train command excludes them (--exclude '_youthful_|^Female1|^14_').
 # Held out (reported; docs/MODEL_CARD.md): WORK/heldout/{youthful, bn1-6, bn1-77, accad-female1,
 # cmu-daz-14}. Development (choosing settings and checkpoints, never reported as held out):
@@ -32,7 +32,7 @@ for src in bn2 cmu accad cmudaz; do
   echo "== shards $src $(date +%T)"
   $PY -m diffcap preprocess --data "$WORK/data/$src" --format bvh --out "$WORK/shards/$src" \
     --variants 2 --workers 2 --twist-reference rest --mirror
-  touch "$WORK/shards/$src/.done" "$WORK/shards/$src/.mirrored"
+  touch "$WORK/shards/$src/.mirrored"
 done
 mkdir -p "$WORK/shards/all"
 for src in bn2 cmu accad cmudaz; do  # one folder of links (the train command reads one folder)

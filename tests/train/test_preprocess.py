@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from bvh_factory import make_bvh
+from diffcap.indices import MIRROR_JOINTS
 from diffcap.io.bvh import format_bvh, write_bvh
 from diffcap.io.bvh_motion import load_bvh
 from diffcap.train.preprocess import PreprocessConfig, preprocess
@@ -133,7 +134,6 @@ def test_mirror_writes_each_sequence_and_its_image(tmp_path):
     with np.load(out / "take.npz") as a, np.load(out / "take_mirror.npz") as b:
         assert json.loads(str(b["meta"]))["name"] == "take_mirror"
         # pelvis-frame joints 1..23 (m): the image's are the counterpart joints' reflected in x
-        from diffcap.indices import MIRROR_JOINTS
         perm = [k - 1 for k in MIRROR_JOINTS[1:]]
         ja, jb = (z["joints_root"].reshape(len(z["joints_root"]), 23, 3) for z in (a, b))
         np.testing.assert_allclose(jb, ja[:, perm] * [-1, 1, 1], atol=1e-4)

@@ -8,6 +8,7 @@ root frame, as each function says).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -92,13 +93,13 @@ def _numpy_path(local_rot: Tensor, offsets: Tensor) -> bool:
     return (local_rot.device.type == "cpu" and offsets.device.type == "cpu"
             and not (local_rot.requires_grad or offsets.requires_grad)
             and local_rot.dtype == offsets.dtype
-            and local_rot[..., 0, 0, 0].numel() <= _NUMPY_FK_MAX_POSES)
+            and math.prod(local_rot.shape[:-3]) <= _NUMPY_FK_MAX_POSES)
 
 
 def _forward_kinematics_numpy(local_rot: Tensor, offsets: Tensor) -> tuple[Tensor, Tensor]:
     """The same chain as :func:`forward_kinematics` (no gradient, CPU), in NumPy."""
-    rot = local_rot.detach().numpy()
-    off = offsets.detach().numpy()
+    rot = local_rot.numpy()
+    off = offsets.numpy()
     glob = np.empty_like(rot)
     pos = np.zeros((*rot.shape[:-3], NUM_JOINTS, 3), dtype=rot.dtype)
     glob[..., 0, :, :] = rot[..., 0, :, :]
@@ -124,15 +125,15 @@ def forward_kinematics(
     offsets = offsets.expand(*batch, NUM_JOINTS, 3)
     if _numpy_path(local_rot, offsets):
         glob, joints = _forward_kinematics_numpy(local_rot, offsets)
-        return glob, joints if root_pos is None else joints + root_pos[..., None, :]
-    rots = [local_rot[..., 0, :, :]]
-    pos = [torch.zeros(*batch, 3, dtype=local_rot.dtype, device=local_rot.device)]
-    for j in range(1, NUM_JOINTS):
-        p = PARENTS[j]
-        rots.append(rots[p] @ local_rot[..., j, :, :])
-        pos.append(pos[p] + (rots[p] @ offsets[..., j, :, None])[..., 0])
-    glob = torch.stack(rots, dim=-3)
-    joints = torch.stack(pos, dim=-2)
+    else:
+        rots = [local_rot[..., 0, :, :]]
+        pos = [torch.zeros(*batch, 3, dtype=local_rot.dtype, device=local_rot.device)]
+        for j in range(1, NUM_JOINTS):
+            p = PARENTS[j]
+            rots.append(rots[p] @ local_rot[..., j, :, :])
+            pos.append(pos[p] + (rots[p] @ offsets[..., j, :, None])[..., 0])
+        glob = torch.stack(rots, dim=-3)
+        joints = torch.stack(pos, dim=-2)
     if root_pos is not None:
         joints = joints + root_pos[..., None, :]
     return glob, joints

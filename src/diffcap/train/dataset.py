@@ -72,6 +72,7 @@ class ShardDataset:
                 z.files  # noqa: B018  (a bare .npy under an .npz name has none)
             except (OSError, ValueError, AttributeError, EOFError, zipfile.BadZipFile) as e:
                 raise InputError(f, f"not a readable shard ({type(e).__name__}: {e})"[:300]) from None
+            reps = oversample_times if oversample and re.search(oversample, f.stem) else 1
             with z, _shard_errors(f):
                 n = z["joints_root"].shape[0]
                 if n < window:
@@ -95,7 +96,6 @@ class ShardDataset:
                     kp.append(parts["kp"])
                     joints.append(parts["joints_root"])
                     rot.append(parts["rot6d_root"])
-                    reps = oversample_times if oversample and re.search(oversample, f.stem) else 1
                     starts.append(np.tile(np.arange(offset, offset + n - window + 1), reps))
                     offset += n
                 if variants:
