@@ -96,3 +96,31 @@ def test_auto_threads_keep_two_sessions_with_the_same_output(model):
     assert torch.allclose(a[0], b[0], atol=1e-5) and torch.allclose(a[1], b[1], atol=1e-5)
     single = OnnxWindowSampler(model, DdimSampler.from_config(model.config.sampler), threads=1)
     assert single.threads == [1] and len(single.sessions) == 1
+
+
+def test_offline_network_threads_follow_the_measured_speed_per_kind_of_call(monkeypatch):
+    import torch
+
+    import diffcap.inference.offline as off
+
+    policy = off.NetworkThreads([2, 1])
+    assert policy.best() == 2  # nothing measured yet: every core first
+    seen, clock = [], [0.0]
+    per_pass = {2: 0.004, 1: 0.001}  # a busy core: two threads now take four times as long
+
+    def call():
+        n = torch.get_num_threads()
+        seen.append(n)
+        clock[0] += per_pass[n]
+
+    monkeypatch.setattr(off, "perf_counter", lambda: clock[0])
+    with off.network_threads_of(policy):
+        for _ in range(30):
+            off.run_network(call, 1.0, "jdm")
+            off.run_network(call, 4.0, "pdm")  # another kind: its own comparison
+    assert seen[:4] == [2, 2, 1, 1]  # each kind tries every core, then one thread
+    assert seen[20:].count(1) >= 35  # then mostly one thread, probing the other now and then
+    assert policy.best() == 1
+    assert policy.usage().startswith("jdm ") and ", pdm " in policy.usage()
+    off.run_network(call, 1.0)  # outside the block: the caller's threads, no policy
+    assert len(seen) == 61 and sum(c.runs[0] + c.runs[1] for c in policy.choosers.values()) == 60

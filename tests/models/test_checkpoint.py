@@ -102,3 +102,31 @@ def test_config_of_another_size_does_not_load_these_weights(tmp_path):
 def test_not_a_directory(tmp_path):
     with pytest.raises(ValueError, match="not a checkpoint directory"):
         load_checkpoint(tmp_path / "nothing")
+
+
+def test_interpolation_is_the_weighted_mean_and_refuses_other_statistics(tmp_path):
+    from diffcap.models.checkpoint import interpolate_checkpoints
+
+    base = _model()
+    base.capture_defaults = {"refine": {"kernel_m": 0.02}}
+    tuned = _model()
+    with torch.no_grad():
+        for p in tuned.parameters():
+            p.add_(torch.randn_like(p))
+    a, b = save_checkpoint(tuned, tmp_path / "tuned"), save_checkpoint(base, tmp_path / "base")
+    out = interpolate_checkpoints(a, b, 0.25, tmp_path / "mix")
+    mixed = load_checkpoint(out)
+    sa, sb, sm = tuned.state_dict(), base.state_dict(), mixed.state_dict()
+    for k in sm:  # 0.25 of the fine-tune, 0.75 of the model it started from
+        torch.testing.assert_close(sm[k], 0.25 * sa[k] + 0.75 * sb[k], rtol=0, atol=1e-6)
+    assert mixed.capture_defaults == {"refine": {"kernel_m": 0.02}}  # B's header
+    one = load_checkpoint(interpolate_checkpoints(a, b, 1.0, tmp_path / "one")).state_dict()
+    for k in one:  # alpha 1 is the fine-tune itself
+        torch.testing.assert_close(one[k], sa[k], rtol=0, atol=0)
+    with pytest.raises(ValueError, match="alpha"):
+        interpolate_checkpoints(a, b, 1.5, tmp_path / "bad")
+    other = TwoStageModel(ModelConfig.from_preset("tiny")).eval()  # identity statistics
+    c = save_checkpoint(other, tmp_path / "other")
+    with pytest.raises(Exception, match="stats"):
+        interpolate_checkpoints(c, b, 0.5, tmp_path / "bad2")
+    assert not (tmp_path / "bad2").exists()

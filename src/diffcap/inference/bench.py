@@ -233,7 +233,7 @@ def measure_offline(spec: BenchSpec) -> dict:
             "seconds_max": round(max(times), 3), "repeats": spec.repeats,
             "fps": round(rec.num_frames / dt, 1),
             "realtime_factor": round(rec.num_frames / dt / rec.fps, 1), "peak_mem_mb": round(_peak_mb(), 1),
-            "threads": torch.get_num_threads()}
+            "threads": pipe.net_threads.usage()}  # network calls per kind and thread count
 
 
 def _child(args):

@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import contextvars
 from dataclasses import dataclass
+from time import perf_counter
 
 import numpy as np
 import torch
@@ -28,6 +29,7 @@ from diffcap.data.recording import Recording
 from diffcap.diffusion.ddim import DdimSampler
 from diffcap.geometry import sixd_to_matrix
 from diffcap.inference.body_estimate import BodyEstimate
+from diffcap.inference.fast import ThreadChooser
 from diffcap.inference.limb_fit import LimbFit
 from diffcap.inference.refine import RefineConfig, refine_pose
 from diffcap.inference.sliding import OFFLINE_STRIDE, cross_fade, window_ends
@@ -83,6 +85,93 @@ def _autocast():
     return torch.autocast("cpu", dtype=torch.bfloat16, enabled=_BF16.get())
 
 
+@contextlib.contextmanager
+def torch_threads(n: int):
+    """PyTorch's intra-op threads set to ``n`` inside the block, restored after it."""
+    old = torch.get_num_threads()
+    if n != old:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        if n != old:
+            torch.set_num_threads(old)
+
+
+class NetworkThreads:
+    """Which thread count runs each batched network call of an offline capture: ``options``
+    (e.g. every core, then 1), chosen call by call by measured speed per unit of work, as the
+    stream chooses per window (:class:`~diffcap.inference.fast.ThreadChooser`), with one
+    chooser per kind of call (a guided JDM pass and a PDM pass scale differently). The work
+    between the calls (refinement, translation, kinematics) runs on the caller's threads: a
+    :class:`~diffcap.inference.pipeline.Pipeline` gives it :meth:`best`. With another
+    process computing on a core, PyTorch's threads wait for each other at every operation: on
+    this machine beside a 2-thread training job a 20 s capture took 14.6 s on 2 threads
+    against 1.8 s on 1 (docs/realtime.md)."""
+
+    def __init__(self, options: list[int]):
+        self.options = list(options)
+        self.choosers: dict[str, ThreadChooser] = {}
+
+    def _chooser(self, kind: str) -> ThreadChooser:
+        if kind not in self.choosers:
+            self.choosers[kind] = ThreadChooser(len(self.options), probe_every=6, max_every=48)
+        return self.choosers[kind]
+
+    def run(self, fn, work: float, kind: str = "net"):
+        """``fn()`` on the thread count chosen for calls of ``kind``; ``work`` its size
+        (window-passes), for the comparison of calls of different sizes."""
+        chooser = self._chooser(kind)
+        i = chooser.pick()
+        t0 = perf_counter()
+        with torch_threads(self.options[i]):
+            out = fn()
+        chooser.report(i, (perf_counter() - t0) / max(work, 1e-9))
+        return out
+
+    def best(self) -> int:
+        """The thread count the calls so far found fastest, by the first kind of call (the first
+        option before any): the one the work between the calls runs on, so that it follows the
+        machine's load too."""
+        if not self.choosers:
+            return self.options[0]
+        seconds = next(iter(self.choosers.values())).seconds
+        tried = [i for i, t in enumerate(seconds) if t is not None]
+        return self.options[min(tried, key=lambda i: seconds[i])] if tried else self.options[0]
+
+    def usage(self) -> str:
+        """Network calls run per kind and thread count, e.g. ``"jdm 2:10 1:1, pdm 2:9 1:2"``."""
+        return ", ".join(f"{k} {c.usage(self.options)}" for k, c in self.choosers.items())
+
+
+_THREADS: contextvars.ContextVar[NetworkThreads | None] = contextvars.ContextVar(
+    "diffcap_network_threads", default=None)
+
+
+@contextlib.contextmanager
+def network_threads_of(policy: NetworkThreads | None):
+    """Within this block offline captures run their network calls by ``policy`` (None: on the
+    current threads)."""
+    token = _THREADS.set(policy)
+    try:
+        yield
+    finally:
+        _THREADS.reset(token)
+
+
+def run_network(fn, work: float, kind: str = "net"):
+    """``fn()`` (a batched network call of ``work`` window-passes) by the block's thread policy."""
+    policy = _THREADS.get()
+    return fn() if policy is None else policy.run(fn, work, kind)
+
+
+def _jdm_passes(sampler: DdimSampler, use_camera: bool) -> int:
+    """Network passes of one JDM window: a guided step runs the doubled batch."""
+    s = sampler.jdm
+    guided = use_camera and s.guidance != 1.0
+    return sum(2 if guided and s.guided_at(int(t)) else 1 for t in s.timesteps)
+
+
 def sample_jdm(model, sampler, imu_n, kp_n, use_camera: bool, noise: torch.Tensor) -> torch.Tensor:
     """Normalised JDM joints (B, window, 69) of normalised windows."""
     with _autocast():
@@ -130,11 +219,16 @@ def run_model(
     nz_j = torch.stack([window_noise(seed, k, JOINT_DIM, window) for k in range(len(ends))])
     nz_r = torch.stack([window_noise(seed + 1, k, ROT_DIM, window) for k in range(len(ends))])
     chunks = [slice(i, i + batch_windows) for i in range(0, len(ends), batch_windows)]
-    joints_n = torch.cat([sample_jdm(model, sampler, imu_w[c], kp_w[c], use_camera, nz_j[c]) for c in chunks])
+    jdm_work, pdm_work = _jdm_passes(sampler, use_camera), sampler.num_steps  # passes per window
+    sizes = [len(range(len(ends))[c]) for c in chunks]
+    joints_n = torch.cat([run_network(lambda c=c: sample_jdm(model, sampler, imu_w[c], kp_w[c], use_camera,
+                                                             nz_j[c]), jdm_work * k, "jdm")
+                          for c, k in zip(chunks, sizes, strict=True)])
     joints = cross_fade(model.denorm_joints(joints_n), ends, n, stride)  # (N, 23, 3) metres
     if mode == "sequence":
         joints_n = model.norm_joints(_windows(joints, ends, window))
-    rot_w = torch.cat([sample_pdm(model, sampler, imu_w[c], joints_n[c], nz_r[c]) for c in chunks])
+    rot_w = torch.cat([run_network(lambda c=c: sample_pdm(model, sampler, imu_w[c], joints_n[c], nz_r[c]),
+                                   pdm_work * k, "pdm") for c, k in zip(chunks, sizes, strict=True)])
     return joints, cross_fade(rot_w, ends, n, stride, rotations=True)
 
 

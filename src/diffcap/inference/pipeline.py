@@ -22,7 +22,6 @@ from __future__ import annotations
 import importlib.util
 import os
 from collections.abc import Mapping
-from contextlib import contextmanager
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Literal
@@ -38,7 +37,13 @@ from diffcap.errors import InputError
 from diffcap.indices import FPS
 from diffcap.inference.body_estimate import BodyEstimator
 from diffcap.inference.methods import CAMERA_FREE, METHOD_NAMES, Models, capture_method, model_for
-from diffcap.inference.offline import Capture, bf16_networks
+from diffcap.inference.offline import (
+    Capture,
+    NetworkThreads,
+    bf16_networks,
+    network_threads_of,
+    torch_threads,
+)
 from diffcap.inference.refine import RefineConfig
 from diffcap.inference.sliding import LIVE_STRIDE, OFFLINE_STRIDE, check_stride
 from diffcap.inference.smoothing import SMOOTH_FRAMES, rebuilt_joints, smooth_rotations
@@ -199,19 +204,6 @@ def thread_options(threads: int = 0, cores: int | None = None) -> list[int]:
     return [1, cores] if cores > 1 else [1]
 
 
-@contextmanager
-def torch_threads(n: int):
-    """PyTorch's intra-op threads set to ``n`` inside the block, restored after it."""
-    old = torch.get_num_threads()
-    if n != old:
-        torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        if n != old:
-            torch.set_num_threads(old)
-
-
 def resolve_checkpoint(checkpoint: str | Path | None) -> Path:
     """The checkpoint folder: the shipped model by default; a training run folder's ``checkpoint``."""
     from diffcap.models.checkpoint import checkpoint_dir
@@ -245,7 +237,12 @@ class Pipeline:
         self.name = name
         # The stream's own work between the network calls is small-tensor code that loses from
         # a second thread; its eager network calls take the threads back (StreamingEngine).
-        torch.set_num_threads(1 if cfg.mode == "stream" else network_threads(cfg.threads))
+        # Offline capture chooses the network threads call by call (every core first) and runs
+        # the work between the calls on the count they last found fastest: a second thread
+        # helps its sequence-long batches on idle cores, and every thread stalls when another
+        # process computes on a core (NetworkThreads).
+        torch.set_num_threads(1)
+        self.net_threads = NetworkThreads(thread_options(cfg.threads)[::-1])
         self.sampler = self._sampler()
         self.refine = self._refine(refine_defaults)
         self.net = self.model
@@ -361,15 +358,16 @@ class Pipeline:
         if offsets is None:
             camera = self.config.method not in CAMERA_FREE and has_camera(rec)
             body = BodyEstimator(*((rec.K, rec.cam_R, rec.cam_t) if camera else ()))
-        with bf16_networks(self.config.path == "bf16"):
+        with bf16_networks(self.config.path == "bf16"), network_threads_of(self.net_threads), \
+                torch_threads(self.net_threads.best()):
             cap = capture_method(
                 self.config.method, self._net_models(), rec, stride=self.config.stride,
                 mode=self.config.mode, seed=self.config.seed, sampler=self.sampler,
                 translation=self.config.translation, refine=self.refine, offsets=offsets, body=body,
             )  # fmt: skip
-        if self.config.smooth:
-            cap.local_rot = smooth_rotations(cap.local_rot, self.config.smooth)
-            cap.joints = rebuilt_joints(cap.local_rot, cap.offsets, cap.trans)
+            if self.config.smooth:
+                cap.local_rot = smooth_rotations(cap.local_rot, self.config.smooth)
+                cap.joints = rebuilt_joints(cap.local_rot, cap.offsets, cap.trans)
         return cap
 
     def stream(self, K, cam_R=None, cam_t=None, fps: float = 60.0, rest_offsets=None,

@@ -25,14 +25,16 @@ from diffcap.indices import PELVIS_IMU
 from diffcap.inference.body_estimate import BodyEstimator
 from diffcap.inference.fast import ThreadChooser
 from diffcap.inference.limb_fit import limb_fit_for
-from diffcap.inference.offline import Capture, assemble, bf16_networks, sample_jdm, sample_pdm, window_noise
-from diffcap.inference.pipeline import (
-    ONNX_PATHS,
-    CaptureConfig,
-    concat_captures,
-    thread_options,
+from diffcap.inference.offline import (
+    Capture,
+    assemble,
+    bf16_networks,
+    sample_jdm,
+    sample_pdm,
     torch_threads,
+    window_noise,
 )
+from diffcap.inference.pipeline import ONNX_PATHS, CaptureConfig, concat_captures, thread_options
 from diffcap.inference.refine import RefineConfig
 from diffcap.inference.sliding import CrossFader, latency_frames
 from diffcap.inference.smoothing import StreamSmoother, rebuilt_joints

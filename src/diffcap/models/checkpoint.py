@@ -31,6 +31,7 @@ __all__ = [
     "CHECKPOINT_VERSION",
     "CONFIG_FILE",
     "WEIGHTS_FILE",
+    "interpolate_checkpoints",
     "load_checkpoint",
     "read_checkpoint_config",
     "save_checkpoint",
@@ -207,3 +208,28 @@ def load_checkpoint(path: str | Path, device: torch.device | str = "cpu") -> Two
     model.load_state_dict(tensors)
     model.capture_defaults = _capture_block(header, path / CONFIG_FILE)
     return model.to(device).eval()
+
+
+def interpolate_checkpoints(
+    a: str | Path, b: str | Path, alpha: float, out: str | Path, overwrite: bool = False
+) -> Path:
+    """Write the checkpoint whose weights are ``alpha * A + (1 - alpha) * B`` to ``out``.
+
+    Weight-space interpolation of a fine-tune ``A`` with the model ``B`` it started from
+    (WiSE-FT, Wortsman et al. 2022): the two must share the architecture *and* the
+    normalisation statistics (a fine-tune made with ``--init-stats checkpoint``), or the
+    mixture would mix two input scalings. The header (sampler, capture block) is ``B``'s.
+    """
+    if not 0.0 <= float(alpha) <= 1.0:
+        raise ValueError(f"alpha must be within [0, 1], got {alpha}")
+    a, b = Path(a), Path(b)
+    conf_a, conf_b = read_checkpoint_config(a).to_dict(), read_checkpoint_config(b).to_dict()
+    for key in sorted(set(conf_a) | set(conf_b)):
+        if key != "sampler" and conf_a.get(key) != conf_b.get(key):
+            raise InputError(a, f"cannot interpolate with {b}: their model configs differ in {key!r}")
+    model_a, model_b = load_checkpoint(a), load_checkpoint(b)
+    sa, sb = model_a.state_dict(), model_b.state_dict()
+    mixed = {k: torch.lerp(sb[k].double(), sa[k].double(), float(alpha)).to(sb[k].dtype)
+             if sb[k].is_floating_point() else sb[k] for k in sb}
+    model_b.load_state_dict(mixed)
+    return save_checkpoint(model_b, out, overwrite=overwrite)
