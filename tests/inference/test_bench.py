@@ -104,7 +104,7 @@ def test_offline_network_threads_follow_the_measured_speed_per_kind_of_call(monk
     import diffcap.inference.offline as off
 
     policy = off.NetworkThreads([2, 1])
-    assert policy.best() == 2  # nothing measured yet: every core first
+    assert policy.between() == 1  # nothing compared yet: the work between calls on one thread
     seen, clock = [], [0.0]
     per_pass = {2: 0.004, 1: 0.001}  # a busy core: two threads now take four times as long
 
@@ -120,7 +120,16 @@ def test_offline_network_threads_follow_the_measured_speed_per_kind_of_call(monk
             off.run_network(call, 4.0, "pdm")  # another kind: its own comparison
     assert seen[:4] == [2, 2, 1, 1]  # each kind tries every core, then one thread
     assert seen[20:].count(1) >= 35  # then mostly one thread, probing the other now and then
-    assert policy.best() == 1
+    assert policy.between() == 1
+    with off.network_threads_of(policy), off.between_network_calls():
+        assert torch.get_num_threads() == 1
     assert policy.usage().startswith("jdm ") and ", pdm " in policy.usage()
     off.run_network(call, 1.0)  # outside the block: the caller's threads, no policy
     assert len(seen) == 61 and sum(c.runs[0] + c.runs[1] for c in policy.choosers.values()) == 60
+    idle = off.NetworkThreads([2, 1])  # idle cores: the second thread pays
+    per_pass.update({2: 0.001, 1: 0.004})
+    with off.network_threads_of(idle):
+        for _ in range(3):
+            off.run_network(call, 1.0, "jdm")
+        with off.between_network_calls():
+            assert torch.get_num_threads() == 2

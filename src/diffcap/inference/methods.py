@@ -38,6 +38,7 @@ from diffcap.inference.offline import (
     Capture,
     _windows,
     assemble,
+    between_network_calls,
     recording_tracker_imu,
     root_tracker,
     run_model,
@@ -263,13 +264,14 @@ def capture_method(
         offsets=offsets,  # one-stage without: the neutral body's joints (the estimate reads those)
     )
     estimate = None
-    if body is not None:
-        body.update(joints_root, f.root_ori, rec.kp2d)
-        estimate = body.estimate()
-        offsets = estimate.offsets
-    cap = assemble(joints_root, glob_root, f.root_ori, offsets, rec.fps,
-                   tracker=root_tracker(rec, method not in CAMERA_FREE, translation), kp2d=rec.kp2d,
-                   imu=recording_tracker_imu(rec, f.root_ori), refine=refine,
-                   limb_fit=limb_fit_for(refine))
+    with between_network_calls():  # small-tensor work: its threads follow the machine's load
+        if body is not None:
+            body.update(joints_root, f.root_ori, rec.kp2d)
+            estimate = body.estimate()
+            offsets = estimate.offsets
+        cap = assemble(joints_root, glob_root, f.root_ori, offsets, rec.fps,
+                       tracker=root_tracker(rec, method not in CAMERA_FREE, translation), kp2d=rec.kp2d,
+                       imu=recording_tracker_imu(rec, f.root_ori), refine=refine,
+                       limb_fit=limb_fit_for(refine))
     cap.body = estimate
     return cap

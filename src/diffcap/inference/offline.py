@@ -103,8 +103,8 @@ class NetworkThreads:
     (e.g. every core, then 1), chosen call by call by measured speed per unit of work, as the
     stream chooses per window (:class:`~diffcap.inference.fast.ThreadChooser`), with one
     chooser per kind of call (a guided JDM pass and a PDM pass scale differently). The work
-    between the calls (refinement, translation, kinematics) runs on the caller's threads: a
-    :class:`~diffcap.inference.pipeline.Pipeline` gives it :meth:`best`. With another
+    between the calls (body estimate, refinement, translation, kinematics, smoothing) runs on
+    :meth:`between` threads (:func:`between_network_calls`). With another
     process computing on a core, PyTorch's threads wait for each other at every operation: on
     this machine beside a 2-thread training job a 20 s capture took 14.6 s on 2 threads
     against 1.8 s on 1 (docs/realtime.md)."""
@@ -129,15 +129,15 @@ class NetworkThreads:
         chooser.report(i, (perf_counter() - t0) / max(work, 1e-9))
         return out
 
-    def best(self) -> int:
-        """The thread count the calls so far found fastest, by the first kind of call (the first
-        option before any): the one the work between the calls runs on, so that it follows the
-        machine's load too."""
-        if not self.choosers:
-            return self.options[0]
-        seconds = next(iter(self.choosers.values())).seconds
-        tried = [i for i, t in enumerate(seconds) if t is not None]
-        return self.options[min(tried, key=lambda i: seconds[i])] if tried else self.options[0]
+    def between(self) -> int:
+        """The thread count for the work between the calls: the one the calls of the first kind
+        that has tried every option found fastest, so that it follows the machine's load too;
+        one thread until then (a fresh process's first capture: on idle cores the second thread
+        saves that work about 10 %, on a busy core every extra thread costs it several times)."""
+        for chooser in self.choosers.values():
+            if all(t is not None for t in chooser.seconds):
+                return self.options[min(range(len(self.options)), key=lambda i: chooser.seconds[i])]
+        return min(self.options)
 
     def usage(self) -> str:
         """Network calls run per kind and thread count, e.g. ``"jdm 2:10 1:1, pdm 2:9 1:2"``."""
@@ -157,6 +157,13 @@ def network_threads_of(policy: NetworkThreads | None):
         yield
     finally:
         _THREADS.reset(token)
+
+
+def between_network_calls():
+    """A block of the work between an offline capture's network calls: on the thread count
+    the block's policy chooses for it (:meth:`NetworkThreads.between`), else as it is."""
+    policy = _THREADS.get()
+    return contextlib.nullcontext() if policy is None else torch_threads(policy.between())
 
 
 def run_network(fn, work: float, kind: str = "net"):

@@ -40,9 +40,9 @@ from diffcap.inference.methods import CAMERA_FREE, METHOD_NAMES, Models, capture
 from diffcap.inference.offline import (
     Capture,
     NetworkThreads,
+    between_network_calls,
     bf16_networks,
     network_threads_of,
-    torch_threads,
 )
 from diffcap.inference.refine import RefineConfig
 from diffcap.inference.sliding import LIVE_STRIDE, OFFLINE_STRIDE, check_stride
@@ -238,9 +238,9 @@ class Pipeline:
         # The stream's own work between the network calls is small-tensor code that loses from
         # a second thread; its eager network calls take the threads back (StreamingEngine).
         # Offline capture chooses the network threads call by call (every core first) and runs
-        # the work between the calls on the count they last found fastest: a second thread
-        # helps its sequence-long batches on idle cores, and every thread stalls when another
-        # process computes on a core (NetworkThreads).
+        # the work between the calls on the count they found fastest once they have compared
+        # (one thread before): a second thread helps its sequence-long batches on idle cores,
+        # and every thread stalls when another process computes on a core (NetworkThreads).
         torch.set_num_threads(1)
         self.net_threads = NetworkThreads(thread_options(cfg.threads)[::-1])
         self.sampler = self._sampler()
@@ -358,16 +358,16 @@ class Pipeline:
         if offsets is None:
             camera = self.config.method not in CAMERA_FREE and has_camera(rec)
             body = BodyEstimator(*((rec.K, rec.cam_R, rec.cam_t) if camera else ()))
-        with bf16_networks(self.config.path == "bf16"), network_threads_of(self.net_threads), \
-                torch_threads(self.net_threads.best()):
+        with bf16_networks(self.config.path == "bf16"), network_threads_of(self.net_threads):
             cap = capture_method(
                 self.config.method, self._net_models(), rec, stride=self.config.stride,
                 mode=self.config.mode, seed=self.config.seed, sampler=self.sampler,
                 translation=self.config.translation, refine=self.refine, offsets=offsets, body=body,
             )  # fmt: skip
             if self.config.smooth:
-                cap.local_rot = smooth_rotations(cap.local_rot, self.config.smooth)
-                cap.joints = rebuilt_joints(cap.local_rot, cap.offsets, cap.trans)
+                with between_network_calls():
+                    cap.local_rot = smooth_rotations(cap.local_rot, self.config.smooth)
+                    cap.joints = rebuilt_joints(cap.local_rot, cap.offsets, cap.trans)
         return cap
 
     def stream(self, K, cam_R=None, cam_t=None, fps: float = 60.0, rest_offsets=None,
