@@ -12,7 +12,8 @@
 # removed from the shards, the train command excludes them (--exclude '_youthful_|^Female1|^14_').
 # Held out (reported; docs/MODEL_CARD.md): WORK/heldout/{youthful, bn1-6, bn1-77, accad-female1,
 # cmu-daz-14}. Development (choosing settings and checkpoints, never reported as held out):
-# WORK/dev/{youthful, accad}, disjoint from the held-out clips.
+# WORK/dev/{youthful, accad}, disjoint from the held-out clips. tools/heldout.sh WORK CKPT OUT
+# evaluates a checkpoint on them as the model card reports it.
 set -euo pipefail
 SHARED=${1:?shared data folder}; WORK=${2:?work folder}
 PY=${PYTHON:-python}
