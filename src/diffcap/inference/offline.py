@@ -71,14 +71,19 @@ _BF16: contextvars.ContextVar[bool] = contextvars.ContextVar("diffcap_bf16_netwo
 
 
 @contextlib.contextmanager
-def bf16_networks(enabled: bool = True):
-    """Within this block the denoisers run under bfloat16 autocast (their matrix products in
-    bf16); everything around them (sampler arithmetic, kinematics, translation) stays fp32."""
-    token = _BF16.set(enabled)
+def _bound(var: contextvars.ContextVar, value):
+    """``var`` set to ``value`` inside the block, reset after it."""
+    token = var.set(value)
     try:
         yield
     finally:
-        _BF16.reset(token)
+        var.reset(token)
+
+
+def bf16_networks(enabled: bool = True):
+    """Within this block the denoisers run under bfloat16 autocast (their matrix products in
+    bf16); everything around them (sampler arithmetic, kinematics, translation) stays fp32."""
+    return _bound(_BF16, enabled)
 
 
 def _autocast():
@@ -148,15 +153,10 @@ _THREADS: contextvars.ContextVar[NetworkThreads | None] = contextvars.ContextVar
     "diffcap_network_threads", default=None)
 
 
-@contextlib.contextmanager
 def network_threads_of(policy: NetworkThreads | None):
     """Within this block offline captures run their network calls by ``policy`` (None: on the
     current threads)."""
-    token = _THREADS.set(policy)
-    try:
-        yield
-    finally:
-        _THREADS.reset(token)
+    return _bound(_THREADS, policy)
 
 
 def between_network_calls():
