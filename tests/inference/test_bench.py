@@ -64,6 +64,7 @@ def test_the_thread_chooser_takes_the_faster_session_and_notices_a_change_of_loa
     from diffcap.inference.fast import ThreadChooser
 
     ch = ThreadChooser(2, probe_every=4)
+    assert ch.fastest() is None  # nothing compared yet
     cost = [0.05, 0.04]  # seconds a window takes on session 0 (1 thread) and 1 (all cores)
     picks = []
     for k in range(80):
@@ -76,6 +77,7 @@ def test_the_thread_chooser_takes_the_faster_session_and_notices_a_change_of_loa
     assert picks[10:40].count(1) >= 22  # idle: mostly all cores, probing one thread
     assert picks[50:80].count(0) >= 25  # busy: mostly one thread, within a few probes
     assert 0 < picks[50:80].count(1)  # and it keeps probing the other
+    assert ch.fastest() == 0
 
 
 def test_auto_threads_keep_two_sessions_with_the_same_output(model):

@@ -105,6 +105,7 @@ def test_not_a_directory(tmp_path):
 
 
 def test_interpolation_is_the_weighted_mean_and_refuses_other_statistics(tmp_path):
+    from diffcap.errors import InputError
     from diffcap.models.checkpoint import interpolate_checkpoints
 
     base = _model()
@@ -127,6 +128,6 @@ def test_interpolation_is_the_weighted_mean_and_refuses_other_statistics(tmp_pat
         interpolate_checkpoints(a, b, 1.5, tmp_path / "bad")
     other = TwoStageModel(ModelConfig.from_preset("tiny")).eval()  # identity statistics
     c = save_checkpoint(other, tmp_path / "other")
-    with pytest.raises(Exception, match="stats"):
+    with pytest.raises(InputError, match="stats"):
         interpolate_checkpoints(c, b, 0.5, tmp_path / "bad2")
     assert not (tmp_path / "bad2").exists()

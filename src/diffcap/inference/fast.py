@@ -98,6 +98,10 @@ class ThreadChooser:
     def _best(self) -> int:
         return min(range(len(self.seconds)), key=lambda i: self.seconds[i])
 
+    def fastest(self) -> int | None:
+        """The option found fastest once every option has been tried, else None."""
+        return None if None in self.seconds else self._best()
+
     def pick(self) -> int:
         untried = [i for i, t in enumerate(self.seconds) if t is None]
         if untried:

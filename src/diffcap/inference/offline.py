@@ -111,7 +111,7 @@ class NetworkThreads:
     between the calls (body estimate, refinement, translation, kinematics, smoothing) runs on
     :meth:`between` threads (:func:`between_network_calls`). With another
     process computing on a core, PyTorch's threads wait for each other at every operation: on
-    this machine beside a 2-thread training job a 20 s capture took 14.6 s on 2 threads
+    this machine beside a 2-thread training job a 20 s capture took 14.6-28.6 s on 2 threads
     against 1.8 s on 1 (docs/realtime.md)."""
 
     def __init__(self, options: list[int]):
@@ -140,8 +140,8 @@ class NetworkThreads:
         one thread until then (a fresh process's first capture: on idle cores the second thread
         saves that work about 10 %, on a busy core every extra thread costs it several times)."""
         for chooser in self.choosers.values():
-            if all(t is not None for t in chooser.seconds):
-                return self.options[min(range(len(self.options)), key=lambda i: chooser.seconds[i])]
+            if (i := chooser.fastest()) is not None:
+                return self.options[i]
         return min(self.options)
 
     def usage(self) -> str:
@@ -227,15 +227,14 @@ def run_model(
     nz_r = torch.stack([window_noise(seed + 1, k, ROT_DIM, window) for k in range(len(ends))])
     chunks = [slice(i, i + batch_windows) for i in range(0, len(ends), batch_windows)]
     jdm_work, pdm_work = _jdm_passes(sampler, use_camera), sampler.num_steps  # passes per window
-    sizes = [len(range(len(ends))[c]) for c in chunks]
     joints_n = torch.cat([run_network(lambda c=c: sample_jdm(model, sampler, imu_w[c], kp_w[c], use_camera,
-                                                             nz_j[c]), jdm_work * k, "jdm")
-                          for c, k in zip(chunks, sizes, strict=True)])
+                                                             nz_j[c]), jdm_work * len(imu_w[c]), "jdm")
+                          for c in chunks])
     joints = cross_fade(model.denorm_joints(joints_n), ends, n, stride)  # (N, 23, 3) metres
     if mode == "sequence":
         joints_n = model.norm_joints(_windows(joints, ends, window))
     rot_w = torch.cat([run_network(lambda c=c: sample_pdm(model, sampler, imu_w[c], joints_n[c], nz_r[c]),
-                                   pdm_work * k, "pdm") for c, k in zip(chunks, sizes, strict=True)])
+                                   pdm_work * len(imu_w[c]), "pdm") for c in chunks])
     return joints, cross_fade(rot_w, ends, n, stride, rotations=True)
 
 
