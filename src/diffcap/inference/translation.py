@@ -40,6 +40,7 @@ Without a camera (or before its first fix) the trajectory starts at the origin.
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -276,33 +277,60 @@ class RootTracker:
             cam[jitter_known & (jitter > self.cfg.max_jitter)] = np.nan
         has_cam = ~np.isnan(cam).any(-1)
         floor_y = cfg.sole_m - np.minimum(h_l, h_r)
-        out = np.empty((n, 3))
+        out = self._recursion(feet, w_left, w_feet, vel_step, grounded, floor_y, cam, has_cam, jitter_known)
+        return torch.from_numpy(out).float()
+
+    def _recursion(self, feet, w_left, w_feet, vel_step, grounded, floor_y, cam, has_cam,
+                   jitter_known) -> np.ndarray:
+        """The sequential part of :meth:`run`: (N, 3) world root positions, float64, continuing
+        the state. It runs on Python floats (a frame's arithmetic is a few 2-vectors, where a
+        NumPy call costs more than its work), in the order the vector form would."""
+        cfg, fps = self.cfg, self.fps
+        gate, growth, reset, pull = cfg.gate_m, cfg.gate_growth_m_s, cfg.reset_m, cfg.pull
+        n = len(feet)
+        feet_l, feet_r = feet[:, 0].tolist(), feet[:, 1].tolist()
+        wl, wf, vel = w_left.tolist(), w_feet.tolist(), vel_step.tolist()
+        gr, fy, cam_l = grounded.tolist(), floor_y.tolist(), cam.tolist()
+        hc, jk = has_cam.tolist(), jitter_known.tolist()
+        xz = None if self.xz is None else [float(self.xz[0]), float(self.xz[1])]
+        y = self.y
+        prev = None if self.prev_feet is None else (self.prev_feet[0].tolist(), self.prev_feet[1].tolist())
+        off = None if self.cam_offset is None else [float(self.cam_offset[0]), float(self.cam_offset[1])]
+        since, frames = self.since_fix, self.camera_frames
+        rows = []
         for t in range(n):  # only the recursion is sequential
-            if self.xz is None:
-                self.xz = cam[t, [0, 2]].copy() if has_cam[t] else np.zeros(2)
-                self.y = floor_y[t]
-                self.cam_offset = np.zeros(2) if has_cam[t] else None
-            elif self.prev_feet is not None:
-                foot = w_left[t] * (self.prev_feet[0] - feet[t, 0]) + (1.0 - w_left[t]) * (
-                    self.prev_feet[1] - feet[t, 1]
-                )
-                move = w_feet[t] * foot + (1.0 - w_feet[t]) * vel_step[t]
-                self.xz = self.xz + move[[0, 2]]
-                self.y = floor_y[t] if grounded[t] else max(self.y + vel_step[t, 1], floor_y[t])
+            c = cam_l[t]
+            if xz is None:
+                xz = [c[0], c[2]] if hc[t] else [0.0, 0.0]
+                y = fy[t]
+                off = [0.0, 0.0] if hc[t] else None
+            elif prev is not None:
+                a, b = wl[t], 1.0 - wl[t]
+                (p0, p1), fl, fr = prev, feet_l[t], feet_r[t]
+                f0 = a * (p0[0] - fl[0]) + b * (p1[0] - fr[0])
+                f2 = a * (p0[2] - fl[2]) + b * (p1[2] - fr[2])
+                w, v = wf[t], vel[t]
+                xz = [xz[0] + (w * f0 + (1.0 - w) * v[0]), xz[1] + (w * f2 + (1.0 - w) * v[2])]
+                y = fy[t] if gr[t] else max(y + v[1], fy[t])
             # Until the keypoints' jitter is known, a fix may place the track's origin (the
             # camera's absolute position of the subject) but not pull or snap it.
-            if has_cam[t] and (jitter_known[t] or self.camera_frames == 0):
-                self.camera_frames += 1
-                if self.cam_offset is None:  # first fix after a blind start: anchor, no jump
-                    self.cam_offset = cam[t, [0, 2]] - self.xz
-                target = cam[t, [0, 2]] - self.cam_offset
-                gap = target - self.xz
-                dist = np.linalg.norm(gap)
-                if dist <= cfg.gate_m + cfg.gate_growth_m_s * self.since_fix / self.fps:
-                    self.xz = target if dist > cfg.reset_m else self.xz + cfg.pull * gap
-                    self.since_fix = 0
-            self.since_fix += 1  # frames since the last fix taken
-            self.prev_feet = feet[t]
-            out[t, 0], out[t, 2] = self.xz
-            out[t, 1] = self.y
-        return torch.from_numpy(out).float()
+            if hc[t] and (jk[t] or frames == 0):
+                frames += 1
+                if off is None:  # first fix after a blind start: anchor, no jump
+                    off = [c[0] - xz[0], c[2] - xz[1]]
+                tx, tz = c[0] - off[0], c[2] - off[1]
+                gx, gz = tx - xz[0], tz - xz[1]
+                dist = math.sqrt(gx * gx + gz * gz)
+                if dist <= gate + growth * since / fps:
+                    xz = [tx, tz] if dist > reset else [xz[0] + pull * gx, xz[1] + pull * gz]
+                    since = 0
+            since += 1  # frames since the last fix taken
+            prev = (feet_l[t], feet_r[t])
+            rows.append((xz[0], y, xz[1]))
+        out = np.array(rows, dtype=np.float64).reshape(n, 3)
+        if n:
+            self.xz, self.y = np.array(xz), y
+            self.prev_feet = np.array(prev)
+            self.cam_offset = None if off is None else np.array(off)
+        self.since_fix, self.camera_frames = since, frames
+        return out
