@@ -32,11 +32,23 @@ def projection_rows(uv: Tensor) -> Tensor:
 def root_normal_equations(X: Tensor, uv: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
     """The 3x3 normal equations ``M t = rhs`` (per frame) of the camera-frame root t minimising
     Σ w |(X + t)_xy − uv (X + t)_z|², for joints ``X`` (..., P, 3) relative to the root in camera
-    axes (metres), keypoints ``uv`` (..., P, 2) on the Z = 1 plane, weights ``w`` (..., P)."""
-    A = projection_rows(uv)  # (N, P, 2, 3)
-    b = -(X[..., None, :] * A).sum(-1)  # (N, P, 2): the residual's value at t = 0, negated
-    Aw = A * w[..., None, None]
-    return torch.einsum("...pai,...paj->...ij", Aw, A), torch.einsum("...pai,...pa->...i", Aw, b)
+    axes (metres), keypoints ``uv`` (..., P, 2) on the Z = 1 plane, weights ``w`` (..., P).
+
+    Written out: a point's rows are ``A = [[1, 0, -u], [0, 1, -v]]`` (:func:`projection_rows`)
+    and its residual at t = 0 is ``A X``, so ``M = Σ w AᵀA`` has five distinct sums and
+    ``rhs = -Σ w Aᵀ A X`` three (elementwise work: a stack of 2x3 products costs ten times more
+    on a sequence's thousand frames)."""
+    u, v = uv[..., 0], uv[..., 1]
+    b0 = -(X[..., 0] - u * X[..., 2])  # (..., P): the residual's value at t = 0, negated
+    b1 = -(X[..., 1] - v * X[..., 2])
+    sw, swu, swv = w.sum(-1), (w * u).sum(-1), (w * v).sum(-1)
+    swq = (w * (u * u + v * v)).sum(-1)
+    zero = torch.zeros_like(sw)
+    M = torch.stack([torch.stack([sw, zero, -swu], -1), torch.stack([zero, sw, -swv], -1),
+                     torch.stack([-swu, -swv, swq], -1)], -2)
+    wb0, wb1 = w * b0, w * b1
+    rhs = torch.stack([wb0.sum(-1), wb1.sum(-1), -(u * wb0 + v * wb1).sum(-1)], -1)
+    return M, rhs
 
 
 def solve_root(X: Tensor, uv: Tensor, w: Tensor) -> Tensor:
