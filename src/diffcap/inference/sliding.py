@@ -73,15 +73,22 @@ class CrossFader:
         """The pending frames as quaternions, where the window came with them."""
         self.pending_start = 0
         self.emitted = 0  # frames [0, emitted) are final
+        self.deferred: list[_Blend] | None = None
+        """With a list here (offline :func:`cross_fade`), a rotation blend is not computed but
+        recorded as (first frame, old quaternions, new quaternions, weights), its frames left
+        as the old matrices: :func:`_finish_blends` does every blend of a sequence at once."""
 
     def _blend(self, old: torch.Tensor, new: torch.Tensor, old_q: torch.Tensor | None = None,
-               new_q: torch.Tensor | None = None) -> torch.Tensor:
+               new_q: torch.Tensor | None = None, first: int = 0) -> torch.Tensor:
         c = blend_weights(old.shape[0]).reshape(-1, *([1] * (old.dim() - 1)))
         if self.rotations:  # matrices in and out; quaternions only for the blend itself
-            q = quat_lerp_sign_checked(matrix_to_quat(old) if old_q is None else old_q,
-                                       matrix_to_quat(new) if new_q is None else new_q,
-                                       c[..., 0, 0].expand(old.shape[:-2]))
-            return quat_to_matrix(q)
+            old_q = matrix_to_quat(old) if old_q is None else old_q
+            new_q = matrix_to_quat(new) if new_q is None else new_q
+            weights = c[..., 0, 0].expand(old.shape[:-2])
+            if self.deferred is not None:
+                self.deferred.append((first, old_q, new_q, weights))
+                return old
+            return quat_to_matrix(quat_lerp_sign_checked(old_q, new_q, weights))
         return new * c + old * (1 - c)
 
     def push(self, values: torch.Tensor, end: int, last: bool = False,
@@ -102,7 +109,7 @@ class CrossFader:
             p0, p1 = self.pending_start, self.pending_start + self.pending.shape[0]
             both = quats is not None and self.pending_q is not None
             out.append(self._blend(self.pending, v[p0 - start : p1 - start], self.pending_q if both else None,
-                                   quats[p0 - start : p1 - start] if both else None))
+                                   quats[p0 - start : p1 - start] if both else None, first=p0))
             done = p1
         else:
             done = start
@@ -134,6 +141,8 @@ def cross_fade(
     """Merge per-window outputs (W, window, ...) ending at ``ends`` into (n, ...)."""
     fader = CrossFader(stride, rotations)
     quats = matrix_to_quat(windows) if rotations and len(ends) > 1 else None  # once, not per blend
+    if quats is not None:
+        fader.deferred = []  # and every blend at once, at the end
     parts = []
     for k, e in enumerate(ends):
         w = windows[k]
@@ -144,4 +153,24 @@ def cross_fade(
     out = torch.cat(parts)
     if out.shape[0] != n:
         raise AssertionError(f"cross-fade produced {out.shape[0]} frames for {n}")
+    if fader.deferred:
+        _finish_blends(out, fader.deferred)
     return out
+
+
+_Blend = tuple[int, torch.Tensor, torch.Tensor, torch.Tensor]
+"""A deferred rotation blend: (first frame, old quaternions, new quaternions, weights)."""
+
+
+def _finish_blends(out: torch.Tensor, jobs: list[_Blend]) -> None:
+    """Write the deferred rotation blends (:attr:`CrossFader.deferred`) into ``out`` (frames,
+    ..., 3, 3): one quaternion lerp and one conversion for all of them (the per-frame
+    arithmetic of the blends done one by one)."""
+    q = quat_lerp_sign_checked(torch.cat([j[1] for j in jobs]), torch.cat([j[2] for j in jobs]),
+                               torch.cat([j[3] for j in jobs]))
+    mats = quat_to_matrix(q)
+    at = 0
+    for first, old_q, _, _ in jobs:
+        k = old_q.shape[0]
+        out[first : first + k] = mats[at : at + k]
+        at += k
