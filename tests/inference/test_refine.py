@@ -11,7 +11,7 @@ from diffcap.data.procedural import procedural_walk
 from diffcap.data.synthesize import synthesize_recording
 from diffcap.geometry import axis_angle_to_matrix
 from diffcap.inference.refine import FREE_JOINTS, RefineConfig, refine_pose
-from diffcap.sensors.keypoint_geometry import keypoints_z1, solve_root
+from diffcap.sensors.keypoint_geometry import keypoints_z1, projection_rows, root_normal_equations, solve_root
 
 
 @pytest.fixture(scope="module")
@@ -59,6 +59,22 @@ def test_solve_root_recovers_a_known_camera_frame_translation():
     uv = P[..., :2] / P[..., 2:]
     got = solve_root(X, uv, torch.ones(4, 12))
     assert torch.allclose(got, t, atol=1e-3)
+
+
+def test_root_normal_equations_are_the_weighted_sums_of_each_points_rows():
+    """The written-out sums equal their definition, M = Σ w AᵀA and rhs = -Σ w Aᵀ A X with
+    A = [[1, 0, -u], [0, 1, -v]] each point's rows (float64, batch shapes kept)."""
+    g = torch.Generator().manual_seed(2)
+    X = torch.randn(2, 3, 12, 3, generator=g, dtype=torch.float64) * 0.4
+    uv = torch.randn(2, 3, 12, 2, generator=g, dtype=torch.float64) * 0.3
+    w = torch.rand(2, 3, 12, generator=g, dtype=torch.float64)
+    A = projection_rows(uv)  # (..., 12, 2, 3)
+    M_def = torch.einsum("...p,...pai,...paj->...ij", w, A, A)
+    rhs_def = -torch.einsum("...p,...pai,...paj,...pj->...i", w, A, A, X)
+    M, rhs = root_normal_equations(X, uv, w)
+    assert M.shape == (2, 3, 3, 3) and rhs.shape == (2, 3, 3)
+    torch.testing.assert_close(M, M_def, atol=1e-12, rtol=0)
+    torch.testing.assert_close(rhs, rhs_def, atol=1e-12, rtol=0)
 
 
 def test_refinement_recovers_a_perturbed_pose_from_the_keypoints(rec):

@@ -75,3 +75,19 @@ def test_the_streams_fader_gives_the_offline_merge_at_a_live_stride():
         expect[hi : ends[k] - (stride if k < len(ends) - 1 else 0)] = \
             wins[k][hi - (ends[k] - window) : window - (stride if k < len(ends) - 1 else 0)]
     torch.testing.assert_close(offline, expect, atol=1e-6, rtol=0)
+
+
+def test_offline_blends_done_at_once_are_the_windows_blends_one_by_one():
+    """Offline merging records its rotation blends and does them in one batch; the frames are
+    bit for bit those of blending window by window (a last window off the grid included)."""
+    n, window, stride = 157, 60, 30
+    ends = window_ends(n, window, stride)
+    gen = torch.Generator().manual_seed(3)
+    wins = axis_rotation("Z", torch.rand(len(ends), window, 3, generator=gen) * 3.0)
+    offline = cross_fade(wins, ends, n, stride, rotations=True)
+    fader = CrossFader(stride, rotations=True)  # no deferral: each blend as it comes
+    quats = matrix_to_quat(wins)
+    one_by_one = torch.cat([fader.push(wins[k], e, last=k == len(ends) - 1, quats=quats[k])[1]
+                            for k, e in enumerate(ends)])
+    assert len(ends) == 5 and ends[-1] == n
+    assert torch.equal(offline, one_by_one)
