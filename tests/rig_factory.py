@@ -1,7 +1,8 @@
 """Writes one world motion on differently built BVH skeletons (tests only).
 
 The rigs differ in everything a BVH file lets a rig differ in: joint names (four built-in maps
-and one registered here), rest pose (T-pose, A-pose, a T-pose turned to face +X, every bone
+and one registered here), rest pose (T-pose, A-pose, arms hanging with the collars lowered,
+a T-pose turned to face +X, every bone
 along its own +X with random twists as Bandai-Namco's and ACCAD's male rigs do), extra joints
 (a fixed lumbar joint, a spine joint between the SMPL ones, a rig root on the floor, twist bones
 that split a segment's twist, buttock joints), position channels on every joint, channel
@@ -226,6 +227,19 @@ def bandai_rig(along_x: bool = False, spine_at="spine1", head_at="head") -> Rig:
     return Rig(joints, rest=rest)
 
 
+def lowered_rig() -> Rig:
+    """Bandai-Namco's names on a rest with the arms hanging and the collars lowered 25 degrees
+    (a rig built in its actor's relaxed stance, as calibration frames are, not a T-pose)."""
+    rig = bandai_rig()
+    for _, _, s in SIDES:
+        side = "left" if s > 0 else "right"
+        down = lambda deg, s=s: axis_angle_to_matrix(torch.tensor([0.0, 0.0, -s * math.radians(deg)],  # noqa: E731
+                                                                 dtype=torch.float64))
+        rig.rest[J[f"{side}_collar"]] = down(25.0)
+        rig.rest[J[f"{side}_shoulder"]] = down(85.0)
+    return rig
+
+
 def accad_rig() -> Rig:
     """ACCAD names (MotionBuilder, no fingers) with its fixed lumbar joint, a far-off root
     OFFSET, centimetres, and a T-pose rest turned to face +X."""
@@ -321,7 +335,8 @@ def all_rigs(tmp_path, motion: MotionSequence) -> dict[str, tuple]:
     register_joint_map("test_zup", ZUP_MAP)
     out = {}
     for name, rig in (("bandai", bandai_rig()), ("accad", accad_rig()), ("cmu_daz", daz_rig()),
-                      ("test_zup", zup_rig()), ("bandai_along_x", bandai_rig(along_x=True))):
+                      ("test_zup", zup_rig()), ("bandai_along_x", bandai_rig(along_x=True)),
+                      ("bandai_lowered", lowered_rig())):
         path = tmp_path / f"{name}.bvh"
         out[name] = (path, write_rig(rig, motion, path), rig)
     smpl = tmp_path / "smpl.bvh"

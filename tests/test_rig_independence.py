@@ -56,7 +56,28 @@ def test_every_rig_gives_the_source_imu_orientations(written):
     frames_from = {n: s.meta["bone_frames_from"] for n, s in seqs.items()}
     assert frames_from["bandai_along_x"].startswith("frame ")  # its rest is no body pose
     assert all(v.startswith("rest") for n, v in frames_from.items() if n != "bandai_along_x"), frames_from
-    assert all(v.endswith("+ hinges") for v in frames_from.values()), frames_from
+    assert all("+ hinges" in v for v in frames_from.values()), frames_from
+
+
+def test_collars_mean_the_same_whatever_posture_the_rest_gives_them(written):
+    """A T-pose rest raises the collars, a relaxed one lowers them 25 degrees: the body frame
+    alone would make the same collar posture a different rotation on each (the retargeted
+    collars differed by the rest's 25 degrees, and a T-pose rest's by 30 from the rig tables'
+    arms-down references on real rigs). Re-based on the clip's arms-down frames, every rig's
+    collars turn alike, and with the arms down they are the identity."""
+    from diffcap.body.bone_frames import COLLAR_ARMS
+
+    _, _, seqs = written
+    assert all(s.meta["bone_frames_from"].endswith("+ arms-down collars") for s in seqs.values())
+    ref = seqs["bandai"].local_rot.double()
+    walk = slice(60, None)  # the walk after the T-pose second: arms down
+    for name, seq in seqs.items():
+        for collar, _, _ in COLLAR_ARMS:
+            err = torch.rad2deg(geodesic_angle(seq.local_rot.double()[:, collar], ref[:, collar]))
+            assert float(err.max()) < 1.0, (name, collar, float(err.max()))
+            rot = seq.local_rot.double()[walk, collar]
+            still = torch.rad2deg(geodesic_angle(rot, torch.eye(3, dtype=torch.float64).expand_as(rot)))
+            assert float(still.median()) < 3.0, (name, collar, float(still.median()))
 
 
 def test_every_rig_gives_the_source_joints(written):

@@ -24,6 +24,13 @@ the twist about a bone with one child is never visible in one pose. The conventi
   as in the T-pose (vertical at the elbow, left-right at the knee): their twist is read from
   the motion instead of assumed in one pose.
 - **Feet and toes** turn with the shin in the reference pose (flat on the floor).
+- **Collars** (:func:`arms_down_collars`): the body frame would keep the reference's collar
+  posture, and a reference with the arms raised (a T-pose rest) raises the collars too, by
+  about 30 degrees against the arms-down references of the rig tables: the same shoulder
+  position then meant a collar turned 30 degrees on one rig and none on another. Where the
+  frames come from a reference pose, each collar is turned to its median posture over the
+  clip's frames whose upper arms hang down, so that on every rig the identity is a collar
+  with the arms down.
 
 :func:`rest_is_body_pose` says whether a rig's rest configuration can serve as the reference;
 where it cannot, :func:`calibration_frame` picks the frame of the clip closest to a standing
@@ -39,6 +46,7 @@ from jaxtyping import Bool, Float
 from torch import Tensor
 
 from diffcap.geometry import axis_angle_to_matrix, rotation_between
+from diffcap.geometry.rotations import matrix_to_quat, quat_to_matrix
 from diffcap.indices import JOINT_INDEX, NUM_JOINTS, PARENTS
 
 J = JOINT_INDEX
@@ -237,3 +245,56 @@ def calibration_frame(joints: Float[Tensor, "time joints 3"]) -> tuple[int, floa
         cost = cost + torch.rad2deg(torch.asin((_unit(upper) * forward).sum(-1).abs().clamp(max=1.0)))
     k = int(cost.argmin())
     return k, float(cost[k])
+
+
+#: Collars (their shoulder) and the chain that says whether the arm hangs: (collar, shoulder, elbow).
+COLLAR_ARMS = tuple((J[f"{s}_collar"], J[f"{s}_shoulder"], J[f"{s}_elbow"]) for s in ("left", "right"))
+#: An upper arm within this of straight down (in the spine3 frame) hangs, degrees; a clip with
+#: too few such frames (an arm holding something all along) takes those within the second ...
+ARMS_DOWN_DEG = (35.0, 60.0)
+#: ... and a collar is re-based when at least this many frames of the clip are within one.
+ARMS_DOWN_MIN_FRAMES = 30
+
+
+def _median_rotation(R: Float[Tensor, "n 3 3"], iterations: int = 20) -> Float[Tensor, "3 3"]:
+    """Geodesic median of rotations (Weiszfeld on unit quaternions, from the chordal mean)."""
+    q = matrix_to_quat(R.double())
+    m = torch.linalg.eigh(q.T @ q).eigenvectors[:, -1]
+    for _ in range(iterations):
+        q = torch.where((q @ m)[:, None] < 0, -q, q)
+        w = 1.0 / (2 * torch.acos((q @ m).abs().clamp(max=1.0))).clamp_min(1e-6)
+        m = (w[:, None] * q).sum(0)
+        m = m / m.norm()
+    return quat_to_matrix(m).to(R.dtype)
+
+
+def arms_down_collars(
+    glob: Float[Tensor, "time joints 3 3"],
+    joints: Float[Tensor, "time joints 3"],
+    valid: Bool[Tensor, " joints"],
+) -> dict[int, Tensor]:
+    """Per collar, the turn ``X`` of its bone frame (right-multiplied: ``Q' = Q X``) that makes its
+    median local rotation over the clip's arms-down frames the identity.
+
+    ``glob``: the clip's SMPL-24 world bone frames as found so far; ``joints``: its joint positions
+    (metres, Y up). An arm hangs where its upper arm (shoulder -> elbow) is within the first
+    angle of :data:`ARMS_DOWN_DEG` of straight down in the spine3 frame (the second where fewer
+    than :data:`ARMS_DOWN_MIN_FRAMES` frames are within the first); a collar without that
+    many frames within either, or with a joint the source lacks, is left as it is.
+    """
+    out = {}
+    spine3 = glob[:, J["spine3"]]
+    down = torch.tensor([0.0, -1.0, 0.0], dtype=glob.dtype)
+    for collar, shoulder, elbow in COLLAR_ARMS:
+        if not (valid[collar] and valid[shoulder] and valid[elbow]):
+            continue
+        upper = torch.einsum("tji,tj->ti", spine3, joints[:, elbow] - joints[:, shoulder])
+        angle = _angle_deg(upper, down.expand_as(upper))
+        hangs = next((a for a in (angle <= limit for limit in ARMS_DOWN_DEG)
+                      if int(a.sum()) >= ARMS_DOWN_MIN_FRAMES), None)
+        if hangs is None:
+            continue
+        local = spine3[hangs].transpose(-1, -2) @ glob[hangs, collar]
+        out[collar] = _median_rotation(local).transpose(-1, -2)
+    return out
+

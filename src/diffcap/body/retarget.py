@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import torch
 
 from diffcap.body.bone_frames import (
+    arms_down_collars,
     body_frame,
     calibration_frame,
     hinge_frames,
@@ -289,9 +290,11 @@ def _reference_frames(
     from the hinge instead (:func:`~diffcap.body.bone_frames.hinge_frames`), and their children
     follow them. ``R_drv`` (F, 24, 3, 3): each SMPL joint's driver's rotation (Y up); ``pos``
     (F, 24, 3) and ``pos_rest`` (24, 3): anchors in the clip and in the rest (metres, Y up);
-    ``C``: the file-to-Y-up rotation. Returns Q, where the reference was ("rest" or "frame K",
-    "+ hinges" when any hinge counted) and the calibration frame's distance from a T- or N-pose
-    (degrees; 0 for a rest).
+    ``C``: the file-to-Y-up rotation. The collars are then re-based on the clip's arms-down
+    frames (:func:`~diffcap.body.bone_frames.arms_down_collars`). Returns Q, where the reference
+    was ("rest" or "frame K", "+ hinges" when any hinge counted, "+ arms-down collars" when a
+    collar was re-based) and the calibration frame's distance from a T- or N-pose (degrees; 0
+    for a rest).
     """
     body = rest_is_body_pose(pos_rest, valid)
     if body is not None:
@@ -306,7 +309,13 @@ def _reference_frames(
     if hinges:
         reference += " + hinges"
     known = {j: R_ref[j] @ q for j, q in hinges.items()}
-    return R_ref.transpose(-1, -2) @ tpose_frames(ref_pos, body, valid, known), reference, cost
+    Q = R_ref.transpose(-1, -2) @ tpose_frames(ref_pos, body, valid, known)
+    collars = arms_down_collars(R_drv @ Q[None], pos, valid)
+    for j, turn in collars.items():  # the collars' identity: arms down, whatever the reference
+        Q[j] = Q[j] @ turn
+    if collars:
+        reference += " + arms-down collars"
+    return Q, reference, cost
 
 
 def calibrate_clip(
