@@ -12,6 +12,9 @@ Measured (session 12, docs/refinement.md "Collars"): ACCAD Female1's collars tur
 degrees throughout because her rig's rest offset points 5 degrees up (a T-pose rest), while her
 shoulder sits 20-23 degrees below her collar joint, as on ACCAD's male rigs (19-30 degrees
 below), whose rest offsets already point 26-30 degrees down (collar rotations 9-16 degrees).
+Since session 15 the retargeting re-bases collars on each clip's arms-down frames where the
+frames come from a reference pose: Female1's collars then turn by 5 degrees and her rest
+offsets point 27 degrees down ("+ arms-down collars" in the frames column).
 """
 
 from __future__ import annotations
