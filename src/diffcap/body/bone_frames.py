@@ -45,8 +45,8 @@ import torch
 from jaxtyping import Bool, Float
 from torch import Tensor
 
+from diffcap.body.rig_frames import rotation_median
 from diffcap.geometry import axis_angle_to_matrix, rotation_between
-from diffcap.geometry.rotations import matrix_to_quat, quat_to_matrix
 from diffcap.indices import JOINT_INDEX, NUM_JOINTS, PARENTS
 
 J = JOINT_INDEX
@@ -256,18 +256,6 @@ ARMS_DOWN_DEG = (35.0, 60.0)
 ARMS_DOWN_MIN_FRAMES = 30
 
 
-def _median_rotation(R: Float[Tensor, "n 3 3"], iterations: int = 20) -> Float[Tensor, "3 3"]:
-    """Geodesic median of rotations (Weiszfeld on unit quaternions, from the chordal mean)."""
-    q = matrix_to_quat(R.double())
-    m = torch.linalg.eigh(q.T @ q).eigenvectors[:, -1]
-    for _ in range(iterations):
-        q = torch.where((q @ m)[:, None] < 0, -q, q)
-        w = 1.0 / (2 * torch.acos((q @ m).abs().clamp(max=1.0))).clamp_min(1e-6)
-        m = (w[:, None] * q).sum(0)
-        m = m / m.norm()
-    return quat_to_matrix(m).to(R.dtype)
-
-
 def arms_down_collars(
     glob: Float[Tensor, "time joints 3 3"],
     joints: Float[Tensor, "time joints 3"],
@@ -295,6 +283,6 @@ def arms_down_collars(
         if hangs is None:
             continue
         local = spine3[hangs].transpose(-1, -2) @ glob[hangs, collar]
-        out[collar] = _median_rotation(local).transpose(-1, -2)
+        out[collar] = rotation_median(local).transpose(-1, -2)
     return out
 
