@@ -168,3 +168,29 @@ def test_a_rig_is_found_by_its_names_and_bone_directions():
     bent[:, 2] = torch.tensor([0.0, 20, 5], dtype=torch.float64)
     assert find_rig(list(names), bone_directions(bent), "bandai", (rig,)) is None
     assert find_rig(list(names), dirs, "accad", (rig,)) is None
+
+
+def test_arms_down_collars_turn_a_known_collar_posture_back_to_the_identity():
+    """Arms hanging, both collars lowered 0.3 rad (17.19 degrees) about the forward axis: the
+    turn is that rotation's inverse, a frame with a NaN rotation is not counted, and arms held
+    out sideways (a T-pose) leave the collars as they are."""
+    from diffcap.body.bone_frames import arms_down_collars
+
+    def turn(rad: float, s: float) -> torch.Tensor:  # about the forward axis, side s
+        return axis_angle_to_matrix(torch.tensor([0.0, 0.0, -s * rad]))
+
+    def pose(arm_rad: float):
+        local = torch.eye(3).expand(40, 24, 3, 3).clone()
+        for side, s in (("left", 1.0), ("right", -1.0)):
+            local[:, J[f"{side}_shoulder"]] = turn(arm_rad, s)
+            local[:, J[f"{side}_collar"]] = turn(0.3, s)
+        return local, forward_kinematics(local, Skeleton.smpl_neutral().offsets)
+
+    local, (glob, joints) = pose(1.5)
+    glob[3, J["left_collar"]] = float("nan")
+    turns = arms_down_collars(glob, joints, VALID)
+    for side in ("left", "right"):
+        c = J[f"{side}_collar"]
+        torch.testing.assert_close(local[0, c] @ turns[c], torch.eye(3), atol=1e-5, rtol=0)
+    _, (glob, joints) = pose(0.0)
+    assert arms_down_collars(glob, joints, VALID) == {}

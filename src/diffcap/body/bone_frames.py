@@ -268,21 +268,24 @@ def arms_down_collars(
     (metres, Y up). An arm hangs where its upper arm (shoulder -> elbow) is within the first
     angle of :data:`ARMS_DOWN_DEG` of straight down in the spine3 frame (the second where fewer
     than :data:`ARMS_DOWN_MIN_FRAMES` frames are within the first); a collar without that
-    many frames within either, or with a joint the source lacks, is left as it is.
+    many frames within either, or with a joint the source lacks, is left as it is. Frames
+    with a non-finite rotation or position are not counted. (The count is of frames, not
+    seconds: at 120 fps a quarter second is enough.)
     """
     out = {}
     spine3 = glob[:, J["spine3"]]
-    down = torch.tensor([0.0, -1.0, 0.0], dtype=glob.dtype)
+    down = torch.tensor([0.0, -1.0, 0.0], dtype=glob.dtype, device=glob.device)
     for collar, shoulder, elbow in COLLAR_ARMS:
         if not (valid[collar] and valid[shoulder] and valid[elbow]):
             continue
+        local = spine3.transpose(-1, -2) @ glob[:, collar]
         upper = torch.einsum("tji,tj->ti", spine3, joints[:, elbow] - joints[:, shoulder])
+        finite = torch.isfinite(local).flatten(-2).all(-1) & torch.isfinite(upper).all(-1)
         angle = _angle_deg(upper, down.expand_as(upper))
-        hangs = next((a for a in (angle <= limit for limit in ARMS_DOWN_DEG)
+        hangs = next((a for a in ((angle <= limit) & finite for limit in ARMS_DOWN_DEG)
                       if int(a.sum()) >= ARMS_DOWN_MIN_FRAMES), None)
         if hangs is None:
             continue
-        local = spine3[hangs].transpose(-1, -2) @ glob[hangs, collar]
-        out[collar] = rotation_median(local).transpose(-1, -2)
+        out[collar] = rotation_median(local[hangs]).transpose(-1, -2)
     return out
 
