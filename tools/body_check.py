@@ -6,7 +6,7 @@ it with the body estimated (never reading the Recording's skeleton) and compares
 bone lengths with the true ones; the neutral body's error is printed beside it.
 
     python tools/body_check.py --data DIR --format bvh --every 4 --scales 0.85,1,1.15 \\
-        --condition clean --imu-noise [--checkpoint CKPT] [--json OUT]
+        --condition clean --imu-noise [--proportions] [--checkpoint CKPT] [--json OUT]
 """
 
 from __future__ import annotations
@@ -38,10 +38,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--imu-noise", action="store_true")
     p.add_argument("--twist-reference", default=None, choices=("frame0", "rest"))
     p.add_argument("--checkpoint", default=None)
+    p.add_argument("--proportions", action="store_true",
+                   help="also measure the proportions on the keypoints (--body-proportions)")
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
     torch.set_num_threads(1)
-    pipe = Pipeline.load(a.checkpoint, CaptureConfig(body="estimate", refine=False))
+    cfg = CaptureConfig(body="estimate", refine=False, body_proportions=a.proportions)
+    pipe = Pipeline.load(a.checkpoint, cfg)
     neutral = Skeleton.smpl_neutral().offsets.norm(dim=-1)[1:]
     rows = []
     for path in list_sources(Path(a.data), a.format)[:: a.every]:
@@ -60,7 +63,8 @@ def main(argv: list[str] | None = None) -> int:
                 size_true = float(true[:21].sum() / neutral[:21].sum())
                 rows.append({"name": stem, "scale": s, "true_size": size_true, "size": cap.body.size,
                              "camera_size": cap.body.camera_size, "camera_frames": cap.body.camera_frames,
-                             "err_cm": err.tolist(), "neutral_err_cm": nerr.tolist()})
+                             "err_cm": err.tolist(), "neutral_err_cm": nerr.tolist(),
+                             "true_cm": (true * 100).tolist(), "est_cm": (est * 100).tolist()})
                 cam = "-" if cap.body.camera_size is None else f"{cap.body.camera_size:.3f}"
                 print(f"{stem[:40]:40s} x{s:.2f} size true {size_true:.3f} est {cap.body.size:.3f} "
                       f"(camera {cam}, {cap.body.camera_frames} frames)  bones mean {err.mean():.1f} "

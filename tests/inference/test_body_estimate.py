@@ -1,5 +1,6 @@
 """``--body estimate``: the bones from the capture's own data. Known cases pin the camera cue
-(metres, world Y up, floor y = 0), the prior and the JDM proportions; captures show it never
+(metres, world Y up, floor y = 0), the prior, the JDM proportions and the proportions the
+keypoints measure; captures show it never
 reads a Recording's ground truth or skeleton, and that the stream estimates causally."""
 
 from dataclasses import replace
@@ -88,6 +89,80 @@ def test_bones_blend_the_jdm_and_the_neutral_body():
     assert torch.allclose(BodyEstimator().estimate().offsets, NEUTRAL, atol=1e-6)
 
 
+def proportions_case(scale, frames: int = 240):
+    """A walk with gestures by a subject whose bones are ``scale`` (24,) x the neutral body's,
+    seen by a camera 1.5 m high (exact keypoints of its limb joints), and the same motion on
+    the neutral body as the JDM's joints: (JDM joints in the root frame with identity root
+    orientations, i.e. world axes, metres; root orientations; pixel keypoints; camera)."""
+    seq = procedural_walk(seconds=frames / 60, seed=1)
+    local = torch.as_tensor(seq.local_rot).float()
+    jdm = forward_kinematics(local, NEUTRAL)[1]
+    trans = torch.as_tensor(seq.trans).float()[:, None]
+    subject = forward_kinematics(local, NEUTRAL * scale[:, None])[1] + trans
+    subject[..., 1] -= subject[..., 1].min() - 0.05
+    centre = subject[:, 0].mean(0)
+    eye = centre + torch.tensor([0.0, 1.5 - float(centre[1]), 5.0])
+    R = look_at_rotation(eye, centre)
+    cam = Camera(intrinsics(1200.0, 1920, 1080), R, -R @ eye, 1920, 1080)
+    uv, depth = cam.project(subject.reshape(-1, 3))
+    assert (depth > 0).all()
+    uv = uv.reshape(frames, 24, 2)
+    kp = np.zeros((frames, NUM_KPTS, 3))
+    for lm, j in LANDMARK_JOINTS.items():
+        kp[:, lm, :2], kp[:, lm, 2] = uv[:, j].numpy(), 0.95
+    return (jdm - jdm[:, :1])[:, 1:], torch.eye(3).expand(frames, 3, 3), kp, cam
+
+
+def arm_to_leg(lengths) -> float:
+    """(upper arm + forearm) / (thigh + shin), both sides: a ratio of bone lengths."""
+    return float(lengths[[18, 19, 20, 21]].sum() / lengths[[4, 5, 7, 8]].sum())
+
+
+@pytest.mark.parametrize("arms, legs", [(0.8, 1.1), (1.15, 0.95)])
+def test_the_keypoints_measure_the_proportions(arms, legs):
+    """The JDM answers in the proportions of the bodies it was trained on (here: the neutral
+    body's); the subject's arms and legs are other than that. The keypoints' normal equations
+    (the frames' pelvises eliminated) measure the subject's own proportions; without them the
+    estimate keeps the neutral's."""
+    scale = torch.ones(24)
+    scale[[18, 19, 20, 21]], scale[[4, 5, 7, 8]] = arms, legs
+    joints_root, root, kp, cam = proportions_case(scale)
+    want = arm_to_leg(NEUTRAL.norm(dim=-1) * scale)
+    neutral = arm_to_leg(NEUTRAL.norm(dim=-1))
+    got = {}
+    for on in (True, False):
+        est = BodyEstimator(cam.K, cam.R, cam.t, BodyEstimateConfig(proportions=on))
+        est.update(joints_root, root, kp)
+        got[on] = est.estimate()
+        assert est.proportion_frames == (len(kp) if on else 0)
+    # Measured: 0.504 for 0.490 and 0.807 for 0.815 (the prior, 15 % a bone, still counts).
+    assert abs(arm_to_leg(got[True].offsets.norm(dim=-1)) - want) < 0.1 * abs(neutral - want)
+    assert arm_to_leg(got[False].offsets.norm(dim=-1)) == pytest.approx(neutral, rel=1e-4)
+    assert abs(want / neutral - 1) > 0.15  # the case is not one the neutral body passes
+
+
+def test_the_proportions_outvote_a_wrong_wrist_and_keep_the_size_prior():
+    """Gross errors on a fifth of the frames (the left wrist 40 cm off in the image plane) move
+    the measured proportions little (robust weights), and without a camera cue the size is the
+    prior's: the measured proportions keep the prior's leg length."""
+    assert not BodyEstimateConfig().proportions  # off by default (docs/body.md, "Session 16")
+    scale = torch.ones(24)
+    scale[[18, 19, 20, 21]] = 0.8
+    joints_root, root, kp, cam = proportions_case(scale)
+    bad = kp.copy()
+    bad[::5, 15, 0] += 0.4 * 1200.0 / 5.0  # about 40 cm at 5 m
+    est = BodyEstimator(cam.K, cam.R, cam.t, BodyEstimateConfig(proportions=True))
+    est.update(joints_root, root, bad)
+    want = arm_to_leg(NEUTRAL.norm(dim=-1) * scale)
+    # Measured: 1.9 % off (5.5 % with the kernel opened to 100 m, i.e. plain least squares).
+    assert arm_to_leg(est.estimate().offsets.norm(dim=-1)) == pytest.approx(want, rel=0.035)
+    blend = BodyEstimator()  # no camera: the JDM's (here the neutral's) lengths
+    blend.update(joints_root, root)
+    legs = [4, 5, 7, 8]
+    shape = est._shape()
+    assert shape[legs].sum() == pytest.approx(blend._shape()[legs].sum(), rel=1e-9)
+
+
 @pytest.fixture(scope="module")
 def rec():
     return synthesize_recording(procedural_walk(seconds=150 / 60, seed=3), "clean", seed=4)
@@ -98,10 +173,11 @@ def stripped(rec):
     return replace(rec, gt_local_rot=None, gt_trans=None, gt_joints=None, rest_offsets=None, joint_valid=None)
 
 
-@pytest.mark.parametrize("mode", ["sequence", "stream"])
-def test_estimate_reads_neither_ground_truth_nor_the_recorded_skeleton(model, rec, mode):
-    pipe = Pipeline(model, CaptureConfig(mode=mode))  # the default body: estimate
-    assert pipe.config.body == "estimate"
+@pytest.mark.parametrize("mode, proportions", [("sequence", False), ("stream", False), ("sequence", True),
+                                              ("stream", True)])
+def test_estimate_reads_neither_ground_truth_nor_the_recorded_skeleton(model, rec, mode, proportions):
+    pipe = Pipeline(model, CaptureConfig(mode=mode, body_proportions=proportions))  # body: estimate
+    assert pipe.config.body == "estimate" and pipe.applied()["body_proportions"] is proportions
     full, bare = pipe.capture(rec), pipe.capture(stripped(rec))
     for k in ("local_rot", "joints", "trans", "jdm_joints", "offsets"):
         assert torch.equal(getattr(full, k), getattr(bare, k)), k

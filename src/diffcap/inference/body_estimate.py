@@ -56,6 +56,28 @@ _BODY_BONES = slice(1, 22)  # the bones whose total is the body's size (hands ex
 _BINS = np.linspace(0.5, 2.0, 601)  # size votes, relative to the JDM's body
 
 
+def _chain_bones() -> tuple[np.ndarray, np.ndarray]:
+    """The bones (child joint indices) on the paths from the pelvis to the 12 limb landmarks'
+    joints, and which of them each landmark's path holds: (17,) and (12, 17) of 0/1."""
+    paths = []
+    for j in _LIMB_JT:
+        path, k = [], int(j)
+        while k > 0:
+            path.append(k)
+            k = PARENTS[k]
+        paths.append(path)
+    bones = np.array(sorted({b for path in paths for b in path}))
+    on = np.array([[b in path for b in bones] for path in paths], np.float64)
+    return bones, on
+
+
+#: Bones the keypoint proportions measure (hips, legs, spine, collars, arms) and, per limb
+#: landmark, the bones between it and the pelvis.
+_CHAIN, _ON_CHAIN = _chain_bones()
+#: Which of them are the thighs and shins: the measured proportions keep the prior's leg length.
+_LEGS = np.isin(_CHAIN, (4, 5, 7, 8))
+
+
 def _rays(uv: np.ndarray, K_inv: np.ndarray) -> np.ndarray:
     """Camera-frame rays (..., 3) of pixel keypoints (..., >=2)."""
     return np.concatenate([uv[..., :2], np.ones_like(uv[..., :1])], -1) @ K_inv.T
@@ -82,6 +104,21 @@ class BodyEstimateConfig:
     """Smallest keypoint confidence used (ankle and the other limb landmarks)."""
     min_points: int = 4
     """Limb keypoints besides the ankle a frame needs to vote."""
+    proportions: bool = False
+    """Measure the proportions of the hips, legs, spine, collars and arms on the keypoints
+    (calibrated cameras only; :meth:`BodyEstimator._measure`). Off by default: on the held-out
+    clips the bones come out nearer the truth and the root translation farther from it
+    (docs/body.md, "Session 16")."""
+    proportion_sd_m: float = 0.03
+    """Standard deviation of a limb keypoint's error at its depth (metres): the detector's."""
+    proportion_corr_frames: float = 30.0
+    """Frames per independent sample of the keypoints' and the pose's errors (both drift)."""
+    proportion_kernel_m: float = 0.05
+    """Geman-McClure scale of the proportions' reprojection residuals (metres at the point)."""
+    proportion_prior: float = 0.15
+    """Standard deviation of each bone's prior (the JDM-and-neutral blend), relative to it."""
+    proportion_points: int = 8
+    """Limb keypoints a frame needs to measure the proportions."""
 
 
 @dataclass(frozen=True)
@@ -120,6 +157,8 @@ class BodyEstimator:
         self._votes = np.zeros(len(_BINS) + 1)
         self._slope_sum = 0.0
         self.camera_frames = 0
+        self._S = np.zeros((len(_CHAIN), len(_CHAIN)))
+        self.proportion_frames = 0
         self._cam = None
         if K is not None and cam_R is not None and cam_t is not None:
             R = np.asarray(cam_R, np.float64)
@@ -143,7 +182,86 @@ class BodyEstimator:
             return
         world = (root_ori.double()[:, None] @ J[..., None])[..., 0].numpy()  # world orientation
         keep = ok & np.isfinite(world).all((1, 2))
-        self._vote(world[keep], np.asarray(kp2d, np.float64)[keep])
+        kp = np.asarray(kp2d, np.float64)[keep]
+        if self.cfg.proportions:
+            self._measure(world[keep], kp)
+        self._vote(world[keep], kp)
+
+    def _measure(self, j: np.ndarray, kp: np.ndarray) -> None:
+        """Add frames to the proportions' normal equations: ``j`` (n, 24, 3) world-oriented JDM
+        joints (metres, pelvis at 0), ``kp`` (n, 33, 3) pixels + confidence.
+
+        Each frame's limb landmark ``i`` sits on the camera ray of its keypoint ``u_i`` (Z = 1
+        plane): ``X_i = T + sum_k L_k d_k`` over the bones k between the pelvis and joint i, with
+        ``d_k`` the bone's camera-frame direction in the JDM's pose, ``T`` the frame's camera-frame
+        pelvis and ``L_k`` the bone lengths shared by every frame. The algebraic residual
+        ``(X_i)_xy - u_i (X_i)_z`` (metres at the point's depth) is linear in (T, L); T is
+        eliminated per frame (Schur complement), leaving normal equations in L alone. They fix
+        the proportions, not the size (a body s times larger s times farther looks the same):
+        the size stays the camera cue's and the prior's. Geman-McClure weights at the estimate
+        so far (offline, where one call brings every frame, two passes)."""
+        cfg = self.cfg
+        K_inv, R, _, _ = self._cam
+        C = j @ R.T  # camera axes, pelvis at 0
+        D = C[:, _CHAIN] - C[:, np.asarray(PARENTS)[_CHAIN]]
+        D /= np.maximum(np.linalg.norm(D, axis=-1, keepdims=True), 1e-9)
+        v = kp[:, _LIMB_LM]
+        use = np.isfinite(v).all(-1) & (np.nan_to_num(v[..., 2]) >= cfg.min_conf)
+        frames = use.sum(-1) >= cfg.proportion_points
+        if not frames.any():
+            return
+        D, use, ray = D[frames], use[frames], _rays(np.nan_to_num(v[frames]), K_inv)
+        uv = ray[..., :2] / ray[..., 2:]
+        one, zero = np.ones_like(uv[..., 0]), np.zeros_like(uv[..., 0])
+        A = np.stack([np.stack([one, zero, -uv[..., 0]], -1), np.stack([zero, one, -uv[..., 1]], -1)], -2)
+        M = np.concatenate([A, np.einsum("nlab,nkb->nlak", A, D) * _ON_CHAIN[None, :, None]], -1)
+        k2 = cfg.proportion_kernel_m**2
+        scale = 1.0 / (cfg.proportion_sd_m**2 * cfg.proportion_corr_frames)
+        S = np.zeros_like(self._S)
+        for _ in range(2 if self.proportion_frames == 0 else 1):
+            L = self._proportions(self._blend()[_CHAIN], self._S + S)
+            x = np.concatenate([np.zeros((len(M), 3)), np.broadcast_to(L, (len(M), len(L)))], -1)
+            w = use.astype(np.float64)
+            for _ in range(2):  # the frame's pelvis at these lengths, then the residuals' weights
+                N = np.einsum("nl,nlai,nlaj->nij", w, M, M)
+                rhs = (N[:, :3, 3:] @ L)[..., None]
+                x[:, :3] = -np.linalg.solve(N[:, :3, :3] + 1e-12 * np.eye(3), rhs)[..., 0]
+                r2 = ((M @ x[:, None, :, None])[..., 0] ** 2).sum(-1)
+                w = use * (k2 / (k2 + r2)) ** 2
+            N = np.einsum("nl,nlai,nlaj->nij", w, M, M)
+            TT, TL, LL = N[:, :3, :3] + 1e-12 * np.eye(3), N[:, :3, 3:], N[:, 3:, 3:]
+            S = scale * (LL - np.swapaxes(TL, 1, 2) @ np.linalg.solve(TT, TL)).sum(0)
+        self._S += S
+        self.proportion_frames += int(frames.sum())
+
+    def _proportions(self, prior: np.ndarray, S: np.ndarray) -> np.ndarray:
+        """The chain bones' lengths (metres) the keypoints' normal equations ``S`` and the prior
+        (each bone within ``proportion_prior`` of ``prior``) give, scaled back to the prior's
+        leg length: the keypoints fix proportions, not size, and the legs' length is what the
+        root translation's strides and the size prior stand on."""
+        if not S.any():
+            return prior
+        P = np.diag((self.cfg.proportion_prior * prior) ** -2.0)
+        L = np.linalg.solve(S + P, P @ prior)
+        return L * (prior[_LEGS].sum() / L[_LEGS].sum())
+
+    def _shape(self) -> np.ndarray:
+        """Bone lengths (metres, 24: index 0 unused) so far, before the size: the blend, its
+        chain bones measured on the keypoints where frames did."""
+        body = self._blend()
+        if self.proportion_frames:
+            body[_CHAIN] = self._proportions(body[_CHAIN], self._S)
+        return body
+
+    def _blend(self) -> np.ndarray:
+        """Bone lengths (metres, 24: index 0 unused) of the JDM's body so far and the neutral's,
+        blended bone by bone (``jdm_proportions``)."""
+        w = self.cfg.jdm_proportions
+        return w * self._mean_lengths() + (1.0 - w) * self._neutral_len
+
+    def _mean_lengths(self) -> np.ndarray:
+        """The JDM's bone lengths so far (metres, 24; the neutral body's before any frame)."""
+        return self._neutral_len.copy() if self.frames == 0 else self._len_sum / self.frames
 
     def _vote(self, j: np.ndarray, kp: np.ndarray) -> None:
         """Every frame's size vote at once: ``j`` (n, 24, 3) world-oriented JDM joints, ``kp``
@@ -195,20 +313,14 @@ class BodyEstimator:
     def estimate(self) -> BodyEstimate:
         """The body so far (the neutral body before any frame)."""
         cfg = self.cfg
-        if self.frames == 0:
-            lengths = self._neutral_len.copy()
-        else:
-            lengths = self._len_sum / self.frames
-        total = self._neutral_len[_BODY_BONES].sum()
-        jdm_size = lengths[_BODY_BONES].sum() / total  # the camera cue measures the JDM's body
-        w = cfg.jdm_proportions  # bone by bone, metres: the JDM's body and the neutral one blended
-        body = w * lengths + (1.0 - w) * self._neutral_len
-        body_size = body[_BODY_BONES].sum() / total
+        body = self._shape()
+        body_size = body[_BODY_BONES].sum() / self._neutral_len[_BODY_BONES].sum()
         prior = body_size if cfg.prior == "jdm" else 1.0
         size, sd, cam = prior, cfg.prior_sd * prior, None
         cue = self._camera_cue()
         if cue is not None:
-            cam, cam_sd = cue[0] * jdm_size, cue[1] * jdm_size
+            jdm_size = self._mean_lengths()[_BODY_BONES].sum() / self._neutral_len[_BODY_BONES].sum()
+            cam, cam_sd = cue[0] * jdm_size, cue[1] * jdm_size  # the votes measured the JDM's body
             w0, w1 = 1 / sd**2, 1 / cam_sd**2
             size, sd = (w0 * prior + w1 * cam) / (w0 + w1), (w0 + w1) ** -0.5
         offsets = torch.as_tensor(self._neutral_dir * (body * size / body_size)[:, None], dtype=torch.float32)

@@ -35,7 +35,7 @@ from diffcap.data.recording import Recording
 from diffcap.diffusion.ddim import DdimSampler, Spacing, check_guidance
 from diffcap.errors import InputError
 from diffcap.indices import FPS
-from diffcap.inference.body_estimate import BodyEstimator
+from diffcap.inference.body_estimate import BodyEstimateConfig, BodyEstimator
 from diffcap.inference.methods import CAMERA_FREE, METHOD_NAMES, Models, capture_method, model_for
 from diffcap.inference.offline import (
     Capture,
@@ -94,6 +94,11 @@ class CaptureConfig:
     live source's rest offsets where it has them, else the neutral body: only for a skeleton
     that was really measured), "neutral" (the SMPL neutral body) or "height:M" (the neutral
     body scaled to a stature of M metres). Metrics always score with the subject's true bones."""
+    body_proportions: bool = False
+    """With body "estimate" and a calibrated camera: also measure the proportions of the hips,
+    legs, spine, collars and arms on the keypoints (:meth:`BodyEstimator._measure`). Off by
+    default: the bones come out nearer the truth, the root translation farther (docs/body.md,
+    "Session 16")."""
     mode: Mode = "sequence"
     """"sequence": the paper's offline inference (JDM windows blended, then the PDM over the
     blended joints); "window": each window JDM then PDM, blended afterwards; "stream": frame by
@@ -341,7 +346,7 @@ class Pipeline:
             "guidance": self.guidance if on_camera else 1.0,
             "refine": None if self.refine is None or not on_camera else self.refine.to_dict(),
             "body": body or cfg.body, "translation": cfg.translation, "path": cfg.path, "seed": cfg.seed,
-            "smooth": cfg.smooth,
+            "smooth": cfg.smooth, "body_proportions": cfg.body_proportions,
         }  # fmt: skip
 
     # -- the two calls --------------------------------------------------------------------------
@@ -357,7 +362,7 @@ class Pipeline:
         body = None
         if offsets is None:
             camera = self.config.method not in CAMERA_FREE and has_camera(rec)
-            body = BodyEstimator(*((rec.K, rec.cam_R, rec.cam_t) if camera else ()))
+            body = BodyEstimator(*((rec.K, rec.cam_R, rec.cam_t) if camera else ()), config=self._body_config)
         with bf16_networks(self.config.path == "bf16"), network_threads_of(self.net_threads):
             cap = capture_method(
                 self.config.method, self._net_models(), rec, stride=self.config.stride,
@@ -390,7 +395,7 @@ class Pipeline:
         body = None
         if offsets is None:
             camera = use_camera and cfg.use_camera and cam_R is not None and cam_t is not None
-            body = BodyEstimator(*((K, cam_R, cam_t) if camera else ()))
+            body = BodyEstimator(*((K, cam_R, cam_t) if camera else ()), config=self._body_config)
         fast = None
         if cfg.path in ONNX_PATHS:  # exported (and quantised) once, shared by every stream
             if cfg.use_camera not in self._graphs:
@@ -400,6 +405,11 @@ class Pipeline:
             fast = self._graphs[cfg.use_camera]
         return StreamingEngine(self.model, K, cfg, refine=refine, sampler=self.sampler, offsets=offsets,
                                fps=fps, cam_R=cam_R, cam_t=cam_t, net=self.net, body=body, fast=fast)
+
+    @property
+    def _body_config(self) -> BodyEstimateConfig:
+        """The body estimate's settings this capture asks for."""
+        return BodyEstimateConfig(proportions=self.config.body_proportions)
 
     def _net_models(self) -> Models:
         """The models the path runs: the int8 copy in place of the method's own model."""
