@@ -156,11 +156,33 @@ def test_the_proportions_outvote_a_wrong_wrist_and_keep_the_size_prior():
     want = arm_to_leg(NEUTRAL.norm(dim=-1) * scale)
     # Measured: 1.9 % off (5.5 % with the kernel opened to 100 m, i.e. plain least squares).
     assert arm_to_leg(est.estimate().offsets.norm(dim=-1)) == pytest.approx(want, rel=0.035)
-    blend = BodyEstimator()  # no camera: the JDM's (here the neutral's) lengths
-    blend.update(joints_root, root)
     legs = [4, 5, 7, 8]
-    shape = est._shape()
-    assert shape[legs].sum() == pytest.approx(blend._shape()[legs].sum(), rel=1e-9)
+    for camera in (True, False):  # with the camera's size cue, and without (the prior's size)
+        args = (cam.K, cam.R, cam.t) if camera else ()
+        on, off = (BodyEstimator(*args, config=BodyEstimateConfig(proportions=p)) for p in (True, False))
+        for e in (on, off):
+            e.update(joints_root, root, bad)
+        a, b = on.estimate(), off.estimate()
+        assert (a.proportion_frames > 0) == camera and b.proportion_frames == 0
+        # The legs (and so the size the translation and the camera cue stand on) are kept.
+        assert float(a.offsets[legs].norm(dim=-1).sum()) == pytest.approx(
+            float(b.offsets[legs].norm(dim=-1).sum()), rel=1e-5)
+        total = float(a.offsets[1:22].norm(dim=-1).sum() / NEUTRAL[1:22].norm(dim=-1).sum())
+        assert a.size == pytest.approx(total, rel=1e-5)  # the size it reports is its own total
+
+
+def test_a_keypoint_beyond_any_image_does_not_poison_the_proportions():
+    """A finite but absurd keypoint (1e200 px) overflows its frame's equations: that frame is left
+    out, and the stream's later estimates stay finite."""
+    joints_root, root, kp, cam = proportions_case(torch.ones(24), frames=120)
+    bad = kp.copy()
+    bad[::7, 15, 0] = 1e200
+    est = BodyEstimator(cam.K, cam.R, cam.t, BodyEstimateConfig(proportions=True))
+    with np.errstate(all="ignore"):
+        est.update(joints_root[:60], root[:60], bad[:60])
+    est.update(joints_root[60:], root[60:], kp[60:])
+    e = est.estimate()
+    assert torch.isfinite(e.offsets).all() and 60 < e.proportion_frames < 120
 
 
 @pytest.fixture(scope="module")
@@ -182,6 +204,7 @@ def test_estimate_reads_neither_ground_truth_nor_the_recorded_skeleton(model, re
     for k in ("local_rot", "joints", "trans", "jdm_joints", "offsets"):
         assert torch.equal(getattr(full, k), getattr(bare, k)), k
     assert body_summary(full.body) == body_summary(bare.body) and full.body.frames == rec.num_frames
+    assert (full.body.proportion_frames > 0) is proportions  # the setting reached the estimator
     # ... and it is not the recorded skeleton either.
     assert not torch.allclose(full.offsets, torch.from_numpy(rec.rest_offsets), atol=1e-3)
     recorded = Pipeline(model, CaptureConfig(mode=mode, body="recording")).capture(rec)

@@ -135,6 +135,8 @@ class BodyEstimate:
     """Frames the proportions are averaged over."""
     camera_frames: int
     """Frames that voted for the size."""
+    proportion_frames: int = 0
+    """Frames the keypoints measured the proportions on (0: not measured)."""
 
     @property
     def stature_m(self) -> float:
@@ -217,7 +219,7 @@ class BodyEstimator:
         M = np.concatenate([A, np.einsum("nlab,nkb->nlak", A, D) * _ON_CHAIN[None, :, None]], -1)
         k2 = cfg.proportion_kernel_m**2
         scale = 1.0 / (cfg.proportion_sd_m**2 * cfg.proportion_corr_frames)
-        S = np.zeros_like(self._S)
+        S, good = np.zeros_like(self._S), np.ones(len(M), bool)
         for _ in range(2 if self.proportion_frames == 0 else 1):
             L = self._proportions(self._blend()[_CHAIN], self._S + S)
             x = np.concatenate([np.zeros((len(M), 3)), np.broadcast_to(L, (len(M), len(L)))], -1)
@@ -230,9 +232,11 @@ class BodyEstimator:
                 w = use * (k2 / (k2 + r2)) ** 2
             N = np.einsum("nl,nlai,nlaj->nij", w, M, M)
             TT, TL, LL = N[:, :3, :3] + 1e-12 * np.eye(3), N[:, :3, 3:], N[:, 3:, 3:]
-            S = scale * (LL - np.swapaxes(TL, 1, 2) @ np.linalg.solve(TT, TL)).sum(0)
+            Sf = LL - np.swapaxes(TL, 1, 2) @ np.linalg.solve(TT, TL)
+            good = np.isfinite(Sf).all((1, 2))  # a keypoint far beyond any image overflows
+            S = scale * Sf[good].sum(0)
         self._S += S
-        self.proportion_frames += int(frames.sum())
+        self.proportion_frames += int(good.sum())
 
     def _proportions(self, prior: np.ndarray, S: np.ndarray) -> np.ndarray:
         """The chain bones' lengths (metres) the keypoints' normal equations ``S`` and the prior
@@ -313,7 +317,7 @@ class BodyEstimator:
     def estimate(self) -> BodyEstimate:
         """The body so far (the neutral body before any frame)."""
         cfg = self.cfg
-        body = self._shape()
+        body = self._blend()  # the size is the blend's; measured proportions keep its leg length
         body_size = body[_BODY_BONES].sum() / self._neutral_len[_BODY_BONES].sum()
         prior = body_size if cfg.prior == "jdm" else 1.0
         size, sd, cam = prior, cfg.prior_sd * prior, None
@@ -323,9 +327,16 @@ class BodyEstimator:
             cam, cam_sd = cue[0] * jdm_size, cue[1] * jdm_size  # the votes measured the JDM's body
             w0, w1 = 1 / sd**2, 1 / cam_sd**2
             size, sd = (w0 * prior + w1 * cam) / (w0 + w1), (w0 + w1) ** -0.5
+        if self.proportion_frames:  # the measured shape on the blend's scale, its own total reported
+            shape = self._shape()
+            ratio = shape[_BODY_BONES].sum() / body[_BODY_BONES].sum()
+            body, size, sd = shape, size * ratio, sd * ratio
+            cam = None if cam is None else cam * ratio
+            body_size = body_size * ratio
         offsets = torch.as_tensor(self._neutral_dir * (body * size / body_size)[:, None], dtype=torch.float32)
         return BodyEstimate(offsets=offsets, size=float(size), size_sd=float(sd), camera_size=cam,
-                            frames=self.frames, camera_frames=self.camera_frames)
+                            frames=self.frames, camera_frames=self.camera_frames,
+                            proportion_frames=self.proportion_frames)
 
 
 def body_summary(est: BodyEstimate) -> dict:
@@ -333,4 +344,5 @@ def body_summary(est: BodyEstimate) -> dict:
     return {"stature_m": round(est.stature_m, 3), "size": round(est.size, 4),
             "size_sd": round(est.size_sd, 4),
             "camera_size": None if est.camera_size is None else round(est.camera_size, 4),
-            "frames": est.frames, "camera_frames": est.camera_frames}
+            "frames": est.frames, "camera_frames": est.camera_frames,
+            "proportion_frames": est.proportion_frames}
