@@ -3,6 +3,7 @@
 keypoints measure; captures show it never
 reads a Recording's ground truth or skeleton, and that the stream estimates causally."""
 
+import copy
 from dataclasses import replace
 
 import numpy as np
@@ -12,8 +13,10 @@ import torch
 from diffcap.body.skeleton import Skeleton, forward_kinematics
 from diffcap.data.procedural import procedural_walk
 from diffcap.data.synthesize import synthesize_recording
+from diffcap.errors import InputError
+from diffcap.geometry import axis_rotation
 from diffcap.indices import LANDMARK_JOINTS, NUM_KPTS
-from diffcap.inference.body_estimate import BodyEstimateConfig, BodyEstimator, body_summary
+from diffcap.inference.body_estimate import BodyEstimateConfig, BodyEstimator, body_summary, rest_directions
 from diffcap.inference.pipeline import CaptureConfig, Pipeline
 from diffcap.sensors.camera import Camera, intrinsics, look_at_rotation
 
@@ -87,6 +90,49 @@ def test_bones_blend_the_jdm_and_the_neutral_body():
     assert BodyEstimateConfig().jdm_proportions == 0.5
     assert BodyEstimator().estimate().frames == 0  # before any frame: the neutral body
     assert torch.allclose(BodyEstimator().estimate().offsets, NEUTRAL, atol=1e-6)
+
+
+def test_the_checkpoints_rest_directions_are_the_bones_directions():
+    """A checkpoint's ``capture.rest_directions`` (the training rigs' rest offsets' directions)
+    orient the estimated bones; their lengths are the same as on the neutral directions."""
+    joints_root, root, kp, cam = standing_case(1.1)
+    turn = axis_rotation("Z", torch.tensor(0.5)).double().numpy()  # 28.6 deg
+    dirs = NEUTRAL.double().numpy() @ turn.T
+    dirs = dirs / np.maximum(np.linalg.norm(dirs, axis=-1, keepdims=True), 1e-12)
+    got = {}
+    for d in (None, dirs):
+        est = BodyEstimator(cam.K, cam.R, cam.t, directions=d)
+        est.update(joints_root, root, kp)
+        got[d is None] = est.estimate().offsets.double()
+    assert torch.allclose(got[True].norm(dim=-1), got[False].norm(dim=-1), atol=1e-6)
+    unit = got[False][1:] / got[False][1:].norm(dim=-1, keepdim=True)
+    assert torch.allclose(unit, torch.from_numpy(dirs[1:]), atol=1e-6)
+    assert not torch.allclose(got[True], got[False], atol=1e-2)
+
+
+@pytest.mark.parametrize("bad, says", [([[0.0, 1.0, 0.0]] * 23, "24 rows"), ([[0.0, 2.0, 0.0]] * 24, "unit"),
+                                       ([[float("nan"), 1.0, 0.0]] * 24, "finite"), ("up", "24 rows")])
+def test_malformed_rest_directions_name_the_checkpoint(model, bad, says):
+    m = copy.deepcopy(model)
+    m.capture_defaults = {"rest_directions": bad}
+    with pytest.raises(InputError, match=says) as info:
+        Pipeline(m, name="ckpt/x")
+    assert "ckpt/x: config.json" in str(info.value)
+    assert rest_directions(None, "x") is None
+
+
+def test_a_capture_builds_on_the_checkpoints_rest_directions(model, rec):
+    m = copy.deepcopy(model)
+    turn = axis_rotation("X", torch.tensor(0.3)).double().numpy()
+    dirs = NEUTRAL.double().numpy() @ turn.T
+    dirs = dirs / np.maximum(np.linalg.norm(dirs, axis=-1, keepdims=True), 1e-12)
+    m.capture_defaults = {"rest_directions": dirs.tolist()}
+    for mode in ("sequence", "stream"):
+        cap = Pipeline(m, CaptureConfig(mode=mode)).capture(stripped(rec))
+        unit = cap.offsets[1:] / cap.offsets[1:].norm(dim=-1, keepdim=True)
+        assert torch.allclose(unit.double(), torch.from_numpy(dirs[1:]), atol=1e-5), mode
+    neutral = Pipeline(m, CaptureConfig(body="neutral")).capture(stripped(rec))
+    assert torch.allclose(neutral.offsets, NEUTRAL, atol=1e-6)  # --body neutral stays the SMPL body
 
 
 def proportions_case(scale, frames: int = 240):

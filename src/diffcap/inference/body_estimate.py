@@ -26,10 +26,11 @@ the neutral body's: rigs place joints differently (Bandai-Namco's bones total 0.
 neutral's with legs as long, its shoulder joints 0.20 m apart against 0.39), so the neutral's
 total bone length put on Bandai proportions made the legs 18 % too long, and the camera fix of
 the root translation put the subject about 1 m too far on clips without a camera cue. The
-neutral body stays the prior of everything else: the bone directions and the body before any
-frame. Bone directions are the neutral body's
-(the rest pose every rig is retargeted to); the offsets are neutral directions times the
-estimated lengths (metres, each in its parent's frame).
+neutral body stays the prior of the body before any frame. The bone directions are the
+checkpoint's ``rest_directions`` where it has them (the rest offsets' directions of the rigs
+the model was trained on, each dataset averaged once: the pose networks' rotations turn those
+bones, not the neutral body's; ``tools/rest_directions.py``), else the neutral body's; the
+offsets are those directions times the estimated lengths (metres, each in its parent's frame).
 
 Why not the accelerometers: fitting the IMUs' free accelerations to the JDM joints' second
 derivatives (site offsets as free unknowns) gave the size within 6 % on running and turning,
@@ -147,13 +148,17 @@ class BodyEstimate:
 class BodyEstimator:
     """Accumulates the cues frame by frame; :meth:`estimate` at any time gives the body so far."""
 
-    def __init__(self, K=None, cam_R=None, cam_t=None, config: BodyEstimateConfig | None = None):
+    def __init__(self, K=None, cam_R=None, cam_t=None, config: BodyEstimateConfig | None = None,
+                 directions: np.ndarray | None = None):
         """``K`` intrinsics (pixels), ``cam_R``, ``cam_t`` the world -> camera extrinsics (metres);
-        any of them None: no camera cue."""
+        any of them None: no camera cue. ``directions`` (24, 3) the bones' rest directions (unit,
+        each in its parent's frame; a checkpoint's :func:`rest_directions`), None: the neutral
+        body's."""
         self.cfg = config or BodyEstimateConfig()
         neutral = Skeleton.smpl_neutral().offsets.double()
         self._neutral_len = neutral.norm(dim=-1).numpy()
         self._neutral_dir = (neutral / neutral.norm(dim=-1, keepdim=True).clamp(min=1e-9)).numpy()
+        self._dir = self._neutral_dir if directions is None else np.asarray(directions, np.float64)
         self._len_sum = np.zeros(len(PARENTS))
         self.frames = 0
         self._votes = np.zeros(len(_BINS) + 1)
@@ -333,10 +338,31 @@ class BodyEstimator:
             body, size, sd = shape, size * ratio, sd * ratio
             cam = None if cam is None else cam * ratio
             body_size = body_size * ratio
-        offsets = torch.as_tensor(self._neutral_dir * (body * size / body_size)[:, None], dtype=torch.float32)
+        offsets = torch.as_tensor(self._dir * (body * size / body_size)[:, None], dtype=torch.float32)
         return BodyEstimate(offsets=offsets, size=float(size), size_sd=float(sd), camera_size=cam,
                             frames=self.frames, camera_frames=self.camera_frames,
                             proportion_frames=self.proportion_frames)
+
+
+def rest_directions(block, where) -> np.ndarray | None:
+    """The ``rest_directions`` entry of a checkpoint's capture block (24 rows of 3: each bone's
+    unit rest direction in its parent's frame, the pelvis's row zero) as an array, None where
+    the block has none; ``where`` (the config file) names it in the error of a malformed one."""
+    from diffcap.errors import InputError
+
+    if block is None:
+        return None
+    d = np.asarray(block, dtype=np.float64) if isinstance(block, list) else None
+    if d is None or d.shape != (len(PARENTS), 3) or not np.isfinite(d).all():
+        raise InputError(where, f"capture.rest_directions must be {len(PARENTS)} rows of 3 finite numbers")
+    norms = np.linalg.norm(d[1:], axis=-1)
+    if np.abs(norms - 1).max() > 1e-3:
+        raise InputError(where, "capture.rest_directions: every bone's direction must be a unit vector "
+                         f"(lengths {norms.min():.3f}-{norms.max():.3f})")
+    d = d.copy()
+    d[0] = 0.0
+    d[1:] /= norms[:, None]
+    return d
 
 
 def body_summary(est: BodyEstimate) -> dict:

@@ -35,7 +35,7 @@ from diffcap.data.recording import Recording
 from diffcap.diffusion.ddim import DdimSampler, Spacing, check_guidance
 from diffcap.errors import InputError
 from diffcap.indices import FPS
-from diffcap.inference.body_estimate import BodyEstimateConfig, BodyEstimator
+from diffcap.inference.body_estimate import BodyEstimateConfig, BodyEstimator, rest_directions
 from diffcap.inference.methods import CAMERA_FREE, METHOD_NAMES, Models, capture_method, model_for
 from diffcap.inference.offline import (
     Capture,
@@ -250,6 +250,9 @@ class Pipeline:
         self.net_threads = NetworkThreads(thread_options(cfg.threads)[::-1])
         self.sampler = self._sampler()
         self.refine = self._refine(refine_defaults)
+        self.rest_directions = rest_directions(  # the body estimate's bone directions, checked at load
+            getattr(self.model, "capture_defaults", {}).get("rest_directions"),
+            f"{self.name or 'model'}: config.json")
         self.net = self.model
         self._graphs: dict[bool, object] = {}  # the fast paths' ONNX window graph, by camera use
         if cfg.path == "int8":
@@ -362,7 +365,7 @@ class Pipeline:
         body = None
         if offsets is None:
             camera = self.config.method not in CAMERA_FREE and has_camera(rec)
-            body = BodyEstimator(*((rec.K, rec.cam_R, rec.cam_t) if camera else ()), config=self._body_config)
+            body = self._body_estimator(*((rec.K, rec.cam_R, rec.cam_t) if camera else ()))
         with bf16_networks(self.config.path == "bf16"), network_threads_of(self.net_threads):
             cap = capture_method(
                 self.config.method, self._net_models(), rec, stride=self.config.stride,
@@ -395,7 +398,7 @@ class Pipeline:
         body = None
         if offsets is None:
             camera = use_camera and cfg.use_camera and cam_R is not None and cam_t is not None
-            body = BodyEstimator(*((K, cam_R, cam_t) if camera else ()), config=self._body_config)
+            body = self._body_estimator(*((K, cam_R, cam_t) if camera else ()))
         fast = None
         if cfg.path in ONNX_PATHS:  # exported (and quantised) once, shared by every stream
             if cfg.use_camera not in self._graphs:
@@ -406,10 +409,12 @@ class Pipeline:
         return StreamingEngine(self.model, K, cfg, refine=refine, sampler=self.sampler, offsets=offsets,
                                fps=fps, cam_R=cam_R, cam_t=cam_t, net=self.net, body=body, fast=fast)
 
-    @property
-    def _body_config(self) -> BodyEstimateConfig:
-        """The body estimate's settings this capture asks for."""
-        return BodyEstimateConfig(proportions=self.config.body_proportions)
+    def _body_estimator(self, *camera) -> BodyEstimator:
+        """A fresh body estimate for one capture or stream: this capture's settings, the
+        checkpoint's rest directions (``capture.rest_directions``; the neutral body's where it
+        has none); ``camera`` (K, cam_R, cam_t) or nothing."""
+        return BodyEstimator(*camera, config=BodyEstimateConfig(proportions=self.config.body_proportions),
+                             directions=self.rest_directions)
 
     def _net_models(self) -> Models:
         """The models the path runs: the int8 copy in place of the method's own model."""
