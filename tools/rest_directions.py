@@ -9,6 +9,12 @@ first folder of the shards' sources below their common root), then each dataset 
 the largest source does not stand for every rig. With ``--write CKPT`` it stores them in that
 checkpoint's ``config.json`` (atomically); without, it prints them.
 
+Datasets are told apart by folder: shards whose sources all lie in one dataset folder are grouped
+by its subfolders instead, so give it shards of several datasets. ``diffcap train --init CKPT``
+carries CKPT's ``capture`` block (these directions with it) into the new checkpoint: re-run this
+on the new checkpoint when it was trained on other rigs; a checkpoint trained from scratch has
+none until this is run (its body estimate then uses the neutral body's directions).
+
     python tools/rest_directions.py --shards SHARDS --exclude '_youthful_|^Female1|^14_' \\
         [--write src/diffcap/assets/model]
 """

@@ -110,8 +110,14 @@ def test_the_checkpoints_rest_directions_are_the_bones_directions():
     assert not torch.allclose(got[True], got[False], atol=1e-2)
 
 
-@pytest.mark.parametrize("bad, says", [([[0.0, 1.0, 0.0]] * 23, "24 rows"), ([[0.0, 2.0, 0.0]] * 24, "unit"),
-                                       ([[float("nan"), 1.0, 0.0]] * 24, "finite"), ("up", "24 rows")])
+_UNIT = [[0.0, 0.0, 0.0]] + [[0.0, 1.0, 0.0]] * 23
+
+
+@pytest.mark.parametrize("bad, says", [
+    (_UNIT[:23], "24 rows"), ([[0.0, 0.0, 0.0]] + [[0.0, 2.0, 0.0]] * 23, "unit"),
+    ([[0.0, 0.0, 0.0]] + [[float("nan"), 1.0, 0.0]] * 23, "finite"), ("up", "24 rows"),
+    (_UNIT[:3] + [["a", "b", "c"]] + _UNIT[4:], "24 rows"), (_UNIT[:3] + [[0.0, 1.0]] + _UNIT[4:], "24 rows"),
+    (_UNIT[:3] + [[True, 0.0, 0.0]] + _UNIT[4:], "24 rows"), ([[5.0, 5.0, 5.0]] + _UNIT[1:], "pelvis")])
 def test_malformed_rest_directions_name_the_checkpoint(model, bad, says):
     m = copy.deepcopy(model)
     m.capture_defaults = {"rest_directions": bad}

@@ -14,6 +14,7 @@ from diffcap.data.synthesize import synthesize_recording
 from diffcap.errors import InputError
 from diffcap.geometry import matrix_to_quat, quat_lerp_sign_checked, quat_to_matrix, sixd_to_matrix
 from diffcap.inference.methods import capture_method, method_features, predict
+from diffcap.inference.pipeline import CaptureConfig, Pipeline
 from diffcap.models import ModelConfig, NormStats, TwoStageModel, load_checkpoint, save_checkpoint
 from diffcap.models.baselines import (
     BASELINE_METHODS,
@@ -366,3 +367,17 @@ def test_diffcap_only_sampling_settings_are_refused_for_a_baseline(setting):
     name = next(iter(setting))
     with pytest.raises(InputError, match=f"{name} applies to DiffCap models"):
         Pipeline(_baseline("both-as-condition"), CaptureConfig(method="both-as-condition", **setting))
+
+
+def test_baselines_build_the_estimated_body_on_diffcaps_rest_directions():
+    """A benchmark's baselines train on the same rigs as DiffCap: where their own checkpoint has
+    no ``capture.rest_directions``, their estimated body takes DiffCap's."""
+    diffcap = _diffcap()
+    dirs = [[0.0, 0.0, 0.0]] + [[0.0, 1.0, 0.0]] * 23
+    diffcap.capture_defaults = {"rest_directions": dirs}
+    models = {"diffcap": diffcap, "imu-only": _baseline("imu-only")}
+    for method in ("diffcap", "imu-only"):
+        got = Pipeline(models, CaptureConfig(method=method)).rest_directions
+        assert got is not None and np.allclose(got, dirs), method
+    alone = Pipeline({"imu-only": _baseline("imu-only")}, CaptureConfig(method="imu-only"))
+    assert alone.rest_directions is None

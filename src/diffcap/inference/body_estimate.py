@@ -352,15 +352,18 @@ def rest_directions(block, where) -> np.ndarray | None:
 
     if block is None:
         return None
-    d = np.asarray(block, dtype=np.float64) if isinstance(block, list) else None
-    if d is None or d.shape != (len(PARENTS), 3) or not np.isfinite(d).all():
+    rows_ok = isinstance(block, list) and len(block) == len(PARENTS) and all(
+        isinstance(r, list) and len(r) == 3
+        and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in r) for r in block)
+    d = np.asarray(block, dtype=np.float64) if rows_ok else None
+    if d is None or not np.isfinite(d).all():
         raise InputError(where, f"capture.rest_directions must be {len(PARENTS)} rows of 3 finite numbers")
+    if np.abs(d[0]).max() > 1e-6:
+        raise InputError(where, "capture.rest_directions: the pelvis (row 0) has no bone: its row must be 0")
     norms = np.linalg.norm(d[1:], axis=-1)
     if np.abs(norms - 1).max() > 1e-3:
         raise InputError(where, "capture.rest_directions: every bone's direction must be a unit vector "
                          f"(lengths {norms.min():.3f}-{norms.max():.3f})")
-    d = d.copy()
-    d[0] = 0.0
     d[1:] /= norms[:, None]
     return d
 

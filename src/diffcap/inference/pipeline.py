@@ -250,9 +250,12 @@ class Pipeline:
         self.net_threads = NetworkThreads(thread_options(cfg.threads)[::-1])
         self.sampler = self._sampler()
         self.refine = self._refine(refine_defaults)
-        self.rest_directions = rest_directions(  # the body estimate's bone directions, checked at load
-            getattr(self.model, "capture_defaults", {}).get("rest_directions"),
-            f"{self.name or 'model'}: config.json")
+        # The body estimate's bone directions (checked at load): the method's checkpoint's, else
+        # DiffCap's where the models are a benchmark's set (its baselines train on the same rigs).
+        owner = self.model if getattr(self.model, "capture_defaults", {}).get("rest_directions") is not None \
+            else (models.get("diffcap") if isinstance(models, Mapping) else None)
+        self.rest_directions = rest_directions(getattr(owner, "capture_defaults", {}).get("rest_directions"),
+                                               f"{self.name or 'model'}: config.json")
         self.net = self.model
         self._graphs: dict[bool, object] = {}  # the fast paths' ONNX window graph, by camera use
         if cfg.path == "int8":
