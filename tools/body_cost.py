@@ -37,10 +37,6 @@ def score(cap, true: torch.Tensor, gt_joints: torch.Tensor, gt_trans: torch.Tens
     return float(mpjpe_mm(pj, gt_joints).mean()), float(root)
 
 
-def unit(x: torch.Tensor) -> torch.Tensor:
-    return x / x.norm(dim=-1, keepdim=True).clamp_min(1e-9)
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--data", required=True)
@@ -61,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
 
         est = estimate.capture(replace(rec, rest_offsets=None))
         length = est.offsets.norm(dim=-1, keepdim=True)
-        est_dir, true_dir = unit(est.offsets), unit(true)
+        est_dir, true_dir = (torch.nn.functional.normalize(x, dim=-1) for x in (est.offsets, true))
         bodies = {"true bones": true,
                   "true lengths, estimate's directions": est_dir * true.norm(dim=-1, keepdim=True),
                   "estimated lengths, true directions": true_dir * length}

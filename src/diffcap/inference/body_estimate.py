@@ -47,7 +47,9 @@ import torch
 from jaxtyping import Float
 
 from diffcap.body.skeleton import Skeleton
+from diffcap.errors import InputError
 from diffcap.indices import LANDMARK_JOINTS, PARENTS
+from diffcap.sensors.keypoint_geometry import projection_rows
 
 _LEFT_ANKLE, _RIGHT_ANKLE = 7, 8
 _ANKLE_LANDMARK = {_LEFT_ANKLE: 27, _RIGHT_ANKLE: 28}
@@ -218,13 +220,11 @@ class BodyEstimator:
         if not frames.any():
             return
         D, use, ray = D[frames], use[frames], _rays(np.nan_to_num(v[frames]), K_inv)
-        uv = ray[..., :2] / ray[..., 2:]
-        one, zero = np.ones_like(uv[..., 0]), np.zeros_like(uv[..., 0])
-        A = np.stack([np.stack([one, zero, -uv[..., 0]], -1), np.stack([zero, one, -uv[..., 1]], -1)], -2)
+        A = projection_rows(torch.from_numpy(ray[..., :2] / ray[..., 2:])).numpy()  # (n, 12, 2, 3)
         M = np.concatenate([A, np.einsum("nlab,nkb->nlak", A, D) * _ON_CHAIN[None, :, None]], -1)
         k2 = cfg.proportion_kernel_m**2
         scale = 1.0 / (cfg.proportion_sd_m**2 * cfg.proportion_corr_frames)
-        S, good = np.zeros_like(self._S), np.ones(len(M), bool)
+        S = np.zeros_like(self._S)
         for _ in range(2 if self.proportion_frames == 0 else 1):
             L = self._proportions(self._blend()[_CHAIN], self._S + S)
             x = np.concatenate([np.zeros((len(M), 3)), np.broadcast_to(L, (len(M), len(L)))], -1)
@@ -253,14 +253,6 @@ class BodyEstimator:
         P = np.diag((self.cfg.proportion_prior * prior) ** -2.0)
         L = np.linalg.solve(S + P, P @ prior)
         return L * (prior[_LEGS].sum() / L[_LEGS].sum())
-
-    def _shape(self) -> np.ndarray:
-        """Bone lengths (metres, 24: index 0 unused) so far, before the size: the blend, its
-        chain bones measured on the keypoints where frames did."""
-        body = self._blend()
-        if self.proportion_frames:
-            body[_CHAIN] = self._proportions(body[_CHAIN], self._S)
-        return body
 
     def _blend(self) -> np.ndarray:
         """Bone lengths (metres, 24: index 0 unused) of the JDM's body so far and the neutral's,
@@ -322,23 +314,26 @@ class BodyEstimator:
     def estimate(self) -> BodyEstimate:
         """The body so far (the neutral body before any frame)."""
         cfg = self.cfg
+        total = self._neutral_len[_BODY_BONES].sum()
         body = self._blend()  # the size is the blend's; measured proportions keep its leg length
-        body_size = body[_BODY_BONES].sum() / self._neutral_len[_BODY_BONES].sum()
+        body_size = body[_BODY_BONES].sum() / total
         prior = body_size if cfg.prior == "jdm" else 1.0
         size, sd, cam = prior, cfg.prior_sd * prior, None
         cue = self._camera_cue()
         if cue is not None:
-            jdm_size = self._mean_lengths()[_BODY_BONES].sum() / self._neutral_len[_BODY_BONES].sum()
+            jdm_size = self._mean_lengths()[_BODY_BONES].sum() / total
             cam, cam_sd = cue[0] * jdm_size, cue[1] * jdm_size  # the votes measured the JDM's body
             w0, w1 = 1 / sd**2, 1 / cam_sd**2
             size, sd = (w0 * prior + w1 * cam) / (w0 + w1), (w0 + w1) ** -0.5
         if self.proportion_frames:  # the measured shape on the blend's scale, its own total reported
-            shape = self._shape()
+            shape = body.copy()
+            shape[_CHAIN] = self._proportions(body[_CHAIN], self._S)
+            lengths = shape * size / body_size
             ratio = shape[_BODY_BONES].sum() / body[_BODY_BONES].sum()
-            body, size, sd = shape, size * ratio, sd * ratio
-            cam = None if cam is None else cam * ratio
-            body_size = body_size * ratio
-        offsets = torch.as_tensor(self._dir * (body * size / body_size)[:, None], dtype=torch.float32)
+            size, sd, cam = size * ratio, sd * ratio, None if cam is None else cam * ratio
+        else:
+            lengths = body * size / body_size
+        offsets = torch.as_tensor(self._dir * lengths[:, None], dtype=torch.float32)
         return BodyEstimate(offsets=offsets, size=float(size), size_sd=float(sd), camera_size=cam,
                             frames=self.frames, camera_frames=self.camera_frames,
                             proportion_frames=self.proportion_frames)
@@ -348,8 +343,6 @@ def rest_directions(block, where) -> np.ndarray | None:
     """The ``rest_directions`` entry of a checkpoint's capture block (24 rows of 3: each bone's
     unit rest direction in its parent's frame, the pelvis's row zero) as an array, None where
     the block has none; ``where`` (the config file) names it in the error of a malformed one."""
-    from diffcap.errors import InputError
-
     if block is None:
         return None
     rows_ok = isinstance(block, list) and len(block) == len(PARENTS) and all(

@@ -82,6 +82,17 @@ def parse_body(spec: str) -> tuple[str, float | None]:
     raise ValueError(f"body must be 'estimate', 'recording', 'neutral' or 'height:METRES', got {spec!r}")
 
 
+def _rest_directions_of(model, models: Models, where: str):
+    """The body estimate's bone directions, checked at load (:func:`rest_directions`): the
+    method's checkpoint's, else DiffCap's where the models are a benchmark's set (its baselines
+    train on the same rigs); None: the neutral body's."""
+    for owner in (model, models.get("diffcap") if isinstance(models, Mapping) else None):
+        block = getattr(owner, "capture_defaults", {}).get("rest_directions")
+        if block is not None:
+            return rest_directions(block, where)
+    return None
+
+
 @dataclass(frozen=True)
 class CaptureConfig:
     """How to capture: every setting of a capture, offline or live, in one frozen config."""
@@ -250,12 +261,7 @@ class Pipeline:
         self.net_threads = NetworkThreads(thread_options(cfg.threads)[::-1])
         self.sampler = self._sampler()
         self.refine = self._refine(refine_defaults)
-        # The body estimate's bone directions (checked at load): the method's checkpoint's, else
-        # DiffCap's where the models are a benchmark's set (its baselines train on the same rigs).
-        owner = self.model if getattr(self.model, "capture_defaults", {}).get("rest_directions") is not None \
-            else (models.get("diffcap") if isinstance(models, Mapping) else None)
-        self.rest_directions = rest_directions(getattr(owner, "capture_defaults", {}).get("rest_directions"),
-                                               f"{self.name or 'model'}: config.json")
+        self.rest_directions = _rest_directions_of(self.model, models, f"{self.name or 'model'}: config.json")
         self.net = self.model
         self._graphs: dict[bool, object] = {}  # the fast paths' ONNX window graph, by camera use
         if cfg.path == "int8":
