@@ -12,3 +12,8 @@ class InputError(ValueError):
         self.where = str(where)
         self.problem = problem
         super().__init__(f"{where}: {problem}")
+
+    def __reduce__(self):
+        # Pickled as its two arguments (the default would call __init__ with the joined message
+        # alone and fail), so it crosses a process pool: `diffcap bench` measures in children.
+        return (type(self), (self.where, self.problem))

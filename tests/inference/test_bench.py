@@ -8,6 +8,7 @@ import time
 
 import pytest
 
+from diffcap.errors import InputError
 from diffcap.inference.bench import BenchSpec, BenchSweep, BusyCore, run_isolated
 
 
@@ -51,6 +52,30 @@ def test_a_realtime_row_names_its_threads_and_busy_work():
     (row,) = run_isolated("realtime", [spec])
     assert row["busy"] == "spin" and row["busy_fps"] > 0 and row["threads"] == f"1:{row['windows']}"
     assert row["windows"] > 0 and row["realtime_factor"] > 0
+
+def test_a_checkpoint_folder_is_benched_with_its_own_sampler(tmp_path):
+    """``--preset FOLDER`` measures that checkpoint (a distilled one samples one pass each); a
+    folder that is no checkpoint is one error naming it, raised in the measuring process and
+    carried back to the caller (an InputError pickles)."""
+    from dataclasses import replace
+
+    import torch
+
+    from diffcap.models.checkpoint import save_checkpoint
+    from diffcap.models.config import ModelConfig
+    from diffcap.models.two_stage import TwoStageModel
+
+    cfg = ModelConfig.from_preset("tiny")
+    cfg = replace(cfg, sampler=replace(cfg.sampler, num_steps=1, spacing="trailing", guidance=1.0))
+    torch.manual_seed(0)
+    save_checkpoint(TwoStageModel(cfg), tmp_path / "ckpt")
+    spec = BenchSpec(model=str(tmp_path / "ckpt"), stride=30, seconds=2.0, threads=1, repeats=1)
+    (row,) = run_isolated("offline", [spec])
+    assert (row["preset"], row["steps"], row["timesteps"]) == (str(tmp_path / "ckpt"), 1, "999")
+    with pytest.raises(InputError, match="not a checkpoint directory") as e:
+        run_isolated("offline", [replace(spec, model=str(tmp_path / "none"))])
+    assert e.value.where == str(tmp_path / "none")
+
 
 def test_the_default_realtime_sweep_is_the_live_strides_and_one_paper_run():
     specs = BenchSweep("realtime").specs(BenchSpec("shipped"))

@@ -29,7 +29,7 @@ from diffcap.data.synthesize import synthesize_recording
 from diffcap.diffusion.ddim import Spacing
 from diffcap.inference.pipeline import CaptureConfig, PathName, Pipeline
 from diffcap.inference.sliding import LIVE_STRIDE
-from diffcap.models.config import ModelConfig
+from diffcap.models.config import PRESETS, ModelConfig
 from diffcap.models.two_stage import TwoStageModel
 
 Busy = Literal["none", "mediapipe", "spin"]
@@ -115,7 +115,7 @@ class BusyCore:
 @dataclass(frozen=True)
 class BenchSpec:
     model: str
-    """"shipped" or a preset name (random weights)."""
+    """"shipped", a preset name (random weights) or a checkpoint folder."""
     stride: int = LIVE_STRIDE
     """Frames between windows (the streaming latency is 2 * stride - 1 frames)."""
     steps: int | None = None
@@ -151,6 +151,10 @@ def load_model(name: str) -> TwoStageModel:
         from diffcap.models.shipped import shipped_checkpoint
 
         model = load_checkpoint(shipped_checkpoint())
+    elif name not in PRESETS:  # a checkpoint folder, or a run folder holding one
+        from diffcap.models.checkpoint import checkpoint_dir, load_checkpoint
+
+        model = load_checkpoint(checkpoint_dir(name))
     else:
         torch.manual_seed(0)
         model = TwoStageModel(ModelConfig.from_preset(name)).eval()
@@ -263,8 +267,8 @@ class BenchSweep:
     kind: Literal["realtime", "offline"]
     """realtime: the streaming engine window by window; offline: batched capture of a recording."""
     preset: str | None = None
-    """"shipped" or a preset (paper, small, tiny: random weights); default: the shipped model
-    (and, for realtime, the paper's preset at stride 10 on the eager path)."""
+    """"shipped", a preset (paper, small, tiny: random weights) or a checkpoint folder; default:
+    the shipped model (and, for realtime, the paper's preset at stride 10 on the eager path)."""
     stride: int | None = None
     """Frames between windows (default: 5 and 10, the live strides; offline: 30)."""
     path: PathName | None = None

@@ -19,13 +19,19 @@ from torch.nn.functional import mse_loss
 
 from diffcap.diffusion.ddim import DdimSampler, Spacing
 from diffcap.models.checkpoint import checkpoint_dir, load_checkpoint, save_checkpoint
-from diffcap.models.config import JOINT_DIM, ModelConfig
+from diffcap.models.config import JOINT_DIM, ROT_DIM, ModelConfig
 from diffcap.models.two_stage import TwoStageModel, jdm_denoiser
 from diffcap.train.dataset import ShardDataset, WindowBatch
 from diffcap.train.engine import Engine, LoopConfig, Method, Stage
 from diffcap.train.losses import alphas_cumprod, keep_mask, noised
 
 __all__ = ["DiffCapMethod", "TrainConfig", "Trainer"]
+
+_SAMPLING = ("guidance", "steps", "jdm_ddim_steps", "guided_steps", "spacing", "jdm_spacing")
+"""The sampler settings a run can set on the model it saves."""
+_ONE_PASS = {"num_steps": 1, "spacing": "trailing", "jdm_ddim_steps": None, "jdm_spacing": None,
+             "guidance": 1.0, "guided_steps": None}
+"""A distilled model's sampler: one pass of each network at t = 999, no unconditional pass."""
 
 
 @dataclass(frozen=True)
@@ -98,9 +104,23 @@ class TrainConfig:
     the data path changed what the features look like, e.g. another bone-twist rule: with the
     old rotation statistics a fine-tune's PDM loss starts near 70 instead of 0.1)."""
 
+    distill: str | None = None
+    """Teacher checkpoint: train ONE pass of each network to give what the teacher's sampler
+    gives from the same noise (progressive and guidance distillation: Salimans & Ho 2022, Meng
+    et al. 2023): the JDM at t = 999 with the teacher's guidance folded in (its windows whose
+    condition is dropped learn the teacher's unguided sample), then the PDM at t = 999 on the
+    distilled JDM's joints. The student starts from ``init`` (default: the teacher) and is saved
+    with that one-pass sampler (``steps`` 1, trailing spacing, guidance 1): two network passes a
+    window instead of the teacher's. None: the paper's diffusion loss."""
+
     def __post_init__(self) -> None:
         if not 0.0 <= self.first_step_share <= 1.0:
             raise ValueError(f"first_step_share must be in [0, 1], got {self.first_step_share}")
+        if self.distill is not None:
+            asked = [k for k in _SAMPLING if getattr(self, k) is not None]
+            if asked or self.first_step_share:
+                raise ValueError("distill trains the one-pass sampler (steps 1, trailing, guidance 1);"
+                                 f" it takes no {', '.join(asked) or 'first_step_share'}")
 
     def loop(self) -> LoopConfig:
         """The engine's part of this config."""
@@ -122,10 +142,15 @@ class DiffCapMethod(Method):
 
     def build(self, data: ShardDataset, device: torch.device, resume: Path | None) -> TwoStageModel:
         cfg = self.cfg
+        self.teacher = self.teacher_sampler = None
+        if cfg.distill is not None:
+            self.teacher = load_checkpoint(checkpoint_dir(cfg.distill), device).eval().requires_grad_(False)
+            self.teacher_sampler = DdimSampler.from_config(self.teacher.config.sampler)
+        init = cfg.init or cfg.distill
         if resume is not None:
             model = load_checkpoint(resume, device)
-        elif cfg.init:
-            model = load_checkpoint(checkpoint_dir(cfg.init), device)
+        elif init:
+            model = load_checkpoint(checkpoint_dir(init), device)
             if cfg.init_stats == "data":  # the same weights, normalised as these shards are
                 fresh = TwoStageModel(replace(model.config, stats=data.stats()))
                 fresh.load_state_dict(model.state_dict())
@@ -133,13 +158,14 @@ class DiffCapMethod(Method):
                 model = fresh.to(device)
         else:
             model = TwoStageModel(ModelConfig.from_preset(cfg.preset, stats=data.stats())).to(device)
-        sampling = {k: v for k in ("guidance", "jdm_ddim_steps", "guided_steps", "spacing", "jdm_spacing")
-                    if (v := getattr(cfg, k)) is not None}
+        sampling = {k: v for k in _SAMPLING if k != "steps" and (v := getattr(cfg, k)) is not None}
         if cfg.steps is not None:  # both models, as on the capture commands
             sampling["num_steps"] = cfg.steps
             sampling.setdefault("jdm_ddim_steps", None)
         if cfg.spacing is not None:
             sampling.setdefault("jdm_spacing", None)
+        if cfg.distill is not None:
+            sampling = _ONE_PASS
         if sampling:  # saved with the model; the PDM learns from joints sampled as inference will
             mc = model.config
             model.config = replace(mc, sampler=replace(mc.sampler, **sampling))
@@ -155,6 +181,8 @@ class DiffCapMethod(Method):
     def loss(self, stage: str, net: nn.Module, batch: WindowBatch, generator: torch.Generator) -> Tensor:
         m = self.model
         keep = keep_mask(batch.imu.shape[0], m.config.cond_drop_prob, generator, batch.imu.device)
+        if self.teacher is not None:
+            return self._distill_loss(stage, net, batch, keep, generator)
         imu_n, kp_n = m.norm_imu(batch.imu), m.norm_kp(batch.kp)
         if stage == "jdm":
             x0 = m.norm_joints(batch.joints_root)
@@ -171,6 +199,30 @@ class DiffCapMethod(Method):
         x0 = m.norm_rot6d(batch.rot6d_root)
         x_t, t = noised(x0, self.abar, generator, int(self.sampler.timesteps[0]), self.cfg.first_step_share)
         return mse_loss(net(x_t, t, joints_n, imu_n), x0)
+
+    def _distill_loss(self, stage: str, net: nn.Module, batch: WindowBatch, keep: Tensor,
+                      generator: torch.Generator) -> Tensor:
+        """MSE of the student's one pass to the teacher's sample from the same ``x_T``, in the
+        student's normalised units (the teacher's sample is denormalised with its own stats)."""
+        m, tm, ts = self.model, self.teacher, self.teacher_sampler
+        imu_n, kp_n, imu_t = m.norm_imu(batch.imu), m.norm_kp(batch.kp), tm.norm_imu(batch.imu)
+        t_one = torch.full((imu_n.shape[0],), int(self.sampler.timesteps[0]), device=imu_n.device)
+        x_T = torch.randn((*imu_n.shape[:2], JOINT_DIM), generator=generator).to(imu_n.device)
+        if stage == "jdm":
+            with torch.no_grad():
+                kp_t = tm.norm_kp(batch.kp)
+                fn = jdm_denoiser(tm, imu_t, kp_t, tm.jdm.encode_keypoints(kp_t, keep),
+                                  ts.jdm.guidance, ts.jdm.guided_at)
+                target = m.norm_joints(tm.denorm_joints(ts.jdm.sample(fn, x_T.shape, x_T=x_T)))
+            return mse_loss(net(x_T, t_one, imu_n, kp_n, keep), target)
+        with torch.no_grad():  # the student PDM learns from the student JDM's joints
+            m.jdm.eval()
+            joints_n = m.jdm(x_T, t_one, imu_n, kp_n, keep)
+            joints_t = tm.norm_joints(m.denorm_joints(joints_n))
+            x_rot = torch.randn((*imu_n.shape[:2], ROT_DIM), generator=generator).to(imu_n.device)
+            rot = ts.sample(lambda x, t: tm.pdm(x, t, joints_t, imu_t), x_rot.shape, x_T=x_rot)
+            target = m.norm_rot6d(tm.denorm_rot6d(rot))
+        return mse_loss(net(x_rot, t_one, joints_n, imu_n), target)
 
     def save(self, path: Path) -> None:
         save_checkpoint(self.model, path, overwrite=True)

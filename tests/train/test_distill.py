@@ -1,0 +1,91 @@
+"""``TrainConfig.distill``: one pass of each network trained to give the teacher's sample."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+import torch
+from tests.train.test_train import write_walk_shards
+
+from diffcap.diffusion.ddim import DdimSampler
+from diffcap.models.checkpoint import load_checkpoint, save_checkpoint
+from diffcap.models.config import JOINT_DIM, ModelConfig
+from diffcap.models.two_stage import TwoStageModel, jdm_denoiser
+from diffcap.train.dataset import ShardDataset
+from diffcap.train.loop import TrainConfig, Trainer
+
+
+def _teacher(folder: Path, shards: Path) -> Path:
+    """A tiny random-weight teacher sampling with 2 guided-then-plain JDM steps and 2 PDM steps."""
+    torch.manual_seed(3)
+    cfg = ModelConfig.from_preset("tiny", stats=ShardDataset(str(shards)).stats())
+    sampler = replace(cfg.sampler, num_steps=2, spacing="trailing", guidance=3.0, guided_steps=1,
+                      jdm_ddim_steps=2, jdm_spacing="official")
+    model = TwoStageModel(replace(cfg, sampler=sampler)).eval()
+    save_checkpoint(model, folder)
+    return folder
+
+
+def _gap_to_teacher(student: TwoStageModel, teacher: TwoStageModel,
+                    data: ShardDataset) -> tuple[float, float]:
+    """RMS (normalised units) of the student's one pass from the teacher's sample, JDM and PDM,
+    on a fixed batch and noise, every window's condition kept."""
+    g = torch.Generator().manual_seed(99)
+    b = data.sample(16, g)
+    keep = torch.ones(16, dtype=torch.bool)
+    x_T = torch.randn((*b.imu.shape[:2], JOINT_DIM), generator=g)
+    ts = DdimSampler.from_config(teacher.config.sampler)
+    with torch.no_grad():
+        imu, kp = teacher.norm_imu(b.imu), teacher.norm_kp(b.kp)
+        fn = jdm_denoiser(teacher, imu, kp, teacher.jdm.encode_keypoints(kp, keep), ts.jdm.guidance,
+                          ts.jdm.guided_at)
+        joints_t = ts.jdm.sample(fn, x_T.shape, x_T=x_T)
+        t999 = torch.full((16,), 999)
+        joints_s = student.eval().jdm(x_T, t999, imu, kp, keep)
+        x_rot = torch.randn((*b.imu.shape[:2], 144), generator=g)
+        rot_t = ts.sample(lambda x, t: teacher.pdm(x, t, joints_t, imu), x_rot.shape, x_T=x_rot)
+        rot_s = student.pdm(x_rot, t999, joints_t, imu)
+    rms = lambda a, c: float((a - c).pow(2).mean().sqrt())  # noqa: E731
+    return rms(joints_s, joints_t), rms(rot_s, rot_t)
+
+
+def test_distill_takes_no_sampler_settings():
+    for extra in ({"steps": 2}, {"guidance": 3.0}, {"jdm_spacing": "official"}, {"first_step_share": 0.5}):
+        with pytest.raises(ValueError, match="distill trains the one-pass sampler"):
+            TrainConfig(shards="s", out="o", distill="teacher", **extra)
+
+
+def test_the_student_learns_the_teachers_sample_in_one_pass_each(tmp_path, monkeypatch):
+    torch.set_num_threads(1)
+    write_walk_shards(tmp_path / "shards", range(3), seconds=3.0)
+    data = ShardDataset(str(tmp_path / "shards"))
+    teacher_dir = _teacher(tmp_path / "teacher", tmp_path / "shards")
+    teacher = load_checkpoint(teacher_dir)
+    before = _gap_to_teacher(load_checkpoint(teacher_dir), teacher, data)
+
+    import diffcap.train.loop as loop
+
+    teacher_passes = []
+    real = loop.jdm_denoiser
+
+    def spy(*a):
+        fn = real(*a)
+        return lambda x_t, t: teacher_passes.append((int(t[0]), a[4])) or fn(x_t, t)
+
+    monkeypatch.setattr(loop, "jdm_denoiser", spy)
+    cfg = TrainConfig(shards=str(tmp_path / "shards"), out=str(tmp_path / "run"), distill=str(teacher_dir),
+                      jdm_steps=60, pdm_steps=60, batch=16, lr=1e-3, save_every=1000, device="cpu",
+                      threads=1, seed=0)
+    Trainer(cfg, data=data).run()
+    # The JDM stage samples the teacher as inference does: its guided step at 500, then 0.
+    assert teacher_passes[:2] == [(500, 3.0), (0, 3.0)] and len(teacher_passes) == 2 * 60
+
+    student = load_checkpoint(tmp_path / "run" / "checkpoint")
+    s = student.config.sampler
+    assert (s.num_steps, s.spacing, s.guidance, s.jdm_ddim_steps) == (1, "trailing", 1.0, None)
+    assert DdimSampler.from_config(s).timesteps.tolist() == [999]
+    after = _gap_to_teacher(student, teacher, data)
+    assert after[0] < 0.5 * before[0], (before, after)
+    assert after[1] < 0.5 * before[1], (before, after)
