@@ -67,20 +67,21 @@ def test_the_student_learns_the_teachers_sample_in_one_pass_each(tmp_path, monke
 
     import diffcap.train.loop as loop
 
-    teacher_passes = []
+    passes = []
     real = loop.jdm_denoiser
 
     def spy(*a):
         fn = real(*a)
-        return lambda x_t, t: teacher_passes.append((int(t[0]), a[4])) or fn(x_t, t)
+        return lambda x_t, t: passes.append((int(t[0]), a[4])) or fn(x_t, t)
 
     monkeypatch.setattr(loop, "jdm_denoiser", spy)
     cfg = TrainConfig(shards=str(tmp_path / "shards"), out=str(tmp_path / "run"), distill=str(teacher_dir),
                       jdm_steps=60, pdm_steps=60, batch=16, lr=1e-3, save_every=1000, device="cpu",
                       threads=1, seed=0)
     Trainer(cfg, data=data).run()
-    # The JDM stage samples the teacher as inference does: its guided step at 500, then 0.
-    assert teacher_passes[:2] == [(500, 3.0), (0, 3.0)] and len(teacher_passes) == 2 * 60
+    # The JDM stage samples the teacher as inference does (its guided step at 500, then 0); the
+    # PDM stage the student's JDM, one plain pass at 999.
+    assert passes == [(500, 3.0), (0, 3.0)] * 60 + [(999, 1.0)] * 60
 
     student = load_checkpoint(tmp_path / "run" / "checkpoint")
     s = student.config.sampler
@@ -89,3 +90,43 @@ def test_the_student_learns_the_teachers_sample_in_one_pass_each(tmp_path, monke
     after = _gap_to_teacher(student, teacher, data)
     assert after[0] < 0.5 * before[0], (before, after)
     assert after[1] < 0.5 * before[1], (before, after)
+
+
+def test_with_no_jdm_steps_only_the_pdm_is_distilled(tmp_path, monkeypatch):
+    """``jdm_steps`` 0: the JDM keeps its weights and the teacher's sampling (2 steps, the first
+    guided); the PDM learns from joints sampled so and is saved to run one pass."""
+    torch.set_num_threads(1)
+    write_walk_shards(tmp_path / "shards", range(1), seconds=1.5)
+    teacher_dir = _teacher(tmp_path / "teacher", tmp_path / "shards")
+    import diffcap.train.loop as loop
+
+    student_passes = []
+    real = loop.jdm_denoiser
+
+    def spy(model, *a):
+        fn = real(model, *a)
+        mine = model is not None and model is not spy.teacher
+        return lambda x_t, t: (student_passes.append((int(t[0]), a[3])) if mine else None) or fn(x_t, t)
+
+    spy.teacher = None
+    orig_build = loop.DiffCapMethod.build
+
+    def build(self, *a):
+        model = orig_build(self, *a)
+        spy.teacher = self.teacher
+        return model
+
+    monkeypatch.setattr(loop, "jdm_denoiser", spy)
+    monkeypatch.setattr(loop.DiffCapMethod, "build", build)
+    cfg = TrainConfig(shards=str(tmp_path / "shards"), out=str(tmp_path / "run"), distill=str(teacher_dir),
+                      jdm_steps=0, pdm_steps=2, batch=4, save_every=1000, device="cpu", threads=1)
+    Trainer(cfg).run()
+    assert student_passes == [(500, 3.0), (0, 3.0)] * 2  # the student's JDM, sampled as the teacher's
+    student, teacher = load_checkpoint(tmp_path / "run" / "checkpoint"), load_checkpoint(teacher_dir)
+    s = student.config.sampler
+    assert (s.num_steps, s.spacing, s.jdm_ddim_steps, s.jdm_spacing, s.guidance, s.guided_steps) == \
+        (1, "trailing", 2, "official", 3.0, 1)
+    assert all(torch.equal(a, b) for a, b in zip(student.jdm.state_dict().values(),
+                                                  teacher.jdm.state_dict().values(), strict=True))
+    assert not all(torch.equal(a, b) for a, b in zip(student.pdm.state_dict().values(),
+                                                      teacher.pdm.state_dict().values(), strict=True))

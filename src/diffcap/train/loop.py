@@ -111,7 +111,9 @@ class TrainConfig:
     condition is dropped learn the teacher's unguided sample), then the PDM at t = 999 on the
     distilled JDM's joints. The student starts from ``init`` (default: the teacher) and is saved
     with that one-pass sampler (``steps`` 1, trailing spacing, guidance 1): two network passes a
-    window instead of the teacher's. None: the paper's diffusion loss."""
+    window instead of the teacher's. With ``jdm_steps`` 0 only the PDM is distilled: the JDM
+    keeps the teacher's sampling (its steps, spacing and guidance), and the PDM learns from joints
+    sampled so. None: the paper's diffusion loss."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.first_step_share <= 1.0:
@@ -165,7 +167,12 @@ class DiffCapMethod(Method):
         if cfg.spacing is not None:
             sampling.setdefault("jdm_spacing", None)
         if cfg.distill is not None:
-            sampling = _ONE_PASS
+            sampling = dict(_ONE_PASS)
+            if cfg.jdm_steps == 0:  # the PDM alone: the JDM samples as the teacher does
+                ts = self.teacher.config.sampler
+                jdm = ts.for_jdm()
+                sampling.update(jdm_ddim_steps=jdm.num_steps, jdm_spacing=jdm.spacing,
+                                guidance=ts.guidance, guided_steps=ts.guided_steps)
         if sampling:  # saved with the model; the PDM learns from joints sampled as inference will
             mc = model.config
             model.config = replace(mc, sampler=replace(mc.sampler, **sampling))
@@ -215,9 +222,11 @@ class DiffCapMethod(Method):
                                   ts.jdm.guidance, ts.jdm.guided_at)
                 target = m.norm_joints(tm.denorm_joints(ts.jdm.sample(fn, x_T.shape, x_T=x_T)))
             return mse_loss(net(x_T, t_one, imu_n, kp_n, keep), target)
-        with torch.no_grad():  # the student PDM learns from the student JDM's joints
+        with torch.no_grad():  # the student PDM learns from the joints its JDM samples
             m.jdm.eval()
-            joints_n = m.jdm(x_T, t_one, imu_n, kp_n, keep)
+            s = self.sampler.jdm
+            fn = jdm_denoiser(m, imu_n, kp_n, m.jdm.encode_keypoints(kp_n, keep), s.guidance, s.guided_at)
+            joints_n = s.sample(fn, x_T.shape, x_T=x_T)
             joints_t = tm.norm_joints(m.denorm_joints(joints_n))
             x_rot = torch.randn((*imu_n.shape[:2], ROT_DIM), generator=generator).to(imu_n.device)
             rot = ts.sample(lambda x, t: tm.pdm(x, t, joints_t, imu_t), x_rot.shape, x_T=x_rot)
