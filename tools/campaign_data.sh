@@ -12,7 +12,8 @@
 # removed from the shards, the train command excludes them (--exclude '_youthful_|^Female1|^14_').
 # Held out (reported; docs/MODEL_CARD.md): WORK/heldout/{youthful, bn1-6, bn1-77, accad-female1,
 # cmu-daz-14}. Development (choosing settings and checkpoints, never reported as held out):
-# WORK/dev/{youthful, accad}, disjoint from the held-out clips. tools/heldout.sh WORK CKPT OUT
+# WORK/dev/{youthful, accad, cmu-daz-14}, disjoint from the held-out clips (subject 14's
+# clips are excluded from training; its other half is held out). tools/heldout.sh WORK CKPT OUT
 # evaluates a checkpoint on them as the model card reports it.
 set -euo pipefail
 SHARED=${1:?shared data folder}; WORK=${2:?work folder}
@@ -53,3 +54,4 @@ link_set heldout/accad-female1 accad Female1 8 1
 link_set heldout/cmu-daz-14 cmudaz '/14/\|/14_' 2 1
 link_set dev/youthful bn2 _youthful_ 18 5
 link_set dev/accad accad Female1 8 5
+link_set dev/cmu-daz-14 cmudaz '/14/\|/14_' 2 0  # session 17: subject 14's other half
