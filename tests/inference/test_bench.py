@@ -53,6 +53,7 @@ def test_a_realtime_row_names_its_threads_and_busy_work():
     assert row["busy"] == "spin" and row["busy_fps"] > 0 and row["threads"] == f"1:{row['windows']}"
     assert row["windows"] > 0 and row["realtime_factor"] > 0
 
+
 def test_a_checkpoint_folder_is_benched_with_its_own_sampler(tmp_path):
     """``--preset FOLDER`` measures that checkpoint (a distilled one samples one pass each); a
     folder that is no checkpoint is one error naming it, raised in the measuring process and

@@ -51,10 +51,45 @@ def _gap_to_teacher(student: TwoStageModel, teacher: TwoStageModel,
     return rms(joints_s, joints_t), rms(rot_s, rot_t)
 
 
-def test_distill_takes_no_sampler_settings():
+def test_distill_takes_no_sampler_settings_and_no_settings_it_cannot_honour(tmp_path):
     for extra in ({"steps": 2}, {"guidance": 3.0}, {"jdm_spacing": "official"}, {"first_step_share": 0.5}):
         with pytest.raises(ValueError, match="distill trains the one-pass sampler"):
             TrainConfig(shards="s", out="o", distill="teacher", **extra)
+    with pytest.raises(ValueError, match="pdm_steps >= 1"):
+        TrainConfig(shards="s", out="o", distill="teacher", pdm_steps=0)
+    with pytest.raises(ValueError, match="keeps the teacher's JDM"):
+        TrainConfig(shards="s", out="o", distill="teacher", jdm_steps=0, init="other")
+    with pytest.raises(ValueError, match="this run's own output folder"):
+        TrainConfig(shards="s", out=str(tmp_path), distill=str(tmp_path / "checkpoint"))
+
+
+def test_the_targets_are_the_teachers_sample_in_the_students_units(tmp_path, monkeypatch):
+    """A student normalised otherwise than its teacher (``init_stats="data"`` on other shards)
+    learns the same joints in metres: the teacher's sample, renormalised with its stats."""
+    torch.set_num_threads(1)
+    write_walk_shards(tmp_path / "a", range(2), seconds=2.0)
+    write_walk_shards(tmp_path / "b", range(5, 7), seconds=2.0)
+    teacher_dir = _teacher(tmp_path / "teacher", tmp_path / "a")
+    import diffcap.train.loop as loop
+
+    targets = []
+    real_mse = loop.mse_loss
+    monkeypatch.setattr(loop, "mse_loss",
+                        lambda pred, target: targets.append(target) or real_mse(pred, target))
+    metres = {}
+    for how in ("checkpoint", "data"):
+        targets.clear()
+        cfg = TrainConfig(shards=str(tmp_path / "b"), out=str(tmp_path / how), distill=str(teacher_dir),
+                          init_stats=how, jdm_steps=1, pdm_steps=1, batch=4, save_every=1000, device="cpu",
+                          threads=1, seed=0)
+        trainer = Trainer(cfg)
+        student = trainer.model
+        stats_before = student.joints_mean.clone()
+        trainer.run()
+        metres[how] = (student.denorm_joints(targets[0]), stats_before)
+    (a, stats_a), (b, stats_b) = metres["checkpoint"], metres["data"]
+    assert not torch.allclose(stats_a, stats_b)  # the two students are normalised otherwise
+    torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
 
 
 def test_the_student_learns_the_teachers_sample_in_one_pass_each(tmp_path, monkeypatch):
@@ -116,12 +151,21 @@ def test_with_no_jdm_steps_only_the_pdm_is_distilled(tmp_path, monkeypatch):
         spy.teacher = self.teacher
         return model
 
+    teacher_pdm = []
+
+    def build_and_watch(self, *a):
+        model = build(self, *a)
+        real_pdm = self.teacher.pdm.forward
+        self.teacher.pdm.forward = lambda x, t, *r: teacher_pdm.append(int(t[0])) or real_pdm(x, t, *r)
+        return model
+
     monkeypatch.setattr(loop, "jdm_denoiser", spy)
-    monkeypatch.setattr(loop.DiffCapMethod, "build", build)
+    monkeypatch.setattr(loop.DiffCapMethod, "build", build_and_watch)
     cfg = TrainConfig(shards=str(tmp_path / "shards"), out=str(tmp_path / "run"), distill=str(teacher_dir),
                       jdm_steps=0, pdm_steps=2, batch=4, save_every=1000, device="cpu", threads=1)
     Trainer(cfg).run()
     assert student_passes == [(500, 3.0), (0, 3.0)] * 2  # the student's JDM, sampled as the teacher's
+    assert teacher_pdm == [999, 499] * 2  # the target: the teacher's two-step PDM sample
     student, teacher = load_checkpoint(tmp_path / "run" / "checkpoint"), load_checkpoint(teacher_dir)
     s = student.config.sampler
     assert (s.num_steps, s.spacing, s.jdm_ddim_steps, s.jdm_spacing, s.guidance, s.guided_steps) == \

@@ -18,6 +18,7 @@ from torch import Tensor, nn
 from torch.nn.functional import mse_loss
 
 from diffcap.diffusion.ddim import DdimSampler, Spacing
+from diffcap.errors import InputError
 from diffcap.models.checkpoint import checkpoint_dir, load_checkpoint, save_checkpoint
 from diffcap.models.config import JOINT_DIM, ROT_DIM, ModelConfig
 from diffcap.models.two_stage import TwoStageModel, jdm_denoiser
@@ -100,7 +101,8 @@ class TrainConfig:
     resume: bool = True
     """Continue from ``OUT/train_state.pt`` when there is one; False: start afresh, replacing it."""
     init_stats: Literal["checkpoint", "data"] = "checkpoint"
-    """With ``init``: keep the checkpoint's normalisation statistics, or take these shards' (when
+    """With ``init`` (or ``distill``'s teacher as the start): keep the checkpoint's normalisation
+    statistics, or take these shards' (when
     the data path changed what the features look like, e.g. another bone-twist rule: with the
     old rotation statistics a fine-tune's PDM loss starts near 70 instead of 0.1)."""
 
@@ -112,8 +114,9 @@ class TrainConfig:
     distilled JDM's joints. The student starts from ``init`` (default: the teacher) and is saved
     with that one-pass sampler (``steps`` 1, trailing spacing, guidance 1): two network passes a
     window instead of the teacher's. With ``jdm_steps`` 0 only the PDM is distilled: the JDM
-    keeps the teacher's sampling (its steps, spacing and guidance), and the PDM learns from joints
-    sampled so. None: the paper's diffusion loss."""
+    keeps the teacher's weights and sampling (its steps, spacing and guidance), and the PDM learns
+    from joints sampled so. The teacher must sample deterministically (eta 0). None: the paper's
+    diffusion loss."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.first_step_share <= 1.0:
@@ -123,6 +126,13 @@ class TrainConfig:
             if asked or self.first_step_share:
                 raise ValueError("distill trains the one-pass sampler (steps 1, trailing, guidance 1);"
                                  f" it takes no {', '.join(asked) or 'first_step_share'}")
+            if self.pdm_steps < 1:  # the saved one-pass PDM would be the teacher's first x0 guess
+                raise ValueError("distill needs pdm_steps >= 1 (the PDM is always distilled)")
+            if self.jdm_steps == 0 and self.init is not None:
+                raise ValueError("distill with jdm_steps 0 keeps the teacher's JDM: it takes no init")
+            own = {Path(self.out).resolve(), (Path(self.out) / "checkpoint").resolve()}
+            if Path(self.distill).resolve() in own:
+                raise ValueError(f"distill {self.distill!r} is this run's own output folder")
 
     def loop(self) -> LoopConfig:
         """The engine's part of this config."""
@@ -147,6 +157,8 @@ class DiffCapMethod(Method):
         self.teacher = self.teacher_sampler = None
         if cfg.distill is not None:
             self.teacher = load_checkpoint(checkpoint_dir(cfg.distill), device).eval().requires_grad_(False)
+            if self.teacher.config.sampler.eta != 0.0:  # a target must be a function of the noise
+                raise InputError(cfg.distill, "a teacher to distil must sample deterministically (eta 0)")
             self.teacher_sampler = DdimSampler.from_config(self.teacher.config.sampler)
         init = cfg.init or cfg.distill
         if resume is not None:
