@@ -174,3 +174,35 @@ def test_with_no_jdm_steps_only_the_pdm_is_distilled(tmp_path, monkeypatch):
                                                   teacher.jdm.state_dict().values(), strict=True))
     assert not all(torch.equal(a, b) for a, b in zip(student.pdm.state_dict().values(),
                                                       teacher.pdm.state_dict().values(), strict=True))
+
+
+def test_distill_truth_mixes_the_truth_into_the_target(tmp_path, monkeypatch):
+    """``distill_truth`` a: the target is ``(1 - a)`` the teacher's sample ``+ a`` the truth, so
+    at 1 it is the truth itself and halfway it lies midway (same seed, same batch and noise)."""
+    torch.set_num_threads(1)
+    write_walk_shards(tmp_path / "shards", range(1), seconds=1.5)
+    teacher_dir = _teacher(tmp_path / "teacher", tmp_path / "shards")
+    import diffcap.train.loop as loop
+
+    targets = []
+    real_mse = loop.mse_loss
+    monkeypatch.setattr(loop, "mse_loss",
+                        lambda pred, target: targets.append(target) or real_mse(pred, target))
+    got = {}
+    for a in (0.0, 0.5, 1.0):
+        targets.clear()
+        cfg = TrainConfig(shards=str(tmp_path / "shards"), out=str(tmp_path / f"r{a}"),
+                          distill=str(teacher_dir), distill_truth=a, jdm_steps=1, pdm_steps=1, batch=4,
+                          save_every=1000, device="cpu", threads=1, seed=0)
+        trainer = Trainer(cfg)
+        first = trainer.data.sample(4, torch.Generator().manual_seed(0))
+        truth = trainer.model.norm_joints(first.joints_root)
+        trainer.run()
+        got[a] = targets[0]
+    torch.testing.assert_close(got[1.0], truth)  # the engine's first batch, drawn with seed 0
+    torch.testing.assert_close(got[0.5], (got[0.0] + got[1.0]) / 2)
+    assert not torch.allclose(got[0.0], got[1.0])
+    with pytest.raises(ValueError, match="distill_truth applies with distill only"):
+        TrainConfig(shards="s", out="o", distill_truth=0.5)
+    with pytest.raises(ValueError, match="distill_truth must be in"):
+        TrainConfig(shards="s", out="o", distill="t", distill_truth=1.5)

@@ -118,7 +118,15 @@ class TrainConfig:
     from joints sampled so. The teacher must sample deterministically (eta 0). None: the paper's
     diffusion loss."""
 
+    distill_truth: float = 0.0
+    """With ``distill``: the share of the truth in the student's target, ``(1 - a) * teacher's
+    sample + a * truth`` (0: the teacher's sample alone; 1: the truth, one pass at t = 999)."""
+
     def __post_init__(self) -> None:
+        if not 0.0 <= self.distill_truth <= 1.0:
+            raise ValueError(f"distill_truth must be in [0, 1], got {self.distill_truth}")
+        if self.distill_truth and self.distill is None:
+            raise ValueError("distill_truth applies with distill only")
         if not 0.0 <= self.first_step_share <= 1.0:
             raise ValueError(f"first_step_share must be in [0, 1], got {self.first_step_share}")
         if self.distill is not None:
@@ -233,6 +241,7 @@ class DiffCapMethod(Method):
                 fn = jdm_denoiser(tm, imu_t, kp_t, tm.jdm.encode_keypoints(kp_t, keep),
                                   ts.jdm.guidance, ts.jdm.guided_at)
                 target = m.norm_joints(tm.denorm_joints(ts.jdm.sample(fn, x_T.shape, x_T=x_T)))
+                target = torch.lerp(target, m.norm_joints(batch.joints_root), self.cfg.distill_truth)
             return mse_loss(net(x_T, t_one, imu_n, kp_n, keep), target)
         with torch.no_grad():  # the student PDM learns from the joints its JDM samples
             m.jdm.eval()
@@ -243,6 +252,7 @@ class DiffCapMethod(Method):
             x_rot = torch.randn((*imu_n.shape[:2], ROT_DIM), generator=generator).to(imu_n.device)
             rot = ts.sample(lambda x, t: tm.pdm(x, t, joints_t, imu_t), x_rot.shape, x_T=x_rot)
             target = m.norm_rot6d(tm.denorm_rot6d(rot))
+            target = torch.lerp(target, m.norm_rot6d(batch.rot6d_root), self.cfg.distill_truth)
         return mse_loss(net(x_rot, t_one, joints_n, imu_n), target)
 
     def save(self, path: Path) -> None:
