@@ -28,6 +28,17 @@ def _teacher(folder: Path, shards: Path) -> Path:
     return folder
 
 
+def _record_targets(monkeypatch) -> list:
+    """The targets of every loss the training loop computes, in order."""
+    import diffcap.train.loop as loop
+
+    targets = []
+    real_mse = loop.mse_loss
+    monkeypatch.setattr(loop, "mse_loss",
+                        lambda pred, target: targets.append(target) or real_mse(pred, target))
+    return targets
+
+
 def _gap_to_teacher(student: TwoStageModel, teacher: TwoStageModel,
                     data: ShardDataset) -> tuple[float, float]:
     """RMS (normalised units) of the student's one pass from the teacher's sample, JDM and PDM,
@@ -70,12 +81,7 @@ def test_the_targets_are_the_teachers_sample_in_the_students_units(tmp_path, mon
     write_walk_shards(tmp_path / "a", range(2), seconds=2.0)
     write_walk_shards(tmp_path / "b", range(5, 7), seconds=2.0)
     teacher_dir = _teacher(tmp_path / "teacher", tmp_path / "a")
-    import diffcap.train.loop as loop
-
-    targets = []
-    real_mse = loop.mse_loss
-    monkeypatch.setattr(loop, "mse_loss",
-                        lambda pred, target: targets.append(target) or real_mse(pred, target))
+    targets = _record_targets(monkeypatch)
     metres = {}
     for how in ("checkpoint", "data"):
         targets.clear()
@@ -182,12 +188,7 @@ def test_distill_truth_mixes_the_truth_into_the_target(tmp_path, monkeypatch):
     torch.set_num_threads(1)
     write_walk_shards(tmp_path / "shards", range(1), seconds=1.5)
     teacher_dir = _teacher(tmp_path / "teacher", tmp_path / "shards")
-    import diffcap.train.loop as loop
-
-    targets = []
-    real_mse = loop.mse_loss
-    monkeypatch.setattr(loop, "mse_loss",
-                        lambda pred, target: targets.append(target) or real_mse(pred, target))
+    targets = _record_targets(monkeypatch)
     got = {}
     for a in (0.0, 0.5, 1.0):
         targets.clear()
