@@ -102,9 +102,9 @@ class TrainConfig:
     """Continue from ``OUT/train_state.pt`` when there is one; False: start afresh, replacing it."""
     init_stats: Literal["checkpoint", "data"] = "checkpoint"
     """With ``init`` (or ``distill``'s teacher as the start): keep the checkpoint's normalisation
-    statistics, or take these shards' (when
-    the data path changed what the features look like, e.g. another bone-twist rule: with the
-    old rotation statistics a fine-tune's PDM loss starts near 70 instead of 0.1)."""
+    statistics, or take these shards' (when the data path changed what the features look like,
+    e.g. another bone-twist rule: with the old rotation statistics a fine-tune's PDM loss starts
+    near 70 instead of 0.1)."""
 
     distill: str | None = None
     """Teacher checkpoint: train ONE pass of each network to give what the teacher's sampler
@@ -180,19 +180,20 @@ class DiffCapMethod(Method):
                 model = fresh.to(device)
         else:
             model = TwoStageModel(ModelConfig.from_preset(cfg.preset, stats=data.stats())).to(device)
-        sampling = {k: v for k in _SAMPLING if k != "steps" and (v := getattr(cfg, k)) is not None}
-        if cfg.steps is not None:  # both models, as on the capture commands
-            sampling["num_steps"] = cfg.steps
-            sampling.setdefault("jdm_ddim_steps", None)
-        if cfg.spacing is not None:
-            sampling.setdefault("jdm_spacing", None)
-        if cfg.distill is not None:
+        if cfg.distill is not None:  # no sampler option comes with it (TrainConfig refuses them)
             sampling = dict(_ONE_PASS)
             if cfg.jdm_steps == 0:  # the PDM alone: the JDM samples as the teacher does
                 ts = self.teacher.config.sampler
                 jdm = ts.for_jdm()
                 sampling.update(jdm_ddim_steps=jdm.num_steps, jdm_spacing=jdm.spacing,
                                 guidance=ts.guidance, guided_steps=ts.guided_steps)
+        else:
+            sampling = {k: v for k in _SAMPLING if k != "steps" and (v := getattr(cfg, k)) is not None}
+            if cfg.steps is not None:  # both models, as on the capture commands
+                sampling["num_steps"] = cfg.steps
+                sampling.setdefault("jdm_ddim_steps", None)
+            if cfg.spacing is not None:
+                sampling.setdefault("jdm_spacing", None)
         if sampling:  # saved with the model; the PDM learns from joints sampled as inference will
             mc = model.config
             model.config = replace(mc, sampler=replace(mc.sampler, **sampling))
@@ -216,16 +217,19 @@ class DiffCapMethod(Method):
             x_t, t = noised(x0, self.abar, generator)
             return mse_loss(net(x_t, t, imu_n, kp_n, keep), x0)
         with torch.no_grad():  # the PDM learns from the JDM's own estimates
-            m.jdm.eval()
-            kp_emb = m.jdm.encode_keypoints(kp_n, keep)
             x_T = torch.randn((*imu_n.shape[:2], JOINT_DIM), generator=generator).to(imu_n.device)
-            # With the config's guidance, as inference will sample them (dropped windows unguided).
-            s = self.sampler.jdm
-            fn = jdm_denoiser(m, imu_n, kp_n, kp_emb, s.guidance, s.guided_at)
-            joints_n = s.sample(fn, x_T.shape, x_T=x_T)
+            joints_n = self._sampled_joints(imu_n, kp_n, keep, x_T)
         x0 = m.norm_rot6d(batch.rot6d_root)
         x_t, t = noised(x0, self.abar, generator, int(self.sampler.timesteps[0]), self.cfg.first_step_share)
         return mse_loss(net(x_t, t, joints_n, imu_n), x0)
+
+    def _sampled_joints(self, imu_n: Tensor, kp_n: Tensor, keep: Tensor, x_T: Tensor) -> Tensor:
+        """The model's JDM joints from ``x_T``, sampled as inference will sample them: with the
+        config's guidance (windows whose condition is dropped unguided). Call under no_grad."""
+        m, s = self.model, self.sampler.jdm
+        m.jdm.eval()
+        fn = jdm_denoiser(m, imu_n, kp_n, m.jdm.encode_keypoints(kp_n, keep), s.guidance, s.guided_at)
+        return s.sample(fn, x_T.shape, x_T=x_T)
 
     def _distill_loss(self, stage: str, net: nn.Module, batch: WindowBatch, keep: Tensor,
                       generator: torch.Generator) -> Tensor:
@@ -244,10 +248,7 @@ class DiffCapMethod(Method):
                 target = torch.lerp(target, m.norm_joints(batch.joints_root), self.cfg.distill_truth)
             return mse_loss(net(x_T, t_one, imu_n, kp_n, keep), target)
         with torch.no_grad():  # the student PDM learns from the joints its JDM samples
-            m.jdm.eval()
-            s = self.sampler.jdm
-            fn = jdm_denoiser(m, imu_n, kp_n, m.jdm.encode_keypoints(kp_n, keep), s.guidance, s.guided_at)
-            joints_n = s.sample(fn, x_T.shape, x_T=x_T)
+            joints_n = self._sampled_joints(imu_n, kp_n, keep, x_T)
             joints_t = tm.norm_joints(m.denorm_joints(joints_n))
             x_rot = torch.randn((*imu_n.shape[:2], ROT_DIM), generator=generator).to(imu_n.device)
             rot = ts.sample(lambda x, t: tm.pdm(x, t, joints_t, imu_t), x_rot.shape, x_T=x_rot)
