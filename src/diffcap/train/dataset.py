@@ -15,6 +15,7 @@ import torch
 from diffcap.errors import InputError
 from diffcap.models.config import NormStats
 from diffcap.sensors.conditions import check_condition_names
+from diffcap.train.rest_directions import RigSample, capture_entry, dataset_sums
 
 
 @dataclass
@@ -66,6 +67,8 @@ class ShardDataset:
         imu, kp, joints, rot, starts = [], [], [], [], []
         offset = 0
         self.names: list[str] = []
+        self.rigs: list[RigSample] = []
+        """Each trained-on shard's source, rest offsets and frames (shards that carry offsets)."""
         for f in files:
             try:
                 z = np.load(f)
@@ -100,6 +103,8 @@ class ShardDataset:
                     offset += n
                 if variants:
                     self.names.append(meta["name"])
+                    if "rest_offsets" in z.files:
+                        self.rigs.append((meta.get("source"), z["rest_offsets"], n))
         if not starts:
             what = f" in conditions {list(conditions)}" if conditions is not None else ""
             raise InputError(folder, f"no shard has a full window of {window} frames{what}")
@@ -118,6 +123,12 @@ class ShardDataset:
         k = torch.randint(len(self.starts), (batch,), generator=generator)
         idx = self.starts[k][:, None] + torch.arange(self.window)[None]
         return WindowBatch(self.imu[idx], self.kp[idx], self.joints[idx], self.rot6d[idx])
+
+    def rest_directions(self, exclude: str | None = None) -> dict | None:
+        """The ``capture`` block entries of the training rigs' rest directions
+        (:func:`diffcap.train.rest_directions.capture_entry`; ``exclude`` is recorded with them),
+        None where no shard carries rest offsets."""
+        return capture_entry(dataset_sums(self.rigs), exclude) if self.rigs else None
 
     def stats(self) -> NormStats:
         """Mean / std of inputs and targets (std floored so constant features stay finite)."""

@@ -180,6 +180,9 @@ class DiffCapMethod(Method):
                 model = fresh.to(device)
         else:
             model = TwoStageModel(ModelConfig.from_preset(cfg.preset, stats=data.stats())).to(device)
+        if "rest_directions" not in model.capture_defaults and (dirs := data.rest_directions(cfg.exclude)):
+            # a start without them (from scratch): the body estimate's bones along these rigs'
+            model.capture_defaults = {**model.capture_defaults, **dirs}
         if cfg.distill is not None:  # no sampler option comes with it (TrainConfig refuses them)
             sampling = dict(_ONE_PASS)
             if cfg.jdm_steps == 0:  # the PDM alone: the JDM samples as the teacher does

@@ -1,0 +1,66 @@
+"""The rest directions a checkpoint's body estimate builds bones along (``capture.rest_directions``).
+
+The pose networks learn rotations of the training rigs' bones, whose rest offsets point where each
+rig puts its joints (Bandai-Namco's hips sit 35 degrees off the SMPL neutral body's direction, its
+shoulders 30); an estimated body built along the neutral body's directions puts the model's
+rotations on bones they were not learned for (``docs/body.md``, "Session 16: the rest
+directions"). The entry is every bone's unit rest direction in its parent's frame (the bone
+offsets' frame, unitless), averaged over the training shards: frame-weighted within each dataset
+folder (the first folder of the shards' sources below their common root), then each dataset once,
+so that the largest source does not stand for every rig.
+
+``diffcap train`` stores the entry in every checkpoint it saves whose start had none (a run from
+scratch); ``tools/rest_directions.py`` prints it or writes it into an existing checkpoint.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["RigSample", "capture_entry", "dataset_sums", "mean_directions"]
+
+RigSample = tuple[str | None, np.ndarray, int]
+"""One shard's rig: its source file (None: unknown), rest offsets (24, 3) m in each parent's
+frame, and its frame count (the weight)."""
+
+
+def _unit(a: np.ndarray) -> np.ndarray:
+    return a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-12)
+
+
+def dataset_sums(samples: Iterable[RigSample]) -> dict[str, tuple[np.ndarray, int]]:
+    """Per dataset folder: the frame-weighted sum of the shards' unit rest directions (24, 3)
+    and their frames. Shards with no source (or all in one folder) are grouped by the folder
+    below their common root, or as one dataset ``"."``."""
+    rows = [(s, np.asarray(off, np.float64), int(n)) for s, off, n in samples]
+    if not rows:
+        raise ValueError("no shard with rest offsets to take the rest directions from")
+    known = [s for s, _, _ in rows if s]
+    root = (os.path.commonpath(known) if len(known) > 1 else str(Path(known[0]).parent)) if known else ""
+    out: dict[str, tuple[np.ndarray, int]] = {}
+    for source, off, frames in rows:
+        parts = Path(source).relative_to(root).parts if source else ()
+        key = parts[0] if len(parts) > 1 else "."
+        acc, n = out.get(key, (np.zeros((24, 3)), 0))
+        out[key] = (acc + _unit(off) * frames, n + frames)
+    return out
+
+
+def mean_directions(sums: dict[str, tuple[np.ndarray, int]]) -> np.ndarray:
+    """(24, 3) unit directions, each dataset's mean counted once; the pelvis's row (no bone) 0."""
+    mean = _unit(sum(_unit(acc) for acc, _ in sums.values()))
+    mean[0] = 0.0
+    return mean
+
+
+def capture_entry(sums: dict[str, tuple[np.ndarray, int]], exclude: str | None) -> dict:
+    """The checkpoint's ``capture`` block entries: ``rest_directions`` (24 rows of 3, rounded to
+    1e-6) and ``rest_directions_from`` (each dataset's frames, the shards left out)."""
+    rows = [[round(float(x), 6) for x in r] for r in mean_directions(sums)]
+    return {"rest_directions": rows,
+            "rest_directions_from": {"datasets": {k: n for k, (_, n) in sorted(sums.items())},
+                                     "exclude": exclude}}

@@ -1,0 +1,116 @@
+"""``capture.rest_directions``: a run from scratch stores its rigs' rest directions itself, each
+dataset counted once; a fine-tune keeps its start's; the tool writes the same entry."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from diffcap.inference.body_estimate import rest_directions
+from diffcap.models.checkpoint import load_checkpoint
+from diffcap.train.dataset import ShardDataset
+from diffcap.train.loop import TrainConfig, Trainer
+from diffcap.train.rest_directions import capture_entry, dataset_sums, mean_directions
+from tests.train.test_train import write_walk_shards
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _unit(a: np.ndarray) -> np.ndarray:
+    return a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-12)  # the pelvis's zero stays 0
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("rd") / "shards"
+    write_walk_shards(folder, range(3), seconds=2.0)
+    return folder
+
+
+def _expected(folder: Path) -> np.ndarray:
+    """Frame-weighted mean of the shards' unit rest offsets (one dataset), written out here."""
+    acc = np.zeros((24, 3))
+    for f in sorted(folder.glob("*.npz")):
+        with np.load(f) as z:
+            acc += _unit(z["rest_offsets"].astype(np.float64)) * len(z["joints_root"])
+    out = _unit(acc)
+    out[0] = 0.0
+    return out
+
+
+def _train(shards: Path, out: Path, **over) -> Trainer:
+    torch.set_num_threads(1)
+    cfg = TrainConfig(shards=str(shards), out=str(out), preset="tiny", jdm_steps=1, pdm_steps=1, batch=2,
+                      save_every=10, device="cpu", threads=1, seed=0, **over)
+    trainer = Trainer(cfg)
+    trainer.run()
+    return trainer
+
+
+def test_a_run_from_scratch_saves_its_rigs_rest_directions(shards, tmp_path):
+    _train(shards, tmp_path / "run", exclude="walk_02")
+    header = json.loads((tmp_path / "run" / "checkpoint" / "config.json").read_text())
+    got = np.asarray(header["capture"]["rest_directions"])
+    kept = tmp_path / "kept"
+    kept.mkdir()
+    for f in sorted(shards.glob("walk_0[01].npz")):
+        shutil.copy(f, kept / f.name)
+    np.testing.assert_allclose(got, _expected(kept), atol=2e-6)
+    assert header["capture"]["rest_directions_from"] == {
+        "datasets": {".": sum(len(np.load(f)["joints_root"]) for f in kept.glob("*.npz"))},
+        "exclude": "walk_02"}
+    # the pipeline reads it back (a unit vector per bone, the pelvis's row zero)
+    m = load_checkpoint(tmp_path / "run" / "checkpoint")
+    d = rest_directions(m.capture_defaults["rest_directions"], "x")
+    assert d[0].tolist() == [0.0, 0.0, 0.0] and np.allclose(np.linalg.norm(d[1:], axis=-1), 1.0)
+
+
+def test_each_dataset_counts_once_whatever_its_frames():
+    """Two datasets whose bones point 90 degrees apart: the mean lies half-way between them,
+    not next to the one with 100 times the frames."""
+    up, side = np.tile([0.0, 0.2, 0.0], (24, 1)), np.tile([0.3, 0.0, 0.0], (24, 1))
+    sums = dataset_sums([("/d/big/a.bvh", up, 1000), ("/d/big/b.bvh", up * 2, 1000),
+                         ("/d/small/c.bvh", side, 20)])
+    assert {k: n for k, (_, n) in sums.items()} == {"big": 2000, "small": 20}
+    mean = mean_directions(sums)
+    np.testing.assert_allclose(mean[1:], np.tile([2 ** -0.5, 2 ** -0.5, 0.0], (23, 1)), atol=1e-12)
+    assert mean[0].tolist() == [0.0, 0.0, 0.0]
+    entry = capture_entry(sums, None)
+    assert entry["rest_directions_from"] == {"datasets": {"big": 2000, "small": 20}, "exclude": None}
+    with pytest.raises(ValueError, match="no shard"):
+        dataset_sums([])
+
+
+def test_a_fine_tune_keeps_its_starts_rest_directions(shards, tmp_path):
+    """``init`` (and ``distill``'s teacher) carry the start's entry: the networks' rotations are
+    still relative to the rigs it was learned on."""
+    _train(shards, tmp_path / "base")
+    start = tmp_path / "base" / "checkpoint"
+    header = json.loads((start / "config.json").read_text())
+    turned = [[0.0, 0.0, 0.0]] + [[1.0, 0.0, 0.0]] * 23
+    header["capture"]["rest_directions"] = turned
+    (start / "config.json").write_text(json.dumps(header))
+    _train(shards, tmp_path / "ft", init=str(start))
+    saved = json.loads((tmp_path / "ft" / "checkpoint" / "config.json").read_text())["capture"]
+    assert saved["rest_directions"] == turned
+
+
+def test_the_tool_writes_what_training_stores(shards, tmp_path):
+    spec = importlib.util.spec_from_file_location("rest_directions_tool", ROOT / "tools" / "rest_directions.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    _train(shards, tmp_path / "run")
+    ckpt = tmp_path / "run" / "checkpoint"
+    header = json.loads((ckpt / "config.json").read_text())
+    del header["capture"]["rest_directions"], header["capture"]["rest_directions_from"]
+    (ckpt / "config.json").write_text(json.dumps(header))
+    assert tool.main(["--shards", str(shards), "--write", str(ckpt)]) == 0
+    written = json.loads((ckpt / "config.json").read_text())["capture"]
+    assert {k: written[k] for k in ("rest_directions", "rest_directions_from")} == \
+        ShardDataset(str(shards)).rest_directions()
