@@ -219,3 +219,30 @@ def test_a_foreign_training_state_is_refused_unrun(tmp_path):
     with pytest.raises(InputError, match=r"train_state\.pt: not a training state of this code"):
         _engine(out, (2, 2)).run()
     assert not (tmp_path / "pwned").exists()
+
+
+def test_a_cut_and_resumed_run_draws_what_an_uncut_run_draws(tmp_path):
+    """The batch generator's state is saved with the step: cut at step 3 of 6 and resumed, the
+    run sees the same windows and ends with the same weights as one never cut (it used to start
+    the generator afresh and train its first batches again)."""
+    def cfg(out):
+        return LoopConfig(out=str(out), batch=2, lr=1e-2, device="cpu", save_every=1)
+
+    whole = Engine(cfg(tmp_path / "whole"), _Recorded((4, 2)), {}, data=_Windows())
+    whole.run()
+    with pytest.raises(KeyboardInterrupt):
+        Engine(cfg(tmp_path / "cut"), _Recorded((4, 2), crash_at=3), {}, data=_Windows()).run()
+    again = Engine(cfg(tmp_path / "cut"), _Recorded((4, 2)), {}, data=_Windows())
+    again.run()
+    assert again.method.losses == whole.method.losses[3:]
+    for name in ("a", "b"):
+        assert torch.equal(again.model[name].weight, whole.model[name].weight)
+    # a state without the generator's (written before it was saved) reseeds from the step:
+    # the resumed run does not train on the first batches again
+    state = torch.load(tmp_path / "whole" / "train_state.pt", weights_only=True)
+    state["step"] = 3
+    del state["rng"]
+    torch.save(state, tmp_path / "cut" / "train_state.pt")
+    old = Engine(cfg(tmp_path / "cut"), _Recorded((4, 2)), {}, data=_Windows())
+    old.run()
+    assert old.method.losses[0] not in whole.method.losses[:4]

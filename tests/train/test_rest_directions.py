@@ -11,13 +11,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from tests.train.test_train import write_walk_shards
 
 from diffcap.inference.body_estimate import rest_directions
 from diffcap.models.checkpoint import load_checkpoint
 from diffcap.train.dataset import ShardDataset
 from diffcap.train.loop import TrainConfig, Trainer
 from diffcap.train.rest_directions import capture_entry, dataset_sums, mean_directions
-from tests.train.test_train import write_walk_shards
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -102,7 +102,8 @@ def test_a_fine_tune_keeps_its_starts_rest_directions(shards, tmp_path):
 
 
 def test_the_tool_writes_what_training_stores(shards, tmp_path):
-    spec = importlib.util.spec_from_file_location("rest_directions_tool", ROOT / "tools" / "rest_directions.py")
+    path = ROOT / "tools" / "rest_directions.py"
+    spec = importlib.util.spec_from_file_location("rest_directions_tool", path)
     tool = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(tool)
     _train(shards, tmp_path / "run")

@@ -11,9 +11,12 @@ its stages and the loss of one batch. The :class:`Engine` does the rest, the sam
 - ``OUT/loss.jsonl``: the mean loss of every ``log_every`` steps of a stage and of its last steps
   (a mean never mixes two stages), with the global step and the seconds since the start;
 - ``OUT/train_config.json`` at the start; ``OUT/checkpoint`` (the method's checkpoint format) and
-  ``OUT/train_state.pt`` (the step and every optimiser's state, read with ``weights_only=True``)
-  every ``save_every`` steps, at the end of each stage and at the end; with ``resume`` a run folder
-  holding ``train_state.pt`` continues from it (the batch generator starts afresh from the seed);
+  ``OUT/train_state.pt`` (the step, every optimiser's state and the batch generator's, read with
+  ``weights_only=True``) every ``save_every`` steps, at the end of each stage and at the end; with
+  ``resume`` a run folder holding ``train_state.pt`` continues from it, drawing the windows and
+  noise a run that was never cut would have drawn (on one process; under ``torchrun`` the other
+  ranks, whose generators are not saved, and a state from before session 18 reseed from the step,
+  so a resumed run never repeats its first batches);
 - with ``ema``, an exponential moving average of every stage's weights: the checkpoints hold the
   average (smoother from save to save than the raw weights), ``train_state.pt`` the raw weights;
 - several processes under ``torchrun``: DistributedDataParallel (nccl on GPU, gloo on CPU), each
@@ -165,6 +168,11 @@ class Engine:
         self.data = data if data is not None else method.dataset()
         self.gen = torch.Generator().manual_seed(cfg.seed * 1000 + self.rank)
         state = self._load_state() if resume else None
+        if state:  # the windows and noise go on where they stopped, not from the first step's
+            if self.rank == 0 and isinstance(state.get("rng"), Tensor):
+                self.gen.set_state(state["rng"])
+            else:  # another rank (only rank 0's stream is saved), or a state from before: new draws
+                self.gen.manual_seed(cfg.seed * 1000 + self.rank + 1_000_003 * int(state["step"]))
         self.model = method.build(self.data, self.device, self.out / "checkpoint" if state else None)
         self.step = int(state["step"]) if state else 0
         self.stages = tuple(method.stages())
@@ -230,7 +238,7 @@ class Engine:
         raw = self._save_checkpoint()
         tmp = _state_path(self.out).with_suffix(".part")
         opts = {f"opt_{name}": opt.state_dict() for name, opt in self.opts.items()}
-        state = {"step": self.step, **raw, **opts}
+        state = {"step": self.step, "rng": self.gen.get_state(), **raw, **opts}
         torch.save(state, tmp)
         tmp.replace(_state_path(self.out))
 
