@@ -13,6 +13,7 @@ import pytest
 import torch
 from tests.train.test_train import write_walk_shards
 
+from diffcap.errors import InputError
 from diffcap.inference.body_estimate import rest_directions
 from diffcap.models.checkpoint import load_checkpoint
 from diffcap.train.dataset import ShardDataset
@@ -115,3 +116,14 @@ def test_the_tool_writes_what_training_stores(shards, tmp_path):
     written = json.loads((ckpt / "config.json").read_text())["capture"]
     assert {k: written[k] for k in ("rest_directions", "rest_directions_from")} == \
         ShardDataset(str(shards)).rest_directions()
+
+
+def test_a_shard_with_malformed_rest_offsets_is_named(shards, tmp_path):
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    with np.load(shards / "walk_00.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["rest_offsets"] = arrays["rest_offsets"][:23]
+    np.savez(bad / "walk_bad.npz", **arrays)
+    with pytest.raises(InputError, match=r"walk_bad.*rest_offsets.*\(23, 3\)"):
+        ShardDataset(str(bad))

@@ -104,7 +104,11 @@ class ShardDataset:
                 if variants:
                     self.names.append(meta["name"])
                     if "rest_offsets" in z.files:
-                        self.rigs.append((meta.get("source"), z["rest_offsets"], n))
+                        off = z["rest_offsets"]
+                        if off.shape != (24, 3) or not np.isfinite(off).all():
+                            raise InputError(f, f"'rest_offsets' must be 24 finite rows of 3 (metres), "
+                                             f"got shape {off.shape}")
+                        self.rigs.append((meta.get("source"), off, n))
         if not starts:
             what = f" in conditions {list(conditions)}" if conditions is not None else ""
             raise InputError(folder, f"no shard has a full window of {window} frames{what}")
