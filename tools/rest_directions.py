@@ -35,7 +35,8 @@ def shard_rigs(shards: Path, exclude: str | None):
         if rx and rx.search(f.stem):
             continue
         with np.load(f) as z:
-            yield json.loads(str(z["meta"])).get("source"), z["rest_offsets"], len(z["joints_root"])
+            if "rest_offsets" in z.files:  # as training: a shard without them does not vote
+                yield json.loads(str(z["meta"])).get("source"), z["rest_offsets"], len(z["joints_root"])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -44,11 +45,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--exclude", default=None, help="regex of shard names left out (the held-out ones)")
     p.add_argument("--write", default=None, type=Path, help="checkpoint folder whose config.json gets them")
     a = p.parse_args(argv)
-    try:
-        per = dataset_sums(shard_rigs(a.shards, a.exclude))
-    except ValueError:
+    rigs = list(shard_rigs(a.shards, a.exclude))
+    if not rigs:
         where = f" outside {a.exclude!r}" if a.exclude else ""
-        raise SystemExit(f"no shards in {a.shards}{where}") from None
+        raise SystemExit(f"no shards with rest offsets in {a.shards}{where}")
+    per = dataset_sums(rigs)
     mean = mean_directions(per)
     entry = capture_entry(per, a.exclude)
     neutral = Skeleton.smpl_neutral().offsets.double().numpy()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -221,28 +222,50 @@ def test_a_foreign_training_state_is_refused_unrun(tmp_path):
     assert not (tmp_path / "pwned").exists()
 
 
+class _DrawnWindows(_Windows):
+    """Records every batch's IMU windows."""
+
+    def __init__(self):
+        self.drawn: list[torch.Tensor] = []
+
+    def sample(self, batch, generator):
+        b = super().sample(batch, generator)
+        self.drawn.append(b.imu.clone())
+        return b
+
+
+class _Dropped(_Recorded):
+    """The loss through dropout, whose masks come from torch's global generator."""
+
+    def loss(self, stage, net, batch, generator):
+        x = torch.nn.functional.dropout(batch.imu, 0.5, training=True)
+        return super().loss(stage, net, replace(batch, imu=x), generator)
+
+
 def test_a_cut_and_resumed_run_draws_what_an_uncut_run_draws(tmp_path):
-    """The batch generator's state is saved with the step: cut at step 3 of 6 and resumed, the
-    run sees the same windows and ends with the same weights as one never cut (it used to start
-    the generator afresh and train its first batches again)."""
+    """The batch generator's and dropout's states are saved with the step: cut at step 3 of 6
+    and resumed, the run sees the same windows and masks and ends with the same weights as one
+    never cut (it used to start both afresh and train its first batches again)."""
     def cfg(out):
         return LoopConfig(out=str(out), batch=2, lr=1e-2, device="cpu", save_every=1)
 
-    whole = Engine(cfg(tmp_path / "whole"), _Recorded((4, 2)), {}, data=_Windows())
+    whole_data = _DrawnWindows()
+    whole = Engine(cfg(tmp_path / "whole"), _Dropped((4, 2)), {}, data=whole_data)
     whole.run()
     with pytest.raises(KeyboardInterrupt):
-        Engine(cfg(tmp_path / "cut"), _Recorded((4, 2), crash_at=3), {}, data=_Windows()).run()
-    again = Engine(cfg(tmp_path / "cut"), _Recorded((4, 2)), {}, data=_Windows())
+        Engine(cfg(tmp_path / "cut"), _Dropped((4, 2), crash_at=3), {}, data=_Windows()).run()
+    again = Engine(cfg(tmp_path / "cut"), _Dropped((4, 2)), {}, data=_Windows())
     again.run()
     assert again.method.losses == whole.method.losses[3:]
     for name in ("a", "b"):
         assert torch.equal(again.model[name].weight, whole.model[name].weight)
-    # a state without the generator's (written before it was saved) reseeds from the step:
-    # the resumed run does not train on the first batches again
+    # a state without the generators' (written before they were saved) reseeds from the step:
+    # the resumed run does not draw the first batches again
     state = torch.load(tmp_path / "whole" / "train_state.pt", weights_only=True)
     state["step"] = 3
-    del state["rng"]
+    del state["rng"], state["rng_torch"]
     torch.save(state, tmp_path / "cut" / "train_state.pt")
-    old = Engine(cfg(tmp_path / "cut"), _Recorded((4, 2)), {}, data=_Windows())
-    old.run()
-    assert old.method.losses[0] not in whole.method.losses[:4]
+    old_data = _DrawnWindows()
+    Engine(cfg(tmp_path / "cut"), _Dropped((4, 2)), {}, data=old_data).run()
+    assert len(old_data.drawn) == 3
+    assert not any(torch.equal(old_data.drawn[0], first) for first in whole_data.drawn[:4])

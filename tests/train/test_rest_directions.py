@@ -29,8 +29,16 @@ def _unit(a: np.ndarray) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def shards(tmp_path_factory) -> Path:
+    """Three walks; walk_01's bones turned 90 degrees about X and twice as long, walk_02 longer:
+    the mean depends on the per-shard unit vectors and on the frame weights."""
     folder = tmp_path_factory.mktemp("rd") / "shards"
-    write_walk_shards(folder, range(3), seconds=2.0)
+    write_walk_shards(folder, range(2), seconds=2.0)
+    write_walk_shards(folder, range(2, 3), seconds=3.0)
+    with np.load(folder / "walk_01.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    turn = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+    arrays["rest_offsets"] = 2.0 * arrays["rest_offsets"] @ turn.T
+    np.savez(folder / "walk_01.npz", **arrays)
     return folder
 
 
@@ -75,17 +83,26 @@ def test_a_run_from_scratch_saves_its_rigs_rest_directions(shards, tmp_path):
 def test_each_dataset_counts_once_whatever_its_frames():
     """Two datasets whose bones point 90 degrees apart: the mean lies half-way between them,
     not next to the one with 100 times the frames."""
-    up, side = np.tile([0.0, 0.2, 0.0], (24, 1)), np.tile([0.3, 0.0, 0.0], (24, 1))
-    sums = dataset_sums([("/d/big/a.bvh", up, 1000), ("/d/big/b.bvh", up * 2, 1000),
-                         ("/d/small/c.bvh", side, 20)])
-    assert {k: n for k, (_, n) in sums.items()} == {"big": 2000, "small": 20}
+    up, side, fwd = (np.tile(v, (24, 1)) for v in ([0.0, 0.2, 0.0], [0.6, 0.0, 0.0], [0.0, 0.0, 0.3]))
+    # within a dataset each shard's unit directions weigh by its frames: (0.1, 0.9, 0) unit
+    sums = dataset_sums([("/d/big/a.bvh", up, 900), ("/d/big/b.bvh", side, 100),
+                         ("/d/small/c.bvh", fwd, 20)])
+    assert {k: n for k, (_, n) in sums.items()} == {"big": 1000, "small": 20}
+    big = np.array([0.1, 0.9, 0.0]) / np.linalg.norm([0.1, 0.9, 0.0])
+    want = (big + [0.0, 0.0, 1.0]) / np.linalg.norm(big + [0.0, 0.0, 1.0])
     mean = mean_directions(sums)
-    np.testing.assert_allclose(mean[1:], np.tile([2 ** -0.5, 2 ** -0.5, 0.0], (23, 1)), atol=1e-12)
+    np.testing.assert_allclose(mean[1:], np.tile(want, (23, 1)), atol=1e-12)
     assert mean[0].tolist() == [0.0, 0.0, 0.0]
     entry = capture_entry(sums, None)
-    assert entry["rest_directions_from"] == {"datasets": {"big": 2000, "small": 20}, "exclude": None}
+    assert entry["rest_directions_from"] == {"datasets": {"big": 1000, "small": 20}, "exclude": None}
     with pytest.raises(ValueError, match="no shard"):
         dataset_sums([])
+    with pytest.raises(ValueError, match=r"c\.bvh: rest offsets must be 24"):
+        dataset_sums([("/d/small/c.bvh", fwd[:23], 20)])
+    # relative and absolute sources of the same folders group together
+    rel = dataset_sums([("big/a.bvh", up, 900), (str(Path("big/b.bvh").resolve()), side, 100),
+                        ("small/c.bvh", fwd, 20)])
+    assert {k: n for k, (_, n) in rel.items()} == {"big": 1000, "small": 20}
 
 
 def test_a_fine_tune_keeps_its_starts_rest_directions(shards, tmp_path):

@@ -11,12 +11,13 @@ its stages and the loss of one batch. The :class:`Engine` does the rest, the sam
 - ``OUT/loss.jsonl``: the mean loss of every ``log_every`` steps of a stage and of its last steps
   (a mean never mixes two stages), with the global step and the seconds since the start;
 - ``OUT/train_config.json`` at the start; ``OUT/checkpoint`` (the method's checkpoint format) and
-  ``OUT/train_state.pt`` (the step, every optimiser's state and the batch generator's, read with
-  ``weights_only=True``) every ``save_every`` steps, at the end of each stage and at the end; with
-  ``resume`` a run folder holding ``train_state.pt`` continues from it, drawing the windows and
-  noise a run that was never cut would have drawn (on one process; under ``torchrun`` the other
-  ranks, whose generators are not saved, and a state from before session 18 reseed from the step,
-  so a resumed run never repeats its first batches);
+  ``OUT/train_state.pt`` (the step, every optimiser's state, the batch generator's state and torch's
+  global one, which draws dropout's masks; read with ``weights_only=True``) every ``save_every``
+  steps, at the end of each stage and at the end; with ``resume`` a run folder holding
+  ``train_state.pt`` continues from it, drawing the windows, noise and dropout masks a run that was
+  never cut would have drawn (on one process; under ``torchrun`` the other ranks, whose generators
+  are not saved, and a state from before session 18 reseed from the step, so a resumed run never
+  repeats its first batches);
 - with ``ema``, an exponential moving average of every stage's weights: the checkpoints hold the
   average (smoother from save to save than the raw weights), ``train_state.pt`` the raw weights;
 - several processes under ``torchrun``: DistributedDataParallel (nccl on GPU, gloo on CPU), each
@@ -168,11 +169,6 @@ class Engine:
         self.data = data if data is not None else method.dataset()
         self.gen = torch.Generator().manual_seed(cfg.seed * 1000 + self.rank)
         state = self._load_state() if resume else None
-        if state:  # the windows and noise go on where they stopped, not from the first step's
-            if self.rank == 0 and isinstance(state.get("rng"), Tensor):
-                self.gen.set_state(state["rng"])
-            else:  # another rank (only rank 0's stream is saved), or a state from before: new draws
-                self.gen.manual_seed(cfg.seed * 1000 + self.rank + 1_000_003 * int(state["step"]))
         self.model = method.build(self.data, self.device, self.out / "checkpoint" if state else None)
         self.step = int(state["step"]) if state else 0
         self.stages = tuple(method.stages())
@@ -192,6 +188,22 @@ class Engine:
             for s in self.stages:
                 if (raw := state.get(f"raw_{s.name}")) is not None:
                     _set_weights(s.module, raw)
+            self._restore_rng(state)
+
+    def _restore_rng(self, state: dict) -> None:
+        """The windows, the noise (``self.gen``) and dropout's masks (torch's global generator) go
+        on where the saved run stopped. Another rank (only rank 0's are saved) or a state from
+        before they were saved reseeds from the step: new draws, never the first steps' again."""
+        cfg, step = self.loop_config, int(state["step"])
+        saved, cpu, cuda = state.get("rng"), state.get("rng_torch"), state.get("rng_cuda")
+        if self.rank == 0 and isinstance(saved, Tensor) and isinstance(cpu, Tensor):
+            self.gen.set_state(saved)
+            torch.set_rng_state(cpu)
+            if isinstance(cuda, Tensor) and self.device.type == "cuda":
+                torch.cuda.set_rng_state(cuda, self.device)
+        else:
+            self.gen.manual_seed(cfg.seed * 1000 + self.rank + 1_000_003 * step)
+            torch.manual_seed(cfg.seed + 1_000_003 * step)
 
     def _wrap(self, m: nn.Module) -> nn.Module:
         return DistributedDataParallel(m) if self.world > 1 else m
@@ -238,7 +250,10 @@ class Engine:
         raw = self._save_checkpoint()
         tmp = _state_path(self.out).with_suffix(".part")
         opts = {f"opt_{name}": opt.state_dict() for name, opt in self.opts.items()}
-        state = {"step": self.step, "rng": self.gen.get_state(), **raw, **opts}
+        rng = {"rng": self.gen.get_state(), "rng_torch": torch.get_rng_state()}
+        if self.device.type == "cuda":
+            rng["rng_cuda"] = torch.cuda.get_rng_state(self.device)
+        state = {"step": self.step, **rng, **raw, **opts}
         torch.save(state, tmp)
         tmp.replace(_state_path(self.out))
 

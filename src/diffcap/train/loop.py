@@ -181,7 +181,8 @@ class DiffCapMethod(Method):
         else:
             model = TwoStageModel(ModelConfig.from_preset(cfg.preset, stats=data.stats())).to(device)
         if "rest_directions" not in model.capture_defaults and (dirs := data.rest_directions(cfg.exclude)):
-            # a start without them (from scratch): the body estimate's bones along these rigs'
+            # a start without them (from scratch, or an init that has none): the body estimate's
+            # bones along the rigs of these shards
             model.capture_defaults = {**model.capture_defaults, **dirs}
         if cfg.distill is not None:  # no sampler option comes with it (TrainConfig refuses them)
             sampling = dict(_ONE_PASS)

@@ -10,7 +10,9 @@ folder (the first folder of the shards' sources below their common root), then e
 so that the largest source does not stand for every rig.
 
 ``diffcap train`` stores the entry in every checkpoint it saves whose start had none (a run from
-scratch); ``tools/rest_directions.py`` prints it or writes it into an existing checkpoint.
+scratch), over the shards it trains on (those left after ``--exclude`` and ``--conditions`` with a
+full window and rest offsets); ``tools/rest_directions.py`` prints it or writes it into an
+existing checkpoint, over every shard with rest offsets outside ``--exclude``.
 """
 
 from __future__ import annotations
@@ -37,13 +39,17 @@ def dataset_sums(samples: Iterable[RigSample]) -> dict[str, tuple[np.ndarray, in
     and their frames. Shards with no source (or all in one folder) are grouped by the folder
     below their common root, or as one dataset ``"."``."""
     rows = [(s, np.asarray(off, np.float64), int(n)) for s, off, n in samples]
+    for source, off, _ in rows:
+        if off.shape != (24, 3) or not np.isfinite(off).all():
+            raise ValueError(f"{source or 'a shard'}: rest offsets must be 24 finite rows of 3 (metres), "
+                             f"got shape {off.shape}")
     if not rows:
         raise ValueError("no shard with rest offsets to take the rest directions from")
-    known = [s for s, _, _ in rows if s]
+    known = [os.path.abspath(s) for s, _, _ in rows if s]  # relative and absolute sources alike
     root = (os.path.commonpath(known) if len(known) > 1 else str(Path(known[0]).parent)) if known else ""
     out: dict[str, tuple[np.ndarray, int]] = {}
     for source, off, frames in rows:
-        parts = Path(source).relative_to(root).parts if source else ()
+        parts = Path(os.path.abspath(source)).relative_to(root).parts if source else ()
         key = parts[0] if len(parts) > 1 else "."
         acc, n = out.get(key, (np.zeros((24, 3)), 0))
         out[key] = (acc + _unit(off) * frames, n + frames)
