@@ -25,7 +25,7 @@ from diffcap.atomic import write_bytes_atomic
 from diffcap.body.skeleton import Skeleton
 from diffcap.indices import JOINT_NAMES
 from diffcap.inference.body_estimate import rest_directions
-from diffcap.train.rest_directions import capture_entry, dataset_sums, mean_directions
+from diffcap.train.rest_directions import capture_entry, dataset_sums, unit
 
 
 def shard_rigs(shards: Path, exclude: str | None):
@@ -50,10 +50,9 @@ def main(argv: list[str] | None = None) -> int:
         where = f" outside {a.exclude!r}" if a.exclude else ""
         raise SystemExit(f"no shards with rest offsets in {a.shards}{where}")
     per = dataset_sums(rigs)
-    mean = mean_directions(per)
     entry = capture_entry(per, a.exclude)
-    neutral = Skeleton.smpl_neutral().offsets.double().numpy()
-    neutral = neutral / np.maximum(np.linalg.norm(neutral, axis=-1, keepdims=True), 1e-12)
+    mean = np.asarray(entry["rest_directions"])
+    neutral = unit(Skeleton.smpl_neutral().offsets.double().numpy())
     angle = np.degrees(np.arccos(np.clip((mean * neutral).sum(-1), -1.0, 1.0)))
     for key, (_, n) in sorted(per.items()):
         print(f"{key}: {n} frames")

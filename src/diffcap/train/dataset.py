@@ -15,7 +15,7 @@ import torch
 from diffcap.errors import InputError
 from diffcap.models.config import NormStats
 from diffcap.sensors.conditions import check_condition_names
-from diffcap.train.rest_directions import RigSample, capture_entry, dataset_sums
+from diffcap.train.rest_directions import RigSample, capture_entry, check_rest_offsets, dataset_sums
 
 
 @dataclass
@@ -105,9 +105,8 @@ class ShardDataset:
                     self.names.append(meta["name"])
                     if "rest_offsets" in z.files:
                         off = z["rest_offsets"]
-                        if off.shape != (24, 3) or not np.isfinite(off).all():
-                            raise InputError(f, f"'rest_offsets' must be 24 finite rows of 3 (metres), "
-                                             f"got shape {off.shape}")
+                        if (problem := check_rest_offsets(off)) is not None:
+                            raise InputError(f, f"'rest_offsets' {problem}")
                         self.rigs.append((meta.get("source"), off, n))
         if not starts:
             what = f" in conditions {list(conditions)}" if conditions is not None else ""

@@ -23,15 +23,24 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["RigSample", "capture_entry", "dataset_sums", "mean_directions"]
+__all__ = ["RigSample", "capture_entry", "check_rest_offsets", "dataset_sums", "mean_directions", "unit"]
 
 RigSample = tuple[str | None, np.ndarray, int]
 """One shard's rig: its source file (None: unknown), rest offsets (24, 3) m in each parent's
 frame, and its frame count (the weight)."""
 
 
-def _unit(a: np.ndarray) -> np.ndarray:
+def unit(a: np.ndarray) -> np.ndarray:
+    """Unit vectors along the last axis; a zero row (the pelvis's offset) stays zero."""
     return a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-12)
+
+
+def check_rest_offsets(off: np.ndarray) -> str | None:
+    """What is wrong with a shard's ``rest_offsets`` (24 finite rows of 3, metres), None if nothing;
+    the caller names the shard."""
+    if off.shape != (24, 3) or not np.isfinite(off).all():
+        return f"must be 24 finite rows of 3 (metres), got shape {off.shape}"
+    return None
 
 
 def dataset_sums(samples: Iterable[RigSample]) -> dict[str, tuple[np.ndarray, int]]:
@@ -40,9 +49,8 @@ def dataset_sums(samples: Iterable[RigSample]) -> dict[str, tuple[np.ndarray, in
     below their common root, or as one dataset ``"."``."""
     rows = [(s, np.asarray(off, np.float64), int(n)) for s, off, n in samples]
     for source, off, _ in rows:
-        if off.shape != (24, 3) or not np.isfinite(off).all():
-            raise ValueError(f"{source or 'a shard'}: rest offsets must be 24 finite rows of 3 (metres), "
-                             f"got shape {off.shape}")
+        if (problem := check_rest_offsets(off)) is not None:
+            raise ValueError(f"{source or 'a shard'}: rest offsets {problem}")
     if not rows:
         raise ValueError("no shard with rest offsets to take the rest directions from")
     known = [os.path.abspath(s) for s, _, _ in rows if s]  # relative and absolute sources alike
@@ -52,13 +60,13 @@ def dataset_sums(samples: Iterable[RigSample]) -> dict[str, tuple[np.ndarray, in
         parts = Path(os.path.abspath(source)).relative_to(root).parts if source else ()
         key = parts[0] if len(parts) > 1 else "."
         acc, n = out.get(key, (np.zeros((24, 3)), 0))
-        out[key] = (acc + _unit(off) * frames, n + frames)
+        out[key] = (acc + unit(off) * frames, n + frames)
     return out
 
 
 def mean_directions(sums: dict[str, tuple[np.ndarray, int]]) -> np.ndarray:
     """(24, 3) unit directions, each dataset's mean counted once; the pelvis's row (no bone) 0."""
-    mean = _unit(sum(_unit(acc) for acc, _ in sums.values()))
+    mean = unit(sum(unit(acc) for acc, _ in sums.values()))
     mean[0] = 0.0
     return mean
 
