@@ -47,12 +47,22 @@ class ShardDataset:
     ``("clean", "occluded", "out-of-view")`` to train without the ``noisy`` variants.
     ``oversample`` (a regular expression on shard names) draws the windows of matching shards
     ``oversample_times`` times as often as the others, e.g. the smaller sources of a mix.
+    ``reverse`` is the share of windows :meth:`sample` draws backwards in time (the clip played
+    in reverse: walking forwards becomes walking backwards, a left turn a right one reversed).
+    Every feature of a frame is a function of that frame alone, and the free accelerations are
+    a central second difference, unchanged when time runs the other way
+    (:func:`diffcap.sensors.imu.finite_difference_acceleration`), so a reversed window is exactly
+    what the reversed motion would have been synthesised as; only the detector model's clock
+    offset changes sign (the video then runs ahead of the IMUs instead of behind).
     """
 
     def __init__(self, folder: str | Path, window: int = 60, exclude: str | None = None,
                  include: str | None = None, conditions: tuple[str, ...] | None = None,
-                 oversample: str | None = None, oversample_times: int = 1):
+                 oversample: str | None = None, oversample_times: int = 1, reverse: float = 0.0):
         folder = Path(folder)
+        if not 0.0 <= reverse <= 1.0:
+            raise ValueError(f"reverse must be in [0, 1], got {reverse}")
+        self.reverse = float(reverse)
         if conditions is not None:
             conditions = check_condition_names(conditions)
         if oversample_times < 1:
@@ -125,6 +135,9 @@ class ShardDataset:
     def sample(self, batch: int, generator: torch.Generator) -> WindowBatch:
         k = torch.randint(len(self.starts), (batch,), generator=generator)
         idx = self.starts[k][:, None] + torch.arange(self.window)[None]
+        if self.reverse > 0.0:  # drawn only then, so runs without it keep their batches
+            back = torch.rand(batch, generator=generator) < self.reverse
+            idx = torch.where(back[:, None], idx.flip(1), idx)
         return WindowBatch(self.imu[idx], self.kp[idx], self.joints[idx], self.rot6d[idx])
 
     def rest_directions(self, exclude: str | None = None) -> dict | None:

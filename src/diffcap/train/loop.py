@@ -62,6 +62,9 @@ class TrainConfig:
     others (e.g. the smaller sources of a mix)."""
     oversample_times: int = 2
     """How many times as often ``oversample``'s windows are drawn."""
+    time_reverse: float = 0.0
+    """Share of the training windows played backwards in time (an augmentation: walking
+    forwards becomes walking backwards; exact for every feature, :class:`ShardDataset`). 0: none."""
     guidance: float | None = None
     """Set the model's classifier-free guidance scale (saved in its sampler config); the PDM then
     trains on JDM joints sampled with it, as inference will produce them. None: keep the model's."""
@@ -158,7 +161,8 @@ class DiffCapMethod(Method):
     def dataset(self) -> ShardDataset:
         c = self.cfg
         return ShardDataset(c.shards, exclude=c.exclude, conditions=c.conditions,
-                            oversample=c.oversample, oversample_times=c.oversample_times)
+                            oversample=c.oversample, oversample_times=c.oversample_times,
+                            reverse=c.time_reverse)
 
     def build(self, data: ShardDataset, device: torch.device, resume: Path | None) -> TwoStageModel:
         cfg = self.cfg
