@@ -3,20 +3,19 @@ reversed motion synthesises to, and runs without the augmentation draw the batch
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 import numpy as np
 import pytest
 import torch
+from tests.train.test_train import write_walk_shards
 
 from diffcap.data.features import recording_features
 from diffcap.data.procedural import procedural_walk
 from diffcap.data.synthesize import synthesize_recording
 from diffcap.sensors.camera import place_camera_looking_at
+from diffcap.sensors.imu import ImuNoiseModel
 from diffcap.train.dataset import ShardDataset
 from diffcap.train.loop import DiffCapMethod, TrainConfig
-
-from tests.train.test_train import write_walk_shards
+from diffcap.train.translation import TranslationTrainConfig, _windows, clip_targets
 
 
 def test_a_reversed_clip_synthesises_to_its_features_reversed():
@@ -24,7 +23,8 @@ def test_a_reversed_clip_synthesises_to_its_features_reversed():
     per-frame feature of the one is the other's in reverse order (accelerations included: a
     central second difference does not see the direction of time)."""
     fwd = procedural_walk(2.0, seed=3)
-    back = replace(fwd, local_rot=fwd.local_rot.flip(0), trans=fwd.trans.flip(0), name="back")
+    back = fwd.reversed()
+    assert back.name.endswith("_reversed") and back.meta["reversed"]
     cam = place_camera_looking_at(fwd.joints(), torch.Generator().manual_seed(0))
     a = synthesize_recording(fwd, "oracle", seed=1, camera=cam)
     b = synthesize_recording(back, "oracle", seed=1, camera=cam)
@@ -72,3 +72,37 @@ def test_reverse_outside_zero_to_one_is_refused(tmp_path):
         ShardDataset(tmp_path, reverse=1.5)
     cfg = TrainConfig(shards=str(tmp_path), out=str(tmp_path / "run"), time_reverse=0.25)
     assert DiffCapMethod(cfg).dataset().reverse == 0.25
+
+
+def test_a_reversed_walk_moves_the_other_way_for_the_translation_network():
+    """The translation network's targets of a walk played backwards: the same inputs in reverse
+    order, the pelvis velocity (m/s, pelvis frame) negated one frame over (a backward difference),
+    the same feet planted."""
+    fwd = procedural_walk(3.0, seed=2, gestures=False)
+    noise = ImuNoiseModel.none()
+    a, b = clip_targets(fwd, seed=0, imu_noise=noise), clip_targets(fwd.reversed(), seed=0, imu_noise=noise)
+    assert float(a.vel_root.norm(dim=-1).mean()) > 0.5  # walking, m/s
+    torch.testing.assert_close(b.inputs, a.inputs.flip(0), atol=1e-3, rtol=0)  # float32 second differences
+    # world velocities: reversed frame N-1-t is (p[t] - p[t+1]) fps, minus the forward one of frame t+1
+    world_a = (a.root_ori @ a.vel_root[..., None])[..., 0]
+    world_b = (b.root_ori @ b.vel_root[..., None])[..., 0]
+    torch.testing.assert_close(world_b.flip(0)[:-1], -world_a[1:], atol=1e-4, rtol=0)
+    assert float((b.contact.flip(0)[:-1] == a.contact[1:]).float().mean()) == 1.0
+
+
+def test_translation_windows_come_from_the_reversed_clips_at_their_share():
+    walks = [procedural_walk(2.0, seed=s) for s in range(2)]
+    clips = [clip_targets(w, seed=s, imu_noise=ImuNoiseModel.none()) for s, w in enumerate(walks)]
+    back = [clip_targets(w.reversed(), seed=s, imu_noise=ImuNoiseModel.none()) for s, w in enumerate(walks)]
+    g = lambda: torch.Generator().manual_seed(5)  # noqa: E731
+    plain = _windows(clips, 60, 32, g())
+    assert torch.equal(_windows(clips, 60, 32, g(), back, 0.0)["inputs"], plain["inputs"])  # no extra draw
+    every = _windows(clips, 60, 32, g(), back, 1.0)["inputs"]
+    pool = torch.cat([c.inputs for c in back])
+    from_back = [any(torch.equal(w[0], row) for row in pool) for w in every]
+    assert all(from_back)
+    half = _windows(clips, 60, 200, g(), back, 0.5)["inputs"]
+    share = sum(any(torch.equal(w[0], row) for row in pool) for w in half) / 200
+    assert 0.35 < share < 0.65
+    with pytest.raises(ValueError, match="time_reverse must be in"):
+        TranslationTrainConfig(out="x", time_reverse=-0.1)

@@ -129,6 +129,14 @@ class TranslationTrainConfig:
     """Recurrent layers."""
     threads: int | None = None
     """CPU threads (None or 0: torch's default)."""
+    time_reverse: float = 0.0
+    """Share of the training windows taken from the clips played backwards in time
+    (:meth:`~diffcap.body.motion.MotionSequence.reversed`, its IMUs synthesised with their own
+    noise): walking and running backwards, which the data has few of. 0: none."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.time_reverse <= 1.0:
+            raise ValueError(f"time_reverse must be in [0, 1], got {self.time_reverse}")
 
 
 @dataclass(frozen=True)
@@ -167,15 +175,21 @@ class TranslationData:
             yield from load_sequences(path, fmt, twist_reference=self.twist_reference)
 
 
-def _windows(clips: list[ClipTargets], window: int, batch: int, gen: torch.Generator):
+def _windows(clips: list[ClipTargets], window: int, batch: int, gen: torch.Generator,
+             backwards: list[ClipTargets] | None = None, share: float = 0.0):
+    """``batch`` windows drawn by clip length; with ``backwards`` (the clips reversed, in the
+    same order) a window comes from the reversed clip with probability ``share``."""
     lengths = torch.tensor([len(c.inputs) for c in clips], dtype=torch.float64)
     p = (lengths - window + 1).clamp_min(0)
     if float(p.sum()) == 0:
         raise InputError("training data", f"no clip has {window} frames")
     idx = torch.multinomial(p / p.sum(), batch, replacement=True, generator=gen)
+    back = [False] * batch
+    if backwards is not None and share > 0.0:  # drawn only then: runs without it keep their batches
+        back = (torch.rand(batch, generator=gen) < share).tolist()
     parts = {k: [] for k in ("inputs", "contact", "vel_root", "root_ori")}
-    for i in idx.tolist():
-        c = clips[i]
+    for i, b in zip(idx.tolist(), back, strict=True):
+        c = backwards[i] if b else clips[i]
         s = int(torch.randint(0, len(c.inputs) - window + 1, (1,), generator=gen))
         for k in parts:
             parts[k].append(getattr(c, k)[s : s + window])
@@ -204,9 +218,12 @@ def train_translation(cfg: TranslationTrainConfig, sequences, progress: bool = T
         torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
     t0 = time.time()
-    clips = []
+    clips, backwards = [], []
     for name, seq in tqdm(sequences, desc="synthesising IMUs", unit="clip", disable=not progress):
         clips.append(clip_targets(seq, sequence_seed(name, cfg.seed), cfg.contact_m))
+        if cfg.time_reverse > 0.0:
+            backwards.append(clip_targets(seq.reversed(), sequence_seed(f"{name}_reversed", cfg.seed),
+                                          cfg.contact_m))
     if not clips:
         raise InputError(cfg.out, "no training motion")
     frames = sum(len(c.inputs) for c in clips)
@@ -223,7 +240,7 @@ def train_translation(cfg: TranslationTrainConfig, sequences, progress: bool = T
     bar = tqdm(range(cfg.steps), desc="training translation", disable=not progress)
     net.train()
     for step in bar:
-        b = _windows(clips, cfg.window, cfg.batch, gen)
+        b = _windows(clips, cfg.window, cfg.batch, gen, backwards, cfg.time_reverse)
         b["inputs"] = b["inputs"].clone()
         b["inputs"][..., -69:] += cfg.joint_noise_m * torch.randn(b["inputs"][..., -69:].shape, generator=gen)
         loss, parts = translation_loss(net, b)
