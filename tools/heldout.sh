@@ -3,8 +3,9 @@
 # sets tools/campaign_data.sh makes (clean = the mediapipe-studio detector model, body
 # estimated unless it says recording, IMU noise; two evals at a time, 1 thread each).
 #
-#   tools/heldout.sh WORK CKPT OUT [dev|heldout|recording|all]   (default: all)
+#   tools/heldout.sh WORK CKPT OUT [dev|heldout|recording|all [EVAL OPTIONS...]]   (default: all)
 #   e.g. PYTHON=.venv/bin/python tools/heldout.sh /work/campaign src/diffcap/assets/model /tmp/ev
+#   options after the fourth argument go to every eval, e.g. --translation-checkpoint DIR
 #
 # dev: WORK/dev/{youthful,accad[,cmu-daz-14]} (choosing checkpoints and settings); heldout: every held-out
 # set refined, --no-refine and without the camera, and the youthful faults; recording: the
@@ -12,12 +13,13 @@
 set -euo pipefail
 WORK=${1:?work folder of tools/campaign_data.sh}; CKPT=${2:?checkpoint}; OUT=${3:?output folder}
 WHAT=${4:-all}
+EXTRA=("${@:5}")
 PY=${PYTHON:-python}
 mkdir -p "$OUT"
 ev() {  # name set condition [eval options]
   local name=$1 set=$2 cond=$3; shift 3
   $PY -m diffcap eval --checkpoint "$CKPT" --data "$WORK/$set" --format bvh --condition "$cond" \
-    --imu-noise --threads 1 --json "$OUT/$name.json" "$@" > /dev/null 2>> "$OUT/err.log"
+    --imu-noise --threads 1 --json "$OUT/$name.json" "$@" ${EXTRA[@]+"${EXTRA[@]}"} > /dev/null 2>> "$OUT/err.log"
 }
 sets() {  # the held-out sets, refined / diffusion only / no camera
   for s in "$@"; do

@@ -181,3 +181,33 @@ def test_pelvis_dropout_with_garbage_values_keeps_the_track_finite():
     imu = tracker_imu(ori, acc, valid, ori[:, 5])
     trans = RootTracker(use_camera=False, net=net).run(rel, imu=imu)
     assert torch.isfinite(trans).all()
+
+
+def test_capture_uses_the_translation_network_it_is_given(tmp_path, model):
+    """``CaptureConfig.translation_checkpoint`` (``--translation-checkpoint``): offline and live
+    capture move the root with that network, the shipped folder named gives the default, the
+    pose does not change, and the setting is recorded."""
+    from diffcap.data.synthesize import synthesize_recording
+    from diffcap.inference.pipeline import CaptureConfig, Pipeline
+    from diffcap.models.shipped import shipped_translation_checkpoint
+
+    torch.manual_seed(0)
+    save_translation_net(TranslationNet(TranslationNetConfig(hidden=8, layers=1)), tmp_path / "tr")
+    rec = synthesize_recording(procedural_walk(seconds=2.0, seed=0), "clean", seed=0)
+    mine = CaptureConfig(stride=30, translation_checkpoint=str(tmp_path / "tr"))
+    shipped = Pipeline(model, CaptureConfig(stride=30)).capture(rec)
+    named = Pipeline(model, CaptureConfig(stride=30,
+                                          translation_checkpoint=str(shipped_translation_checkpoint())))
+    other = Pipeline(model, mine)
+    a = other.capture(rec)
+    assert torch.equal(named.capture(rec).trans, shipped.trans)
+    assert float((a.trans - shipped.trans).norm(dim=-1).max()) > 0.01  # metres: another network moved it
+    assert torch.equal(a.local_rot, shipped.local_rot)
+    assert other.applied()["translation_checkpoint"] == str(tmp_path / "tr")
+    eng = Pipeline(model, CaptureConfig(mode="stream", stride=10, translation_checkpoint=str(tmp_path / "tr"))
+                   ).stream(rec.K, rec.cam_R, rec.cam_t, rec.fps)
+    assert eng.tracker.net.config.hidden == 8
+    with pytest.raises(InputError, match="not a checkpoint directory"):
+        Pipeline(model, CaptureConfig(translation_checkpoint=str(tmp_path / "none"))).capture(rec)
+    with pytest.raises(ValueError, match="needs translation 'learned'"):
+        CaptureConfig(translation="heuristic", translation_checkpoint=str(tmp_path / "tr"))

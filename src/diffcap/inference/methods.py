@@ -244,6 +244,7 @@ def capture_method(
     sampler: DdimSampler | None = None,
     batch_windows: int = 64,
     translation: str = "learned",
+    translation_checkpoint: str | None = None,
     refine: RefineConfig | None = None,
     offsets: Float[Tensor, "24 3"] | None = None,
     body: BodyEstimator | None = None,
@@ -264,13 +265,14 @@ def capture_method(
         offsets=offsets,  # one-stage without: the neutral body's joints (the estimate reads those)
     )
     estimate = None
+    tracker = root_tracker(rec, method not in CAMERA_FREE, translation, translation_checkpoint)
     with between_network_calls():  # small-tensor work: its threads follow the machine's load
         if body is not None:
             body.update(joints_root, f.root_ori, rec.kp2d)
             estimate = body.estimate()
             offsets = estimate.offsets
         cap = assemble(joints_root, glob_root, f.root_ori, offsets, rec.fps,
-                       tracker=root_tracker(rec, method not in CAMERA_FREE, translation), kp2d=rec.kp2d,
+                       tracker=tracker, kp2d=rec.kp2d,
                        imu=recording_tracker_imu(rec, f.root_ori), refine=refine,
                        limb_fit=limb_fit_for(refine))
     cap.body = estimate

@@ -281,12 +281,14 @@ def assemble(
     return Capture(local_rot=local, joints=joints, trans=trans, jdm_joints=jdm, fps=fps, offsets=offsets)
 
 
-def root_tracker(rec: Recording, use_camera: bool, translation: str = "learned") -> RootTracker:
+def root_tracker(rec: Recording, use_camera: bool, translation: str = "learned",
+                 checkpoint: str | None = None) -> RootTracker:
     """The translation tracker of a Recording (its camera used only if the method uses it;
-    ``translation`` one of :data:`~diffcap.inference.translation.TRANSLATION_MODES`)."""
+    ``translation`` one of :data:`~diffcap.inference.translation.TRANSLATION_MODES`; ``checkpoint``
+    another network than the shipped one)."""
     use = use_camera and has_camera(rec)
-    return RootTracker(rec.K, rec.cam_R, rec.cam_t, use_camera=use, net=load_translation(translation),
-                       fps=rec.fps)
+    return RootTracker(rec.K, rec.cam_R, rec.cam_t, use_camera=use,
+                       net=load_translation(translation, checkpoint), fps=rec.fps)
 
 
 def recording_tracker_imu(rec: Recording, root_ori: torch.Tensor) -> tuple:

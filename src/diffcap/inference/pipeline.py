@@ -141,6 +141,9 @@ class CaptureConfig:
     translation: Translation = "learned"
     """Root motion between camera fixes: the learned foot-contact / velocity network or the
     heuristic one (docs/translation.md)."""
+    translation_checkpoint: str | None = None
+    """With ``translation`` learned: a network folder written by ``diffcap train-translation``
+    instead of the shipped one (None: the shipped network)."""
     path: PathName = "eager"
     """Numerics: "eager" (PyTorch fp32), "fast" (the window as one ONNX Runtime graph; stream
     mode only), "fast-int8" (that graph quantised to int8 by ONNX Runtime, built at start;
@@ -163,6 +166,8 @@ class CaptureConfig:
         one_of("mode", MODES)
         one_of("path", PATHS)
         one_of("translation", TRANSLATION_MODES)
+        if self.translation_checkpoint is not None and self.translation != "learned":
+            raise ValueError("translation_checkpoint is a learned network: it needs translation 'learned'")
         for name in ("spacing", "jdm_spacing"):
             if getattr(self, name) is not None:
                 one_of(name, ("official", "trailing"))
@@ -357,7 +362,8 @@ class Pipeline:
             "guided_steps": self.guided_steps if on_camera else 0,
             "guidance": self.guidance if on_camera else 1.0,
             "refine": None if self.refine is None or not on_camera else self.refine.to_dict(),
-            "body": body or cfg.body, "translation": cfg.translation, "path": cfg.path, "seed": cfg.seed,
+            "body": body or cfg.body, "translation": cfg.translation,
+            "translation_checkpoint": cfg.translation_checkpoint, "path": cfg.path, "seed": cfg.seed,
             "smooth": cfg.smooth, "body_proportions": cfg.body_proportions,
         }  # fmt: skip
 
@@ -379,7 +385,9 @@ class Pipeline:
             cap = capture_method(
                 self.config.method, self._net_models(), rec, stride=self.config.stride,
                 mode=self.config.mode, seed=self.config.seed, sampler=self.sampler,
-                translation=self.config.translation, refine=self.refine, offsets=offsets, body=body,
+                translation=self.config.translation,
+                translation_checkpoint=self.config.translation_checkpoint, refine=self.refine,
+                offsets=offsets, body=body,
             )  # fmt: skip
             if self.config.smooth:
                 with between_network_calls():

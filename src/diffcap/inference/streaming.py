@@ -117,9 +117,10 @@ class StreamingEngine:
         self.limb_fit = limb_fit_for(self.refine)
         # Root translation, causal, as offline capture computes it (camera_t: camera extrinsic
         # translation, metres; unknown live -> the camera sits at the world origin).
+        trans_net = load_translation(self.cfg.translation, self.cfg.translation_checkpoint)
         self.tracker = RootTracker(self.K.numpy(), None if cam_R is None else np.asarray(cam_R),
                                    None if cam_t is None else np.asarray(cam_t), use_camera=calibrated,
-                                   net=load_translation(self.cfg.translation), fps=fps)
+                                   net=trans_net, fps=fps)
         self.imu_raw: deque[tuple[np.ndarray, np.ndarray, np.ndarray]] = deque(maxlen=self.window)
         # Raw keypoints also for the refinement's jitter gate: its history before the oldest
         # frame still to be emitted.
