@@ -408,6 +408,10 @@ serve --ws-port 8766
 serve --host 127.0.0.1 --port 8765 --checkpoint C --stride 10 --path fast --allow-remote --ws-port 9 \
     --seed 0 --threads 0
 serve --guidance 6 --no-refine --body height:1.7
+serve --translation-checkpoint runs/trans
+capture --inputs REC.npz --out OUT.npz --translation-checkpoint runs/trans
+train-translation --shards S --out runs/trans --time-reverse 0.25 --seed 1
+train --shards S --out CKPT --time-reverse 0.25
 replay REC.npz --server 127.0.0.1:8765 --speed max --method diffcap-no-camera --out POSES.npz
 render take_capture.npz --out take.gif
 """
@@ -417,6 +421,18 @@ render take_capture.npz --out take.gif
 def test_documented_command_lines_parse(line):
     args = build_parser().parse_args(shlex.split(line))
     assert args.command == line.split()[0]
+
+
+def test_serve_and_capture_pass_the_translation_checkpoint_to_the_capture_settings():
+    from diffcap.cliargs import from_args
+    from diffcap.inference.pipeline import CaptureConfig
+
+    for line in ("serve --translation-checkpoint runs/trans",
+                 "capture --inputs R.npz --out O.npz --translation-checkpoint runs/trans"):
+        a = build_parser().parse_args(shlex.split(line))
+        assert from_args(CaptureConfig, a).translation_checkpoint == "runs/trans", line
+    a = build_parser().parse_args(shlex.split("serve"))
+    assert from_args(CaptureConfig, a).translation_checkpoint is None
 
 
 def test_no_option_string_is_defined_twice_in_any_command():

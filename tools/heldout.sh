@@ -14,12 +14,15 @@ set -euo pipefail
 WORK=${1:?work folder of tools/campaign_data.sh}; CKPT=${2:?checkpoint}; OUT=${3:?output folder}
 WHAT=${4:-all}
 EXTRA=("${@:5}")
+case "$WHAT" in dev|heldout|recording|all) ;;
+  *) echo "heldout.sh: the fourth argument is dev, heldout, recording or all, not '$WHAT'" >&2; exit 2;; esac
 PY=${PYTHON:-python}
-mkdir -p "$OUT"
-ev() {  # name set condition [eval options]
+mkdir -p "$OUT"; rm -f "$OUT/failed.txt"
+ev() {  # name set condition [eval options]; a failed eval is named in OUT/failed.txt
   local name=$1 set=$2 cond=$3; shift 3
   $PY -m diffcap eval --checkpoint "$CKPT" --data "$WORK/$set" --format bvh --condition "$cond" \
-    --imu-noise --threads 1 --json "$OUT/$name.json" "$@" ${EXTRA[@]+"${EXTRA[@]}"} > /dev/null 2>> "$OUT/err.log"
+    --imu-noise --threads 1 --json "$OUT/$name.json" "$@" ${EXTRA[@]+"${EXTRA[@]}"} > /dev/null 2>> "$OUT/err.log" \
+    || echo "$name" >> "$OUT/failed.txt"
 }
 sets() {  # the held-out sets, refined / diffusion only / no camera
   for s in "$@"; do
@@ -52,3 +55,6 @@ for f in sorted(pathlib.Path(sys.argv[1]).glob("*.json")):
           f"jitter {d['jitter']:.2f} (truth {d['gt_jitter']:.2f})  root {d['root_err_m']:.3f} m  "
           f"{d['sequences']} clips, {'/'.join(d['keypoints'])}, body {'/'.join(d['body'])}")
 PY
+if [ -e "$OUT/failed.txt" ]; then
+  echo "heldout.sh: failed (see $OUT/err.log): $(tr '\n' ' ' < "$OUT/failed.txt")" >&2; exit 1
+fi

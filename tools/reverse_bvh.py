@@ -41,13 +41,21 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{a.src}: no *.bvh files", file=sys.stderr)
         return 2
     a.dst.mkdir(parents=True, exist_ok=True)
-    for f in files:
+    bad = []
+    for f in files:  # a bad file is named and left out; the others are still written
         out = a.dst / f"{f.stem}_reversed.bvh"
         tmp = out.with_suffix(".part")
-        tmp.write_text(reversed_bvh(f.read_text(), str(f)))
+        try:
+            text = reversed_bvh(f.read_text(), str(f))
+        except (ValueError, UnicodeDecodeError) as err:
+            print(f"skipped: {err}", file=sys.stderr)
+            bad.append(f)
+            continue
+        tmp.write_text(text)
         tmp.replace(out)
-    print(f"wrote {len(files)} reversed clips to {a.dst}")
-    return 0
+    skipped = f", {len(bad)} skipped" if bad else ""
+    print(f"wrote {len(files) - len(bad)} reversed clips to {a.dst}{skipped}")
+    return 1 if bad else 0
 
 
 if __name__ == "__main__":

@@ -207,7 +207,12 @@ def test_capture_uses_the_translation_network_it_is_given(tmp_path, model):
     eng = Pipeline(model, CaptureConfig(mode="stream", stride=10, translation_checkpoint=str(tmp_path / "tr"))
                    ).stream(rec.K, rec.cam_R, rec.cam_t, rec.fps)
     assert eng.tracker.net.config.hidden == 8
-    with pytest.raises(InputError, match="not a checkpoint directory"):
-        Pipeline(model, CaptureConfig(translation_checkpoint=str(tmp_path / "none"))).capture(rec)
+    with pytest.raises(InputError, match="not a checkpoint directory"):  # refused before any capture
+        Pipeline(model, CaptureConfig(translation_checkpoint=str(tmp_path / "none")))
+    from diffcap.live.server import LiveServer, ServerConfig
+
+    with pytest.raises(InputError, match="not a checkpoint directory"):  # the server, before it listens
+        LiveServer(model, ServerConfig(capture=CaptureConfig(mode="stream", stride=10,
+                                                             translation_checkpoint=str(tmp_path / "none"))))
     with pytest.raises(ValueError, match="needs translation 'learned'"):
         CaptureConfig(translation="heuristic", translation_checkpoint=str(tmp_path / "tr"))

@@ -72,6 +72,25 @@ def test_reverse_outside_zero_to_one_is_refused(tmp_path):
         ShardDataset(tmp_path, reverse=1.5)
     cfg = TrainConfig(shards=str(tmp_path), out=str(tmp_path / "run"), time_reverse=0.25)
     assert DiffCapMethod(cfg).dataset().reverse == 0.25
+    with pytest.raises(ValueError, match="time_reverse must be in"):  # refused with the options
+        TrainConfig(shards=str(tmp_path), out=str(tmp_path / "run"), time_reverse=1.5)
+    from diffcap.errors import InputError
+    from diffcap.train.runs import MethodChoice, train_run
+
+    with pytest.raises(InputError, match="applies to --method diffcap only"):  # not silently dropped
+        train_run(cfg, MethodChoice("imu-only"))
+
+
+def test_a_reversed_motion_drops_a_real_imu_recording():
+    """A motion with real IMU streams (TotalCapture) plays backwards with virtual IMUs: the real
+    ones were not worn through the reversed motion."""
+    from dataclasses import replace
+
+    fwd = procedural_walk(1.0, seed=0)
+    real = replace(fwd, meta={**fwd.meta, "real_imu": {"ori": np.zeros(3)}})
+    back = real.reversed()
+    assert "real_imu" not in back.meta and back.meta["reversed"] and "real_imu" in real.meta
+    torch.testing.assert_close(back.local_rot, fwd.local_rot.flip(0), atol=0, rtol=0)
 
 
 def test_a_reversed_walk_moves_the_other_way_for_the_translation_network():
@@ -94,15 +113,18 @@ def test_translation_windows_come_from_the_reversed_clips_at_their_share():
     walks = [procedural_walk(2.0, seed=s) for s in range(2)]
     clips = [clip_targets(w, seed=s, imu_noise=ImuNoiseModel.none()) for s, w in enumerate(walks)]
     back = [clip_targets(w.reversed(), seed=s, imu_noise=ImuNoiseModel.none()) for s, w in enumerate(walks)]
+    for i, c in enumerate(back):  # a sentinel per reversed clip: windows told apart exactly
+        c.inputs[:] = 100.0 + i
     g = lambda: torch.Generator().manual_seed(5)  # noqa: E731
     plain = _windows(clips, 60, 32, g())
     assert torch.equal(_windows(clips, 60, 32, g(), back, 0.0)["inputs"], plain["inputs"])  # no extra draw
     every = _windows(clips, 60, 32, g(), back, 1.0)["inputs"]
-    pool = torch.cat([c.inputs for c in back])
-    from_back = [any(torch.equal(w[0], row) for row in pool) for w in every]
-    assert all(from_back)
+    assert bool((every >= 100.0).all())  # every window from a reversed clip, whole
+    clip_of = (every[:, 0, 0] - 100.0).long()
+    assert set(clip_of.tolist()) == {0, 1} and bool((every == every[:, :1, :1]).all())
     half = _windows(clips, 60, 200, g(), back, 0.5)["inputs"]
-    share = sum(any(torch.equal(w[0], row) for row in pool) for w in half) / 200
-    assert 0.35 < share < 0.65
+    from_back = (half >= 100.0).all(dim=(1, 2))
+    assert bool((from_back | (half < 100.0).all(dim=(1, 2))).all())  # no window mixes the two
+    assert 0.35 < float(from_back.float().mean()) < 0.65
     with pytest.raises(ValueError, match="time_reverse must be in"):
         TranslationTrainConfig(out="x", time_reverse=-0.1)

@@ -95,11 +95,12 @@ class MotionSequence:
         """The motion played backwards in time (walking forwards becomes walking backwards):
         frames in reverse order, the same body. Kinematically a motion; its virtual IMUs are the
         original's in reverse order (the free accelerations are a central second difference,
-        :func:`diffcap.sensors.imu.finite_difference_acceleration`)."""
-        if self.meta.get("real_imu") is not None:
-            raise ValueError(f"{self.name}: a real IMU recording cannot be reversed")
+        :func:`diffcap.sensors.imu.finite_difference_acceleration`). A real IMU recording of
+        the motion (``meta["real_imu"]``, TotalCapture's) is not carried over: nobody wore
+        sensors through the reversed motion, so its IMUs are virtual."""
+        meta = {k: v for k, v in self.meta.items() if k != "real_imu"}
         return replace(self, local_rot=self.local_rot.flip(0), trans=self.trans.flip(0),
-                       name=f"{self.name}_reversed", meta={**self.meta, "reversed": True})
+                       name=f"{self.name}_reversed", meta={**meta, "reversed": True})
 
     def slice(self, start: int, stop: int) -> MotionSequence:
         return replace(self, local_rot=self.local_rot[start:stop], trans=self.trans[start:stop])

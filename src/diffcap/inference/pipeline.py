@@ -47,7 +47,7 @@ from diffcap.inference.offline import (
 from diffcap.inference.refine import RefineConfig
 from diffcap.inference.sliding import LIVE_STRIDE, OFFLINE_STRIDE, check_stride
 from diffcap.inference.smoothing import SMOOTH_FRAMES, rebuilt_joints, smooth_rotations
-from diffcap.inference.translation import TRANSLATION_MODES
+from diffcap.inference.translation import TRANSLATION_MODES, load_translation
 from diffcap.models.two_stage import TwoStageModel
 
 Method = Literal[METHOD_NAMES]  # type: ignore[valid-type]
@@ -255,6 +255,9 @@ class Pipeline:
             self.config = cfg.resolved(self.model.config.window)
         except ValueError as e:
             raise InputError(name or "capture", str(e)) from None
+        # The translation network is read now (once per process), so that a bad
+        # --translation-checkpoint is refused before any capture, not after its diffusion.
+        load_translation(self.config.translation, self.config.translation_checkpoint)
         self.name = name
         # The stream's own work between the network calls is small-tensor code that loses from
         # a second thread; its eager network calls take the threads back (StreamingEngine).

@@ -132,6 +132,8 @@ class TrainConfig:
             raise ValueError("distill_truth applies with distill only")
         if not 0.0 <= self.first_step_share <= 1.0:
             raise ValueError(f"first_step_share must be in [0, 1], got {self.first_step_share}")
+        if not 0.0 <= self.time_reverse <= 1.0:
+            raise ValueError(f"time_reverse must be in [0, 1], got {self.time_reverse}")
         if self.distill is not None:
             asked = [k for k in _SAMPLING if getattr(self, k) is not None]
             if asked or self.first_step_share:

@@ -71,7 +71,7 @@ def train_run(cfg: TrainConfig, choice: MethodChoice) -> Path | None:
                         ("--jdm-ddim-steps", cfg.jdm_ddim_steps), ("--guided-steps", cfg.guided_steps),
                         ("--spacing", cfg.spacing), ("--jdm-spacing", cfg.jdm_spacing),
                         ("--ema", cfg.ema or None), ("--first-step-share", cfg.first_step_share or None),
-                        ("--distill", cfg.distill)):
+                        ("--distill", cfg.distill), ("--time-reverse", cfg.time_reverse or None)):
         if value is not None:
             raise InputError(flag, f"applies to --method diffcap only, not {choice.method}")
     train_method(choice.method, cfg.shards, cfg.out, steps=cfg.jdm_steps, batch=cfg.batch, lr=cfg.lr,
