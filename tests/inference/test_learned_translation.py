@@ -216,3 +216,26 @@ def test_capture_uses_the_translation_network_it_is_given(tmp_path, model):
                                                              translation_checkpoint=str(tmp_path / "none"))))
     with pytest.raises(ValueError, match="needs translation 'learned'"):
         CaptureConfig(translation="heuristic", translation_checkpoint=str(tmp_path / "tr"))
+
+
+def test_a_network_retrained_into_the_same_folder_is_loaded_again(tmp_path):
+    """load_translation keeps a network per folder for the process, but not past a rewrite of
+    its weights (a user retraining into the same --out and capturing again)."""
+    import os
+
+    from diffcap.inference.translation import load_translation
+
+    torch.manual_seed(0)
+    save_translation_net(TranslationNet(TranslationNetConfig(hidden=8, layers=1)), tmp_path / "t")
+    first = load_translation("learned", str(tmp_path / "t"))
+    assert load_translation("learned", str(tmp_path / "t")) is first  # cached
+    torch.manual_seed(1)
+    save_translation_net(TranslationNet(TranslationNetConfig(hidden=8, layers=1)), tmp_path / "t",
+                         overwrite=True)
+    weights = tmp_path / "t" / "model.safetensors"
+    st = weights.stat()
+    os.utime(weights, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000))  # a later write, whatever the clock
+    again = load_translation("learned", str(tmp_path / "t"))
+    assert again is not first
+    w0, w1 = (dict(n.named_parameters())["lstm.weight_ih_l0"] for n in (first, again))
+    assert not torch.equal(w0, w1)

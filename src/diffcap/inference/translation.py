@@ -42,6 +42,7 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -103,18 +104,30 @@ class TranslationConfig:
 TRANSLATION_MODES = ("learned", "heuristic")
 
 
-@functools.lru_cache(maxsize=4)
 def load_translation(mode: str = "learned", checkpoint: str | None = None) -> TranslationNet | None:
     """The network of a :data:`TRANSLATION_MODES` mode (None for "heuristic"); ``checkpoint``
-    another than the shipped one. Loaded once per process."""
+    another than the shipped one. Loaded once per process and folder, again when its weights
+    file changed (a network retrained into the same folder)."""
     if mode not in TRANSLATION_MODES:
         raise ValueError(f"translation must be one of {TRANSLATION_MODES}, got {mode!r}")
     if mode == "heuristic":
         return None
+    from diffcap.models.checkpoint import WEIGHTS_FILE
     from diffcap.models.shipped import shipped_translation_checkpoint
+
+    path = Path(checkpoint or shipped_translation_checkpoint()).resolve()
+    try:
+        stamp = (path / WEIGHTS_FILE).stat().st_mtime_ns
+    except OSError:
+        stamp = None  # the loader names what is missing
+    return _load_translation_net(path, stamp)
+
+
+@functools.lru_cache(maxsize=4)
+def _load_translation_net(path: Path, stamp: int | None) -> TranslationNet:
     from diffcap.models.translation_net import load_translation_net
 
-    return load_translation_net(checkpoint or shipped_translation_checkpoint())
+    return load_translation_net(path)
 
 
 def tracker_imu(imu_ori, imu_acc, imu_valid, root_ori) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
