@@ -20,6 +20,7 @@ import torch
 from torch import nn
 
 from diffcap.diffusion.ddim import DdimSampler
+from diffcap.inference.cpu_load import OTHER_LOAD
 from diffcap.models.two_stage import TwoStageModel, jdm_denoiser
 
 INPUTS = ("imu_n", "kp_n", "keep", "noise_joints", "noise_rot")
@@ -85,18 +86,39 @@ class ThreadChooser:
     change of load (a detector starting beside the stream, a browser) is noticed. A probe that
     loses doubles the wait before the next (``probe_every`` up to ``max_every`` windows: a
     stalled probe costs several windows' time); one that wins resets it. Untried options go
-    first."""
+    first.
 
-    def __init__(self, n: int, probe_every: int = 12, max_every: int = 96, alpha: float = 0.3):
+    With ``threads`` (each option's thread count) and ``load`` (the cores other processes keep
+    busy, :data:`~diffcap.inference.cpu_load.OTHER_LOAD`'s ``cores``), an option is not tried
+    (first or as a probe) while it needs more cores than the others leave free, with half a
+    core of slack: a window on two threads beside a busy core stalls for up to a second and a
+    half (``diffcap.inference.cpu_load``). The fewest-thread option is always allowed."""
+
+    def __init__(self, n: int, probe_every: int = 12, max_every: int = 96, alpha: float = 0.3,
+                 threads: list[int] | None = None, load=None):
+        if threads is not None and len(threads) != n:
+            raise ValueError(f"threads must name the {n} options' thread counts, got {threads}")
         self.seconds: list[float | None] = [None] * n
         self.runs = [0] * n
         self.base, self.max_every, self.alpha = probe_every, max_every, alpha
         self.every = probe_every
         self._since = 0
         self._probe: int | None = None
+        self.threads, self.load = threads, load
+        self.held_back = 0  # tries not made because the other processes kept the cores busy
+
+    def _allowed(self, i: int) -> bool:
+        if self.threads is None or self.load is None or self.threads[i] <= min(self.threads):
+            return True
+        other = self.load()
+        if other is not None and other + self.threads[i] > max(self.threads) + 0.5:
+            self.held_back += 1
+            return False
+        return True
 
     def _best(self) -> int:
-        return min(range(len(self.seconds)), key=lambda i: self.seconds[i])
+        tried = [i for i, t in enumerate(self.seconds) if t is not None]
+        return min(tried, key=lambda i: self.seconds[i])
 
     def fastest(self) -> int | None:
         """The option found fastest once every option has been tried, else None."""
@@ -104,14 +126,19 @@ class ThreadChooser:
 
     def pick(self) -> int:
         untried = [i for i, t in enumerate(self.seconds) if t is None]
-        if untried:
-            return untried[0]
+        for i in untried:  # the fewest-thread option is always allowed: one of them runs
+            if self._allowed(i):
+                return i
         best = self._best()
+        if untried:  # an untried option waits (window by window) for the cores to free up
+            return best
         self._since += 1
         if len(self.seconds) > 1 and self._since >= self.every:
             self._since = 0
-            self._probe = (best + 1) % len(self.seconds)
-            return self._probe
+            probe = (best + 1) % len(self.seconds)
+            if self._allowed(probe):
+                self._probe = probe
+                return probe
         return best
 
     def report(self, i: int, seconds: float) -> None:
@@ -188,7 +215,7 @@ class OnnxWindowSampler:
         self.threads = thread_options(threads, cores)
         # Auto's all-core session spins (stopped after each run); pinned threads sleep.
         self.sessions = [_session(self.path, t, spinning=not threads and t > 1) for t in self.threads]
-        self.chooser = ThreadChooser(len(self.sessions))
+        self.chooser = ThreadChooser(len(self.sessions), threads=self.threads, load=OTHER_LOAD.cores)
 
     def __call__(self, imu_n, kp_n, keep, noise_joints, noise_rot) -> tuple[torch.Tensor, torch.Tensor]:
         feeds = dict(zip(INPUTS, (imu_n, kp_n, keep, noise_joints, noise_rot), strict=True))

@@ -29,6 +29,7 @@ from diffcap.data.recording import Recording
 from diffcap.diffusion.ddim import DdimSampler
 from diffcap.geometry import sixd_to_matrix
 from diffcap.inference.body_estimate import BodyEstimate
+from diffcap.inference.cpu_load import OTHER_LOAD
 from diffcap.inference.fast import ThreadChooser
 from diffcap.inference.limb_fit import LimbFit
 from diffcap.inference.refine import RefineConfig, refine_pose
@@ -120,7 +121,8 @@ class NetworkThreads:
 
     def _chooser(self, kind: str) -> ThreadChooser:
         if kind not in self.choosers:
-            self.choosers[kind] = ThreadChooser(len(self.options), probe_every=6, max_every=48)
+            self.choosers[kind] = ThreadChooser(len(self.options), probe_every=6, max_every=48,
+                                                threads=self.options, load=OTHER_LOAD.cores)
         return self.choosers[kind]
 
     def run(self, fn, work: float, kind: str = "net"):

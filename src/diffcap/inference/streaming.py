@@ -23,6 +23,7 @@ from diffcap.diffusion.ddim import DdimSampler
 from diffcap.geometry import sixd_to_matrix
 from diffcap.indices import PELVIS_IMU
 from diffcap.inference.body_estimate import BodyEstimator
+from diffcap.inference.cpu_load import OTHER_LOAD
 from diffcap.inference.fast import ThreadChooser
 from diffcap.inference.limb_fit import limb_fit_for
 from diffcap.inference.offline import (
@@ -111,7 +112,7 @@ class StreamingEngine:
         # cores and stalls PyTorch when a core is busy: docs/realtime.md). The fast paths'
         # graph chooses the same way for itself (OnnxWindowSampler).
         self.net_threads = thread_options(self.cfg.threads)
-        self.chooser = ThreadChooser(len(self.net_threads))
+        self.chooser = ThreadChooser(len(self.net_threads), threads=self.net_threads, load=OTHER_LOAD.cores)
         self.fps = fps
         self.refine = refine if calibrated else None
         self.limb_fit = limb_fit_for(self.refine)

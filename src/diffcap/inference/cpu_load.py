@@ -1,0 +1,63 @@
+"""How much CPU the machine's other processes use, in cores, so that a stream does not try a
+second network thread while another process (the detector, a browser) keeps a core busy.
+
+Why it matters: PyTorch's and ONNX Runtime's threads wait for each other at every operation;
+with one of two cores busy, a window on two threads waits for the descheduled one each time.
+Measured (session 20, AMD EPYC 2 cores, shipped model, stride 5, MediaPipe detecting a video in
+another process): the five 2-thread windows that probed the load took 0.4-1.4 s each against
+20 ms on one thread, p99 0.77-1.37 s, real-time factor 1.8-2.5 against 3.96 on one thread.
+
+Linux only (``/proc/stat``); elsewhere the load is unknown (None) and nothing is held back.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+_CLOCK_TICKS = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+# /proc/stat's first line: user nice system idle iowait irq softirq steal (ticks, all CPUs)
+_BUSY_FIELDS = (0, 1, 2, 5, 6, 7)
+
+
+def _sample() -> tuple[float, float, float] | None:
+    """(wall s, CPU s every process used, CPU s this process used), or None without /proc."""
+    try:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()[1:]
+    except OSError:
+        return None
+    busy = sum(int(fields[i]) for i in _BUSY_FIELDS if i < len(fields)) / _CLOCK_TICKS
+    own = os.times()
+    return time.monotonic(), busy, own.user + own.system
+
+
+class OtherLoad:
+    """:meth:`cores` is the CPU the other processes used since the previous reading (at least
+    ``min_interval`` seconds before; a reading asked for sooner repeats the last one), in cores:
+    0 on an idle machine, about 1 beside a process computing on one core."""
+
+    def __init__(self, min_interval: float = 0.2):
+        self.min_interval = min_interval
+        self._ref = _sample()
+        self._last: float | None = None
+
+    def cores(self) -> float | None:
+        """Cores the other processes kept busy lately; None where it cannot be read or before
+        ``min_interval`` has passed since this meter was made."""
+        if self._ref is None:
+            return None
+        now = _sample()
+        if now is None:
+            return None
+        dt = now[0] - self._ref[0]
+        if dt < self.min_interval:
+            return self._last
+        other = ((now[1] - self._ref[1]) - (now[2] - self._ref[2])) / dt
+        self._ref, self._last = now, max(0.0, other)
+        return self._last
+
+
+#: One meter per process, made at import (a capture's first network call comes after loading
+#: the model, so its first reading already covers a fraction of a second).
+OTHER_LOAD = OtherLoad()

@@ -1,0 +1,74 @@
+"""The other processes' CPU load, and the thread choice that keeps a second network thread off
+a busy core (a 2-thread window beside a busy core stalls for up to 1.4 s: cpu_load's docstring)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+
+import pytest
+
+from diffcap.inference.cpu_load import OtherLoad
+from diffcap.inference.fast import ThreadChooser
+
+linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/stat")
+
+
+def _spin(seconds: float) -> None:
+    end = time.perf_counter() + seconds
+    while time.perf_counter() < end:
+        pass
+
+
+@linux_only
+def test_the_meter_counts_another_process_and_not_this_one():
+    meter = OtherLoad(min_interval=0.2)
+    child = subprocess.Popen([sys.executable, "-c", "import time\nend = time.time() + 1.2\n"
+                              "while time.time() < end: pass"])
+    try:
+        time.sleep(0.3)
+        meter.cores()  # from here on, the child has been spinning
+        time.sleep(0.6)
+        beside = meter.cores()
+    finally:
+        child.wait()
+    assert beside is not None and beside > 0.5  # cores: the child kept one busy
+    _spin(0.2)  # this process's own work is not "other"
+    meter.cores()
+    _spin(0.5)
+    own = meter.cores()
+    assert own is not None and own < 0.8
+    assert meter.cores() == own  # asked again within min_interval: the last reading
+
+
+def test_a_second_thread_is_not_tried_while_the_other_core_is_busy():
+    """Stream order [1, 2]: busy, the 2-thread option is neither tried first nor probed; once
+    the core is free, it is tried and wins."""
+    load = [1.0]  # cores the other processes use
+    ch = ThreadChooser(2, probe_every=4, threads=[1, 2], load=lambda: load[0])
+    cost = [0.02, 0.015]  # seconds a window takes on 1 and 2 threads (were the core free)
+    picks = []
+    for k in range(60):
+        if k == 30:
+            load[0] = 0.1
+        i = ch.pick()
+        picks.append(i)
+        ch.report(i, cost[i])
+    assert picks[:30] == [0] * 30 and ch.held_back == 29  # held back each window after the first
+    assert picks[30] == 1 and picks[40:].count(1) >= 15  # free: tried, then mostly the faster
+
+
+def test_offline_order_starts_on_one_thread_when_the_machine_is_busy():
+    """Offline order [2, 1] (every core first): busy, the first call runs on one thread."""
+    ch = ThreadChooser(2, threads=[2, 1], load=lambda: 1.0)
+    assert ch.pick() == 1
+    ch.report(1, 0.5)
+    assert ch.pick() == 1 and ch.fastest() is None
+    unknown = ThreadChooser(2, threads=[2, 1], load=lambda: None)  # no /proc: as before
+    assert unknown.pick() == 0
+
+
+def test_thread_counts_must_match_the_options():
+    with pytest.raises(ValueError, match="thread counts"):
+        ThreadChooser(2, threads=[1])
