@@ -3,6 +3,7 @@ a busy core (a 2-thread window beside a busy core stalls for up to 1.4 s: cpu_lo
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import time
@@ -40,6 +41,28 @@ def test_the_meter_counts_another_process_and_not_this_one():
     own = meter.cores()
     assert own is not None and own < 0.8
     assert meter.cores() == own  # asked again within min_interval: the last reading
+
+
+@linux_only
+@pytest.mark.skipif(not hasattr(os, "sched_getaffinity") or len(os.sched_getaffinity(0)) < 2,
+                    reason="needs two cores to pin to")
+def test_the_meter_reads_only_the_cores_this_process_may_run_on():
+    """Pinned to one core, a process spinning on the other is not load on ours."""
+    old = os.sched_getaffinity(0)
+    a, b = sorted(old)[:2]
+    child = subprocess.Popen([sys.executable, "-c", f"import os, time\nos.sched_setaffinity(0, {{{b}}})\n"
+                              "end = time.time() + 1.2\nwhile time.time() < end: pass"])
+    try:
+        os.sched_setaffinity(0, {a})
+        meter = OtherLoad(min_interval=0.2)
+        time.sleep(0.3)
+        meter.cores()
+        time.sleep(0.6)
+        other_core = meter.cores()
+    finally:
+        os.sched_setaffinity(0, old)
+        child.wait()
+    assert other_core is not None and other_core < 0.5
 
 
 def test_a_second_thread_is_not_tried_while_the_other_core_is_busy():

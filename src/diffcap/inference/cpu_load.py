@@ -7,7 +7,10 @@ Measured (session 20, AMD EPYC 2 cores, shipped model, stride 5, MediaPipe detec
 another process): the five 2-thread windows that probed the load took 0.4-1.4 s each against
 20 ms on one thread, p99 0.77-1.37 s, real-time factor 1.8-2.5 against 3.96 on one thread.
 
-Linux only (``/proc/stat``); elsewhere the load is unknown (None) and nothing is held back.
+Linux only (``/proc/stat``, the cores this process may run on); elsewhere the load is unknown
+(None) and nothing is held back. The choosers offer one thread or every core: on a machine with
+many cores a busy core holds the all-core option back too, and the stream runs on one thread
+(slower, never stalled).
 """
 
 from __future__ import annotations
@@ -21,15 +24,23 @@ _BUSY_FIELDS = (0, 1, 2, 5, 6, 7)
 
 
 def _sample() -> tuple[float, float, float] | None:
-    """(wall s, CPU s every process used, CPU s this process used), or None without /proc."""
+    """(wall s, CPU s every process used on the cores this process may run on, CPU s this
+    process used), or None without /proc."""
+    mine = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    busy = 0
     try:
         with open("/proc/stat") as f:
-            fields = f.readline().split()[1:]
-    except OSError:
+            for line in f:
+                name, *fields = line.split()
+                if not name.startswith("cpu") or name == "cpu":
+                    continue  # the per-core lines only: "cpu0", "cpu1", ...
+                if mine is not None and int(name[3:]) not in mine:
+                    continue
+                busy += sum(int(fields[i]) for i in _BUSY_FIELDS if i < len(fields))
+    except (OSError, ValueError):
         return None
-    busy = sum(int(fields[i]) for i in _BUSY_FIELDS if i < len(fields)) / _CLOCK_TICKS
     own = os.times()
-    return time.monotonic(), busy, own.user + own.system
+    return time.monotonic(), busy / _CLOCK_TICKS, own.user + own.system
 
 
 class OtherLoad:
