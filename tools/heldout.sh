@@ -7,7 +7,7 @@
 #   e.g. PYTHON=.venv/bin/python tools/heldout.sh /work/campaign src/diffcap/assets/model /tmp/ev
 #   options after the fourth argument go to every eval, e.g. --translation-checkpoint DIR
 #
-# dev: WORK/dev/{youthful,accad[,cmu-daz-14]} (choosing checkpoints and settings); heldout: every held-out
+# dev: WORK/dev/{youthful,accad[,cmu-daz-14,reversed-youthful,reversed-accad]} (choosing checkpoints and settings); heldout: every held-out
 # set refined, --no-refine and without the camera, and the youthful faults; recording: the
 # youthful faults on the true bones (--body recording). One JSON per run in OUT, then a summary.
 set -euo pipefail
@@ -34,6 +34,9 @@ sets() {  # the held-out sets, refined / diffusion only / no camera
 if [ "$WHAT" = dev ] || [ "$WHAT" = all ]; then
   ev dev.youthful dev/youthful clean & ev dev.accad dev/accad clean & wait
   if [ -d "$WORK/dev/cmu-daz-14" ]; then ev dev.cmu-daz-14 dev/cmu-daz-14 clean; fi
+  for s in youthful accad; do  # played backwards (tools/campaign_data.sh, session 20)
+    if [ -d "$WORK/dev/reversed-$s" ]; then ev "dev.reversed-$s" "dev/reversed-$s" clean; fi
+  done
 fi
 if [ "$WHAT" = heldout ] || [ "$WHAT" = all ]; then
   (sets youthful bn1-6 accad-female1
