@@ -1,5 +1,6 @@
 """The other processes' CPU load, and the thread choice that keeps a second network thread off
-a busy core (a 2-thread window beside a busy core stalls for up to 1.4 s: cpu_load's docstring)."""
+a busy core (beside one, the probes' 2-thread windows put the p99 window at 0.37-1.37 s:
+cpu_load's docstring)."""
 
 from __future__ import annotations
 
@@ -95,3 +96,18 @@ def test_offline_order_starts_on_one_thread_when_the_machine_is_busy():
 def test_thread_counts_must_match_the_options():
     with pytest.raises(ValueError, match="thread counts"):
         ThreadChooser(2, threads=[1])
+
+
+def test_offline_capture_reads_the_machine_load(monkeypatch):
+    """NetworkThreads (offline capture's calls) asks the process meter: beside a busy core its
+    first call of each kind runs on one thread, not on every core."""
+    import torch
+
+    from diffcap.inference import cpu_load
+    from diffcap.inference.offline import NetworkThreads
+
+    monkeypatch.setattr(cpu_load.OTHER_LOAD, "cores", lambda: 1.0)
+    used = []
+    policy = NetworkThreads([2, 1])
+    policy.run(lambda: used.append(torch.get_num_threads()), work=1.0)
+    assert used == [1] and policy.choosers["net"].held_back == 1

@@ -3,9 +3,10 @@ second network thread while another process (the detector, a browser) keeps a co
 
 Why it matters: PyTorch's and ONNX Runtime's threads wait for each other at every operation;
 with one of two cores busy, a window on two threads waits for the descheduled one each time.
-Measured (session 20, AMD EPYC 2 cores, shipped model, stride 5, MediaPipe detecting a video in
-another process): the five 2-thread windows that probed the load took 0.4-1.4 s each against
-20 ms on one thread, p99 0.77-1.37 s, real-time factor 1.8-2.5 against 3.96 on one thread.
+Measured (session 20, AMD EPYC 2 cores, shipped model, eager, stride 5, MediaPipe detecting a
+video in another process): with 5 of the 229 windows on two threads (the chooser's probes) the
+p99 window took 374-1,370 ms and the real-time factor was 1.8-2.8 (3 runs); pinned to one
+thread, p99 32 ms and 3.96.
 
 Linux only (``/proc/stat``, the cores this process may run on); elsewhere the load is unknown
 (None) and nothing is held back. The choosers offer one thread or every core: on a machine with
@@ -58,12 +59,12 @@ class OtherLoad:
         ``min_interval`` has passed since this meter was made."""
         if self._ref is None:
             return None
+        if time.monotonic() - self._ref[0] < self.min_interval:
+            return self._last  # /proc is read at most once per interval (a stream asks per window)
         now = _sample()
         if now is None:
             return None
         dt = now[0] - self._ref[0]
-        if dt < self.min_interval:
-            return self._last
         other = ((now[1] - self._ref[1]) - (now[2] - self._ref[2])) / dt
         self._ref, self._last = now, max(0.0, other)
         return self._last

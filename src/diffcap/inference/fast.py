@@ -91,8 +91,8 @@ class ThreadChooser:
     With ``threads`` (each option's thread count) and ``load`` (the cores other processes keep
     busy, :data:`~diffcap.inference.cpu_load.OTHER_LOAD`'s ``cores``), an option is not tried
     (first or as a probe) while it needs more cores than the others leave free, with half a
-    core of slack: a window on two threads beside a busy core stalls for up to a second and a
-    half (``diffcap.inference.cpu_load``). The fewest-thread option is always allowed."""
+    core of slack: beside a busy core the probes' two-thread windows put the p99 window above a
+    third of a second (``diffcap.inference.cpu_load``). The fewest-thread option is always allowed."""
 
     def __init__(self, n: int, probe_every: int = 12, max_every: int = 96, alpha: float = 0.3,
                  threads: list[int] | None = None, load=None):

@@ -25,6 +25,7 @@ from jaxtyping import Float
 from torch import Tensor
 
 from diffcap.diffusion.ddim import SamplerConfig
+from diffcap.errors import check_share
 from diffcap.indices import NUM_KPTS
 
 __all__ = [
@@ -196,8 +197,7 @@ class ModelConfig:
                 f"window {self.window} differs from jdm.window {self.jdm.window} "
                 f"or pdm.window {self.pdm.window}"
             )
-        if not 0.0 <= self.cond_drop_prob <= 1.0:
-            raise ValueError(f"cond_drop_prob must be in [0, 1], got {self.cond_drop_prob}")
+        check_share("cond_drop_prob", self.cond_drop_prob)
 
     @classmethod
     def from_preset(

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from diffcap.errors import InputError
+from diffcap.errors import InputError, check_share
 from diffcap.models.config import NormStats
 from diffcap.sensors.conditions import check_condition_names
 from diffcap.train.rest_directions import RigSample, capture_entry, check_rest_offsets, dataset_sums
@@ -60,9 +60,7 @@ class ShardDataset:
                  include: str | None = None, conditions: tuple[str, ...] | None = None,
                  oversample: str | None = None, oversample_times: int = 1, reverse: float = 0.0):
         folder = Path(folder)
-        if not 0.0 <= reverse <= 1.0:
-            raise ValueError(f"reverse must be in [0, 1], got {reverse}")
-        self.reverse = float(reverse)
+        self.reverse = check_share("reverse", reverse)
         if conditions is not None:
             conditions = check_condition_names(conditions)
         if oversample_times < 1:

@@ -18,7 +18,7 @@ from torch import Tensor, nn
 from torch.nn.functional import mse_loss
 
 from diffcap.diffusion.ddim import DdimSampler, Spacing
-from diffcap.errors import InputError
+from diffcap.errors import InputError, check_share
 from diffcap.models.checkpoint import checkpoint_dir, load_checkpoint, save_checkpoint
 from diffcap.models.config import JOINT_DIM, ROT_DIM, ModelConfig
 from diffcap.models.two_stage import TwoStageModel, jdm_denoiser
@@ -126,14 +126,10 @@ class TrainConfig:
     sample + a * truth`` (0: the teacher's sample alone; 1: the truth, one pass at t = 999)."""
 
     def __post_init__(self) -> None:
-        if not 0.0 <= self.distill_truth <= 1.0:
-            raise ValueError(f"distill_truth must be in [0, 1], got {self.distill_truth}")
+        for name in ("distill_truth", "first_step_share", "time_reverse"):
+            check_share(name, getattr(self, name))
         if self.distill_truth and self.distill is None:
             raise ValueError("distill_truth applies with distill only")
-        if not 0.0 <= self.first_step_share <= 1.0:
-            raise ValueError(f"first_step_share must be in [0, 1], got {self.first_step_share}")
-        if not 0.0 <= self.time_reverse <= 1.0:
-            raise ValueError(f"time_reverse must be in [0, 1], got {self.time_reverse}")
         if self.distill is not None:
             asked = [k for k in _SAMPLING if getattr(self, k) is not None]
             if asked or self.first_step_share:

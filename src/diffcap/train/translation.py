@@ -37,7 +37,7 @@ from tqdm import tqdm
 from diffcap.body.motion import MotionSequence
 from diffcap.data.features import fill_root_gaps
 from diffcap.data.synthesize import sequence_seed
-from diffcap.errors import InputError
+from diffcap.errors import InputError, check_share
 from diffcap.indices import PELVIS_IMU
 from diffcap.io.bvh_motion import TwistReference
 from diffcap.io.formats import FORMATS, list_sources, load_sequences
@@ -135,8 +135,7 @@ class TranslationTrainConfig:
     noise): walking and running backwards, which the data has few of. 0: none."""
 
     def __post_init__(self) -> None:
-        if not 0.0 <= self.time_reverse <= 1.0:
-            raise ValueError(f"time_reverse must be in [0, 1], got {self.time_reverse}")
+        check_share("time_reverse", self.time_reverse)
 
 
 @dataclass(frozen=True)

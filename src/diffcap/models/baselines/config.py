@@ -14,6 +14,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from diffcap.diffusion.ddim import SamplerConfig
+from diffcap.errors import check_share
 from diffcap.models.config import PRESETS, DenoiserConfig, NormStats
 
 __all__ = [
@@ -85,8 +86,7 @@ class BaselineConfig:
             raise ValueError(f"unknown method {self.method!r}; choose from {BASELINE_METHODS}")
         if self.net.window != self.window:
             raise ValueError(f"window {self.window} differs from net.window {self.net.window}")
-        if not 0.0 <= self.cond_drop_prob <= 1.0:
-            raise ValueError(f"cond_drop_prob must be in [0, 1], got {self.cond_drop_prob}")
+        check_share("cond_drop_prob", self.cond_drop_prob)
         if not 0.0 <= self.inertial_below < self.visual_from <= 1.0:
             raise ValueError(
                 "need 0 <= inertial_below < visual_from <= 1, got "
