@@ -269,3 +269,64 @@ def test_a_cut_and_resumed_run_draws_what_an_uncut_run_draws(tmp_path):
     Engine(cfg(tmp_path / "cut"), _Dropped((4, 2)), {}, data=old_data).run()
     assert len(old_data.drawn) == 3
     assert not any(torch.equal(old_data.drawn[0], first) for first in whole_data.drawn[:4])
+
+
+def test_the_cosine_schedule_falls_from_lr_to_zero_along_each_stage():
+    cosine = LoopConfig(out="x", lr=1e-2, lr_schedule="cosine")
+    assert [cosine.stage_lr(k, 4) for k in range(5)] == pytest.approx(
+        [1e-2, 1e-2 * (1 + 2**-0.5) / 2, 5e-3, 1e-2 * (1 - 2**-0.5) / 2, 0.0])
+    assert LoopConfig(out="x", lr=1e-2).stage_lr(3, 4) == 1e-2
+    with pytest.raises(ValueError, match="lr_schedule"):
+        LoopConfig(out="x", lr_schedule="linear")
+
+
+class _SeesLr(_TwoLinears):
+    """Records the learning rate each step trains at (the engine sets it before the loss)."""
+
+    engine: Engine
+
+    def __init__(self, steps, crash_at: int | None = None):
+        super().__init__(steps)
+        self.lrs: list[tuple[str, float]] = []
+        self.crash_at = crash_at
+
+    def loss(self, stage, net, batch, generator):
+        if self.crash_at is not None and len(self.losses) == self.crash_at:
+            raise KeyboardInterrupt("the session ended")
+        self.lrs.append((stage, self.engine.opts[stage].param_groups[0]["lr"]))
+        return super().loss(stage, net, batch, generator)
+
+
+def _seeing(out: Path, steps, crash_at=None) -> Engine:
+    cfg = LoopConfig(out=str(out), batch=2, lr=1e-2, device="cpu", save_every=1, lr_schedule="cosine")
+    method = _SeesLr(steps, crash_at)
+    engine = Engine(cfg, method, {}, data=_Windows())
+    method.engine = engine
+    return engine
+
+
+def test_each_stage_trains_along_its_own_cosine_and_a_resume_goes_on_along_it(tmp_path):
+    whole = _seeing(tmp_path / "whole", (4, 2))
+    whole.run()
+    c = whole.loop_config
+    assert whole.method.lrs == [("a", pytest.approx(c.stage_lr(k, 4))) for k in range(4)] + [
+        ("b", pytest.approx(c.stage_lr(k, 2))) for k in range(2)]
+    assert whole.method.lrs[4][1] == pytest.approx(1e-2)  # the PDM-like stage starts at the peak again
+    with pytest.raises(KeyboardInterrupt):
+        _seeing(tmp_path / "cut", (4, 2), crash_at=3).run()
+    again = _seeing(tmp_path / "cut", (4, 2))
+    again.run()
+    assert again.method.lrs == whole.method.lrs[3:]
+    for name in ("a", "b"):
+        assert torch.equal(again.model[name].weight, whole.model[name].weight)
+
+
+def test_the_schedule_reaches_the_engine_and_is_refused_for_a_baseline(tmp_path):
+    from diffcap.errors import InputError
+    from diffcap.train.loop import TrainConfig
+    from diffcap.train.runs import MethodChoice, train_run
+
+    cfg = TrainConfig(shards=str(tmp_path), out=str(tmp_path / "run"), lr=3e-4, lr_schedule="cosine")
+    assert cfg.loop().lr_schedule == "cosine" and cfg.loop().stage_lr(5, 10) == pytest.approx(1.5e-4)
+    with pytest.raises(InputError, match="--lr-schedule.*applies to --method diffcap only"):
+        train_run(cfg, MethodChoice("imu-only"))

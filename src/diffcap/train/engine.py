@@ -5,7 +5,9 @@ A :class:`Method` contributes what differs: its windows, its model (fresh, or lo
 its stages and the loss of one batch. The :class:`Engine` does the rest, the same for all:
 
 - one AdamW optimiser per stage (gradients clipped at norm 1), stages trained one after another
-  (DiffCap: the JDM, then the PDM on the JDM's own estimates);
+  (DiffCap: the JDM, then the PDM on the JDM's own estimates); the learning rate constant, or
+  with ``lr_schedule="cosine"`` falling from ``lr`` to 0 along each stage (a function of the
+  step alone, so a resumed run goes on where it was);
 - batches of raw windows from :meth:`ShardDataset.sample`, drawn with the generator seeded
   ``seed * 1000 + rank``; initial weights and dropout follow ``torch.manual_seed(seed)``;
 - ``OUT/loss.jsonl``: the mean loss of every ``log_every`` steps of a stage and of its last steps
@@ -28,6 +30,7 @@ from __future__ import annotations
 
 import atexit
 import json
+import math
 import os
 import pickle
 import time
@@ -47,7 +50,10 @@ from diffcap.atomic import write_bytes_atomic
 from diffcap.errors import InputError
 from diffcap.train.dataset import ShardDataset, WindowBatch
 
-__all__ = ["Engine", "LoopConfig", "Method", "Stage"]
+__all__ = ["LR_SCHEDULES", "Engine", "LoopConfig", "Method", "Stage"]
+
+LR_SCHEDULES = ("constant", "cosine")
+"""The learning-rate schedules of :attr:`LoopConfig.lr_schedule`."""
 
 
 @dataclass(frozen=True)
@@ -73,10 +79,21 @@ class LoopConfig:
     """Decay of an exponential moving average of each stage's weights, updated after every
     optimiser step (0.995: about the last 200 steps); the checkpoints hold the average, and
     ``train_state.pt`` the raw weights to resume from. 0: off, the checkpoints hold the raw weights."""
+    lr_schedule: str = "constant"
+    """``constant``: ``lr`` at every step; ``cosine``: ``lr * (1 + cos(pi * k / K)) / 2`` at step
+    ``k`` of a stage of ``K`` steps (``lr`` at its first step, 0 after its last)."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.ema < 1.0:
             raise ValueError(f"ema must be in [0, 1), got {self.ema}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
+
+    def stage_lr(self, k: int, steps: int) -> float:
+        """The learning rate of a stage's step ``k`` (0-based) of ``steps``."""
+        if self.lr_schedule == "constant" or steps <= 0:
+            return self.lr
+        return self.lr * 0.5 * (1.0 + math.cos(math.pi * min(max(k, 0), steps) / steps))
 
 
 @dataclass(frozen=True)
@@ -281,6 +298,8 @@ class Engine:
             run_loss, n = 0.0, 0
             while self.step < end:  # a resumed run skips the stages it has finished
                 net.train()
+                for group in opt.param_groups:
+                    group["lr"] = cfg.stage_lr(self.step - start, stage.steps)
                 loss = self.method.loss(stage.name, net, self._batch(), self.gen)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()

@@ -50,7 +50,11 @@ class TrainConfig:
     batch: int = 64
     """Windows (60 frames each) per optimiser step."""
     lr: float = 1e-4
-    """AdamW learning rate."""
+    """AdamW learning rate (the peak of a ``cosine`` schedule)."""
+    lr_schedule: Literal["constant", "cosine"] = "constant"
+    """``constant``: ``lr`` throughout; ``cosine``: from ``lr`` down to 0 along each stage (JDM,
+    then PDM), as a fine-tune that ends annealed rather than mid-stride (resumable: the rate is a
+    function of the step)."""
     weight_decay: float = 0.0
     """AdamW weight decay."""
     exclude: str | None = None
@@ -147,7 +151,8 @@ class TrainConfig:
         """The engine's part of this config."""
         return LoopConfig(out=self.out, batch=self.batch, lr=self.lr, weight_decay=self.weight_decay,
                           seed=self.seed, save_every=self.save_every, log_every=self.log_every,
-                          device=self.device, threads=self.threads, ema=self.ema)
+                          device=self.device, threads=self.threads, ema=self.ema,
+                          lr_schedule=self.lr_schedule)
 
 
 class DiffCapMethod(Method):

@@ -70,7 +70,9 @@ def train_run(cfg: TrainConfig, choice: MethodChoice) -> Path | None:
                         ("--steps", cfg.steps),
                         ("--jdm-ddim-steps", cfg.jdm_ddim_steps), ("--guided-steps", cfg.guided_steps),
                         ("--spacing", cfg.spacing), ("--jdm-spacing", cfg.jdm_spacing),
-                        ("--ema", cfg.ema or None), ("--first-step-share", cfg.first_step_share or None),
+                        ("--ema", cfg.ema or None),
+                        ("--lr-schedule", None if cfg.lr_schedule == "constant" else cfg.lr_schedule),
+                        ("--first-step-share", cfg.first_step_share or None),
                         ("--distill", cfg.distill), ("--time-reverse", cfg.time_reverse or None)):
         if value is not None:
             raise InputError(flag, f"applies to --method diffcap only, not {choice.method}")
