@@ -13,6 +13,7 @@ import torch
 
 from diffcap.body.skeleton import EVAL_JOINTS, forward_kinematics
 from diffcap.geometry import procrustes_align
+from diffcap.indices import JOINT_NAMES
 
 
 def root_aligned_joints(local_rot: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
@@ -25,6 +26,13 @@ def mpjpe_mm(pred: torch.Tensor, gt: torch.Tensor, joints=EVAL_JOINTS) -> torch.
     p = pred - pred[:, :1]
     g = gt - gt[:, :1]
     return 1000 * (p[:, joints] - g[:, joints]).norm(dim=-1).mean(-1)
+
+
+def joint_mpjpe_mm(pred: torch.Tensor, gt: torch.Tensor, joints=EVAL_JOINTS) -> dict[str, float]:
+    """Mean error (mm) of each of ``joints`` over the frames of pelvis-aligned (N, 24, 3) joints
+    in metres, by SMPL joint name (the pelvis, aligned, is 0); their mean is :func:`mpjpe_mm`'s."""
+    err = 1000 * ((pred - pred[:, :1]) - (gt - gt[:, :1]))[:, list(joints)].norm(dim=-1).mean(0)
+    return {JOINT_NAMES[j]: float(e) for j, e in zip(joints, err, strict=True)}
 
 
 def pa_mpjpe_mm(pred: torch.Tensor, gt: torch.Tensor, joints=EVAL_JOINTS) -> torch.Tensor:
@@ -48,7 +56,8 @@ def pose_metrics(
     fps: float,
     pred_joints_root: torch.Tensor | None = None,
 ) -> dict[str, float]:
-    """Sequence metrics from predicted and true SMPL-24 local rotations (N, 24, 3, 3).
+    """Sequence metrics from predicted and true SMPL-24 local rotations (N, 24, 3, 3);
+    ``joint_mpjpe_mm`` is the MPJPE of each joint (by name: where the error sits).
 
     ``pred_joints_root`` (N, 24, 3), when given, are the JDM's joint estimates in the same
     world-oriented, pelvis-centred frame, scored as ``jdm_mpjpe_mm``.
@@ -60,6 +69,7 @@ def pose_metrics(
         "pa_mpjpe_mm": float(pa_mpjpe_mm(pj, gj).mean()),
         "jitter": jitter_km_s3(pj, fps),
         "gt_jitter": jitter_km_s3(gj, fps),
+        "joint_mpjpe_mm": joint_mpjpe_mm(pj, gj),
     }
     if pred_joints_root is not None:
         out["jdm_mpjpe_mm"] = float(mpjpe_mm(pred_joints_root, gj).mean())

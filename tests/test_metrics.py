@@ -1,0 +1,41 @@
+"""The pose metrics on known cases: MPJPE per joint, in mm, pelvis-aligned."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from diffcap.body.skeleton import EVAL_JOINTS
+from diffcap.eval.metrics import joint_mpjpe_mm, mpjpe_mm, pose_metrics
+from diffcap.indices import JOINT_INDEX, NUM_JOINTS
+
+
+def test_one_joint_off_by_a_known_distance_is_the_only_joint_in_error():
+    gen = torch.Generator().manual_seed(0)
+    gt = torch.randn((5, NUM_JOINTS, 3), generator=gen)  # metres
+    pred = gt + torch.tensor([0.3, -0.2, 0.1])  # a global shift: removed by the pelvis alignment
+    knee = JOINT_INDEX["left_knee"]
+    pred[:, knee] += torch.tensor([0.0, 0.010, 0.0])  # the left knee 10 mm up in every frame
+    per_joint = joint_mpjpe_mm(pred, gt)
+    assert len(per_joint) == len(EVAL_JOINTS) and "left_hand" not in per_joint
+    name = "left_knee"
+    assert per_joint[name] == pytest.approx(10.0, abs=1e-3)
+    assert sum(v for n, v in per_joint.items() if n != name) == pytest.approx(0.0, abs=0.01)  # float32
+    # the joints' mean is the MPJPE
+    assert sum(per_joint.values()) / len(per_joint) == pytest.approx(float(mpjpe_mm(pred, gt).mean()))
+
+
+def test_pose_metrics_reports_the_error_per_joint():
+    rot = torch.eye(3).expand(3, NUM_JOINTS, 3, 3).clone()
+    bent = rot.clone()
+    c, s = torch.cos(torch.tensor(0.5)), torch.sin(torch.tensor(0.5))
+    knee = JOINT_INDEX["left_knee"]  # its child (the ankle) moves, the knee itself does not
+    bent[:, knee] = torch.tensor([[1.0, 0, 0], [0, c, -s], [0, s, c]])
+    offsets = torch.zeros(NUM_JOINTS, 3)
+    offsets[1:, 1] = -0.1  # every bone 10 cm, straight down
+    m = pose_metrics(bent, rot, offsets, fps=60.0)
+    per_joint = m["joint_mpjpe_mm"]
+    assert per_joint["left_knee"] == pytest.approx(0.0, abs=1e-4)
+    chord_mm = 1000 * 2 * 0.1 * float(torch.sin(torch.tensor(0.25)))  # a 10 cm bone turned 0.5 rad
+    assert per_joint["left_ankle"] == pytest.approx(chord_mm, rel=1e-4)
+    assert sum(per_joint.values()) / len(per_joint) == pytest.approx(m["mpjpe_mm"], rel=1e-5)
