@@ -1,4 +1,4 @@
-"""tools/similar_motion.py: a motion class's frame-weighted error per source, against the first."""
+"""tools/similar_motion.py (error per motion class and source), tools/compare_evals.py (the gate)."""
 
 from __future__ import annotations
 
@@ -43,3 +43,30 @@ def test_a_file_that_is_no_eval_output_is_named(tmp_path, tool, capsys):
     bad.write_text("[1, 2]")
     assert tool.main([f"x={bad}"]) == 2
     assert str(bad) in capsys.readouterr().err
+
+
+COMPARE = Path(__file__).resolve().parents[1] / "tools" / "compare_evals.py"
+
+
+def _full(path: Path, errors: dict[str, float]) -> None:
+    seqs = [{"name": n, "mpjpe_mm": e, "frames": 10} for n, e in errors.items()]
+    mean = sum(errors.values()) / len(errors)
+    path.write_text(json.dumps({"per_sequence": seqs, "mpjpe_mm": mean, "pa_mpjpe_mm": mean / 2,
+                                "jitter": 0.5, "root_err_m": 0.1}))
+
+
+def test_the_gate_passes_a_noisy_tie_and_fails_a_consistent_loss(tmp_path, capsys):
+    spec = importlib.util.spec_from_file_location("compare_evals", COMPARE)
+    compare = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(compare)
+    base, tie, worse = (tmp_path / n for n in ("base", "tie", "worse"))
+    for d in (base, tie, worse):
+        d.mkdir()
+    _full(base / "dev.a.json", {"c1": 20.0, "c2": 30.0, "c3": 40.0, "c4": 50.0})
+    _full(tie / "dev.a.json", {"c1": 21.0, "c2": 29.0, "c3": 40.5, "c4": 49.8})  # +0.075 +- 0.43
+    _full(worse / "dev.a.json", {"c1": 20.5, "c2": 30.6, "c3": 40.4, "c4": 50.5})  # +0.5 +- 0.04
+    assert compare.main([str(base), str(tie)]) == 0
+    assert "paired +0.07 +- 0.43 (4 clips)" in capsys.readouterr().out
+    assert compare.main([str(base), str(worse)]) == 1
+    assert "FAILS" in capsys.readouterr().out
+    assert compare.main([str(base), str(tmp_path)]) == 2  # nothing in common
