@@ -121,6 +121,50 @@ def test_grossly_wrong_keypoints_barely_move_a_correct_pose(rec):
     assert _err_m(refine_pose(truth, offsets, R, bad, ori, valid, wide), truth, offsets) > 0.03
 
 
+def test_the_adaptive_kernel_is_a_clamped_multiple_of_each_frames_median_residual():
+    from diffcap.inference.refine import _adaptive_k2
+
+    cfg = RefineConfig(kernel_m=0.02, kernel_adapt=0.5, kernel_max_m=0.06)
+    e = torch.tensor([[0.1] * 12, [0.01] * 12, [1.0] * 12, [0.1] * 6 + [5.0] * 6])  # metres
+    w = torch.ones(4, 12)
+    w[3, 6:] = 0.0  # the five-metre residuals of frame 3 are keypoints below min_conf
+    k = _adaptive_k2(e.square(), w, cfg).sqrt().flatten()
+    torch.testing.assert_close(k, torch.tensor([0.05, 0.02, 0.06, 0.05]))  # 0.5 x median, clamped
+    none = _adaptive_k2(e.square(), torch.zeros(4, 12), cfg)  # no confident keypoint: kernel_m
+    assert none.sqrt().flatten().tolist() == pytest.approx([0.02] * 4)
+    with pytest.raises(ValueError, match="kernel_max_m"):
+        RefineConfig(kernel_m=0.05, kernel_adapt=0.5, kernel_max_m=0.03)
+    with pytest.raises(ValueError, match="kernel_adapt"):
+        RefineConfig(kernel_adapt=-1.0)
+
+
+def test_the_adaptive_kernel_follows_a_pose_far_off_everywhere_and_not_a_few_wrong_keypoints(rec):
+    """A diffusion pose 30 degrees off at every free joint sits 10+ cm from all keypoints (the
+    detector model's, drifting and biased): the
+    fixed 2 cm kernel takes them for outliers and barely moves it, the adaptive one widens and
+    follows them. Three of twelve keypoints grossly wrong on a correct pose leave the frame's
+    median, and so its kernel, where it was: the pose stays put (exact keypoints otherwise)."""
+    truth = _world_local(rec)
+    offsets, R, kp, ori, valid = _inputs(rec)
+    fixed = RefineConfig(iters=3, kernel_m=0.02, prior=0.01)
+    adapt = replace(fixed, kernel_adapt=0.6, kernel_max_m=0.08)
+    start = _perturbed(truth, 30.0, seed=4)
+    before = _err_m(start, truth, offsets)
+    after_fixed = _err_m(refine_pose(start, offsets, R, kp, ori, valid, fixed), truth, offsets)
+    after_adapt = _err_m(refine_pose(start, offsets, R, kp, ori, valid, adapt), truth, offsets)
+    assert after_adapt < 0.8 * after_fixed and after_fixed < before, (before, after_fixed, after_adapt)
+    from diffcap.indices import LANDMARK_JOINTS
+
+    exact = synthesize_recording(procedural_walk(seconds=1.0, seed=5), "oracle", seed=3)
+    truth = _world_local(exact)
+    offsets, R, kp, ori, valid = _inputs(exact)
+    bad = kp.clone()
+    for lm in list(LANDMARK_JOINTS)[:3]:  # both shoulders and an elbow 0.1 off on the Z = 1 plane
+        bad[:, lm, 0] += 0.1
+    moved = _err_m(refine_pose(truth, offsets, R, bad, ori, valid, adapt), truth, offsets)
+    assert moved < 0.005, moved
+
+
 def test_config_checks_and_round_trip():
     with pytest.raises(ValueError, match="kernel_m"):
         RefineConfig(kernel_m=0.0)

@@ -57,13 +57,15 @@ def test_stream_equals_offline_window_mode(model, frames, stride):
         assert t - first <= eng.latency_frames
 
 
-def test_stream_refines_on_the_keypoints_as_offline_capture_does(model):
+@pytest.mark.parametrize("adapt", [0.0, 0.6])  # 0.6: each frame's kernel from its residuals
+def test_stream_refines_on_the_keypoints_as_offline_capture_does(model, adapt):
 
     from diffcap.inference.refine import RefineConfig
 
     refined = TwoStageModel(model.config)
     refined.load_state_dict(model.state_dict())
-    refined.capture_defaults = {"refine": RefineConfig(iters=5).to_dict()}  # as a checkpoint has them
+    cfg = RefineConfig(iters=5, kernel_adapt=adapt, kernel_max_m=0.08)
+    refined.capture_defaults = {"refine": cfg.to_dict()}  # as a checkpoint has them
     refined.eval()
     # Jittery keypoints: the refinement's jitter gate then depends on the keypoints of frames
     # before each emitted block, which the stream must hand over as offline capture sees them.

@@ -17,7 +17,9 @@ This step uses it directly, and only where it is trustworthy:
   plane, ``X`` the joint relative to the pelvis in camera axes), under a Geman-McClure kernel of
   scale ``kernel_m``, weighted by the detector confidence. A keypoint that disagrees with the
   captured pose by much more than the kernel (a bad detection, heavy noise) pulls with almost
-  no force, so the diffusion estimate stands.
+  no force, so the diffusion estimate stands. With ``kernel_adapt`` the scale of each frame
+  grows with the median residual of its keypoints (the diffusion pose far off everywhere:
+  follow the camera further), between ``kernel_m`` and ``kernel_max_m``.
 - **Priors.** ``prior`` · |phi|² (stay at the diffusion estimate) and ``imu`` · ‖R_bone − R_imu‖²_F
   for the valid forearm, lower-leg and head sensors (their world orientations are measured).
 - **Jitter gate.** Independent per-frame fits copy a detector's frame-to-frame noise into the
@@ -63,7 +65,17 @@ class RefineConfig:
     max_step: float = 0.3
     """Largest rotation change of one joint in one iteration (radians)."""
     kernel_m: float = 0.02
-    """Geman-McClure scale of the reprojection residual, metres at the keypoint's depth."""
+    """Geman-McClure scale of the reprojection residual, metres at the keypoint's depth (with
+    ``kernel_adapt``: the smallest scale)."""
+    kernel_adapt: float = 0.0
+    """0: the scale is ``kernel_m`` in every frame. Above 0: each frame's scale is this multiple
+    of the median residual of its confident keypoints against the diffusion pose (the first
+    iteration's), clamped to [``kernel_m``, ``kernel_max_m``]: where the whole pose is off (unseen
+    motion) the fit follows the camera further, where it sits on the keypoints the kernel stays
+    narrow against the detector's noise; a few wrong keypoints do not move a median. Per frame,
+    so a stream refines as offline capture does."""
+    kernel_max_m: float = 0.06
+    """With ``kernel_adapt``: the largest scale (metres at the keypoint's depth)."""
     prior: float = 0.005
     """Weight of |phi|² (m² per rad²): how firmly the diffusion estimate is kept."""
     imu: float = 0.003
@@ -111,13 +123,16 @@ class RefineConfig:
                 raise ValueError(f"refine {name} must be a non-negative integer, got {getattr(self, name)!r}")
         if not isinstance(self.history, int) or self.history < 1:
             raise ValueError(f"refine history must be an integer >= 1, got {self.history!r}")
-        positive = ("max_step", "kernel_m", "jitter_ref", "limb_kernel_m", "limb_prior", "limb_length_prior",
-                    "limb_shift_prior", "limb_noise_m", "limb_corr_frames",
+        positive = ("max_step", "kernel_m", "kernel_max_m", "jitter_ref", "limb_kernel_m", "limb_prior",
+                    "limb_length_prior", "limb_shift_prior", "limb_noise_m", "limb_corr_frames",
                     "limb_torso_prior")
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"refine {name} must be > 0, got {getattr(self, name)!r}")
-        for name in ("prior", "imu"):
+        if self.kernel_adapt > 0 and self.kernel_max_m < self.kernel_m:
+            raise ValueError(f"refine kernel_max_m ({self.kernel_max_m}) must be >= kernel_m "
+                             f"({self.kernel_m})")
+        for name in ("prior", "imu", "kernel_adapt"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"refine {name} must be >= 0, got {getattr(self, name)!r}")
         if not 0.0 <= self.min_conf <= 1.0:
@@ -294,6 +309,15 @@ def refine_pose(
     return out
 
 
+def _adaptive_k2(omega: Tensor, w: Tensor, cfg: RefineConfig) -> Tensor:
+    """Per-frame squared kernel scales (n, 1, 1), m²: ``kernel_adapt`` times the median of the
+    frame's residual norms ``sqrt(omega)`` (n, 12; metres at depth) over its keypoints of weight
+    > 0, clamped to [``kernel_m``, ``kernel_max_m``]."""
+    e = torch.where(w > 0, omega.sqrt(), torch.full_like(omega, float("nan")))
+    k = (cfg.kernel_adapt * e.nanmedian(dim=1).values).nan_to_num(cfg.kernel_m)
+    return k.clamp(cfg.kernel_m, cfg.kernel_max_m).square()[:, None, None]
+
+
 def _corrected(base: Tensor, phi: Tensor) -> Tensor:
     """Local rotations ``base`` (..., 3, 3) right-multiplied by exp(phi), ``phi`` (..., 3)
     axis-angle in radians (the joints' local frames)."""
@@ -389,6 +413,9 @@ def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig) -> Ten
         torch.add(X, t[:, None], out=P)
         torch.addcmul(P[..., :2], uv, P[..., 2:], value=-1.0, out=Ek)  # e = P_xy - uv P_z
         torch.linalg.vecdot(Ek, Ek, out=omega[..., 0])
+        if not it and cfg.kernel_adapt > 0:
+            k2 = _adaptive_k2(omega[..., 0], w, cfg)
+            wk = w[..., None] * k2.square()
         Wk.copy_(torch.div(wk, omega.add_(k2).square_(), out=omega))  # IRLS weight, Geman-McClure
         torch.linalg.cross(X_row, A, out=BX)
         CG.copy_(G)
