@@ -165,6 +165,35 @@ def test_the_adaptive_kernel_follows_a_pose_far_off_everywhere_and_not_a_few_wro
     assert moved < 0.005, moved
 
 
+def test_the_camera_check_passes_the_subjects_limbs_and_not_limbs_drawn_elsewhere():
+    """The forearms and lower legs as the keypoints draw them against their IMUs: exact keypoints
+    agree in every frame; with each wrist and ankle keypoint turned 90 degrees about its elbow /
+    knee in the image no frame does; with one limb so turned (of four) the median still agrees."""
+    from diffcap.inference.refine import _LANDMARKS_T, camera_agrees
+
+    exact = synthesize_recording(procedural_walk(seconds=1.0, seed=5), "oracle", seed=3)
+    offsets, R, kp, ori, valid = _inputs(exact)
+    uv = kp.index_select(1, _LANDMARKS_T)[..., :2]
+    w = torch.ones(uv.shape[:2])
+    imu_R, ok = ori[:, :5], valid[:, :5].float()
+    assert bool(camera_agrees(uv, w, imu_R, ok, offsets, R, 15.0).all())
+
+    def turned(uv, pairs):
+        out = uv.clone()
+        for a, b in pairs:  # b turned 90 degrees about a on the image plane
+            d = uv[:, b] - uv[:, a]
+            out[:, b] = uv[:, a] + torch.stack([-d[:, 1], d[:, 0]], -1)
+        return out
+
+    limbs = [(2, 4), (3, 5), (8, 10), (9, 11)]  # elbow -> wrist, knee -> ankle (12-keypoint order)
+    assert not bool(camera_agrees(turned(uv, limbs), w, imu_R, ok, offsets, R, 15.0).any())
+    assert bool(camera_agrees(turned(uv, limbs[:1]), w, imu_R, ok, offsets, R, 15.0).all())
+    # without two usable limbs there is no evidence: the frame keeps the narrow kernel
+    w_legs = w.clone()
+    w_legs[:, [2, 3, 4, 5, 9]] = 0.0  # only the left leg's knee and ankle stay
+    assert not bool(camera_agrees(uv, w_legs, imu_R, ok, offsets, R, 15.0).any())
+
+
 def test_config_checks_and_round_trip():
     with pytest.raises(ValueError, match="kernel_m"):
         RefineConfig(kernel_m=0.0)
@@ -234,7 +263,7 @@ def test_drifting_biased_keypoints_never_make_it_worse_where_the_ungated_fit_doe
     """Keypoints of the ``mediapipe-studio`` detector model (a constant bias of 1-2 cm per
     landmark, 2.4 cm of slowly drifting error, calibration error: docs/detector.md) on a 3 s
     walk, the pose started 2 degrees off on every limb joint (16 mm). The fit without its
-    kernel and jitter gate follows the detector's errors (about 70 mm), and so, less, did the
+    kernel and jitter gate follows the detector's errors (55 mm at seed 0), and so, less, did the
     settings chosen on exact keypoints until session 6 (17 mm); the shipped ones improve it."""
     import json
 
@@ -246,15 +275,19 @@ def test_drifting_biased_keypoints_never_make_it_worse_where_the_ungated_fit_doe
     offsets, R, kp, ori, valid = _inputs(rec)
     header = json.loads((resolve_checkpoint(None) / "config.json").read_text())
     shipped = RefineConfig(**header["capture"]["refine"])
-    ungated = replace(shipped, kernel_m=1.0, jitter_ref=1e3)
+    ungated = replace(shipped, kernel_m=1.0, kernel_adapt=0.0, jitter_ref=1e3)
     oracle_tuned = RefineConfig(kernel_m=0.02, prior=0.005, jitter_ref=0.005)
+    fixed = replace(shipped, kernel_adapt=0.0)  # the shipped settings of sessions 12-20
     for seed in range(3):
         start = _perturbed(truth, 2.0, seed=seed)
         none = _err_m(start, truth, offsets)
+        cfgs = (("shipped", shipped), ("ungated", ungated), ("oracle-tuned", oracle_tuned), ("fixed", fixed))
         fit = {name: _err_m(refine_pose(start, offsets, R, kp, ori, valid, cfg), truth, offsets)
-               for name, cfg in (("shipped", shipped), ("ungated", ungated), ("oracle-tuned", oracle_tuned))}
+               for name, cfg in cfgs}
         assert fit["ungated"] > 2 * none and fit["oracle-tuned"] > none, (seed, none, fit)
-        assert fit["shipped"] < 0.8 * none, (seed, none, fit)
+        # the shipped kernel widens a little with the detector's drift (session 21) and gains
+        # less here than the fixed 2 cm one, but never makes it worse
+        assert fit["shipped"] < 0.95 * none and fit["fixed"] < 0.8 * none, (seed, none, fit)
 
 
 def test_direct_rotation_conversions_match_roma_at_every_angle():

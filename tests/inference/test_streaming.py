@@ -64,7 +64,7 @@ def test_stream_refines_on_the_keypoints_as_offline_capture_does(model, adapt):
 
     refined = TwoStageModel(model.config)
     refined.load_state_dict(model.state_dict())
-    cfg = RefineConfig(iters=5, kernel_adapt=adapt, kernel_max_m=0.08)
+    cfg = RefineConfig(iters=5, kernel_adapt=adapt, kernel_max_m=0.08, kernel_agree_deg=15.0 * (adapt > 0))
     refined.capture_defaults = {"refine": cfg.to_dict()}  # as a checkpoint has them
     refined.eval()
     # Jittery keypoints: the refinement's jitter gate then depends on the keypoints of frames

@@ -76,6 +76,12 @@ class RefineConfig:
     so a stream refines as offline capture does."""
     kernel_max_m: float = 0.06
     """With ``kernel_adapt``: the largest scale (metres at the keypoint's depth)."""
+    kernel_agree_deg: float = 0.0
+    """With ``kernel_adapt``: widen a frame's kernel only where the camera shows the subject,
+    i.e. the median angle between the forearms' and lower legs' directions in the image as
+    the keypoints draw them and as their IMUs measure them (projected) is at most this many
+    degrees (a wrong person's or a swapped detection's limbs point elsewhere); other frames keep
+    ``kernel_m``. 0: no check."""
     prior: float = 0.005
     """Weight of |phi|² (m² per rad²): how firmly the diffusion estimate is kept."""
     imu: float = 0.003
@@ -132,7 +138,7 @@ class RefineConfig:
         if self.kernel_adapt > 0 and self.kernel_max_m < self.kernel_m:
             raise ValueError(f"refine kernel_max_m ({self.kernel_max_m}) must be >= kernel_m "
                              f"({self.kernel_m})")
-        for name in ("prior", "imu", "kernel_adapt"):
+        for name in ("prior", "imu", "kernel_adapt", "kernel_agree_deg"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"refine {name} must be >= 0, got {getattr(self, name)!r}")
         if not 0.0 <= self.min_conf <= 1.0:
@@ -299,14 +305,54 @@ def refine_pose(
         if imu_valid is not None:
             ok = ok & torch.as_tensor(imu_valid)[sel][:, : len(NON_PELVIS_IMU_JOINTS)].bool()
         imu_ok = ok.float()
+    agree = None
+    if cfg.kernel_adapt > 0 and cfg.kernel_agree_deg > 0:
+        agree = (torch.zeros(uv.shape[0], dtype=torch.bool) if imu_R is None else
+                 camera_agrees(uv, w, imu_R, imu_ok, offsets.float(), cam_R.float(), cfg.kernel_agree_deg))
     with torch.inference_mode():
-        free = _gauss_newton(base, offsets.float(), cam_R.float(), uv, w, imu_R, imu_ok, cfg)
+        free = _gauss_newton(base, offsets.float(), cam_R.float(), uv, w, imu_R, imu_ok, cfg, agree)
     out = local_rot.clone()
     if every:
         out.index_copy_(1, _FREE_T, free.to(out.dtype))
     else:
         out[sel[:, None], _FREE_T] = free.to(out.dtype)
     return out
+
+
+#: The sensed limb segments the camera is checked against: (sensor, parent landmark, child
+#: landmark, child joint) with landmarks as positions in the 12 limb keypoints: the forearms
+#: (elbow -> wrist) and the lower legs (knee -> ankle).
+_SEGMENTS = ((0, 2, 4, 20), (1, 3, 5, 21), (2, 8, 10, 7), (3, 9, 11, 8))
+
+
+def camera_agrees(uv: Tensor, w: Tensor, imu_R: Tensor, imu_ok: Tensor | None, offsets: Tensor,
+                  cam_R: Tensor, max_deg: float) -> Tensor:
+    """(n,) bool: frames where the keypoints draw the IMU-sensed limbs as their sensors measure them.
+
+    ``uv`` (n, 12, 2) limb keypoints on the camera's Z = 1 plane, ``w`` (n, 12) their weights,
+    ``imu_R`` (n, 5, 3, 3) world orientations of the sensed bones (``imu_ok`` (n, 5) which are
+    valid), ``offsets`` rest offsets (m), ``cam_R`` world -> camera. For each forearm and lower
+    leg with both keypoints weighted and a valid sensor, the angle (degrees) between the
+    keypoints' image direction (child - parent) and the sensed bone's: its direction
+    ``G offsets[child]`` turned into camera axes, ``d``, moves a point at ``uv`` along
+    ``d_xy - uv d_z`` on the image (segments within 17° of the line of sight, ``|.| < 0.3``, are
+    left out). True where at least two segments count and their median angle is at most
+    ``max_deg``."""
+    angles = []
+    for sensor, a, b, child in _SEGMENTS:
+        d = (imu_R[:, sensor] @ offsets[child]) @ cam_R.T  # (n, 3) camera axes
+        d = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+        img = d[:, :2] - uv[:, a] * d[:, 2:]
+        kp = uv[:, b] - uv[:, a]
+        cos = (img * kp).sum(-1) / (img.norm(dim=-1) * kp.norm(dim=-1)).clamp_min(1e-12)
+        ok = (w[:, a] > 0) & (w[:, b] > 0) & (img.norm(dim=-1) >= 0.3) & (kp.norm(dim=-1) > 0)
+        if imu_ok is not None:
+            ok = ok & (imu_ok[:, sensor] > 0)
+        deg = torch.rad2deg(torch.acos(cos.clamp(-1.0, 1.0)))
+        angles.append(torch.where(ok, deg, torch.full_like(deg, float("nan"))))
+    a = torch.stack(angles, 1)
+    counted = torch.isfinite(a).sum(1)
+    return (counted >= 2) & (a.nanmedian(dim=1).values.nan_to_num(180.0) <= max_deg)
 
 
 def _adaptive_k2(omega: Tensor, w: Tensor, cfg: RefineConfig) -> Tensor:
@@ -324,7 +370,8 @@ def _corrected(base: Tensor, phi: Tensor) -> Tensor:
     return base @ axis_angle_to_matrix_direct(phi)
 
 
-def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig) -> Tensor:
+def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig,
+                  agree: Tensor | None = None) -> Tensor:
     """The free joints' refined local rotations (n, F, 3, 3): ``base``'s right-multiplied by
     exp(phi), the corrections phi (n, F, 3) minimising, per frame,
     Σ w ρ(|e|²) + imu Σ ‖R_bone − R_imu‖²_F + prior |phi|², ρ(s) = k² s / (s + k²) (Geman-McClure),
@@ -415,6 +462,8 @@ def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig) -> Ten
         torch.linalg.vecdot(Ek, Ek, out=omega[..., 0])
         if not it and cfg.kernel_adapt > 0:
             k2 = _adaptive_k2(omega[..., 0], w, cfg)
+            if agree is not None:  # frames whose camera does not show the subject stay narrow
+                k2 = torch.where(agree[:, None, None], k2, torch.full_like(k2, cfg.kernel_m**2))
             wk = w[..., None] * k2.square()
         Wk.copy_(torch.div(wk, omega.add_(k2).square_(), out=omega))  # IRLS weight, Geman-McClure
         torch.linalg.cross(X_row, A, out=BX)
