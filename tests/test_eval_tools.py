@@ -70,3 +70,24 @@ def test_the_gate_passes_a_noisy_tie_and_fails_a_consistent_loss(tmp_path, capsy
     assert compare.main([str(base), str(worse)]) == 1
     assert "FAILS" in capsys.readouterr().out
     assert compare.main([str(base), str(tmp_path)]) == 2  # nothing in common
+
+
+def test_a_set_whose_runs_scored_other_clips_fails_and_bad_arguments_are_named(tmp_path, capsys):
+    spec = importlib.util.spec_from_file_location("compare_evals", COMPARE)
+    compare = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(compare)
+    base, cand = tmp_path / "base", tmp_path / "cand"
+    base.mkdir()
+    cand.mkdir()
+    _full(base / "dev.a.json", {"c1": 20.0, "c2": 30.0, "c3": 90.0})
+    _full(cand / "dev.a.json", {"c1": 20.0, "c2": 30.0})  # c3 failed in the candidate's run
+    assert compare.main([str(base), str(cand)]) == 1
+    assert "the runs scored different clips" in capsys.readouterr().out
+    assert compare.main([str(base), str(cand), "--only", "("]) == 2
+    assert "not a regular expression" in capsys.readouterr().err
+
+
+def test_similar_motion_refuses_a_name_given_twice(tmp_path, tool, capsys):
+    a = _eval(tmp_path / "a.json", [("walk_1", 30.0, 100)])
+    assert tool.main([f"x={a}", f"x={a}"]) == 2
+    assert "given twice" in capsys.readouterr().err

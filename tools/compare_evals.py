@@ -3,8 +3,9 @@
 For every JSON name both folders hold (e.g. the outputs of ``tools/heldout.sh`` for the shipped
 model and for a candidate), prints the set's MPJPE (mm) for each, the paired per-clip
 difference (candidate - base: mean +- standard error), PA-MPJPE, jitter and root error, and
-whether the set passes: the paired mean at most ``--se`` standard errors above zero and the set
-at most ``--max-worse`` worse. Ends with the mean over the sets of (candidate / base).
+whether the set passes: both runs scored the same clips (two or more), the paired mean is at
+most ``--se`` standard errors above zero and the set at most ``--max-worse`` worse. Ends with
+the mean over the sets of (candidate / base).
 
     python tools/compare_evals.py BASE_DIR CANDIDATE_DIR [--only 'dev\\.'] [--se 2] [--max-worse 0.015]
 
@@ -40,8 +41,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--se", type=float, default=2.0, help="standard errors the paired mean may lie above 0")
     ap.add_argument("--max-worse", type=float, default=0.015, help="share a set's MPJPE may grow")
     args = ap.parse_args(argv)
+    try:
+        only = re.compile(args.only) if args.only is not None else None
+    except re.error as e:
+        print(f"compare_evals: --only {args.only!r}: not a regular expression ({e})", file=sys.stderr)
+        return 2
     names = sorted(f.name for f in args.base.glob("*.json") if (args.candidate / f.name).exists()
-                   and (args.only is None or re.search(args.only, f.name)))
+                   and (only is None or only.search(f.name)))
     if not names:
         print(f"compare_evals: no JSON name in both {args.base} and {args.candidate}", file=sys.stderr)
         return 2
@@ -51,18 +57,21 @@ def main(argv: list[str] | None = None) -> int:
             x, y = (json.loads((d / n).read_text()) for d in (args.base, args.candidate))
             mean, se, clips = paired(x, y)
             bm, cm = x["mpjpe_mm"], y["mpjpe_mm"]
+            pa, jit = (f"{x[k]:.2f} -> {y[k]:.2f}" for k in ("pa_mpjpe_mm", "jitter"))
+            same = {s["name"] for s in x["per_sequence"]} == {s["name"] for s in y["per_sequence"]}
         except (OSError, ValueError, KeyError, TypeError) as e:
             print(f"compare_evals: {n}: not a diffcap eval JSON ({type(e).__name__}: {e})", file=sys.stderr)
             return 2
-        ok = mean <= args.se * se and cm <= (1 + args.max_worse) * bm
+        # a set whose runs scored other clips (one failed) cannot pass: its means are not comparable
+        ok = same and clips > 1 and mean <= args.se * se and cm <= (1 + args.max_worse) * bm
         ratios.append(cm / bm)
         if not ok:
             failed.append(n)
         has_root = x.get("root_err_m") is not None and y.get("root_err_m") is not None
         root = f"root {x['root_err_m']:.3f} -> {y['root_err_m']:.3f} m" if has_root else ""
+        why = "" if same else " (the runs scored different clips)"
         print(f"{n[:-5]:28s} {bm:6.2f} -> {cm:6.2f} mm  paired {mean:+.2f} +- {se:.2f} ({clips} clips)  "
-              f"PA {x['pa_mpjpe_mm']:.2f} -> {y['pa_mpjpe_mm']:.2f}  jitter {x['jitter']:.2f} -> "
-              f"{y['jitter']:.2f}  {root}  {'passes' if ok else 'FAILS'}")
+              f"PA {pa}  jitter {jit}  {root}  {'passes' if ok else 'FAILS'}{why}")
     print(f"mean ratio (candidate / base) over {len(ratios)} sets: {statistics.fmean(ratios):.4f}; "
           + (f"failing: {', '.join(failed)}" if failed else "every set passes"))
     return 1 if failed else 0

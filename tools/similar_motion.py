@@ -1,8 +1,9 @@
 """Held-out error of similar motion across sources: issue 14's rig-independence figure.
 
 Groups the clips of ``diffcap eval --json`` outputs by a motion class read from the clip names
-(a regular expression each), and prints each class's frame-weighted MPJPE per source with its
-ratio to the reference source (the first one given), e.g. ACCAD's walking against Bandai's:
+(a regular expression each), and prints each class's frame-weighted MPJPE per source and how
+much above or below the reference source's it is (the first one given, in %), e.g. ACCAD's
+walking against Bandai's:
 
     python tools/similar_motion.py bandai-1=ev/bn1-77.json accad=ev/accad-female1.json \
         youthful=ev/youthful.json [--class walk=walk --class run='run|dash'] [--joints]
@@ -55,10 +56,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--joints", action="store_true", help="also each class's worst joints per source")
     args = ap.parse_args(argv)
     classes = dict(args.classes) if args.classes else DEFAULT_CLASSES
+    for cname, pattern in classes.items():
+        try:
+            re.compile(pattern)
+        except re.error as e:
+            print(f"similar_motion: --class {cname}={pattern!r}: not a regular expression ({e})",
+                  file=sys.stderr)
+            return 2
     runs = {}
     for name, path in args.sources:
+        if name in runs:
+            print(f"similar_motion: the source name {name!r} is given twice", file=sys.stderr)
+            return 2
         try:
             runs[name] = json.loads(Path(path).read_text())["per_sequence"]
+            for s in runs[name]:
+                float(s["mpjpe_mm"]), int(s["frames"]), str(s["name"])
         except (OSError, ValueError, KeyError, TypeError) as e:
             why = f"{type(e).__name__}: {e}"
             print(f"similar_motion: {path}: not a diffcap eval JSON ({why})", file=sys.stderr)

@@ -168,7 +168,8 @@ def test_the_adaptive_kernel_follows_a_pose_far_off_everywhere_and_not_a_few_wro
 def test_the_camera_check_passes_the_subjects_limbs_and_not_limbs_drawn_elsewhere():
     """The forearms and lower legs as the keypoints draw them against their IMUs: exact keypoints
     agree in every frame; with each wrist and ankle keypoint turned 90 degrees about its elbow /
-    knee in the image no frame does; with one limb so turned (of four) the median still agrees."""
+    knee in the image no frame does; a frame passes when more than half of its counted limbs,
+    and at least two, agree (one of four turned: passes; two of four, or one of two: fails)."""
     from diffcap.inference.refine import _LANDMARKS_T, camera_agrees
 
     exact = synthesize_recording(procedural_walk(seconds=1.0, seed=5), "oracle", seed=3)
@@ -187,7 +188,12 @@ def test_the_camera_check_passes_the_subjects_limbs_and_not_limbs_drawn_elsewher
 
     limbs = [(2, 4), (3, 5), (8, 10), (9, 11)]  # elbow -> wrist, knee -> ankle (12-keypoint order)
     assert not bool(camera_agrees(turned(uv, limbs), w, imu_R, ok, offsets, R, 15.0).any())
-    assert bool(camera_agrees(turned(uv, limbs[:1]), w, imu_R, ok, offsets, R, 15.0).all())
+    assert bool(camera_agrees(turned(uv, limbs[:1]), w, imu_R, ok, offsets, R, 15.0).all())  # 3 of 4
+    assert not bool(camera_agrees(turned(uv, limbs[2:]), w, imu_R, ok, offsets, R, 15.0).any())  # 2 of 4
+    w_arms = w.clone()
+    w_arms[:, 8:] = 0.0  # the legs unseen: two limbs counted, one of them turned
+    assert not bool(camera_agrees(turned(uv, limbs[:1]), w_arms, imu_R, ok, offsets, R, 15.0).any())
+    assert bool(camera_agrees(uv, w_arms, imu_R, ok, offsets, R, 15.0).all())
     # without two usable limbs there is no evidence: the frame keeps the narrow kernel
     w_legs = w.clone()
     w_legs[:, [2, 3, 4, 5, 9]] = 0.0  # only the left leg's knee and ankle stay

@@ -9,6 +9,8 @@ in km/s³ (as PIP and TransPose report it).
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 
 from diffcap.body.skeleton import EVAL_JOINTS, forward_kinematics
@@ -55,7 +57,7 @@ def pose_metrics(
     offsets: torch.Tensor,
     fps: float,
     pred_joints_root: torch.Tensor | None = None,
-) -> dict[str, float]:
+) -> dict[str, Any]:
     """Sequence metrics from predicted and true SMPL-24 local rotations (N, 24, 3, 3);
     ``joint_mpjpe_mm`` is the MPJPE of each joint (by name: where the error sits).
 

@@ -80,8 +80,9 @@ class RefineConfig:
     """With ``kernel_adapt``: widen a frame's kernel only where the camera shows the subject,
     i.e. the median angle between the forearms' and lower legs' directions in the image as
     the keypoints draw them and as their IMUs measure them (projected) is at most this many
-    degrees (a wrong person's or a swapped detection's limbs point elsewhere); other frames keep
-    ``kernel_m``. 0: no check."""
+    degrees for more than half of the limbs counted and at least two (a wrong person's or a
+    swapped detection's limbs point elsewhere); other frames, and every frame without IMU
+    orientations, keep ``kernel_m``. 0: no check."""
     prior: float = 0.005
     """Weight of |phi|² (m² per rad²): how firmly the diffusion estimate is kept."""
     imu: float = 0.003
@@ -335,9 +336,9 @@ def camera_agrees(uv: Tensor, w: Tensor, imu_R: Tensor, imu_ok: Tensor | None, o
     leg with both keypoints weighted and a valid sensor, the angle (degrees) between the
     keypoints' image direction (child - parent) and the sensed bone's: its direction
     ``G offsets[child]`` turned into camera axes, ``d``, moves a point at ``uv`` along
-    ``d_xy - uv d_z`` on the image (segments within 17° of the line of sight, ``|.| < 0.3``, are
-    left out). True where at least two segments count and their median angle is at most
-    ``max_deg``."""
+    ``d_xy - uv d_z`` on the image (segments nearly along the line of sight, ``|.| < 0.3``:
+    within about 17° of it near the image centre, are left out). True where more than half of
+    the counted segments, and at least two, are within ``max_deg``."""
     angles = []
     for sensor, a, b, child in _SEGMENTS:
         d = (imu_R[:, sensor] @ offsets[child]) @ cam_R.T  # (n, 3) camera axes
@@ -352,7 +353,8 @@ def camera_agrees(uv: Tensor, w: Tensor, imu_R: Tensor, imu_ok: Tensor | None, o
         angles.append(torch.where(ok, deg, torch.full_like(deg, float("nan"))))
     a = torch.stack(angles, 1)
     counted = torch.isfinite(a).sum(1)
-    return (counted >= 2) & (a.nanmedian(dim=1).values.nan_to_num(180.0) <= max_deg)
+    agreeing = (a <= max_deg).sum(1)  # NaN compares False
+    return (agreeing >= 2) & (2 * agreeing > counted)
 
 
 def _adaptive_k2(omega: Tensor, w: Tensor, cfg: RefineConfig) -> Tensor:
