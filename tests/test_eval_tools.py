@@ -2,21 +2,16 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
-
-TOOL = Path(__file__).resolve().parents[1] / "tools" / "similar_motion.py"
+from tests.tool_module import load_tool
 
 
 @pytest.fixture(scope="module")
 def tool():
-    spec = importlib.util.spec_from_file_location("similar_motion", TOOL)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_tool("similar_motion")
 
 
 def _eval(path: Path, clips: list[tuple[str, float, int]]) -> str:
@@ -45,9 +40,6 @@ def test_a_file_that_is_no_eval_output_is_named(tmp_path, tool, capsys):
     assert str(bad) in capsys.readouterr().err
 
 
-COMPARE = Path(__file__).resolve().parents[1] / "tools" / "compare_evals.py"
-
-
 def _full(path: Path, errors: dict[str, float]) -> None:
     seqs = [{"name": n, "mpjpe_mm": e, "frames": 10} for n, e in errors.items()]
     mean = sum(errors.values()) / len(errors)
@@ -56,9 +48,7 @@ def _full(path: Path, errors: dict[str, float]) -> None:
 
 
 def test_the_gate_passes_a_noisy_tie_and_fails_a_consistent_loss(tmp_path, capsys):
-    spec = importlib.util.spec_from_file_location("compare_evals", COMPARE)
-    compare = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(compare)
+    compare = load_tool("compare_evals")
     base, tie, worse = (tmp_path / n for n in ("base", "tie", "worse"))
     for d in (base, tie, worse):
         d.mkdir()
@@ -73,9 +63,7 @@ def test_the_gate_passes_a_noisy_tie_and_fails_a_consistent_loss(tmp_path, capsy
 
 
 def test_a_set_whose_runs_scored_other_clips_fails_and_bad_arguments_are_named(tmp_path, capsys):
-    spec = importlib.util.spec_from_file_location("compare_evals", COMPARE)
-    compare = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(compare)
+    compare = load_tool("compare_evals")
     base, cand = tmp_path / "base", tmp_path / "cand"
     base.mkdir()
     cand.mkdir()

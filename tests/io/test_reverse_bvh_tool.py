@@ -3,25 +3,18 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import pytest
 import torch
 from tests.bvh_factory import make_bvh
+from tests.tool_module import load_tool
 
 from diffcap.io.bvh import write_bvh
 from diffcap.io.bvh_motion import load_bvh
 
-TOOL = Path(__file__).resolve().parents[2] / "tools" / "reverse_bvh.py"
-
 
 @pytest.fixture(scope="module")
 def tool():
-    spec = importlib.util.spec_from_file_location("reverse_bvh", TOOL)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_tool("reverse_bvh")
 
 
 def test_a_reversed_file_loads_as_the_motion_reversed(tmp_path, tool, capsys):

@@ -3,7 +3,6 @@ dataset counted once; a fine-tune keeps its start's; the tool writes the same en
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import shutil
 from pathlib import Path
@@ -11,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from tests.tool_module import load_tool
 from tests.train.test_train import write_walk_shards
 
 from diffcap.errors import InputError
@@ -19,8 +19,6 @@ from diffcap.models.checkpoint import load_checkpoint
 from diffcap.train.dataset import ShardDataset
 from diffcap.train.loop import TrainConfig, Trainer
 from diffcap.train.rest_directions import capture_entry, dataset_sums, mean_directions
-
-ROOT = Path(__file__).resolve().parents[2]
 
 
 def _unit(a: np.ndarray) -> np.ndarray:
@@ -120,10 +118,7 @@ def test_a_fine_tune_keeps_its_starts_rest_directions(shards, tmp_path):
 
 
 def test_the_tool_writes_what_training_stores(shards, tmp_path):
-    path = ROOT / "tools" / "rest_directions.py"
-    spec = importlib.util.spec_from_file_location("rest_directions_tool", path)
-    tool = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tool)
+    tool = load_tool("rest_directions")
     _train(shards, tmp_path / "run")
     ckpt = tmp_path / "run" / "checkpoint"
     header = json.loads((ckpt / "config.json").read_text())
