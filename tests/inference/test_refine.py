@@ -130,6 +130,9 @@ def test_the_adaptive_kernel_is_a_clamped_multiple_of_each_frames_median_residua
     w[3, 6:] = 0.0  # the five-metre residuals of frame 3 are keypoints below min_conf
     k = _adaptive_k2(e.square(), w, cfg).sqrt().flatten()
     torch.testing.assert_close(k, torch.tensor([0.05, 0.02, 0.06, 0.05]))  # 0.5 x median, clamped
+    shown = torch.tensor([True, True, False, True])  # the camera check failed in frame 2
+    torch.testing.assert_close(_adaptive_k2(e.square(), w, cfg, shown).sqrt().flatten(),
+                               torch.tensor([0.05, 0.02, 0.02, 0.05]))
     none = _adaptive_k2(e.square(), torch.zeros(4, 12), cfg)  # no confident keypoint: kernel_m
     assert none.sqrt().flatten().tolist() == pytest.approx([0.02] * 4)
     with pytest.raises(ValueError, match="kernel_max_m"):

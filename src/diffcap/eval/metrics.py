@@ -23,17 +23,20 @@ def root_aligned_joints(local_rot: torch.Tensor, offsets: torch.Tensor) -> torch
     return forward_kinematics(local_rot, offsets)[1]
 
 
+def _joint_errors_mm(pred: torch.Tensor, gt: torch.Tensor, joints) -> torch.Tensor:
+    """(N, len(joints)) error in mm of each joint of pelvis-aligned (N, 24, 3) joints in metres."""
+    return 1000 * ((pred - pred[:, :1]) - (gt - gt[:, :1]))[:, list(joints)].norm(dim=-1)
+
+
 def mpjpe_mm(pred: torch.Tensor, gt: torch.Tensor, joints=EVAL_JOINTS) -> torch.Tensor:
     """Per-frame mean joint error (N,) in mm of pelvis-aligned (N, 24, 3) joints in metres."""
-    p = pred - pred[:, :1]
-    g = gt - gt[:, :1]
-    return 1000 * (p[:, joints] - g[:, joints]).norm(dim=-1).mean(-1)
+    return _joint_errors_mm(pred, gt, joints).mean(-1)
 
 
 def joint_mpjpe_mm(pred: torch.Tensor, gt: torch.Tensor, joints=EVAL_JOINTS) -> dict[str, float]:
     """Mean error (mm) of each of ``joints`` over the frames of pelvis-aligned (N, 24, 3) joints
     in metres, by SMPL joint name (the pelvis, aligned, is 0); their mean is :func:`mpjpe_mm`'s."""
-    err = 1000 * ((pred - pred[:, :1]) - (gt - gt[:, :1]))[:, list(joints)].norm(dim=-1).mean(0)
+    err = _joint_errors_mm(pred, gt, joints).mean(0)
     return {JOINT_NAMES[j]: float(e) for j, e in zip(joints, err, strict=True)}
 
 

@@ -78,10 +78,10 @@ class RefineConfig:
     """With ``kernel_adapt``: the largest scale (metres at the keypoint's depth)."""
     kernel_agree_deg: float = 0.0
     """With ``kernel_adapt``: widen a frame's kernel only where the camera shows the subject,
-    i.e. the median angle between the forearms' and lower legs' directions in the image as
-    the keypoints draw them and as their IMUs measure them (projected) is at most this many
-    degrees for more than half of the limbs counted and at least two (a wrong person's or a
-    swapped detection's limbs point elsewhere); other frames, and every frame without IMU
+    i.e. where the angle between a forearm's or lower leg's direction in the image as the
+    keypoints draw it and as its IMU measures it (projected) is at most this many degrees for
+    more than half of the limbs counted and at least two (a wrong person's or a swapped
+    detection's limbs point elsewhere); other frames, and every frame without IMU
     orientations, keep ``kernel_m``. 0: no check."""
     prior: float = 0.005
     """Weight of |phi|² (m² per rad²): how firmly the diffusion estimate is kept."""
@@ -357,12 +357,14 @@ def camera_agrees(uv: Tensor, w: Tensor, imu_R: Tensor, imu_ok: Tensor | None, o
     return (agreeing >= 2) & (2 * agreeing > counted)
 
 
-def _adaptive_k2(omega: Tensor, w: Tensor, cfg: RefineConfig) -> Tensor:
+def _adaptive_k2(omega: Tensor, w: Tensor, cfg: RefineConfig, agree: Tensor | None = None) -> Tensor:
     """Per-frame squared kernel scales (n, 1, 1), m²: ``kernel_adapt`` times the median of the
     frame's residual norms ``sqrt(omega)`` (n, 12; metres at depth) over its keypoints of weight
-    > 0, clamped to [``kernel_m``, ``kernel_max_m``]."""
+    > 0, clamped to [``kernel_m``, ``kernel_max_m``]; ``kernel_m`` where ``agree`` (n,) is False."""
     e = torch.where(w > 0, omega.sqrt(), torch.full_like(omega, float("nan")))
     k = (cfg.kernel_adapt * e.nanmedian(dim=1).values).nan_to_num(cfg.kernel_m)
+    if agree is not None:  # frames whose camera does not show the subject stay narrow
+        k = torch.where(agree, k, cfg.kernel_m)
     return k.clamp(cfg.kernel_m, cfg.kernel_max_m).square()[:, None, None]
 
 
@@ -463,9 +465,7 @@ def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig,
         torch.addcmul(P[..., :2], uv, P[..., 2:], value=-1.0, out=Ek)  # e = P_xy - uv P_z
         torch.linalg.vecdot(Ek, Ek, out=omega[..., 0])
         if not it and cfg.kernel_adapt > 0:
-            k2 = _adaptive_k2(omega[..., 0], w, cfg)
-            if agree is not None:  # frames whose camera does not show the subject stay narrow
-                k2 = torch.where(agree[:, None, None], k2, torch.full_like(k2, cfg.kernel_m**2))
+            k2 = _adaptive_k2(omega[..., 0], w, cfg, agree)
             wk = w[..., None] * k2.square()
         Wk.copy_(torch.div(wk, omega.add_(k2).square_(), out=omega))  # IRLS weight, Geman-McClure
         torch.linalg.cross(X_row, A, out=BX)

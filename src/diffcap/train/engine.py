@@ -38,7 +38,7 @@ from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, get_args
 
 import torch
 import torch.distributed as dist
@@ -50,10 +50,11 @@ from diffcap.atomic import write_bytes_atomic
 from diffcap.errors import InputError
 from diffcap.train.dataset import ShardDataset, WindowBatch
 
-__all__ = ["LR_SCHEDULES", "Engine", "LoopConfig", "Method", "Stage"]
+__all__ = ["LR_SCHEDULES", "Engine", "LoopConfig", "LrSchedule", "Method", "Stage"]
 
-LR_SCHEDULES = ("constant", "cosine")
+LrSchedule = Literal["constant", "cosine"]
 """The learning-rate schedules of :attr:`LoopConfig.lr_schedule`."""
+LR_SCHEDULES: tuple[str, ...] = get_args(LrSchedule)
 
 
 @dataclass(frozen=True)
@@ -79,7 +80,7 @@ class LoopConfig:
     """Decay of an exponential moving average of each stage's weights, updated after every
     optimiser step (0.995: about the last 200 steps); the checkpoints hold the average, and
     ``train_state.pt`` the raw weights to resume from. 0: off, the checkpoints hold the raw weights."""
-    lr_schedule: str = "constant"
+    lr_schedule: LrSchedule = "constant"
     """``constant``: ``lr`` at every step; ``cosine``: ``lr * (1 + cos(pi * k / K)) / 2`` at step
     ``k`` of a stage of ``K`` steps (``lr`` at its first step, 0 after its last)."""
 

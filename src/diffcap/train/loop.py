@@ -23,7 +23,7 @@ from diffcap.models.checkpoint import checkpoint_dir, load_checkpoint, save_chec
 from diffcap.models.config import JOINT_DIM, ROT_DIM, ModelConfig
 from diffcap.models.two_stage import TwoStageModel, jdm_denoiser
 from diffcap.train.dataset import ShardDataset, WindowBatch
-from diffcap.train.engine import Engine, LoopConfig, Method, Stage
+from diffcap.train.engine import Engine, LoopConfig, LrSchedule, Method, Stage
 from diffcap.train.losses import alphas_cumprod, keep_mask, noised
 
 __all__ = ["DiffCapMethod", "TrainConfig", "Trainer"]
@@ -51,7 +51,7 @@ class TrainConfig:
     """Windows (60 frames each) per optimiser step."""
     lr: float = 1e-4
     """AdamW learning rate (the peak of a ``cosine`` schedule)."""
-    lr_schedule: Literal["constant", "cosine"] = "constant"
+    lr_schedule: LrSchedule = "constant"
     """``constant``: ``lr`` throughout; ``cosine``: from ``lr`` down to 0 along each stage (JDM,
     then PDM), as a fine-tune that ends annealed rather than mid-stride (resumable: the rate is a
     function of the step)."""
