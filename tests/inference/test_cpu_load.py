@@ -17,6 +17,17 @@ from diffcap.inference.fast import ThreadChooser
 linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/stat")
 
 
+def _quiet_or_skip(meter: OtherLoad, seconds: float = 0.5, most: float = 0.3) -> None:
+    """Skip (naming the load) when other processes already keep more than ``most`` cores busy:
+    what these tests measure is one child's core, which a machine already busy (a CI runner
+    with other jobs, a training run beside the tests) hides. Not a pass: a skip says so."""
+    meter.cores()
+    time.sleep(seconds)
+    busy = meter.cores()
+    if busy is not None and busy > most:
+        pytest.skip(f"other processes keep {busy:.2f} cores busy; this test needs them idle")
+
+
 def _spin(seconds: float) -> None:
     end = time.perf_counter() + seconds
     while time.perf_counter() < end:
@@ -26,6 +37,7 @@ def _spin(seconds: float) -> None:
 @linux_only
 def test_the_meter_counts_another_process_and_not_this_one():
     meter = OtherLoad(min_interval=0.2)
+    _quiet_or_skip(meter)
     child = subprocess.Popen([sys.executable, "-c", "import time\nend = time.time() + 1.2\n"
                               "while time.time() < end: pass"])
     try:
@@ -51,6 +63,7 @@ def test_the_meter_reads_only_the_cores_this_process_may_run_on():
     """Pinned to one core, a process spinning on the other is not load on ours."""
     old = os.sched_getaffinity(0)
     a, b = sorted(old)[:2]
+    _quiet_or_skip(OtherLoad(min_interval=0.2))
     child = subprocess.Popen([sys.executable, "-c", f"import os, time\nos.sched_setaffinity(0, {{{b}}})\n"
                               "end = time.time() + 1.2\nwhile time.time() < end: pass"])
     try:
