@@ -131,3 +131,33 @@ def test_interpolation_is_the_weighted_mean_and_refuses_other_statistics(tmp_pat
     with pytest.raises(InputError, match="stats"):
         interpolate_checkpoints(c, b, 0.5, tmp_path / "bad2")
     assert not (tmp_path / "bad2").exists()
+
+
+def test_several_fine_tunes_are_averaged_first(tmp_path):
+    """A soup: alpha * mean(A1, A2, A3) + (1 - alpha) * B, B's header; one config that differs
+    is named."""
+    from diffcap.errors import InputError
+    from diffcap.models.checkpoint import interpolate_checkpoints
+
+    base = _model()
+    base.capture_defaults = {"refine": {"kernel_m": 0.02}}
+    tuned = []
+    for seed in range(3):
+        m = _model()
+        torch.manual_seed(seed)
+        with torch.no_grad():
+            for p in m.parameters():
+                p.add_(torch.randn_like(p))
+        tuned.append(m)
+    paths = [save_checkpoint(m, tmp_path / f"t{i}") for i, m in enumerate(tuned)]
+    b = save_checkpoint(base, tmp_path / "base")
+    soup = load_checkpoint(interpolate_checkpoints(paths, b, 0.5, tmp_path / "soup"))
+    sb = base.state_dict()
+    for k, v in soup.state_dict().items():
+        mean = sum(m.state_dict()[k] for m in tuned) / 3
+        torch.testing.assert_close(v, 0.5 * mean + 0.5 * sb[k], rtol=0, atol=1e-6)
+    assert soup.capture_defaults == {"refine": {"kernel_m": 0.02}}
+    other = save_checkpoint(TwoStageModel(ModelConfig.from_preset("tiny")).eval(), tmp_path / "other")
+    with pytest.raises(InputError, match="other"):
+        interpolate_checkpoints([paths[0], other], b, 0.5, tmp_path / "bad")
+    assert not (tmp_path / "bad").exists()

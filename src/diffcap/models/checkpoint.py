@@ -14,6 +14,7 @@ import json
 import os
 import shutil
 import uuid
+from collections.abc import Sequence
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -211,7 +212,8 @@ def load_checkpoint(path: str | Path, device: torch.device | str = "cpu") -> Two
 
 
 def interpolate_checkpoints(
-    a: str | Path, b: str | Path, alpha: float, out: str | Path, overwrite: bool = False
+    a: str | Path | Sequence[str | Path], b: str | Path, alpha: float, out: str | Path,
+    overwrite: bool = False,
 ) -> Path:
     """Write the checkpoint whose weights are ``alpha * A + (1 - alpha) * B`` to ``out``.
 
@@ -219,17 +221,28 @@ def interpolate_checkpoints(
     (WiSE-FT, Wortsman et al. 2022): the two must share the architecture *and* the
     normalisation statistics (a fine-tune made with ``--init-stats checkpoint``), or the
     mixture would mix two input scalings. The header (sampler, capture block) is ``B``'s.
+    ``A`` may be several fine-tunes of ``B``: then ``A`` is their uniform average (a model soup,
+    Wortsman et al. 2022), which cancels the part of each fine-tune that is its seed's.
     """
     if not 0.0 <= float(alpha) <= 1.0:
         raise ValueError(f"alpha must be within [0, 1], got {alpha}")
-    a, b = Path(a), Path(b)
-    conf_a, conf_b = read_checkpoint_config(a).to_dict(), read_checkpoint_config(b).to_dict()
-    for key in sorted(set(conf_a) | set(conf_b)):
-        if key != "sampler" and conf_a.get(key) != conf_b.get(key):
-            raise InputError(a, f"cannot interpolate with {b}: their model configs differ in {key!r}")
-    model_a, model_b = load_checkpoint(a), load_checkpoint(b)
-    sa, sb = model_a.state_dict(), model_b.state_dict()
-    mixed = {k: torch.lerp(sb[k].double(), sa[k].double(), float(alpha)).to(sb[k].dtype)
+    parts = [Path(a)] if isinstance(a, (str, Path)) else [Path(p) for p in a]
+    if not parts:
+        raise ValueError("interpolate_checkpoints needs at least one fine-tune")
+    b = Path(b)
+    conf_b = read_checkpoint_config(b).to_dict()
+    for part in parts:
+        conf_a = read_checkpoint_config(part).to_dict()
+        for key in sorted(set(conf_a) | set(conf_b)):
+            if key != "sampler" and conf_a.get(key) != conf_b.get(key):
+                raise InputError(part, f"cannot interpolate with {b}: their model configs differ in {key!r}")
+    model_b = load_checkpoint(b)
+    sb = model_b.state_dict()
+    soup = {k: v.double() for k, v in load_checkpoint(parts[0]).state_dict().items()}
+    for part in parts[1:]:
+        for k, v in load_checkpoint(part).state_dict().items():
+            soup[k] += v.double()
+    mixed = {k: torch.lerp(sb[k].double(), soup[k] / len(parts), float(alpha)).to(sb[k].dtype)
              if sb[k].is_floating_point() else sb[k] for k in sb}
     model_b.load_state_dict(mixed)
     return save_checkpoint(model_b, out, overwrite=overwrite)
