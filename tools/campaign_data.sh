@@ -12,7 +12,7 @@
 # removed from the shards, the train command excludes them (--exclude '_youthful_|^Female1|^14_').
 # Held out (reported; docs/MODEL_CARD.md): WORK/heldout/{youthful, bn1-6, bn1-77, accad-female1,
 # cmu-daz-14}. Development (choosing settings and checkpoints, never reported as held out):
-# WORK/dev/{youthful, accad, cmu-daz-14, reversed-youthful, reversed-accad}, disjoint from the held-out clips (subject 14's
+# WORK/dev/{youthful, accad, cmu-daz-14, youthful-b, accad-b, reversed-youthful, reversed-accad}, disjoint from the held-out clips (subject 14's
 # clips are excluded from training; its other half is held out). tools/heldout.sh WORK CKPT OUT
 # evaluates a checkpoint on them as the model card reports it.
 set -euo pipefail
@@ -55,6 +55,10 @@ link_set heldout/cmu-daz-14 cmudaz '/14/\|/14_' 2 1
 link_set dev/youthful bn2 _youthful_ 18 5
 link_set dev/accad accad Female1 8 5
 link_set dev/cmu-daz-14 cmudaz '/14/\|/14_' 2 0  # session 17: subject 14's other half
+# session 22: wider development sets for settings whose effect is smaller than the small sets'
+# noise (disjoint from the held-out and development clips above; excluded from training too)
+link_set dev/youthful-b bn2 _youthful_ 9 3
+link_set dev/accad-b accad Female1 4 3
 # session 20: the development youthful and ACCAD clips played backwards (walking backwards, turns
 # the other way: what the translation network gets wrong; docs/translation.md)
 for s in youthful accad; do

@@ -203,6 +203,22 @@ def test_the_camera_check_passes_the_subjects_limbs_and_not_limbs_drawn_elsewher
     assert not bool(camera_agrees(uv, w_legs, imu_R, ok, offsets, R, 15.0).any())
 
 
+def test_the_cauchy_kernel_follows_a_pose_far_off_where_geman_mcclure_stops(rec):
+    """The same 30-degree-off pose: under the Cauchy kernel (its pull falls off as k² / r, not
+    to nothing) a fixed 2 cm kernel follows the keypoints further than Geman-McClure's; a
+    name that is not a kernel is refused."""
+    truth = _world_local(rec)
+    offsets, R, kp, ori, valid = _inputs(rec)
+    gm = RefineConfig(iters=3, kernel_m=0.02, prior=0.01)
+    cauchy = replace(gm, kernel_shape="cauchy")
+    start = _perturbed(truth, 30.0, seed=4)
+    after_gm = _err_m(refine_pose(start, offsets, R, kp, ori, valid, gm), truth, offsets)
+    after_cauchy = _err_m(refine_pose(start, offsets, R, kp, ori, valid, cauchy), truth, offsets)
+    assert after_cauchy < 0.9 * after_gm, (after_gm, after_cauchy)  # measured: 0.104 -> 0.088 m
+    with pytest.raises(ValueError, match="kernel_shape"):
+        RefineConfig(kernel_shape="huber")
+
+
 def test_config_checks_and_round_trip():
     with pytest.raises(ValueError, match="kernel_m"):
         RefineConfig(kernel_m=0.0)

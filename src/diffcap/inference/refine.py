@@ -55,6 +55,8 @@ FREE_JOINTS: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 9, 13, 14, 16, 17, 18, 19)
 #: Skeleton joint carrying each of the first five IMUs (left/right forearm, left/right lower leg,
 #: head); the sixth, the pelvis, fixes the root orientation.
 _LANDMARKS = tuple(LANDMARK_JOINTS)
+#: The robust kernels of the keypoint residuals (RefineConfig.kernel_shape).
+KERNEL_SHAPES = ("geman-mcclure", "cauchy")
 _LM_JOINTS = tuple(LANDMARK_JOINTS[i] for i in _LANDMARKS)
 
 
@@ -83,6 +85,11 @@ class RefineConfig:
     more than half of the limbs counted and at least two (a wrong person's or a swapped
     detection's limbs point elsewhere); other frames, and every frame without IMU
     orientations, keep ``kernel_m``. 0: no check."""
+    kernel_shape: str = "geman-mcclure"
+    """The robust kernel of the keypoint residual ``r`` at scale ``k``: ``"geman-mcclure"``
+    (IRLS weight ``k⁴ / (k² + r²)²``: a keypoint far off pulls with almost no force) or
+    ``"cauchy"`` (``k² / (k² + r²)``: its pull falls off as ``k² / r``, so a pose off by many
+    centimetres is still drawn toward its keypoints)."""
     prior: float = 0.005
     """Weight of |phi|² (m² per rad²): how firmly the diffusion estimate is kept."""
     imu: float = 0.003
@@ -139,6 +146,8 @@ class RefineConfig:
         if self.kernel_adapt > 0 and self.kernel_max_m < self.kernel_m:
             raise ValueError(f"refine kernel_max_m ({self.kernel_max_m}) must be >= kernel_m "
                              f"({self.kernel_m})")
+        if self.kernel_shape not in KERNEL_SHAPES:
+            raise ValueError(f"refine kernel_shape must be one of {KERNEL_SHAPES}, got {self.kernel_shape!r}")
         for name in ("prior", "imu", "kernel_adapt", "kernel_agree_deg"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"refine {name} must be >= 0, got {getattr(self, name)!r}")
@@ -404,8 +413,9 @@ def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig,
     use_imu = imu_R is not None and cfg.imu > 0
     rows = nk + (3 * ns if use_imu else 0)
     k2 = cfg.kernel_m**2
+    cauchy = cfg.kernel_shape == "cauchy"
     A = projection_rows(uv)  # (n, 12, 2, 3) d e / d X
-    wk = (w * (k2 * k2))[..., None]
+    wk = (w * (k2 if cauchy else k2 * k2))[..., None]
     # Forward kinematics, joint-major in _ORDER: the pelvis's orientation in camera axes.
     local = torch.zeros(nj, n, 4, 4)
     rot = local[..., :3, :3]
@@ -466,8 +476,11 @@ def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig,
         torch.linalg.vecdot(Ek, Ek, out=omega[..., 0])
         if not it and cfg.kernel_adapt > 0:
             k2 = _adaptive_k2(omega[..., 0], w, cfg, agree)
-            wk = w[..., None] * k2.square()
-        Wk.copy_(torch.div(wk, omega.add_(k2).square_(), out=omega))  # IRLS weight, Geman-McClure
+            wk = w[..., None] * (k2 if cauchy else k2.square())
+        omega.add_(k2)
+        if not cauchy:
+            omega.square_()
+        Wk.copy_(torch.div(wk, omega, out=omega))  # IRLS weight: Geman-McClure, or Cauchy
         torch.linalg.cross(X_row, A, out=BX)
         CG.copy_(G)
         torch.linalg.cross(X_free, G, dim=-2, out=CS)
