@@ -17,15 +17,20 @@ from diffcap.inference.fast import ThreadChooser
 linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/stat")
 
 
-def _quiet_or_skip(meter: OtherLoad, seconds: float = 0.5, most: float = 0.3) -> None:
-    """Skip (naming the load) when other processes already keep more than ``most`` cores busy:
-    what these tests measure is one child's core, which a machine already busy (a CI runner
-    with other jobs, a training run beside the tests) hides. Not a pass: a skip says so."""
+def _background(meter: OtherLoad, test: str, spare: float, seconds: float = 0.5) -> float:
+    """The other processes' load (cores) over ``seconds`` before the test starts its child, the
+    baseline its readings are compared with. Skips (naming the test and the load) when fewer
+    than ``spare`` of the meter's cores are left: a child cannot be seen beside processes that
+    already fill the machine (a CI runner with other jobs, a training run beside the tests)."""
     meter.cores()
     time.sleep(seconds)
     busy = meter.cores()
-    if busy is not None and busy > most:
-        pytest.skip(f"other processes keep {busy:.2f} cores busy; this test needs them idle")
+    if busy is None:
+        return 0.0
+    free = len(os.sched_getaffinity(0)) - busy if hasattr(os, "sched_getaffinity") else 1.0
+    if free < spare:
+        pytest.skip(f"{test}: other processes keep {busy:.2f} cores busy, {free:.2f} left; needs {spare}")
+    return busy
 
 
 def _spin(seconds: float) -> None:
@@ -37,7 +42,7 @@ def _spin(seconds: float) -> None:
 @linux_only
 def test_the_meter_counts_another_process_and_not_this_one():
     meter = OtherLoad(min_interval=0.2)
-    _quiet_or_skip(meter)
+    base = _background(meter, "the meter counts another process", spare=0.9)
     child = subprocess.Popen([sys.executable, "-c", "import time\nend = time.time() + 1.2\n"
                               "while time.time() < end: pass"])
     try:
@@ -47,12 +52,12 @@ def test_the_meter_counts_another_process_and_not_this_one():
         beside = meter.cores()
     finally:
         child.wait()
-    assert beside is not None and beside > 0.5  # cores: the child kept one busy
+    assert beside is not None and beside - base > 0.5  # cores: the child kept one more busy
     _spin(0.2)  # this process's own work is not "other"
     meter.cores()
     _spin(0.5)
     own = meter.cores()
-    assert own is not None and own < 0.8
+    assert own is not None and own < base + 0.8
     assert meter.cores() == own  # asked again within min_interval: the last reading
 
 
@@ -63,7 +68,12 @@ def test_the_meter_reads_only_the_cores_this_process_may_run_on():
     """Pinned to one core, a process spinning on the other is not load on ours."""
     old = os.sched_getaffinity(0)
     a, b = sorted(old)[:2]
-    _quiet_or_skip(OtherLoad(min_interval=0.2))
+    os.sched_setaffinity(0, {a})
+    try:  # the baseline on core a alone, before the child starts on core b
+        base = _background(OtherLoad(min_interval=0.2), "the meter reads only this process's cores",
+                           spare=0.7)
+    finally:
+        os.sched_setaffinity(0, old)
     child = subprocess.Popen([sys.executable, "-c", f"import os, time\nos.sched_setaffinity(0, {{{b}}})\n"
                               "end = time.time() + 1.2\nwhile time.time() < end: pass"])
     try:
@@ -76,7 +86,7 @@ def test_the_meter_reads_only_the_cores_this_process_may_run_on():
     finally:
         os.sched_setaffinity(0, old)
         child.wait()
-    assert other_core is not None and other_core < 0.5
+    assert other_core is not None and other_core < base + 0.5
 
 
 def test_a_second_thread_is_not_tried_while_the_other_core_is_busy():

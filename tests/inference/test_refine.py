@@ -214,7 +214,10 @@ def test_the_cauchy_kernel_follows_a_pose_far_off_where_geman_mcclure_stops(rec)
     start = _perturbed(truth, 30.0, seed=4)
     after_gm = _err_m(refine_pose(start, offsets, R, kp, ori, valid, gm), truth, offsets)
     after_cauchy = _err_m(refine_pose(start, offsets, R, kp, ori, valid, cauchy), truth, offsets)
-    assert after_cauchy < 0.9 * after_gm, (after_gm, after_cauchy)  # measured: 0.104 -> 0.088 m
+    assert after_cauchy < 0.9 * after_gm, (after_gm, after_cauchy)  # measured: GM 0.104, Cauchy 0.088 m
+    pinned = replace(cauchy, kernel_adapt=0.6, kernel_max_m=0.02)  # the adaptive path, its clamp at 2 cm
+    torch.testing.assert_close(refine_pose(start, offsets, R, kp, ori, valid, pinned),
+                               refine_pose(start, offsets, R, kp, ori, valid, cauchy), rtol=0, atol=1e-6)
     with pytest.raises(ValueError, match="kernel_shape"):
         RefineConfig(kernel_shape="huber")
 

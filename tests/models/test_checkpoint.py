@@ -160,4 +160,7 @@ def test_several_fine_tunes_are_averaged_first(tmp_path):
     other = save_checkpoint(TwoStageModel(ModelConfig.from_preset("tiny")).eval(), tmp_path / "other")
     with pytest.raises(InputError, match="other"):
         interpolate_checkpoints([paths[0], other], b, 0.5, tmp_path / "bad")
+    for twice in ([paths[0], paths[1], paths[0]], [paths[0], b]):  # one part would weigh twice
+        with pytest.raises(InputError, match="twice"):
+            interpolate_checkpoints(twice, b, 0.5, tmp_path / "bad")
     assert not (tmp_path / "bad").exists()

@@ -14,8 +14,9 @@ This step uses it directly, and only where it is trustworthy:
 - **Keypoint term.** For each of the 12 limb landmarks that ARE skeleton joints
   (:data:`~diffcap.indices.LANDMARK_JOINTS`): the algebraic reprojection residual
   ``(X + t)_xy - uv (X + t)_z`` in METRES at the point's depth (``uv`` on the camera's Z = 1
-  plane, ``X`` the joint relative to the pelvis in camera axes), under a Geman-McClure kernel of
-  scale ``kernel_m``, weighted by the detector confidence. A keypoint that disagrees with the
+  plane, ``X`` the joint relative to the pelvis in camera axes), under a robust kernel
+  (Geman-McClure, or Cauchy with ``kernel_shape``) of scale ``kernel_m``, weighted by the
+  detector confidence. A keypoint that disagrees with the
   captured pose by much more than the kernel (a bad detection, heavy noise) pulls with almost
   no force, so the diffusion estimate stands. With ``kernel_adapt`` the scale of each frame
   grows with the median residual of its keypoints (the diffusion pose far off everywhere:
@@ -67,8 +68,8 @@ class RefineConfig:
     max_step: float = 0.3
     """Largest rotation change of one joint in one iteration (radians)."""
     kernel_m: float = 0.02
-    """Geman-McClure scale of the reprojection residual, metres at the keypoint's depth (with
-    ``kernel_adapt``: the smallest scale)."""
+    """Scale of the robust kernel (``kernel_shape``) of the reprojection residual, metres at the
+    keypoint's depth (with ``kernel_adapt``: the smallest scale)."""
     kernel_adapt: float = 0.0
     """0: the scale is ``kernel_m`` in every frame. Above 0: each frame's scale is this multiple
     of the median residual of its confident keypoints against the diffusion pose (the first
@@ -89,7 +90,8 @@ class RefineConfig:
     """The robust kernel of the keypoint residual ``r`` at scale ``k``: ``"geman-mcclure"``
     (IRLS weight ``k⁴ / (k² + r²)²``: a keypoint far off pulls with almost no force) or
     ``"cauchy"`` (``k² / (k² + r²)``: its pull falls off as ``k² / r``, so a pose off by many
-    centimetres is still drawn toward its keypoints)."""
+    centimetres is still drawn toward its keypoints). The per-frame fit only: the static limb
+    fit (``limb_kernel_m``) and the body estimate keep Geman-McClure."""
     prior: float = 0.005
     """Weight of |phi|² (m² per rad²): how firmly the diffusion estimate is kept."""
     imu: float = 0.003
@@ -387,7 +389,8 @@ def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig,
                   agree: Tensor | None = None) -> Tensor:
     """The free joints' refined local rotations (n, F, 3, 3): ``base``'s right-multiplied by
     exp(phi), the corrections phi (n, F, 3) minimising, per frame,
-    Σ w ρ(|e|²) + imu Σ ‖R_bone − R_imu‖²_F + prior |phi|², ρ(s) = k² s / (s + k²) (Geman-McClure),
+    Σ w ρ(|e|²) + imu Σ ‖R_bone − R_imu‖²_F + prior |phi|², ρ(s) = k² s / (s + k²) (Geman-McClure)
+    or ρ(s) = k² log(1 + s / k²) (Cauchy, ``kernel_shape``),
     by Gauss-Newton with iteratively re-weighted keypoints and the camera-frame root ``t`` as
     three more unknowns (started at its closed-form solve). Jacobians are analytic: turning
     joint j by a small delta (its local frame) moves a point p below it by

@@ -212,8 +212,8 @@ def load_checkpoint(path: str | Path, device: torch.device | str = "cpu") -> Two
 
 
 def interpolate_checkpoints(
-    a: str | Path | Sequence[str | Path], b: str | Path, alpha: float, out: str | Path,
-    overwrite: bool = False,
+    fine_tunes: str | os.PathLike | Sequence[str | os.PathLike], b: str | Path, alpha: float,
+    out: str | Path, overwrite: bool = False,
 ) -> Path:
     """Write the checkpoint whose weights are ``alpha * A + (1 - alpha) * B`` to ``out``.
 
@@ -221,15 +221,22 @@ def interpolate_checkpoints(
     (WiSE-FT, Wortsman et al. 2022): the two must share the architecture *and* the
     normalisation statistics (a fine-tune made with ``--init-stats checkpoint``), or the
     mixture would mix two input scalings. The header (sampler, capture block) is ``B``'s.
-    ``A`` may be several fine-tunes of ``B``: then ``A`` is their uniform average (a model soup,
-    Wortsman et al. 2022), which cancels the part of each fine-tune that is its seed's.
+    ``fine_tunes`` is ``A``, or several fine-tunes of ``B``: then ``A`` is their uniform average
+    (a model soup, Wortsman et al. 2022), which reduces the part of each that is its seed's. A
+    fine-tune named twice, or ``B`` among them, is refused (it would weigh twice).
     """
     if not 0.0 <= float(alpha) <= 1.0:
         raise ValueError(f"alpha must be within [0, 1], got {alpha}")
-    parts = [Path(a)] if isinstance(a, (str, Path)) else [Path(p) for p in a]
+    one = isinstance(fine_tunes, (str, os.PathLike))
+    parts = [Path(fine_tunes)] if one else [Path(p) for p in fine_tunes]
     if not parts:
         raise ValueError("interpolate_checkpoints needs at least one fine-tune")
     b = Path(b)
+    seen = [p.resolve() for p in parts]
+    for i, p in enumerate(seen):
+        if p in seen[:i] or p == b.resolve():
+            raise InputError(parts[i], "named twice (as a fine-tune, or as the base too): "
+                                       "it would weigh twice")
     conf_b = read_checkpoint_config(b).to_dict()
     for part in parts:
         conf_a = read_checkpoint_config(part).to_dict()
