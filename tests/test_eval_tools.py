@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 from tests.tool_module import load_tool
 
@@ -79,3 +80,17 @@ def test_similar_motion_refuses_a_name_given_twice(tmp_path, tool, capsys):
     a = _eval(tmp_path / "a.json", [("walk_1", 30.0, 100)])
     assert tool.main([f"x={a}", f"x={a}"]) == 2
     assert "given twice" in capsys.readouterr().err
+
+
+def test_spread_probe_gates_per_frame_on_the_causal_running_median():
+    """tools/spread_probe.py: the candidate's error where the past W frames' median spread is
+    above tau, the base's elsewhere; a spike shorter than half the window does not switch."""
+    probe = load_tool("spread_probe")
+    assert probe.causal_median(np.array([1.0, 9.0, 9.0, 1.0]), 2).tolist() == [1.0, 5.0, 9.0, 5.0]
+    spread = [1.0] * 4 + [20.0] + [1.0] * 3 + [20.0] * 6  # a one-frame spike, then a run of 6
+    clip = {"base": [10.0] * 14, "candidate": [4.0] * 14, "spread": spread}
+    base, gated, taken = probe.gated_error({"a": clip}, window=3, tau=8.0)
+    # frames 9-13 (the run from its second frame on) take the candidate; the spike does not
+    assert base == 10.0 and taken == pytest.approx(5 / 14) and gated == pytest.approx((9 * 10 + 5 * 4) / 14)
+    with pytest.raises(ValueError, match="one value per frame"):
+        probe.gated_error({"a": {**clip, "spread": spread[:-1]}}, 3, 8.0)
