@@ -81,6 +81,7 @@ def test_quick_benchmark_writes_every_table_result_and_plot(tmp_path, capsys):
     assert "two-stage better than one-stage under clean: " in report
     assert "| diffcap + refinement |" in report and "(ours) keypoint refinement under clean: " in report
     assert "| vision-only | – | – | – |" in report  # skipped, shown as missing, not invented
+    assert "Keypoints: `mediapipe-studio`" in report and "body the poses were built on: `estimate`" in report
     for png in ("methods.png", "sigma.png"):
         assert (out / png).stat().st_size > 5000
     assert "DiffCap best of the main methods under clean" in capsys.readouterr().out

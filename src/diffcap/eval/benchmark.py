@@ -361,6 +361,12 @@ def report_markdown(result: dict) -> str:
         + ".",
         "",
     ]
+    metrics = [r.get("metrics") or {} for r in result["runs"]]
+    keypoints = sorted({k for m in metrics for k in m.get("keypoints", [])})
+    bodies = sorted({b for m in metrics for b in m.get("body", [])})
+    parts += [f"Keypoints: {', '.join(f'`{k}`' for k in keypoints) or 'none'} (every condition but `oracle` "
+              f"starts from the detector model, `docs/detector.md`); body the poses were built on: "
+              f"{', '.join(f'`{b}`' for b in bodies) or 'none'} (scored with the true bones).", ""]
     if result["skipped"]:
         parts += ["Skipped: " + "; ".join(f"{m} ({why})" for m, why in result["skipped"].items()), ""]
     rows1 = [("diffcap (diffusion only)" if m == "diffcap" else m, [g(m, c) for c in conds])
