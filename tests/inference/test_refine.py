@@ -220,6 +220,23 @@ def test_the_cauchy_kernel_follows_a_pose_far_off_where_geman_mcclure_stops(rec)
                                refine_pose(start, offsets, R, kp, ori, valid, cauchy), rtol=0, atol=1e-6)
     with pytest.raises(ValueError, match="kernel_shape"):
         RefineConfig(kernel_shape="huber")
+    # Per frame (refine.unsure_mm): the frames above it get the Cauchy kernel, the others
+    # Geman-McClure, each as if the whole clip had its kernel (frames are fitted on their own).
+    n = start.shape[0]
+    doubt = torch.where(torch.arange(n) % 3 == 0, 40.0, 5.0)
+    doubt[1] = float("nan")  # not known: the default kernel
+    mixed = refine_pose(start, offsets, R, kp, ori, valid, replace(gm, unsure_mm=20.0), unsure_mm=doubt)
+    on = doubt > 20.0
+    torch.testing.assert_close(mixed[on], refine_pose(start, offsets, R, kp, ori, valid, cauchy)[on],
+                               rtol=0, atol=1e-6)
+    torch.testing.assert_close(mixed[~on], refine_pose(start, offsets, R, kp, ori, valid, gm)[~on],
+                               rtol=0, atol=1e-6)
+    with pytest.raises(ValueError, match="unsure_shape"):
+        RefineConfig(unsure_shape="huber")
+    with pytest.raises(ValueError, match="unsure_frames"):
+        RefineConfig(unsure_frames=0)
+    with pytest.raises(ValueError, match="unsure_mm"):
+        RefineConfig(unsure_mm=-1.0)
 
 
 def test_config_checks_and_round_trip():

@@ -4,6 +4,7 @@ fader gives the offline merge's frames."""
 
 import math
 
+import pytest
 import torch
 
 from diffcap.geometry import axis_rotation, matrix_to_quat, quat_lerp_sign_checked, quat_to_matrix
@@ -91,3 +92,34 @@ def test_offline_blends_done_at_once_are_the_windows_blends_one_by_one():
                             for k, e in enumerate(ends)])
     assert len(ends) == 5 and ends[-1] == n
     assert torch.equal(offline, one_by_one)
+
+
+def test_the_windows_disagreement_is_their_distance_on_the_blended_frames():
+    """Window k puts every joint at x = k cm: two windows blend a frame 1 cm apart = 10 mm,
+    the frames one window gives alone have no disagreement (NaN); a stream's fader reports
+    the same per output."""
+    import numpy as np
+
+    from diffcap.inference.sliding import causal_median, window_disagreement_mm
+
+    n, window, stride = 150, 60, 30
+    shift = torch.tensor([0.01, 0.0, 0.0])
+    wins, ends = _windows(n, window, stride, lambda k, w: torch.zeros(w, 4, 3) + k * shift)
+    d = window_disagreement_mm(wins, ends, n, stride)
+    assert torch.isnan(d[:30]).all()
+    torch.testing.assert_close(d[30:120], torch.full((90,), 10.0))
+    assert torch.isnan(d[120:]).all()  # the last window's own frames
+    fader = CrossFader(stride, measure=True)
+    got = []
+    for k, e in enumerate(ends):
+        fader.push(wins[k], e, last=k == len(ends) - 1)
+        got.append(fader.disagreement_mm)
+    torch.testing.assert_close(torch.cat(got), d, equal_nan=True)
+    with pytest.raises(ValueError, match="positions"):
+        CrossFader(stride, rotations=True, measure=True)
+    # The running median reads the frames before, NaN ignored, the same in pieces.
+    x = np.array([1.0, np.nan, 3.0, 10.0, 2.0, 7.0, np.nan, np.nan, np.nan, 4.0])
+    whole = causal_median(x, 3)
+    np.testing.assert_array_equal(whole, [1.0, 1.0, 2.0, 6.5, 3.0, 7.0, 4.5, 7.0, np.nan, 4.0])
+    parts = [causal_median(x[:4], 3), causal_median(x[4:7], 3, x[:4]), causal_median(x[7:], 3, x[:7])]
+    np.testing.assert_array_equal(np.concatenate(parts), whole)

@@ -222,3 +222,47 @@ def test_a_pelvis_dropout_across_a_window_boundary_holds_the_last_orientation(mo
     held = torch.as_tensor(rec.imu_ori[64, 5]).float()
     assert torch.equal(roots[65 - 20 : 78 - 20], held.expand(13, 3, 3))
     assert torch.equal(roots[78 - 20], torch.as_tensor(rec.imu_ori[78, 5]).float())
+
+
+def test_stream_gates_the_kernel_on_the_windows_disagreement_as_offline_does(model):
+    """``refine.unsure_mm``: frames whose running median of the JDM windows' disagreement is
+    above it are fitted with the Cauchy kernel, the others with Geman-McClure, and a stream
+    (which measures the disagreement window by window) does exactly what offline capture does."""
+    from dataclasses import replace
+
+    from diffcap.inference.refine import RefineConfig
+    from diffcap.inference.sliding import causal_median
+
+    rec = synthesize_recording(procedural_walk(seconds=157 / 60, seed=1), "noisy:0.005", seed=2)
+    base_cfg = RefineConfig(iters=5, kernel_adapt=0.6, kernel_max_m=0.08)
+
+    def with_refine(cfg):
+        m = TwoStageModel(model.config)
+        m.load_state_dict(model.state_dict())
+        m.capture_defaults = {"refine": cfg.to_dict()}
+        return m.eval()
+
+    flat = {"stride": 10, "mode": "window", "smooth": 0}  # each frame its own (no output smoothing)
+    base = capture(with_refine(base_cfg), rec, **flat)
+    apart = base.disagreement_mm.numpy()
+    assert apart.shape == (rec.num_frames,)
+    assert np.isnan(apart[:40]).all() and np.isfinite(apart[50:-10]).all()  # blended frames only
+    doubt = causal_median(apart, 30)
+    # A threshold in the widest gap between the middle half's values, so that the stream's
+    # float-level differences from offline capture cannot move a frame across it.
+    v = np.unique(doubt[np.isfinite(doubt)])
+    mid = v[len(v) // 4 : 3 * len(v) // 4 + 1]
+    i = int(np.argmax(np.diff(mid)))
+    tau = float(mid[i] + mid[i + 1]) / 2
+    gated_cfg = replace(base_cfg, unsure_mm=tau, unsure_frames=30)
+    gated_model = with_refine(gated_cfg)
+    gated = capture(gated_model, rec, **flat)
+    cauchy = capture(with_refine(replace(base_cfg, kernel_shape="cauchy")), rec, **flat)
+    unsure = np.nan_to_num(doubt, nan=-1.0) > tau
+    assert 10 < unsure.sum() < rec.num_frames - 10
+    torch.testing.assert_close(gated.local_rot[~unsure], base.local_rot[~unsure], atol=1e-5, rtol=0)
+    torch.testing.assert_close(gated.local_rot[unsure], cauchy.local_rot[unsure], atol=1e-5, rtol=0)
+    assert (cauchy.local_rot[unsure] - base.local_rot[unsure]).abs().max() > 1e-4  # the kernels differ
+    outs, _, _ = stream(gated_model, rec, 10)  # with the output smoothing, as shipped
+    smoothed = capture(gated_model, rec, stride=10, mode="window")
+    torch.testing.assert_close(torch.cat([o.local_rot for o in outs]), smoothed.local_rot, atol=1e-4, rtol=0)

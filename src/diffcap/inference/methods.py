@@ -43,6 +43,7 @@ from diffcap.inference.offline import (
     root_tracker,
     run_model,
     sample_pdm,
+    unsure_of,
     window_noise,
 )
 from diffcap.inference.refine import RefineConfig
@@ -168,7 +169,8 @@ def predict(
     batch_windows: int = 64,
     offsets: Float[Tensor, "24 3"] | None = None,
     thresholds: tuple[float, float] | None = None,
-) -> tuple[Float[Tensor, "time 23 3"], Float[Tensor, "time 24 3 3"]]:
+    disagreement: bool = False,
+) -> tuple[Tensor, ...]:
     """Root-frame joints (metres, pelvis removed) and root-frame global rotations of a sequence.
 
     ``features`` as :func:`method_features` gives them. ``sampler`` overrides the model config's
@@ -177,7 +179,8 @@ def predict(
     "sequence"); ``offsets`` is the rest skeleton that ``one-stage`` (no joint stage) derives
     its joints from by FK (SMPL neutral when not given); ``thresholds``
     overrides ``robustcap-style``'s (``inertial_below``, ``visual_from``), e.g.
-    :data:`~diffcap.models.baselines.LIVE_THRESHOLDS`. Outputs are on the CPU.
+    :data:`~diffcap.models.baselines.LIVE_THRESHOLDS`. Outputs are on the CPU. ``disagreement``
+    (DiffCap models only): also the JDM windows' disagreement per frame (mm), third.
     """
     model = model_for(method, models)
     model.eval()
@@ -191,7 +194,10 @@ def predict(
             sampler=sampler,
             batch_windows=batch_windows,
             seed=seed,
+            disagreement=disagreement,
         )
+    if disagreement:
+        raise ValueError(f"the windows' disagreement is computed for DiffCap models, not {method}")
     cfg = model.config
     device = next(model.parameters()).device
     window, n = cfg.window, features.imu.shape[0]
@@ -260,10 +266,13 @@ def capture_method(
     f = method_features(rec, method)
     if offsets is None and body is None:
         offsets = Skeleton.smpl_neutral().offsets
-    joints_root, glob_root = predict(
+    doubt = method in _DIFFCAP
+    joints_root, glob_root, *apart = predict(
         method, models, f, stride, seed, mode=mode, sampler=sampler, batch_windows=batch_windows,
         offsets=offsets,  # one-stage without: the neutral body's joints (the estimate reads those)
+        disagreement=doubt,
     )
+    disagreement = apart[0] if apart else None
     estimate = None
     tracker = root_tracker(rec, method not in CAMERA_FREE, translation, translation_checkpoint)
     with between_network_calls():  # small-tensor work: its threads follow the machine's load
@@ -274,6 +283,7 @@ def capture_method(
         cap = assemble(joints_root, glob_root, f.root_ori, offsets, rec.fps,
                        tracker=tracker, kp2d=rec.kp2d,
                        imu=recording_tracker_imu(rec, f.root_ori), refine=refine,
-                       limb_fit=limb_fit_for(refine))
+                       limb_fit=limb_fit_for(refine), unsure_mm=unsure_of(refine, disagreement))
     cap.body = estimate
+    cap.disagreement_mm = disagreement
     return cap

@@ -33,7 +33,13 @@ from diffcap.inference.cpu_load import OTHER_LOAD
 from diffcap.inference.fast import ThreadChooser
 from diffcap.inference.limb_fit import LimbFit
 from diffcap.inference.refine import RefineConfig, refine_pose
-from diffcap.inference.sliding import OFFLINE_STRIDE, cross_fade, window_ends
+from diffcap.inference.sliding import (
+    OFFLINE_STRIDE,
+    causal_median,
+    cross_fade,
+    window_disagreement_mm,
+    window_ends,
+)
 from diffcap.inference.translation import RootTracker, load_translation, tracker_imu
 from diffcap.models.config import JOINT_DIM, ROT_DIM
 from diffcap.models.two_stage import TwoStageModel, jdm_denoiser
@@ -53,6 +59,10 @@ class Capture:
     fps: float
     offsets: torch.Tensor | None = None  # (24, 3) metres, parent frames: the rest skeleton it is built on
     body: BodyEstimate | None = None  # the estimated body (body "estimate"), else None
+    disagreement_mm: torch.Tensor | None = None
+    """(N,) per frame, how far apart (mm, mean over the joints) the JDM's two overlapping windows
+    put it (NaN: one window alone): the diffusion's own doubt, large on motion it has not learnt
+    (:func:`~diffcap.inference.sliding.window_disagreement_mm`); None where not computed."""
 
 
 def window_noise(seed: int, index: int, dim: int, window: int) -> torch.Tensor:
@@ -214,8 +224,11 @@ def run_model(
     sampler: DdimSampler | None = None,
     batch_windows: int = 64,
     seed: int = 0,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Root-frame joints (N, 23, 3) and root-frame global rotations (N, 24, 3, 3) of a sequence."""
+    disagreement: bool = False,
+) -> tuple[torch.Tensor, ...]:
+    """Root-frame joints (N, 23, 3) and root-frame global rotations (N, 24, 3, 3) of a sequence;
+    with ``disagreement`` also the JDM windows' disagreement per frame (N,) mm
+    (:func:`~diffcap.inference.sliding.window_disagreement_mm`)."""
     if mode not in MODES:
         raise ValueError(f"unknown mode {mode!r}; choose from {MODES}")
     model.eval()
@@ -232,12 +245,24 @@ def run_model(
     joints_n = torch.cat([run_network(lambda c=c: sample_jdm(model, sampler, imu_w[c], kp_w[c], use_camera,
                                                              nz_j[c]), jdm_work * len(imu_w[c]), "jdm")
                           for c in chunks])
-    joints = cross_fade(model.denorm_joints(joints_n), ends, n, stride)  # (N, 23, 3) metres
+    joints_w = model.denorm_joints(joints_n)
+    joints = cross_fade(joints_w, ends, n, stride)  # (N, 23, 3) metres
     if mode == "sequence":
         joints_n = model.norm_joints(_windows(joints, ends, window))
     rot_w = torch.cat([run_network(lambda c=c: sample_pdm(model, sampler, imu_w[c], joints_n[c], nz_r[c]),
                                    pdm_work * len(imu_w[c]), "pdm") for c in chunks])
-    return joints, cross_fade(rot_w, ends, n, stride, rotations=True)
+    out = joints, cross_fade(rot_w, ends, n, stride, rotations=True)
+    return (*out, window_disagreement_mm(joints_w, ends, n, stride)) if disagreement else out
+
+
+def unsure_of(refine: RefineConfig | None, disagreement: torch.Tensor | None,
+              history: np.ndarray | None = None) -> torch.Tensor | None:
+    """The refinement's per-frame doubt: the causal running median of the windows'
+    ``disagreement`` (mm) over ``refine.unsure_frames`` (``history``: the values of the frames
+    before, oldest first), or None where the refinement does not read it."""
+    if refine is None or refine.unsure_mm <= 0 or disagreement is None:
+        return None
+    return torch.from_numpy(causal_median(disagreement.numpy(), refine.unsure_frames, history))
 
 
 def assemble(
@@ -252,6 +277,7 @@ def assemble(
     refine: RefineConfig | None = None,
     kp2d_history: np.ndarray | None = None,
     limb_fit: LimbFit | None = None,
+    unsure_mm: torch.Tensor | None = None,
 ) -> Capture:
     """World pose from root-frame estimates; the root orientation is the pelvis IMU's and the
     root translation comes from ``tracker`` (:mod:`diffcap.inference.translation`, fed the
@@ -261,7 +287,8 @@ def assemble(
     keypoints (:mod:`diffcap.inference.refine`; ``kp2d_history``: the pixel keypoints of the
     frames just before ``kp2d``, for its jitter gate, when the sequence does not start here;
     ``limb_fit`` the static fit (arms, legs, torso) that sees these frames and corrects them first, when the
-    refinement's ``limb_fit`` is on: :mod:`diffcap.inference.limb_fit`)."""
+    refinement's ``limb_fit`` is on: :mod:`diffcap.inference.limb_fit`; ``unsure_mm`` the
+    frames' doubt for the refinement's kernel, :func:`unsure_of`)."""
     local = global_to_local(glob_root)
     local[:, 0] = root_ori
     if refine is not None and tracker is not None and tracker.use_camera and kp2d is not None:
@@ -274,7 +301,8 @@ def assemble(
         if limb_fit is not None:
             limb_fit.update(local, offsets, cam_R, kp)
             local, fit_offsets = limb_fit.apply(local, offsets)
-        local = refine_pose(local, fit_offsets, cam_R, kp, ori, valid, refine, kp_history=past)
+        local = refine_pose(local, fit_offsets, cam_R, kp, ori, valid, refine, kp_history=past,
+                            unsure_mm=unsure_mm)
     _, rel = forward_kinematics(local, offsets)  # world orientation, pelvis at the origin
     trans = tracker.run(rel, kp2d, imu=imu) if tracker is not None else torch.zeros(len(local), 3)
     joints = rel + trans[:, None]

@@ -40,7 +40,7 @@ Units: metres, radians; frames named per argument.
 from __future__ import annotations
 
 import functools
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import torch
 from jaxtyping import Float
@@ -92,6 +92,22 @@ class RefineConfig:
     ``"cauchy"`` (``k² / (k² + r²)``: its pull falls off as ``k² / r``, so a pose off by many
     centimetres is still drawn toward its keypoints). The per-frame fit only: the static limb
     fit (``limb_kernel_m``) and the body estimate keep Geman-McClure."""
+    unsure_mm: float = 0.0
+    """0: every frame's kernel is ``kernel_shape``. Above 0: where the diffusion is unsure of
+    the frame, the kernel is ``unsure_shape`` instead. Unsure: the JDM's two overlapping windows
+    put the frame's joints far apart, i.e. the causal running median over the last
+    ``unsure_frames`` frames of their mean distance
+    (:attr:`~diffcap.inference.sliding.CrossFader.disagreement_mm`, mm) is above this. On trained
+    motion the windows agree to about 10 mm, on unseen motion (ACCAD, CMU) they disagree by
+    40-60 mm while the pose is several centimetres off: there the wider kernel follows the camera
+    further, and elsewhere the narrow one keeps the detector's noise out (docs/refinement.md,
+    "Session 23"). Free: the windows are sampled anyway. Per frame and causal, so a stream
+    refines as offline capture in mode "window" does."""
+    unsure_frames: int = 120
+    """With ``unsure_mm``: frames of the running median (the frame itself and those before it)."""
+    unsure_shape: str = "cauchy"
+    """With ``unsure_mm``: the kernel of the frames the diffusion is unsure of (``kernel_shape``'s
+    choices)."""
     prior: float = 0.005
     """Weight of |phi|² (m² per rad²): how firmly the diffusion estimate is kept."""
     imu: float = 0.003
@@ -137,8 +153,9 @@ class RefineConfig:
         for name in ("iters", "min_points"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 0:
                 raise ValueError(f"refine {name} must be a non-negative integer, got {getattr(self, name)!r}")
-        if not isinstance(self.history, int) or self.history < 1:
-            raise ValueError(f"refine history must be an integer >= 1, got {self.history!r}")
+        for name in ("history", "unsure_frames"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise ValueError(f"refine {name} must be an integer >= 1, got {getattr(self, name)!r}")
         positive = ("max_step", "kernel_m", "kernel_max_m", "jitter_ref", "limb_kernel_m", "limb_prior",
                     "limb_length_prior", "limb_shift_prior", "limb_noise_m", "limb_corr_frames",
                     "limb_torso_prior")
@@ -148,9 +165,10 @@ class RefineConfig:
         if self.kernel_adapt > 0 and self.kernel_max_m < self.kernel_m:
             raise ValueError(f"refine kernel_max_m ({self.kernel_max_m}) must be >= kernel_m "
                              f"({self.kernel_m})")
-        if self.kernel_shape not in KERNEL_SHAPES:
-            raise ValueError(f"refine kernel_shape must be one of {KERNEL_SHAPES}, got {self.kernel_shape!r}")
-        for name in ("prior", "imu", "kernel_adapt", "kernel_agree_deg"):
+        for name in ("kernel_shape", "unsure_shape"):
+            if getattr(self, name) not in KERNEL_SHAPES:
+                raise ValueError(f"refine {name} must be one of {KERNEL_SHAPES}, got {getattr(self, name)!r}")
+        for name in ("prior", "imu", "kernel_adapt", "kernel_agree_deg", "unsure_mm"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"refine {name} must be >= 0, got {getattr(self, name)!r}")
         if not 0.0 <= self.min_conf <= 1.0:
@@ -285,6 +303,7 @@ def refine_pose(
     imu_valid: Float[Tensor, "frames 6"] | None = None,
     config: RefineConfig | None = None,
     kp_history: Float[Tensor, "past 33 3"] | None = None,
+    unsure_mm: Float[Tensor, " frames"] | None = None,
 ) -> Float[Tensor, "frames 24 3 3"]:
     """Refined local rotations (the root's, world, left as given).
 
@@ -293,7 +312,9 @@ def refine_pose(
     camera's Z = 1 plane (x, y) with confidence; ``imu_ori`` world bone orientations of the six
     sensors (order of :data:`NON_PELVIS_IMU_JOINTS` + pelvis), ``imu_valid`` which are usable;
     ``kp_history`` the keypoints of the frames just before (Z = 1 plane, for the jitter gate;
-    a stream passes them, offline capture starts at the sequence's first frame).
+    a stream passes them, offline capture starts at the sequence's first frame); ``unsure_mm``
+    per frame the running median of the JDM windows' disagreement (mm, NaN: not known), which
+    picks ``unsure_shape``'s kernel where it is above the config's ``unsure_mm`` (> 0).
     """
     cfg = config or RefineConfig()
     kp = torch.nan_to_num(kp_z1.float()).index_select(1, _LANDMARKS_T)
@@ -321,8 +342,17 @@ def refine_pose(
     if cfg.kernel_adapt > 0 and cfg.kernel_agree_deg > 0:
         agree = (torch.zeros(uv.shape[0], dtype=torch.bool) if imu_R is None else
                  camera_agrees(uv, w, imu_R, imu_ok, offsets.float(), cam_R.float(), cfg.kernel_agree_deg))
+    shape = None  # per frame: Cauchy (True) or Geman-McClure (False), where the frames differ
+    if cfg.unsure_mm > 0 and unsure_mm is not None and cfg.unsure_shape != cfg.kernel_shape:
+        doubt = torch.nan_to_num(torch.as_tensor(unsure_mm, dtype=torch.float64), nan=-1.0)
+        unsure = doubt[sel] > cfg.unsure_mm
+        cauchy = unsure if cfg.unsure_shape == "cauchy" else ~unsure  # the two shapes differ
+        if bool(cauchy.all()) or not bool(cauchy.any()):  # one kernel for every frame: the plain path
+            cfg = replace(cfg, kernel_shape="cauchy" if bool(cauchy.all()) else "geman-mcclure")
+        else:
+            shape = cauchy[:, None, None]
     with torch.inference_mode():
-        free = _gauss_newton(base, offsets.float(), cam_R.float(), uv, w, imu_R, imu_ok, cfg, agree)
+        free = _gauss_newton(base, offsets.float(), cam_R.float(), uv, w, imu_R, imu_ok, cfg, agree, shape)
     out = local_rot.clone()
     if every:
         out.index_copy_(1, _FREE_T, free.to(out.dtype))
@@ -386,7 +416,7 @@ def _corrected(base: Tensor, phi: Tensor) -> Tensor:
 
 
 def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig,
-                  agree: Tensor | None = None) -> Tensor:
+                  agree: Tensor | None = None, cauchy_at: Tensor | None = None) -> Tensor:
     """The free joints' refined local rotations (n, F, 3, 3): ``base``'s right-multiplied by
     exp(phi), the corrections phi (n, F, 3) minimising, per frame,
     Σ w ρ(|e|²) + imu Σ ‖R_bone − R_imu‖²_F + prior |phi|², ρ(s) = k² s / (s + k²) (Geman-McClure)
@@ -409,7 +439,9 @@ def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig,
     ``[I, 0, 0]``, its block ``G_j``. ``mask`` (:func:`_jacobian_mask`) zeroes the pairs that do
     not move each other. The damped normal equations ``H dx = g`` (H positive definite) are
     solved by Cholesky, by a general solve where a factorisation fails; each joint's step
-    ``-dx`` is then clamped to ``max_step`` (radians), the root's is not."""
+    ``-dx`` is then clamped to ``max_step`` (radians), the root's is not. ``cauchy_at`` (n, 1, 1)
+    bool: the frames whose kernel is Cauchy, the others' Geman-McClure (``kernel_shape`` is
+    then not read)."""
     n, F = base.shape[0], len(FREE_JOINTS)
     nj, nl, ns = len(_ORDER), len(_LM_JOINTS), len(NON_PELVIS_IMU_JOINTS)
     nk, dim = 2 * nl, 3 * F + 3
@@ -419,6 +451,9 @@ def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig,
     cauchy = cfg.kernel_shape == "cauchy"
     A = projection_rows(uv)  # (n, 12, 2, 3) d e / d X
     wk = (w * (k2 if cauchy else k2 * k2))[..., None]
+    if cauchy_at is not None:  # per frame; the weight is then w k² / (r² + k²)^(2 - cauchy)
+        wk = w[..., None] * torch.where(cauchy_at, k2, k2 * k2)
+        power = torch.where(cauchy_at, 1.0, 2.0)
     # Forward kinematics, joint-major in _ORDER: the pelvis's orientation in camera axes.
     local = torch.zeros(nj, n, 4, 4)
     rot = local[..., :3, :3]
@@ -479,9 +514,14 @@ def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig,
         torch.linalg.vecdot(Ek, Ek, out=omega[..., 0])
         if not it and cfg.kernel_adapt > 0:
             k2 = _adaptive_k2(omega[..., 0], w, cfg, agree)
-            wk = w[..., None] * (k2 if cauchy else k2.square())
+            if cauchy_at is not None:
+                wk = w[..., None] * torch.where(cauchy_at, k2, k2.square())
+            else:
+                wk = w[..., None] * (k2 if cauchy else k2.square())
         omega.add_(k2)
-        if not cauchy:
+        if cauchy_at is not None:
+            omega.pow_(power)
+        elif not cauchy:
             omega.square_()
         Wk.copy_(torch.div(wk, omega, out=omega))  # IRLS weight: Geman-McClure, or Cauchy
         torch.linalg.cross(X_row, A, out=BX)

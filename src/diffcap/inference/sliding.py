@@ -17,6 +17,9 @@ pass through quaternions; the others leave as the window gave them).
 
 from __future__ import annotations
 
+import warnings
+
+import numpy as np
 import torch
 
 from diffcap.geometry import matrix_to_quat, quat_lerp_sign_checked, quat_to_matrix
@@ -63,7 +66,7 @@ class CrossFader:
     Returns ``(first_frame, frames)``. With ``rotations=True`` values are (..., 3, 3) matrices.
     """
 
-    def __init__(self, stride: int, rotations: bool = False):
+    def __init__(self, stride: int, rotations: bool = False, measure: bool = False):
         if stride < 1:
             raise ValueError(f"stride must be >= 1, got {stride}")
         self.stride = stride
@@ -73,6 +76,13 @@ class CrossFader:
         """The pending frames as quaternions, where the window came with them."""
         self.pending_start = 0
         self.emitted = 0  # frames [0, emitted) are final
+        if measure and rotations:
+            raise ValueError("the windows' disagreement is measured on positions, not rotations")
+        self.measure = measure
+        self.disagreement_mm: torch.Tensor | None = None
+        """With ``measure`` (positions (frames, J, 3) in metres), per frame of the last
+        :meth:`push` (or :meth:`flush`) output: the mean distance (mm) between the two windows'
+        estimates of a blended frame; NaN for a frame one window gave alone."""
         self.deferred: list[_Blend] | None = None
         """With a list here (offline :func:`cross_fade`), a rotation blend is not computed but
         recorded as (first frame, old quaternions, new quaternions, weights), its frames left
@@ -105,16 +115,23 @@ class CrossFader:
             quats = None if quats is None else quats[cut:]
         v = values
         out = []
+        apart = []  # per emitted frame: the windows' disagreement (positions only)
         if self.pending is not None:
             p0, p1 = self.pending_start, self.pending_start + self.pending.shape[0]
             both = quats is not None and self.pending_q is not None
-            out.append(self._blend(self.pending, v[p0 - start : p1 - start], self.pending_q if both else None,
+            new = v[p0 - start : p1 - start]
+            if self.measure:
+                apart.append(disagreement_mm(self.pending, new))
+            out.append(self._blend(self.pending, new, self.pending_q if both else None,
                                    quats[p0 - start : p1 - start] if both else None, first=p0))
             done = p1
         else:
             done = start
         keep_from = end if last else max(done, end - self.stride)
         out.append(v[done - start : keep_from - start])
+        if self.measure:
+            apart.append(torch.full((keep_from - done,), float("nan")))
+            self.disagreement_mm = torch.cat(apart)
         self.pending = None if last else v[keep_from - start :]
         self.pending_q = None if last or quats is None else quats[keep_from - start :]
         self.pending_start = keep_from
@@ -128,11 +145,54 @@ class CrossFader:
         first = self.emitted
         if self.pending is None:
             empty = torch.empty(0)
+            if self.measure:
+                self.disagreement_mm = empty
             return first, empty
         frames = self.pending
+        if self.measure:
+            self.disagreement_mm = torch.full((frames.shape[0],), float("nan"))
         self.emitted += frames.shape[0]
         self.pending = self.pending_q = None
         return first, frames
+
+
+def disagreement_mm(old: torch.Tensor, new: torch.Tensor) -> torch.Tensor:
+    """Per frame, the mean distance (mm) between two estimates (frames, J, 3) of its J points
+    (metres)."""
+    return 1000.0 * (old.float() - new.float()).norm(dim=-1).mean(dim=-1)
+
+
+def causal_median(values: np.ndarray, window: int, history: np.ndarray | None = None) -> np.ndarray:
+    """Per value, the median of it and the ``window - 1`` values before it (``history`` the
+    values before the first, oldest first), NaN ignored; NaN where all of them are NaN. The
+    same numbers whether a sequence comes at once or in pieces with its history."""
+    if window < 1:
+        raise ValueError(f"window must be >= 1, got {window}")
+    x = np.asarray(values, dtype=np.float64)
+    past = np.asarray(history if history is not None else [], dtype=np.float64)
+    past = past[len(past) - (window - 1):] if len(past) > window - 1 else past
+    padded = np.concatenate([np.full(window - 1 - len(past), np.nan), past, x])
+    rows = np.lib.stride_tricks.sliding_window_view(padded, window)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # an all-NaN window: NaN, as documented
+        return np.nanmedian(rows, axis=1)
+
+
+def window_disagreement_mm(windows: torch.Tensor, ends: list[int], n: int, stride: int) -> torch.Tensor:
+    """(n,) per frame, how far apart (mm, mean over its points) the two windows that blend it
+    put it: :attr:`CrossFader.disagreement_mm` over a sequence's per-window positions
+    (W, window, J, 3) metres ending at ``ends``, as :func:`cross_fade` merges them (NaN where
+    one window gave the frame alone)."""
+    fader = CrossFader(stride, measure=True)
+    parts = []
+    for k, e in enumerate(ends):
+        w = windows[k]
+        fader.push(w[:e] if e < w.shape[0] else w, e, last=k == len(ends) - 1)
+        parts.append(fader.disagreement_mm)
+    out = torch.cat(parts)
+    if out.shape[0] != n:
+        raise AssertionError(f"window disagreement has {out.shape[0]} frames for {n}")
+    return out
 
 
 def cross_fade(

@@ -33,6 +33,7 @@ from diffcap.inference.offline import (
     sample_jdm,
     sample_pdm,
     torch_threads,
+    unsure_of,
     window_noise,
 )
 from diffcap.inference.pipeline import ONNX_PATHS, CaptureConfig, concat_captures, thread_options
@@ -134,10 +135,13 @@ class StreamingEngine:
         self.count = 0
         self.windows_run = 0
         self.last_end = 0
-        self.f_joints = CrossFader(self.cfg.stride)
+        self.f_joints = CrossFader(self.cfg.stride, measure=True)
         self.f_rot = CrossFader(self.cfg.stride, rotations=True)
         self.smoother = StreamSmoother(self.cfg.smooth)
         self.emitted = 0
+        # The JDM windows' disagreement of the frames emitted so far (mm), as far back as the
+        # refinement's running median reads it.
+        self.apart: deque[float] = deque(maxlen=max(1, self.refine.unsure_frames - 1) if self.refine else 1)
 
     def thread_usage(self) -> str:
         """Windows run per network thread count, e.g. ``"1:12 2:97"``."""
@@ -253,8 +257,11 @@ class StreamingEngine:
         if self.refine is not None and k0 > 0:
             hist = np.stack(kps[max(0, k0 - self.refine.history - 1) : k0])
         imu = tuple(np.concatenate(parts) for parts in zip(*list(self.imu_raw)[sel], strict=True))
+        apart = self.f_joints.disagreement_mm  # of exactly these frames (the fader's last output)
+        unsure = unsure_of(self.refine, apart, np.array(self.apart, dtype=np.float64))
+        self.apart.extend(apart.tolist())
         cap = assemble(joints, rot, root, self.offsets, self.fps, tracker=self.tracker, kp2d=kp, imu=imu,
-                       refine=self.refine, kp2d_history=hist, limb_fit=self.limb_fit)
+                       refine=self.refine, kp2d_history=hist, limb_fit=self.limb_fit, unsure_mm=unsure)
         return self._smoothed(self.smoother.push(cap.local_rot, cap.trans, cap.jdm_joints))
 
     def _smoothed(self, out: tuple[torch.Tensor, ...] | None) -> Capture | None:
