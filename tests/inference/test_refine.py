@@ -231,6 +231,24 @@ def test_the_cauchy_kernel_follows_a_pose_far_off_where_geman_mcclure_stops(rec)
                                rtol=0, atol=1e-6)
     torch.testing.assert_close(mixed[~on], refine_pose(start, offsets, R, kp, ori, valid, gm)[~on],
                                rtol=0, atol=1e-6)
+    # A frame whose knee and ankle keypoints fit the pose better swapped left for right
+    # (MediaPipe's best-known failure) keeps Geman-McClure: its legs would pull the pose over.
+    swapped = kp.clone()
+    for a, b in ((25, 26), (27, 28)):
+        swapped[:, [a, b]] = kp[:, [b, a]]
+    near = _perturbed(truth, 5.0, seed=4)  # a diffusion pose near the truth
+    everywhere = torch.full((n,), 40.0)
+    gated = replace(gm, unsure_mm=20.0)
+
+    def frames_equal(x, y):
+        return ((x - y).abs().flatten(1).amax(1) < 1e-6)
+
+    kept = refine_pose(near, offsets, R, swapped, ori, valid, gated, unsure_mm=everywhere)
+    caught = frames_equal(kept, refine_pose(near, offsets, R, swapped, ori, valid, gm))
+    assert caught.float().mean() > 0.7, caught.float().mean()  # measured: 85 % of a walk's frames
+    assert frames_equal(kept[~caught], refine_pose(near, offsets, R, swapped, ori, valid, cauchy)[~caught]).all()
+    direct = refine_pose(near, offsets, R, kp, ori, valid, gated, unsure_mm=everywhere)
+    assert frames_equal(direct, refine_pose(near, offsets, R, kp, ori, valid, cauchy)).all()  # no false alarm
     with pytest.raises(ValueError, match="unsure_shape"):
         RefineConfig(unsure_shape="huber")
     with pytest.raises(ValueError, match="unsure_frames"):

@@ -85,7 +85,7 @@ class RefineConfig:
     keypoints draw it and as its IMU measures it (projected) is at most this many degrees for
     more than half of the limbs counted and at least two (a wrong person's or a swapped
     detection's limbs point elsewhere); other frames, and every frame without IMU
-    orientations, keep ``kernel_m``. 0: no check."""
+    orientations, keep ``kernel_m`` (and, with ``unsure_mm``, ``kernel_shape``). 0: no check."""
     kernel_shape: str = "geman-mcclure"
     """The robust kernel of the keypoint residual ``r`` at scale ``k``: ``"geman-mcclure"``
     (IRLS weight ``k⁴ / (k² + r²)²``: a keypoint far off pulls with almost no force) or
@@ -102,7 +102,9 @@ class RefineConfig:
     40-60 mm while the pose is several centimetres off: there the wider kernel follows the camera
     further, and elsewhere the narrow one keeps the detector's noise out (docs/refinement.md,
     "Session 23"). Free: the windows are sampled anyway. Per frame and causal, so a stream
-    refines as offline capture in mode "window" does."""
+    refines as offline capture in mode "window" does. With ``kernel_agree_deg`` only frames
+    whose camera agrees with the IMUs switch (a left/right swap or another person in the
+    keypoints also makes the windows disagree, and the wider kernel would follow them)."""
     unsure_frames: int = 120
     """With ``unsure_mm``: frames of the running median (the frame itself and those before it)."""
     unsure_shape: str = "cauchy"
@@ -338,19 +340,22 @@ def refine_pose(
         if imu_valid is not None:
             ok = ok & torch.as_tensor(imu_valid)[sel][:, : len(NON_PELVIS_IMU_JOINTS)].bool()
         imu_ok = ok.float()
+    gate = cfg.unsure_mm > 0 and unsure_mm is not None and cfg.unsure_shape != cfg.kernel_shape
     agree = None
-    if cfg.kernel_adapt > 0 and cfg.kernel_agree_deg > 0:
+    if cfg.kernel_agree_deg > 0 and (cfg.kernel_adapt > 0 or gate):
         agree = (torch.zeros(uv.shape[0], dtype=torch.bool) if imu_R is None else
                  camera_agrees(uv, w, imu_R, imu_ok, offsets.float(), cam_R.float(), cfg.kernel_agree_deg))
     shape = None  # per frame: Cauchy (True) or Geman-McClure (False), where the frames differ
-    if cfg.unsure_mm > 0 and unsure_mm is not None and cfg.unsure_shape != cfg.kernel_shape:
+    if gate:
         doubt = torch.nan_to_num(torch.as_tensor(unsure_mm, dtype=torch.float64), nan=-1.0)
         unsure = doubt[sel] > cfg.unsure_mm
+        if agree is not None:  # a swapped or wrong person's limbs also make the windows disagree
+            unsure = unsure & agree
         cauchy = unsure if cfg.unsure_shape == "cauchy" else ~unsure  # the two shapes differ
-        if bool(cauchy.all()) or not bool(cauchy.any()):  # one kernel for every frame: the plain path
-            cfg = replace(cfg, kernel_shape="cauchy" if bool(cauchy.all()) else "geman-mcclure")
-        else:
+        if bool(cauchy.any()):  # the frames' kernels, checked for swapped legs in the fit
             shape = cauchy[:, None, None]
+        else:  # Geman-McClure everywhere: the plain path
+            cfg = replace(cfg, kernel_shape="geman-mcclure")
     with torch.inference_mode():
         free = _gauss_newton(base, offsets.float(), cam_R.float(), uv, w, imu_R, imu_ok, cfg, agree, shape)
     out = local_rot.clone()
@@ -398,6 +403,30 @@ def camera_agrees(uv: Tensor, w: Tensor, imu_R: Tensor, imu_ok: Tensor | None, o
     return (agreeing >= 2) & (2 * agreeing > counted)
 
 
+#: Knees and ankles among the 12 limb keypoints, and each one's other side: MediaPipe's best
+#: known failure exchanges the legs (knee, ankle, heel, toe), not the hips.
+_LEGS, _LEGS_SWAPPED = [8, 9, 10, 11], [9, 8, 11, 10]
+#: A frame's legs count as swapped where the swapped assignment's summed reprojection distance
+#: is below this share of the direct one (a prior choice, not tuned: half).
+SWAP_RATIO = 0.5
+
+
+def legs_swapped(P: Tensor, uv: Tensor, w: Tensor, omega: Tensor) -> Tensor:
+    """(n,) bool: frames whose knee and ankle keypoints sit nearer the pose's other leg.
+
+    ``P`` (n, 12, 3) the pose's limb points in camera axes (metres, root placed), ``uv`` (n, 12, 2)
+    the keypoints on the camera's Z = 1 plane, ``w`` (n, 12) their weights, ``omega`` (n, 12) the
+    squared residual norms of the direct assignment (metres² at depth). True where all four
+    are weighted and the swapped assignment's summed residual distance is below
+    :data:`SWAP_RATIO` of the direct one's: the pose comes from the IMUs, which know left from
+    right, so the keypoints are the likelier to be exchanged."""
+    legs = P[:, _LEGS]
+    e = legs[..., :2] - uv[:, _LEGS_SWAPPED] * legs[..., 2:]
+    swapped = e.norm(dim=-1).sum(-1)
+    direct = omega[:, _LEGS].clamp_min(0).sqrt().sum(-1)
+    return (w[:, _LEGS] > 0).all(-1) & (swapped < SWAP_RATIO * direct)
+
+
 def _adaptive_k2(omega: Tensor, w: Tensor, cfg: RefineConfig, agree: Tensor | None = None) -> Tensor:
     """Per-frame squared kernel scales (n, 1, 1), m²: ``kernel_adapt`` times the median of the
     frame's residual norms ``sqrt(omega)`` (n, 12; metres at depth) over its keypoints of weight
@@ -441,7 +470,8 @@ def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig,
     solved by Cholesky, by a general solve where a factorisation fails; each joint's step
     ``-dx`` is then clamped to ``max_step`` (radians), the root's is not. ``cauchy_at`` (n, 1, 1)
     bool: the frames whose kernel is Cauchy, the others' Geman-McClure (``kernel_shape`` is
-    then not read)."""
+    then not read), except the frames whose leg keypoints fit the pose better swapped left for
+    right (:func:`legs_swapped`): those keep Geman-McClure."""
     n, F = base.shape[0], len(FREE_JOINTS)
     nj, nl, ns = len(_ORDER), len(_LM_JOINTS), len(NON_PELVIS_IMU_JOINTS)
     nk, dim = 2 * nl, 3 * F + 3
@@ -451,9 +481,7 @@ def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig,
     cauchy = cfg.kernel_shape == "cauchy"
     A = projection_rows(uv)  # (n, 12, 2, 3) d e / d X
     wk = (w * (k2 if cauchy else k2 * k2))[..., None]
-    if cauchy_at is not None:  # per frame; the weight is then w k² / (r² + k²)^(2 - cauchy)
-        wk = w[..., None] * torch.where(cauchy_at, k2, k2 * k2)
-        power = torch.where(cauchy_at, 1.0, 2.0)
+    power = None  # with cauchy_at, per frame: the weight is w k^(2 power) / (r² + k²)^power
     # Forward kinematics, joint-major in _ORDER: the pelvis's orientation in camera axes.
     local = torch.zeros(nj, n, 4, 4)
     rot = local[..., :3, :3]
@@ -512,6 +540,11 @@ def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig,
         torch.add(X, t[:, None], out=P)
         torch.addcmul(P[..., :2], uv, P[..., 2:], value=-1.0, out=Ek)  # e = P_xy - uv P_z
         torch.linalg.vecdot(Ek, Ek, out=omega[..., 0])
+        if not it and cauchy_at is not None:  # a frame whose legs fit better swapped stays narrow
+            cauchy_at = cauchy_at & ~legs_swapped(P, uv, w, omega[..., 0])[:, None, None]
+            if cfg.kernel_adapt <= 0:
+                wk = w[..., None] * torch.where(cauchy_at, k2, k2 * k2)
+            power = torch.where(cauchy_at, 1.0, 2.0)
         if not it and cfg.kernel_adapt > 0:
             k2 = _adaptive_k2(omega[..., 0], w, cfg, agree)
             if cauchy_at is not None:
