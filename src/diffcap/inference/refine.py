@@ -21,6 +21,11 @@ This step uses it directly, and only where it is trustworthy:
   no force, so the diffusion estimate stands. With ``kernel_adapt`` the scale of each frame
   grows with the median residual of its keypoints (the diffusion pose far off everywhere:
   follow the camera further), between ``kernel_m`` and ``kernel_max_m``.
+- **Where the diffusion is unsure** (``unsure_mm``): frames whose JDM windows disagree (the
+  causal running median of their mean joint distance, measured free by the cross-fade) are
+  fitted with the Cauchy kernel, which keeps pulling a pose that is many centimetres off,
+  unless the camera disagrees with the IMUs or the legs' keypoints fit better swapped
+  (:func:`legs_swapped`).
 - **Priors.** ``prior`` · |phi|² (stay at the diffusion estimate) and ``imu`` · ‖R_bone − R_imu‖²_F
   for the valid forearm, lower-leg and head sensors (their world orientations are measured).
 - **Jitter gate.** Independent per-frame fits copy a detector's frame-to-frame noise into the
