@@ -123,3 +123,6 @@ def test_the_windows_disagreement_is_their_distance_on_the_blended_frames():
     np.testing.assert_array_equal(whole, [1.0, 1.0, 2.0, 6.5, 3.0, 7.0, 4.5, 7.0, np.nan, 4.0])
     parts = [causal_median(x[:4], 3), causal_median(x[4:7], 3, x[:4]), causal_median(x[7:], 3, x[:7])]
     np.testing.assert_array_equal(np.concatenate(parts), whole)
+    assert causal_median(x[:0], 3, x).shape == (0,)
+    with pytest.raises(ValueError, match="window"):
+        causal_median(x, 0)

@@ -169,6 +169,8 @@ def causal_median(values: np.ndarray, window: int, history: np.ndarray | None = 
     if window < 1:
         raise ValueError(f"window must be >= 1, got {window}")
     x = np.asarray(values, dtype=np.float64)
+    if len(x) == 0:
+        return x.copy()
     past = np.asarray(history if history is not None else [], dtype=np.float64)
     past = past[len(past) - (window - 1):] if len(past) > window - 1 else past
     padded = np.concatenate([np.full(window - 1 - len(past), np.nan), past, x])
