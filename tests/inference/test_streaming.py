@@ -263,6 +263,8 @@ def test_stream_gates_the_kernel_on_the_windows_disagreement_as_offline_does(mod
     torch.testing.assert_close(gated.local_rot[~unsure], base.local_rot[~unsure], atol=1e-5, rtol=0)
     torch.testing.assert_close(gated.local_rot[unsure], cauchy.local_rot[unsure], atol=1e-5, rtol=0)
     assert (cauchy.local_rot[unsure] - base.local_rot[unsure]).abs().max() > 1e-4  # the kernels differ
-    outs, _, _ = stream(gated_model, rec, 10)  # with the output smoothing, as shipped
-    smoothed = capture(gated_model, rec, stride=10, mode="window")
-    torch.testing.assert_close(torch.cat([o.local_rot for o in outs]), smoothed.local_rot, atol=1e-4, rtol=0)
+    # As shipped: the output smoothed, and the camera checked against the IMUs (kernel_agree_deg).
+    for m in (gated_model, with_refine(replace(gated_cfg, kernel_agree_deg=15.0))):
+        outs, _, _ = stream(m, rec, 10)
+        smoothed = capture(m, rec, stride=10, mode="window")
+        torch.testing.assert_close(torch.cat([o.local_rot for o in outs]), smoothed.local_rot, atol=1e-4, rtol=0)

@@ -476,7 +476,7 @@ def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig,
     ``-dx`` is then clamped to ``max_step`` (radians), the root's is not. ``cauchy_at`` (n, 1, 1)
     bool: the frames whose kernel is Cauchy, the others' Geman-McClure (``kernel_shape`` is
     then not read), except the frames whose leg keypoints fit the pose better swapped left for
-    right (:func:`legs_swapped`): those keep Geman-McClure."""
+    right (:func:`legs_swapped`): those get Geman-McClure, whichever shape chose Cauchy."""
     n, F = base.shape[0], len(FREE_JOINTS)
     nj, nl, ns = len(_ORDER), len(_LM_JOINTS), len(NON_PELVIS_IMU_JOINTS)
     nk, dim = 2 * nl, 3 * F + 3

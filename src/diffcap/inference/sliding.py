@@ -175,9 +175,13 @@ def causal_median(values: np.ndarray, window: int, history: np.ndarray | None = 
     past = past[len(past) - (window - 1):] if len(past) > window - 1 else past
     padded = np.concatenate([np.full(window - 1 - len(past), np.nan), past, x])
     rows = np.lib.stride_tricks.sliding_window_view(padded, window)
+    out = np.empty(len(x))
+    block = max(1, (1 << 20) // window)  # rows per pass: nanmedian copies its block (8 MB)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # an all-NaN window: NaN, as documented
-        return np.nanmedian(rows, axis=1)
+        for i in range(0, len(x), block):
+            out[i : i + block] = np.nanmedian(rows[i : i + block], axis=1)
+    return out
 
 
 def window_disagreement_mm(windows: torch.Tensor, ends: list[int], n: int, stride: int) -> torch.Tensor:
