@@ -246,7 +246,8 @@ def test_the_cauchy_kernel_follows_a_pose_far_off_where_geman_mcclure_stops(rec)
     kept = refine_pose(near, offsets, R, swapped, ori, valid, gated, unsure_mm=everywhere)
     caught = frames_equal(kept, refine_pose(near, offsets, R, swapped, ori, valid, gm))
     assert caught.float().mean() > 0.7, caught.float().mean()  # measured: 85 % of a walk's frames
-    assert frames_equal(kept[~caught], refine_pose(near, offsets, R, swapped, ori, valid, cauchy)[~caught]).all()
+    followed = refine_pose(near, offsets, R, swapped, ori, valid, cauchy)
+    assert frames_equal(kept[~caught], followed[~caught]).all()
     direct = refine_pose(near, offsets, R, kp, ori, valid, gated, unsure_mm=everywhere)
     assert frames_equal(direct, refine_pose(near, offsets, R, kp, ori, valid, cauchy)).all()  # no false alarm
     with pytest.raises(ValueError, match="unsure_shape"):

@@ -267,4 +267,5 @@ def test_stream_gates_the_kernel_on_the_windows_disagreement_as_offline_does(mod
     for m in (gated_model, with_refine(replace(gated_cfg, kernel_agree_deg=15.0))):
         outs, _, _ = stream(m, rec, 10)
         smoothed = capture(m, rec, stride=10, mode="window")
-        torch.testing.assert_close(torch.cat([o.local_rot for o in outs]), smoothed.local_rot, atol=1e-4, rtol=0)
+        streamed = torch.cat([o.local_rot for o in outs])
+        torch.testing.assert_close(streamed, smoothed.local_rot, atol=1e-4, rtol=0)
