@@ -269,3 +269,5 @@ def test_stream_gates_the_kernel_on_the_windows_disagreement_as_offline_does(mod
         smoothed = capture(m, rec, stride=10, mode="window")
         streamed = torch.cat([o.local_rot for o in outs])
         torch.testing.assert_close(streamed, smoothed.local_rot, atol=1e-4, rtol=0)
+        apart = torch.cat([o.disagreement_mm for o in outs])  # the stream reports it frame by frame too
+        torch.testing.assert_close(apart, smoothed.disagreement_mm, atol=1e-3, rtol=0, equal_nan=True)

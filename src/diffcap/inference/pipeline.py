@@ -457,6 +457,8 @@ def concat_captures(parts: list[Capture], fps: float) -> Capture:
     """Consecutive capture slices (a stream's outputs) as one capture."""
     if not parts:
         raise ValueError("no poses to join")
+    apart = [p.disagreement_mm for p in parts]
     return Capture(*(torch.cat([getattr(p, k) for p in parts]) for k in
                      ("local_rot", "joints", "trans", "jdm_joints")), fps=fps,
-                   offsets=parts[-1].offsets, body=parts[-1].body)
+                   offsets=parts[-1].offsets, body=parts[-1].body,
+                   disagreement_mm=None if any(a is None for a in apart) else torch.cat(apart))

@@ -262,16 +262,17 @@ class StreamingEngine:
         self.apart.extend(apart.tolist())
         cap = assemble(joints, rot, root, self.offsets, self.fps, tracker=self.tracker, kp2d=kp, imu=imu,
                        refine=self.refine, kp2d_history=hist, limb_fit=self.limb_fit, unsure_mm=unsure)
-        return self._smoothed(self.smoother.push(cap.local_rot, cap.trans, cap.jdm_joints))
+        return self._smoothed(self.smoother.push(cap.local_rot, cap.trans, cap.jdm_joints, apart))
 
     def _smoothed(self, out: tuple[torch.Tensor, ...] | None) -> Capture | None:
         """The smoother's output as the capture slice of the frames it emits (joints rebuilt on
         the bones of now)."""
         if out is None:
             return None
-        local, trans, jdm = out
+        local, trans, jdm, apart = out
         cap = Capture(local_rot=local, joints=rebuilt_joints(local, self.offsets, trans), trans=trans,
-                      jdm_joints=jdm, fps=self.fps, offsets=self.offsets, body=self.body_estimate)
+                      jdm_joints=jdm, fps=self.fps, offsets=self.offsets, body=self.body_estimate,
+                      disagreement_mm=apart)
         cap.first_frame = self.emitted  # type: ignore[attr-defined]
         self.emitted += local.shape[0]
         return cap
