@@ -37,6 +37,16 @@ def _shard_errors(path: Path):
         raise InputError(path, f"not a shard of diffcap preprocess ({type(e).__name__}: {e})"[:300]) from None
 
 
+#: The sensors ``imu_dropout`` may take out (all but the pelvis, index 5, which every other
+#: feature is relative to), and per sensor the (72,) mask that keeps the other features: the
+#: 6 orientations (9 values each), then the 6 accelerations (3 each), as ``normalize_imu``.
+_LIMB_SENSORS = range(5)
+_KEEP = torch.ones(len(_LIMB_SENSORS), 72)
+for _s in _LIMB_SENSORS:
+    _KEEP[_s, 9 * _s : 9 * _s + 9] = 0.0
+    _KEEP[_s, 54 + 3 * _s : 54 + 3 * _s + 3] = 0.0
+
+
 class ShardDataset:
     """All shards of a folder held in memory as concatenated per-frame arrays.
 
@@ -54,13 +64,18 @@ class ShardDataset:
     (:func:`diffcap.sensors.imu.finite_difference_acceleration`), so a reversed window is exactly
     what the reversed motion would have been synthesised as; only the detector model's clock
     offset changes sign (the video then runs ahead of the IMUs instead of behind).
+    ``imu_dropout`` is the share of windows in which one of the five non-pelvis sensors, drawn
+    at random, is missing for the whole window: its 9 orientation and 3 acceleration features
+    zero, exactly what :func:`~diffcap.sensors.normalize.normalize_imu` gives an invalid sensor.
     """
 
     def __init__(self, folder: str | Path, window: int = 60, exclude: str | None = None,
                  include: str | None = None, conditions: tuple[str, ...] | None = None,
-                 oversample: str | None = None, oversample_times: int = 1, reverse: float = 0.0):
+                 oversample: str | None = None, oversample_times: int = 1, reverse: float = 0.0,
+                 imu_dropout: float = 0.0):
         folder = Path(folder)
         self.reverse = check_share("reverse", reverse)
+        self.imu_dropout = check_share("imu_dropout", imu_dropout)
         if conditions is not None:
             conditions = check_condition_names(conditions)
         if oversample_times < 1:
@@ -136,7 +151,12 @@ class ShardDataset:
         if self.reverse > 0.0:  # drawn only then, so runs without it keep their batches
             back = torch.rand(batch, generator=generator) < self.reverse
             idx = torch.where(back[:, None], idx.flip(1), idx)
-        return WindowBatch(self.imu[idx], self.kp[idx], self.joints[idx], self.rot6d[idx])
+        imu = self.imu[idx]
+        if self.imu_dropout > 0.0:  # drawn only then, as the reversal
+            lost = torch.rand(batch, generator=generator) < self.imu_dropout
+            which = torch.randint(len(_LIMB_SENSORS), (batch,), generator=generator)
+            imu[lost] = imu[lost] * _KEEP[which[lost]][:, None]
+        return WindowBatch(imu, self.kp[idx], self.joints[idx], self.rot6d[idx])
 
     def rest_directions(self, exclude: str | None = None) -> dict | None:
         """The ``capture`` block entries of the training rigs' rest directions

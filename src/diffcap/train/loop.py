@@ -69,6 +69,10 @@ class TrainConfig:
     time_reverse: float = 0.0
     """Share of the training windows played backwards in time (an augmentation: walking
     forwards becomes walking backwards; exact for every feature, :class:`ShardDataset`). 0: none."""
+    imu_dropout: float = 0.0
+    """Share of the training windows in which one of the five limb and head sensors (drawn at
+    random) is missing for the whole window, its features zero as an invalid sensor's are (an
+    augmentation: the JDM must then place that limb from the keypoints). 0: none."""
     guidance: float | None = None
     """Set the model's classifier-free guidance scale (saved in its sampler config); the PDM then
     trains on JDM joints sampled with it, as inference will produce them. None: keep the model's."""
@@ -130,7 +134,7 @@ class TrainConfig:
     sample + a * truth`` (0: the teacher's sample alone; 1: the truth, one pass at t = 999)."""
 
     def __post_init__(self) -> None:
-        for name in ("distill_truth", "first_step_share", "time_reverse"):
+        for name in ("distill_truth", "first_step_share", "time_reverse", "imu_dropout"):
             check_share(name, getattr(self, name))
         if self.distill_truth and self.distill is None:
             raise ValueError("distill_truth applies with distill only")
@@ -165,7 +169,7 @@ class DiffCapMethod(Method):
         c = self.cfg
         return ShardDataset(c.shards, exclude=c.exclude, conditions=c.conditions,
                             oversample=c.oversample, oversample_times=c.oversample_times,
-                            reverse=c.time_reverse)
+                            reverse=c.time_reverse, imu_dropout=c.imu_dropout)
 
     def build(self, data: ShardDataset, device: torch.device, resume: Path | None) -> TwoStageModel:
         cfg = self.cfg
