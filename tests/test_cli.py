@@ -202,6 +202,11 @@ def test_capture_writes_the_capture_format(tiny_ckpt, tmp_path, frames):
     np.testing.assert_allclose(ts, np.arange(frames) / 60.0, atol=1e-9)
     np.testing.assert_allclose(joints[:, 0], trans, atol=1e-5)  # joint 0 is the pelvis
     assert meta["method"] == "diffcap" and meta["model"] == str(tiny_ckpt)
+    doubt = meta["diffusion_doubt"]  # the JDM windows' disagreement, summarised (None: one window)
+    if frames > 60:
+        assert doubt["median_mm"] > 0 and 0 <= doubt["unsure_pct"] <= 100 and doubt["window_frames"] == 120
+    else:
+        assert doubt is None
 
 
 def test_capture_accepts_a_training_run_folder(tiny_ckpt, tmp_path):

@@ -27,3 +27,20 @@ def test_an_overbent_elbow_and_a_nan_are_reported():
     assert p["within_limits_pct"] < 100.0
     joints[3, 4, 1] = float("nan")
     assert not plausibility(local, joints, trans, fps=60.0)["finite"]
+
+
+def test_the_diffusion_doubt_summarises_the_windows_disagreement():
+    """Known case: 30 frames alone (NaN), 90 at 10 mm, 120 at 40 mm: median 40, and the 2 s
+    running median passes 25 mm once more than half of its frames are the 40 mm ones."""
+    import numpy as np
+
+    from diffcap.eval.plausibility import doubt, doubt_summary
+
+    d = np.concatenate([np.full(30, np.nan), np.full(90, 10.0), np.full(120, 40.0)])
+    got = doubt(d, frames=120, threshold_mm=25.0)
+    assert got["median_mm"] == 40.0 and got["window_frames"] == 120 and got["threshold_mm"] == 25.0
+    # Frame t (from 120 on) is unsure when its window of 120 holds more 40s than 10s: t >= 180.
+    assert got["unsure_pct"] == round(100 * 60 / 240, 2)
+    assert "unsure on 25.0 %" in doubt_summary(got)
+    assert doubt(np.full(50, np.nan)) is None and doubt(None) is None
+    assert "no overlap" in doubt_summary(None)

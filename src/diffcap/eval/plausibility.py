@@ -51,3 +51,39 @@ def plausibility_summary(p: dict) -> str:
     return (f"finite: {p['finite']}, joint rotations within limits: {p['within_limits_pct']:.2f} %"
             + (f" (over: {over})" if over else "")
             + f", jitter {p['jitter_km_s3']:.2f} km/s^3, root moved within {p['trans_extent_m']} m")
+
+
+#: The running median and threshold the capture's doubt is summarised with when the refinement
+#: does not set its own (the shipped ``refine.unsure_frames`` / ``unsure_mm``).
+DOUBT_FRAMES, DOUBT_MM = 120, 25.0
+
+
+def doubt(disagreement_mm, frames: int = DOUBT_FRAMES, threshold_mm: float = DOUBT_MM) -> dict | None:
+    """How sure the diffusion was of a capture, from the JDM windows' disagreement per frame
+    (mm, NaN where one window gave a frame alone; ``Capture.disagreement_mm``):
+    its median, and the share of frames whose causal running median over ``frames`` is above
+    ``threshold_mm`` (about 10 mm on motion like the training data's, 40-60 on unseen motion:
+    ``docs/refinement.md``, "Session 23"). None without any measured frame."""
+    import numpy as np
+
+    from diffcap.inference.sliding import causal_median
+
+    if disagreement_mm is None:
+        return None
+    d = np.asarray(disagreement_mm, dtype=np.float64)
+    if not np.isfinite(d).any():
+        return None
+    run = causal_median(d, frames)
+    unsure = float(np.mean(np.nan_to_num(run) > threshold_mm))
+    return {"median_mm": round(float(np.nanmedian(d)), 2), "threshold_mm": threshold_mm,
+            "window_frames": frames, "unsure_pct": round(100.0 * unsure, 2)}
+
+
+def doubt_summary(d: dict | None) -> str:
+    """One line of :func:`doubt` for a person to read."""
+    if d is None:
+        return "the diffusion's windows: no overlap measured (a capture shorter than two windows)"
+    return (f"the diffusion's windows disagree by {d['median_mm']:.1f} mm (median; on the development "
+            f"clips 10 for trained motions, 40-60 for unseen ones); "
+            f"unsure on {d['unsure_pct']:.1f} % of the frames "
+            f"(above {d['threshold_mm']:g} mm over {d['window_frames']} frames)")
