@@ -27,12 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-
-def causal_median(x: np.ndarray, window: int) -> np.ndarray:
-    """Median of ``x[max(0, i - window + 1) : i + 1]`` for every ``i`` (the past ``window`` values)."""
-    if window < 1:
-        raise ValueError(f"window must be >= 1, got {window}")
-    return np.array([np.median(x[max(0, i - window + 1) : i + 1]) for i in range(len(x))])
+from diffcap.inference.sliding import causal_median  # the capture's own running median (NaN ignored)
 
 
 def gated_error(clips: dict, window: int, tau: float) -> tuple[float, float, float]:
