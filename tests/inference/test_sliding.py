@@ -100,12 +100,13 @@ def test_the_windows_disagreement_is_their_distance_on_the_blended_frames():
     the same per output."""
     import numpy as np
 
-    from diffcap.inference.sliding import causal_median, window_disagreement_mm
+    from diffcap.inference.sliding import causal_median, cross_fade_measured
 
     n, window, stride = 150, 60, 30
     shift = torch.tensor([0.01, 0.0, 0.0])
     wins, ends = _windows(n, window, stride, lambda k, w: torch.zeros(w, 4, 3) + k * shift)
-    d = window_disagreement_mm(wins, ends, n, stride)
+    merged, d = cross_fade_measured(wins, ends, n, stride)
+    torch.testing.assert_close(merged, cross_fade(wins, ends, n, stride), atol=0, rtol=0)  # one pass, both
     assert torch.isnan(d[:30]).all()
     torch.testing.assert_close(d[30:120], torch.full((90,), 10.0))
     assert torch.isnan(d[120:]).all()  # the last window's own frames

@@ -37,7 +37,7 @@ from diffcap.inference.sliding import (
     OFFLINE_STRIDE,
     causal_median,
     cross_fade,
-    window_disagreement_mm,
+    cross_fade_measured,
     window_ends,
 )
 from diffcap.inference.translation import RootTracker, load_translation, tracker_imu
@@ -62,7 +62,7 @@ class Capture:
     disagreement_mm: torch.Tensor | None = None
     """(N,) per frame, how far apart (mm, mean over the joints) the JDM's two overlapping windows
     put it (NaN: one window alone): the diffusion's own doubt, large on motion it has not learnt
-    (:func:`~diffcap.inference.sliding.window_disagreement_mm`); None where not computed."""
+    (:func:`~diffcap.inference.sliding.cross_fade_measured`); None where not computed."""
 
 
 def window_noise(seed: int, index: int, dim: int, window: int) -> torch.Tensor:
@@ -228,7 +228,7 @@ def run_model(
 ) -> tuple[torch.Tensor, ...]:
     """Root-frame joints (N, 23, 3) and root-frame global rotations (N, 24, 3, 3) of a sequence;
     with ``disagreement`` also the JDM windows' disagreement per frame (N,) mm
-    (:func:`~diffcap.inference.sliding.window_disagreement_mm`)."""
+    (:func:`~diffcap.inference.sliding.cross_fade_measured`)."""
     if mode not in MODES:
         raise ValueError(f"unknown mode {mode!r}; choose from {MODES}")
     model.eval()
@@ -245,14 +245,14 @@ def run_model(
     joints_n = torch.cat([run_network(lambda c=c: sample_jdm(model, sampler, imu_w[c], kp_w[c], use_camera,
                                                              nz_j[c]), jdm_work * len(imu_w[c]), "jdm")
                           for c in chunks])
-    joints_w = model.denorm_joints(joints_n)
-    joints = cross_fade(joints_w, ends, n, stride)  # (N, 23, 3) metres
+    # (N, 23, 3) metres, and the windows' disagreement per frame (N,) mm from the same blend
+    joints, apart = cross_fade_measured(model.denorm_joints(joints_n), ends, n, stride)
     if mode == "sequence":
         joints_n = model.norm_joints(_windows(joints, ends, window))
     rot_w = torch.cat([run_network(lambda c=c: sample_pdm(model, sampler, imu_w[c], joints_n[c], nz_r[c]),
                                    pdm_work * len(imu_w[c]), "pdm") for c in chunks])
     out = joints, cross_fade(rot_w, ends, n, stride, rotations=True)
-    return (*out, window_disagreement_mm(joints_w, ends, n, stride)) if disagreement else out
+    return (*out, apart) if disagreement else out
 
 
 def unsure_of(refine: RefineConfig | None, disagreement: torch.Tensor | None,

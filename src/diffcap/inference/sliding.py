@@ -184,44 +184,45 @@ def causal_median(values: np.ndarray, window: int, history: np.ndarray | None = 
     return out
 
 
-def window_disagreement_mm(windows: torch.Tensor, ends: list[int], n: int, stride: int) -> torch.Tensor:
-    """(n,) per frame, how far apart (mm, mean over its points) the two windows that blend it
-    put it: :attr:`CrossFader.disagreement_mm` over a sequence's per-window positions
-    (W, window, J, 3) metres ending at ``ends``, as :func:`cross_fade` merges them (NaN where
-    one window gave the frame alone)."""
-    fader = CrossFader(stride, measure=True)
-    parts = []
-    for k, e in enumerate(ends):
-        w = windows[k]
-        fader.push(w[:e] if e < w.shape[0] else w, e, last=k == len(ends) - 1)
-        parts.append(fader.disagreement_mm)
-    out = torch.cat(parts)
-    if out.shape[0] != n:
-        raise AssertionError(f"window disagreement has {out.shape[0]} frames for {n}")
-    return out
-
-
 def cross_fade(
     windows: torch.Tensor, ends: list[int], n: int, stride: int, rotations: bool = False
 ) -> torch.Tensor:
     """Merge per-window outputs (W, window, ...) ending at ``ends`` into (n, ...)."""
-    fader = CrossFader(stride, rotations)
+    return _merge(windows, ends, n, stride, rotations, measure=False)[0]
+
+
+def cross_fade_measured(windows: torch.Tensor, ends: list[int], n: int, stride: int
+                        ) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`cross_fade` of per-window positions (W, window, J, 3) metres, and in the same pass
+    (n,) per frame how far apart (mm, mean over its points) the two windows that blend it put
+    it (:attr:`CrossFader.disagreement_mm`; NaN where one window gave the frame alone)."""
+    out, apart = _merge(windows, ends, n, stride, rotations=False, measure=True)
+    assert apart is not None
+    return out, apart
+
+
+def _merge(windows: torch.Tensor, ends: list[int], n: int, stride: int, rotations: bool, measure: bool
+           ) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """The cross-fade over a whole sequence, with the windows' disagreement when ``measure``."""
+    fader = CrossFader(stride, rotations, measure=measure)
     quats = matrix_to_quat(windows) if rotations and len(ends) > 1 else None  # once, not per blend
     if quats is not None:
         fader.deferred = []  # and every blend at once, at the end
-    parts = []
+    parts, apart = [], []
     for k, e in enumerate(ends):
         w = windows[k]
         q = None if quats is None else quats[k]
         if e < w.shape[0]:  # a padded window over a short sequence
             w, q = w[:e], None if q is None else q[:e]
         parts.append(fader.push(w, e, last=k == len(ends) - 1, quats=q)[1])
+        if measure:
+            apart.append(fader.disagreement_mm)
     out = torch.cat(parts)
     if out.shape[0] != n:
         raise AssertionError(f"cross-fade produced {out.shape[0]} frames for {n}")
     if fader.deferred:
         _finish_blends(out, fader.deferred)
-    return out
+    return out, torch.cat(apart) if measure else None
 
 
 _Blend = tuple[int, torch.Tensor, torch.Tensor, torch.Tensor]
