@@ -443,6 +443,15 @@ def _adaptive_k2(omega: Tensor, w: Tensor, cfg: RefineConfig, agree: Tensor | No
     return k.clamp(cfg.kernel_m, cfg.kernel_max_m).square()[:, None, None]
 
 
+def _kernel_numerator(w: Tensor, k2, cauchy: bool, cauchy_at: Tensor | None = None) -> Tensor:
+    """(n, 12, 1) the IRLS weight's numerator per keypoint: ``w k²`` (Cauchy) or ``w k⁴``
+    (Geman-McClure), ``k2`` the squared scale (m²; a number, or (n, 1, 1) per frame);
+    ``cauchy_at`` (n, 1, 1) picks the shape per frame, else ``cauchy`` for every frame."""
+    if cauchy_at is not None:
+        return w[..., None] * torch.where(cauchy_at, k2, k2 * k2)
+    return w[..., None] * (k2 if cauchy else k2 * k2)
+
+
 def _corrected(base: Tensor, phi: Tensor) -> Tensor:
     """Local rotations ``base`` (..., 3, 3) right-multiplied by exp(phi), ``phi`` (..., 3)
     axis-angle in radians (the joints' local frames)."""
@@ -485,7 +494,7 @@ def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig,
     k2 = cfg.kernel_m**2
     cauchy = cfg.kernel_shape == "cauchy"
     A = projection_rows(uv)  # (n, 12, 2, 3) d e / d X
-    wk = (w * (k2 if cauchy else k2 * k2))[..., None]
+    wk = _kernel_numerator(w, k2, cauchy)
     power = None  # with cauchy_at, per frame: the weight is w k^(2 power) / (r² + k²)^power
     # Forward kinematics, joint-major in _ORDER: the pelvis's orientation in camera axes.
     local = torch.zeros(nj, n, 4, 4)
@@ -547,15 +556,11 @@ def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig,
         torch.linalg.vecdot(Ek, Ek, out=omega[..., 0])
         if not it and cauchy_at is not None:  # a frame whose legs fit better swapped stays narrow
             cauchy_at = cauchy_at & ~legs_swapped(P, uv, w, omega[..., 0])[:, None, None]
-            if cfg.kernel_adapt <= 0:
-                wk = w[..., None] * torch.where(cauchy_at, k2, k2 * k2)
             power = torch.where(cauchy_at, 1.0, 2.0)
         if not it and cfg.kernel_adapt > 0:
             k2 = _adaptive_k2(omega[..., 0], w, cfg, agree)
-            if cauchy_at is not None:
-                wk = w[..., None] * torch.where(cauchy_at, k2, k2.square())
-            else:
-                wk = w[..., None] * (k2 if cauchy else k2.square())
+        if not it and (cauchy_at is not None or cfg.kernel_adapt > 0):
+            wk = _kernel_numerator(w, k2, cauchy, cauchy_at)
         omega.add_(k2)
         if cauchy_at is not None:
             omega.pow_(power)
