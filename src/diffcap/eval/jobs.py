@@ -17,14 +17,7 @@ from diffcap.data.recording import Recording
 from diffcap.data.synthesize import SynthConfig, synthesize_sources
 from diffcap.errors import InputError
 from diffcap.eval.metrics import metrics_summary
-from diffcap.eval.plausibility import (
-    DOUBT_FRAMES,
-    DOUBT_MM,
-    doubt,
-    doubt_summary,
-    plausibility,
-    plausibility_summary,
-)
+from diffcap.eval.plausibility import doubt, doubt_summary, plausibility, plausibility_summary
 from diffcap.eval.plots import skeleton_filmstrip
 from diffcap.eval.run import evaluate, iter_recordings
 from diffcap.inference.body_estimate import body_summary
@@ -81,9 +74,9 @@ def capture_file(files: CaptureFiles, checkpoint: str | None, config: CaptureCon
     meta = pipe.applied(camera=has_camera(rec), body=body) | {"source": files.inputs}
     if cap.body is not None:
         meta["body_estimate"] = body_summary(cap.body)
-    gate = pipe.refine if pipe.refine is not None and pipe.refine.unsure_mm > 0 else None
-    meta["diffusion_doubt"] = doubt(cap.disagreement_mm, gate.unsure_frames if gate else DOUBT_FRAMES,
-                                    gate.unsure_mm if gate else DOUBT_MM)
+    r = pipe.refine  # summarised as its gate reads it, where the refinement has one
+    gate = {"frames": r.unsure_frames, "threshold_mm": r.unsure_mm} if r is not None and r.unsure_mm > 0 else {}
+    meta["diffusion_doubt"] = doubt(cap.disagreement_mm, **gate)
     write_capture(files.out, cap, meta, cap.offsets, smpl=smpl)
     checks = plausibility(cap.local_rot, cap.joints, cap.trans, cap.fps)
     print(f"captured {rec.num_frames} frames -> {files.out}\n  {plausibility_summary(checks)}"

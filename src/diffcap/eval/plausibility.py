@@ -53,8 +53,8 @@ def plausibility_summary(p: dict) -> str:
             + f", jitter {p['jitter_km_s3']:.2f} km/s^3, root moved within {p['trans_extent_m']} m")
 
 
-#: The running median and threshold the capture's doubt is summarised with when the refinement
-#: does not set its own (the shipped ``refine.unsure_frames`` / ``unsure_mm``).
+#: The running median and threshold the capture's doubt is summarised with where the refinement
+#: has no gate of its own (``refine.unsure_mm`` 0, or no refinement); the shipped gate's values.
 DOUBT_FRAMES, DOUBT_MM = 120, 25.0
 
 
