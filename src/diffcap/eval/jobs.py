@@ -75,7 +75,8 @@ def capture_file(files: CaptureFiles, checkpoint: str | None, config: CaptureCon
     if cap.body is not None:
         meta["body_estimate"] = body_summary(cap.body)
     r = pipe.refine  # summarised as its gate reads it, where the refinement has one
-    gate = {"frames": r.unsure_frames, "threshold_mm": r.unsure_mm} if r is not None and r.unsure_mm > 0 else {}
+    gated = r is not None and r.unsure_mm > 0
+    gate = {"frames": r.unsure_frames, "threshold_mm": r.unsure_mm} if gated else {}
     meta["diffusion_doubt"] = doubt(cap.disagreement_mm, **gate)
     write_capture(files.out, cap, meta, cap.offsets, smpl=smpl)
     checks = plausibility(cap.local_rot, cap.joints, cap.trans, cap.fps)
