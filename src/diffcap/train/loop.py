@@ -9,6 +9,7 @@ lr 1e-4, batch 64 by default. The loop, logging, checkpoints, resume and ``torch
 
 from __future__ import annotations
 
+import re
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Literal
@@ -73,6 +74,12 @@ class TrainConfig:
     """Share of the training windows in which one of the five limb and head sensors (drawn at
     random) is missing for the whole window, its features zero as an invalid sensor's are (an
     augmentation: the JDM must then place that limb from the keypoints). 0: none."""
+    trainable: str | None = None
+    """Regex of the parameter names a fine-tune trains (``re.search`` on names such as
+    ``jdm.kp_proj.weight``); every other weight stays as loaded (``requires_grad`` off, no
+    optimiser state, its average unchanged). E.g. ``^jdm[.]kp_proj[.]`` trains only the keypoint
+    projection of the JDM's condition token, which leaves the camera-free path (condition dropped:
+    a zero token) exactly as it was. None: every weight."""
     guidance: float | None = None
     """Set the model's classifier-free guidance scale (saved in its sampler config); the PDM then
     trains on JDM joints sampled with it, as inference will produce them. None: keep the model's."""
@@ -136,6 +143,11 @@ class TrainConfig:
     def __post_init__(self) -> None:
         for name in ("distill_truth", "first_step_share", "time_reverse", "imu_dropout"):
             check_share(name, getattr(self, name))
+        if self.trainable is not None:
+            try:
+                re.compile(self.trainable)
+            except re.error as e:
+                raise ValueError(f"trainable {self.trainable!r} is not a regular expression ({e})") from None
         if self.distill_truth and self.distill is None:
             raise ValueError("distill_truth applies with distill only")
         if self.distill is not None:
@@ -157,6 +169,24 @@ class TrainConfig:
                           seed=self.seed, save_every=self.save_every, log_every=self.log_every,
                           device=self.device, threads=self.threads, ema=self.ema,
                           lr_schedule=self.lr_schedule)
+
+
+def freeze_except(model: nn.Module, pattern: str, steps: dict[str, int]) -> list[str]:
+    """Turn ``requires_grad`` off for every parameter of ``model`` whose name ``pattern`` does not
+    match (``re.search``); the names left trainable. A stage with steps to run (``steps``: the
+    stage's submodule name -> its steps) that has nothing left to train is refused: it would run
+    its steps for nothing."""
+    rx = re.compile(pattern)
+    kept = []
+    for name, p in model.named_parameters():
+        p.requires_grad_(bool(rx.search(name)))
+        if p.requires_grad:
+            kept.append(name)
+    for stage, n in steps.items():
+        if n > 0 and not any(k.startswith(f"{stage}.") for k in kept):
+            raise InputError("--trainable", f"{pattern!r} leaves the {stage.upper()} nothing to train, but "
+                             f"it has {n} steps (give --{stage}-steps 0 or widen the pattern)")
+    return kept
 
 
 class DiffCapMethod(Method):
@@ -212,6 +242,8 @@ class DiffCapMethod(Method):
         if sampling:  # saved with the model; the PDM learns from joints sampled as inference will
             mc = model.config
             model.config = replace(mc, sampler=replace(mc.sampler, **sampling))
+        if cfg.trainable is not None:
+            freeze_except(model, cfg.trainable, {"jdm": cfg.jdm_steps, "pdm": cfg.pdm_steps})
         self.model = model
         self.abar = alphas_cumprod(model.config.sampler.num_train_timesteps, device)
         self.sampler = DdimSampler.from_config(model.config.sampler)
