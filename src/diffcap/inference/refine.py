@@ -117,6 +117,10 @@ class RefineConfig:
     choices)."""
     prior: float = 0.005
     """Weight of |phi|² (m² per rad²): how firmly the diffusion estimate is kept."""
+    unsure_prior: float | None = None
+    """With ``unsure_mm``: ``prior`` of the frames the diffusion is unsure of (those that take
+    ``unsure_shape``'s kernel; not those whose legs fit better swapped): an estimate its own
+    windows disagree on is kept less firmly. None: ``prior`` everywhere."""
     imu: float = 0.003
     """Weight of the squared Frobenius distance of a sensed bone to its IMU orientation (m²)."""
     min_conf: float = 0.5
@@ -178,6 +182,8 @@ class RefineConfig:
         for name in ("prior", "imu", "kernel_adapt", "kernel_agree_deg", "unsure_mm"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"refine {name} must be >= 0, got {getattr(self, name)!r}")
+        if self.unsure_prior is not None and not self.unsure_prior >= 0:
+            raise ValueError(f"refine unsure_prior must be None or >= 0, got {self.unsure_prior!r}")
         if not 0.0 <= self.min_conf <= 1.0:
             raise ValueError(f"refine min_conf must be in [0, 1], got {self.min_conf!r}")
 
@@ -276,6 +282,19 @@ def _step_constants(prior: float, max_step: float) -> tuple[Tensor, Tensor, Tens
     return damp, weight, lim
 
 
+def _frame_priors(loose: Tensor, prior: float, unsure_prior: float) -> tuple[Tensor, Tensor]:
+    """Per frame (``loose`` (n,) bool: ``unsure_prior``, else ``prior``): the damping added to each
+    normal matrix's diagonal (n, 3 F + 3) and the prior's weight per unknown (n, F + 1, 1), as
+    :func:`_step_constants` makes them for one prior."""
+    F = len(FREE_JOINTS)
+    p = torch.where(loose, unsure_prior, prior).float()  # (n,)
+    damp = torch.full((loose.shape[0], 3 * F + 3), 1e-6)
+    damp[:, : 3 * F] += p[:, None]
+    weight = torch.zeros(loose.shape[0], F + 1, 1)
+    weight[:, :F, 0] = p[:, None]
+    return damp, weight
+
+
 def _fk_plan(local: Tensor, glob: Tensor) -> list[tuple[Tensor, Tensor | None, Tensor, Tensor]]:
     """Forward kinematics of the needed joints in ``_ORDER`` as one batched product per tree level
     (instead of one per joint: the optimisation loop is dominated by per-operation overhead),
@@ -351,6 +370,7 @@ def refine_pose(
         agree = (torch.zeros(uv.shape[0], dtype=torch.bool) if imu_R is None else
                  camera_agrees(uv, w, imu_R, imu_ok, offsets.float(), cam_R.float(), cfg.kernel_agree_deg))
     shape = None  # per frame: Cauchy (True) or Geman-McClure (False), where the frames differ
+    loose = None  # per frame: the prior is unsure_prior (True) or prior
     if gate:
         doubt = torch.nan_to_num(torch.as_tensor(unsure_mm, dtype=torch.float64), nan=-1.0)
         unsure = doubt[sel] > cfg.unsure_mm
@@ -361,8 +381,11 @@ def refine_pose(
             shape = cauchy[:, None, None]
         else:  # Geman-McClure everywhere: the plain path
             cfg = replace(cfg, kernel_shape="geman-mcclure")
+        if cfg.unsure_prior is not None and cfg.unsure_prior != cfg.prior and bool(unsure.any()):
+            loose = unsure
     with torch.inference_mode():
-        free = _gauss_newton(base, offsets.float(), cam_R.float(), uv, w, imu_R, imu_ok, cfg, agree, shape)
+        free = _gauss_newton(base, offsets.float(), cam_R.float(), uv, w, imu_R, imu_ok, cfg, agree, shape,
+                             loose)
     out = local_rot.clone()
     if every:
         out.index_copy_(1, _FREE_T, free.to(out.dtype))
@@ -459,7 +482,8 @@ def _corrected(base: Tensor, phi: Tensor) -> Tensor:
 
 
 def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig,
-                  agree: Tensor | None = None, cauchy_at: Tensor | None = None) -> Tensor:
+                  agree: Tensor | None = None, cauchy_at: Tensor | None = None,
+                  loose_at: Tensor | None = None) -> Tensor:
     """The free joints' refined local rotations (n, F, 3, 3): ``base``'s right-multiplied by
     exp(phi), the corrections phi (n, F, 3) minimising, per frame,
     Σ w ρ(|e|²) + imu Σ ‖R_bone − R_imu‖²_F + prior |phi|², ρ(s) = k² s / (s + k²) (Geman-McClure)
@@ -485,7 +509,9 @@ def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig,
     ``-dx`` is then clamped to ``max_step`` (radians), the root's is not. ``cauchy_at`` (n, 1, 1)
     bool: the frames whose kernel is Cauchy, the others' Geman-McClure (``kernel_shape`` is
     then not read), except the frames whose leg keypoints fit the pose better swapped left for
-    right (:func:`legs_swapped`): those get Geman-McClure, whichever shape chose Cauchy."""
+    right (:func:`legs_swapped`): those get Geman-McClure, whichever shape chose Cauchy.
+    ``loose_at`` (n,) bool: the frames whose prior is ``cfg.unsure_prior`` instead of
+    ``cfg.prior`` (not those whose legs fit better swapped)."""
     n, F = base.shape[0], len(FREE_JOINTS)
     nj, nl, ns = len(_ORDER), len(_LM_JOINTS), len(NON_PELVIS_IMU_JOINTS)
     nk, dim = 2 * nl, 3 * F + 3
@@ -538,6 +564,7 @@ def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig,
     J, Jw, JwE = torch.empty(n, rows, dim), torch.empty(n, rows, dim), torch.empty(n, rows, dim)
     H, g = torch.empty(n, dim, dim), torch.empty(n, 1, dim)
     damp, prior, lim = _step_constants(cfg.prior, cfg.max_step)
+    frame_damp = None  # with loose_at: the damping per frame, (n, 3 F + 3)
     # The unknowns, joint-major: phi per free joint (radians), then t (metres, camera axes).
     x = torch.zeros(F + 1, n, 3)
     phi, t = x[:F], x[F]
@@ -554,9 +581,13 @@ def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig,
         torch.add(X, t[:, None], out=P)
         torch.addcmul(P[..., :2], uv, P[..., 2:], value=-1.0, out=Ek)  # e = P_xy - uv P_z
         torch.linalg.vecdot(Ek, Ek, out=omega[..., 0])
-        if not it and cauchy_at is not None:  # a frame whose legs fit better swapped stays narrow
-            cauchy_at = cauchy_at & ~legs_swapped(P, uv, w, omega[..., 0])[:, None, None]
-            power = torch.where(cauchy_at, 1.0, 2.0)
+        if not it and (cauchy_at is not None or loose_at is not None):
+            swapped = legs_swapped(P, uv, w, omega[..., 0])  # such a frame stays narrow and firm
+            if cauchy_at is not None:
+                cauchy_at = cauchy_at & ~swapped[:, None, None]
+                power = torch.where(cauchy_at, 1.0, 2.0)
+            if loose_at is not None:
+                frame_damp, prior = _frame_priors(loose_at & ~swapped, cfg.prior, cfg.unsure_prior)
         if not it and cfg.kernel_adapt > 0:
             k2 = _adaptive_k2(omega[..., 0], w, cfg, agree)
         if not it and (cauchy_at is not None or cfg.kernel_adapt > 0):
@@ -574,7 +605,11 @@ def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig,
             E_imu.copy_(matrix_to_axis_angle_direct(torch.matmul(G_imu, imu_t, out=M)))  # camera axes
         torch.bmm(B, C, out=J).mul_(mask)
         torch.mul(J, W, out=Jw)
-        torch.bmm(Jw.transpose(1, 2), J, out=H).add_(damp)
+        torch.bmm(Jw.transpose(1, 2), J, out=H)
+        if frame_damp is None:
+            H.add_(damp)
+        else:
+            H.diagonal(dim1=1, dim2=2).add_(frame_damp)
         torch.sum(torch.mul(Jw, E, out=JwE), 1, keepdim=True, out=g)  # cheaper than a 1-column product
         g.view(n, F + 1, 3).addcmul_(prior, x.transpose(0, 1))
         L, info = torch.linalg.cholesky_ex(H)
