@@ -259,26 +259,29 @@ def test_the_cauchy_kernel_follows_a_pose_far_off_where_geman_mcclure_stops(rec)
 
 
 def test_the_unsure_prior_frees_only_the_unsure_frames(rec):
-    """``unsure_prior``: the frames that take the unsure kernel are kept less firmly (their fit
-    follows the keypoints further from a pose far off), every other frame is refined exactly
-    as without it, and an unsure prior equal to the prior changes nothing."""
+    """``unsure_prior_power``: the frames that take the unsure kernel are kept less firmly, the
+    more the windows disagree (their fit follows the keypoints further from a pose far off),
+    every other frame is refined exactly as without it, and power 0 changes nothing."""
     truth = _world_local(rec)
     offsets, R, kp, ori, valid = _inputs(rec)
     gated = RefineConfig(iters=3, kernel_m=0.02, prior=0.05, unsure_mm=20.0)
     start = _perturbed(truth, 30.0, seed=4)
     n = start.shape[0]
-    doubt = torch.where(torch.arange(n) % 2 == 0, 40.0, 5.0)
+    doubt = torch.where(torch.arange(n) % 2 == 0, 100.0, 5.0)  # 5x the threshold: prior / 25
     on = doubt > 20.0
     plain = refine_pose(start, offsets, R, kp, ori, valid, gated, unsure_mm=doubt)
-    loose = refine_pose(start, offsets, R, kp, ori, valid, replace(gated, unsure_prior=0.001),
+    loose = refine_pose(start, offsets, R, kp, ori, valid, replace(gated, unsure_prior_power=2.0),
                         unsure_mm=doubt)
     torch.testing.assert_close(loose[~on], plain[~on], rtol=0, atol=1e-6)
     err_plain, err_loose = (_err_m(x[on], truth[on], offsets) for x in (plain, loose))
-    assert err_loose < 0.95 * err_plain, (err_plain, err_loose)  # measured: 0.144 -> 0.061 m (start 0.216)
-    same = refine_pose(start, offsets, R, kp, ori, valid, replace(gated, unsure_prior=0.05), unsure_mm=doubt)
+    assert err_loose < 0.95 * err_plain, (err_plain, err_loose)  # measured: 0.144 -> 0.060 m (start 0.216)
+    fixed = refine_pose(start, offsets, R, kp, ori, valid, replace(gated, prior=0.002), unsure_mm=doubt)
+    torch.testing.assert_close(loose[on], fixed[on], rtol=0, atol=1e-5)  # the same as prior 0.05 / 25
+    same = refine_pose(start, offsets, R, kp, ori, valid, replace(gated, unsure_prior_power=0.0),
+                       unsure_mm=doubt)
     torch.testing.assert_close(same, plain, rtol=0, atol=0)
-    with pytest.raises(ValueError, match="unsure_prior"):
-        RefineConfig(unsure_prior=-0.1)
+    with pytest.raises(ValueError, match="unsure_prior_power"):
+        RefineConfig(unsure_prior_power=-1.0)
 
 
 def test_config_checks_and_round_trip():

@@ -117,10 +117,12 @@ class RefineConfig:
     choices)."""
     prior: float = 0.005
     """Weight of |phi|² (m² per rad²): how firmly the diffusion estimate is kept."""
-    unsure_prior: float | None = None
-    """With ``unsure_mm``: ``prior`` of the frames the diffusion is unsure of (those that take
-    ``unsure_shape``'s kernel; not those whose legs fit better swapped): an estimate its own
-    windows disagree on is kept less firmly. None: ``prior`` everywhere."""
+    unsure_prior_power: float = 0.0
+    """With ``unsure_mm``: the frames that take the unsure kernel (not those whose legs fit better
+    swapped) keep the diffusion estimate less firmly, the more its windows disagree: their
+    prior is ``prior · (unsure_mm / d)^power``, ``d`` the frame's running median disagreement
+    (mm, above ``unsure_mm`` there). 2 treats the disagreement as the estimate's standard
+    deviation and the prior as its precision. 0: ``prior`` everywhere."""
     imu: float = 0.003
     """Weight of the squared Frobenius distance of a sensed bone to its IMU orientation (m²)."""
     min_conf: float = 0.5
@@ -179,11 +181,9 @@ class RefineConfig:
         for name in ("kernel_shape", "unsure_shape"):
             if getattr(self, name) not in KERNEL_SHAPES:
                 raise ValueError(f"refine {name} must be one of {KERNEL_SHAPES}, got {getattr(self, name)!r}")
-        for name in ("prior", "imu", "kernel_adapt", "kernel_agree_deg", "unsure_mm"):
+        for name in ("prior", "imu", "kernel_adapt", "kernel_agree_deg", "unsure_mm", "unsure_prior_power"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"refine {name} must be >= 0, got {getattr(self, name)!r}")
-        if self.unsure_prior is not None and not self.unsure_prior >= 0:
-            raise ValueError(f"refine unsure_prior must be None or >= 0, got {self.unsure_prior!r}")
         if not 0.0 <= self.min_conf <= 1.0:
             raise ValueError(f"refine min_conf must be in [0, 1], got {self.min_conf!r}")
 
@@ -282,16 +282,15 @@ def _step_constants(prior: float, max_step: float) -> tuple[Tensor, Tensor, Tens
     return damp, weight, lim
 
 
-def _frame_priors(loose: Tensor, prior: float, unsure_prior: float) -> tuple[Tensor, Tensor]:
-    """Per frame (``loose`` (n,) bool: ``unsure_prior``, else ``prior``): the damping added to each
-    normal matrix's diagonal (n, 3 F + 3) and the prior's weight per unknown (n, F + 1, 1), as
-    :func:`_step_constants` makes them for one prior."""
+def _frame_priors(prior: Tensor) -> tuple[Tensor, Tensor]:
+    """Per frame (``prior`` (n,)): the damping added to each normal matrix's diagonal
+    (n, 3 F + 3) and the prior's weight per unknown (n, F + 1, 1), as :func:`_step_constants`
+    makes them for one prior."""
     F = len(FREE_JOINTS)
-    p = torch.where(loose, unsure_prior, prior).float()  # (n,)
-    damp = torch.full((loose.shape[0], 3 * F + 3), 1e-6)
-    damp[:, : 3 * F] += p[:, None]
-    weight = torch.zeros(loose.shape[0], F + 1, 1)
-    weight[:, :F, 0] = p[:, None]
+    damp = torch.full((prior.shape[0], 3 * F + 3), 1e-6)
+    damp[:, : 3 * F] += prior[:, None]
+    weight = torch.zeros(prior.shape[0], F + 1, 1)
+    weight[:, :F, 0] = prior[:, None]
     return damp, weight
 
 
@@ -370,7 +369,7 @@ def refine_pose(
         agree = (torch.zeros(uv.shape[0], dtype=torch.bool) if imu_R is None else
                  camera_agrees(uv, w, imu_R, imu_ok, offsets.float(), cam_R.float(), cfg.kernel_agree_deg))
     shape = None  # per frame: Cauchy (True) or Geman-McClure (False), where the frames differ
-    loose = None  # per frame: the prior is unsure_prior (True) or prior
+    loose = None  # per frame: the prior's factor (unsure_prior_power)
     if gate:
         doubt = torch.nan_to_num(torch.as_tensor(unsure_mm, dtype=torch.float64), nan=-1.0)
         unsure = doubt[sel] > cfg.unsure_mm
@@ -381,8 +380,9 @@ def refine_pose(
             shape = cauchy[:, None, None]
         else:  # Geman-McClure everywhere: the plain path
             cfg = replace(cfg, kernel_shape="geman-mcclure")
-        if cfg.unsure_prior is not None and cfg.unsure_prior != cfg.prior and bool(unsure.any()):
-            loose = unsure
+        if cfg.unsure_prior_power > 0 and bool(unsure.any()):
+            loose = torch.where(unsure, (cfg.unsure_mm / doubt[sel]) ** cfg.unsure_prior_power,
+                                1.0).float()
     with torch.inference_mode():
         free = _gauss_newton(base, offsets.float(), cam_R.float(), uv, w, imu_R, imu_ok, cfg, agree, shape,
                              loose)
@@ -510,8 +510,8 @@ def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig,
     bool: the frames whose kernel is Cauchy, the others' Geman-McClure (``kernel_shape`` is
     then not read), except the frames whose leg keypoints fit the pose better swapped left for
     right (:func:`legs_swapped`): those get Geman-McClure, whichever shape chose Cauchy.
-    ``loose_at`` (n,) bool: the frames whose prior is ``cfg.unsure_prior`` instead of
-    ``cfg.prior`` (not those whose legs fit better swapped)."""
+    ``loose_at`` (n,): each frame's factor on ``cfg.prior`` (1 where its legs fit better
+    swapped)."""
     n, F = base.shape[0], len(FREE_JOINTS)
     nj, nl, ns = len(_ORDER), len(_LM_JOINTS), len(NON_PELVIS_IMU_JOINTS)
     nk, dim = 2 * nl, 3 * F + 3
@@ -587,7 +587,7 @@ def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig,
                 cauchy_at = cauchy_at & ~swapped[:, None, None]
                 power = torch.where(cauchy_at, 1.0, 2.0)
             if loose_at is not None:
-                frame_damp, prior = _frame_priors(loose_at & ~swapped, cfg.prior, cfg.unsure_prior)
+                frame_damp, prior = _frame_priors(torch.where(swapped, 1.0, loose_at) * cfg.prior)
         if not it and cfg.kernel_adapt > 0:
             k2 = _adaptive_k2(omega[..., 0], w, cfg, agree)
         if not it and (cauchy_at is not None or cfg.kernel_adapt > 0):
