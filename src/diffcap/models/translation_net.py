@@ -50,6 +50,10 @@ __all__ = [
 
 TRANSLATION_IN_DIM = 45 + 18 + 3 + 69
 METHOD = "translation"
+#: Calls of fewer frames than this (a stream's few new frames) run PyTorch's own LSTM kernel on
+#: the CPU, longer ones oneDNN's: measured at width 256, one thread, 10 frames 1.8 ms against
+#: oneDNN's 5.4, 240 frames 31 ms against 19 (they cross near 20; the results agree to 1e-6).
+ONEDNN_MIN_FRAMES = 20
 
 
 def translation_inputs(
@@ -128,7 +132,14 @@ class TranslationNet(nn.Module):
         if x.shape[-1] != TRANSLATION_IN_DIM:
             raise ValueError(f"inputs must have {TRANSLATION_IN_DIM} features, got {tuple(x.shape)}")
         z = self.inp((x - self.in_mean) / self.in_std)
-        out, state = self.lstm(z, state)
+        if z.device.type == "cpu" and x.shape[-2] < ONEDNN_MIN_FRAMES and torch.backends.mkldnn.enabled:
+            torch.backends.mkldnn.enabled = False
+            try:
+                out, state = self.lstm(z, state)
+            finally:
+                torch.backends.mkldnn.enabled = True
+        else:
+            out, state = self.lstm(z, state)
         return self.contact(out), self.velocity(out), state
 
 
