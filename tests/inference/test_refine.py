@@ -284,6 +284,25 @@ def test_the_unsure_prior_frees_only_the_unsure_frames(rec):
         RefineConfig(unsure_prior_power=-1.0)
 
 
+def test_the_unsure_kernel_floor_widens_only_the_unsure_frames(rec):
+    """``unsure_kernel_m``: the unsure (Cauchy) frames' kernel is at least this wide, so a pose far
+    off follows its keypoints further there; the sure frames are refined exactly as without it."""
+    truth = _world_local(rec)
+    offsets, R, kp, ori, valid = _inputs(rec)
+    gated = RefineConfig(iters=3, kernel_m=0.02, prior=0.01, unsure_mm=20.0)
+    start = _perturbed(truth, 30.0, seed=4)
+    doubt = torch.where(torch.arange(start.shape[0]) % 2 == 0, 40.0, 5.0)
+    on = doubt > 20.0
+    plain = refine_pose(start, offsets, R, kp, ori, valid, gated, unsure_mm=doubt)
+    wide = refine_pose(start, offsets, R, kp, ori, valid, replace(gated, unsure_kernel_m=0.08),
+                       unsure_mm=doubt)
+    torch.testing.assert_close(wide[~on], plain[~on], rtol=0, atol=1e-6)
+    err_plain, err_wide = (_err_m(x[on], truth[on], offsets) for x in (plain, wide))
+    assert err_wide < 0.9 * err_plain, (err_plain, err_wide)  # measured: 0.086 -> 0.074 m
+    with pytest.raises(ValueError, match="unsure_kernel_m"):
+        RefineConfig(unsure_kernel_m=-0.01)
+
+
 def test_config_checks_and_round_trip():
     with pytest.raises(ValueError, match="kernel_m"):
         RefineConfig(kernel_m=0.0)

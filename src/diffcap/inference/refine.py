@@ -117,6 +117,10 @@ class RefineConfig:
     choices)."""
     prior: float = 0.005
     """Weight of |phi|² (m² per rad²): how firmly the diffusion estimate is kept."""
+    unsure_kernel_m: float = 0.0
+    """With ``unsure_mm``: the smallest kernel scale (metres) of the frames that take the unsure
+    kernel (their adaptive scale, raised to this where it is smaller); an estimate its own windows
+    disagree on may be off by more than the detector's noise. 0: the adaptive scale alone."""
     unsure_prior_power: float = 0.0
     """With ``unsure_mm``: the frames that take the unsure kernel (not those whose legs fit better
     swapped) keep the diffusion estimate less firmly, the more its windows disagree: their
@@ -181,7 +185,8 @@ class RefineConfig:
         for name in ("kernel_shape", "unsure_shape"):
             if getattr(self, name) not in KERNEL_SHAPES:
                 raise ValueError(f"refine {name} must be one of {KERNEL_SHAPES}, got {getattr(self, name)!r}")
-        for name in ("prior", "imu", "kernel_adapt", "kernel_agree_deg", "unsure_mm", "unsure_prior_power"):
+        for name in ("prior", "imu", "kernel_adapt", "kernel_agree_deg", "unsure_mm", "unsure_prior_power",
+                     "unsure_kernel_m"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"refine {name} must be >= 0, got {getattr(self, name)!r}")
         if not 0.0 <= self.min_conf <= 1.0:
@@ -590,6 +595,9 @@ def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig,
                 frame_damp, prior = _frame_priors(torch.where(swapped, 1.0, loose_at) * cfg.prior)
         if not it and cfg.kernel_adapt > 0:
             k2 = _adaptive_k2(omega[..., 0], w, cfg, agree)
+        if not it and cauchy_at is not None and cfg.unsure_kernel_m > 0 and cfg.unsure_shape == "cauchy":
+            k2 = torch.where(cauchy_at, torch.clamp(torch.as_tensor(k2), min=cfg.unsure_kernel_m**2),
+                             torch.as_tensor(k2)).expand(n, 1, 1)
         if not it and (cauchy_at is not None or cfg.kernel_adapt > 0):
             wk = _kernel_numerator(w, k2, cauchy, cauchy_at)
         omega.add_(k2)
