@@ -258,28 +258,36 @@ def test_the_cauchy_kernel_follows_a_pose_far_off_where_geman_mcclure_stops(rec)
         RefineConfig(unsure_mm=-1.0)
 
 
+def _unsure_split(rec, gated: RefineConfig, unsure_value: float, **over):
+    """A 30-degree-off pose refined with ``gated`` and with ``gated`` changed by ``over``, every
+    second frame unsure (its disagreement ``unsure_value`` mm, the others' 5): the sure frames
+    are checked to come out the same both ways; the unsure frames' errors (m) before and after
+    the change, the second capture and the unsure frames' mask."""
+    truth = _world_local(rec)
+    offsets, R, kp, ori, valid = _inputs(rec)
+    start = _perturbed(truth, 30.0, seed=4)
+    doubt = torch.where(torch.arange(start.shape[0]) % 2 == 0, unsure_value, 5.0)
+    on = doubt > gated.unsure_mm
+    plain = refine_pose(start, offsets, R, kp, ori, valid, gated, unsure_mm=doubt)
+    changed = refine_pose(start, offsets, R, kp, ori, valid, replace(gated, **over), unsure_mm=doubt)
+    torch.testing.assert_close(changed[~on], plain[~on], rtol=0, atol=1e-6)
+    errs = tuple(_err_m(x[on], truth[on], offsets) for x in (plain, changed))
+    return errs, changed, on, (start, offsets, R, kp, ori, valid, doubt)
+
+
 def test_the_unsure_prior_frees_only_the_unsure_frames(rec):
     """``unsure_prior_power``: the frames that take the unsure kernel are kept less firmly, the
     more the windows disagree (their fit follows the keypoints further from a pose far off),
     every other frame is refined exactly as without it, and power 0 changes nothing."""
-    truth = _world_local(rec)
-    offsets, R, kp, ori, valid = _inputs(rec)
     gated = RefineConfig(iters=3, kernel_m=0.02, prior=0.05, unsure_mm=20.0)
-    start = _perturbed(truth, 30.0, seed=4)
-    n = start.shape[0]
-    doubt = torch.where(torch.arange(n) % 2 == 0, 100.0, 5.0)  # 5x the threshold: prior / 25
-    on = doubt > 20.0
-    plain = refine_pose(start, offsets, R, kp, ori, valid, gated, unsure_mm=doubt)
-    loose = refine_pose(start, offsets, R, kp, ori, valid, replace(gated, unsure_prior_power=2.0),
-                        unsure_mm=doubt)
-    torch.testing.assert_close(loose[~on], plain[~on], rtol=0, atol=1e-6)
-    err_plain, err_loose = (_err_m(x[on], truth[on], offsets) for x in (plain, loose))
+    # 5x the threshold: the prior / 25
+    (err_plain, err_loose), loose, on, args = _unsure_split(rec, gated, 100.0, unsure_prior_power=2.0)
     assert err_loose < 0.95 * err_plain, (err_plain, err_loose)  # measured: 0.144 -> 0.060 m (start 0.216)
-    fixed = refine_pose(start, offsets, R, kp, ori, valid, replace(gated, prior=0.002), unsure_mm=doubt)
+    *inputs, doubt = args
+    fixed = refine_pose(*inputs, replace(gated, prior=0.002), unsure_mm=doubt)
     torch.testing.assert_close(loose[on], fixed[on], rtol=0, atol=1e-5)  # the same as prior 0.05 / 25
-    same = refine_pose(start, offsets, R, kp, ori, valid, replace(gated, unsure_prior_power=0.0),
-                       unsure_mm=doubt)
-    torch.testing.assert_close(same, plain, rtol=0, atol=0)
+    _, same, _, _ = _unsure_split(rec, gated, 100.0, unsure_prior_power=0.0)
+    torch.testing.assert_close(same, refine_pose(*inputs, gated, unsure_mm=doubt), rtol=0, atol=0)
     with pytest.raises(ValueError, match="unsure_prior_power"):
         RefineConfig(unsure_prior_power=-1.0)
 
@@ -287,17 +295,8 @@ def test_the_unsure_prior_frees_only_the_unsure_frames(rec):
 def test_the_unsure_kernel_floor_widens_only_the_unsure_frames(rec):
     """``unsure_kernel_m``: the unsure (Cauchy) frames' kernel is at least this wide, so a pose far
     off follows its keypoints further there; the sure frames are refined exactly as without it."""
-    truth = _world_local(rec)
-    offsets, R, kp, ori, valid = _inputs(rec)
     gated = RefineConfig(iters=3, kernel_m=0.02, prior=0.01, unsure_mm=20.0)
-    start = _perturbed(truth, 30.0, seed=4)
-    doubt = torch.where(torch.arange(start.shape[0]) % 2 == 0, 40.0, 5.0)
-    on = doubt > 20.0
-    plain = refine_pose(start, offsets, R, kp, ori, valid, gated, unsure_mm=doubt)
-    wide = refine_pose(start, offsets, R, kp, ori, valid, replace(gated, unsure_kernel_m=0.08),
-                       unsure_mm=doubt)
-    torch.testing.assert_close(wide[~on], plain[~on], rtol=0, atol=1e-6)
-    err_plain, err_wide = (_err_m(x[on], truth[on], offsets) for x in (plain, wide))
+    (err_plain, err_wide), _, _, _ = _unsure_split(rec, gated, 40.0, unsure_kernel_m=0.08)
     assert err_wide < 0.9 * err_plain, (err_plain, err_wide)  # measured: 0.086 -> 0.074 m
     with pytest.raises(ValueError, match="unsure_kernel_m"):
         RefineConfig(unsure_kernel_m=-0.01)
