@@ -298,6 +298,12 @@ def test_the_unsure_kernel_floor_widens_only_the_unsure_frames(rec):
     gated = RefineConfig(iters=3, kernel_m=0.02, prior=0.01, unsure_mm=20.0)
     (err_plain, err_wide), _, _, _ = _unsure_split(rec, gated, 40.0, unsure_kernel_m=0.08)
     assert err_wide < 0.9 * err_plain, (err_plain, err_wide)  # measured: 0.086 -> 0.074 m
+    # a second level of doubt: below unsure_kernel_from_mm the unsure frames keep the adaptive scale
+    floor = dict(unsure_kernel_m=0.08)
+    (_, err_shallow), _, _, _ = _unsure_split(rec, gated, 40.0, **floor, unsure_kernel_from_mm=50.0)
+    assert err_shallow == pytest.approx(err_plain, abs=1e-7)
+    (_, err_deep), _, _, _ = _unsure_split(rec, gated, 40.0, **floor, unsure_kernel_from_mm=30.0)
+    assert err_deep == pytest.approx(err_wide, abs=1e-7)
     with pytest.raises(ValueError, match="unsure_kernel_m"):
         RefineConfig(unsure_kernel_m=-0.01)
 

@@ -121,6 +121,9 @@ class RefineConfig:
     """With ``unsure_mm``: the smallest kernel scale (metres) of the frames that take the unsure
     kernel (their adaptive scale, raised to this where it is smaller); an estimate its own windows
     disagree on may be off by more than the detector's noise. 0: the adaptive scale alone."""
+    unsure_kernel_from_mm: float = 0.0
+    """With ``unsure_kernel_m``: the floor applies only to the unsure frames whose running median
+    disagreement is above this (mm), a second, higher level of doubt. 0: every unsure frame."""
     unsure_prior_power: float = 0.0
     """With ``unsure_mm``: the frames that take the unsure kernel (not those whose legs fit better
     swapped) keep the diffusion estimate less firmly, the more its windows disagree: their
@@ -186,7 +189,7 @@ class RefineConfig:
             if getattr(self, name) not in KERNEL_SHAPES:
                 raise ValueError(f"refine {name} must be one of {KERNEL_SHAPES}, got {getattr(self, name)!r}")
         for name in ("prior", "imu", "kernel_adapt", "kernel_agree_deg", "unsure_mm", "unsure_prior_power",
-                     "unsure_kernel_m"):
+                     "unsure_kernel_m", "unsure_kernel_from_mm"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"refine {name} must be >= 0, got {getattr(self, name)!r}")
         if not 0.0 <= self.min_conf <= 1.0:
@@ -375,6 +378,7 @@ def refine_pose(
                  camera_agrees(uv, w, imu_R, imu_ok, offsets.float(), cam_R.float(), cfg.kernel_agree_deg))
     shape = None  # per frame: Cauchy (True) or Geman-McClure (False), where the frames differ
     loose = None  # per frame: the prior's factor (unsure_prior_power)
+    floor = None  # per frame: the smallest kernel scale, m (unsure_kernel_m)
     if gate:
         doubt = torch.nan_to_num(torch.as_tensor(unsure_mm, dtype=torch.float64), nan=-1.0)
         unsure = doubt[sel] > cfg.unsure_mm
@@ -385,12 +389,15 @@ def refine_pose(
             shape = cauchy[:, None, None]
         else:  # Geman-McClure everywhere: the plain path
             cfg = replace(cfg, kernel_shape="geman-mcclure")
+        if cfg.unsure_kernel_m > 0 and cfg.unsure_shape == "cauchy":
+            deep = unsure & (doubt[sel] > cfg.unsure_kernel_from_mm)
+            floor = torch.where(deep, cfg.unsure_kernel_m, 0.0).float()
         if cfg.unsure_prior_power > 0 and bool(unsure.any()):
             loose = torch.where(unsure, (cfg.unsure_mm / doubt[sel]) ** cfg.unsure_prior_power,
                                 1.0).float()
     with torch.inference_mode():
         free = _gauss_newton(base, offsets.float(), cam_R.float(), uv, w, imu_R, imu_ok, cfg, agree, shape,
-                             loose)
+                             loose, floor)
     out = local_rot.clone()
     if every:
         out.index_copy_(1, _FREE_T, free.to(out.dtype))
@@ -488,7 +495,7 @@ def _corrected(base: Tensor, phi: Tensor) -> Tensor:
 
 def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig,
                   agree: Tensor | None = None, cauchy_at: Tensor | None = None,
-                  loose_at: Tensor | None = None) -> Tensor:
+                  loose_at: Tensor | None = None, floor_k: Tensor | None = None) -> Tensor:
     """The free joints' refined local rotations (n, F, 3, 3): ``base``'s right-multiplied by
     exp(phi), the corrections phi (n, F, 3) minimising, per frame,
     Σ w ρ(|e|²) + imu Σ ‖R_bone − R_imu‖²_F + prior |phi|², ρ(s) = k² s / (s + k²) (Geman-McClure)
@@ -516,7 +523,7 @@ def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig,
     then not read), except the frames whose leg keypoints fit the pose better swapped left for
     right (:func:`legs_swapped`): those get Geman-McClure, whichever shape chose Cauchy.
     ``loose_at`` (n,): each frame's factor on ``cfg.prior`` (1 where its legs fit better
-    swapped)."""
+    swapped); ``floor_k`` (n,): each Cauchy frame's smallest kernel scale (m)."""
     n, F = base.shape[0], len(FREE_JOINTS)
     nj, nl, ns = len(_ORDER), len(_LM_JOINTS), len(NON_PELVIS_IMU_JOINTS)
     nk, dim = 2 * nl, 3 * F + 3
@@ -595,9 +602,9 @@ def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig,
                 frame_damp, prior = _frame_priors(torch.where(swapped, 1.0, loose_at) * cfg.prior)
         if not it and cfg.kernel_adapt > 0:
             k2 = _adaptive_k2(omega[..., 0], w, cfg, agree)
-        if not it and cauchy_at is not None and cfg.unsure_kernel_m > 0 and cfg.unsure_shape == "cauchy":
-            k2 = torch.where(cauchy_at, torch.clamp(torch.as_tensor(k2), min=cfg.unsure_kernel_m**2),
-                             torch.as_tensor(k2)).expand(n, 1, 1)
+        if not it and cauchy_at is not None and floor_k is not None:  # not where the legs look swapped
+            low = torch.where(cauchy_at[:, 0, 0], floor_k, 0.0).square()[:, None, None]
+            k2 = torch.maximum(torch.as_tensor(k2), low)
         if not it and (cauchy_at is not None or cfg.kernel_adapt > 0):
             wk = _kernel_numerator(w, k2, cauchy, cauchy_at)
         omega.add_(k2)
