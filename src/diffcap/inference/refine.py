@@ -279,27 +279,26 @@ _JAC_MASK = _jacobian_mask()
 
 @functools.lru_cache(maxsize=8)
 def _step_constants(prior: float, max_step: float) -> tuple[Tensor, Tensor, Tensor]:
-    """Per-config constants of a Gauss-Newton step, made once (never modified): the damping
-    added to the normal matrix (``prior`` + 1e-6 on phi, 1e-6 on ``t``), the prior's weight per
-    unknown (F + 1, 1), and the largest step per joint (F + 1, 1, 1), none for ``t``."""
+    """Per-config constants of a Gauss-Newton step, made once (never modified): the damping added
+    to the normal matrix's diagonal and the prior's weight per unknown (:func:`_priors`), and
+    the largest step per joint (F + 1, 1, 1), none for ``t``."""
     F = len(FREE_JOINTS)
     with torch.inference_mode(False):  # ordinary tensors, wherever the first call comes from
-        damp = torch.diag(torch.tensor([prior + 1e-6] * (3 * F) + [1e-6] * 3))
-        weight = torch.tensor([prior] * F + [0.0])[:, None]
+        damp, weight = _priors(torch.tensor(prior, dtype=torch.float64))
         lim = torch.tensor([max_step] * F + [1e30])[:, None, None]  # max_step / max(|dx|, 1e30) = 1 for t
     return damp, weight, lim
 
 
-def _frame_priors(prior: Tensor) -> tuple[Tensor, Tensor]:
-    """Per frame (``prior`` (n,)): the damping added to each normal matrix's diagonal
-    (n, 3 F + 3) and the prior's weight per unknown (n, F + 1, 1), as :func:`_step_constants`
-    makes them for one prior."""
+def _priors(prior: Tensor) -> tuple[Tensor, Tensor]:
+    """For a prior weight of shape ``s`` (one, ``()``, or per frame, ``(n,)``): the damping added to
+    the normal matrix's diagonal, ``s + (3 F + 3,)`` (``prior`` + 1e-6 on phi, 1e-6 on ``t``), and
+    the prior's weight per unknown, ``s + (F + 1, 1)`` (0 on ``t``); float32, summed in float64."""
     F = len(FREE_JOINTS)
-    damp = torch.full((prior.shape[0], 3 * F + 3), 1e-6)
-    damp[:, : 3 * F] += prior[:, None]
-    weight = torch.zeros(prior.shape[0], F + 1, 1)
-    weight[:, :F, 0] = prior[:, None]
-    return damp, weight
+    p = prior.double()[..., None]
+    damp = torch.cat([(p + 1e-6).expand(*prior.shape, 3 * F), torch.full((*prior.shape, 3), 1e-6,
+                                                                          dtype=torch.float64)], -1)
+    weight = torch.cat([p.expand(*prior.shape, F), torch.zeros(*prior.shape, 1, dtype=torch.float64)], -1)
+    return damp.float(), weight.float()[..., None]
 
 
 def _fk_plan(local: Tensor, glob: Tensor) -> list[tuple[Tensor, Tensor | None, Tensor, Tensor]]:
@@ -391,7 +390,8 @@ def refine_pose(
             cfg = replace(cfg, kernel_shape="geman-mcclure")
         if cfg.unsure_kernel_m > 0 and cfg.unsure_shape == "cauchy":
             deep = unsure & (doubt[sel] > cfg.unsure_kernel_from_mm)
-            floor = torch.where(deep, cfg.unsure_kernel_m, 0.0).float()
+            if bool(deep.any()):
+                floor = torch.where(deep, cfg.unsure_kernel_m, 0.0).float()
         if cfg.unsure_prior_power > 0 and bool(unsure.any()):
             loose = torch.where(unsure, (cfg.unsure_mm / doubt[sel]) ** cfg.unsure_prior_power,
                                 1.0).float()
@@ -575,8 +575,7 @@ def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig,
         M = torch.empty(ns, n, 3, 3)
     J, Jw, JwE = torch.empty(n, rows, dim), torch.empty(n, rows, dim), torch.empty(n, rows, dim)
     H, g = torch.empty(n, dim, dim), torch.empty(n, 1, dim)
-    damp, prior, lim = _step_constants(cfg.prior, cfg.max_step)
-    frame_damp = None  # with loose_at: the damping per frame, (n, 3 F + 3)
+    damp, prior, lim = _step_constants(cfg.prior, cfg.max_step)  # with loose_at: per frame (below)
     # The unknowns, joint-major: phi per free joint (radians), then t (metres, camera axes).
     x = torch.zeros(F + 1, n, 3)
     phi, t = x[:F], x[F]
@@ -599,7 +598,7 @@ def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig,
                 cauchy_at = cauchy_at & ~swapped[:, None, None]
                 power = torch.where(cauchy_at, 1.0, 2.0)
             if loose_at is not None:
-                frame_damp, prior = _frame_priors(torch.where(swapped, 1.0, loose_at) * cfg.prior)
+                damp, prior = _priors(torch.where(swapped, 1.0, loose_at) * cfg.prior)
         if not it and cfg.kernel_adapt > 0:
             k2 = _adaptive_k2(omega[..., 0], w, cfg, agree)
         if not it and cauchy_at is not None and floor_k is not None:  # not where the legs look swapped
@@ -620,11 +619,7 @@ def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig,
             E_imu.copy_(matrix_to_axis_angle_direct(torch.matmul(G_imu, imu_t, out=M)))  # camera axes
         torch.bmm(B, C, out=J).mul_(mask)
         torch.mul(J, W, out=Jw)
-        torch.bmm(Jw.transpose(1, 2), J, out=H)
-        if frame_damp is None:
-            H.add_(damp)
-        else:
-            H.diagonal(dim1=1, dim2=2).add_(frame_damp)
+        torch.bmm(Jw.transpose(1, 2), J, out=H).diagonal(dim1=1, dim2=2).add_(damp)
         torch.sum(torch.mul(Jw, E, out=JwE), 1, keepdim=True, out=g)  # cheaper than a 1-column product
         g.view(n, F + 1, 3).addcmul_(prior, x.transpose(0, 1))
         L, info = torch.linalg.cholesky_ex(H)
