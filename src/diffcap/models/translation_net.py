@@ -53,6 +53,8 @@ METHOD = "translation"
 #: Calls of fewer frames than this (a stream's few new frames) run PyTorch's own LSTM kernel on
 #: the CPU, longer ones oneDNN's: measured at width 256, one thread, 10 frames 1.8 ms against
 #: oneDNN's 5.4, 240 frames 31 ms against 19 (they cross near 20; the results agree to 1e-6).
+#: The switch is torch's process-wide flag, set and restored around the call: the live server runs
+#: every model call on its one worker thread, so no other network call sees it.
 ONEDNN_MIN_FRAMES = 20
 
 
