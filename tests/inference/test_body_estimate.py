@@ -4,7 +4,9 @@ keypoints measure; captures show it never
 reads a Recording's ground truth or skeleton, and that the stream estimates causally."""
 
 import copy
+import json
 from dataclasses import replace
+from importlib import resources
 
 import numpy as np
 import pytest
@@ -18,6 +20,7 @@ from diffcap.geometry import axis_rotation
 from diffcap.indices import LANDMARK_JOINTS, NUM_KPTS
 from diffcap.inference.body_estimate import BodyEstimateConfig, BodyEstimator, body_summary, rest_directions
 from diffcap.inference.pipeline import CaptureConfig, Pipeline
+from diffcap.inference.refine import RefineConfig
 from diffcap.sensors.camera import Camera, intrinsics, look_at_rotation
 
 NEUTRAL = Skeleton.smpl_neutral().offsets
@@ -221,6 +224,36 @@ def test_the_proportions_outvote_a_wrong_wrist_and_keep_the_size_prior():
             float(b.offsets[legs].norm(dim=-1).sum()), rel=1e-5)
         total = float(a.offsets[1:22].norm(dim=-1).sum() / NEUTRAL[1:22].norm(dim=-1).sum())
         assert a.size == pytest.approx(total, rel=1e-5)  # the size it reports is its own total
+
+
+def test_the_refinement_fits_on_the_body_without_the_measured_proportions():
+    """With the proportions measured, the estimate also names the body the refinement fits on:
+    the same bones as the estimator without the measurement (on the same frames), not the
+    measured ones (docs/body.md, "Session 25"); without the measurement there is none apart."""
+    scale = torch.ones(24)
+    scale[[18, 19, 20, 21]] = 0.8
+    joints_root, root, kp, cam = proportions_case(scale)
+    on, off = (BodyEstimator(cam.K, cam.R, cam.t, BodyEstimateConfig(proportions=p)) for p in (True, False))
+    for e in (on, off):
+        e.update(joints_root, root, kp)
+    a, b = on.estimate(), off.estimate()
+    assert a.proportion_frames > 0 and b.fit_offsets is None
+    assert torch.equal(a.fit_offsets, b.offsets)
+    assert not torch.allclose(a.offsets, b.offsets, atol=1e-3)  # the measured arms are shorter
+
+
+def test_measured_proportions_move_the_bones_and_the_root_not_the_pose(model, rec):
+    """The capture with measured proportions: the refined rotations of the capture without them
+    (the fit's bones are the same), its own bones, and the root the translation finds on them."""
+    shipped = json.loads((resources.files("diffcap.assets") / "model" / "config.json").read_text())
+    refine = RefineConfig(**shipped["capture"]["refine"])  # with the limb fit, as shipped
+    for mode in ("sequence", "stream"):
+        plain, measured = (Pipeline(model, CaptureConfig(mode=mode, body_proportions=p),
+                                    refine_defaults=refine).capture(rec) for p in (False, True))
+        assert measured.body.proportion_frames > 0
+        assert torch.equal(measured.local_rot, plain.local_rot), mode
+        assert torch.equal(measured.body.fit_offsets, plain.offsets), mode
+        assert not torch.allclose(measured.offsets, plain.offsets, atol=1e-3), mode
 
 
 def test_a_keypoint_beyond_any_image_does_not_poison_the_proportions():

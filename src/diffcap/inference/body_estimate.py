@@ -140,7 +140,12 @@ class BodyEstimate:
     """Frames that voted for the size."""
     proportion_frames: int = 0
     """Frames the keypoints measured the proportions on (0: not measured)."""
-
+    fit_offsets: Float[torch.Tensor, "24 3"] | None = None
+    """With measured proportions: the body the keypoint refinement fits on, the size prior's
+    without the measurement (None: ``offsets``). The measured limbs also take in where the
+    detector puts its landmarks, and a fit on them turns that into rotations (development
+    ACCAD +0.3-0.5 mm, docs/body.md "Session 25"); the output and the translation use
+    ``offsets``."""
     @property
     def stature_m(self) -> float:
         """Stature of the estimated body (metres), on the neutral body's 1.70 m."""
@@ -325,7 +330,9 @@ class BodyEstimator:
             cam, cam_sd = cue[0] * jdm_size, cue[1] * jdm_size  # the votes measured the JDM's body
             w0, w1 = 1 / sd**2, 1 / cam_sd**2
             size, sd = (w0 * prior + w1 * cam) / (w0 + w1), (w0 + w1) ** -0.5
+        fit = None
         if self.proportion_frames:  # the measured shape on the blend's scale, its own total reported
+            fit = torch.as_tensor(self._dir * (body * size / body_size)[:, None], dtype=torch.float32)
             shape = body.copy()
             shape[_CHAIN] = self._proportions(body[_CHAIN], self._S)
             lengths = shape * size / body_size
@@ -336,7 +343,7 @@ class BodyEstimator:
         offsets = torch.as_tensor(self._dir * lengths[:, None], dtype=torch.float32)
         return BodyEstimate(offsets=offsets, size=float(size), size_sd=float(sd), camera_size=cam,
                             frames=self.frames, camera_frames=self.camera_frames,
-                            proportion_frames=self.proportion_frames)
+                            proportion_frames=self.proportion_frames, fit_offsets=fit)
 
 
 def rest_directions(block, where) -> np.ndarray | None:

@@ -278,6 +278,7 @@ def assemble(
     kp2d_history: np.ndarray | None = None,
     limb_fit: LimbFit | None = None,
     unsure_mm: torch.Tensor | None = None,
+    refine_offsets: torch.Tensor | None = None,
 ) -> Capture:
     """World pose from root-frame estimates; the root orientation is the pelvis IMU's and the
     root translation comes from ``tracker`` (:mod:`diffcap.inference.translation`, fed the
@@ -288,7 +289,9 @@ def assemble(
     frames just before ``kp2d``, for its jitter gate, when the sequence does not start here;
     ``limb_fit`` the static fit (arms, legs, torso) that sees these frames and corrects them first, when the
     refinement's ``limb_fit`` is on: :mod:`diffcap.inference.limb_fit`; ``unsure_mm`` the
-    frames' doubt for the refinement's kernel, :func:`unsure_of`)."""
+    frames' doubt for the refinement's kernel, :func:`unsure_of`; ``refine_offsets`` the bones
+    the refinement and the limb fit work on when they are not ``offsets``,
+    :attr:`~diffcap.inference.body_estimate.BodyEstimate.fit_offsets`)."""
     local = global_to_local(glob_root)
     local[:, 0] = root_ori
     if refine is not None and tracker is not None and tracker.use_camera and kp2d is not None:
@@ -297,10 +300,10 @@ def assemble(
         past = (None if kp2d_history is None or len(kp2d_history) == 0
                 else keypoints_z1(kp2d_history, tracker.K_inv))
         cam_R = torch.as_tensor(tracker.cam_R).float()
-        fit_offsets = offsets
+        fit_offsets = offsets if refine_offsets is None else refine_offsets
         if limb_fit is not None:
-            limb_fit.update(local, offsets, cam_R, kp)
-            local, fit_offsets = limb_fit.apply(local, offsets)
+            limb_fit.update(local, fit_offsets, cam_R, kp)
+            local, fit_offsets = limb_fit.apply(local, fit_offsets)
         local = refine_pose(local, fit_offsets, cam_R, kp, ori, valid, refine, kp_history=past,
                             unsure_mm=unsure_mm)
     _, rel = forward_kinematics(local, offsets)  # world orientation, pelvis at the origin
