@@ -200,7 +200,8 @@ def test_the_proportions_outvote_a_wrong_wrist_and_keep_the_size_prior():
     """Gross errors on a fifth of the frames (the left wrist 40 cm off in the image plane) move
     the measured proportions little (robust weights), and without a camera cue the size is the
     prior's: the measured proportions keep the prior's leg length."""
-    assert not BodyEstimateConfig().proportions  # off by default (docs/body.md, "Session 16")
+    assert not BodyEstimateConfig().proportions  # the estimator measures when asked ...
+    assert CaptureConfig().body_proportions  # ... and a capture asks (docs/body.md, "Session 25")
     scale = torch.ones(24)
     scale[[18, 19, 20, 21]] = 0.8
     joints_root, root, kp, cam = proportions_case(scale)

@@ -109,9 +109,8 @@ class BodyEstimateConfig:
     """Limb keypoints besides the ankle a frame needs to vote."""
     proportions: bool = False
     """Measure the proportions of the hips, legs, spine, collars and arms on the keypoints
-    (calibrated cameras only; :meth:`BodyEstimator._measure`). Off by default: on the held-out
-    clips the bones come out nearer the truth and the root translation farther from it
-    (docs/body.md, "Session 16")."""
+    (calibrated cameras only; :meth:`BodyEstimator._measure`). Off unless asked; a capture asks
+    by default (``CaptureConfig.body_proportions``: docs/body.md, "Session 25")."""
     proportion_sd_m: float = 0.03
     """Standard deviation of a limb keypoint's error at its depth (metres): the detector's."""
     proportion_corr_frames: float = 30.0

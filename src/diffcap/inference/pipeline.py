@@ -105,11 +105,13 @@ class CaptureConfig:
     live source's rest offsets where it has them, else the neutral body: only for a skeleton
     that was really measured), "neutral" (the SMPL neutral body) or "height:M" (the neutral
     body scaled to a stature of M metres). Metrics always score with the subject's true bones."""
-    body_proportions: bool = False
+    body_proportions: bool = True
     """With body "estimate" and a calibrated camera: also measure the proportions of the hips,
-    legs, spine, collars and arms on the keypoints (:meth:`BodyEstimator._measure`). Off by
-    default: the bones come out nearer the truth, the root translation farther (docs/body.md,
-    "Session 16")."""
+    legs, spine, collars and arms on the keypoints (:meth:`BodyEstimator._measure`): they are
+    the capture's bones and the translation's, nearer the truth than the size prior's; the
+    refinement still fits on the size prior's (``BodyEstimate.fit_offsets``), so the pose is
+    the same either way (docs/body.md, "Session 25"; off in sessions 16-24, when the fit used
+    them too and the translation network of then walked worse on them)."""
     mode: Mode = "sequence"
     """"sequence": the paper's offline inference (JDM windows blended, then the PDM over the
     blended joints); "window": each window JDM then PDM, blended afterwards; "stream": frame by
