@@ -68,8 +68,6 @@ def test_distill_takes_no_sampler_settings_and_no_settings_it_cannot_honour(tmp_
             TrainConfig(shards="s", out="o", distill="teacher", **extra)
     with pytest.raises(ValueError, match="pdm_steps >= 1"):
         TrainConfig(shards="s", out="o", distill="teacher", pdm_steps=0)
-    with pytest.raises(ValueError, match="keeps the teacher's JDM"):
-        TrainConfig(shards="s", out="o", distill="teacher", jdm_steps=0, init="other")
     with pytest.raises(ValueError, match="this run's own output folder"):
         TrainConfig(shards="s", out=str(tmp_path), distill=str(tmp_path / "checkpoint"))
 
@@ -207,3 +205,30 @@ def test_distill_truth_mixes_the_truth_into_the_target(tmp_path, monkeypatch):
         TrainConfig(shards="s", out="o", distill_truth=0.5)
     with pytest.raises(ValueError, match="distill_truth must be in"):
         TrainConfig(shards="s", out="o", distill="t", distill_truth=1.5)
+
+
+def test_a_pdm_student_continues_from_an_earlier_student_of_its_teacher_only(tmp_path):
+    """``jdm_steps`` 0 with an ``init``: its PDM is where the run starts, and its JDM must be the
+    teacher's (the PDM learns on joints the teacher's JDM samples); another JDM is refused
+    before any step, naming the init."""
+    from diffcap.errors import InputError
+
+    torch.set_num_threads(1)
+    write_walk_shards(tmp_path / "shards", range(1), seconds=1.5)
+    teacher_dir = _teacher(tmp_path / "teacher", tmp_path / "shards")
+    earlier = load_checkpoint(teacher_dir)
+    with torch.no_grad():
+        for p in earlier.pdm.parameters():
+            p.add_(0.01)
+    save_checkpoint(earlier, tmp_path / "earlier")
+    base = dict(shards=str(tmp_path / "shards"), distill=str(teacher_dir), jdm_steps=0, pdm_steps=1,
+                batch=4, save_every=1000, device="cpu", threads=1, lr=1e-12)
+    Trainer(TrainConfig(out=str(tmp_path / "run"), init=str(tmp_path / "earlier"), **base)).run()
+    student = load_checkpoint(tmp_path / "run" / "checkpoint")
+    for a, b in zip(student.pdm.state_dict().values(), earlier.pdm.state_dict().values(), strict=True):
+        torch.testing.assert_close(a, b, atol=1e-6, rtol=0)  # the earlier student's PDM, barely moved
+    other = TwoStageModel(earlier.config)  # fresh weights: another JDM
+    save_checkpoint(other, tmp_path / "other")
+    with pytest.raises(InputError, match="init's JDM is another") as e:
+        Trainer(TrainConfig(out=str(tmp_path / "run2"), init=str(tmp_path / "other"), **base)).run()
+    assert str(tmp_path / "other") in str(e.value.where)

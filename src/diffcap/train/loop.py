@@ -133,7 +133,8 @@ class TrainConfig:
     with that one-pass sampler (``steps`` 1, trailing spacing, guidance 1): two network passes a
     window instead of the teacher's. With ``jdm_steps`` 0 only the PDM is distilled: the JDM
     keeps the teacher's weights and sampling (its steps, spacing and guidance), and the PDM learns
-    from joints sampled so. The teacher must sample deterministically (eta 0). None: the paper's
+    from joints sampled so; an ``init`` must then hold the teacher's JDM (an earlier student of
+    it, whose PDM the run continues). The teacher must sample deterministically (eta 0). None: the paper's
     diffusion loss."""
 
     distill_truth: float = 0.0
@@ -157,8 +158,6 @@ class TrainConfig:
                                  f" it takes no {', '.join(asked) or 'first_step_share'}")
             if self.pdm_steps < 1:  # the saved one-pass PDM would be the teacher's first x0 guess
                 raise ValueError("distill needs pdm_steps >= 1 (the PDM is always distilled)")
-            if self.jdm_steps == 0 and self.init is not None:
-                raise ValueError("distill with jdm_steps 0 keeps the teacher's JDM: it takes no init")
             own = {Path(self.out).resolve(), (Path(self.out) / "checkpoint").resolve()}
             if Path(self.distill).resolve() in own:
                 raise ValueError(f"distill {self.distill!r} is this run's own output folder")
@@ -214,6 +213,10 @@ class DiffCapMethod(Method):
             model = load_checkpoint(resume, device)
         elif init:
             model = load_checkpoint(checkpoint_dir(init), device)
+            if self.teacher is not None and cfg.jdm_steps == 0 and cfg.init is not None \
+                    and not _same_weights(model.jdm, self.teacher.jdm):
+                raise InputError(cfg.init, "distill with jdm_steps 0 keeps the teacher's JDM, and this "
+                                 "init's JDM is another (start from the teacher or from a student of it)")
             if cfg.init_stats == "data":  # the same weights, normalised as these shards are
                 fresh = TwoStageModel(replace(model.config, stats=data.stats()))
                 fresh.load_state_dict(model.state_dict())
@@ -313,3 +316,9 @@ class Trainer(Engine):
     def __init__(self, cfg: TrainConfig, data: ShardDataset | None = None):
         self.cfg = cfg
         super().__init__(cfg.loop(), DiffCapMethod(cfg), asdict(cfg), data=data, resume=cfg.resume)
+
+
+def _same_weights(a: nn.Module, b: nn.Module) -> bool:
+    """Whether two networks of one architecture hold the same weights."""
+    sa, sb = a.state_dict(), b.state_dict()
+    return sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k].to(sa[k].device)) for k in sa)
