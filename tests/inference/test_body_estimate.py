@@ -255,6 +255,7 @@ def test_measured_proportions_move_the_bones_and_the_root_not_the_pose(model, re
         assert torch.equal(measured.local_rot, plain.local_rot), mode
         assert torch.equal(measured.body.fit_offsets, plain.offsets), mode
         assert not torch.allclose(measured.offsets, plain.offsets, atol=1e-3), mode
+        assert not torch.allclose(measured.trans, plain.trans, atol=1e-3), mode  # the root walks on them
 
 
 def test_a_keypoint_beyond_any_image_does_not_poison_the_proportions():

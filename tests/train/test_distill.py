@@ -229,6 +229,14 @@ def test_a_pdm_student_continues_from_an_earlier_student_of_its_teacher_only(tmp
         torch.testing.assert_close(a, b, atol=1e-6, rtol=0)  # the earlier student's PDM, barely moved
     other = TwoStageModel(earlier.config)  # fresh weights: another JDM
     save_checkpoint(other, tmp_path / "other")
-    with pytest.raises(InputError, match="init's JDM is another") as e:
+    with pytest.raises(InputError, match="this start's JDM") as e:
         Trainer(TrainConfig(out=str(tmp_path / "run2"), init=str(tmp_path / "other"), **base)).run()
     assert str(tmp_path / "other") in str(e.value.where)
+    # The teacher's JDM weights on other statistics sample other joints: refused too.
+    stats = earlier.config.stats
+    shifted = replace(earlier.config, stats=replace(stats, joints_mean=stats.joints_mean + 0.01))
+    renormed = TwoStageModel(shifted)
+    renormed.load_state_dict(earlier.state_dict())
+    save_checkpoint(renormed, tmp_path / "renormed")
+    with pytest.raises(InputError, match="this start's JDM"):
+        Trainer(TrainConfig(out=str(tmp_path / "run3"), init=str(tmp_path / "renormed"), **base)).run()

@@ -140,11 +140,12 @@ class BodyEstimate:
     proportion_frames: int = 0
     """Frames the keypoints measured the proportions on (0: not measured)."""
     fit_offsets: Float[torch.Tensor, "24 3"] | None = None
-    """With measured proportions: the body the keypoint refinement fits on, the size prior's
-    without the measurement (None: ``offsets``). The measured limbs also take in where the
-    detector puts its landmarks, and a fit on them turns that into rotations (development
-    ACCAD +0.3-0.5 mm, docs/body.md "Session 25"); the output and the translation use
-    ``offsets``."""
+    """With measured proportions: the rest offsets (metres, each joint in its parent's frame)
+    the keypoint refinement fits on, the estimate's bones without the measured proportions
+    (None: ``offsets``). The measured limbs also take in where the detector puts its
+    landmarks, and a fit on them turns that into rotations (development ACCAD refined MPJPE
+    +0.3-0.5 mm, docs/body.md "Session 25"); the output and the translation use ``offsets``."""
+
     @property
     def stature_m(self) -> float:
         """Stature of the estimated body (metres), on the neutral body's 1.70 m."""

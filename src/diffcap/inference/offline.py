@@ -289,8 +289,9 @@ def assemble(
     frames just before ``kp2d``, for its jitter gate, when the sequence does not start here;
     ``limb_fit`` the static fit (arms, legs, torso) that sees these frames and corrects them first, when the
     refinement's ``limb_fit`` is on: :mod:`diffcap.inference.limb_fit`; ``unsure_mm`` the
-    frames' doubt for the refinement's kernel, :func:`unsure_of`; ``refine_offsets`` the bones
-    the refinement and the limb fit work on when they are not ``offsets``,
+    frames' doubt for the refinement's kernel, :func:`unsure_of`; ``refine_offsets`` the rest
+    offsets (metres, parent frames) the refinement and the limb fit work on when they are not
+    ``offsets``,
     :attr:`~diffcap.inference.body_estimate.BodyEstimate.fit_offsets`)."""
     local = global_to_local(glob_root)
     local[:, 0] = root_ori

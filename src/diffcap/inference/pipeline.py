@@ -108,8 +108,8 @@ class CaptureConfig:
     body_proportions: bool = True
     """With body "estimate" and a calibrated camera: also measure the proportions of the hips,
     legs, spine, collars and arms on the keypoints (:meth:`BodyEstimator._measure`): they are
-    the capture's bones and the translation's, nearer the truth than the size prior's; the
-    refinement still fits on the size prior's (``BodyEstimate.fit_offsets``), so the pose is
+    the capture's bones and the translation's, nearer the truth than the estimate without
+    them; the refinement still fits on that one (``BodyEstimate.fit_offsets``), so the pose is
     the same either way (docs/body.md, "Session 25"; off in sessions 16-24, when the fit used
     them too and the translation network of then walked worse on them)."""
     mode: Mode = "sequence"

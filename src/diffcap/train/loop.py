@@ -213,10 +213,6 @@ class DiffCapMethod(Method):
             model = load_checkpoint(resume, device)
         elif init:
             model = load_checkpoint(checkpoint_dir(init), device)
-            if self.teacher is not None and cfg.jdm_steps == 0 and cfg.init is not None \
-                    and not _same_weights(model.jdm, self.teacher.jdm):
-                raise InputError(cfg.init, "distill with jdm_steps 0 keeps the teacher's JDM, and this "
-                                 "init's JDM is another (start from the teacher or from a student of it)")
             if cfg.init_stats == "data":  # the same weights, normalised as these shards are
                 fresh = TwoStageModel(replace(model.config, stats=data.stats()))
                 fresh.load_state_dict(model.state_dict())
@@ -224,6 +220,13 @@ class DiffCapMethod(Method):
                 model = fresh.to(device)
         else:
             model = TwoStageModel(ModelConfig.from_preset(cfg.preset, stats=data.stats())).to(device)
+        if self.teacher is not None and cfg.jdm_steps == 0 and not _same_jdm(model, self.teacher):
+            # whatever the start (an init, a resumed run, data statistics): the PDM learns on the
+            # joints this JDM samples, which must be the teacher's
+            where = resume if resume is not None else cfg.init or cfg.distill
+            raise InputError(where, "distill with jdm_steps 0 keeps the teacher's JDM, and this start's JDM "
+                             "(its weights or its normalisation) is another: start from the teacher or a "
+                             "student of it, with init_stats 'checkpoint'")
         if "rest_directions" not in model.capture_defaults and (dirs := data.rest_directions(cfg.exclude)):
             # a start without them (from scratch, or an init that has none): the body estimate's
             # bones along the rigs of these shards
@@ -318,7 +321,12 @@ class Trainer(Engine):
         super().__init__(cfg.loop(), DiffCapMethod(cfg), asdict(cfg), data=data, resume=cfg.resume)
 
 
-def _same_weights(a: nn.Module, b: nn.Module) -> bool:
-    """Whether two networks of one architecture hold the same weights."""
-    sa, sb = a.state_dict(), b.state_dict()
-    return sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k].to(sa[k].device)) for k in sa)
+def _same_jdm(a: TwoStageModel, b: TwoStageModel) -> bool:
+    """Whether two models' JDMs sample alike: the same weights and the same normalisation of
+    their inputs and output (IMU, keypoints, joints: the statistics are buffers outside the
+    JDM's own state)."""
+    sa, sb = a.jdm.state_dict(), b.jdm.state_dict()
+    if sa.keys() != sb.keys() or not all(torch.equal(sa[k], sb[k].to(sa[k].device)) for k in sa):
+        return False
+    stats = ("imu_mean", "imu_std", "kp_mean", "kp_std", "joints_mean", "joints_std")
+    return all(torch.equal(getattr(a, k), getattr(b, k).to(getattr(a, k).device)) for k in stats)
