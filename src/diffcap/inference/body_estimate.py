@@ -330,20 +330,21 @@ class BodyEstimator:
             cam, cam_sd = cue[0] * jdm_size, cue[1] * jdm_size  # the votes measured the JDM's body
             w0, w1 = 1 / sd**2, 1 / cam_sd**2
             size, sd = (w0 * prior + w1 * cam) / (w0 + w1), (w0 + w1) ** -0.5
-        fit = None
+        unmeasured = self._offsets(body * size / body_size)
+        offsets, fit = unmeasured, None
         if self.proportion_frames:  # the measured shape on the blend's scale, its own total reported
-            fit = torch.as_tensor(self._dir * (body * size / body_size)[:, None], dtype=torch.float32)
             shape = body.copy()
             shape[_CHAIN] = self._proportions(body[_CHAIN], self._S)
-            lengths = shape * size / body_size
+            offsets, fit = self._offsets(shape * size / body_size), unmeasured
             ratio = shape[_BODY_BONES].sum() / body[_BODY_BONES].sum()
             size, sd, cam = size * ratio, sd * ratio, None if cam is None else cam * ratio
-        else:
-            lengths = body * size / body_size
-        offsets = torch.as_tensor(self._dir * lengths[:, None], dtype=torch.float32)
         return BodyEstimate(offsets=offsets, size=float(size), size_sd=float(sd), camera_size=cam,
                             frames=self.frames, camera_frames=self.camera_frames,
                             proportion_frames=self.proportion_frames, fit_offsets=fit)
+
+    def _offsets(self, lengths: np.ndarray) -> torch.Tensor:
+        """Rest offsets (24, 3) metres, parent frames: bone ``lengths`` (24,) along the rest directions."""
+        return torch.as_tensor(self._dir * lengths[:, None], dtype=torch.float32)
 
 
 def rest_directions(block, where) -> np.ndarray | None:

@@ -291,8 +291,7 @@ def assemble(
     refinement's ``limb_fit`` is on: :mod:`diffcap.inference.limb_fit`; ``unsure_mm`` the
     frames' doubt for the refinement's kernel, :func:`unsure_of`; ``refine_offsets`` the rest
     offsets (metres, parent frames) the refinement and the limb fit work on when they are not
-    ``offsets``,
-    :attr:`~diffcap.inference.body_estimate.BodyEstimate.fit_offsets`)."""
+    ``offsets``: :attr:`~diffcap.inference.body_estimate.BodyEstimate.fit_offsets`)."""
     local = global_to_local(glob_root)
     local[:, 0] = root_ori
     if refine is not None and tracker is not None and tracker.use_camera and kp2d is not None:

@@ -134,8 +134,8 @@ class TrainConfig:
     window instead of the teacher's. With ``jdm_steps`` 0 only the PDM is distilled: the JDM
     keeps the teacher's weights and sampling (its steps, spacing and guidance), and the PDM learns
     from joints sampled so; an ``init`` must then hold the teacher's JDM (an earlier student of
-    it, whose PDM the run continues). The teacher must sample deterministically (eta 0). None: the paper's
-    diffusion loss."""
+    it, whose PDM the run continues). The teacher must sample deterministically (eta 0). None:
+    the paper's diffusion loss."""
 
     distill_truth: float = 0.0
     """With ``distill``: the share of the truth in the student's target, ``(1 - a) * teacher's
