@@ -1,5 +1,6 @@
-"""Print the training rigs' rest directions (``capture.rest_directions``), or write them into a
-checkpoint's ``config.json`` (atomically) with ``--write CKPT``.
+"""Print the training rigs' rest directions and mean bone lengths (``capture.rest_directions``,
+``capture.rest_lengths``), or write them into a checkpoint's ``config.json`` (atomically) with
+``--write CKPT``.
 
 How they are averaged: :mod:`diffcap.train.rest_directions`. ``diffcap train`` stores them itself
 in a run that started without them (from scratch); ``--init CKPT`` and ``--distill CKPT`` carry
@@ -24,7 +25,7 @@ import numpy as np
 from diffcap.atomic import write_bytes_atomic
 from diffcap.body.skeleton import Skeleton
 from diffcap.indices import JOINT_NAMES
-from diffcap.inference.body_estimate import rest_directions
+from diffcap.inference.body_estimate import rest_directions, rest_lengths
 from diffcap.train.rest_directions import capture_entry, dataset_sums, unit
 
 
@@ -54,19 +55,26 @@ def main(argv: list[str] | None = None) -> int:
     mean = np.asarray(entry["rest_directions"])
     neutral = unit(Skeleton.smpl_neutral().offsets.double().numpy())
     angle = np.degrees(np.arccos(np.clip((mean * neutral).sum(-1), -1.0, 1.0)))
-    for key, (_, n) in sorted(per.items()):
-        print(f"{key}: {n} frames")
+    lengths = np.asarray(entry["rest_lengths"])
+    neutral_len = Skeleton.smpl_neutral().offsets.double().norm(dim=-1).numpy()
+    for key, s in sorted(per.items()):
+        print(f"{key}: {s.frames} frames; bone lengths (cm) "
+              + " ".join(f"{JOINT_NAMES[k]} {100 * v:.1f}" for k, v in enumerate(s.lengths / s.frames) if k))
     print("angle to the neutral body's direction (deg): "
           + " ".join(f"{JOINT_NAMES[k]} {angle[k]:.0f}" for k in range(1, 24)))
+    print("mean bone lengths (cm; the neutral body's in brackets): "
+          + " ".join(f"{JOINT_NAMES[k]} {100 * lengths[k]:.1f} ({100 * neutral_len[k]:.1f})"
+                     for k in range(1, 24)))
     if a.write is None:
-        print(json.dumps(entry["rest_directions"]))
+        print(json.dumps({k: entry[k] for k in ("rest_directions", "rest_lengths")}))
         return 0
     path = a.write / "config.json"
     header = json.loads(path.read_text())
-    rest_directions(entry["rest_directions"], path)  # the entry the pipeline will read back
+    rest_directions(entry["rest_directions"], path)  # the entries the pipeline will read back
+    rest_lengths(entry["rest_lengths"], path)
     header.setdefault("capture", {}).update(entry)
     write_bytes_atomic(path, (json.dumps(header, indent=2) + "\n").encode())
-    print(f"wrote capture.rest_directions to {path}")
+    print(f"wrote capture.rest_directions and capture.rest_lengths to {path}")
     return 0
 
 

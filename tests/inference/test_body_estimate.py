@@ -18,7 +18,13 @@ from diffcap.data.synthesize import synthesize_recording
 from diffcap.errors import InputError
 from diffcap.geometry import axis_rotation
 from diffcap.indices import LANDMARK_JOINTS, NUM_KPTS
-from diffcap.inference.body_estimate import BodyEstimateConfig, BodyEstimator, body_summary, rest_directions
+from diffcap.inference.body_estimate import (
+    BodyEstimateConfig,
+    BodyEstimator,
+    body_summary,
+    rest_directions,
+    rest_lengths,
+)
 from diffcap.inference.pipeline import CaptureConfig, Pipeline
 from diffcap.inference.refine import RefineConfig
 from diffcap.sensors.camera import Camera, intrinsics, look_at_rotation
@@ -92,6 +98,89 @@ def test_bones_blend_the_jdm_and_the_neutral_body():
         assert e.size == pytest.approx(float(want[:21].sum() / neutral[:21].sum()), rel=1e-5)
     assert BodyEstimateConfig().jdm_proportions == 0.5
     assert BodyEstimator().estimate().frames == 0  # before any frame: the neutral body
+
+
+def test_the_checkpoints_rest_lengths_are_the_prior_of_the_rigs_conventions():
+    """``capture.rest_lengths`` (the training rigs' mean bones) stand where the neutral body's
+    lengths stood for the bones that are a rig's convention (pelvis -> hips, the spine, the
+    neck, the collars): bone by bone half the JDM's and half theirs; the limbs, the size's
+    scale and the body the refinement fits on stay the neutral blend's."""
+    scale = torch.full((24,), 0.9)
+    scale[[20, 21]] = 1.2
+    J = forward_kinematics(torch.eye(3).expand(1, 24, 3, 3), NEUTRAL * scale[:, None])[1][0]
+    jdm = (NEUTRAL * scale[:, None]).norm(dim=-1).double()
+    neutral = NEUTRAL.norm(dim=-1).double()
+    rig = 0.5 * neutral  # every bone half the neutral's: only the conventions' may take it
+    rig[12] = 0.08  # spine3 -> neck: Bandai-Namco's 8 cm, the neutral body's 22
+    est = BodyEstimator(lengths=rig.numpy())
+    est.update(J[1:].expand(5, 23, 3), torch.eye(3).expand(5, 3, 3))
+    e = est.estimate()
+    convention = torch.tensor([1, 2, 3, 6, 9, 12, 13, 14, 15, 16, 17])
+    want = 0.5 * jdm + 0.5 * neutral
+    want[convention] = 0.5 * jdm[convention] + 0.5 * rig[convention]
+    assert torch.allclose(e.offsets.norm(dim=-1).double()[1:], want[1:], atol=1e-5)
+    assert e.offsets.norm(dim=-1)[12] == pytest.approx(0.5 * 0.9 * 0.216 + 0.04, abs=1e-3)
+    # the refinement's body: the neutral blend (what the estimator without rest lengths gives)
+    plain = BodyEstimator()
+    plain.update(J[1:].expand(5, 23, 3), torch.eye(3).expand(5, 3, 3))
+    assert e.fit_offsets is not None and torch.equal(e.fit_offsets, plain.estimate().offsets)
+    assert e.track_offsets is not None and torch.equal(e.track_offsets, plain.estimate().offsets)
+    assert plain.estimate().fit_offsets is None and plain.estimate().track_offsets is None
+    # the size reported is the capture's bones' total against the neutral body's (stature 1.70 m x size)
+    assert e.size == pytest.approx(float(want[1:22].sum() / neutral[1:22].sum()), rel=1e-5)
+
+
+@pytest.mark.parametrize("bad, says", [
+    ([0.0] + [0.1] * 22, "24 finite"), ([0.0] + [float("inf")] * 23, "24 finite"), ("long", "24 finite"),
+    ([0.0] + [0.1] * 22 + [True], "24 finite"), ([0.1] * 24, "pelvis"),
+    ([0.0] + [0.1] * 22 + [0.0], "longer than 0"), ([0.0] + [0.1] * 22 + [1.5], "at most 1 m")])
+def test_malformed_rest_lengths_name_the_checkpoint(model, bad, says):
+    m = copy.deepcopy(model)
+    m.capture_defaults = {"rest_lengths": bad}
+    with pytest.raises(InputError, match=says) as info:
+        Pipeline(m, name="ckpt/x")
+    assert "ckpt/x: config.json" in str(info.value)
+    assert rest_lengths(None, "x") is None
+
+
+def test_a_capture_builds_on_the_checkpoints_rest_lengths(model, rec):
+    """Two checkpoints alike but for the prior's spine3 -> neck: without a camera (no size cue,
+    no measured proportions) each capture's bone is half the JDM's and half its prior's, so the
+    two differ by half the priors' difference, offline and streamed."""
+    neck = {}
+    for length in (0.08, 0.20):
+        m = copy.deepcopy(model)
+        rig = NEUTRAL.norm(dim=-1).double().numpy().copy()
+        rig[12] = length
+        m.capture_defaults = {"rest_lengths": rig.tolist()}
+        for mode in ("sequence", "stream"):
+            cap = Pipeline(m, CaptureConfig(method="diffcap-no-camera", mode=mode)).capture(stripped(rec))
+            neck[length, mode] = float(cap.offsets[12].norm())
+    for mode in ("sequence", "stream"):
+        assert neck[0.20, mode] - neck[0.08, mode] == pytest.approx(0.06, abs=1e-5), mode
+
+
+def test_the_rest_lengths_change_the_bones_not_the_pose_or_the_root(model, rec):
+    """With the camera (the size cue, the measured proportions, the refinement, the translation's
+    camera fix): the checkpoint's ``rest_lengths`` give the capture other torso bones, and the
+    same rotations and root path — the refinement fits, and the translation walks on, the body
+    estimated without them (``fit_offsets``, ``track_offsets``)."""
+    caps = {}
+    for length in (None, 0.08):
+        m = copy.deepcopy(model)
+        if length is not None:
+            rig = NEUTRAL.norm(dim=-1).double().numpy().copy()
+            rig[[12, 16, 17]] = length  # the neck and the collar -> shoulder bones
+            m.capture_defaults = {"rest_lengths": rig.tolist()}
+        for mode in ("sequence", "stream"):
+            caps[length, mode] = Pipeline(m, CaptureConfig(mode=mode)).capture(stripped(rec))
+    for mode in ("sequence", "stream"):
+        plain, rigged = caps[None, mode], caps[0.08, mode]
+        assert plain.body.proportion_frames > 0 and rigged.body.track_offsets is not None, mode
+        assert torch.equal(plain.local_rot, rigged.local_rot) and torch.equal(plain.trans, rigged.trans), mode
+        assert float(rigged.offsets[12].norm()) < float(plain.offsets[12].norm()) - 0.02, mode
+        assert torch.allclose(rigged.offsets[[4, 5, 7, 8, 18, 19, 20, 21]],
+                              plain.offsets[[4, 5, 7, 8, 18, 19, 20, 21]], atol=0.01), mode  # the limbs
     assert torch.allclose(BodyEstimator().estimate().offsets, NEUTRAL, atol=1e-6)
 
 

@@ -1,5 +1,6 @@
-"""``capture.rest_directions``: a run from scratch stores its rigs' rest directions itself, each
-dataset counted once; a fine-tune keeps its start's; the tool writes the same entry."""
+"""``capture.rest_directions`` and ``capture.rest_lengths``: a run from scratch stores its rigs' rest
+directions and mean bone lengths itself, each dataset counted once; a fine-tune keeps its start's;
+the tool writes the same entries."""
 
 from __future__ import annotations
 
@@ -14,11 +15,11 @@ from tests.tool_module import load_tool
 from tests.train.test_train import write_walk_shards
 
 from diffcap.errors import InputError
-from diffcap.inference.body_estimate import rest_directions
+from diffcap.inference.body_estimate import rest_directions, rest_lengths
 from diffcap.models.checkpoint import load_checkpoint
 from diffcap.train.dataset import ShardDataset
 from diffcap.train.loop import TrainConfig, Trainer
-from diffcap.train.rest_directions import capture_entry, dataset_sums, mean_directions
+from diffcap.train.rest_directions import capture_entry, dataset_sums, mean_directions, mean_lengths
 
 
 def _unit(a: np.ndarray) -> np.ndarray:
@@ -40,15 +41,19 @@ def shards(tmp_path_factory) -> Path:
     return folder
 
 
-def _expected(folder: Path) -> np.ndarray:
-    """Frame-weighted mean of the shards' unit rest offsets (one dataset), written out here."""
-    acc = np.zeros((24, 3))
+def _expected(folder: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Frame-weighted mean of the shards' unit rest offsets and of their lengths (one dataset),
+    written out here."""
+    acc, lengths, frames = np.zeros((24, 3)), np.zeros(24), 0
     for f in sorted(folder.glob("*.npz")):
         with np.load(f) as z:
-            acc += _unit(z["rest_offsets"].astype(np.float64)) * len(z["joints_root"])
+            off, n = z["rest_offsets"].astype(np.float64), len(z["joints_root"])
+        acc += _unit(off) * n
+        lengths += np.linalg.norm(off, axis=-1) * n
+        frames += n
     out = _unit(acc)
     out[0] = 0.0
-    return out
+    return out, lengths / frames
 
 
 def _train(shards: Path, out: Path, **over) -> Trainer:
@@ -68,7 +73,10 @@ def test_a_run_from_scratch_saves_its_rigs_rest_directions(shards, tmp_path):
     kept.mkdir()
     for f in sorted(shards.glob("walk_0[01].npz")):
         shutil.copy(f, kept / f.name)
-    np.testing.assert_allclose(got, _expected(kept), atol=2e-6)
+    want_dirs, want_len = _expected(kept)
+    np.testing.assert_allclose(got, want_dirs, atol=2e-6)
+    np.testing.assert_allclose(header["capture"]["rest_lengths"], want_len, atol=2e-6)
+    assert header["capture"]["rest_lengths"][0] == 0.0
     assert header["capture"]["rest_directions_from"] == {
         "datasets": {".": sum(len(np.load(f)["joints_root"]) for f in kept.glob("*.npz"))},
         "exclude": "walk_02"}
@@ -76,6 +84,7 @@ def test_a_run_from_scratch_saves_its_rigs_rest_directions(shards, tmp_path):
     m = load_checkpoint(tmp_path / "run" / "checkpoint")
     d = rest_directions(m.capture_defaults["rest_directions"], "x")
     assert d[0].tolist() == [0.0, 0.0, 0.0] and np.allclose(np.linalg.norm(d[1:], axis=-1), 1.0)
+    np.testing.assert_allclose(rest_lengths(m.capture_defaults["rest_lengths"], "x"), want_len, atol=2e-6)
 
 
 def test_each_dataset_counts_once_whatever_its_frames():
@@ -85,7 +94,10 @@ def test_each_dataset_counts_once_whatever_its_frames():
     # within a dataset each shard's unit directions weigh by its frames: (0.1, 0.9, 0) unit
     sums = dataset_sums([("/d/big/a.bvh", up, 900), ("/d/big/b.bvh", side, 100),
                          ("/d/small/c.bvh", fwd, 20)])
-    assert {k: n for k, (_, n) in sums.items()} == {"big": 1000, "small": 20}
+    assert {k: s.frames for k, s in sums.items()} == {"big": 1000, "small": 20}
+    # lengths: frame-weighted within "big" (0.9 * 0.2 + 0.1 * 0.6 = 0.24), then each dataset once
+    np.testing.assert_allclose(mean_lengths(sums)[1:], (0.24 + 0.3) / 2, atol=1e-12)
+    assert mean_lengths(sums)[0] == 0.0
     big = np.array([0.1, 0.9, 0.0]) / np.linalg.norm([0.1, 0.9, 0.0])
     want = (big + [0.0, 0.0, 1.0]) / np.linalg.norm(big + [0.0, 0.0, 1.0])
     mean = mean_directions(sums)
@@ -100,7 +112,7 @@ def test_each_dataset_counts_once_whatever_its_frames():
     # relative and absolute sources of the same folders group together
     rel = dataset_sums([("big/a.bvh", up, 900), (str(Path("big/b.bvh").resolve()), side, 100),
                         ("small/c.bvh", fwd, 20)])
-    assert {k: n for k, (_, n) in rel.items()} == {"big": 1000, "small": 20}
+    assert {k: s.frames for k, s in rel.items()} == {"big": 1000, "small": 20}
 
 
 def test_a_fine_tune_keeps_its_starts_rest_directions(shards, tmp_path):
@@ -122,12 +134,13 @@ def test_the_tool_writes_what_training_stores(shards, tmp_path):
     _train(shards, tmp_path / "run")
     ckpt = tmp_path / "run" / "checkpoint"
     header = json.loads((ckpt / "config.json").read_text())
-    del header["capture"]["rest_directions"], header["capture"]["rest_directions_from"]
+    keys = ("rest_directions", "rest_lengths", "rest_directions_from")
+    for k in keys:
+        del header["capture"][k]
     (ckpt / "config.json").write_text(json.dumps(header))
     assert tool.main(["--shards", str(shards), "--write", str(ckpt)]) == 0
     written = json.loads((ckpt / "config.json").read_text())["capture"]
-    assert {k: written[k] for k in ("rest_directions", "rest_directions_from")} == \
-        ShardDataset(str(shards)).rest_directions()
+    assert {k: written[k] for k in keys} == ShardDataset(str(shards)).rest_directions()
 
 
 def test_a_shard_with_malformed_rest_offsets_is_named(shards, tmp_path):

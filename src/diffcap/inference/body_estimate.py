@@ -8,7 +8,13 @@ feeds the whole sequence at once):
    its two joints in the JDM's estimate (root frame, metres). The JDM reads the IMUs and the
    keypoints, but with no metric cue for size it answers in the size of the bodies it was trained
    on: its proportions (blended half and half with the neutral body's: ``jdm_proportions``),
-   and that size as the prior's mean.
+   and that size as the prior's mean. The bones from the pelvis to the hips, along the spine to
+   the neck and head and across the collars to the shoulders are a rig's convention more than a
+   body's (spine3 -> neck: the neutral's 22 cm, Bandai-Namco's 8, CMU's original rig's 27): the
+   capture's bones blend those with the checkpoint's ``rest_lengths`` instead (the training rigs'
+   mean bones, each dataset once; the networks learned those rigs), at the size the neutral
+   blend gives, so the legs and arms, the size and the body the refinement fits on stay the
+   neutral blend's (``BodyEstimate.fit_offsets``; docs/body.md, "Session 26").
 2. **Size from the camera and the floor** (calibrated cameras only). On each frame the lower
    ankle (of the JDM's pose) is taken as standing: its keypoint's ray meets the floor plane ``y = ankle_m``
    (the world is Y up, floor at 0, as the root translation assumes): that fixes the ankle's
@@ -79,6 +85,10 @@ def _chain_bones() -> tuple[np.ndarray, np.ndarray]:
 _CHAIN, _ON_CHAIN = _chain_bones()
 #: Which of them are the thighs and shins: the measured proportions keep the prior's leg length.
 _LEGS = np.isin(_CHAIN, (4, 5, 7, 8))
+#: Bones whose length is a rig's convention more than a body's (child joint indices): pelvis ->
+#: hips, the spine to the neck and head, spine3 -> collars -> shoulders. The capture's bones take
+#: their prior from the checkpoint's ``rest_lengths``; the limbs' stays the neutral body's.
+_CONVENTION = np.array([1, 2, 3, 6, 9, 12, 13, 14, 15, 16, 17])
 
 
 def _rays(uv: np.ndarray, K_inv: np.ndarray) -> np.ndarray:
@@ -140,11 +150,17 @@ class BodyEstimate:
     proportion_frames: int = 0
     """Frames the keypoints measured the proportions on (0: not measured)."""
     fit_offsets: Float[torch.Tensor, "24 3"] | None = None
-    """With measured proportions: the rest offsets (metres, each joint in its parent's frame)
-    the keypoint refinement fits on, the estimate's bones without the measured proportions
-    (None: ``offsets``). The measured limbs also take in where the detector puts its
-    landmarks, and a fit on them turns that into rotations (development ACCAD refined MPJPE
-    +0.3-0.5 mm, docs/body.md "Session 25"); the output and the translation use ``offsets``."""
+    """The rest offsets (metres, each joint in its parent's frame) the keypoint refinement fits
+    on (None: ``offsets``): the JDM's lengths blended with the neutral body's, without the
+    measured proportions or the checkpoint's ``rest_lengths``. The measured limbs also take in
+    where the detector puts its landmarks, and a fit on them turns that into rotations
+    (development ACCAD refined MPJPE +0.3-0.5 mm, docs/body.md "Session 25"); a fit on the
+    rigs' torso costs ACCAD 0.2 mm ("Session 26"). The output uses ``offsets``."""
+    track_offsets: Float[torch.Tensor, "24 3"] | None = None
+    """The rest offsets (metres, each joint in its parent's frame) the root translation walks on
+    (None: ``offsets``): the measured proportions on the neutral blend, without the checkpoint's
+    ``rest_lengths`` (the translation on the rigs' torso: held-out Bandai-1 root error +1.3 cm,
+    docs/body.md "Session 26")."""
 
     @property
     def stature_m(self) -> float:
@@ -156,14 +172,19 @@ class BodyEstimator:
     """Accumulates the cues frame by frame; :meth:`estimate` at any time gives the body so far."""
 
     def __init__(self, K=None, cam_R=None, cam_t=None, config: BodyEstimateConfig | None = None,
-                 directions: np.ndarray | None = None):
+                 directions: np.ndarray | None = None, lengths: np.ndarray | None = None):
         """``K`` intrinsics (pixels), ``cam_R``, ``cam_t`` the world -> camera extrinsics (metres);
         any of them None: no camera cue. ``directions`` (24, 3) the bones' rest directions (unit,
         each in its parent's frame; a checkpoint's :func:`rest_directions`), None: the neutral
-        body's."""
+        body's. ``lengths`` (24,) the prior's bone lengths (metres; a checkpoint's
+        :func:`rest_lengths`), None: the neutral body's. The size stays relative to the neutral
+        body's total either way."""
         self.cfg = config or BodyEstimateConfig()
         neutral = Skeleton.smpl_neutral().offsets.double()
         self._neutral_len = neutral.norm(dim=-1).numpy()
+        self._shape_prior = self._neutral_len.copy()  # the output's prior: rig conventions, neutral limbs
+        if lengths is not None:
+            self._shape_prior[_CONVENTION] = np.asarray(lengths, np.float64)[_CONVENTION]
         self._neutral_dir = (neutral / neutral.norm(dim=-1, keepdim=True).clamp(min=1e-9)).numpy()
         self._dir = self._neutral_dir if directions is None else np.asarray(directions, np.float64)
         self._len_sum = np.zeros(len(PARENTS))
@@ -226,7 +247,12 @@ class BodyEstimator:
             return
         D, use, ray = D[frames], use[frames], _rays(np.nan_to_num(v[frames]), K_inv)
         A = projection_rows(torch.from_numpy(ray[..., :2] / ray[..., 2:])).numpy()  # (n, 12, 2, 3)
-        M = np.concatenate([A, np.einsum("nlab,nkb->nlak", A, D) * _ON_CHAIN[None, :, None]], -1)
+        M = np.concatenate([A, (A @ np.swapaxes(D, 1, 2)[:, None]) * _ON_CHAIN[None, :, None]], -1)
+        rows = M.reshape(len(M), -1, M.shape[-1])  # (n, 24, 3 + bones): the residuals' rows
+
+        def normal(w: np.ndarray) -> np.ndarray:  # sum over rows of w M^T M, per frame (batched matmuls)
+            return np.swapaxes(rows * np.repeat(w, 2, axis=1)[..., None], 1, 2) @ rows
+
         k2 = cfg.proportion_kernel_m**2
         scale = 1.0 / (cfg.proportion_sd_m**2 * cfg.proportion_corr_frames)
         S = np.zeros_like(self._S)
@@ -235,12 +261,12 @@ class BodyEstimator:
             x = np.concatenate([np.zeros((len(M), 3)), np.broadcast_to(L, (len(M), len(L)))], -1)
             w = use.astype(np.float64)
             for _ in range(2):  # the frame's pelvis at these lengths, then the residuals' weights
-                N = np.einsum("nl,nlai,nlaj->nij", w, M, M)
+                N = normal(w)
                 rhs = (N[:, :3, 3:] @ L)[..., None]
                 x[:, :3] = -np.linalg.solve(N[:, :3, :3] + 1e-12 * np.eye(3), rhs)[..., 0]
                 r2 = ((M @ x[:, None, :, None])[..., 0] ** 2).sum(-1)
                 w = use * (k2 / (k2 + r2)) ** 2
-            N = np.einsum("nl,nlai,nlaj->nij", w, M, M)
+            N = normal(w)
             TT, TL, LL = N[:, :3, :3] + 1e-12 * np.eye(3), N[:, :3, 3:], N[:, 3:, 3:]
             Sf = LL - np.swapaxes(TL, 1, 2) @ np.linalg.solve(TT, TL)
             good = np.isfinite(Sf).all((1, 2))  # a keypoint far beyond any image overflows
@@ -259,11 +285,11 @@ class BodyEstimator:
         L = np.linalg.solve(S + P, P @ prior)
         return L * (prior[_LEGS].sum() / L[_LEGS].sum())
 
-    def _blend(self) -> np.ndarray:
-        """Bone lengths (metres, 24: index 0 unused) of the JDM's body so far and the neutral's,
-        blended bone by bone (``jdm_proportions``)."""
+    def _blend(self, prior: np.ndarray | None = None) -> np.ndarray:
+        """Bone lengths (metres, 24: index 0 unused) of the JDM's body so far and ``prior``'s
+        (None: the neutral body's), blended bone by bone (``jdm_proportions``)."""
         w = self.cfg.jdm_proportions
-        return w * self._mean_lengths() + (1.0 - w) * self._neutral_len
+        return w * self._mean_lengths() + (1.0 - w) * (self._neutral_len if prior is None else prior)
 
     def _mean_lengths(self) -> np.ndarray:
         """The JDM's bone lengths so far (metres, 24; the neutral body's before any frame)."""
@@ -330,17 +356,23 @@ class BodyEstimator:
             cam, cam_sd = cue[0] * jdm_size, cue[1] * jdm_size  # the votes measured the JDM's body
             w0, w1 = 1 / sd**2, 1 / cam_sd**2
             size, sd = (w0 * prior + w1 * cam) / (w0 + w1), (w0 + w1) ** -0.5
-        unmeasured = self._offsets(body * size / body_size)
-        offsets, fit = unmeasured, None
-        if self.proportion_frames:  # the measured shape on the blend's scale, its own total reported
-            shape = body.copy()
-            shape[_CHAIN] = self._proportions(body[_CHAIN], self._S)
-            offsets, fit = self._offsets(shape * size / body_size), unmeasured
-            ratio = shape[_BODY_BONES].sum() / body[_BODY_BONES].sum()
-            size, sd, cam = size * ratio, sd * ratio, None if cam is None else cam * ratio
+        def at_size(lengths: np.ndarray) -> torch.Tensor:  # the blend's lengths brought to the size
+            return self._offsets(lengths * size / body_size)
+
+        fit = at_size(body)  # the neutral blend: what the refinement fits on
+        shape = self._blend(self._shape_prior)  # the rigs' conventions, the neutral blend's limbs
+        walk = body.copy()  # the neutral blend, measured: what the translation walks on
+        if self.proportion_frames:  # the measured shapes on the blend's scale, the output's total reported
+            shape[_CHAIN] = self._proportions(shape[_CHAIN], self._S)
+            walk[_CHAIN] = self._proportions(body[_CHAIN], self._S)
+        offsets, track = at_size(shape), at_size(walk)
+        ratio = shape[_BODY_BONES].sum() / body[_BODY_BONES].sum()
+        size, sd, cam = size * ratio, sd * ratio, None if cam is None else cam * ratio
+        fit, track = (None if torch.equal(offsets, b) else b for b in (fit, track))
         return BodyEstimate(offsets=offsets, size=float(size), size_sd=float(sd), camera_size=cam,
                             frames=self.frames, camera_frames=self.camera_frames,
-                            proportion_frames=self.proportion_frames, fit_offsets=fit)
+                            proportion_frames=self.proportion_frames, fit_offsets=fit,
+                            track_offsets=track)
 
     def _offsets(self, lengths: np.ndarray) -> torch.Tensor:
         """Rest offsets (24, 3) metres, parent frames: bone ``lengths`` (24,) along the rest directions."""
@@ -366,6 +398,25 @@ def rest_directions(block, where) -> np.ndarray | None:
         raise InputError(where, "capture.rest_directions: every bone's direction must be a unit vector "
                          f"(lengths {norms.min():.3f}-{norms.max():.3f})")
     d[1:] /= norms[:, None]
+    return d
+
+
+def rest_lengths(block, where) -> np.ndarray | None:
+    """The ``rest_lengths`` entry of a checkpoint's capture block (24 bone lengths in metres, the
+    pelvis's 0: the prior's bones) as an array, None where the block has none; ``where`` (the
+    config file) names it in the error of a malformed one."""
+    if block is None:
+        return None
+    ok = isinstance(block, list) and len(block) == len(PARENTS) and all(
+        isinstance(x, (int, float)) and not isinstance(x, bool) for x in block)
+    d = np.asarray(block, dtype=np.float64) if ok else None
+    if d is None or not np.isfinite(d).all():
+        raise InputError(where, f"capture.rest_lengths must be {len(PARENTS)} finite numbers (metres)")
+    if d[0] != 0.0:
+        raise InputError(where, "capture.rest_lengths: the pelvis (entry 0) has no bone: it must be 0")
+    if d[1:].min() <= 0.0 or d[1:].max() > 1.0:
+        raise InputError(where, "capture.rest_lengths: every bone must be longer than 0 and at most 1 m "
+                         f"(got {d[1:].min():.3f}-{d[1:].max():.3f})")
     return d
 
 

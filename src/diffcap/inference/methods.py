@@ -282,6 +282,7 @@ def capture_method(
             offsets = estimate.offsets
         cap = assemble(joints_root, glob_root, f.root_ori, offsets, rec.fps,
                        refine_offsets=None if estimate is None else estimate.fit_offsets,
+                       track_offsets=None if estimate is None else estimate.track_offsets,
                        tracker=tracker, kp2d=rec.kp2d,
                        imu=recording_tracker_imu(rec, f.root_ori), refine=refine,
                        limb_fit=limb_fit_for(refine), unsure_mm=unsure_of(refine, disagreement))

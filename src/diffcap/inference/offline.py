@@ -279,6 +279,7 @@ def assemble(
     limb_fit: LimbFit | None = None,
     unsure_mm: torch.Tensor | None = None,
     refine_offsets: torch.Tensor | None = None,
+    track_offsets: torch.Tensor | None = None,
 ) -> Capture:
     """World pose from root-frame estimates; the root orientation is the pelvis IMU's and the
     root translation comes from ``tracker`` (:mod:`diffcap.inference.translation`, fed the
@@ -291,7 +292,9 @@ def assemble(
     refinement's ``limb_fit`` is on: :mod:`diffcap.inference.limb_fit`; ``unsure_mm`` the
     frames' doubt for the refinement's kernel, :func:`unsure_of`; ``refine_offsets`` the rest
     offsets (metres, parent frames) the refinement and the limb fit work on when they are not
-    ``offsets``: :attr:`~diffcap.inference.body_estimate.BodyEstimate.fit_offsets`)."""
+    ``offsets``: :attr:`~diffcap.inference.body_estimate.BodyEstimate.fit_offsets`;
+    ``track_offsets`` those the root translation walks on when they are not ``offsets``:
+    :attr:`~diffcap.inference.body_estimate.BodyEstimate.track_offsets`)."""
     local = global_to_local(glob_root)
     local[:, 0] = root_ori
     if refine is not None and tracker is not None and tracker.use_camera and kp2d is not None:
@@ -307,7 +310,8 @@ def assemble(
         local = refine_pose(local, fit_offsets, cam_R, kp, ori, valid, refine, kp_history=past,
                             unsure_mm=unsure_mm)
     _, rel = forward_kinematics(local, offsets)  # world orientation, pelvis at the origin
-    trans = tracker.run(rel, kp2d, imu=imu) if tracker is not None else torch.zeros(len(local), 3)
+    walk = rel if track_offsets is None else forward_kinematics(local, track_offsets)[1]
+    trans = tracker.run(walk, kp2d, imu=imu) if tracker is not None else torch.zeros(len(local), 3)
     joints = rel + trans[:, None]
     jdm = torch.cat([torch.zeros(len(local), 1, 3), joints_root], 1)
     jdm = (root_ori[:, None] @ jdm[..., None])[..., 0]

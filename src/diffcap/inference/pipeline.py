@@ -35,7 +35,7 @@ from diffcap.data.recording import Recording
 from diffcap.diffusion.ddim import DdimSampler, Spacing, check_guidance
 from diffcap.errors import InputError
 from diffcap.indices import FPS
-from diffcap.inference.body_estimate import BodyEstimateConfig, BodyEstimator, rest_directions
+from diffcap.inference.body_estimate import BodyEstimateConfig, BodyEstimator, rest_directions, rest_lengths
 from diffcap.inference.methods import CAMERA_FREE, METHOD_NAMES, Models, capture_method, model_for
 from diffcap.inference.offline import (
     Capture,
@@ -82,15 +82,17 @@ def parse_body(spec: str) -> tuple[str, float | None]:
     raise ValueError(f"body must be 'estimate', 'recording', 'neutral' or 'height:METRES', got {spec!r}")
 
 
-def _rest_directions_of(model, models: Models, where: str):
-    """The body estimate's bone directions, checked at load (:func:`rest_directions`): the
-    method's checkpoint's, else DiffCap's where the models are a benchmark's set (its baselines
-    train on the same rigs); None: the neutral body's."""
+def _rest_body_of(model, models: Models, where: str):
+    """The body estimate's bone directions and prior lengths, checked at load
+    (:func:`rest_directions`, :func:`rest_lengths`): the method's checkpoint's, else DiffCap's
+    where the models are a benchmark's set (its baselines train on the same rigs); each None:
+    the neutral body's."""
     for owner in (model, models.get("diffcap") if isinstance(models, Mapping) else None):
-        block = getattr(owner, "capture_defaults", {}).get("rest_directions")
-        if block is not None:
-            return rest_directions(block, where)
-    return None
+        block = getattr(owner, "capture_defaults", {})
+        if block.get("rest_directions") is not None or block.get("rest_lengths") is not None:
+            return (rest_directions(block.get("rest_directions"), where),
+                    rest_lengths(block.get("rest_lengths"), where))
+    return None, None
 
 
 @dataclass(frozen=True)
@@ -271,7 +273,8 @@ class Pipeline:
         self.net_threads = NetworkThreads(thread_options(cfg.threads)[::-1])
         self.sampler = self._sampler()
         self.refine = self._refine(refine_defaults)
-        self.rest_directions = _rest_directions_of(self.model, models, f"{self.name or 'model'}: config.json")
+        self.rest_directions, self.rest_lengths = _rest_body_of(self.model, models,
+                                                                f"{self.name or 'model'}: config.json")
         self.net = self.model
         self._graphs: dict[bool, object] = {}  # the fast paths' ONNX window graph, by camera use
         if cfg.path == "int8":
@@ -433,10 +436,11 @@ class Pipeline:
 
     def _body_estimator(self, *camera) -> BodyEstimator:
         """A fresh body estimate for one capture or stream: this capture's settings, the
-        checkpoint's rest directions (``capture.rest_directions``; the neutral body's where it
-        has none); ``camera`` (K, cam_R, cam_t) or nothing."""
+        checkpoint's rest directions and prior lengths (``capture.rest_directions``,
+        ``capture.rest_lengths``; the neutral body's where it has none); ``camera`` (K, cam_R,
+        cam_t) or nothing."""
         return BodyEstimator(*camera, config=BodyEstimateConfig(proportions=self.config.body_proportions),
-                             directions=self.rest_directions)
+                             directions=self.rest_directions, lengths=self.rest_lengths)
 
     def _net_models(self) -> Models:
         """The models the path runs: the int8 copy in place of the method's own model."""

@@ -260,10 +260,11 @@ class StreamingEngine:
         apart = self.f_joints.disagreement_mm  # of exactly these frames (the fader's last output)
         unsure = unsure_of(self.refine, apart, np.array(self.apart, dtype=np.float64))
         self.apart.extend(apart.tolist())
-        fit = None if self.body_estimate is None else self.body_estimate.fit_offsets
+        est = self.body_estimate
         cap = assemble(joints, rot, root, self.offsets, self.fps, tracker=self.tracker, kp2d=kp, imu=imu,
                        refine=self.refine, kp2d_history=hist, limb_fit=self.limb_fit, unsure_mm=unsure,
-                       refine_offsets=fit)
+                       refine_offsets=None if est is None else est.fit_offsets,
+                       track_offsets=None if est is None else est.track_offsets)
         return self._smoothed(self.smoother.push(cap.local_rot, cap.trans, cap.jdm_joints, apart))
 
     def _smoothed(self, out: tuple[torch.Tensor, ...] | None) -> Capture | None:

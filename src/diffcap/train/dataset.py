@@ -159,8 +159,8 @@ class ShardDataset:
         return WindowBatch(imu, self.kp[idx], self.joints[idx], self.rot6d[idx])
 
     def rest_directions(self, exclude: str | None = None) -> dict | None:
-        """The ``capture`` block entries of the training rigs' rest directions
-        (:func:`diffcap.train.rest_directions.capture_entry`; ``exclude`` is recorded with them),
+        """The ``capture`` block entries of the training rigs' rest directions and mean bone
+        lengths (:func:`diffcap.train.rest_directions.capture_entry`; ``exclude`` is recorded with them),
         None where no shard carries rest offsets."""
         return capture_entry(dataset_sums(self.rigs), exclude) if self.rigs else None
 

@@ -227,10 +227,11 @@ class DiffCapMethod(Method):
             raise InputError(where, "distill with jdm_steps 0 keeps the teacher's JDM, and this start's JDM "
                              "(its weights or its normalisation) is another: start from the teacher or a "
                              "student of it, with init_stats 'checkpoint'")
-        if "rest_directions" not in model.capture_defaults and (dirs := data.rest_directions(cfg.exclude)):
+        if not {"rest_directions", "rest_lengths"} <= model.capture_defaults.keys() and (
+                dirs := data.rest_directions(cfg.exclude)):
             # a start without them (from scratch, or an init that has none): the body estimate's
-            # bones along the rigs of these shards
-            model.capture_defaults = {**model.capture_defaults, **dirs}
+            # bones along the rigs of these shards; an init's own entries are kept
+            model.capture_defaults = {**dirs, **model.capture_defaults}
         if cfg.distill is not None:  # no sampler option comes with it (TrainConfig refuses them)
             sampling = dict(_ONE_PASS)
             if cfg.jdm_steps == 0:  # the PDM alone: the JDM samples as the teacher does
