@@ -1,4 +1,5 @@
-"""tools/similar_motion.py (error per motion class and source), tools/compare_evals.py (the gate)."""
+"""tools/similar_motion.py (error per motion class and source), tools/compare_evals.py (the gate),
+tools/body_check.py's per-bone report."""
 
 from __future__ import annotations
 
@@ -94,3 +95,22 @@ def test_spread_probe_gates_per_frame_on_the_causal_running_median():
     assert base == 10.0 and taken == pytest.approx(5 / 14) and gated == pytest.approx((9 * 10 + 5 * 4) / 14)
     with pytest.raises(ValueError, match="one value per frame"):
         probe.gated_error({"a": {**clip, "spread": spread[:-1]}}, 3, 8.0)
+
+
+def test_body_checks_per_bone_report_separates_size_from_proportions():
+    """Two captures of 23 bones (cm): one with every bone 10 % long (the size wrong, the
+    proportions right), one exact but for its neck bone 5 cm long."""
+    per_bone = load_tool("body_check").per_bone
+    true = np.tile(np.linspace(8.0, 45.0, 23), (2, 1))
+    est = true.copy()
+    est[0] *= 1.1
+    est[1, 11] += 5.0  # bone 12, spine3 -> neck
+    rows = per_bone(est, true)
+    assert [r["bone"] for r in rows][:3] == ["left_hip", "right_hip", "spine1"] and len(rows) == 23
+    neck = rows[11]
+    assert neck["bone"] == "neck" and neck["signed_cm"] == pytest.approx((0.1 * true[0, 11] + 5.0) / 2)
+    assert neck["within_2cm"] == 0.0  # 10 % of 27 cm and 5 cm: both beyond 2 cm
+    # the first capture is exact once its total is put right; the second's neck stays 4.6 cm long
+    assert neck["within_2cm_size_exact"] == 0.5
+    long = rows[20]  # 41.6 cm: 4.2 cm long in the first capture, exact in the second
+    assert long["within_2cm"] == 0.5 and long["within_2cm_size_exact"] == 1.0

@@ -6,7 +6,11 @@ it with the body estimated (never reading the Recording's skeleton) and compares
 bone lengths with the true ones; the neutral body's error is printed beside it.
 
     python tools/body_check.py --data DIR --format bvh --every 4 --scales 0.85,1,1.15 \\
-        --condition clean --imu-noise [--proportions] [--checkpoint CKPT] [--json OUT]
+        --condition clean --imu-noise [--no-proportions] [--checkpoint CKPT] [--json OUT]
+
+After the summary it prints every bone's mean signed error (estimate - truth, cm), its share
+within 2 cm, and that share had the size been exact (the estimate scaled to the true total of
+the body's bones): what the proportions miss, apart from the size.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ import torch
 
 from diffcap.body.skeleton import Skeleton
 from diffcap.data.synthesize import sequence_seed, synthesize_recording
+from diffcap.indices import JOINT_NAMES
 from diffcap.inference.pipeline import CaptureConfig, Pipeline
 from diffcap.io.formats import FORMATS, list_sources, load_sequences
 from diffcap.sensors.imu import ImuNoiseModel
@@ -38,8 +43,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--imu-noise", action="store_true")
     p.add_argument("--twist-reference", default=None, choices=("frame0", "rest"))
     p.add_argument("--checkpoint", default=None)
-    p.add_argument("--proportions", action="store_true",
-                   help="also measure the proportions on the keypoints (--body-proportions)")
+    p.add_argument("--proportions", action=argparse.BooleanOptionalAction, default=True,
+                   help="measure the proportions on the keypoints, as a capture does by default "
+                        "(--no-proportions: as --no-body-proportions)")
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
     torch.set_num_threads(1)
@@ -85,9 +91,25 @@ def main(argv: list[str] | None = None) -> int:
           f"{100 * summary['with_camera_cue']:.0f} %"
           f" | neutral body: mean {summary['neutral_mean_cm']:.2f} cm, max {summary['neutral_max_cm']:.1f}, "
           f"{100 * summary['neutral_within_2cm']:.0f} % within 2 cm")
+    bones = per_bone(np.array([r["est_cm"] for r in rows]), np.array([r["true_cm"] for r in rows]))
+    summary["per_bone"] = bones
+    print("bone (child joint): mean signed error cm, share within 2 cm (with the size exact)")
+    print("  " + ", ".join(f"{b['bone']} {b['signed_cm']:+.1f} {100 * b['within_2cm']:.0f} % "
+                           f"({100 * b['within_2cm_size_exact']:.0f} %)" for b in bones))
     if a.json:
         Path(a.json).write_text(json.dumps({"summary": summary, "rows": rows}, indent=1))
     return 0
+
+
+def per_bone(est_cm: np.ndarray, true_cm: np.ndarray) -> list[dict]:
+    """Each of the 23 bones' (child joint 1..23) mean signed error (cm), its share within 2 cm, and
+    that share with each capture's estimate scaled to its true body total (the 21 bones without
+    the hands): ``est_cm``, ``true_cm`` (captures, 23) bone lengths in cm."""
+    exact = est_cm * (true_cm[:, :21].sum(1, keepdims=True) / est_cm[:, :21].sum(1, keepdims=True))
+    return [{"bone": JOINT_NAMES[k + 1], "signed_cm": float((est_cm - true_cm)[:, k].mean()),
+             "within_2cm": float((np.abs(est_cm - true_cm)[:, k] <= 2).mean()),
+             "within_2cm_size_exact": float((np.abs(exact - true_cm)[:, k] <= 2).mean())}
+            for k in range(est_cm.shape[1])]
 
 
 if __name__ == "__main__":
