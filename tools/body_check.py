@@ -6,7 +6,7 @@ it with the body estimated (never reading the Recording's skeleton) and compares
 bone lengths with the true ones; the neutral body's error is printed beside it.
 
     python tools/body_check.py --data DIR --format bvh --every 4 --scales 0.85,1,1.15 \\
-        --condition clean --imu-noise [--no-proportions] [--checkpoint CKPT] [--json OUT]
+        --condition clean --imu-noise [--no-proportions] [--given-height] [--checkpoint CKPT] [--json OUT]
 
 After the summary it prints every bone's mean signed error (estimate - truth, cm), its share
 within 2 cm, and that share had the size been exact (the estimate scaled to the true total of
@@ -27,6 +27,7 @@ import torch
 from diffcap.body.skeleton import Skeleton
 from diffcap.data.synthesize import sequence_seed, synthesize_recording
 from diffcap.indices import JOINT_NAMES
+from diffcap.inference.body_estimate import stature_of
 from diffcap.inference.pipeline import CaptureConfig, Pipeline
 from diffcap.io.formats import FORMATS, list_sources, load_sequences
 from diffcap.sensors.imu import ImuNoiseModel
@@ -46,6 +47,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--proportions", action=argparse.BooleanOptionalAction, default=True,
                    help="measure the proportions on the keypoints, as a capture does by default "
                         "(--no-proportions: as --no-body-proportions)")
+    p.add_argument("--given-height", action="store_true",
+                   help="give each capture the subject's stature, as a user who measured it does "
+                        "(--body height:M, M the stature of the clip's own skeleton: stature_of)")
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
     torch.set_num_threads(1)
@@ -62,8 +66,12 @@ def main(argv: list[str] | None = None) -> int:
                 rec = synthesize_recording(sq, a.condition, seed=sequence_seed(stem, 0),
                                            imu_noise=ImuNoiseModel() if a.imu_noise else None)
                 true = torch.from_numpy(rec.rest_offsets).float().norm(dim=-1)[1:]
-                cap = pipe.capture(replace(rec, rest_offsets=None, gt_local_rot=None, gt_trans=None,
-                                           gt_joints=None))
+                run = pipe
+                if a.given_height:  # the tape measure's figure: the skeleton itself stays unread
+                    height = stature_of(torch.from_numpy(rec.rest_offsets).float())
+                    run = Pipeline(pipe.models, replace(cfg, body=f"height:{height:.3f}"), name=pipe.name)
+                cap = run.capture(replace(rec, rest_offsets=None, gt_local_rot=None, gt_trans=None,
+                                          gt_joints=None))
                 est = cap.offsets.norm(dim=-1)[1:]
                 err, nerr = (est - true).abs() * 100, (neutral - true).abs() * 100  # cm
                 size_true = float(true[:21].sum() / neutral[:21].sum())

@@ -2,6 +2,7 @@
 calls (offline, stream) giving the same poses."""
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -11,9 +12,9 @@ from diffcap.body.skeleton import Skeleton
 from diffcap.data.procedural import procedural_walk
 from diffcap.data.synthesize import synthesize_recording
 from diffcap.errors import InputError
+from diffcap.inference.body_estimate import NEUTRAL_STATURE_M, stature_of
 from diffcap.inference.pipeline import (
     DEFAULT_STRIDE,
-    NEUTRAL_STATURE_M,
     CaptureConfig,
     Pipeline,
     parse_body,
@@ -69,13 +70,20 @@ def test_body_options_pick_the_bones(model, rec):
     off, label = Pipeline(model, CaptureConfig(body="neutral")).offsets(rec.rest_offsets)
     assert label == "neutral" and torch.equal(off, neutral)
     off, label = Pipeline(model, CaptureConfig(body="height:1.87")).offsets(rec.rest_offsets)
-    assert label == "height:1.87" and torch.allclose(off, neutral * 1.87 / NEUTRAL_STATURE_M)
+    assert label == "height:1.87" and off is None  # estimated, at that stature: never the Recording's
     assert parse_body("height:1.6") == ("height", 1.6)
-    # A taller body: the same rotations, longer limbs (metres).
-    tall = Pipeline(model, CaptureConfig(body="height:2.0")).capture(rec)
-    base = Pipeline(model, CaptureConfig(body="neutral")).capture(rec)
-    reach = lambda c: (c.joints[:, 20] - c.joints[:, 0]).norm(dim=-1).mean()  # noqa: E731
-    assert torch.allclose(reach(tall) / reach(base), torch.tensor(2.0 / NEUTRAL_STATURE_M), rtol=1e-3)
+    # A measured stature: the estimate's proportions (the neutral body's no longer), its size
+    # the one that gives the stature; a taller subject the same shape, larger (metres).
+    for mode in ("sequence", "stream"):
+        caps = {h: Pipeline(model, CaptureConfig(body=f"height:{h}", mode=mode)).capture(_stripped(rec))
+                for h in (1.6, 2.0)}
+        for h, cap in caps.items():
+            assert cap.body is not None and cap.body.stature_m == pytest.approx(h, abs=1e-5), mode
+        assert torch.allclose(caps[2.0].offsets, caps[1.6].offsets * (2.0 / 1.6), atol=1e-6), mode
+        lengths = caps[1.6].offsets.norm(dim=-1)[1:]
+        plain = neutral.norm(dim=-1)[1:]
+        assert not torch.allclose(lengths / lengths.sum(), plain / plain.sum(), atol=1e-3), mode
+    assert stature_of(neutral) == pytest.approx(NEUTRAL_STATURE_M)
 
 
 def test_refinement_defaults_come_from_the_checkpoint_and_the_config_decides(model, tmp_path):
@@ -202,3 +210,8 @@ def test_the_int8_path_runs_the_quantised_copy_also_given_models_by_method(model
     for models in (model, {"diffcap": model}):
         pipe = Pipeline(models, CaptureConfig(path="int8"))
         assert pipe.net is not model and pipe._net_models()["diffcap"] is pipe.net
+
+
+def _stripped(rec):
+    """The Recording without its skeleton and ground truth (what a real capture has)."""
+    return replace(rec, rest_offsets=None, gt_local_rot=None, gt_trans=None, gt_joints=None)

@@ -26,7 +26,9 @@ feeds the whole sequence at once):
    where the lower foot is off the floor (a jump, a chair) vote wrong; the median outvotes them
    while they are a minority.
 
-The size is the precision-weighted mean of the prior and the camera cue. The prior's mean is
+The size is the precision-weighted mean of the prior and the camera cue, or, with a measured
+stature (``BodyEstimateConfig.stature_m``, ``--body height:M``), the size that gives the
+estimated body that stature: the tape measure fixes the size, the data the proportions. The prior's mean is
 the JDM's own size (``prior="jdm"``, sd ``prior_sd``: adult stature varies by about 4 %), not
 the neutral body's: rigs place joints differently (Bandai-Namco's bones total 0.85 of the
 neutral's with legs as long, its shoulder joints 0.20 m apart against 0.39), so the neutral's
@@ -57,7 +59,7 @@ from diffcap.errors import InputError
 from diffcap.indices import LANDMARK_JOINTS, PARENTS
 from diffcap.sensors.keypoint_geometry import projection_rows
 
-_LEFT_ANKLE, _RIGHT_ANKLE = 7, 8
+_LEFT_ANKLE, _RIGHT_ANKLE, _HEAD = 7, 8, 15
 _ANKLE_LANDMARK = {_LEFT_ANKLE: 27, _RIGHT_ANKLE: 28}
 _LIMB_LM = np.array(list(LANDMARK_JOINTS))  # the 12 limb landmarks and their joints
 _LIMB_JT = np.array(list(LANDMARK_JOINTS.values()))
@@ -131,6 +133,12 @@ class BodyEstimateConfig:
     """Standard deviation of each bone's prior (the JDM-and-neutral blend), relative to it."""
     proportion_points: int = 8
     """Limb keypoints a frame needs to measure the proportions."""
+    stature_m: float | None = None
+    """A measured stature (metres, ``--body height:M``): the body's size is the one that gives the
+    estimated proportions this stature (:func:`stature_of`); the camera cue is still reported.
+    None: the size is estimated."""
+    stature_sd_m: float = 0.01
+    """Standard deviation of a measured stature (metres): a tape measure's."""
 
 
 @dataclass(frozen=True)
@@ -164,8 +172,8 @@ class BodyEstimate:
 
     @property
     def stature_m(self) -> float:
-        """Stature of the estimated body (metres), on the neutral body's 1.70 m."""
-        return 1.70 * self.size
+        """Stature of the estimated body (metres): :func:`stature_of` its offsets."""
+        return stature_of(self.offsets)
 
 
 class BodyEstimator:
@@ -356,15 +364,19 @@ class BodyEstimator:
             cam, cam_sd = cue[0] * jdm_size, cue[1] * jdm_size  # the votes measured the JDM's body
             w0, w1 = 1 / sd**2, 1 / cam_sd**2
             size, sd = (w0 * prior + w1 * cam) / (w0 + w1), (w0 + w1) ** -0.5
-        def at_size(lengths: np.ndarray) -> torch.Tensor:  # the blend's lengths brought to the size
-            return self._offsets(lengths * size / body_size)
-
-        fit = at_size(body)  # the neutral blend: what the refinement fits on
         shape = self._blend(self._shape_prior)  # the rigs' conventions, the neutral blend's limbs
         walk = body.copy()  # the neutral blend, measured: what the translation walks on
         if self.proportion_frames:  # the measured shapes on the blend's scale, the output's total reported
             shape[_CHAIN] = self._proportions(shape[_CHAIN], self._S)
             walk[_CHAIN] = self._proportions(body[_CHAIN], self._S)
+        if cfg.stature_m is not None:  # measured: the size that gives the output body that stature
+            tall = stature_of(self._offsets(shape)) / body_size  # metres per unit of size
+            size, sd = cfg.stature_m / tall, cfg.stature_sd_m / tall
+
+        def at_size(lengths: np.ndarray) -> torch.Tensor:  # the blend's lengths brought to the size
+            return self._offsets(lengths * size / body_size)
+
+        fit = at_size(body)  # the neutral blend: what the refinement fits on
         offsets, track = at_size(shape), at_size(walk)
         ratio = shape[_BODY_BONES].sum() / body[_BODY_BONES].sum()
         size, sd, cam = size * ratio, sd * ratio, None if cam is None else cam * ratio
@@ -377,6 +389,30 @@ class BodyEstimator:
     def _offsets(self, lengths: np.ndarray) -> torch.Tensor:
         """Rest offsets (24, 3) metres, parent frames: bone ``lengths`` (24,) along the rest directions."""
         return torch.as_tensor(self._dir * lengths[:, None], dtype=torch.float32)
+
+
+def _rest_height(offsets: torch.Tensor) -> float:
+    """Height (metres) of the head joint above the lower ankle joint in the rest pose of a body
+    with these rest offsets (24, 3; metres, parent frames, Y up)."""
+    off = offsets.double()
+    y = [0.0] * len(PARENTS)
+    for j in range(1, len(PARENTS)):
+        y[j] = y[PARENTS[j]] + float(off[j, 1])
+    return y[_HEAD] - min(y[_LEFT_ANKLE], y[_RIGHT_ANKLE])
+
+
+NEUTRAL_STATURE_M = 1.70
+"""Stature (metres) of the neutral body: its head joint stands 1.474 m above its ankle joints in
+the rest pose, plus about 0.23 m from the ankles to the sole and from the head joint to the crown."""
+
+
+def stature_of(offsets: torch.Tensor) -> float:
+    """Stature (metres) of a body with these rest offsets (24, 3; metres, parent frames): the
+    neutral body's 1.70 m times the ratio of their heights from the lower ankle to the head joint
+    at rest. The ankles' height above the floor and the crown's above the head joint scale with
+    the rest; bones that are a rig's convention but not height (collars, shoulders, arms) do not
+    count, so a rig with narrow shoulders is not made taller to make up its bone total."""
+    return NEUTRAL_STATURE_M * _rest_height(offsets) / _rest_height(Skeleton.smpl_neutral().offsets)
 
 
 def rest_directions(block, where) -> np.ndarray | None:

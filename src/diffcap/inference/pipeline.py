@@ -35,7 +35,12 @@ from diffcap.data.recording import Recording
 from diffcap.diffusion.ddim import DdimSampler, Spacing, check_guidance
 from diffcap.errors import InputError
 from diffcap.indices import FPS
-from diffcap.inference.body_estimate import BodyEstimateConfig, BodyEstimator, rest_directions, rest_lengths
+from diffcap.inference.body_estimate import (
+    BodyEstimateConfig,
+    BodyEstimator,
+    rest_directions,
+    rest_lengths,
+)
 from diffcap.inference.methods import CAMERA_FREE, METHOD_NAMES, Models, capture_method, model_for
 from diffcap.inference.offline import (
     Capture,
@@ -61,9 +66,6 @@ PATHS: tuple[str, ...] = PathName.__args__  # type: ignore[attr-defined]
 ONNX_PATHS: tuple[str, ...] = ("fast", "fast-int8")
 #: The stride of each mode when none is given.
 DEFAULT_STRIDE = {"sequence": OFFLINE_STRIDE, "window": OFFLINE_STRIDE, "stream": LIVE_STRIDE}
-#: Stature (metres) of the neutral body: its head joint stands 1.536 m above its lowest joint
-#: in the rest pose, plus about 0.16 m from the head joint to the crown and the sole.
-NEUTRAL_STATURE_M = 1.70
 
 
 def parse_body(spec: str) -> tuple[str, float | None]:
@@ -105,8 +107,9 @@ class CaptureConfig:
     """Bones the pose is built on: "estimate" (estimated from the capture's own data, causally
     in the stream, the neutral body as the prior: docs/body.md), "recording" (the Recording's or
     live source's rest offsets where it has them, else the neutral body: only for a skeleton
-    that was really measured), "neutral" (the SMPL neutral body) or "height:M" (the neutral
-    body scaled to a stature of M metres). Metrics always score with the subject's true bones."""
+    that was really measured), "neutral" (the SMPL neutral body) or "height:M" (estimated as
+    "estimate" does, at the measured stature of M metres: the size from the tape measure, the
+    proportions from the data; docs/body.md). Metrics always score with the subject's true bones."""
     body_proportions: bool = True
     """With body "estimate" and a calibrated camera: also measure the proportions of the hips,
     legs, spine, collars and arms on the keypoints (:meth:`BodyEstimator._measure`): they are
@@ -346,16 +349,14 @@ class Pipeline:
     def offsets(self, rest_offsets: np.ndarray | torch.Tensor | None) -> tuple[torch.Tensor | None, str]:
         """The rest offsets (24, 3) metres the pose is built on, and what they are ("recording",
         "neutral", "height:M"), from the source's own ``rest_offsets`` (None: it has none);
-        (None, "estimate") when they are estimated from the capture's data (never from
-        ``rest_offsets``)."""
-        kind, stature = parse_body(self.config.body)
-        if kind == "estimate":
-            return None, "estimate"
+        (None, "estimate" or "height:M") when they are estimated from the capture's data (never
+        from ``rest_offsets``; "height:M" at that measured stature)."""
+        kind, _ = parse_body(self.config.body)
+        if kind in ("estimate", "height"):
+            return None, self.config.body
         neutral = Skeleton.smpl_neutral().offsets
         if kind == "recording" and rest_offsets is not None:
             return torch.as_tensor(np.asarray(rest_offsets), dtype=torch.float32), "recording"
-        if kind == "height":
-            return neutral * (stature / NEUTRAL_STATURE_M), self.config.body
         return neutral, "neutral"
 
     def applied(self, camera: bool = True, body: str | None = None) -> dict:
@@ -439,8 +440,10 @@ class Pipeline:
         checkpoint's rest directions and prior lengths (``capture.rest_directions``,
         ``capture.rest_lengths``; the neutral body's where it has none); ``camera`` (K, cam_R,
         cam_t) or nothing."""
-        return BodyEstimator(*camera, config=BodyEstimateConfig(proportions=self.config.body_proportions),
-                             directions=self.rest_directions, lengths=self.rest_lengths)
+        kind, stature = parse_body(self.config.body)
+        cfg = BodyEstimateConfig(proportions=self.config.body_proportions,
+                                 stature_m=stature if kind == "height" else None)
+        return BodyEstimator(*camera, config=cfg, directions=self.rest_directions, lengths=self.rest_lengths)
 
     def _net_models(self) -> Models:
         """The models the path runs: the int8 copy in place of the method's own model."""
