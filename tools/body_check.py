@@ -2,8 +2,10 @@
 
 For each clip of a dataset folder, and each stature scale of its skeleton (the motion's bones
 and root path multiplied by it), it synthesises a Recording under a capture condition, captures
-it with the body estimated (never reading the Recording's skeleton) and compares the estimated
-bone lengths with the true ones; the neutral body's error is printed beside it.
+it with the body estimated (the capture never reads the Recording's skeleton; with
+``--given-height`` the tool reads it to give the capture the stature a tape measure would,
+``stature_of``) and compares the estimated bone lengths with the true ones; the neutral body's
+error is printed beside it.
 
     python tools/body_check.py --data DIR --format bvh --every 4 --scales 0.85,1,1.15 \\
         --condition clean --imu-noise [--no-proportions] [--given-height] [--checkpoint CKPT] [--json OUT]
@@ -67,7 +69,8 @@ def main(argv: list[str] | None = None) -> int:
                                            imu_noise=ImuNoiseModel() if a.imu_noise else None)
                 true = torch.from_numpy(rec.rest_offsets).float().norm(dim=-1)[1:]
                 run = pipe
-                if a.given_height:  # the tape measure's figure: the skeleton itself stays unread
+                height = None
+                if a.given_height:  # the tape measure's figure: the capture does not see the skeleton
                     height = stature_of(torch.from_numpy(rec.rest_offsets).float())
                     run = Pipeline(pipe.models, replace(cfg, body=f"height:{height:.3f}"), name=pipe.name)
                 cap = run.capture(replace(rec, rest_offsets=None, gt_local_rot=None, gt_trans=None,
@@ -75,7 +78,8 @@ def main(argv: list[str] | None = None) -> int:
                 est = cap.offsets.norm(dim=-1)[1:]
                 err, nerr = (est - true).abs() * 100, (neutral - true).abs() * 100  # cm
                 size_true = float(true[:21].sum() / neutral[:21].sum())
-                rows.append({"name": stem, "scale": s, "true_size": size_true, "size": cap.body.size,
+                rows.append({"name": stem, "scale": s, "given_height_m": height, "true_size": size_true,
+                             "size": cap.body.size,
                              "camera_size": cap.body.camera_size, "camera_frames": cap.body.camera_frames,
                              "err_cm": err.tolist(), "neutral_err_cm": nerr.tolist(),
                              "true_cm": (true * 100).tolist(), "est_cm": (est * 100).tolist()})
@@ -88,7 +92,8 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     e = np.array([r["err_cm"] for r in rows])
     n = np.array([r["neutral_err_cm"] for r in rows])
-    summary = {"clips": len(rows), "mean_cm": float(e.mean()), "max_cm": float(e.max()),
+    summary = {"clips": len(rows), "given_height": a.given_height, "mean_cm": float(e.mean()),
+               "max_cm": float(e.max()),
                "within_2cm": float((e <= 2).mean()), "neutral_mean_cm": float(n.mean()),
                "neutral_max_cm": float(n.max()), "neutral_within_2cm": float((n <= 2).mean()),
                "size_abs_err": float(np.mean([abs(r["size"] - r["true_size"]) for r in rows])),

@@ -126,14 +126,15 @@ def test_the_checkpoints_rest_lengths_are_the_prior_of_the_rigs_conventions():
     assert e.fit_offsets is not None and torch.equal(e.fit_offsets, plain.estimate().offsets)
     assert e.track_offsets is not None and torch.equal(e.track_offsets, plain.estimate().offsets)
     assert plain.estimate().fit_offsets is None and plain.estimate().track_offsets is None
-    # the size reported is the capture's bones' total against the neutral body's (stature 1.70 m x size)
+    # the size reported is the capture's bones' total against the neutral body's
     assert e.size == pytest.approx(float(want[1:22].sum() / neutral[1:22].sum()), rel=1e-5)
 
 
 @pytest.mark.parametrize("bad, says", [
     ([0.0] + [0.1] * 22, "24 finite"), ([0.0] + [float("inf")] * 23, "24 finite"), ("long", "24 finite"),
     ([0.0] + [0.1] * 22 + [True], "24 finite"), ([0.1] * 24, "pelvis"),
-    ([0.0] + [0.1] * 22 + [0.0], "longer than 0"), ([0.0] + [0.1] * 22 + [1.5], "at most 1 m")])
+    ([0.0] + [0.1] * 22 + [0.0], "longer than 0"), ([0.0] + [0.1] * 22 + [1.5], "at most 1 m"),
+    ([0.0, 10**400] + [0.1] * 22, "24 finite")])
 def test_malformed_rest_lengths_name_the_checkpoint(model, bad, says):
     m = copy.deepcopy(model)
     m.capture_defaults = {"rest_lengths": bad}

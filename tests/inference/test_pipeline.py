@@ -80,10 +80,30 @@ def test_body_options_pick_the_bones(model, rec):
         for h, cap in caps.items():
             assert cap.body is not None and cap.body.stature_m == pytest.approx(h, abs=1e-5), mode
         assert torch.allclose(caps[2.0].offsets, caps[1.6].offsets * (2.0 / 1.6), atol=1e-6), mode
-        lengths = caps[1.6].offsets.norm(dim=-1)[1:]
-        plain = neutral.norm(dim=-1)[1:]
-        assert not torch.allclose(lengths / lengths.sum(), plain / plain.sum(), atol=1e-3), mode
+        # never the Recording's skeleton or truth: the same capture with them left in
+        full = Pipeline(model, CaptureConfig(body="height:1.6", mode=mode)).capture(rec)
+        same = caps[1.6]
+        assert torch.equal(full.offsets, same.offsets) and torch.equal(full.local_rot, same.local_rot), mode
+        assert torch.equal(full.trans, same.trans), mode
+
+
+def test_stature_counts_the_height_bones_along_the_neutral_directions():
+    """``stature_of``: the head joint's rest height above the ankles, relative to the neutral
+    body's 1.474 m at 1.70 m, each bone's length laid along the neutral body's rest direction."""
+    neutral = Skeleton.smpl_neutral().offsets
     assert stature_of(neutral) == pytest.approx(NEUTRAL_STATURE_M)
+    assert stature_of(neutral * 1.1) == pytest.approx(1.1 * NEUTRAL_STATURE_M)
+    arms = neutral.clone()
+    arms[13:] *= 2.0  # collars, shoulders, arms, hands (and the head: 15)
+    arms[15] = neutral[15]
+    assert stature_of(arms) == pytest.approx(NEUTRAL_STATURE_M)  # width is not height
+    neck = neutral.clone()
+    neck[12] *= 2.0  # spine3 -> neck, 21.6 cm, almost straight up
+    rise = float(neutral[12, 1])  # its vertical part, metres
+    assert stature_of(neck) == pytest.approx(NEUTRAL_STATURE_M * (1.474 + rise) / 1.474, rel=1e-3)
+    # a rig's own rest directions do not count: the same lengths turned sideways, the same stature
+    turned = neutral.norm(dim=-1, keepdim=True) * torch.tensor([1.0, 0.0, 0.0])
+    assert stature_of(turned) == pytest.approx(NEUTRAL_STATURE_M)
 
 
 def test_refinement_defaults_come_from_the_checkpoint_and_the_config_decides(model, tmp_path):

@@ -126,7 +126,19 @@ def test_a_fine_tune_keeps_its_starts_rest_directions(shards, tmp_path):
     (start / "config.json").write_text(json.dumps(header))
     _train(shards, tmp_path / "ft", init=str(start))
     saved = json.loads((tmp_path / "ft" / "checkpoint" / "config.json").read_text())["capture"]
+    assert saved["rest_directions"] == turned and saved["rest_lengths"] == header["capture"]["rest_lengths"]
+    assert "rest_lengths_from" not in saved
+    # a start with directions but no lengths (a checkpoint of before session 26): its directions
+    # kept, the lengths of these shards added, and where they came from said
+    del header["capture"]["rest_lengths"]
+    (start / "config.json").write_text(json.dumps(header))
+    _train(shards, tmp_path / "ft2", init=str(start))
+    saved = json.loads((tmp_path / "ft2" / "checkpoint" / "config.json").read_text())["capture"]
     assert saved["rest_directions"] == turned
+    assert saved["rest_directions_from"] == header["capture"]["rest_directions_from"]
+    assert saved["rest_lengths"] == ShardDataset(str(shards)).rest_directions()["rest_lengths"]
+    assert saved["rest_lengths_from"]["datasets"] == {".": sum(len(np.load(f)["joints_root"])
+                                                               for f in shards.glob("*.npz"))}
 
 
 def test_the_tool_writes_what_training_stores(shards, tmp_path):

@@ -13,8 +13,9 @@ feeds the whole sequence at once):
    body's (spine3 -> neck: the neutral's 22 cm, Bandai-Namco's 8, CMU's original rig's 27): the
    capture's bones blend those with the checkpoint's ``rest_lengths`` instead (the training rigs'
    mean bones, each dataset once; the networks learned those rigs), at the size the neutral
-   blend gives, so the legs and arms, the size and the body the refinement fits on stay the
-   neutral blend's (``BodyEstimate.fit_offsets``; docs/body.md, "Session 26").
+   blend gives, so the legs and arms and the bodies the refinement fits on and the translation
+   walks on stay the neutral blend's (``BodyEstimate.fit_offsets``, ``track_offsets``; the
+   reported ``size`` is the output's bone total; docs/body.md, "Session 26").
 2. **Size from the camera and the floor** (calibrated cameras only). On each frame the lower
    ankle (of the JDM's pose) is taken as standing: its keypoint's ray meets the floor plane ``y = ankle_m``
    (the world is Y up, floor at 0, as the root translation assumes): that fixes the ankle's
@@ -104,9 +105,10 @@ class BodyEstimateConfig:
     """Mean of the size prior: "jdm" (the blended body's: the JDM answers in the size of the
     bodies it was trained on) or "neutral" (the neutral body's)."""
     jdm_proportions: float = 0.5
-    """Weight of the JDM's bone lengths against the neutral body's, bone by bone (1: the JDM's
-    alone). The JDM's are those of the rigs it was trained on: alone they fit Bandai-Namco's
-    bodies but not ACCAD's or CMU's as well as the neutral's (docs/body.md)."""
+    """Weight of the JDM's bone lengths against the prior's (the neutral body's; the rigs' mean for
+    the convention bones of the output, ``rest_lengths``), bone by bone (1: the JDM's alone).
+    The JDM's are those of the rigs it was trained on: alone they fit Bandai-Namco's bodies but
+    not ACCAD's or CMU's as well as the neutral's (docs/body.md)."""
     prior_sd: float = 0.10
     """Standard deviation of the size prior, relative to the neutral body."""
     ankle_m: float = 0.08
@@ -130,7 +132,8 @@ class BodyEstimateConfig:
     proportion_kernel_m: float = 0.05
     """Geman-McClure scale of the proportions' reprojection residuals (metres at the point)."""
     proportion_prior: float = 0.15
-    """Standard deviation of each bone's prior (the JDM-and-neutral blend), relative to it."""
+    """Standard deviation of each bone's prior (the blend of the JDM's and the prior's lengths),
+    relative to it."""
     proportion_points: int = 8
     """Limb keypoints a frame needs to measure the proportions."""
     stature_m: float | None = None
@@ -148,7 +151,8 @@ class BodyEstimate:
     size: float
     """Total body bone length relative to the neutral body's (1: the neutral's total)."""
     size_sd: float
-    """Its standard deviation (the prior's when no camera cue)."""
+    """Its standard deviation (the prior's when no camera cue; the tape measure's with a measured
+    stature)."""
     camera_size: float | None
     """The camera cue alone (None: no frame voted)."""
     frames: int
@@ -172,8 +176,9 @@ class BodyEstimate:
 
     @property
     def stature_m(self) -> float:
-        """Stature of the estimated body (metres): :func:`stature_of` its offsets."""
-        return stature_of(self.offsets)
+        """Stature of the estimated body (metres): :func:`stature_of` the body the translation walks
+        on (the neutral blend measured, without the rigs' torso conventions of ``offsets``)."""
+        return stature_of(self.offsets if self.track_offsets is None else self.track_offsets)
 
 
 class BodyEstimator:
@@ -369,8 +374,9 @@ class BodyEstimator:
         if self.proportion_frames:  # the measured shapes on the blend's scale, the output's total reported
             shape[_CHAIN] = self._proportions(shape[_CHAIN], self._S)
             walk[_CHAIN] = self._proportions(body[_CHAIN], self._S)
-        if cfg.stature_m is not None:  # measured: the size that gives the output body that stature
-            tall = stature_of(self._offsets(shape)) / body_size  # metres per unit of size
+        if cfg.stature_m is not None:  # measured: the size that gives the body that stature
+            # (the translation's: the neutral blend measured, its torso not the rigs' convention)
+            tall = stature_of(self._offsets(walk)) / body_size  # metres per unit of size
             size, sd = cfg.stature_m / tall, cfg.stature_sd_m / tall
 
         def at_size(lengths: np.ndarray) -> torch.Tensor:  # the blend's lengths brought to the size
@@ -391,13 +397,14 @@ class BodyEstimator:
         return torch.as_tensor(self._dir * lengths[:, None], dtype=torch.float32)
 
 
-def _rest_height(offsets: torch.Tensor) -> float:
-    """Height (metres) of the head joint above the lower ankle joint in the rest pose of a body
-    with these rest offsets (24, 3; metres, parent frames, Y up)."""
-    off = offsets.double()
+def _rest_height(lengths: torch.Tensor) -> float:
+    """Height (metres) of the head joint above the lower ankle joint when bones of these
+    ``lengths`` (24; metres) are laid along the SMPL neutral body's rest directions (Y up)."""
+    neutral = Skeleton.smpl_neutral().offsets.double()
+    up = neutral[:, 1] / neutral.norm(dim=-1).clamp(min=1e-12)  # each bone's vertical share at rest
     y = [0.0] * len(PARENTS)
     for j in range(1, len(PARENTS)):
-        y[j] = y[PARENTS[j]] + float(off[j, 1])
+        y[j] = y[PARENTS[j]] + float(lengths[j]) * float(up[j])
     return y[_HEAD] - min(y[_LEFT_ANKLE], y[_RIGHT_ANKLE])
 
 
@@ -408,11 +415,13 @@ the rest pose, plus about 0.23 m from the ankles to the sole and from the head j
 
 def stature_of(offsets: torch.Tensor) -> float:
     """Stature (metres) of a body with these rest offsets (24, 3; metres, parent frames): the
-    neutral body's 1.70 m times the ratio of their heights from the lower ankle to the head joint
-    at rest. The ankles' height above the floor and the crown's above the head joint scale with
-    the rest; bones that are a rig's convention but not height (collars, shoulders, arms) do not
-    count, so a rig with narrow shoulders is not made taller to make up its bone total."""
-    return NEUTRAL_STATURE_M * _rest_height(offsets) / _rest_height(Skeleton.smpl_neutral().offsets)
+    neutral body's 1.70 m times the ratio of their heights from the lower ankle to the head joint,
+    each body's bone lengths laid along the neutral body's rest directions (the only skeleton the
+    1.70 m is known for; a rig's own rest directions are its convention, not the person's). The
+    ankles' height above the floor and the crown's above the head joint scale with the rest;
+    bones that are not height (collars, shoulders, arms) do not count."""
+    neutral = Skeleton.smpl_neutral().offsets.double().norm(dim=-1)
+    return NEUTRAL_STATURE_M * _rest_height(offsets.double().norm(dim=-1)) / _rest_height(neutral)
 
 
 def rest_directions(block, where) -> np.ndarray | None:
@@ -445,7 +454,10 @@ def rest_lengths(block, where) -> np.ndarray | None:
         return None
     ok = isinstance(block, list) and len(block) == len(PARENTS) and all(
         isinstance(x, (int, float)) and not isinstance(x, bool) for x in block)
-    d = np.asarray(block, dtype=np.float64) if ok else None
+    try:
+        d = np.asarray(block, dtype=np.float64) if ok else None
+    except OverflowError:  # an integer beyond any float
+        d = None
     if d is None or not np.isfinite(d).all():
         raise InputError(where, f"capture.rest_lengths must be {len(PARENTS)} finite numbers (metres)")
     if d[0] != 0.0:

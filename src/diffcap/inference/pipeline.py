@@ -111,7 +111,7 @@ class CaptureConfig:
     "estimate" does, at the measured stature of M metres: the size from the tape measure, the
     proportions from the data; docs/body.md). Metrics always score with the subject's true bones."""
     body_proportions: bool = True
-    """With body "estimate" and a calibrated camera: also measure the proportions of the hips,
+    """With body "estimate" or "height:M" and a calibrated camera: also measure the proportions of the hips,
     legs, spine, collars and arms on the keypoints (:meth:`BodyEstimator._measure`): they are
     the capture's bones and the translation's, nearer the truth than the estimate without
     them; the refinement still fits on that one (``BodyEstimate.fit_offsets``), so the pose is

@@ -229,9 +229,13 @@ class DiffCapMethod(Method):
                              "student of it, with init_stats 'checkpoint'")
         if not {"rest_directions", "rest_lengths"} <= model.capture_defaults.keys() and (
                 dirs := data.rest_directions(cfg.exclude)):
-            # a start without them (from scratch, or an init that has none): the body estimate's
-            # bones along the rigs of these shards; an init's own entries are kept
-            model.capture_defaults = {**dirs, **model.capture_defaults}
+            # a start without them (from scratch, or an init that lacks one): the body estimate's
+            # bones along the rigs of these shards; an init's own entries are kept, and lengths
+            # added to an init's directions say where they came from
+            added = {k: v for k, v in dirs.items() if k not in model.capture_defaults}
+            if "rest_lengths" in added and "rest_directions_from" not in added:
+                added["rest_lengths_from"] = dirs["rest_directions_from"]
+            model.capture_defaults = {**model.capture_defaults, **added}
         if cfg.distill is not None:  # no sampler option comes with it (TrainConfig refuses them)
             sampling = dict(_ONE_PASS)
             if cfg.jdm_steps == 0:  # the PDM alone: the JDM samples as the teacher does

@@ -16,9 +16,10 @@ own lengths): the lengths a rig gives the bones between the spine, the neck and 
 its convention (Bandai-Namco's spine3 -> neck 8 cm, CMU's original rig 27, the neutral body 22), and
 the networks learned the training rigs' (``docs/body.md``, "Session 26").
 
-``diffcap train`` stores the entry in every checkpoint it saves whose start had none (a run from
-scratch), over the shards it trains on (those left after ``--exclude`` and ``--conditions`` with a
-full window and rest offsets); ``tools/rest_directions.py`` prints it or writes it into an
+``diffcap train`` stores the entries in every checkpoint it saves whose start lacked them (a run
+from scratch; lengths added to an init's directions are recorded with ``rest_lengths_from``),
+over the shards it trains on (those left after ``--exclude`` and ``--conditions`` with a full
+window and rest offsets); ``tools/rest_directions.py`` prints them or writes them into an
 existing checkpoint, over every shard with rest offsets outside ``--exclude``.
 """
 
