@@ -24,6 +24,7 @@ from diffcap.inference.body_estimate import (
     body_summary,
     rest_directions,
     rest_lengths,
+    stature_of,
 )
 from diffcap.inference.pipeline import CaptureConfig, Pipeline
 from diffcap.inference.refine import RefineConfig
@@ -130,20 +131,6 @@ def test_the_checkpoints_rest_lengths_are_the_prior_of_the_rigs_conventions():
     assert e.size == pytest.approx(float(want[1:22].sum() / neutral[1:22].sum()), rel=1e-5)
 
 
-@pytest.mark.parametrize("bad, says", [
-    ([0.0] + [0.1] * 22, "24 finite"), ([0.0] + [float("inf")] * 23, "24 finite"), ("long", "24 finite"),
-    ([0.0] + [0.1] * 22 + [True], "24 finite"), ([0.1] * 24, "pelvis"),
-    ([0.0] + [0.1] * 22 + [0.0], "longer than 0"), ([0.0] + [0.1] * 22 + [1.5], "at most 1 m"),
-    ([0.0, 10**400] + [0.1] * 22, "24 finite")])
-def test_malformed_rest_lengths_name_the_checkpoint(model, bad, says):
-    m = copy.deepcopy(model)
-    m.capture_defaults = {"rest_lengths": bad}
-    with pytest.raises(InputError, match=says) as info:
-        Pipeline(m, name="ckpt/x")
-    assert "ckpt/x: config.json" in str(info.value)
-    assert rest_lengths(None, "x") is None
-
-
 def test_a_capture_builds_on_the_checkpoints_rest_lengths(model, rec):
     """Two checkpoints alike but for the prior's spine3 -> neck: without a camera (no size cue,
     no measured proportions) each capture's bone is half the JDM's and half its prior's, so the
@@ -185,6 +172,35 @@ def test_the_rest_lengths_change_the_bones_not_the_pose_or_the_root(model, rec):
     assert torch.allclose(BodyEstimator().estimate().offsets, NEUTRAL, atol=1e-6)
 
 
+def test_a_measured_stature_is_the_skeletons_and_the_walk_keeps_its_legs(model, rec):
+    """``--body height:M`` on a checkpoint whose rigs have a short neck (8 cm against the neutral
+    body's 21.6): the capture's skeleton has stature M (metres) and the body the translation walks
+    on has its legs; the refinement's body is the one whose own (neutral-blend) torso gives M, so
+    it is shorter. Without a camera the walk and the refinement's body are the same neutral blend
+    at two sizes."""
+    m = copy.deepcopy(model)
+    rig = NEUTRAL.norm(dim=-1).double().numpy().copy()
+    rig[12] = 0.08
+    m.capture_defaults = {"rest_lengths": rig.tolist()}
+    legs = [4, 5, 7, 8]  # thighs, shins
+    for mode in ("sequence", "stream"):
+        cap = Pipeline(m, CaptureConfig(method="diffcap-no-camera", mode=mode, body="height:1.80")).capture(
+            stripped(rec))
+        body = cap.body
+        assert body.stature_m == pytest.approx(1.80, abs=1e-4), mode
+        assert stature_of(cap.offsets) == pytest.approx(1.80, abs=1e-4), mode
+        assert body.fit_offsets is not None and body.track_offsets is not None, mode
+        assert stature_of(body.fit_offsets) == pytest.approx(1.80, abs=1e-4), mode  # its own torso gives M
+        # the walk has the skeleton's legs
+        assert torch.allclose(body.track_offsets[legs], cap.offsets[legs], atol=1e-6), mode
+        ratio = body.track_offsets.norm(dim=-1)[1:] / body.fit_offsets.norm(dim=-1)[1:]
+        assert torch.allclose(ratio, ratio[0].expand_as(ratio), atol=1e-5), mode  # one body, two sizes
+        # the walk at the skeleton's size is taller than M by the neck the rigs do not have (half
+        # of 21.6 - 8 cm, the JDM's half of the blend keeping the rest): 1.2 % here
+        assert float(ratio[0]) == pytest.approx(stature_of(body.track_offsets) / 1.80, abs=1e-4), mode
+        assert float(ratio[0]) > 1.005, mode
+
+
 def test_the_checkpoints_rest_directions_are_the_bones_directions():
     """A checkpoint's ``capture.rest_directions`` (the training rigs' rest offsets' directions)
     orient the estimated bones; their lengths are the same as on the neutral directions."""
@@ -206,18 +222,28 @@ def test_the_checkpoints_rest_directions_are_the_bones_directions():
 _UNIT = [[0.0, 0.0, 0.0]] + [[0.0, 1.0, 0.0]] * 23
 
 
-@pytest.mark.parametrize("bad, says", [
+_MALFORMED = [("rest_directions", bad, says) for bad, says in [
     (_UNIT[:23], "24 rows"), ([[0.0, 0.0, 0.0]] + [[0.0, 2.0, 0.0]] * 23, "unit"),
     ([[0.0, 0.0, 0.0]] + [[float("nan"), 1.0, 0.0]] * 23, "finite"), ("up", "24 rows"),
     (_UNIT[:3] + [["a", "b", "c"]] + _UNIT[4:], "24 rows"), (_UNIT[:3] + [[0.0, 1.0]] + _UNIT[4:], "24 rows"),
-    (_UNIT[:3] + [[True, 0.0, 0.0]] + _UNIT[4:], "24 rows"), ([[5.0, 5.0, 5.0]] + _UNIT[1:], "pelvis")])
-def test_malformed_rest_directions_name_the_checkpoint(model, bad, says):
+    (_UNIT[:3] + [[True, 0.0, 0.0]] + _UNIT[4:], "24 rows"), ([[5.0, 5.0, 5.0]] + _UNIT[1:], "pelvis")]
+] + [("rest_lengths", bad, says) for bad, says in [
+    ([0.0] + [0.1] * 22, "24 finite"), ([0.0] + [float("inf")] * 23, "24 finite"), ("long", "24 finite"),
+    ([0.0] + [0.1] * 22 + [True], "24 finite"), ([0.1] * 24, "pelvis"),
+    ([0.0] + [0.1] * 22 + [0.0], "longer than 0"), ([0.0] + [0.1] * 22 + [1.5], "at most 1 m"),
+    ([0.0, 10**400] + [0.1] * 22, "24 finite")]]
+
+
+@pytest.mark.parametrize("entry, bad, says", _MALFORMED)
+def test_a_malformed_capture_entry_names_the_checkpoint(model, entry, bad, says):
+    """capture.rest_directions and capture.rest_lengths of config.json: one clear error naming
+    the file; a checkpoint without them has none."""
     m = copy.deepcopy(model)
-    m.capture_defaults = {"rest_directions": bad}
+    m.capture_defaults = {entry: bad}
     with pytest.raises(InputError, match=says) as info:
         Pipeline(m, name="ckpt/x")
     assert "ckpt/x: config.json" in str(info.value)
-    assert rest_directions(None, "x") is None
+    assert {"rest_directions": rest_directions, "rest_lengths": rest_lengths}[entry](None, "x") is None
 
 
 def test_a_capture_builds_on_the_checkpoints_rest_directions(model, rec):

@@ -29,9 +29,9 @@ feeds the whole sequence at once):
 
 The size is the precision-weighted mean of the prior and the camera cue, or, with a measured
 stature (``BodyEstimateConfig.stature_m``, ``--body height:M``), the size that gives the
-estimated body that stature: the tape measure fixes the size, the data the proportions. The prior's mean is
-the JDM's own size (``prior="jdm"``, sd ``prior_sd``: adult stature varies by about 4 %), not
-the neutral body's: rigs place joints differently (Bandai-Namco's bones total 0.85 of the
+capture's skeleton that stature: the tape measure fixes the size, the data the proportions.
+The prior's mean is the JDM's own size (``prior="jdm"``, sd ``prior_sd``: adult stature varies
+by about 4 %), not the neutral body's: rigs place joints differently (Bandai-Namco's bones total 0.85 of the
 neutral's with legs as long, its shoulder joints 0.20 m apart against 0.39), so the neutral's
 total bone length put on Bandai proportions made the legs 18 % too long, and the camera fix of
 the root translation put the subject about 1 m too far on clips without a camera cue. The
@@ -137,9 +137,11 @@ class BodyEstimateConfig:
     proportion_points: int = 8
     """Limb keypoints a frame needs to measure the proportions."""
     stature_m: float | None = None
-    """A measured stature (metres, ``--body height:M``): the body's size is the one that gives the
-    estimated proportions this stature (:func:`stature_of`); the camera cue is still reported.
-    None: the size is estimated."""
+    """A measured stature (metres, ``--body height:M``): the size is the one that gives the
+    capture's skeleton (the estimated proportions, the rigs' torso) this stature
+    (:func:`stature_of`), for it and the body the translation walks on; the refinement fits on
+    the neutral blend at the size that gives the walk's torso this stature (a shorter body, the
+    pose it fits best); the camera cue is still reported. None: the size is estimated."""
     stature_sd_m: float = 0.01
     """Standard deviation of a measured stature (metres): a tape measure's."""
 
@@ -176,9 +178,9 @@ class BodyEstimate:
 
     @property
     def stature_m(self) -> float:
-        """Stature of the estimated body (metres): :func:`stature_of` the body the translation walks
-        on (the neutral blend measured, without the rigs' torso conventions of ``offsets``)."""
-        return stature_of(self.offsets if self.track_offsets is None else self.track_offsets)
+        """Stature of the estimated body (metres): :func:`stature_of` the capture's skeleton
+        (``offsets``; with ``--body height:M`` exactly M)."""
+        return stature_of(self.offsets)
 
 
 class BodyEstimator:
@@ -374,16 +376,21 @@ class BodyEstimator:
         if self.proportion_frames:  # the measured shapes on the blend's scale, the output's total reported
             shape[_CHAIN] = self._proportions(shape[_CHAIN], self._S)
             walk[_CHAIN] = self._proportions(body[_CHAIN], self._S)
-        if cfg.stature_m is not None:  # measured: the size that gives the body that stature
-            # (the translation's: the neutral blend measured, its torso not the rigs' convention)
-            tall = stature_of(self._offsets(walk)) / body_size  # metres per unit of size
-            size, sd = cfg.stature_m / tall, cfg.stature_sd_m / tall
+        fit_size = size
+        if cfg.stature_m is not None:  # measured: the size that gives the capture's skeleton that stature
+            # (its torso the rigs' convention), for it and the body the translation walks on; the
+            # refinement's body at the size that gives the walk's torso (the neutral blend's) that
+            # stature: the pose a shorter fit body gives, the strides of the skeleton's legs
+            # (docs/body.md "Session 27")
+            size = cfg.stature_m * body_size / stature_of(self._offsets(shape))
+            sd = size * cfg.stature_sd_m / cfg.stature_m
+            fit_size = cfg.stature_m * body_size / stature_of(self._offsets(walk))
 
-        def at_size(lengths: np.ndarray) -> torch.Tensor:  # the blend's lengths brought to the size
-            return self._offsets(lengths * size / body_size)
+        def at_size(lengths: np.ndarray, s: float) -> torch.Tensor:  # the blend's lengths at size s
+            return self._offsets(lengths * s / body_size)
 
-        fit = at_size(body)  # the neutral blend: what the refinement fits on
-        offsets, track = at_size(shape), at_size(walk)
+        fit = at_size(body, fit_size)  # the neutral blend: what the refinement fits on
+        offsets, track = at_size(shape, size), at_size(walk, size)
         ratio = shape[_BODY_BONES].sum() / body[_BODY_BONES].sum()
         size, sd, cam = size * ratio, sd * ratio, None if cam is None else cam * ratio
         fit, track = (None if torch.equal(offsets, b) else b for b in (fit, track))
