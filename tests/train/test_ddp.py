@@ -124,3 +124,19 @@ def test_a_baseline_trains_on_two_ranks_too(shards, tmp_path):
     assert load_method(ddp_out / "checkpoint").method == "imu-only"
     assert all(torch.isfinite(v).all() for v in ddp.values())
     assert _differs(ddp, single, "net."), "rank 1's gradients were not averaged in"
+
+
+def test_two_ranks_end_a_stage_out_of_minutes_at_the_same_step(shards, tmp_path):
+    """``--stage-minutes``: rank 0's clock decides for both ranks (a rank that stopped a step
+    earlier than the other would leave it waiting in an all-reduce for ever)."""
+    out = tmp_path / "budget"
+    _start_state(shards, out)
+    args = list(TRAIN_ARGS)
+    args[args.index("--jdm-steps") + 1], args[args.index("--pdm-steps") + 1] = "400", "300"
+    proc = _train(shards, out, nproc=2, args=[*args, "--stage-minutes", "0.002"])  # 0.12 s a stage
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    logs = [json.loads(line) for line in (out / "loss.jsonl").read_text().splitlines()]
+    cuts = [r for r in logs if r.get("cut")]
+    assert [r["stage"] for r in cuts] == ["jdm", "pdm"], logs
+    assert cuts[0]["step"] < 400 < cuts[1]["step"] < 700
+    assert torch.load(out / "train_state.pt", weights_only=True)["step"] == 700

@@ -330,3 +330,46 @@ def test_the_schedule_reaches_the_engine_and_is_refused_for_a_baseline(tmp_path)
     assert cfg.loop().lr_schedule == "cosine" and cfg.loop().stage_lr(5, 10) == pytest.approx(1.5e-4)
     with pytest.raises(InputError, match="--lr-schedule.*applies to --method diffcap only"):
         train_run(cfg, MethodChoice("imu-only"))
+    budget = TrainConfig(shards=str(tmp_path), out=str(tmp_path / "run"), stage_minutes=5.0)
+    assert budget.loop().stage_minutes == 5.0
+    with pytest.raises(InputError, match="--stage-minutes.*applies to --method diffcap only"):
+        train_run(budget, MethodChoice("imu-only"))
+
+
+class _Clock:
+    """``time.perf_counter`` for the engine: each reading a second after the last."""
+
+    def __init__(self):
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        self.now += 1.0
+        return self.now
+
+
+def test_a_stage_out_of_minutes_ends_there_and_the_next_begins(tmp_path, monkeypatch):
+    """``stage_minutes``: each stage stops at the step where its wall clock passes the budget
+    (here a fake clock: every reading one second on), logged as a cut, saved as at its last step;
+    the step counter moves on to the stage's end, so the next stage and a resume go on from there."""
+    import diffcap.train.engine as engine_module
+
+    monkeypatch.setattr(engine_module.time, "perf_counter", _Clock())
+    engine = _engine(tmp_path, (50, 40), stage_minutes=6 / 60)  # 6 s a stage
+    engine.run()
+    losses, logs = engine.method.losses, _log(tmp_path)
+    assert 0 < len(losses) < 20  # both stages cut long before their 50 / 40 steps
+    cuts = [r for r in logs if r.get("cut")]
+    assert [r["stage"] for r in cuts] == ["a", "b"] and cuts[0]["step"] < 50 < cuts[1]["step"] < 90
+    assert len(losses) == cuts[0]["step"] + cuts[1]["step"] - 50  # b's steps counted from a's end
+    assert torch.load(tmp_path / "train_state.pt", weights_only=True)["step"] == 90
+    assert engine.method.saved_after == [cuts[0]["step"], len(losses)]  # a's cut end and the last
+    again = _engine(tmp_path, (50, 40), stage_minutes=6 / 60)
+    assert again.step == 90
+    again.run()
+    assert again.method.losses == []  # nothing left: both stages are done
+
+
+@pytest.mark.parametrize("bad", [-1.0, float("nan"), float("inf")])
+def test_a_stage_budget_must_be_a_finite_number_of_minutes(tmp_path, bad):
+    with pytest.raises(ValueError, match="stage_minutes"):
+        LoopConfig(out=str(tmp_path), stage_minutes=bad)

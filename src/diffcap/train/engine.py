@@ -83,10 +83,18 @@ class LoopConfig:
     lr_schedule: LrSchedule = "constant"
     """``constant``: ``lr`` at every step; ``cosine``: ``lr * (1 + cos(pi * k / K)) / 2`` at step
     ``k`` of a stage of ``K`` steps (``lr`` at its first step, 0 after its last)."""
+    stage_minutes: float = 0.0
+    """Wall-clock budget of each stage in this process, minutes (0: none; for a machine lent for a
+    fixed time): a stage that has run this long ends at the step it has reached as if that were
+    its last (logged with ``"cut": true``, saved, its average applied), and the step counter moves
+    on to the stage's end, so a resumed run goes on with the next stage. Under ``torchrun`` rank 0's
+    clock decides for every rank."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.ema < 1.0:
             raise ValueError(f"ema must be in [0, 1), got {self.ema}")
+        if not (math.isfinite(self.stage_minutes) and self.stage_minutes >= 0.0):
+            raise ValueError(f"stage_minutes must be a finite number >= 0, got {self.stage_minutes}")
         if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
 
@@ -275,6 +283,18 @@ class Engine:
         torch.save(state, tmp)
         tmp.replace(_state_path(self.out))
 
+    def _out_of_time(self, stage_t0: float) -> bool:
+        """Whether the stage begun at ``stage_t0`` has spent ``stage_minutes`` (rank 0 decides)."""
+        minutes = self.loop_config.stage_minutes
+        if minutes <= 0:
+            return False
+        out = time.perf_counter() - stage_t0 >= 60.0 * minutes
+        if self.world > 1:  # every rank must end the stage at the same step
+            flag = torch.tensor([float(out)], device=self.device)
+            dist.broadcast(flag, 0)
+            out = bool(flag.item())
+        return out
+
     def _batch(self) -> WindowBatch:
         b = self.data.sample(self.loop_config.batch, self.gen)
         return WindowBatch(*(x.to(self.device) for x in (b.imu, b.kp, b.joints_root, b.rot6d_root)))
@@ -297,6 +317,7 @@ class Engine:
             end = start + stage.steps
             net, opt = self.nets[stage.name], self.opts[stage.name]
             run_loss, n = 0.0, 0
+            stage_t0 = time.perf_counter()
             while self.step < end:  # a resumed run skips the stages it has finished
                 net.train()
                 for group in opt.param_groups:
@@ -310,15 +331,20 @@ class Engine:
                 self.step += 1
                 run_loss, n = run_loss + loss.item(), n + 1
                 bar.update(1)
-                if (self.step - start) % cfg.log_every == 0 or self.step == end:
+                cut = self.step < end and self._out_of_time(stage_t0)
+                if (self.step - start) % cfg.log_every == 0 or self.step == end or cut:
                     avg = run_loss / n
                     history[stage.name].append(avg)
                     bar.set_postfix(stage=stage.name, loss=f"{avg:.4f}")
                     if log:
-                        log.write(json.dumps({"step": self.step, "stage": stage.name, "loss": avg,
-                                              "seconds": round(time.perf_counter() - t0, 1)}) + "\n")
+                        row = {"step": self.step, "stage": stage.name, "loss": avg,
+                               "seconds": round(time.perf_counter() - t0, 1)}
+                        log.write(json.dumps(row | ({"cut": True} if cut else {})) + "\n")
                         log.flush()
                     run_loss, n = 0.0, 0
+                if cut:  # the stage's budget is spent: it ends here, as at its last step
+                    bar.update(end - self.step)
+                    self.step = end
                 if self.step < total and (self.step % cfg.save_every == 0 or self.step == end):
                     self.save()
             if self.ema:  # a finished stage goes on as its average (the PDM learns from that JDM)

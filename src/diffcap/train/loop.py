@@ -100,6 +100,10 @@ class TrainConfig:
     """Seed of the initial weights, the data order and the diffusion noise."""
     save_every: int = 1000
     """Steps between checkpoints (and resumable training states)."""
+    stage_minutes: float = 0.0
+    """Wall-clock budget of each stage (JDM, PDM) in minutes, 0: none; a stage that has run this
+    long ends there, saved, and the next begins (for a machine lent for a fixed time:
+    ``tools/device_campaign.py``). The steps stay the most each stage runs."""
     log_every: int = 50
     """Steps averaged into one loss.jsonl line."""
     device: str = "auto"
@@ -167,7 +171,7 @@ class TrainConfig:
         return LoopConfig(out=self.out, batch=self.batch, lr=self.lr, weight_decay=self.weight_decay,
                           seed=self.seed, save_every=self.save_every, log_every=self.log_every,
                           device=self.device, threads=self.threads, ema=self.ema,
-                          lr_schedule=self.lr_schedule)
+                          lr_schedule=self.lr_schedule, stage_minutes=self.stage_minutes)
 
 
 def freeze_except(model: nn.Module, pattern: str, steps: dict[str, int]) -> list[str]:

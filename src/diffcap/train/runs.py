@@ -74,7 +74,8 @@ def train_run(cfg: TrainConfig, choice: MethodChoice) -> Path | None:
                         ("--lr-schedule", None if cfg.lr_schedule == "constant" else cfg.lr_schedule),
                         ("--first-step-share", cfg.first_step_share or None),
                         ("--distill", cfg.distill), ("--time-reverse", cfg.time_reverse or None),
-                        ("--imu-dropout", cfg.imu_dropout or None), ("--trainable", cfg.trainable)):
+                        ("--imu-dropout", cfg.imu_dropout or None), ("--trainable", cfg.trainable),
+                        ("--stage-minutes", cfg.stage_minutes or None)):
         if value is not None:
             raise InputError(flag, f"applies to --method diffcap only, not {choice.method}")
     train_method(choice.method, cfg.shards, cfg.out, steps=cfg.jdm_steps, batch=cfg.batch, lr=cfg.lr,
