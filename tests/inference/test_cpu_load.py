@@ -86,7 +86,17 @@ def test_the_meter_reads_only_the_cores_this_process_may_run_on():
     finally:
         os.sched_setaffinity(0, old)
         child.wait()
-    assert other_core is not None and other_core < base + 0.5
+    assert other_core is not None
+    if other_core >= base + 0.5:  # the child seen on our core, or another process moved there?
+        os.sched_setaffinity(0, {a})
+        try:  # the child has ended: what is left on core a is neither the child nor this test's doing
+            after = _background(OtherLoad(min_interval=0.2), "the meter reads only this process's cores",
+                                spare=0.7)
+        finally:
+            os.sched_setaffinity(0, old)
+        if after >= base + 0.5:
+            pytest.skip(f"another process moved onto core {a} during the test ({after:.2f} cores after it)")
+    assert other_core < base + 0.5
 
 
 def test_a_second_thread_is_not_tried_while_the_other_core_is_busy():
