@@ -8,7 +8,14 @@ the true root is ``s r1`` and its world acceleration ``s R^T r1''`` should equal
 free acceleration ``a``: ``s = Σ|a|² / Σ a · (R^T r1'')`` (noise sits in the camera side), both
 sides smoothed alike (Gaussian, ``--sigma`` frames).
 
-    python tools/size_probe.py --data DIR [--every 5] [--sigma 6] [--scales 0.85,1,1.15]
+    python tools/size_probe.py --data DIR [--every 5] [--sigma 6] [--scales 0.85,1,1.15] [--band 1,4 [--site]]
+
+``--band LO,HI`` (session 27) fits the gait band instead (Hz; zero-phase Butterworth): the camera
+side is the root's image position ``[u, v] = r1_xy / r1_z`` (scale-free) twice differentiated,
+times the unit depth smoothed over ``--depth-sigma`` frames (the detector's slow drift then
+scales the answer, it is not differentiated), against the IMU's camera-frame x, y acceleration.
+``--site`` adds the pelvis sensor's offset from the joint (three constants in the sensor's
+frame: ``(R(t) c)'' = R''(t) c``) as unknowns of a least-squares fit.
 """
 
 from __future__ import annotations
@@ -62,6 +69,36 @@ def size_from_acceleration(r1_cam: np.ndarray, acc_world: np.ndarray, cam_R: np.
     return float((a[m] ** 2).sum() / (a[m] * a1[m]).sum())
 
 
+def size_from_gait_band(r1_cam: np.ndarray, acc_world: np.ndarray, cam_R: np.ndarray,
+                        band: tuple[float, float], depth_sigma: float = 30.0,
+                        ori_world: np.ndarray | None = None) -> float:
+    """Size from the gait band (see the module docstring): ``Σ|a|² / Σ a·b`` with the camera side
+    ``b`` (noise on it), or with ``ori_world`` (N, 3, 3) the least-squares size beside the site's
+    three offsets. NaN when too few frames are usable."""
+    from scipy.signal import butter, sosfiltfilt
+
+    ok = np.isfinite(r1_cam).all(1)
+    if ok.sum() < 150:
+        return float("nan")
+    idx = np.arange(len(r1_cam))
+    r = np.stack([np.interp(idx, idx[ok], r1_cam[ok, k]) for k in range(3)], -1)
+    sos = butter(2, list(band), btype="band", fs=FPS, output="sos")
+    uv = sosfiltfilt(sos, r[:, :2] / r[:, 2:3], axis=0)
+    depth = gaussian_filter1d(r[:, 2], depth_sigma)[:, None]  # unit size, slow: not differentiated
+    b = depth * np.gradient(np.gradient(uv, axis=0), axis=0) * FPS**2
+    a = sosfiltfilt(sos, (acc_world @ cam_R.T)[:, :2], axis=0)
+    m = ok.copy()
+    m[:60], m[len(m) - 60:] = False, False
+    if ori_world is None:
+        return float((a[m] ** 2).sum() / (a[m] * b[m]).sum())
+    rpp = np.gradient(np.gradient(np.nan_to_num(ori_world), axis=0), axis=0) * FPS**2
+    site = sosfiltfilt(sos, np.einsum("ij,njk->nik", cam_R, rpp)[:, :2, :], axis=0)
+    A = np.concatenate([b[m][..., None], site[m]], -1).reshape(-1, 4)
+    y = a[m].reshape(-1)
+    f = np.isfinite(A).all(1) & np.isfinite(y)
+    return float(np.linalg.lstsq(A[f], y[f], rcond=None)[0][0])
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--data", required=True)
@@ -69,7 +106,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--sigma", type=float, default=6.0)
     p.add_argument("--scales", default="0.85,1,1.15")
     p.add_argument("--frames", type=int, default=900)
+    p.add_argument("--band", default=None, help="LO,HI Hz: fit the gait band (session 27)")
+    p.add_argument("--depth-sigma", type=float, default=30.0)
+    p.add_argument("--site", action="store_true", help="with --band: the pelvis sensor's offset as unknowns")
     a = p.parse_args(argv)
+    band = tuple(float(x) for x in a.band.split(",")) if a.band else None
     ratios = []
     for path in list_sources(Path(a.data), "bvh")[:: a.every]:
         for stem, seq in load_sequences(path, "bvh", None, None, None):
@@ -81,7 +122,11 @@ def main(argv: list[str] | None = None) -> int:
                                            imu_noise=ImuNoiseModel())
                 shape = (rec.gt_joints - rec.gt_joints[:, :1]) / s  # the true shape at unit size
                 r1 = unit_root(shape, rec.kp2d, rec.K, rec.cam_R)
-                est = size_from_acceleration(r1, rec.imu_acc[:, PELVIS_IMU], rec.cam_R, a.sigma)
+                if band is None:
+                    est = size_from_acceleration(r1, rec.imu_acc[:, PELVIS_IMU], rec.cam_R, a.sigma)
+                else:
+                    est = size_from_gait_band(r1, rec.imu_acc[:, PELVIS_IMU], rec.cam_R, band, a.depth_sigma,
+                                              rec.imu_ori[:, PELVIS_IMU] if a.site else None)
                 acc = float(np.sqrt((rec.imu_acc[:, PELVIS_IMU] ** 2).sum(-1).mean()))
                 ratios.append(est / s)
                 print(f"{stem[:40]:40s} x{s:.2f}  size {est:7.3f}  ratio {est / s:7.3f}  "
@@ -90,6 +135,7 @@ def main(argv: list[str] | None = None) -> int:
         print("no clips", file=sys.stderr)
         return 1
     r = np.array(ratios)
+    r = r[np.isfinite(r)]
     print(f"{len(r)} captures: estimated / true size median {np.median(r):.3f}, "
           f"within 10 %: {100 * np.mean(np.abs(r - 1) <= 0.1):.0f} %")
     return 0
