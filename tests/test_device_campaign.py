@@ -64,25 +64,26 @@ def staged(tmp_path):
         tar.add(clips, arcname="toy")
     size = (data / "toy" / "toy.tar.xz").stat().st_size
     # a call's limit that leaves room for a third of the archive: it travels in three parts or more
-    limit = dc.MARGIN_BYTES + dc.tree_bytes(repo) + dc.pylib_bytes() + size // 3
+    limit = dc.MARGIN_BYTES + dc.MANIFEST_BYTES + dc.tree_bytes(repo) + dc.pylib_bytes() + size // 3
     manifest = dc.pack(data, repo=repo, limit=limit, sources=(("toy", "toy.tar.xz", "toy"),))
     return dc, repo, manifest
 
 
-def test_a_campaign_travels_in_parts_trains_and_comes_back_whole(staged, tmp_path):
+def test_a_campaign_travels_in_parts_trains_and_comes_back_whole(staged, tmp_path, monkeypatch):
     dc, repo, manifest = staged
     assert len(manifest["parts"]) >= 3
     assert "/.device/" in (repo / ".git" / "info" / "exclude").read_text()  # carried, never committed
     calls = manifest["calls"]
     assert [c["command"].split()[2] for c in calls] == ["stash"] * (len(calls) - 1) + ["train"]
-    assert calls[-1]["carry"] == [
-        f".device/{manifest['parts'][-1]}",
-        ".device/pylib",
-        ".device/manifest.json",
-    ]
-    assert all(dc.check_part(p, repo) == [] for p in manifest["parts"])
+    assert all(
+        c["carry"] == [f".device/{p}", ".device/pylib", ".device/manifest.json"]
+        for c, p in zip(calls, manifest["parts"], strict=True)
+    )  # every part checked as it lands
+    assert all(dc.stash(p, repo) == [] for p in manifest["parts"][:-1])  # the first checks the imports
     out = tmp_path / "OUT"
+    monkeypatch.setattr(dc, "PIECE_BYTES", 600 * 2**10)  # the checkpoint comes back in several pieces
     summary = dc.train(5.0, TINY, repo=repo, out=out, workers=1, reserve_minutes=0.0)
+    assert len(summary["files"]["pieces"]) >= 2 and summary["finished"]
     sent = sorted(p.name for p in out.iterdir())
     assert len(sent) <= 8 and all((out / n).stat().st_size <= 16 * 2**20 for n in sent)  # what a call returns
     logs = [json.loads(line) for line in (out / "loss.jsonl").read_text().splitlines()]
@@ -107,6 +108,13 @@ def test_a_missing_or_damaged_part_is_named_before_anything_is_spent(staged, tmp
         dc.train(5.0, TINY, repo=repo, out=tmp_path / "OUT", workers=1, reserve_minutes=0.0)
     assert not (tmp_path / "OUT" / "campaign.json").exists()
     assert dc.check_part(second, repo) == [f".device/{second} (the whole part)"]
+    # a later part's call sees that an earlier part has gone (the machine went back between calls)
+    third = manifest["parts"][2]
+    assert f".device/{second} (the whole part)" in dc.stash(third, repo)
+    assert f".device/{first}/{piece.name}" in dc.stash(third, repo)
+    (repo / ".device" / "manifest.json").unlink()
+    with pytest.raises(SystemExit, match="manifest.json: missing"):
+        dc.stash(first, repo)
 
 
 def test_fetch_refuses_a_piece_that_changed_on_the_way(staged, tmp_path):

@@ -18,7 +18,11 @@ puts the pieces together again and checks them.
 
 ``pack`` prints each call (its ``carry`` and command) and writes them to ``.device/CALLS.md``;
 make them one after another without a pause (the machine goes back after 30 s idle, and the
-parts with it: ``train`` then names the ones missing and stops before it spends anything). The
+parts with it: each ``stash`` checks its part and every one before it, so the session can stop
+there; ``train`` checks them all again before it spends anything). Every call carries the
+manifest and ``pylib``; the first ``stash`` also checks the imports. ``train``'s deadline: at most
+9.5 minutes (a command's 10) and the device time left less a minute for the transfers; a
+training run that overruns it is killed and its last save comes back (``"finished": false``). The
 Python on the lent machine has PyTorch and most of DiffCap's requirements but not ``roma``,
 which ``pack`` copies into ``.device/pylib``. Held-out and development clips travel too; the
 training excludes them (``--exclude '_youthful_|^Female1|^14_'``, as every campaign does).
@@ -46,6 +50,12 @@ LIMIT_BYTES = 64 * 2**20
 MARGIN_BYTES = 2 * 2**20
 """Room left under the limit for what changes between packing and the call (logs, caches)."""
 PIECE_BYTES = 15 * 2**20
+RETURN_FILES = 8
+"""The most files a call sends back."""
+RETURNED = ("config.json", "loss.jsonl", "train_config.json", "campaign.json", "campaign.log")
+"""What comes back beside the checkpoint's pieces."""
+MANIFEST_BYTES = 64 * 2**10
+"""Room kept in every call for the manifest."""
 """The largest file a call sends back is 16 MiB: the checkpoint comes back in pieces of this size."""
 SOURCES = (  # (folder in the shared data, archive, short name): the training sources
     ("bandai-namco-2", "bandai-namco-2-train.tar.xz", "bn2"),
@@ -67,14 +77,28 @@ TRAIN_DEFAULTS = [
     "--lr",
     "2e-4",
     "--ema",
-    "0.999",
+    "0.995",
     "--save-every",
     "2000",
     "--seed",
     "61",
 ]
-"""Session 26's from-scratch recipe (campaign s1) at four times the batch; the steps are upper
-bounds, the stage budget ends each stage. Options after ``--`` are appended (the last one wins)."""
+"""Session 26's from-scratch recipe (campaign s1) at four times the batch, its average over about
+the last 200 steps (s1's 0.999 would keep a share of the random start in a stage of a few
+thousand steps: the average has no warm-up); the steps are upper bounds, the stage budget ends
+each stage. Options after ``--`` are appended (the last one wins)."""
+IMPORTS = (
+    "numpy",
+    "torch",
+    "roma",
+    "jaxtyping",
+    "safetensors",
+    "tqdm",
+    "diffcap.cli",
+    "diffcap.train.preprocess",
+    "diffcap.train.loop",
+)
+"""What the lent machine's Python must import (checked by the first call)."""
 
 
 def sha256(path: Path) -> str:
@@ -152,6 +176,8 @@ def pack(data: Path, repo: Path = REPO, limit: int = LIMIT_BYTES, sources=SOURCE
         path = data / folder / archive
         if not path.is_file():
             raise SystemExit(f"{path}: missing (the shared data folder is {data})")
+        if path.stat().st_size == 0:
+            raise SystemExit(f"{path}: empty")
         archives.append(
             {
                 "source": folder,
@@ -162,7 +188,7 @@ def pack(data: Path, repo: Path = REPO, limit: int = LIMIT_BYTES, sources=SOURCE
                 "path": str(path),
             }
         )
-    room = limit - MARGIN_BYTES - tree_bytes(repo) - pylib_bytes()
+    room = limit - MARGIN_BYTES - MANIFEST_BYTES - tree_bytes(repo) - pylib_bytes()
     parts = plan_parts([(a["name"], a["bytes"]) for a in archives], room)
     by_name = {a["name"]: a for a in archives}
     for k, part in enumerate(parts, start=1):
@@ -186,18 +212,31 @@ def pack(data: Path, repo: Path = REPO, limit: int = LIMIT_BYTES, sources=SOURCE
         "parts": [f"p{k}" for k in range(1, len(parts) + 1)],
         "archives": [{k: v for k, v in a.items() if k != "path"} for a in archives],
     }
-    (stage / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    text_manifest = json.dumps(manifest, indent=1)
+    if len(text_manifest) > MANIFEST_BYTES:
+        raise SystemExit(f"the manifest ({len(text_manifest)} bytes) outgrew its room ({MANIFEST_BYTES})")
+    (stage / "manifest.json").write_text(text_manifest)
     calls = []
     for k, name in enumerate(manifest["parts"], start=1):
         last = k == len(parts)
-        carry = [f"{STAGING}/{name}"] + ([f"{STAGING}/pylib", f"{STAGING}/manifest.json"] if last else [])
+        # every call: the manifest (each part is checked as it lands) and pylib (the first call
+        # checks the imports before the data has all travelled)
+        carry = [f"{STAGING}/{name}", f"{STAGING}/pylib", f"{STAGING}/manifest.json"]
         command = (
-            "python3 tools/device_campaign.py train --deadline-minutes 9"
+            "python3 tools/device_campaign.py train --deadline-minutes MINUTES"
             if last
             else f"python3 tools/device_campaign.py stash {name}"
         )
         calls.append({"carry": carry, "command": command, "timeout_s": 600 if last else 120})
-    text = ["# The device calls, one after another without a pause (`run`: carry, command, timeout_s)", ""]
+    text = [
+        "# The device calls, one after another without a pause (`run`: carry, command, timeout_s)",
+        "",
+        "Each `stash` checks its part and every part before it (a machine that went back between calls",
+        "has lost them: stop there, nothing is spent on training); the first also checks the imports.",
+        "MINUTES: at most 9.5, and at most the device time left (`status`: budget_left_s / 60) less one",
+        "minute for sending the files back.",
+        "",
+    ]
     text += [
         f"{i}. carry {json.dumps(c['carry'])}, timeout_s {c['timeout_s']}: `{c['command']}`"
         for i, c in enumerate(calls, start=1)
@@ -211,17 +250,25 @@ def pack(data: Path, repo: Path = REPO, limit: int = LIMIT_BYTES, sources=SOURCE
     return manifest
 
 
+def read_manifest(repo: Path = REPO) -> dict:
+    """The manifest that travels with every call; SystemExit naming it where it is missing."""
+    path = repo / STAGING / "manifest.json"
+    if not path.is_file():
+        raise SystemExit(f"{path}: missing (carry {STAGING}/manifest.json in every call)")
+    return json.loads(path.read_text())
+
+
 def check_part(name: str, repo: Path = REPO) -> list[str]:
-    """The pieces of part ``name`` that are missing or damaged on this machine (empty: all well).
-    Reads the manifest where it has travelled, else the piece files' own names."""
+    """The pieces of part ``name`` that are missing or damaged on this machine (empty: all well),
+    against the manifest."""
+    manifest = read_manifest(repo)
+    if name not in manifest["parts"]:
+        raise SystemExit(f"{name}: not a part of this campaign ({', '.join(manifest['parts'])})")
     folder = repo / STAGING / name
     if not folder.is_dir():
         return [f"{STAGING}/{name} (the whole part)"]
-    manifest = repo / STAGING / "manifest.json"
-    if not manifest.exists():
-        return []  # the manifest travels with the last part; train checks every piece then
     bad = []
-    for a in json.loads(manifest.read_text())["archives"]:
+    for a in manifest["archives"]:
         for p in a["pieces"]:
             f = folder / p["file"]
             if p["part"] == name and (
@@ -231,10 +278,34 @@ def check_part(name: str, repo: Path = REPO) -> list[str]:
     return bad
 
 
+def python_env(repo: Path = REPO) -> dict:
+    """The environment the lent machine's Python runs DiffCap in: the tree's ``src`` and ``pylib``."""
+    paths = [str(repo / "src"), str(repo / STAGING / "pylib"), os.environ.get("PYTHONPATH", "")]
+    return dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in paths if p))
+
+
+def stash(name: str, repo: Path = REPO) -> list[str]:
+    """A part's call: what is wrong on this machine (empty: all well): the part and every part
+    before it (gone if the machine went back between calls), and with the first part the imports
+    the campaign needs."""
+    parts = read_manifest(repo)["parts"]
+    if name not in parts:
+        raise SystemExit(f"{name}: not a part of this campaign ({', '.join(parts)})")
+    bad = [b for p in parts[: parts.index(name) + 1] for b in check_part(p, repo)]
+    if name == parts[0]:
+        code = "import importlib, sys\nfor m in sys.argv[1:]: importlib.import_module(m)"
+        done = subprocess.run(
+            [sys.executable, "-c", code, *IMPORTS], env=python_env(repo), capture_output=True, text=True
+        )
+        if done.returncode:
+            bad.append("imports: " + (done.stderr.strip().splitlines() or ["failed"])[-1])
+    return bad
+
+
 def rebuild(work: Path, repo: Path = REPO) -> list[Path]:
     """Put each archive together from its pieces (checked against the manifest), unpack it into
     ``work/data/NAME``; the folders. Raises SystemExit naming every missing or damaged piece."""
-    manifest = json.loads((repo / STAGING / "manifest.json").read_text())
+    manifest = read_manifest(repo)
     problems = [b for part in manifest["parts"] for b in check_part(part, repo)]
     if problems:
         raise SystemExit(
@@ -252,7 +323,10 @@ def rebuild(work: Path, repo: Path = REPO) -> list[Path]:
         dest = work / "data" / a["name"]
         dest.mkdir(parents=True, exist_ok=True)
         with tarfile.open(whole) as tar:
-            tar.extractall(dest, filter="data")
+            if hasattr(tarfile, "data_filter"):  # Python 3.11.4+, 3.12: no links out, no devices
+                tar.extractall(dest, filter="data")
+            else:
+                tar.extractall(dest)
         whole.unlink()
         folders.append(dest)
     return folders
@@ -284,18 +358,19 @@ def train(
     work = Path(work or repo / STAGING / "work")
     out.mkdir(parents=True, exist_ok=True)
     work.mkdir(parents=True, exist_ok=True)
-    env = dict(
-        os.environ,
-        PYTHONPATH=os.pathsep.join(
-            [str(repo / "src"), str(repo / STAGING / "pylib"), os.environ.get("PYTHONPATH", "")]
-        ),
-    )
+    env = python_env(repo)
     log = open(out / "campaign.log", "a")
 
-    def step(what: str, cmd: list[str]) -> None:
+    def step(what: str, cmd: list[str], timeout: float | None = None) -> bool:
+        """Run ``cmd``; False when it ran out of ``timeout`` seconds (killed)."""
         log.write(f"== {what} at {time.monotonic() - t0:.0f} s: {' '.join(cmd)}\n")
         log.flush()
-        subprocess.run(cmd, check=True, env=env, stdout=log, stderr=subprocess.STDOUT)
+        try:
+            subprocess.run(cmd, check=True, env=env, stdout=log, stderr=subprocess.STDOUT, timeout=timeout)
+        except subprocess.TimeoutExpired:
+            log.write(f"== {what}: out of time after {timeout:.0f} s, killed\n")
+            return False
+        return True
 
     folders = rebuild(work, repo)
     shards = work / "shards"
@@ -333,7 +408,7 @@ def train(
     if left <= 0.2:
         raise SystemExit(f"no time left to train ({left:.2f} min after the data); raise --deadline-minutes")
     run = work / "run"
-    step(
+    finished = step(
         "train",
         [
             sys.executable,
@@ -349,22 +424,33 @@ def train(
             *TRAIN_DEFAULTS,
             "--stage-minutes",
             f"{left / 2:.3f}",
+            "--no-resume",  # a second call on a warm machine trains afresh, not on from the first
             *extra,
         ],
+        timeout=60 * (deadline_minutes - reserve_minutes / 3) - (time.monotonic() - t0),
     )
     ckpt = run / "checkpoint"
+    if not (ckpt / "model.safetensors").is_file():
+        raise SystemExit(f"no checkpoint was saved in time ({out / 'campaign.log'})")
+    size = (ckpt / "model.safetensors").stat().st_size
+    if -(-size // PIECE_BYTES) + len(RETURNED) > RETURN_FILES:
+        raise SystemExit(f"a {size / 2**20:.0f} MiB checkpoint does not come back in {RETURN_FILES} files")
     files = {
-        "pieces": split_file(ckpt / "model.safetensors", out),
+        "pieces": split_file(ckpt / "model.safetensors", out, PIECE_BYTES),
         "sha256": sha256(ckpt / "model.safetensors"),
     }
     for name in ("config.json",):
         shutil.copy(ckpt / name, out / name)
     for name in ("loss.jsonl", "train_config.json"):
         shutil.copy(run / name, out / name)
+    rows = [json.loads(line) for line in (run / "loss.jsonl").read_text().splitlines() if line.strip()]
     summary = {
         "files": files,
         "minutes": round((time.monotonic() - t0) / 60, 2),
         "stage_minutes": round(left / 2, 3),
+        "finished": finished,  # False: killed at the deadline, the checkpoint its last save
+        "stage_steps": {r["stage"]: r["stage_steps"] for r in rows if "stage_steps" in r},
+        "last_logged": rows[-1] if rows else None,
         "extra": extra,
     }
     (out / "campaign.json").write_text(json.dumps(summary, indent=1))
@@ -427,7 +513,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"call {i}: carry {json.dumps(c['carry'])}, timeout_s {c['timeout_s']}: {c['command']}")
         print(f"(also in {STAGING}/CALLS.md)")
     elif args.verb == "stash":
-        bad = check_part(args.part)
+        bad = stash(args.part)
         print("part", args.part, "ok" if not bad else "missing or damaged: " + ", ".join(bad))
         return 1 if bad else 0
     elif args.verb == "train":

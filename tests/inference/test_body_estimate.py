@@ -175,9 +175,9 @@ def test_the_rest_lengths_change_the_bones_not_the_pose_or_the_root(model, rec):
 def test_a_measured_stature_is_the_skeletons_and_the_walk_keeps_its_legs(model, rec):
     """``--body height:M`` on a checkpoint whose rigs have a short neck (8 cm against the neutral
     body's 21.6): the capture's skeleton has stature M (metres) and the body the translation walks
-    on has its legs; the refinement's body is the one whose own (neutral-blend) torso gives M, so
-    it is shorter. Without a camera the walk and the refinement's body are the same neutral blend
-    at two sizes."""
+    on has its legs; the refinement's body is at the size that gives the walk (the neutral blend's
+    torso) stature M, so it is shorter. Without a camera (no measured proportions) the walk and
+    the refinement's body are the same neutral blend at two sizes."""
     m = copy.deepcopy(model)
     rig = NEUTRAL.norm(dim=-1).double().numpy().copy()
     rig[12] = 0.08

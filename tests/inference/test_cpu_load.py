@@ -89,13 +89,11 @@ def test_the_meter_reads_only_the_cores_this_process_may_run_on():
     assert other_core is not None
     if other_core >= base + 0.5:  # the child seen on our core, or another process moved there?
         os.sched_setaffinity(0, {a})
-        try:  # the child has ended: what is left on core a is neither the child nor this test's doing
-            after = _background(OtherLoad(min_interval=0.2), "the meter reads only this process's cores",
-                                spare=0.7)
+        try:  # the child has ended: _background skips (naming the load) if core a is still busy
+            _background(OtherLoad(min_interval=0.2), "the meter reads only this process's cores "
+                        f"(another process moved onto core {a} during the test?)", spare=0.7)
         finally:
             os.sched_setaffinity(0, old)
-        if after >= base + 0.5:
-            pytest.skip(f"another process moved onto core {a} during the test ({after:.2f} cores after it)")
     assert other_core < base + 0.5
 
 

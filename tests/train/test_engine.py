@@ -361,6 +361,7 @@ def test_a_stage_out_of_minutes_ends_there_and_the_next_begins(tmp_path, monkeyp
     cuts = [r for r in logs if r.get("cut")]
     assert [r["stage"] for r in cuts] == ["a", "b"] and cuts[0]["step"] < 50 < cuts[1]["step"] < 90
     assert len(losses) == cuts[0]["step"] + cuts[1]["step"] - 50  # b's steps counted from a's end
+    assert [r["stage_steps"] for r in cuts] == [cuts[0]["step"], cuts[1]["step"] - 50]
     assert torch.load(tmp_path / "train_state.pt", weights_only=True)["step"] == 90
     assert engine.method.saved_after == [cuts[0]["step"], len(losses)]  # a's cut end and the last
     again = _engine(tmp_path, (50, 40), stage_minutes=6 / 60)

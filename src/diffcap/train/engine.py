@@ -86,9 +86,10 @@ class LoopConfig:
     stage_minutes: float = 0.0
     """Wall-clock budget of each stage in this process, minutes (0: none; for a machine lent for a
     fixed time): a stage that has run this long ends at the step it has reached as if that were
-    its last (logged with ``"cut": true``, saved, its average applied), and the step counter moves
-    on to the stage's end, so a resumed run goes on with the next stage. Under ``torchrun`` rank 0's
-    clock decides for every rank."""
+    its last (logged with ``"cut": true`` and the steps it ran, ``"stage_steps"``; saved, its
+    average applied), and the step counter moves on to the stage's end, so a resumed run goes on
+    with the next stage (the steps logged after it count from there). A ``cosine`` schedule cut
+    short never reaches its low rates. Under ``torchrun`` rank 0's clock decides for every rank."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.ema < 1.0:
@@ -339,7 +340,8 @@ class Engine:
                     if log:
                         row = {"step": self.step, "stage": stage.name, "loss": avg,
                                "seconds": round(time.perf_counter() - t0, 1)}
-                        log.write(json.dumps(row | ({"cut": True} if cut else {})) + "\n")
+                        cut_row = {"cut": True, "stage_steps": self.step - start} if cut else {}
+                        log.write(json.dumps(row | cut_row) + "\n")
                         log.flush()
                     run_loss, n = 0.0, 0
                 if cut:  # the stage's budget is spent: it ends here, as at its last step
