@@ -15,7 +15,11 @@ side is the root's image position ``[u, v] = r1_xy / r1_z`` (scale-free) twice d
 times the unit depth smoothed over ``--depth-sigma`` frames (the detector's slow drift then
 scales the answer, it is not differentiated), against the IMU's camera-frame x, y acceleration.
 ``--site`` adds the pelvis sensor's offset from the joint (three constants in the sensor's
-frame: ``(R(t) c)'' = R''(t) c``) as unknowns of a least-squares fit.
+frame: ``(R(t) c)'' = R''(t) c``) as unknowns of a least-squares fit; ``--true-site`` instead
+removes the true site's own motion from the IMU side (an upper bound: a real suit's site is
+known only roughly); ``--clock-search N`` shifts the camera side by up to N frames and keeps the
+best-correlated shift (the detector's clock offset). ``--condition oracle`` gives joint-exact
+keypoints with no clock offset.
 """
 
 from __future__ import annotations
@@ -26,12 +30,13 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import torch
 from scipy.ndimage import gaussian_filter1d
 
 from diffcap.data.synthesize import sequence_seed, synthesize_recording
 from diffcap.indices import FPS, LANDMARK_JOINTS, PELVIS_IMU
 from diffcap.io.formats import list_sources, load_sequences
-from diffcap.sensors.imu import ImuNoiseModel
+from diffcap.sensors.imu import ImuNoiseModel, ImuSites
 
 _LM = np.array(list(LANDMARK_JOINTS))
 _JT = np.array(list(LANDMARK_JOINTS.values()))
@@ -71,7 +76,8 @@ def size_from_acceleration(r1_cam: np.ndarray, acc_world: np.ndarray, cam_R: np.
 
 def size_from_gait_band(r1_cam: np.ndarray, acc_world: np.ndarray, cam_R: np.ndarray,
                         band: tuple[float, float], depth_sigma: float = 30.0,
-                        ori_world: np.ndarray | None = None) -> float:
+                        ori_world: np.ndarray | None = None, clock_search: int = 0,
+                        windows: int = 0) -> float:
     """Size from the gait band (see the module docstring): ``Σ|a|² / Σ a·b`` with the camera side
     ``b`` (noise on it), or with ``ori_world`` (N, 3, 3) the least-squares size beside the site's
     three offsets. NaN when too few frames are usable."""
@@ -89,8 +95,16 @@ def size_from_gait_band(r1_cam: np.ndarray, acc_world: np.ndarray, cam_R: np.nda
     a = sosfiltfilt(sos, (acc_world @ cam_R.T)[:, :2], axis=0)
     m = ok.copy()
     m[:60], m[len(m) - 60:] = False, False
-    if ori_world is None:
-        return float((a[m] ** 2).sum() / (a[m] * b[m]).sum())
+    if ori_world is None:  # the shift of the camera side that correlates best (the clock offset)
+        shifts = [np.roll(b, d, axis=0) for d in range(-clock_search, clock_search + 1)]
+        best = max(shifts, key=lambda bd: (a[m] * bd[m]).sum() / np.sqrt((bd[m] ** 2).sum()))
+        if windows:  # the median of per-window fits: a few windows with gross detector errors lose
+            idx = np.flatnonzero(m)
+            fits = [(a[w] ** 2).sum() / (a[w] * best[w]).sum()
+                    for w in (idx[i : i + windows] for i in range(0, len(idx) - windows // 2, windows))
+                    if (a[w] * best[w]).sum() > 0]
+            return float(np.median(fits)) if fits else float("nan")
+        return float((a[m] ** 2).sum() / (a[m] * best[m]).sum())
     rpp = np.gradient(np.gradient(np.nan_to_num(ori_world), axis=0), axis=0) * FPS**2
     site = sosfiltfilt(sos, np.einsum("ij,njk->nik", cam_R, rpp)[:, :2, :], axis=0)
     A = np.concatenate([b[m][..., None], site[m]], -1).reshape(-1, 4)
@@ -109,6 +123,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--band", default=None, help="LO,HI Hz: fit the gait band (session 27)")
     p.add_argument("--depth-sigma", type=float, default=30.0)
     p.add_argument("--site", action="store_true", help="with --band: the pelvis sensor's offset as unknowns")
+    p.add_argument("--true-site", action="store_true", help="with --band: remove the true site's own motion")
+    p.add_argument("--clock-search", type=int, default=0, help="with --band: frames of clock offset searched")
+    p.add_argument("--condition", default="clean")
+    p.add_argument("--windows", type=int, default=0,
+                   help="with --band: the median of fits over windows of N frames")
     a = p.parse_args(argv)
     band = tuple(float(x) for x in a.band.split(",")) if a.band else None
     ratios = []
@@ -118,15 +137,22 @@ def main(argv: list[str] | None = None) -> int:
             for s in (float(x) for x in a.scales.split(",")):
                 sq = replace(seq, skeleton=replace(seq.skeleton, offsets=seq.skeleton.offsets * s),
                              trans=seq.trans * s)
-                rec = synthesize_recording(sq, "clean", seed=sequence_seed(stem, 0),
+                rec = synthesize_recording(sq, a.condition, seed=sequence_seed(stem, 0),
                                            imu_noise=ImuNoiseModel())
                 shape = (rec.gt_joints - rec.gt_joints[:, :1]) / s  # the true shape at unit size
                 r1 = unit_root(shape, rec.kp2d, rec.K, rec.cam_R)
                 if band is None:
                     est = size_from_acceleration(r1, rec.imu_acc[:, PELVIS_IMU], rec.cam_R, a.sigma)
                 else:
-                    est = size_from_gait_band(r1, rec.imu_acc[:, PELVIS_IMU], rec.cam_R, band, a.depth_sigma,
-                                              rec.imu_ori[:, PELVIS_IMU] if a.site else None)
+                    acc_w = rec.imu_acc[:, PELVIS_IMU].astype(np.float64)
+                    if a.true_site:  # the site's own motion, (R c)'', off the IMU side
+                        site = ImuSites.from_offsets(torch.from_numpy(rec.rest_offsets).double())
+                        rot = np.nan_to_num(rec.imu_ori[:, PELVIS_IMU].astype(np.float64))
+                        rpp = np.gradient(np.gradient(rot, axis=0), axis=0) * FPS**2
+                        acc_w = acc_w - rpp @ site.offsets[PELVIS_IMU].numpy()
+                    est = size_from_gait_band(r1, acc_w, rec.cam_R, band, a.depth_sigma,
+                                              rec.imu_ori[:, PELVIS_IMU] if a.site else None, a.clock_search,
+                                              a.windows)
                 acc = float(np.sqrt((rec.imu_acc[:, PELVIS_IMU] ** 2).sum(-1).mean()))
                 ratios.append(est / s)
                 print(f"{stem[:40]:40s} x{s:.2f}  size {est:7.3f}  ratio {est / s:7.3f}  "
