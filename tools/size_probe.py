@@ -19,7 +19,10 @@ frame: ``(R(t) c)'' = R''(t) c``) as unknowns of a least-squares fit; ``--true-s
 removes the true site's own motion from the IMU side (an upper bound: a real suit's site is
 known only roughly); ``--clock-search N`` shifts the camera side by up to N frames and keeps the
 best-correlated shift (the detector's clock offset). ``--condition oracle`` gives joint-exact
-keypoints with no clock offset.
+keypoints with no clock offset. ``--align-keypoints N`` instead moves the keypoints onto the IMUs'
+clock before the solve (half-frame steps up to N, the best-correlated kept): shifting the camera
+side afterwards is not enough, since the solve pairs delayed keypoints with the shape of now.
+``--prior-site`` removes the motion of the site the neutral body would have (no truth read).
 """
 
 from __future__ import annotations
@@ -33,9 +36,11 @@ import numpy as np
 import torch
 from scipy.ndimage import gaussian_filter1d
 
+from diffcap.body.skeleton import Skeleton
 from diffcap.data.synthesize import sequence_seed, synthesize_recording
 from diffcap.indices import FPS, LANDMARK_JOINTS, PELVIS_IMU
 from diffcap.io.formats import list_sources, load_sequences
+from diffcap.sensors.detector import delayed
 from diffcap.sensors.imu import ImuNoiseModel, ImuSites
 
 _LM = np.array(list(LANDMARK_JOINTS))
@@ -77,7 +82,7 @@ def size_from_acceleration(r1_cam: np.ndarray, acc_world: np.ndarray, cam_R: np.
 def size_from_gait_band(r1_cam: np.ndarray, acc_world: np.ndarray, cam_R: np.ndarray,
                         band: tuple[float, float], depth_sigma: float = 30.0,
                         ori_world: np.ndarray | None = None, clock_search: int = 0,
-                        windows: int = 0) -> float:
+                        windows: int = 0, with_corr: bool = False) -> float | tuple[float, float]:
     """Size from the gait band (see the module docstring): ``Σ|a|² / Σ a·b`` with the camera side
     ``b`` (noise on it), or with ``ori_world`` (N, 3, 3) the least-squares size beside the site's
     three offsets. NaN when too few frames are usable."""
@@ -85,7 +90,7 @@ def size_from_gait_band(r1_cam: np.ndarray, acc_world: np.ndarray, cam_R: np.nda
 
     ok = np.isfinite(r1_cam).all(1)
     if ok.sum() < 150:
-        return float("nan")
+        return (float("nan"), float("nan")) if with_corr else float("nan")
     idx = np.arange(len(r1_cam))
     r = np.stack([np.interp(idx, idx[ok], r1_cam[ok, k]) for k in range(3)], -1)
     sos = butter(2, list(band), btype="band", fs=FPS, output="sos")
@@ -104,7 +109,10 @@ def size_from_gait_band(r1_cam: np.ndarray, acc_world: np.ndarray, cam_R: np.nda
                     for w in (idx[i : i + windows] for i in range(0, len(idx) - windows // 2, windows))
                     if (a[w] * best[w]).sum() > 0]
             return float(np.median(fits)) if fits else float("nan")
-        return float((a[m] ** 2).sum() / (a[m] * best[m]).sum())
+        size = float((a[m] ** 2).sum() / (a[m] * best[m]).sum())
+        if with_corr:  # and how well the two sides agree (their correlation)
+            return size, float((a[m] * best[m]).sum() / np.sqrt((a[m] ** 2).sum() * (best[m] ** 2).sum()))
+        return size
     rpp = np.gradient(np.gradient(np.nan_to_num(ori_world), axis=0), axis=0) * FPS**2
     site = sosfiltfilt(sos, np.einsum("ij,njk->nik", cam_R, rpp)[:, :2, :], axis=0)
     A = np.concatenate([b[m][..., None], site[m]], -1).reshape(-1, 4)
@@ -124,8 +132,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--depth-sigma", type=float, default=30.0)
     p.add_argument("--site", action="store_true", help="with --band: the pelvis sensor's offset as unknowns")
     p.add_argument("--true-site", action="store_true", help="with --band: remove the true site's own motion")
+    p.add_argument("--prior-site", action="store_true",
+                   help="with --band: remove the motion of the site the neutral body would have (no truth)")
     p.add_argument("--clock-search", type=int, default=0, help="with --band: frames of clock offset searched")
     p.add_argument("--condition", default="clean")
+    p.add_argument("--align-keypoints", type=float, default=0.0,
+                   help="with --band: search the clock offset up to this many frames (half-frame steps) "
+                        "by moving the keypoints, before the solve")
     p.add_argument("--windows", type=int, default=0,
                    help="with --band: the median of fits over windows of N frames")
     a = p.parse_args(argv)
@@ -145,14 +158,24 @@ def main(argv: list[str] | None = None) -> int:
                     est = size_from_acceleration(r1, rec.imu_acc[:, PELVIS_IMU], rec.cam_R, a.sigma)
                 else:
                     acc_w = rec.imu_acc[:, PELVIS_IMU].astype(np.float64)
-                    if a.true_site:  # the site's own motion, (R c)'', off the IMU side
-                        site = ImuSites.from_offsets(torch.from_numpy(rec.rest_offsets).double())
+                    if a.true_site or a.prior_site:  # the site's own motion, (R c)'', off the IMU side
+                        neutral = Skeleton.smpl_neutral().offsets
+                        body = neutral if a.prior_site else torch.from_numpy(rec.rest_offsets)
+                        site = ImuSites.from_offsets(body.double())
                         rot = np.nan_to_num(rec.imu_ori[:, PELVIS_IMU].astype(np.float64))
                         rpp = np.gradient(np.gradient(rot, axis=0), axis=0) * FPS**2
                         acc_w = acc_w - rpp @ site.offsets[PELVIS_IMU].numpy()
-                    est = size_from_gait_band(r1, acc_w, rec.cam_R, band, a.depth_sigma,
-                                              rec.imu_ori[:, PELVIS_IMU] if a.site else None, a.clock_search,
-                                              a.windows)
+                    if a.align_keypoints:  # the keypoints moved onto the IMUs' clock, then solved
+                        fits = []
+                        for c in np.arange(-a.align_keypoints, a.align_keypoints + 0.25, 0.5):
+                            kp = delayed(torch.from_numpy(rec.kp2d).float(), -float(c)).numpy()
+                            fits.append(size_from_gait_band(unit_root(shape, kp, rec.K, rec.cam_R), acc_w,
+                                                            rec.cam_R, band, a.depth_sigma, with_corr=True))
+                        est = max(fits, key=lambda f: f[1] if np.isfinite(f[1]) else -1.0)[0]
+                    else:
+                        est = size_from_gait_band(r1, acc_w, rec.cam_R, band, a.depth_sigma,
+                                                  rec.imu_ori[:, PELVIS_IMU] if a.site else None,
+                                                  a.clock_search, a.windows)
                 acc = float(np.sqrt((rec.imu_acc[:, PELVIS_IMU] ** 2).sum(-1).mean()))
                 ratios.append(est / s)
                 print(f"{stem[:40]:40s} x{s:.2f}  size {est:7.3f}  ratio {est / s:7.3f}  "
