@@ -121,6 +121,20 @@ def size_from_gait_band(r1_cam: np.ndarray, acc_world: np.ndarray, cam_R: np.nda
     return float(np.linalg.lstsq(A[f], y[f], rcond=None)[0][0])
 
 
+def bone_total(joints: np.ndarray) -> float:
+    """Mean over frames of the summed bone lengths (metres) of joints (N, 24, 3)."""
+    from diffcap.indices import PARENTS
+
+    j = np.asarray(joints, dtype=np.float64)
+    bones = [np.linalg.norm(j[:, k] - j[:, PARENTS[k]], axis=-1) for k in range(1, len(PARENTS))]
+    return float(np.mean(sum(bones)))
+
+
+def stripped(rec):
+    """The Recording without its skeleton and truth, as a user's (the capture never reads them)."""
+    return replace(rec, rest_offsets=None, gt_local_rot=None, gt_trans=None, gt_joints=None, joint_valid=None)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--data", required=True)
@@ -139,10 +153,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--align-keypoints", type=float, default=0.0,
                    help="with --band: search the clock offset up to this many frames (half-frame steps) "
                         "by moving the keypoints, before the solve")
+    p.add_argument("--shape", choices=("true", "jdm"), default="true",
+                   help="the body shape the root is solved with: the truth's (best case) or the shipped "
+                        "model's JDM joints, as a capture has them")
     p.add_argument("--windows", type=int, default=0,
                    help="with --band: the median of fits over windows of N frames")
     a = p.parse_args(argv)
     band = tuple(float(x) for x in a.band.split(",")) if a.band else None
+    pipe = None
+    if a.shape == "jdm":
+        from diffcap.inference.pipeline import CaptureConfig, Pipeline
+
+        pipe = Pipeline.load(None, CaptureConfig(threads=1))
     ratios = []
     for path in list_sources(Path(a.data), "bvh")[:: a.every]:
         for stem, seq in load_sequences(path, "bvh", None, None, None):
@@ -153,6 +175,11 @@ def main(argv: list[str] | None = None) -> int:
                 rec = synthesize_recording(sq, a.condition, seed=sequence_seed(stem, 0),
                                            imu_noise=ImuNoiseModel())
                 shape = (rec.gt_joints - rec.gt_joints[:, :1]) / s  # the true shape at unit size
+                unit = 1.0  # the shape's size relative to the true body at unit size
+                if a.shape == "jdm":  # the capture's own shape: the JDM's joints (world-oriented, root at 0)
+                    cap = pipe.capture(stripped(rec))
+                    shape = cap.jdm_joints.double().numpy()
+                    unit = bone_total(shape) / bone_total(rec.gt_joints - rec.gt_joints[:, :1]) * s
                 r1 = unit_root(shape, rec.kp2d, rec.K, rec.cam_R)
                 if band is None:
                     est = size_from_acceleration(r1, rec.imu_acc[:, PELVIS_IMU], rec.cam_R, a.sigma)
@@ -177,6 +204,7 @@ def main(argv: list[str] | None = None) -> int:
                                                   rec.imu_ori[:, PELVIS_IMU] if a.site else None,
                                                   a.clock_search, a.windows)
                 acc = float(np.sqrt((rec.imu_acc[:, PELVIS_IMU] ** 2).sum(-1).mean()))
+                est = est * unit  # the size the cue gives the true body
                 ratios.append(est / s)
                 print(f"{stem[:40]:40s} x{s:.2f}  size {est:7.3f}  ratio {est / s:7.3f}  "
                       f"pelvis acc rms {acc:.2f} m/s²", flush=True)
