@@ -8,7 +8,8 @@ it with the body estimated (the capture never reads the Recording's skeleton; wi
 error is printed beside it.
 
     python tools/body_check.py --data DIR --format bvh --every 4 --scales 0.85,1,1.15 \\
-        --condition clean --imu-noise [--no-proportions] [--given-height] [--checkpoint CKPT] [--json OUT]
+        --condition clean --imu-noise [--no-proportions] [--gait] [--given-height] [--checkpoint CKPT] \\
+        [--json OUT]
 
 After the summary it prints every bone's mean signed error (estimate - truth, cm), its share
 within 2 cm, and that share had the size been exact (the estimate scaled to the true total of
@@ -49,13 +50,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--proportions", action=argparse.BooleanOptionalAction, default=True,
                    help="measure the proportions on the keypoints, as a capture does by default "
                         "(--no-proportions: as --no-body-proportions)")
+    p.add_argument("--gait", action="store_true", help="the size from the gait too (--body-gait)")
     p.add_argument("--given-height", action="store_true",
                    help="give each capture the subject's stature, as a user who measured it does "
                         "(--body height:M, M the stature of the clip's own skeleton: stature_of)")
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
     torch.set_num_threads(1)
-    cfg = CaptureConfig(body="estimate", refine=False, body_proportions=a.proportions)
+    cfg = CaptureConfig(body="estimate", refine=False, body_proportions=a.proportions, body_gait=a.gait)
     pipe = Pipeline.load(a.checkpoint, cfg)
     neutral = Skeleton.smpl_neutral().offsets.norm(dim=-1)[1:]
     rows = []
@@ -79,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
                 err, nerr = (est - true).abs() * 100, (neutral - true).abs() * 100  # cm
                 size_true = float(true[:21].sum() / neutral[:21].sum())
                 rows.append({"name": stem, "scale": s, "given_height_m": height, "true_size": size_true,
-                             "size": cap.body.size,
+                             "size": cap.body.size, "gait_size": cap.body.gait_size,
                              "camera_size": cap.body.camera_size, "camera_frames": cap.body.camera_frames,
                              "err_cm": err.tolist(), "neutral_err_cm": nerr.tolist(),
                              "true_cm": (true * 100).tolist(), "est_cm": (est * 100).tolist()})
@@ -92,7 +94,8 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     e = np.array([r["err_cm"] for r in rows])
     n = np.array([r["neutral_err_cm"] for r in rows])
-    summary = {"clips": len(rows), "given_height": a.given_height, "mean_cm": float(e.mean()),
+    summary = {"clips": len(rows), "given_height": a.given_height, "gait": a.gait,
+               "mean_cm": float(e.mean()),
                "max_cm": float(e.max()),
                "within_2cm": float((e <= 2).mean()), "neutral_mean_cm": float(n.mean()),
                "neutral_max_cm": float(n.max()), "neutral_within_2cm": float((n <= 2).mean()),

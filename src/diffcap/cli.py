@@ -205,8 +205,8 @@ def _serve(p):
     add_options(p, ServerConfig, only=("host", "port", "allow_remote", "ws_port", "allowed_origins"),
                 allowed_origins=Opt(type=lambda t: tuple(o for o in t.split(",") if o), metavar="O1,O2"))
     _capture_options(p, only=("stride", "path", "seed", "threads", "guidance", "refine", "translation",
-                              "translation_checkpoint", "body", "body_proportions", "steps", "jdm_ddim_steps",
-                              "guided_steps", "spacing", "jdm_spacing", "smooth"),
+                              "translation_checkpoint", "body", "body_proportions", "body_gait", "steps",
+                              "jdm_ddim_steps", "guided_steps", "spacing", "jdm_spacing", "smooth"),
                      stride=Opt(default=10))
     return lambda a: serve(from_args(ServerConfig, a, capture=from_args(CaptureConfig, a, mode="stream")),
                            a.checkpoint)

@@ -57,7 +57,9 @@ from jaxtyping import Float
 
 from diffcap.body.skeleton import Skeleton
 from diffcap.errors import InputError
-from diffcap.indices import LANDMARK_JOINTS, PARENTS
+from diffcap.indices import LANDMARK_JOINTS, PARENTS, PELVIS_IMU
+from diffcap.inference.gait_size import LIMB_JOINTS, LIMB_LANDMARKS, GaitCue, gait_scale
+from diffcap.sensors.imu import ImuSites
 from diffcap.sensors.keypoint_geometry import projection_rows
 
 _LEFT_ANKLE, _RIGHT_ANKLE, _HEAD = 7, 8, 15
@@ -65,6 +67,9 @@ _ANKLE_LANDMARK = {_LEFT_ANKLE: 27, _RIGHT_ANKLE: 28}
 _LIMB_LM = np.array(list(LANDMARK_JOINTS))  # the 12 limb landmarks and their joints
 _LIMB_JT = np.array(list(LANDMARK_JOINTS.values()))
 _BODY_BONES = slice(1, 22)  # the bones whose total is the body's size (hands excluded)
+_PELVIS_SITE = ImuSites.from_offsets(Skeleton.smpl_neutral().offsets.double()).offsets[PELVIS_IMU].numpy()
+"""Where the pelvis sensor sits on the neutral body (metres, its bone's frame): the gait cue takes
+the site's own motion off its acceleration (a suit's real site is known only roughly)."""
 _BINS = np.linspace(0.5, 2.0, 601)  # size votes, relative to the JDM's body
 
 
@@ -144,6 +149,22 @@ class BodyEstimateConfig:
     pose it fits best); the camera cue is still reported. None: the size is estimated."""
     stature_sd_m: float = 0.01
     """Standard deviation of a measured stature (metres): a tape measure's."""
+    gait: bool = False
+    """Also measure the size from the gait (:mod:`diffcap.inference.gait_size`: the root's image
+    motion against the pelvis IMU in the gait band; calibrated cameras with the pelvis sensor
+    only). Off unless asked (``CaptureConfig.body_gait``; docs/body.md, "Session 27")."""
+    gait_sd: float = 0.05
+    """Standard deviation of the gait cue, relative (its error on 21 development walking and
+    running captures: 3.6 % mean, 8 % at most)."""
+    gait_min_corr: float = 0.7
+    """Smallest correlation of the two sides that counts as a gait (arm gestures: under 0.25)."""
+    gait_min_rms: float = 1.0
+    """Smallest RMS pelvis acceleration in the gait band (m/s²; walking 3-4, gestures 0.2)."""
+    gait_every: int = 60
+    """Frames between two fits of the gait cue in a stream (each fit reads the last
+    ``gait_frames``)."""
+    gait_frames: int = 3600
+    """Frames the gait cue remembers (a minute at 60 fps)."""
 
 
 @dataclass(frozen=True)
@@ -175,6 +196,8 @@ class BodyEstimate:
     (None: ``offsets``): the measured proportions on the neutral blend, without the checkpoint's
     ``rest_lengths`` (the translation on the rigs' torso: held-out Bandai-1 root error +1.3 cm,
     docs/body.md "Session 26")."""
+    gait_size: float | None = None
+    """The gait cue alone, as ``size`` is given (None: off, or no gait: docs/body.md "Session 27")."""
 
     @property
     def stature_m(self) -> float:
@@ -187,13 +210,14 @@ class BodyEstimator:
     """Accumulates the cues frame by frame; :meth:`estimate` at any time gives the body so far."""
 
     def __init__(self, K=None, cam_R=None, cam_t=None, config: BodyEstimateConfig | None = None,
-                 directions: np.ndarray | None = None, lengths: np.ndarray | None = None):
+                 directions: np.ndarray | None = None, lengths: np.ndarray | None = None,
+                 fps: float = 60.0):
         """``K`` intrinsics (pixels), ``cam_R``, ``cam_t`` the world -> camera extrinsics (metres);
         any of them None: no camera cue. ``directions`` (24, 3) the bones' rest directions (unit,
         each in its parent's frame; a checkpoint's :func:`rest_directions`), None: the neutral
         body's. ``lengths`` (24,) the prior's bone lengths (metres; a checkpoint's
         :func:`rest_lengths`), None: the neutral body's. The size stays relative to the neutral
-        body's total either way."""
+        body's total either way. ``fps``: the frame rate (the gait cue's band is in Hz)."""
         self.cfg = config or BodyEstimateConfig()
         neutral = Skeleton.smpl_neutral().offsets.double()
         self._neutral_len = neutral.norm(dim=-1).numpy()
@@ -214,15 +238,25 @@ class BodyEstimator:
             R = np.asarray(cam_R, np.float64)
             t = np.asarray(cam_t, np.float64).reshape(3)
             self._cam = (np.linalg.inv(np.asarray(K, np.float64)), R, t, -R.T @ t)
+        self._K = None if K is None else np.asarray(K, np.float64)
+        self.fps = fps
+        self._gait: list[np.ndarray] = []  # per update: (n, 12*3 + 12*3 + 3 + 9) frames of the cue's inputs
+        self._gait_fit_at = 0  # gait frames seen when the cue was last fitted
+        self._gait_seen = 0
+        self.gait: GaitCue | None = None
+        """The last gait fit (None: none yet, or no gait)."""
 
     def update(
         self,
         joints_root: Float[torch.Tensor, "frames 23 3"],
         root_ori: Float[torch.Tensor, "frames 3 3"],
         kp2d: np.ndarray | None = None,
+        pelvis_imu: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> None:
         """Add frames: the JDM's joints in the ROOT frame (metres, pelvis removed), the pelvis's
-        world orientation, and the frames' keypoints (33, 3) in pixels + confidence (None: none)."""
+        world orientation, and the frames' keypoints (33, 3) in pixels + confidence (None: none);
+        ``pelvis_imu`` the pelvis sensor's world orientation (n, 3, 3) and free acceleration (n, 3,
+        m/s²), which the gait cue reads (``config.gait``)."""
         J = torch.cat([torch.zeros(len(joints_root), 1, 3), joints_root.float()], 1).double()
         bones = (J[:, 1:] - J[:, list(PARENTS[1:])]).norm(dim=-1).numpy()  # (n, 23)
         ok = np.isfinite(bones).all(1)
@@ -231,11 +265,44 @@ class BodyEstimator:
         if self._cam is None or kp2d is None:
             return
         world = (root_ori.double()[:, None] @ J[..., None])[..., 0].numpy()  # world orientation
+        if self.cfg.gait and pelvis_imu is not None:
+            self._add_gait(world, np.asarray(kp2d, np.float64), *pelvis_imu)
         keep = ok & np.isfinite(world).all((1, 2))
         kp = np.asarray(kp2d, np.float64)[keep]
         if self.cfg.proportions:
             self._measure(world[keep], kp)
         self._vote(world[keep], kp)
+
+    def _add_gait(self, world: np.ndarray, kp: np.ndarray, ori: np.ndarray, acc: np.ndarray) -> None:
+        """Keep the gait cue's inputs of these frames (every frame, in order: the cue is a time series)."""
+        n = len(world)
+        row = np.concatenate([world[:, LIMB_JOINTS].reshape(n, -1), kp[:, LIMB_LANDMARKS].reshape(n, -1),
+                              np.asarray(acc, np.float64).reshape(n, 3),
+                              np.asarray(ori, np.float64).reshape(n, 9)], 1)
+        self._gait.append(row)
+        self._gait_seen += n
+        total = sum(len(r) for r in self._gait)
+        if total > self.cfg.gait_frames:  # forget the oldest frames
+            rows = np.concatenate(self._gait)[-self.cfg.gait_frames :]
+            self._gait = [rows]
+
+    def _gait_cue(self) -> GaitCue | None:
+        """The gait fit of the frames kept, refitted every ``gait_every`` new frames; None where
+        there is no gait (too few frames, too little acceleration, the two sides disagree)."""
+        if not self._gait or self._cam is None:
+            return None
+        if self._gait_seen - self._gait_fit_at >= self.cfg.gait_every or self._gait_fit_at == 0:
+            rows = np.concatenate(self._gait)
+            self._gait = [rows]
+            n = len(rows)
+            shape, kp = rows[:, :36].reshape(n, 12, 3), rows[:, 36:72].reshape(n, 12, 3)
+            acc, ori = rows[:, 72:75], rows[:, 75:84].reshape(n, 3, 3)
+            self.gait = gait_scale(shape, kp, self._K, self._cam[1], acc, ori, _PELVIS_SITE, self.fps)
+            self._gait_fit_at = self._gait_seen
+        g = self.gait
+        if g is None or g.corr < self.cfg.gait_min_corr or g.band_rms < self.cfg.gait_min_rms:
+            return None
+        return g
 
     def _measure(self, j: np.ndarray, kp: np.ndarray) -> None:
         """Add frames to the proportions' normal equations: ``j`` (n, 24, 3) world-oriented JDM
@@ -371,6 +438,13 @@ class BodyEstimator:
             cam, cam_sd = cue[0] * jdm_size, cue[1] * jdm_size  # the votes measured the JDM's body
             w0, w1 = 1 / sd**2, 1 / cam_sd**2
             size, sd = (w0 * prior + w1 * cam) / (w0 + w1), (w0 + w1) ** -0.5
+        gait = self._gait_cue() if self.cfg.gait else None
+        g = None
+        if gait is not None:  # the size of the JDM's body (whose joints the root was solved with)
+            jdm_size = self._mean_lengths()[_BODY_BONES].sum() / total
+            g, g_sd = gait.scale * jdm_size, self.cfg.gait_sd * gait.scale * jdm_size
+            w0, w1 = 1 / sd**2, 1 / g_sd**2
+            size, sd = (w0 * size + w1 * g) / (w0 + w1), (w0 + w1) ** -0.5
         shape = self._blend(self._shape_prior)  # the rigs' conventions, the neutral blend's limbs
         walk = body.copy()  # the neutral blend, measured: what the translation walks on
         if self.proportion_frames:  # the measured shapes on the blend's scale, the output's total reported
@@ -393,11 +467,12 @@ class BodyEstimator:
         offsets, track = at_size(shape, size), at_size(walk, size)
         ratio = shape[_BODY_BONES].sum() / body[_BODY_BONES].sum()
         size, sd, cam = size * ratio, sd * ratio, None if cam is None else cam * ratio
+        g = None if g is None else g * ratio
         fit, track = (None if torch.equal(offsets, b) else b for b in (fit, track))
         return BodyEstimate(offsets=offsets, size=float(size), size_sd=float(sd), camera_size=cam,
                             frames=self.frames, camera_frames=self.camera_frames,
                             proportion_frames=self.proportion_frames, fit_offsets=fit,
-                            track_offsets=track)
+                            track_offsets=track, gait_size=None if g is None else float(g))
 
     def _offsets(self, lengths: np.ndarray) -> torch.Tensor:
         """Rest offsets (24, 3) metres, parent frames: bone ``lengths`` (24,) along the rest directions."""
@@ -481,4 +556,5 @@ def body_summary(est: BodyEstimate) -> dict:
             "size_sd": round(est.size_sd, 4),
             "camera_size": None if est.camera_size is None else round(est.camera_size, 4),
             "frames": est.frames, "camera_frames": est.camera_frames,
-            "proportion_frames": est.proportion_frames}
+            "proportion_frames": est.proportion_frames,
+            "gait_size": None if est.gait_size is None else round(est.gait_size, 4)}

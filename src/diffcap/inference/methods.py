@@ -32,6 +32,7 @@ from diffcap.data.features import Features, sensor_features
 from diffcap.data.recording import Recording
 from diffcap.diffusion.ddim import DdimSampler
 from diffcap.geometry import sixd_to_matrix
+from diffcap.indices import PELVIS_IMU
 from diffcap.inference.body_estimate import BodyEstimator
 from diffcap.inference.limb_fit import limb_fit_for
 from diffcap.inference.offline import (
@@ -276,15 +277,17 @@ def capture_method(
     estimate = None
     tracker = root_tracker(rec, method not in CAMERA_FREE, translation, translation_checkpoint)
     with between_network_calls():  # small-tensor work: its threads follow the machine's load
-        if body is not None:
-            body.update(joints_root, f.root_ori, rec.kp2d)
+        imu = recording_tracker_imu(rec, f.root_ori)
+        if body is not None:  # the gait cue reads the pelvis sensor as the tracker does (held, zeroed)
+            body.update(joints_root, f.root_ori, rec.kp2d,
+                        pelvis_imu=(imu[0][:, PELVIS_IMU], imu[1][:, PELVIS_IMU]))
             estimate = body.estimate()
             offsets = estimate.offsets
         cap = assemble(joints_root, glob_root, f.root_ori, offsets, rec.fps,
                        refine_offsets=None if estimate is None else estimate.fit_offsets,
                        track_offsets=None if estimate is None else estimate.track_offsets,
                        tracker=tracker, kp2d=rec.kp2d,
-                       imu=recording_tracker_imu(rec, f.root_ori), refine=refine,
+                       imu=imu, refine=refine,
                        limb_fit=limb_fit_for(refine), unsure_mm=unsure_of(refine, disagreement))
     cap.body = estimate
     cap.disagreement_mm = disagreement

@@ -110,6 +110,10 @@ class CaptureConfig:
     that was really measured), "neutral" (the SMPL neutral body) or "height:M" (estimated as
     "estimate" does, at the measured stature of M metres: the size from the tape measure, the
     proportions from the data; docs/body.md). Metrics always score with the subject's true bones."""
+    body_gait: bool = False
+    """With body "estimate" and a calibrated camera: also measure the size from the gait (the
+    root's image motion against the pelvis IMU, :mod:`diffcap.inference.gait_size`; walking and
+    running only). Off by default until its capture figures are in (docs/body.md, "Session 27")."""
     body_proportions: bool = True
     """With body "estimate" or "height:M" and a calibrated camera: also measure the proportions of the hips,
     legs, spine, collars and arms on the keypoints (:meth:`BodyEstimator._measure`): they are
@@ -373,7 +377,7 @@ class Pipeline:
             "refine": None if self.refine is None or not on_camera else self.refine.to_dict(),
             "body": body or cfg.body, "translation": cfg.translation,
             "translation_checkpoint": cfg.translation_checkpoint, "path": cfg.path, "seed": cfg.seed,
-            "smooth": cfg.smooth, "body_proportions": cfg.body_proportions,
+            "smooth": cfg.smooth, "body_proportions": cfg.body_proportions, "body_gait": cfg.body_gait,
         }  # fmt: skip
 
     # -- the two calls --------------------------------------------------------------------------
@@ -389,7 +393,7 @@ class Pipeline:
         body = None
         if offsets is None:
             camera = self.config.method not in CAMERA_FREE and has_camera(rec)
-            body = self._body_estimator(*((rec.K, rec.cam_R, rec.cam_t) if camera else ()))
+            body = self._body_estimator(*((rec.K, rec.cam_R, rec.cam_t) if camera else ()), fps=rec.fps)
         with bf16_networks(self.config.path == "bf16"), network_threads_of(self.net_threads):
             cap = capture_method(
                 self.config.method, self._net_models(), rec, stride=self.config.stride,
@@ -424,7 +428,7 @@ class Pipeline:
         body = None
         if offsets is None:
             camera = use_camera and cfg.use_camera and cam_R is not None and cam_t is not None
-            body = self._body_estimator(*((K, cam_R, cam_t) if camera else ()))
+            body = self._body_estimator(*((K, cam_R, cam_t) if camera else ()), fps=fps)
         fast = None
         if cfg.path in ONNX_PATHS:  # exported (and quantised) once, shared by every stream
             if cfg.use_camera not in self._graphs:
@@ -435,15 +439,16 @@ class Pipeline:
         return StreamingEngine(self.model, K, cfg, refine=refine, sampler=self.sampler, offsets=offsets,
                                fps=fps, cam_R=cam_R, cam_t=cam_t, net=self.net, body=body, fast=fast)
 
-    def _body_estimator(self, *camera) -> BodyEstimator:
+    def _body_estimator(self, *camera, fps: float = 60.0) -> BodyEstimator:
         """A fresh body estimate for one capture or stream: this capture's settings, the
         checkpoint's rest directions and prior lengths (``capture.rest_directions``,
         ``capture.rest_lengths``; the neutral body's where it has none); ``camera`` (K, cam_R,
         cam_t) or nothing."""
         kind, stature = parse_body(self.config.body)
-        cfg = BodyEstimateConfig(proportions=self.config.body_proportions,
+        cfg = BodyEstimateConfig(proportions=self.config.body_proportions, gait=self.config.body_gait,
                                  stature_m=stature if kind == "height" else None)
-        return BodyEstimator(*camera, config=cfg, directions=self.rest_directions, lengths=self.rest_lengths)
+        return BodyEstimator(*camera, config=cfg, directions=self.rest_directions, lengths=self.rest_lengths,
+                             fps=fps)
 
     def _net_models(self) -> Models:
         """The models the path runs: the int8 copy in place of the method's own model."""
