@@ -156,8 +156,9 @@ class BodyEstimateConfig:
     gait_sd: float = 0.05
     """Standard deviation of the gait cue, relative (its error on 21 development walking and
     running captures: 3.6 % mean, 8 % at most)."""
-    gait_min_corr: float = 0.7
-    """Smallest correlation of the two sides that counts as a gait (arm gestures: under 0.25)."""
+    gait_min_corr: float = 0.5
+    """Smallest correlation of the two sides that counts as a gait (development walking and
+    running 0.77-0.85, a procedural walk's smaller bob 0.61; arm gestures under 0.25)."""
     gait_min_rms: float = 1.0
     """Smallest RMS pelvis acceleration in the gait band (m/s²; walking 3-4, gestures 0.2)."""
     gait_every: int = 60
