@@ -39,6 +39,7 @@ from scipy.ndimage import gaussian_filter1d
 from diffcap.body.skeleton import Skeleton
 from diffcap.data.synthesize import sequence_seed, synthesize_recording
 from diffcap.indices import FPS, LANDMARK_JOINTS, PELVIS_IMU
+from diffcap.inference.gait_size import unit_root as gait_unit_root
 from diffcap.io.formats import list_sources, load_sequences
 from diffcap.sensors.detector import delayed
 from diffcap.sensors.imu import ImuNoiseModel, ImuSites
@@ -49,21 +50,8 @@ _JT = np.array(list(LANDMARK_JOINTS.values()))
 
 def unit_root(joints_rel_world: np.ndarray, kp2d: np.ndarray, K: np.ndarray, cam_R: np.ndarray) -> np.ndarray:
     """(N, 3) camera-frame root (metres at the size of ``joints_rel_world``, (N, 24, 3)), NaN
-    where fewer than 4 limb keypoints are confident; least squares of ``[d]x r = J x d``."""
-    v = kp2d[:, _LM]
-    d = np.concatenate([v[..., :2], np.ones_like(v[..., :1])], -1) @ np.linalg.inv(K).T
-    d /= np.linalg.norm(d, axis=-1, keepdims=True)
-    J = joints_rel_world[:, _JT] @ cam_R.T
-    w = np.nan_to_num(np.where(np.isfinite(v).all(-1), v[..., 2], 0.0))
-    w = np.where(w >= 0.6, w, 0.0)
-    S = np.zeros(d.shape[:2] + (3, 3))  # [d]x
-    S[..., 0, 1], S[..., 0, 2], S[..., 1, 2] = -d[..., 2], d[..., 1], -d[..., 0]
-    S -= np.swapaxes(S, -1, -2)
-    A = np.einsum("npki,npkj,np->nij", S, S, w)
-    b = np.einsum("npki,npk,np->ni", S, np.cross(J, d), w)
-    out = np.linalg.solve(A + 1e-9 * np.eye(3), b[..., None])[..., 0]
-    out[(w > 0).sum(-1) < 4] = np.nan
-    return out
+    where fewer than 4 limb keypoints are confident (:func:`diffcap.inference.gait_size.unit_root`)."""
+    return gait_unit_root(joints_rel_world[:, _JT], kp2d[:, _LM], np.linalg.inv(K), cam_R)
 
 
 def size_from_acceleration(r1_cam: np.ndarray, acc_world: np.ndarray, cam_R: np.ndarray,
