@@ -67,6 +67,7 @@ _ANKLE_LANDMARK = {_LEFT_ANKLE: 27, _RIGHT_ANKLE: 28}
 _LIMB_LM = np.array(list(LANDMARK_JOINTS))  # the 12 limb landmarks and their joints
 _LIMB_JT = np.array(list(LANDMARK_JOINTS.values()))
 _BODY_BONES = slice(1, 22)  # the bones whose total is the body's size (hands excluded)
+_LIMBS = [4, 5, 7, 8, 18, 19, 20, 21]  # thighs, shins, upper arms, forearms: what the limb landmarks span
 _PELVIS_SITE = ImuSites.from_offsets(Skeleton.smpl_neutral().offsets.double()).offsets[PELVIS_IMU].numpy()
 """Where the pelvis sensor sits on the neutral body (metres, its bone's frame): the gait cue takes
 the site's own motion off its acceleration (a suit's real site is known only roughly)."""
@@ -441,9 +442,10 @@ class BodyEstimator:
             size, sd = (w0 * prior + w1 * cam) / (w0 + w1), (w0 + w1) ** -0.5
         gait = self._gait_cue() if self.cfg.gait else None
         g = None
-        if gait is not None:  # the size of the JDM's body (whose joints the root was solved with)
-            jdm_size = self._mean_lengths()[_BODY_BONES].sum() / total
-            g, g_sd = gait.scale * jdm_size, self.cfg.gait_sd * gait.scale * jdm_size
+        if gait is not None:  # the size that gives the body the JDM's limbs times the cue's scale
+            # (the limbs are what the root was solved with; the torso is a rig's convention)
+            g = gait.scale * body_size * self._mean_lengths()[_LIMBS].sum() / body[_LIMBS].sum()
+            g_sd = self.cfg.gait_sd * g
             w0, w1 = 1 / sd**2, 1 / g_sd**2
             size, sd = (w0 * size + w1 * g) / (w0 + w1), (w0 + w1) ** -0.5
         shape = self._blend(self._shape_prior)  # the rigs' conventions, the neutral blend's limbs
