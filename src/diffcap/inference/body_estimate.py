@@ -153,7 +153,8 @@ class BodyEstimateConfig:
     gait: bool = False
     """Also measure the size from the gait (:mod:`diffcap.inference.gait_size`: the root's image
     motion against the pelvis IMU in the gait band; calibrated cameras with the pelvis sensor
-    only). Off unless asked (``CaptureConfig.body_gait``; docs/body.md, "Session 27")."""
+    only; its scale applied to the JDM's limbs). Off unless asked (``CaptureConfig.body_gait``,
+    off by default; docs/body.md, "Session 27")."""
     gait_sd: float = 0.05
     """Standard deviation of the gait cue, relative (its error on 21 development walking and
     running captures: 3.6 % mean, 8 % at most)."""

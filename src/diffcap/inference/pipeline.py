@@ -113,7 +113,8 @@ class CaptureConfig:
     body_gait: bool = False
     """With body "estimate" and a calibrated camera: also measure the size from the gait (the
     root's image motion against the pelvis IMU, :mod:`diffcap.inference.gait_size`; walking and
-    running only). Off by default until its capture figures are in (docs/body.md, "Session 27")."""
+    running only). Off by default: better bones over three stature scales on development and
+    held-out youthful, but a worse root on held-out Bandai-1 (docs/body.md, "Session 27")."""
     body_proportions: bool = True
     """With body "estimate" or "height:M" and a calibrated camera: also measure the proportions of the hips,
     legs, spine, collars and arms on the keypoints (:meth:`BodyEstimator._measure`): they are
