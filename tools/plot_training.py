@@ -2,7 +2,7 @@
 held-out MPJPE of its checkpoints, on one figure.
 
     python tools/plot_training.py --loss A/loss.jsonl [B/loss.jsonl ...] \
-        --heldout LABEL:STEP:EVAL.json [...] --out docs/img/training.png
+        --heldout LABEL:STEP:EVAL.json [...] [--metric jdm_mpjpe_mm] --out docs/img/training.png
 
 ``--loss``: the ``loss.jsonl`` of each run in the campaign's order (``diffcap train`` writes
 one line per 50 steps: ``step``, ``stage`` jdm|pdm, ``loss`` the normalised MSE); a run's steps
@@ -23,6 +23,9 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+YLABEL = {"mpjpe_mm": "MPJPE, mm", "jdm_mpjpe_mm": "JDM MPJPE, mm", "pa_mpjpe_mm": "PA-MPJPE, mm"}
+"""The right panel's metrics (keys of a ``diffcap eval --json`` summary) and their axis labels."""
+
 
 def read_losses(paths: list[Path]) -> dict[str, list[tuple[int, float]]]:
     """Stage -> [(lineage step, loss)] over the runs in order."""
@@ -36,13 +39,13 @@ def read_losses(paths: list[Path]) -> dict[str, list[tuple[int, float]]]:
     return out
 
 
-def read_heldout(specs: list[str]) -> dict[str, list[tuple[int, float]]]:
-    """Label -> [(lineage step, MPJPE mm)] from LABEL:STEP:EVAL.json."""
+def read_heldout(specs: list[str], metric: str = "mpjpe_mm") -> dict[str, list[tuple[int, float]]]:
+    """Label -> [(lineage step, ``metric`` mm)] from LABEL:STEP:EVAL.json."""
     out: dict[str, list[tuple[int, float]]] = defaultdict(list)
     for spec in specs:
         label, step, path = spec.split(":", 2)
         summary = json.loads(Path(path).read_text())
-        out[label].append((int(step), float(summary["mpjpe_mm"])))
+        out[label].append((int(step), float(summary[metric])))
     return {k: sorted(v) for k, v in out.items()}
 
 
@@ -52,9 +55,12 @@ def main() -> None:
     ap.add_argument("--heldout", nargs="*", default=[])
     ap.add_argument("--title", default="DiffCap training campaign")
     ap.add_argument("--panel", default="held out (clean, body estimated)", help="title of the MPJPE panel")
+    ap.add_argument("--metric", default="mpjpe_mm", choices=tuple(YLABEL),
+                    help="what the right panel plots (jdm_mpjpe_mm: the JDM's own joints, for a run in its "
+                         "JDM stage)")
     ap.add_argument("--out", type=Path, required=True)
     a = ap.parse_args()
-    losses, held = read_losses(a.loss), read_heldout(a.heldout)
+    losses, held = read_losses(a.loss), read_heldout(a.heldout, a.metric)
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 4), dpi=110)
     for stage, pts in losses.items():
         x, y = zip(*pts, strict=True)
@@ -68,7 +74,7 @@ def main() -> None:
     for label, pts in held.items():
         x, y = zip(*pts, strict=True)
         bx.plot(x, y, "o-", label=label)
-    bx.set(xlabel="optimiser step (lineage)", ylabel="MPJPE, mm", title=a.panel)
+    bx.set(xlabel="optimiser step (lineage)", ylabel=YLABEL[a.metric], title=a.panel)
     bx.grid(alpha=0.3)
     if held:
         bx.legend(fontsize=8)
