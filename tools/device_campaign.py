@@ -307,6 +307,7 @@ def rebuild(work: Path, repo: Path = REPO) -> list[Path]:
     ``work/data/NAME``; the folders. Raises SystemExit naming every missing or damaged piece."""
     manifest = read_manifest(repo)
     problems = [b for part in manifest["parts"] for b in check_part(part, repo)]
+    work.mkdir(parents=True, exist_ok=True)
     if problems:
         raise SystemExit(
             "missing or damaged on this machine (the machine went back between calls, or a "
