@@ -38,20 +38,18 @@ from scipy.ndimage import gaussian_filter1d
 
 from diffcap.body.skeleton import Skeleton
 from diffcap.data.synthesize import sequence_seed, synthesize_recording
-from diffcap.indices import FPS, LANDMARK_JOINTS, PELVIS_IMU
+from diffcap.indices import FPS, PELVIS_IMU
+from diffcap.inference.gait_size import LIMB_JOINTS, LIMB_LANDMARKS
 from diffcap.inference.gait_size import unit_root as gait_unit_root
 from diffcap.io.formats import list_sources, load_sequences
 from diffcap.sensors.detector import delayed
 from diffcap.sensors.imu import ImuNoiseModel, ImuSites
 
-_LM = np.array(list(LANDMARK_JOINTS))
-_JT = np.array(list(LANDMARK_JOINTS.values()))
-
 
 def unit_root(joints_rel_world: np.ndarray, kp2d: np.ndarray, K: np.ndarray, cam_R: np.ndarray) -> np.ndarray:
     """(N, 3) camera-frame root (metres at the size of ``joints_rel_world``, (N, 24, 3)), NaN
     where fewer than 4 limb keypoints are confident (:func:`diffcap.inference.gait_size.unit_root`)."""
-    return gait_unit_root(joints_rel_world[:, _JT], kp2d[:, _LM], np.linalg.inv(K), cam_R)
+    return gait_unit_root(joints_rel_world[:, LIMB_JOINTS], kp2d[:, LIMB_LANDMARKS], np.linalg.inv(K), cam_R)
 
 
 def size_from_acceleration(r1_cam: np.ndarray, acc_world: np.ndarray, cam_R: np.ndarray,

@@ -49,6 +49,7 @@ the JDM's joint accelerations are not the truth's (docs/body.md).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -57,20 +58,24 @@ from jaxtyping import Float
 
 from diffcap.body.skeleton import Skeleton
 from diffcap.errors import InputError
-from diffcap.indices import LANDMARK_JOINTS, PARENTS, PELVIS_IMU
+from diffcap.indices import PARENTS, PELVIS_IMU
 from diffcap.inference.gait_size import LIMB_JOINTS, LIMB_LANDMARKS, GaitCue, gait_scale
 from diffcap.sensors.imu import ImuSites
 from diffcap.sensors.keypoint_geometry import projection_rows
 
 _LEFT_ANKLE, _RIGHT_ANKLE, _HEAD = 7, 8, 15
 _ANKLE_LANDMARK = {_LEFT_ANKLE: 27, _RIGHT_ANKLE: 28}
-_LIMB_LM = np.array(list(LANDMARK_JOINTS))  # the 12 limb landmarks and their joints
-_LIMB_JT = np.array(list(LANDMARK_JOINTS.values()))
 _BODY_BONES = slice(1, 22)  # the bones whose total is the body's size (hands excluded)
 _LIMBS = [4, 5, 7, 8, 18, 19, 20, 21]  # thighs, shins, upper arms, forearms: what the limb landmarks span
-_PELVIS_SITE = ImuSites.from_offsets(Skeleton.smpl_neutral().offsets.double()).offsets[PELVIS_IMU].numpy()
-"""Where the pelvis sensor sits on the neutral body (metres, its bone's frame): the gait cue takes
-the site's own motion off its acceleration (a suit's real site is known only roughly)."""
+
+
+@functools.cache
+def _pelvis_site() -> np.ndarray:
+    """Where the pelvis sensor sits on the neutral body (metres, its bone's frame): the gait cue
+    takes the site's own motion off its acceleration (a suit's real site is known only roughly)."""
+    return ImuSites.from_offsets(Skeleton.smpl_neutral().offsets.double()).offsets[PELVIS_IMU].numpy()
+
+
 _BINS = np.linspace(0.5, 2.0, 601)  # size votes, relative to the JDM's body
 
 
@@ -78,7 +83,7 @@ def _chain_bones() -> tuple[np.ndarray, np.ndarray]:
     """The bones (child joint indices) on the paths from the pelvis to the 12 limb landmarks'
     joints, and which of them each landmark's path holds: (17,) and (12, 17) of 0/1."""
     paths = []
-    for j in _LIMB_JT:
+    for j in LIMB_JOINTS:
         path, k = [], int(j)
         while k > 0:
             path.append(k)
@@ -157,7 +162,7 @@ class BodyEstimateConfig:
     off by default; docs/body.md, "Session 27")."""
     gait_sd: float = 0.05
     """Standard deviation of the gait cue, relative (its error on 21 development walking and
-    running captures: 3.6 % mean, 8 % at most)."""
+    running captures, ``tools/size_probe.py --shape jdm``: 3.5 % mean, under 9 % at most)."""
     gait_min_corr: float = 0.5
     """Smallest correlation of the two sides that counts as a gait (development walking and
     running 0.77-0.85, a procedural walk's smaller bob 0.61; arm gestures under 0.25)."""
@@ -300,7 +305,7 @@ class BodyEstimator:
             n = len(rows)
             shape, kp = rows[:, :36].reshape(n, 12, 3), rows[:, 36:72].reshape(n, 12, 3)
             acc, ori = rows[:, 72:75], rows[:, 75:84].reshape(n, 3, 3)
-            self.gait = gait_scale(shape, kp, self._K, self._cam[1], acc, ori, _PELVIS_SITE, self.fps)
+            self.gait = gait_scale(shape, kp, self._K, self._cam[1], acc, ori, _pelvis_site(), self.fps)
             self._gait_fit_at = self._gait_seen
         g = self.gait
         if g is None or g.corr < self.cfg.gait_min_corr or g.band_rms < self.cfg.gait_min_rms:
@@ -325,7 +330,7 @@ class BodyEstimator:
         C = j @ R.T  # camera axes, pelvis at 0
         D = C[:, _CHAIN] - C[:, np.asarray(PARENTS)[_CHAIN]]
         D /= np.maximum(np.linalg.norm(D, axis=-1, keepdims=True), 1e-9)
-        v = kp[:, _LIMB_LM]
+        v = kp[:, LIMB_LANDMARKS]
         use = np.isfinite(v).all(-1) & (np.nan_to_num(v[..., 2]) >= cfg.min_conf)
         frames = use.sum(-1) >= cfg.proportion_points
         if not frames.any():
@@ -399,11 +404,11 @@ class BodyEstimator:
         seen &= slope >= cfg.min_slope
         with np.errstate(divide="ignore", invalid="ignore"):
             ankle_cam = (centre + ray * (drop / -ray[:, 1:2])) @ R.T + t
-        v = kp[:, _LIMB_LM]  # (n, 12, 3)
+        v = kp[:, LIMB_LANDMARKS]  # (n, 12, 3)
         use = np.isfinite(v).all(-1) & (np.nan_to_num(v[..., 2]) >= cfg.min_conf)
-        use &= _LIMB_JT[None] != low[:, None]  # the standing ankle itself fixed the position
+        use &= LIMB_JOINTS[None] != low[:, None]  # the standing ankle itself fixed the position
         ray_i = _rays(v, K_inv)
-        a = np.cross((j[:, _LIMB_JT] - j[rows, low][:, None]) @ R.T, ray_i)
+        a = np.cross((j[:, LIMB_JOINTS] - j[rows, low][:, None]) @ R.T, ray_i)
         b = -np.cross(ankle_cam[:, None], ray_i)
         num = np.where(use, (a * b).sum(-1), 0.0).sum(-1)
         den = np.where(use, (a * a).sum(-1), 0.0).sum(-1)
@@ -483,15 +488,27 @@ class BodyEstimator:
         return torch.as_tensor(self._dir * lengths[:, None], dtype=torch.float32)
 
 
-def _rest_height(lengths: torch.Tensor) -> float:
+@functools.cache
+def _neutral_up() -> tuple[float, ...]:
+    """Each bone's vertical share at rest in the SMPL neutral body (24; the pelvis's 0)."""
+    neutral = Skeleton.smpl_neutral().offsets.double()
+    return tuple((neutral[:, 1] / neutral.norm(dim=-1).clamp(min=1e-12)).tolist())
+
+
+def _rest_height(lengths) -> float:
     """Height (metres) of the head joint above the lower ankle joint when bones of these
     ``lengths`` (24; metres) are laid along the SMPL neutral body's rest directions (Y up)."""
-    neutral = Skeleton.smpl_neutral().offsets.double()
-    up = neutral[:, 1] / neutral.norm(dim=-1).clamp(min=1e-12)  # each bone's vertical share at rest
+    up = _neutral_up()
     y = [0.0] * len(PARENTS)
     for j in range(1, len(PARENTS)):
-        y[j] = y[PARENTS[j]] + float(lengths[j]) * float(up[j])
+        y[j] = y[PARENTS[j]] + float(lengths[j]) * up[j]
     return y[_HEAD] - min(y[_LEFT_ANKLE], y[_RIGHT_ANKLE])
+
+
+@functools.cache
+def _neutral_rest_height() -> float:
+    """:func:`_rest_height` of the neutral body itself (1.474 m)."""
+    return _rest_height(Skeleton.smpl_neutral().offsets.double().norm(dim=-1).tolist())
 
 
 NEUTRAL_STATURE_M = 1.70
@@ -506,8 +523,7 @@ def stature_of(offsets: torch.Tensor) -> float:
     1.70 m is known for; a rig's own rest directions are its convention, not the person's). The
     ankles' height above the floor and the crown's above the head joint scale with the rest;
     bones that are not height (collars, shoulders, arms) do not count."""
-    neutral = Skeleton.smpl_neutral().offsets.double().norm(dim=-1)
-    return NEUTRAL_STATURE_M * _rest_height(offsets.double().norm(dim=-1)) / _rest_height(neutral)
+    return NEUTRAL_STATURE_M * _rest_height(offsets.double().norm(dim=-1).tolist()) / _neutral_rest_height()
 
 
 def rest_directions(block, where) -> np.ndarray | None:

@@ -22,8 +22,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
 from diffcap.indices import LANDMARK_JOINTS
+from diffcap.sensors.keypoint_geometry import keypoints_z1, root_normal_equations
 
 LIMB_LANDMARKS = np.array(list(LANDMARK_JOINTS))
 """The 12 limb landmarks (MediaPipe indices) ..."""
@@ -80,21 +82,15 @@ def unit_root(shape_world: np.ndarray, kp_limb: np.ndarray, K_inv: np.ndarray, c
               min_conf: float = 0.6) -> np.ndarray:
     """(N, 3) camera-frame root (metres at the size of ``shape_world``) that puts the 12 limb
     joints (N, 12, 3; world orientation, root at 0) on the rays of their keypoints (N, 12, 3:
-    pixels + confidence), least squares of ``[d]x (r + J) = 0``; NaN with fewer than 4 confident."""
-    v = np.nan_to_num(kp_limb)
-    d = np.concatenate([v[..., :2], np.ones_like(v[..., :1])], -1) @ K_inv.T
-    d /= np.linalg.norm(d, axis=-1, keepdims=True)
-    J = shape_world @ cam_R.T
-    w = np.where(np.isfinite(kp_limb).all(-1) & (v[..., 2] >= min_conf), v[..., 2], 0.0)
-    w = np.where(np.isfinite(J).all(-1), w, 0.0)
-    J = np.nan_to_num(J)
-    S = np.zeros(d.shape[:2] + (3, 3))
-    S[..., 0, 1], S[..., 0, 2], S[..., 1, 2] = -d[..., 2], d[..., 1], -d[..., 0]
-    S -= np.swapaxes(S, -1, -2)
-    A = np.einsum("npki,npkj,np->nij", S, S, w)
-    b = np.einsum("npki,npk,np->ni", S, np.cross(J, d), w)
-    out = np.linalg.solve(A + 1e-9 * np.eye(3), b[..., None])[..., 0]
-    out[(w > 0).sum(-1) < 4] = np.nan
+    pixels + confidence): :func:`~diffcap.sensors.keypoint_geometry.root_normal_equations`; NaN
+    with fewer than 4 confident."""
+    z1 = keypoints_z1(np.asarray(kp_limb, np.float64), K_inv).double()
+    J = np.asarray(shape_world, np.float64) @ cam_R.T
+    ok = np.isfinite(J).all(-1)
+    w = torch.where(z1[..., 2] >= min_conf, z1[..., 2], torch.zeros_like(z1[..., 2])) * torch.from_numpy(ok)
+    M, rhs = root_normal_equations(torch.from_numpy(np.nan_to_num(J)), z1[..., :2], w)
+    out = np.linalg.solve(M.numpy() + 1e-9 * np.eye(3), rhs.numpy()[..., None])[..., 0]
+    out[(w > 0).sum(-1).numpy() < 4] = np.nan
     return out
 
 

@@ -233,8 +233,10 @@ class StreamingEngine:
         if self.body is not None:  # the frames this window adds, causally
             new = min(self.count - self.last_end, n)
             kps = list(self.kp_raw)[-new:]
-            raw = list(self.imu_raw)[-new:]  # the tracker's pelvis: held through dropouts, zeroed
-            pelvis = tuple(np.concatenate([r[i] for r in raw])[:, PELVIS_IMU] for i in (0, 1))
+            pelvis = None
+            if self.body.cfg.gait:  # the tracker's pelvis: held through dropouts, zeroed
+                raw = list(self.imu_raw)[-new:]
+                pelvis = tuple(np.concatenate([r[i] for r in raw])[:, PELVIS_IMU] for i in (0, 1))
             self.body.update(joints[n - new :], torch.stack(list(self.root)[-new:]), np.stack(kps),
                              pelvis_imu=pelvis)
             self.body_estimate = self.body.estimate()
