@@ -291,3 +291,23 @@ def test_an_npz_member_claiming_a_huge_array_is_one_error(ckpt, rec_path, tmp_pa
                 dst.writestr(item, src.read(item.filename))
     _refused(capsys, ["capture", "--inputs", str(bad), "--checkpoint", str(ckpt), "--out",
                       str(tmp_path / "o.npz")], "claims.npz")
+
+
+def test_a_body_file_that_is_missing_or_not_a_capture_is_refused_naming_it(ckpt, rec_path, tmp_path, capsys):
+    out = tmp_path / "out.npz"
+    base = ["capture", "--inputs", str(rec_path), "--checkpoint", str(ckpt), "--out", str(out)]
+    with pytest.raises(SystemExit) as e:  # an argument error: argparse's usage, then the one line
+        main([*base, "--body", f"file:{tmp_path / 'calib.npz'}"])
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert e.value.code == 2 and "calib.npz" in last and "is not a file" in last, last
+    _refused(capsys, [*base, "--body", f"file:{rec_path}"], "walk.npz", "not a diffcap-capture file")
+    calib = tmp_path / "calib.npz"
+    assert main([*base[:-1], str(calib)]) == 0  # the calibration take, then the later take on its body
+    capsys.readouterr()
+    assert main([*base, "--body", f"file:{calib}"]) == 0
+    with np.load(out) as z, np.load(calib) as c:
+        assert np.array_equal(z["rest_offsets"], c["rest_offsets"])
+        assert json.loads(str(z["meta"]))["body"] == f"file:{calib}"  # labelled in the output
+    torn = tmp_path / "torn.npz"
+    torn.write_bytes(calib.read_bytes()[:200])
+    _refused(capsys, [*base, "--body", f"file:{torn}"], "torn.npz", "cannot read capture")

@@ -38,15 +38,7 @@ from diffcap.sensors.imu import ImuNoiseModel
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--data", required=True)
-    p.add_argument("--format", default="bvh", choices=FORMATS)
-    p.add_argument("--every", type=int, default=1, help="take every N-th source file (sorted)")
-    p.add_argument("--frames", type=int, default=900, help="frames per clip at most")
-    p.add_argument("--scales", default="1", help="comma-separated stature scales")
-    p.add_argument("--condition", default="clean")
-    p.add_argument("--imu-noise", action="store_true")
-    p.add_argument("--twist-reference", default=None, choices=("frame0", "rest"))
-    p.add_argument("--checkpoint", default=None)
+    add_clip_options(p)
     p.add_argument("--proportions", action=argparse.BooleanOptionalAction, default=True,
                    help="measure the proportions on the keypoints, as a capture does by default "
                         "(--no-proportions: as --no-body-proportions)")
@@ -61,34 +53,27 @@ def main(argv: list[str] | None = None) -> int:
     pipe = Pipeline.load(a.checkpoint, cfg)
     neutral = Skeleton.smpl_neutral().offsets.norm(dim=-1)[1:]
     rows = []
-    for path in list_sources(Path(a.data), a.format)[:: a.every]:
-        for stem, seq in load_sequences(path, a.format, None, None, a.twist_reference):
-            seq = seq.slice(0, min(len(seq), a.frames))
-            for s in (float(x) for x in a.scales.split(",")):
-                sq = replace(seq, skeleton=replace(seq.skeleton, offsets=seq.skeleton.offsets * s),
-                             trans=seq.trans * s)
-                rec = synthesize_recording(sq, a.condition, seed=sequence_seed(stem, 0),
-                                           imu_noise=ImuNoiseModel() if a.imu_noise else None)
-                true = torch.from_numpy(rec.rest_offsets).float().norm(dim=-1)[1:]
-                run = pipe
-                height = None
-                if a.given_height:  # the tape measure's figure: the capture does not see the skeleton
-                    height = stature_of(torch.from_numpy(rec.rest_offsets).float())
-                    run = Pipeline(pipe.models, replace(cfg, body=f"height:{height:.3f}"), name=pipe.name)
-                cap = run.capture(replace(rec, rest_offsets=None, gt_local_rot=None, gt_trans=None,
-                                          gt_joints=None))
-                est = cap.offsets.norm(dim=-1)[1:]
-                err, nerr = (est - true).abs() * 100, (neutral - true).abs() * 100  # cm
-                size_true = float(true[:21].sum() / neutral[:21].sum())
-                rows.append({"name": stem, "scale": s, "given_height_m": height, "true_size": size_true,
-                             "size": cap.body.size, "gait_size": cap.body.gait_size,
-                             "camera_size": cap.body.camera_size, "camera_frames": cap.body.camera_frames,
-                             "err_cm": err.tolist(), "neutral_err_cm": nerr.tolist(),
-                             "true_cm": (true * 100).tolist(), "est_cm": (est * 100).tolist()})
-                cam = "-" if cap.body.camera_size is None else f"{cap.body.camera_size:.3f}"
-                print(f"{stem[:40]:40s} x{s:.2f} size true {size_true:.3f} est {cap.body.size:.3f} "
-                      f"(camera {cam}, {cap.body.camera_frames} frames)  bones mean {err.mean():.1f} "
-                      f"max {err.max():.1f} cm  [neutral {nerr.mean():.1f} / {nerr.max():.1f}]", flush=True)
+    for stem, s, rec in scaled_recordings(a):
+        true = torch.from_numpy(rec.rest_offsets).float().norm(dim=-1)[1:]
+        run = pipe
+        height = None
+        if a.given_height:  # the tape measure's figure: the capture does not see the skeleton
+            height = stature_of(torch.from_numpy(rec.rest_offsets).float())
+            run = Pipeline(pipe.models, replace(cfg, body=f"height:{height:.3f}"), name=pipe.name)
+        cap = run.capture(replace(rec, rest_offsets=None, gt_local_rot=None, gt_trans=None,
+                                  gt_joints=None))
+        est = cap.offsets.norm(dim=-1)[1:]
+        err, nerr = (est - true).abs() * 100, (neutral - true).abs() * 100  # cm
+        size_true = float(true[:21].sum() / neutral[:21].sum())
+        rows.append({"name": stem, "scale": s, "given_height_m": height, "true_size": size_true,
+                     "size": cap.body.size, "gait_size": cap.body.gait_size,
+                     "camera_size": cap.body.camera_size, "camera_frames": cap.body.camera_frames,
+                     "err_cm": err.tolist(), "neutral_err_cm": nerr.tolist(),
+                     "true_cm": (true * 100).tolist(), "est_cm": (est * 100).tolist()})
+        cam = "-" if cap.body.camera_size is None else f"{cap.body.camera_size:.3f}"
+        print(f"{stem[:40]:40s} x{s:.2f} size true {size_true:.3f} est {cap.body.size:.3f} "
+              f"(camera {cam}, {cap.body.camera_frames} frames)  bones mean {err.mean():.1f} "
+              f"max {err.max():.1f} cm  [neutral {nerr.mean():.1f} / {nerr.max():.1f}]", flush=True)
     if not rows:
         print("no clips", file=sys.stderr)
         return 1
@@ -115,6 +100,34 @@ def main(argv: list[str] | None = None) -> int:
     if a.json:
         Path(a.json).write_text(json.dumps({"summary": summary, "rows": rows}, indent=1))
     return 0
+
+
+def add_clip_options(p: argparse.ArgumentParser) -> None:
+    """The clips, scales and capture condition (:func:`scaled_recordings`) and the checkpoint."""
+    p.add_argument("--data", required=True)
+    p.add_argument("--format", default="bvh", choices=FORMATS)
+    p.add_argument("--every", type=int, default=1, help="take every N-th source file (sorted)")
+    p.add_argument("--frames", type=int, default=900, help="frames per clip at most")
+    p.add_argument("--scales", default="1", help="comma-separated stature scales")
+    p.add_argument("--condition", default="clean")
+    p.add_argument("--imu-noise", action="store_true")
+    p.add_argument("--twist-reference", default=None, choices=("frame0", "rest"))
+    p.add_argument("--checkpoint", default=None)
+
+
+def scaled_recordings(a: argparse.Namespace):
+    """(stem, scale, Recording) of every ``a.every``-th source of ``a.data`` (its first
+    ``a.frames`` frames) at each stature scale of ``a.scales``: the motion's bones and root path
+    times the scale, synthesised under ``a.condition`` (IMU noise with ``a.imu_noise``), each
+    clip's own seed whatever its scale."""
+    for path in list_sources(Path(a.data), a.format)[:: a.every]:
+        for stem, seq in load_sequences(path, a.format, None, None, a.twist_reference):
+            seq = seq.slice(0, min(len(seq), a.frames))
+            for s in (float(x) for x in a.scales.split(",")):
+                sq = replace(seq, skeleton=replace(seq.skeleton, offsets=seq.skeleton.offsets * s),
+                             trans=seq.trans * s)
+                yield stem, s, synthesize_recording(sq, a.condition, seed=sequence_seed(stem, 0),
+                                                    imu_noise=ImuNoiseModel() if a.imu_noise else None)
 
 
 def per_bone(est_cm: np.ndarray, true_cm: np.ndarray) -> list[dict]:

@@ -2,6 +2,7 @@
 calls (offline, stream) giving the same poses."""
 
 import json
+import re
 from dataclasses import replace
 
 import numpy as np
@@ -12,7 +13,8 @@ from diffcap.body.skeleton import Skeleton
 from diffcap.data.procedural import procedural_walk
 from diffcap.data.synthesize import synthesize_recording
 from diffcap.errors import InputError
-from diffcap.inference.body_estimate import NEUTRAL_STATURE_M, stature_of
+from diffcap.atomic import save_npz_atomic
+from diffcap.inference.body_estimate import NEUTRAL_STATURE_M, body_summary, stature_of
 from diffcap.inference.pipeline import (
     DEFAULT_STRIDE,
     CaptureConfig,
@@ -21,6 +23,7 @@ from diffcap.inference.pipeline import (
 )
 from diffcap.inference.refine import RefineConfig
 from diffcap.inference.sliding import latency_frames
+from diffcap.io.export import load_capture, write_capture
 from diffcap.models.checkpoint import load_checkpoint, save_checkpoint
 from diffcap.models.two_stage import TwoStageModel
 
@@ -85,6 +88,66 @@ def test_body_options_pick_the_bones(model, rec):
         same = caps[1.6]
         assert torch.equal(full.offsets, same.offsets) and torch.equal(full.local_rot, same.local_rot), mode
         assert torch.equal(full.trans, same.trans), mode
+
+
+def _save_take(cap, path):
+    """``cap`` written as ``diffcap capture`` writes it (its settings' meta abridged)."""
+    meta = {"body_estimate": body_summary(cap.body)} if cap.body is not None else {}
+    return write_capture(path, cap, meta, cap.offsets)
+
+
+def test_a_body_file_is_the_earlier_captures_body(model, rec, tmp_path):
+    """``--body file:CAPTURE.npz``: a calibration take's skeleton and refinement body fixed for
+    a later take, whose root translation walks on the take's own estimate. Offline capture
+    builds every frame on the final estimate, so the take captured on its own file is itself to
+    the bit; another take of the same person gets that skeleton whatever its own frames say,
+    and its own walk body, in a stream too."""
+    other = synthesize_recording(procedural_walk(seconds=100 / 60, seed=5), "clean", seed=6)
+    for mode in ("sequence", "stream"):
+        calib = Pipeline(model, CaptureConfig(mode=mode)).capture(_stripped(rec))
+        path = _save_take(calib, tmp_path / f"calib-{mode}.npz")
+        saved = load_capture(path)
+        assert np.array_equal(saved["rest_offsets"], calib.offsets.numpy()), mode  # metres, parent frames
+        for key, b in (("body_fit_offsets", calib.body.fit_offsets), ("body_track_offsets", calib.body.track_offsets)):
+            assert (key in saved) == (b is not None) and (b is None or np.array_equal(saved[key], b.numpy())), key
+        pipe = Pipeline(model, CaptureConfig(body=f"file:{path}", mode=mode))
+        assert pipe.offsets(rec.rest_offsets) == (None, f"file:{path}")  # never the Recording's
+        again, later = pipe.capture(_stripped(rec)), pipe.capture(rec)  # the truth left in: unread
+        for cap in (again, later):
+            assert torch.equal(cap.offsets, calib.offsets), mode
+            assert cap.body.size == pytest.approx(calib.body.size, abs=1e-4), mode  # the meta's figures
+        assert torch.equal(again.local_rot, later.local_rot) and torch.equal(again.trans, later.trans), mode
+        if mode == "sequence":
+            assert torch.equal(again.local_rot, calib.local_rot) and torch.equal(again.trans, calib.trans)
+        own = Pipeline(model, CaptureConfig(mode=mode)).capture(_stripped(other))
+        reused = pipe.capture(_stripped(other))
+        assert not torch.equal(own.offsets, calib.offsets)  # its own frames would give another body
+        assert torch.equal(reused.offsets, calib.offsets), mode
+        assert torch.equal(reused.body.fit_offsets if reused.body.fit_offsets is not None else reused.offsets,
+                           calib.body.fit_offsets if calib.body.fit_offsets is not None else calib.offsets), mode
+        walk = own.body.offsets if own.body.track_offsets is None else own.body.track_offsets
+        assert torch.equal(reused.body.track_offsets, walk), mode  # the take's own: its camera's size
+        chained = load_capture(_save_take(reused, tmp_path / f"again-{mode}.npz"))  # and passes it on
+        assert np.array_equal(chained["rest_offsets"], saved["rest_offsets"]), mode
+
+
+@pytest.mark.parametrize("change, needle", [
+    (lambda a: a.pop("rest_offsets"), "has no rest_offsets"),
+    (lambda a: a.update(rest_offsets=a["rest_offsets"][:20]), "rest_offsets must be (24, 3) metres"),
+    (lambda a: a["rest_offsets"].__setitem__((5, 1), np.nan), "rest_offsets has 1 non-finite values"),
+    (lambda a: a.update(rest_offsets=a["rest_offsets"] * 100), "not a skeleton in metres"),
+    (lambda a: a.update(body_fit_offsets=a["rest_offsets"][:, :2]), "body_fit_offsets must be (24, 3)"),
+    (lambda a: a.update(format=np.array("diffcap-recording")), "not a diffcap-capture file"),
+])
+def test_a_bad_body_file_is_refused_naming_it(model, rec, tmp_path, change, needle):
+    good = load_capture(_save_take(Pipeline(model).capture(_stripped(rec)), tmp_path / "calib.npz"))
+    change(good)
+    bad = save_npz_atomic(tmp_path / "bad.npz", good)
+    with pytest.raises(InputError, match=re.escape(needle)) as e:
+        Pipeline(model, CaptureConfig(body=f"file:{bad}"))
+    assert "bad.npz" in str(e.value)
+    with pytest.raises(ValueError, match="is not a file"):
+        CaptureConfig(body=f"file:{tmp_path / 'missing.npz'}")
 
 
 def test_stature_counts_the_height_bones_along_the_neutral_directions():

@@ -50,7 +50,8 @@ the JDM's joint accelerations are not the truth's (docs/body.md).
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
+import json
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -212,6 +213,83 @@ class BodyEstimate:
         """Stature of the estimated body (metres): :func:`stature_of` the capture's skeleton
         (``offsets``; with ``--body height:M`` exactly M)."""
         return stature_of(self.offsets)
+
+
+#: Capture npz keys (:func:`diffcap.io.export.save_capture`) holding a capture's body, and the
+#: :class:`BodyEstimate` field each is: the skeleton the poses are built on, and where the body
+#: was estimated, the bodies the refinement fitted on and the root translation walked on
+#: (absent: the skeleton itself). Rest offsets, metres, each joint in its parent's frame.
+BODY_KEYS = {"rest_offsets": "offsets", "body_fit_offsets": "fit_offsets",
+             "body_track_offsets": "track_offsets"}
+_BODY_SIZE_RANGE = (0.2, 5.0)  # bone totals relative to the neutral body's: metres, not cm or mm
+
+
+def body_from_capture(path) -> BodyEstimate:
+    """The body an earlier capture was built on (``--body file:CAPTURE.npz``: a calibration
+    take's estimate, reused for the same person's later takes): its :data:`BODY_KEYS` arrays,
+    and the estimate's figures from its meta (``body_estimate``) where it has them. InputError
+    naming the file and the array when it is not a capture, has no skeleton (captured before
+    captures carried one), or its bones are not metres."""
+    from diffcap.io.export import load_capture
+
+    arrays = load_capture(path)
+    if "rest_offsets" not in arrays:
+        raise InputError(path, "has no rest_offsets (a capture written before captures carried their "
+                               "skeleton): capture the calibration take again")
+    neutral = float(Skeleton.smpl_neutral().offsets.norm(dim=-1)[_BODY_BONES].sum())
+    bodies, sizes = {}, {}
+    for key, field in BODY_KEYS.items():
+        if key not in arrays:
+            continue
+        a = np.asarray(arrays[key], np.float64)
+        if a.shape != (len(PARENTS), 3):
+            raise InputError(path, f"{key} must be ({len(PARENTS)}, 3) metres, got shape {a.shape}")
+        if not np.isfinite(a).all():
+            raise InputError(path, f"{key} has {int((~np.isfinite(a)).sum())} non-finite values")
+        sizes[field] = float(np.linalg.norm(a, axis=-1)[_BODY_BONES].sum()) / neutral
+        if not _BODY_SIZE_RANGE[0] <= sizes[field] <= _BODY_SIZE_RANGE[1]:
+            raise InputError(path, f"{key}: bones {sizes[field]:.2f} times the neutral body's in total, "
+                                   "not a skeleton in metres")
+        bodies[field] = torch.as_tensor(a, dtype=torch.float32)
+    try:
+        meta = json.loads(str(arrays["meta"])) if "meta" in arrays else {}
+    except ValueError:
+        meta = {}  # the meta describes; the arrays are the body
+    summary = meta.get("body_estimate") if isinstance(meta, dict) else None
+    summary = summary if isinstance(summary, dict) else {}
+
+    def figure(key: str):  # the calibration's own figure, None where the meta lacks it
+        v = summary.get(key)
+        return v if isinstance(v, (int, float)) and not isinstance(v, bool) else None
+
+    return BodyEstimate(offsets=bodies["offsets"], size=float(figure("size") or sizes["offsets"]),
+                        size_sd=float(figure("size_sd") or 0.0), camera_size=figure("camera_size"),
+                        frames=int(figure("frames") or 0), camera_frames=int(figure("camera_frames") or 0),
+                        proportion_frames=int(figure("proportion_frames") or 0),
+                        fit_offsets=bodies.get("fit_offsets"), track_offsets=bodies.get("track_offsets"),
+                        gait_size=figure("gait_size"))
+
+
+class FixedBody:
+    """A body known before the capture (``--body file:CAPTURE.npz``) behind the estimator's
+    interface: every frame's skeleton, and the body the refinement fits on, are that body's,
+    in a stream too; the root translation walks on the take's own estimate (``walk``, fed every
+    frame), whose size agrees with this take's camera and its calibration error (on the
+    development sets the calibration's walk body cost 1-4 cm of root error and this none:
+    docs/body.md "Reusing a body")."""
+
+    def __init__(self, body: BodyEstimate, walk: BodyEstimator):
+        self.body, self.walk = body, walk
+        self.cfg = walk.cfg
+
+    def update(self, *frames, **cues) -> None:
+        """The take's frames: for its own walk body only."""
+        self.walk.update(*frames, **cues)
+
+    def estimate(self) -> BodyEstimate:
+        own = self.walk.estimate()
+        track = own.offsets if own.track_offsets is None else own.track_offsets
+        return replace(self.body, track_offsets=None if torch.equal(track, self.body.offsets) else track)
 
 
 class BodyEstimator:

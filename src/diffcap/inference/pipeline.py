@@ -38,6 +38,8 @@ from diffcap.indices import FPS
 from diffcap.inference.body_estimate import (
     BodyEstimateConfig,
     BodyEstimator,
+    FixedBody,
+    body_from_capture,
     rest_directions,
     rest_lengths,
 )
@@ -69,10 +71,14 @@ DEFAULT_STRIDE = {"sequence": OFFLINE_STRIDE, "window": OFFLINE_STRIDE, "stream"
 
 
 def parse_body(spec: str) -> tuple[str, float | None]:
-    """``"estimate"`` | ``"recording"`` | ``"neutral"`` | ``"height:M"`` -> (kind, stature in
-    metres or None)."""
+    """``"estimate"`` | ``"recording"`` | ``"neutral"`` | ``"height:M"`` | ``"file:CAPTURE.npz"``
+    -> (kind, stature in metres or None); a file's path is ``spec[5:]``."""
     if spec in ("estimate", "recording", "neutral"):
         return spec, None
+    if spec.startswith("file:"):
+        if not Path(spec[5:]).is_file():
+            raise ValueError(f"body file {spec[5:]!r} is not a file (give a capture .npz: --body file:PATH)")
+        return "file", None
     if spec.startswith("height:"):
         try:
             h = float(spec.split(":", 1)[1])
@@ -81,7 +87,8 @@ def parse_body(spec: str) -> tuple[str, float | None]:
         if not 0.5 <= h <= 2.5:  # also refuses NaN
             raise ValueError(f"body height must be metres in [0.5, 2.5], got {spec!r}")
         return "height", h
-    raise ValueError(f"body must be 'estimate', 'recording', 'neutral' or 'height:METRES', got {spec!r}")
+    raise ValueError(f"body must be 'estimate', 'recording', 'neutral', 'height:METRES' or 'file:CAPTURE.npz', "
+                     f"got {spec!r}")
 
 
 def _rest_body_of(model, models: Models, where: str):
@@ -109,7 +116,10 @@ class CaptureConfig:
     live source's rest offsets where it has them, else the neutral body: only for a skeleton
     that was really measured), "neutral" (the SMPL neutral body) or "height:M" (estimated as
     "estimate" does, at the measured stature of M metres: the size from the tape measure, the
-    proportions from the data; docs/body.md). Metrics always score with the subject's true bones."""
+    proportions from the data; docs/body.md) or "file:CAPTURE.npz" (the body an earlier capture of
+    the same person was built on, e.g. a calibration take's estimate: its ``rest_offsets``, fixed
+    for every frame; docs/body.md "Reusing a body"). Metrics always score with the subject's true
+    bones."""
     body_gait: bool = False
     """With body "estimate" and a calibrated camera: also measure the size from the gait (the
     root's image motion against the pelvis IMU, :mod:`diffcap.inference.gait_size`; walking and
@@ -283,6 +293,8 @@ class Pipeline:
         self.refine = self._refine(refine_defaults)
         self.rest_directions, self.rest_lengths = _rest_body_of(self.model, models,
                                                                 f"{self.name or 'model'}: config.json")
+        kind, _ = parse_body(self.config.body)  # a body file is read once, and refused before any capture
+        self.fixed_body = body_from_capture(self.config.body[5:]) if kind == "file" else None
         self.net = self.model
         self._graphs: dict[bool, object] = {}  # the fast paths' ONNX window graph, by camera use
         if cfg.path == "int8":
@@ -357,7 +369,7 @@ class Pipeline:
         (None, "estimate" or "height:M") when they are estimated from the capture's data (never
         from ``rest_offsets``; "height:M" at that measured stature)."""
         kind, _ = parse_body(self.config.body)
-        if kind in ("estimate", "height"):
+        if kind in ("estimate", "height", "file"):
             return None, self.config.body
         neutral = Skeleton.smpl_neutral().offsets
         if kind == "recording" and rest_offsets is not None:
@@ -440,16 +452,17 @@ class Pipeline:
         return StreamingEngine(self.model, K, cfg, refine=refine, sampler=self.sampler, offsets=offsets,
                                fps=fps, cam_R=cam_R, cam_t=cam_t, net=self.net, body=body, fast=fast)
 
-    def _body_estimator(self, *camera, fps: float = 60.0) -> BodyEstimator:
+    def _body_estimator(self, *camera, fps: float = 60.0) -> BodyEstimator | FixedBody:
         """A fresh body estimate for one capture or stream: this capture's settings, the
         checkpoint's rest directions and prior lengths (``capture.rest_directions``,
         ``capture.rest_lengths``; the neutral body's where it has none); ``camera`` (K, cam_R,
-        cam_t) or nothing."""
+        cam_t) or nothing. With a body file, that body fixed, the root walking on the estimate."""
         kind, stature = parse_body(self.config.body)
         cfg = BodyEstimateConfig(proportions=self.config.body_proportions, gait=self.config.body_gait,
                                  stature_m=stature if kind == "height" else None)
-        return BodyEstimator(*camera, config=cfg, directions=self.rest_directions, lengths=self.rest_lengths,
-                             fps=fps)
+        own = BodyEstimator(*camera, config=cfg, directions=self.rest_directions, lengths=self.rest_lengths,
+                            fps=fps)
+        return own if self.fixed_body is None else FixedBody(self.fixed_body, own)
 
     def _net_models(self) -> Models:
         """The models the path runs: the int8 copy in place of the method's own model."""

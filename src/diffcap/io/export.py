@@ -5,7 +5,10 @@ written atomically. :func:`write_capture` picks the format by the output's suffi
 
 Capture npz (format version 1, read back by ``diffcap render`` and user scripts): ``local_rot``
 (N, 24, 3, 3), ``trans`` (N, 3) and ``joints`` (N, 24, 3) in world metres, ``timestamp`` (N,)
-seconds, ``fps``, ``meta`` (JSON).
+seconds, ``fps``, ``meta`` (JSON); and, where the capture knows it, ``rest_offsets`` (24, 3): the
+skeleton the poses are built on (metres, each joint in its parent's frame), with an estimated
+body also ``body_fit_offsets`` / ``body_track_offsets`` (the bodies the refinement fitted on and
+the translation walked on, where they differ from it): ``--body file:CAPTURE.npz`` reuses them.
 
 BVH: centimetres, Y up, the root with six channels and every joint with ``Zrotation Xrotation
 Yrotation``; the rest pose is the subject's T-pose (SMPL convention: facing +Z, left = +X).
@@ -61,6 +64,11 @@ def save_capture(cap: CaptureLike, path: str | Path, meta: dict, timestamp: np.n
         "joints": (cap.joints).numpy().astype(np.float32),
         "timestamp": ts, "meta": np.array(json.dumps(meta)),
     }  # fmt: skip
+    body = getattr(cap, "body", None)  # an estimated body: the three it was built on
+    skeletons = {"rest_offsets": getattr(cap, "offsets", None),
+                 "body_fit_offsets": getattr(body, "fit_offsets", None),
+                 "body_track_offsets": getattr(body, "track_offsets", None)}
+    arrays |= {k: v.detach().cpu().numpy().astype(np.float32) for k, v in skeletons.items() if v is not None}
     return save_npz_atomic(path, arrays)
 
 
