@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 import torch
 
+from diffcap.atomic import save_npz_atomic
 from diffcap.body.skeleton import Skeleton
 from diffcap.data.procedural import procedural_walk
 from diffcap.data.synthesize import synthesize_recording
 from diffcap.errors import InputError
-from diffcap.atomic import save_npz_atomic
 from diffcap.inference.body_estimate import NEUTRAL_STATURE_M, body_summary, stature_of
 from diffcap.inference.pipeline import (
     DEFAULT_STRIDE,
@@ -108,8 +108,10 @@ def test_a_body_file_is_the_earlier_captures_body(model, rec, tmp_path):
         path = _save_take(calib, tmp_path / f"calib-{mode}.npz")
         saved = load_capture(path)
         assert np.array_equal(saved["rest_offsets"], calib.offsets.numpy()), mode  # metres, parent frames
-        for key, b in (("body_fit_offsets", calib.body.fit_offsets), ("body_track_offsets", calib.body.track_offsets)):
-            assert (key in saved) == (b is not None) and (b is None or np.array_equal(saved[key], b.numpy())), key
+        for key, b in (("body_fit_offsets", calib.body.fit_offsets),
+                       ("body_track_offsets", calib.body.track_offsets)):
+            assert (key in saved) == (b is not None), key
+            assert b is None or np.array_equal(saved[key], b.numpy()), key
         pipe = Pipeline(model, CaptureConfig(body=f"file:{path}", mode=mode))
         assert pipe.offsets(rec.rest_offsets) == (None, f"file:{path}")  # never the Recording's
         again, later = pipe.capture(_stripped(rec)), pipe.capture(rec)  # the truth left in: unread
@@ -123,8 +125,10 @@ def test_a_body_file_is_the_earlier_captures_body(model, rec, tmp_path):
         reused = pipe.capture(_stripped(other))
         assert not torch.equal(own.offsets, calib.offsets)  # its own frames would give another body
         assert torch.equal(reused.offsets, calib.offsets), mode
-        assert torch.equal(reused.body.fit_offsets if reused.body.fit_offsets is not None else reused.offsets,
-                           calib.body.fit_offsets if calib.body.fit_offsets is not None else calib.offsets), mode
+        def fit(c):  # the body the refinement fitted on (None: the skeleton)
+            return c.offsets if c.body.fit_offsets is None else c.body.fit_offsets
+
+        assert torch.equal(fit(reused), fit(calib)), mode
         walk = own.body.offsets if own.body.track_offsets is None else own.body.track_offsets
         assert torch.equal(reused.body.track_offsets, walk), mode  # the take's own: its camera's size
         chained = load_capture(_save_take(reused, tmp_path / f"again-{mode}.npz"))  # and passes it on

@@ -87,8 +87,8 @@ def parse_body(spec: str) -> tuple[str, float | None]:
         if not 0.5 <= h <= 2.5:  # also refuses NaN
             raise ValueError(f"body height must be metres in [0.5, 2.5], got {spec!r}")
         return "height", h
-    raise ValueError(f"body must be 'estimate', 'recording', 'neutral', 'height:METRES' or 'file:CAPTURE.npz', "
-                     f"got {spec!r}")
+    raise ValueError("body must be 'estimate', 'recording', 'neutral', 'height:METRES' or "
+                     f"'file:CAPTURE.npz', got {spec!r}")
 
 
 def _rest_body_of(model, models: Models, where: str):
