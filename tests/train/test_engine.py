@@ -374,3 +374,30 @@ def test_a_stage_out_of_minutes_ends_there_and_the_next_begins(tmp_path, monkeyp
 def test_a_stage_budget_must_be_a_finite_number_of_minutes(tmp_path, bad):
     with pytest.raises(ValueError, match="stage_minutes"):
         LoopConfig(out=str(tmp_path), stage_minutes=bad)
+
+
+class _DtypeSpy(_TwoLinears):
+    """Records the dtype each stage's network answers in."""
+
+    def loss(self, stage, net, batch, generator):
+        out = net(batch.imu)
+        self.dtypes = getattr(self, "dtypes", set()) | {out.dtype}
+        return mse_loss(out.float(), batch.joints_root.flatten(-2))
+
+
+@pytest.mark.parametrize("precision, passes", [("fp32", torch.float32), ("bf16", torch.bfloat16)])
+def test_bf16_runs_the_passes_in_bfloat16_and_keeps_the_weights_in_float32(tmp_path, precision, passes):
+    cfg = LoopConfig(out=str(tmp_path), batch=8, lr=1e-2, device="cpu", precision=precision)
+    engine = Engine(cfg, _DtypeSpy((30, 30)), {"toy": True}, data=_Windows())
+    engine.run()
+    assert engine.method.dtypes == {passes}
+    for name in ("a", "b"):
+        assert engine.model[name].weight.dtype == torch.float32  # the weights, their average, the optimiser
+    state = torch.load(tmp_path / "train_state.pt", weights_only=True)
+    moments = [v for s in state["opt_a"]["state"].values() for v in s.values() if v.dim() > 0]
+    assert moments and all(m.dtype == torch.float32 for m in moments)
+
+
+def test_an_unknown_precision_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="precision must be one of"):
+        LoopConfig(out=str(tmp_path), precision="fp16")

@@ -55,6 +55,8 @@ __all__ = ["LR_SCHEDULES", "Engine", "LoopConfig", "LrSchedule", "Method", "Stag
 LrSchedule = Literal["constant", "cosine"]
 """The learning-rate schedules of :attr:`LoopConfig.lr_schedule`."""
 LR_SCHEDULES: tuple[str, ...] = get_args(LrSchedule)
+Precision = Literal["fp32", "bf16"]
+PRECISIONS: tuple[str, ...] = get_args(Precision)
 
 
 @dataclass(frozen=True)
@@ -91,7 +93,15 @@ class LoopConfig:
     with the next stage (the steps logged after it count from there). A ``cosine`` schedule cut
     short never reaches its low rates. Under ``torchrun`` rank 0's clock decides for every rank."""
 
+    precision: Precision = "fp32"
+    """``fp32``: every step in float32; ``bf16``: the forward and backward passes under
+    bfloat16 autocast (matrix products in bfloat16, the weights, the gradients, the optimiser and
+    the average in float32): faster where the hardware has bfloat16 (CPUs with AVX512-BF16 or
+    AMX, NVIDIA Ampere and later), measured in ``docs/data.md``."""
+
     def __post_init__(self) -> None:
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
         if not 0.0 <= self.ema < 1.0:
             raise ValueError(f"ema must be in [0, 1), got {self.ema}")
         if not (math.isfinite(self.stage_minutes) and self.stage_minutes >= 0.0):
@@ -323,7 +333,8 @@ class Engine:
                 net.train()
                 for group in opt.param_groups:
                     group["lr"] = cfg.stage_lr(self.step - start, stage.steps)
-                loss = self.method.loss(stage.name, net, self._batch(), self.gen)
+                with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=cfg.precision == "bf16"):
+                    loss = self.method.loss(stage.name, net, self._batch(), self.gen)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)

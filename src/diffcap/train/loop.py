@@ -24,7 +24,7 @@ from diffcap.models.checkpoint import checkpoint_dir, load_checkpoint, save_chec
 from diffcap.models.config import JOINT_DIM, ROT_DIM, ModelConfig
 from diffcap.models.two_stage import TwoStageModel, jdm_denoiser
 from diffcap.train.dataset import ShardDataset, WindowBatch
-from diffcap.train.engine import Engine, LoopConfig, LrSchedule, Method, Stage
+from diffcap.train.engine import Engine, LoopConfig, LrSchedule, Method, Precision, Stage
 from diffcap.train.losses import alphas_cumprod, keep_mask, noised
 
 __all__ = ["DiffCapMethod", "TrainConfig", "Trainer"]
@@ -106,6 +106,9 @@ class TrainConfig:
     ``tools/device_campaign.py``). The steps stay the most each stage runs."""
     log_every: int = 50
     """Steps averaged into one loss.jsonl line."""
+    precision: Precision = "fp32"
+    """"fp32", or "bf16": the passes under bfloat16 autocast, the weights and the optimiser in
+    float32 (faster on hardware with bfloat16; docs/data.md "Training in bfloat16")."""
     device: str = "auto"
     """"auto" (CUDA when available, else CPU), "cpu", "cuda" or "cuda:N"."""
     threads: int = 0
@@ -171,7 +174,8 @@ class TrainConfig:
         return LoopConfig(out=self.out, batch=self.batch, lr=self.lr, weight_decay=self.weight_decay,
                           seed=self.seed, save_every=self.save_every, log_every=self.log_every,
                           device=self.device, threads=self.threads, ema=self.ema,
-                          lr_schedule=self.lr_schedule, stage_minutes=self.stage_minutes)
+                          lr_schedule=self.lr_schedule, stage_minutes=self.stage_minutes,
+                          precision=self.precision)
 
 
 def freeze_except(model: nn.Module, pattern: str, steps: dict[str, int]) -> list[str]:

@@ -75,7 +75,8 @@ def train_run(cfg: TrainConfig, choice: MethodChoice) -> Path | None:
                         ("--first-step-share", cfg.first_step_share or None),
                         ("--distill", cfg.distill), ("--time-reverse", cfg.time_reverse or None),
                         ("--imu-dropout", cfg.imu_dropout or None), ("--trainable", cfg.trainable),
-                        ("--stage-minutes", cfg.stage_minutes or None)):
+                        ("--stage-minutes", cfg.stage_minutes or None),
+                        ("--precision", None if cfg.precision == "fp32" else cfg.precision)):
         if value is not None:
             raise InputError(flag, f"applies to --method diffcap only, not {choice.method}")
     train_method(choice.method, cfg.shards, cfg.out, steps=cfg.jdm_steps, batch=cfg.batch, lr=cfg.lr,
