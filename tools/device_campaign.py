@@ -82,11 +82,15 @@ TRAIN_DEFAULTS = [
     "2000",
     "--seed",
     "61",
+    "--precision",
+    "bf16",
 ]
 """Session 26's from-scratch recipe (campaign s1) at four times the batch, its average over about
 the last 200 steps (s1's 0.999 would keep a share of the random start in a stage of a few
-thousand steps: the average has no warm-up); the steps are upper bounds, the stage budget ends
-each stage. Options after ``--`` are appended (the last one wins)."""
+thousand steps: the average has no warm-up), in bfloat16 autocast (session 28: 1.9-2.4 times
+the steps a second on this CPU at the same losses; an H100's tensor cores run bfloat16 too); the
+steps are upper bounds, the stage budget ends each stage. Options after ``--`` are appended (the
+last one wins: ``-- --precision fp32``)."""
 IMPORTS = (
     "numpy",
     "torch",
