@@ -135,6 +135,28 @@ def test_a_body_file_is_the_earlier_captures_body(model, rec, tmp_path):
         assert np.array_equal(chained["rest_offsets"], saved["rest_offsets"]), mode
 
 
+def test_several_body_files_pool_their_bodies(model, rec, tmp_path):
+    """``file:A.npz,B.npz``: each bone the mean of the takes' lengths (metres) along their mean
+    direction, the refinement's body likewise; one take's body, or a take pooled with itself,
+    is that take's."""
+    other = synthesize_recording(procedural_walk(seconds=100 / 60, seed=5), "clean", seed=6)
+    takes = [Pipeline(model).capture(_stripped(r)) for r in (rec, other)]
+    a, b = (_save_take(c, tmp_path / f"take{i}.npz") for i, c in enumerate(takes))
+    pooled = Pipeline(model, CaptureConfig(body=f"file:{a},{b}")).fixed_body
+    lengths = torch.stack([c.offsets.norm(dim=-1) for c in takes]).mean(0)
+    assert torch.allclose(pooled.offsets.norm(dim=-1), lengths, atol=1e-6)
+    mean_dir = torch.nn.functional.normalize(takes[0].offsets + takes[1].offsets, dim=-1)
+    assert torch.allclose(pooled.offsets, mean_dir * lengths[:, None], atol=1e-6)
+    assert pooled.size == pytest.approx((takes[0].body.size + takes[1].body.size) / 2, abs=1e-4)
+    assert pooled.frames == takes[0].body.frames + takes[1].body.frames
+    same = Pipeline(model, CaptureConfig(body=f"file:{a},{a}")).fixed_body
+    assert torch.allclose(same.offsets, takes[0].offsets, atol=1e-6)
+    cap = Pipeline(model, CaptureConfig(body=f"file:{a},{b}")).capture(_stripped(rec))
+    assert torch.equal(cap.offsets, pooled.offsets)
+    with pytest.raises(ValueError, match="missing.npz.*is not a file"):
+        CaptureConfig(body=f"file:{a},{tmp_path / 'missing.npz'}")
+
+
 @pytest.mark.parametrize("change, needle", [
     (lambda a: a.pop("rest_offsets"), "has no rest_offsets"),
     (lambda a: a.update(rest_offsets=a["rest_offsets"][:20]), "rest_offsets must be (24, 3) metres"),

@@ -270,6 +270,36 @@ def body_from_capture(path) -> BodyEstimate:
                         gait_size=figure("gait_size"))
 
 
+def pooled_body(bodies: list[BodyEstimate]) -> BodyEstimate:
+    """One body from several takes' (``--body file:A.npz,B.npz``): each bone's length the mean of
+    theirs along their mean direction, for the skeleton and for the refinement's body; the size
+    their mean, its sd theirs over the square root of their number (independent takes), the
+    frames their sums. One body is itself."""
+    if len(bodies) == 1:
+        return bodies[0]
+
+    def mean_offsets(offsets: list[torch.Tensor]) -> torch.Tensor:  # (24, 3) metres, parent frames
+        o = torch.stack([x.double() for x in offsets])
+        length = o.norm(dim=-1).mean(0)
+        direction = torch.nn.functional.normalize(o.mean(0), dim=-1)
+        return (direction * length[:, None]).float()
+
+    def mean_of(values: list[float | None]) -> float | None:
+        known = [v for v in values if v is not None]
+        return float(np.mean(known)) if known else None
+
+    n = len(bodies)
+    return BodyEstimate(
+        offsets=mean_offsets([b.offsets for b in bodies]),
+        size=float(np.mean([b.size for b in bodies])),
+        size_sd=float(np.mean([b.size_sd for b in bodies]) / np.sqrt(n)),
+        camera_size=mean_of([b.camera_size for b in bodies]),
+        frames=sum(b.frames for b in bodies), camera_frames=sum(b.camera_frames for b in bodies),
+        proportion_frames=sum(b.proportion_frames for b in bodies),
+        fit_offsets=mean_offsets([b.offsets if b.fit_offsets is None else b.fit_offsets for b in bodies]),
+        gait_size=mean_of([b.gait_size for b in bodies]))
+
+
 class FixedBody:
     """A body known before the capture (``--body file:CAPTURE.npz``) behind the estimator's
     interface: every frame's skeleton, and the body the refinement fits on, are that body's,

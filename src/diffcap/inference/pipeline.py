@@ -40,6 +40,7 @@ from diffcap.inference.body_estimate import (
     BodyEstimator,
     FixedBody,
     body_from_capture,
+    pooled_body,
     rest_directions,
     rest_lengths,
 )
@@ -71,13 +72,16 @@ DEFAULT_STRIDE = {"sequence": OFFLINE_STRIDE, "window": OFFLINE_STRIDE, "stream"
 
 
 def parse_body(spec: str) -> tuple[str, float | None]:
-    """``"estimate"`` | ``"recording"`` | ``"neutral"`` | ``"height:M"`` | ``"file:CAPTURE.npz"``
-    -> (kind, stature in metres or None); a file's path is ``spec[5:]``."""
+    """``"estimate"`` | ``"recording"`` | ``"neutral"`` | ``"height:M"`` |
+    ``"file:CAPTURE.npz[,CAPTURE.npz...]"`` -> (kind, stature in metres or None); a body file's
+    paths are :func:`body_files`."""
     if spec in ("estimate", "recording", "neutral"):
         return spec, None
     if spec.startswith("file:"):
-        if not Path(spec[5:]).is_file():
-            raise ValueError(f"body file {spec[5:]!r} is not a file (give a capture .npz: --body file:PATH)")
+        for path in body_files(spec):
+            if not Path(path).is_file():
+                raise ValueError(f"body file {path!r} is not a file (give capture .npz files: "
+                                 "--body file:PATH[,PATH...])")
         return "file", None
     if spec.startswith("height:"):
         try:
@@ -89,6 +93,11 @@ def parse_body(spec: str) -> tuple[str, float | None]:
         return "height", h
     raise ValueError("body must be 'estimate', 'recording', 'neutral', 'height:METRES' or "
                      f"'file:CAPTURE.npz', got {spec!r}")
+
+
+def body_files(spec: str) -> list[str]:
+    """The captures a ``file:A.npz[,B.npz...]`` body spec names (their bodies are pooled)."""
+    return spec[len("file:"):].split(",")
 
 
 def _rest_body_of(model, models: Models, where: str):
@@ -118,8 +127,8 @@ class CaptureConfig:
     "estimate" does, at the measured stature of M metres: the size from the tape measure, the
     proportions from the data; docs/body.md) or "file:CAPTURE.npz" (the body an earlier capture of
     the same person was built on, e.g. a calibration take's estimate: its ``rest_offsets``, fixed
-    for every frame; docs/body.md "Reusing a body"). Metrics always score with the subject's true
-    bones."""
+    for every frame; several comma-separated captures pool their bodies; docs/body.md "Reusing a
+    body"). Metrics always score with the subject's true bones."""
     body_gait: bool = False
     """With body "estimate" and a calibrated camera: also measure the size from the gait (the
     root's image motion against the pelvis IMU, :mod:`diffcap.inference.gait_size`; walking and
@@ -294,7 +303,8 @@ class Pipeline:
         self.rest_directions, self.rest_lengths = _rest_body_of(self.model, models,
                                                                 f"{self.name or 'model'}: config.json")
         kind, _ = parse_body(self.config.body)  # a body file is read once, and refused before any capture
-        self.fixed_body = body_from_capture(self.config.body[5:]) if kind == "file" else None
+        self.fixed_body = (pooled_body([body_from_capture(p) for p in body_files(self.config.body)])
+                           if kind == "file" else None)
         self.net = self.model
         self._graphs: dict[bool, object] = {}  # the fast paths' ONNX window graph, by camera use
         if cfg.path == "int8":
