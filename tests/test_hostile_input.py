@@ -296,10 +296,7 @@ def test_an_npz_member_claiming_a_huge_array_is_one_error(ckpt, rec_path, tmp_pa
 def test_a_body_file_that_is_missing_or_not_a_capture_is_refused_naming_it(ckpt, rec_path, tmp_path, capsys):
     out = tmp_path / "out.npz"
     base = ["capture", "--inputs", str(rec_path), "--checkpoint", str(ckpt), "--out", str(out)]
-    with pytest.raises(SystemExit) as e:  # an argument error: argparse's usage, then the one line
-        main([*base, "--body", f"file:{tmp_path / 'calib.npz'}"])
-    last = capsys.readouterr().err.strip().splitlines()[-1]
-    assert e.value.code == 2 and "calib.npz" in last and "is not a file" in last, last
+    _refused(capsys, [*base, "--body", f"file:{tmp_path / 'calib.npz'}"], "calib.npz", "is not a file")
     _refused(capsys, [*base, "--body", f"file:{rec_path}"], "walk.npz", "not a diffcap-capture file")
     calib = tmp_path / "calib.npz"
     assert main([*base[:-1], str(calib)]) == 0  # the calibration take, then the later take on its body
@@ -311,3 +308,15 @@ def test_a_body_file_that_is_missing_or_not_a_capture_is_refused_naming_it(ckpt,
     torn = tmp_path / "torn.npz"
     torn.write_bytes(calib.read_bytes()[:200])
     _refused(capsys, [*base, "--body", f"file:{torn}"], "torn.npz", "cannot read capture")
+    with np.load(calib) as z:
+        arrays = {k: z[k] for k in z.files}
+    words = tmp_path / "words.npz"
+    np.savez(words, **arrays | {"rest_offsets": np.full((24, 3), "x")})
+    _refused(capsys, [*base, "--body", f"file:{words}"], "words.npz", "rest_offsets must be numbers")
+    odd = tmp_path / "odd.npz"  # figures in the meta that are no numbers: the arrays are the body
+    meta = json.loads(str(arrays["meta"])) | {"body_estimate": {"frames": float("inf"), "size": float("nan")}}
+    np.savez(odd, **arrays | {"meta": np.array(json.dumps(meta))})
+    assert main([*base, "--body", f"file:{odd}"]) == 0
+    comma = tmp_path / "take,1.npz"  # a path with a comma that is a file is one file
+    shutil.copy(calib, comma)
+    assert main([*base, "--body", f"file:{comma}"]) == 0

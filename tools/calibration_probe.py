@@ -42,7 +42,8 @@ def stripped(rec):
 def paired(a: list[float], b: list[float]) -> tuple[float, float, float, float]:
     """Means of ``a`` and ``b``, the mean of b - a and its standard error."""
     d = np.asarray(b) - np.asarray(a)
-    return float(np.mean(a)), float(np.mean(b)), float(d.mean()), float(d.std(ddof=1) / np.sqrt(len(d)))
+    se = float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else float("nan")  # one clip: no spread
+    return float(np.mean(a)), float(np.mean(b)), float(d.mean()), se
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -75,12 +76,18 @@ def main(argv: list[str] | None = None) -> int:
             print(f"x{s:.2f} calibration {pick}: bones mean {err.mean():.2f} cm, "
                   f"{100 * float((err <= 2).float().mean()):.0f} % within 2 cm", flush=True)
             others = [(n, r) for n, r in clips if n != pick]
+            if not others:
+                print(f"x{s:.2f}: no clip but the calibration's", flush=True)
+                continue
             fixed = Pipeline(own.models, CaptureConfig(body=f"file:{path}"), name=own.name)
             res = {k: {q["name"]: q for q in evaluate(pp, others, progress=False)["per_sequence"]}
                    for k, pp in (("own", own), ("calib", fixed))}
             for n, _ in others:
                 rows.append({"name": n, "scale": s, **{f"{k}_{m}": res[k][n][m] for k in res
                                                        for m in ("mpjpe_mm", "root_err_m", "bone_err_mm")}})
+    if not rows:
+        print("no clips to compare", file=sys.stderr)
+        return 1
     summary = {"clips": len(rows), "calibrations": bodies}
     print(f"{len(rows)} captures (own estimate -> calibration's body; paired difference ± SE):")
     for m, unit in (("mpjpe_mm", "mm"), ("root_err_m", "m"), ("bone_err_mm", "mm")):

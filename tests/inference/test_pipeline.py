@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from diffcap.atomic import save_npz_atomic
-from diffcap.body.skeleton import Skeleton
+from diffcap.body.skeleton import Skeleton, forward_kinematics
 from diffcap.data.procedural import procedural_walk
 from diffcap.data.synthesize import synthesize_recording
 from diffcap.errors import InputError
@@ -125,6 +125,8 @@ def test_a_body_file_is_the_earlier_captures_body(model, rec, tmp_path):
         reused = pipe.capture(_stripped(other))
         assert not torch.equal(own.offsets, calib.offsets)  # its own frames would give another body
         assert torch.equal(reused.offsets, calib.offsets), mode
+        _, fk = forward_kinematics(reused.local_rot, calib.offsets, reused.trans)
+        assert torch.allclose(reused.joints, fk, atol=1e-5), mode  # every frame on it, not only the last
         def fit(c):  # the body the refinement fitted on (None: the skeleton)
             return c.offsets if c.body.fit_offsets is None else c.body.fit_offsets
 
@@ -153,8 +155,28 @@ def test_several_body_files_pool_their_bodies(model, rec, tmp_path):
     assert torch.allclose(same.offsets, takes[0].offsets, atol=1e-6)
     cap = Pipeline(model, CaptureConfig(body=f"file:{a},{b}")).capture(_stripped(rec))
     assert torch.equal(cap.offsets, pooled.offsets)
-    with pytest.raises(ValueError, match="missing.npz.*is not a file"):
-        CaptureConfig(body=f"file:{a},{tmp_path / 'missing.npz'}")
+    with pytest.raises(InputError, match="missing.npz: is not a file"):
+        Pipeline(model, CaptureConfig(body=f"file:{a},{tmp_path / 'missing.npz'}"))
+    # another model's rest directions: a bone turned by 10 degrees pools along the mean direction,
+    # by 30 it is refused (not one model's estimates)
+    arrays = load_capture(a)
+    v = arrays["rest_offsets"][18].astype(np.float64)  # the left elbow's bone
+    u = v / np.linalg.norm(v)
+    w = np.cross(u, [0.0, 0.0, 1.0])
+    w /= np.linalg.norm(w)  # perpendicular to it
+    for deg in (10.0, 30.0):
+        bent = arrays | {"rest_offsets": arrays["rest_offsets"].copy()}
+        r = np.deg2rad(deg)
+        bent["rest_offsets"][18] = np.linalg.norm(v) * (np.cos(r) * u + np.sin(r) * w)
+        path = save_npz_atomic(tmp_path / f"bent{deg:.0f}.npz", bent)
+        if deg < 20:
+            mixed = Pipeline(model, CaptureConfig(body=f"file:{a},{path}")).fixed_body.offsets[18].double()
+            between = np.rad2deg(np.arccos(float(torch.nn.functional.cosine_similarity(
+                mixed, torch.from_numpy(arrays["rest_offsets"][18]).double(), dim=0))))
+            assert between == pytest.approx(deg / 2, abs=0.01)
+        else:
+            with pytest.raises(InputError, match="rest directions differ by up to 30 degrees"):
+                Pipeline(model, CaptureConfig(body=f"file:{a},{path}"))
 
 
 @pytest.mark.parametrize("change, needle", [
@@ -164,6 +186,7 @@ def test_several_body_files_pool_their_bodies(model, rec, tmp_path):
     (lambda a: a.update(rest_offsets=a["rest_offsets"] * 100), "not a skeleton in metres"),
     (lambda a: a.update(body_fit_offsets=a["rest_offsets"][:, :2]), "body_fit_offsets must be (24, 3)"),
     (lambda a: a.update(format=np.array("diffcap-recording")), "not a diffcap-capture file"),
+    (lambda a: a.update(rest_offsets=np.full((24, 3), "x")), "rest_offsets must be numbers"),
 ])
 def test_a_bad_body_file_is_refused_naming_it(model, rec, tmp_path, change, needle):
     good = load_capture(_save_take(Pipeline(model).capture(_stripped(rec)), tmp_path / "calib.npz"))
@@ -172,8 +195,8 @@ def test_a_bad_body_file_is_refused_naming_it(model, rec, tmp_path, change, need
     with pytest.raises(InputError, match=re.escape(needle)) as e:
         Pipeline(model, CaptureConfig(body=f"file:{bad}"))
     assert "bad.npz" in str(e.value)
-    with pytest.raises(ValueError, match="is not a file"):
-        CaptureConfig(body=f"file:{tmp_path / 'missing.npz'}")
+    with pytest.raises(InputError, match="missing.npz: is not a file"):
+        Pipeline(model, CaptureConfig(body=f"file:{tmp_path / 'missing.npz'}"))
 
 
 def test_stature_counts_the_height_bones_along_the_neutral_directions():

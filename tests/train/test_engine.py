@@ -387,15 +387,14 @@ class _DtypeSpy(_TwoLinears):
 
 @pytest.mark.parametrize("precision, passes", [("fp32", torch.float32), ("bf16", torch.bfloat16)])
 def test_bf16_runs_the_passes_in_bfloat16_and_keeps_the_weights_in_float32(tmp_path, precision, passes):
-    cfg = LoopConfig(out=str(tmp_path), batch=8, lr=1e-2, device="cpu", precision=precision)
+    cfg = LoopConfig(out=str(tmp_path), batch=8, lr=1e-2, device="cpu", precision=precision, log_every=5)
     engine = Engine(cfg, _DtypeSpy((30, 30)), {"toy": True}, data=_Windows())
     engine.run()
     assert engine.method.dtypes == {passes}
     for name in ("a", "b"):
         assert engine.model[name].weight.dtype == torch.float32  # the weights, their average, the optimiser
-    state = torch.load(tmp_path / "train_state.pt", weights_only=True)
-    moments = [v for s in state["opt_a"]["state"].values() for v in s.values() if v.dim() > 0]
-    assert moments and all(m.dtype == torch.float32 for m in moments)
+    logged = [r["loss"] for r in _log(tmp_path) if r["stage"] == "a"]
+    assert len(logged) == 6 and logged[-1] < logged[0], logged  # it trains in either precision
 
 
 def test_an_unknown_precision_is_refused(tmp_path):

@@ -51,7 +51,9 @@ from __future__ import annotations
 
 import functools
 import json
+import math
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -221,6 +223,7 @@ class BodyEstimate:
 #: (absent: the skeleton itself). Rest offsets, metres, each joint in its parent's frame.
 BODY_KEYS = {"rest_offsets": "offsets", "body_fit_offsets": "fit_offsets",
              "body_track_offsets": "track_offsets"}
+_POOL_MAX_DEG = 20.0  # bodies whose rest directions differ more are not one model's estimates
 _BODY_SIZE_RANGE = (0.2, 5.0)  # bone totals relative to the neutral body's: metres, not cm or mm
 
 
@@ -232,7 +235,9 @@ def body_from_capture(path) -> BodyEstimate:
     captures carried one), or its bones are not metres."""
     from diffcap.io.export import load_capture
 
-    arrays = load_capture(path)
+    if not Path(path).is_file():
+        raise InputError(path, "is not a file (give capture .npz files: --body file:PATH[,PATH...])")
+    arrays = load_capture(path, keys=("meta", *BODY_KEYS))
     if "rest_offsets" not in arrays:
         raise InputError(path, "has no rest_offsets (a capture written before captures carried their "
                                "skeleton): capture the calibration take again")
@@ -241,6 +246,8 @@ def body_from_capture(path) -> BodyEstimate:
     for key, field in BODY_KEYS.items():
         if key not in arrays:
             continue
+        if arrays[key].dtype.kind not in "fiu":
+            raise InputError(path, f"{key} must be numbers (metres), got dtype {arrays[key].dtype}")
         a = np.asarray(arrays[key], np.float64)
         if a.shape != (len(PARENTS), 3):
             raise InputError(path, f"{key} must be ({len(PARENTS)}, 3) metres, got shape {a.shape}")
@@ -253,14 +260,15 @@ def body_from_capture(path) -> BodyEstimate:
         bodies[field] = torch.as_tensor(a, dtype=torch.float32)
     try:
         meta = json.loads(str(arrays["meta"])) if "meta" in arrays else {}
-    except ValueError:
+    except (ValueError, RecursionError):
         meta = {}  # the meta describes; the arrays are the body
     summary = meta.get("body_estimate") if isinstance(meta, dict) else None
     summary = summary if isinstance(summary, dict) else {}
 
-    def figure(key: str):  # the calibration's own figure, None where the meta lacks it
+    def figure(key: str):  # the calibration's own figure, None where the meta lacks it (or it is no number)
         v = summary.get(key)
-        return v if isinstance(v, (int, float)) and not isinstance(v, bool) else None
+        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0
+        return v if ok and v < 1e12 else None
 
     return BodyEstimate(offsets=bodies["offsets"], size=float(figure("size") or sizes["offsets"]),
                         size_sd=float(figure("size_sd") or 0.0), camera_size=figure("camera_size"),
@@ -270,7 +278,7 @@ def body_from_capture(path) -> BodyEstimate:
                         gait_size=figure("gait_size"))
 
 
-def pooled_body(bodies: list[BodyEstimate]) -> BodyEstimate:
+def pooled_body(bodies: list[BodyEstimate], where: str = "--body") -> BodyEstimate:
     """One body from several takes' (``--body file:A.npz,B.npz``): each bone's length the mean of
     theirs along their mean direction, for the skeleton and for the refinement's body; the size
     their mean, its sd theirs over the square root of their number (independent takes), the
@@ -281,7 +289,14 @@ def pooled_body(bodies: list[BodyEstimate]) -> BodyEstimate:
     def mean_offsets(offsets: list[torch.Tensor]) -> torch.Tensor:  # (24, 3) metres, parent frames
         o = torch.stack([x.double() for x in offsets])
         length = o.norm(dim=-1).mean(0)
-        direction = torch.nn.functional.normalize(o.mean(0), dim=-1)
+        unit = torch.nn.functional.normalize(o, dim=-1)
+        direction = torch.nn.functional.normalize(unit.mean(0), dim=-1)
+        cos = torch.einsum("ikd,jkd->kij", unit, unit)[1:]  # every pair of bodies, bone by bone
+        apart = torch.rad2deg(torch.acos(cos.clamp(-1, 1))).max()
+        if apart > _POOL_MAX_DEG:  # bones laid along other rest directions (another model's rigs)
+            raise InputError(where, f"the bodies' rest directions differ by up to {float(apart):.0f} "
+                                    f"degrees (more than {_POOL_MAX_DEG:g}): captures with other models "
+                                    "cannot be pooled")
         return (direction * length[:, None]).float()
 
     def mean_of(values: list[float | None]) -> float | None:
@@ -289,14 +304,16 @@ def pooled_body(bodies: list[BodyEstimate]) -> BodyEstimate:
         return float(np.mean(known)) if known else None
 
     n = len(bodies)
+    offsets = mean_offsets([b.offsets for b in bodies])
+    fit = mean_offsets([b.offsets if b.fit_offsets is None else b.fit_offsets for b in bodies])
     return BodyEstimate(
-        offsets=mean_offsets([b.offsets for b in bodies]),
+        offsets=offsets,
         size=float(np.mean([b.size for b in bodies])),
         size_sd=float(np.mean([b.size_sd for b in bodies]) / np.sqrt(n)),
         camera_size=mean_of([b.camera_size for b in bodies]),
         frames=sum(b.frames for b in bodies), camera_frames=sum(b.camera_frames for b in bodies),
         proportion_frames=sum(b.proportion_frames for b in bodies),
-        fit_offsets=mean_offsets([b.offsets if b.fit_offsets is None else b.fit_offsets for b in bodies]),
+        fit_offsets=None if torch.equal(fit, offsets) else fit,
         gait_size=mean_of([b.gait_size for b in bodies]))
 
 

@@ -58,7 +58,7 @@ class Capture:
     jdm_joints: torch.Tensor  # (N, 24, 3) JDM estimate, world orientation, pelvis at origin
     fps: float
     offsets: torch.Tensor | None = None  # (24, 3) metres, parent frames: the rest skeleton it is built on
-    body: BodyEstimate | None = None  # the estimated body (body "estimate" or "height:M"), else None
+    body: BodyEstimate | None = None  # the estimated or reused body (estimate, height:M, file:), else None
     disagreement_mm: torch.Tensor | None = None
     """(N,) per frame, how far apart (mm, mean over the joints) the JDM's two overlapping windows
     put it (NaN: one window alone): the diffusion's own doubt, large on motion it has not learnt

@@ -77,11 +77,9 @@ def parse_body(spec: str) -> tuple[str, float | None]:
     paths are :func:`body_files`."""
     if spec in ("estimate", "recording", "neutral"):
         return spec, None
-    if spec.startswith("file:"):
-        for path in body_files(spec):
-            if not Path(path).is_file():
-                raise ValueError(f"body file {path!r} is not a file (give capture .npz files: "
-                                 "--body file:PATH[,PATH...])")
+    if spec.startswith("file:"):  # the files are read (and refused, naming them) by the Pipeline
+        if not all(body_files(spec)):
+            raise ValueError(f"body file: give capture .npz files, --body file:PATH[,PATH...], got {spec!r}")
         return "file", None
     if spec.startswith("height:"):
         try:
@@ -96,8 +94,10 @@ def parse_body(spec: str) -> tuple[str, float | None]:
 
 
 def body_files(spec: str) -> list[str]:
-    """The captures a ``file:A.npz[,B.npz...]`` body spec names (their bodies are pooled)."""
-    return spec[len("file:"):].split(",")
+    """The captures a ``file:A.npz[,B.npz...]`` body spec names (their bodies are pooled); a
+    path that is itself an existing file is one path, commas and all."""
+    text = spec[len("file:"):]
+    return [text] if Path(text).is_file() else text.split(",")
 
 
 def _rest_body_of(model, models: Models, where: str):
@@ -303,8 +303,8 @@ class Pipeline:
         self.rest_directions, self.rest_lengths = _rest_body_of(self.model, models,
                                                                 f"{self.name or 'model'}: config.json")
         kind, _ = parse_body(self.config.body)  # a body file is read once, and refused before any capture
-        self.fixed_body = (pooled_body([body_from_capture(p) for p in body_files(self.config.body)])
-                           if kind == "file" else None)
+        self.fixed_body = (pooled_body([body_from_capture(p) for p in body_files(self.config.body)],
+                                       where=self.config.body) if kind == "file" else None)
         self.net = self.model
         self._graphs: dict[bool, object] = {}  # the fast paths' ONNX window graph, by camera use
         if cfg.path == "int8":
@@ -376,8 +376,9 @@ class Pipeline:
     def offsets(self, rest_offsets: np.ndarray | torch.Tensor | None) -> tuple[torch.Tensor | None, str]:
         """The rest offsets (24, 3) metres the pose is built on, and what they are ("recording",
         "neutral", "height:M"), from the source's own ``rest_offsets`` (None: it has none);
-        (None, "estimate" or "height:M") when they are estimated from the capture's data (never
-        from ``rest_offsets``; "height:M" at that measured stature)."""
+        (None, "estimate", "height:M" or "file:...") when they are estimated from the capture's
+        data or read from earlier captures (never from ``rest_offsets``; "height:M" at that
+        measured stature)."""
         kind, _ = parse_body(self.config.body)
         if kind in ("estimate", "height", "file"):
             return None, self.config.body

@@ -6,7 +6,8 @@ written atomically. :func:`write_capture` picks the format by the output's suffi
 Capture npz (format version 1, read back by ``diffcap render`` and user scripts): ``local_rot``
 (N, 24, 3, 3), ``trans`` (N, 3) and ``joints`` (N, 24, 3) in world metres, ``timestamp`` (N,)
 seconds, ``fps``, ``meta`` (JSON); and, where the capture knows it, ``rest_offsets`` (24, 3): the
-skeleton the poses are built on (metres, each joint in its parent's frame), with an estimated
+skeleton the poses are built on (metres, each joint in its parent's frame; a stream's last:
+its earlier frames were built on the estimate of then), with an estimated
 body also ``body_fit_offsets`` / ``body_track_offsets`` (the bodies the refinement fitted on and
 the translation walked on, where they differ from it): ``--body file:CAPTURE.npz`` reuses them.
 
@@ -166,16 +167,17 @@ def write_capture(
     return save_capture(cap, path, meta)
 
 
-def load_capture(path: str | Path) -> dict[str, np.ndarray]:
-    """Every array of a capture npz; InputError when ``path`` is not one."""
+def load_capture(path: str | Path, keys: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
+    """The arrays of a capture npz (``keys``: only those of them it holds; None: every one);
+    InputError when ``path`` is not one or cannot be read."""
     try:
         with np.load(path, allow_pickle=False) as z:
             if str(z["format"]) != CAPTURE_FORMAT:
                 raise InputError(path, "not a diffcap-capture file")
-            return {k: z[k] for k in z.files}
+            return {k: z[k] for k in z.files if keys is None or k in keys}
     except InputError:
         raise
-    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as e:
+    except (OSError, KeyError, ValueError, EOFError, MemoryError, zipfile.BadZipFile) as e:
         raise InputError(path, f"cannot read capture ({type(e).__name__}: {e})"[:300]) from None
 
 

@@ -94,10 +94,11 @@ class LoopConfig:
     short never reaches its low rates. Under ``torchrun`` rank 0's clock decides for every rank."""
 
     precision: Precision = "fp32"
-    """``fp32``: every step in float32; ``bf16``: the forward and backward passes under
-    bfloat16 autocast (matrix products in bfloat16, the weights, the gradients, the optimiser and
-    the average in float32): faster where the hardware has bfloat16 (CPUs with AVX512-BF16 or
-    AMX, NVIDIA Ampere and later), measured in ``docs/data.md``."""
+    """``fp32``: every step in float32; ``bf16``: the method's loss under bfloat16 autocast,
+    the sampling it does without gradients included (the PDM stage's JDM joints, a distillation's
+    teacher): matrix products in bfloat16, the weights, the gradients, the optimiser and the
+    average in float32. Faster where the hardware has bfloat16 (CPUs with AVX512-BF16 or AMX,
+    NVIDIA Ampere and later), measured in ``docs/data.md``."""
 
     def __post_init__(self) -> None:
         if self.precision not in PRECISIONS:
@@ -334,7 +335,7 @@ class Engine:
                 for group in opt.param_groups:
                     group["lr"] = cfg.stage_lr(self.step - start, stage.steps)
                 with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=cfg.precision == "bf16"):
-                    loss = self.method.loss(stage.name, net, self._batch(), self.gen)
+                    loss = self.method.loss(stage.name, net, self._batch(), self.gen).float()
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
