@@ -60,8 +60,7 @@ def main(argv: list[str] | None = None) -> int:
         if a.given_height:  # the tape measure's figure: the capture does not see the skeleton
             height = stature_of(torch.from_numpy(rec.rest_offsets).float())
             run = Pipeline(pipe.models, replace(cfg, body=f"height:{height:.3f}"), name=pipe.name)
-        cap = run.capture(replace(rec, rest_offsets=None, gt_local_rot=None, gt_trans=None,
-                                  gt_joints=None))
+        cap = run.capture(rec.without_truth())
         est = cap.offsets.norm(dim=-1)[1:]
         err, nerr = (est - true).abs() * 100, (neutral - true).abs() * 100  # cm
         size_true = float(true[:21].sum() / neutral[:21].sum())

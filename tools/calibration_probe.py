@@ -19,7 +19,6 @@ import argparse
 import json
 import sys
 import tempfile
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -32,11 +31,6 @@ from diffcap.eval.run import evaluate  # noqa: E402
 from diffcap.inference.body_estimate import body_summary  # noqa: E402
 from diffcap.inference.pipeline import CaptureConfig, Pipeline  # noqa: E402
 from diffcap.io.export import write_capture  # noqa: E402
-
-
-def stripped(rec):
-    """What a real capture has: no skeleton, no truth."""
-    return replace(rec, rest_offsets=None, gt_local_rot=None, gt_trans=None, gt_joints=None)
 
 
 def paired(a: list[float], b: list[float]) -> tuple[float, float, float, float]:
@@ -65,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
             names = [n for n, _ in clips]
             pick = next((n for n in names if a.calib.lower() in n.lower()), names[0])
             rec = dict(clips)[pick]
-            cap = calib_pipe.capture(stripped(rec))
+            cap = calib_pipe.capture(rec.without_truth())
             path = write_capture(Path(tmp) / f"calib-{s}.npz", cap, {"body_estimate": body_summary(cap.body)},
                                  cap.offsets)
             true = torch.from_numpy(rec.rest_offsets).float().norm(dim=-1)[1:]

@@ -116,11 +116,6 @@ def bone_total(joints: np.ndarray) -> float:
     return float(np.mean(sum(bones)))
 
 
-def stripped(rec):
-    """The Recording without its skeleton and truth, as a user's (the capture never reads them)."""
-    return replace(rec, rest_offsets=None, gt_local_rot=None, gt_trans=None, gt_joints=None, joint_valid=None)
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--data", required=True)
@@ -163,7 +158,7 @@ def main(argv: list[str] | None = None) -> int:
                 shape = (rec.gt_joints - rec.gt_joints[:, :1]) / s  # the true shape at unit size
                 unit = 1.0  # the shape's size relative to the true body at unit size
                 if a.shape == "jdm":  # the capture's own shape: the JDM's joints (world-oriented, root at 0)
-                    cap = pipe.capture(stripped(rec))
+                    cap = pipe.capture(rec.without_truth())
                     shape = cap.jdm_joints.double().numpy()
                     unit = bone_total(shape) / bone_total(rec.gt_joints - rec.gt_joints[:, :1]) * s
                 r1 = unit_root(shape, rec.kp2d, rec.K, rec.cam_R)

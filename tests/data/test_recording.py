@@ -191,3 +191,14 @@ def test_truncated_npz(rec, tmp_path):
 
 def test_missing_file(tmp_path):
     assert "not found" in _load_error(tmp_path / "nope.npz")
+
+
+def test_without_truth_keeps_the_sensors_and_drops_the_skeleton_and_truth(rec):
+    truth = {"rest_offsets", "gt_local_rot", "gt_trans", "gt_joints", "joint_valid"}
+    assert all(getattr(rec, k) is not None for k in truth - {"joint_valid"})  # the synthesis has them
+    bare = rec.without_truth()
+    assert all(getattr(bare, k) is None for k in truth) and not bare.has_ground_truth
+    for f in fields(Recording):
+        if f.name not in truth:
+            a, b = getattr(rec, f.name), getattr(bare, f.name)
+            assert (np.array_equal(a, b) if isinstance(a, np.ndarray) else a == b), f.name

@@ -395,7 +395,7 @@ def rec():
 
 def stripped(rec):
     """The Recording with no ground truth and no skeleton, as a real one arrives."""
-    return replace(rec, gt_local_rot=None, gt_trans=None, gt_joints=None, rest_offsets=None, joint_valid=None)
+    return rec.without_truth()
 
 
 @pytest.mark.parametrize("mode, proportions", [("sequence", False), ("stream", False), ("sequence", True),

@@ -3,7 +3,6 @@ calls (offline, stream) giving the same poses."""
 
 import json
 import re
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -346,4 +345,4 @@ def test_the_int8_path_runs_the_quantised_copy_also_given_models_by_method(model
 
 def _stripped(rec):
     """The Recording without its skeleton and ground truth (what a real capture has)."""
-    return replace(rec, rest_offsets=None, gt_local_rot=None, gt_trans=None, gt_joints=None)
+    return rec.without_truth()

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import zipfile
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -83,6 +83,12 @@ class Recording:
     @property
     def has_ground_truth(self) -> bool:
         return self.gt_local_rot is not None and self.gt_trans is not None
+
+    def without_truth(self) -> Recording:
+        """This take as a user's would be: no skeleton (``rest_offsets``) and no ground truth
+        (``gt_*``, ``joint_valid``); what a capture with ``--body estimate`` is tested on."""
+        return replace(self, rest_offsets=None, gt_local_rot=None, gt_trans=None, gt_joints=None,
+                       joint_valid=None)
 
     def validate(self, where: str | Path = "<recording>") -> Recording:
         """Check shapes, dtypes, finiteness and ranges; raise :class:`InputError` on the first problem."""
