@@ -44,6 +44,7 @@ from diffcap.inference.body_estimate import (
     rest_directions,
     rest_lengths,
 )
+from diffcap.inference.hinges import hold_elbow_hinges
 from diffcap.inference.methods import CAMERA_FREE, METHOD_NAMES, Models, capture_method, model_for
 from diffcap.inference.offline import (
     Capture,
@@ -166,6 +167,12 @@ class CaptureConfig:
     """Half-width (frames) of the Gaussian smoothing of the output rotations (sigma: half of
     it; 0: off). Takes the per-window sampling noise out of the motion; a stream waits this many
     frames more (docs/refinement.md)."""
+    hinges: bool = False
+    """Hold each elbow to its hinge after sampling (the forearm where its IMU puts it, the upper
+    arm turned so the elbow bends only about its flexion axis; DiffCap methods only, each frame
+    on its own: :mod:`diffcap.inference.hinges`, docs/refinement.md "Elbows as hinges"). Off by
+    default: 1.1 mm better on held-out Bandai-Namco clips, but 0.1-0.3 mm worse on other labs'
+    rigs without the refinement."""
     refine: bool = True
     """Fit every frame's limb chains to its keypoints after sampling, with the settings the
     checkpoint was made with (``diffcap`` with a camera only; docs/refinement.md)."""
@@ -215,8 +222,9 @@ class CaptureConfig:
             raise ValueError(f"smooth must be at most 30 frames, got {self.smooth}")
         if self.guidance is not None:
             check_guidance(self.guidance)
-        if not isinstance(self.refine, bool):
-            raise ValueError(f"refine must be True or False, got {self.refine!r}")
+        for name in ("refine", "hinges"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         if self.path in ONNX_PATHS and self.mode != "stream":
             raise ValueError(f"path {self.path!r} (ONNX Runtime) runs the streaming engine: "
                              "use mode 'stream'")
@@ -401,7 +409,8 @@ class Pipeline:
             "refine": None if self.refine is None or not on_camera else self.refine.to_dict(),
             "body": body or cfg.body, "translation": cfg.translation,
             "translation_checkpoint": cfg.translation_checkpoint, "path": cfg.path, "seed": cfg.seed,
-            "smooth": cfg.smooth, "body_proportions": cfg.body_proportions, "body_gait": cfg.body_gait,
+            "smooth": cfg.smooth, "hinges": self.holds_hinges, "body_proportions": cfg.body_proportions,
+            "body_gait": cfg.body_gait,
         }  # fmt: skip
 
     # -- the two calls --------------------------------------------------------------------------
@@ -426,11 +435,19 @@ class Pipeline:
                 translation_checkpoint=self.config.translation_checkpoint, refine=self.refine,
                 offsets=offsets, body=body,
             )  # fmt: skip
-            if self.config.smooth:
+            if self.config.smooth or self.holds_hinges:
                 with between_network_calls():
-                    cap.local_rot = smooth_rotations(cap.local_rot, self.config.smooth)
+                    if self.config.smooth:
+                        cap.local_rot = smooth_rotations(cap.local_rot, self.config.smooth)
+                    if self.holds_hinges:
+                        cap.local_rot = hold_elbow_hinges(cap.local_rot)
                     cap.joints = rebuilt_joints(cap.local_rot, cap.offsets, cap.trans)
         return cap
+
+    @property
+    def holds_hinges(self) -> bool:
+        """Whether captures hold the elbows to their hinges (``hinges``, DiffCap models only)."""
+        return self.config.hinges and isinstance(self.model, TwoStageModel)
 
     def stream(self, K, cam_R=None, cam_t=None, fps: float = 60.0, rest_offsets=None,
                use_camera: bool = True):

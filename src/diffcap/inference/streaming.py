@@ -25,6 +25,7 @@ from diffcap.indices import PELVIS_IMU
 from diffcap.inference.body_estimate import BodyEstimator
 from diffcap.inference.cpu_load import OTHER_LOAD
 from diffcap.inference.fast import ThreadChooser
+from diffcap.inference.hinges import hold_elbow_hinges
 from diffcap.inference.limb_fit import limb_fit_for
 from diffcap.inference.offline import (
     Capture,
@@ -278,6 +279,8 @@ class StreamingEngine:
         if out is None:
             return None
         local, trans, jdm, apart = out
+        if self.cfg.hinges:  # after the smoothing, frame by frame, as offline
+            local = hold_elbow_hinges(local)
         cap = Capture(local_rot=local, joints=rebuilt_joints(local, self.offsets, trans), trans=trans,
                       jdm_joints=jdm, fps=self.fps, offsets=self.offsets, body=self.body_estimate,
                       disagreement_mm=apart)

@@ -1,0 +1,58 @@
+"""Elbows held to their hinge: the captured forearm kept where its IMU puts it, the upper arm
+turned so that the elbow only bends about its flexion axis.
+
+An elbow is a hinge: the forearm bends about one axis fixed in the upper arm (vertical in the
+T-pose frames, :data:`~diffcap.body.bone_frames.HINGES`) and twists about its own length (the
+forearm's roll is the forearm IMU's, it needs no elbow). The diffusion's pose gets the forearm's
+world orientation from its IMU within a few degrees, but the upper arm, which carries no sensor,
+comes out 15-25 degrees off and often bends the elbow sideways (the forearm's long axis about 6
+degrees out of the hinge plane, against 1-4 in the training rigs' truth: measured in session 29,
+``docs/refinement.md``). :func:`hold_elbow_hinges` turns each upper arm by the smallest rotation
+that puts the forearm back into the plane perpendicular to the flexion axis, and turns the elbow
+back by the same rotation, so the forearm and the hand keep their world orientation to the bit.
+
+Knees are left alone: every rig's knee carries a constant sideways bend of its own (3-6 degrees
+on Bandai-Namco's), and holding the knees to an exact hinge made development captures worse.
+Each frame is held on its own, so a stream and an offline capture are held alike.
+"""
+
+from __future__ import annotations
+
+import torch
+from jaxtyping import Float
+from torch import Tensor
+
+from diffcap.body.bone_frames import HINGES, LIMB_BONES
+from diffcap.geometry import rotation_between
+from diffcap.indices import JOINT_INDEX as J
+
+#: Elbow joint -> (its upper arm's joint, the flexion axis in the upper arm's T-pose frame,
+#: the forearm's T-pose direction in the forearm's frame).
+ELBOW_HINGES: dict[int, tuple[int, tuple[float, float, float], tuple[float, float, float]]] = {
+    lower: (upper, axis, LIMB_BONES[lower][1])
+    for (upper, lower, _), axis in HINGES.items() if lower in (J["left_elbow"], J["right_elbow"])
+}
+
+
+def hold_elbow_hinges(local_rot: Float[Tensor, "*batch 24 3 3"]) -> Float[Tensor, "*batch 24 3 3"]:
+    """SMPL-24 local rotations with each elbow bending only about its flexion axis (a new tensor).
+
+    Per elbow, Q is the smallest rotation (in the upper arm's frame) taking the forearm's
+    direction ``R_elbow @ d`` into the plane perpendicular to the flexion axis ``a``; the upper
+    arm becomes ``R_shoulder @ Q^T`` and the elbow ``Q @ R_elbow``, so the forearm's world
+    orientation, and every joint below it, is unchanged; only the elbow's position moves.
+    """
+    out = local_rot.clone()
+    for elbow, (shoulder, axis, along) in ELBOW_HINGES.items():
+        a = torch.tensor(axis, dtype=local_rot.dtype, device=local_rot.device)
+        d = torch.tensor(along, dtype=local_rot.dtype, device=local_rot.device)
+        R = local_rot[..., elbow, :, :]
+        forearm = R @ d  # the forearm's direction in the upper arm's frame
+        in_plane = forearm - (forearm @ a)[..., None] * a
+        # A forearm along the flexion axis itself (90 degrees sideways, never a real elbow)
+        # has no nearest in-plane direction: left as it is.
+        ok = (in_plane.norm(dim=-1) > 1e-6)[..., None, None]
+        Q = torch.where(ok, rotation_between(forearm, in_plane), torch.eye(3, dtype=R.dtype, device=R.device))
+        out[..., elbow, :, :] = Q @ R
+        out[..., shoulder, :, :] = local_rot[..., shoulder, :, :] @ Q.transpose(-1, -2)
+    return out
