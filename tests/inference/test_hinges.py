@@ -71,7 +71,8 @@ def test_only_the_elbows_move_and_everything_below_keeps_its_world_orientation()
     torch.testing.assert_close(g1[:, not_upper_arms], g0[:, not_upper_arms], atol=1e-12, rtol=0)
     # Positions: the shoulders stay, each elbow moves, and its wrist and hand move with it (metres).
     for side in ("left", "right"):
-        torch.testing.assert_close(p1[:, J[f"{side}_shoulder"]], p0[:, J[f"{side}_shoulder"]], atol=1e-12, rtol=0)
+        shoulder = J[f"{side}_shoulder"]
+        torch.testing.assert_close(p1[:, shoulder], p0[:, shoulder], atol=1e-12, rtol=0)
         shift = p1[:, J[f"{side}_elbow"]] - p0[:, J[f"{side}_elbow"]]
         assert shift.norm(dim=-1).max() > 0.01
         for below in ("wrist", "hand"):
@@ -106,7 +107,8 @@ def test_a_stream_holds_the_elbows_as_offline_capture_does(model):
     offline = Pipeline(model, CaptureConfig(mode="window", **settings)).capture(rec)
     eng = Pipeline(model, CaptureConfig(mode="stream", **settings)).stream(
         rec.K, rec.cam_R, rec.cam_t, rec.fps, rest_offsets=rec.rest_offsets)
-    outs = [eng.push(rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t], rec.kp2d[t]) for t in range(rec.num_frames)]
+    outs = [eng.push(rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t], rec.kp2d[t])
+            for t in range(rec.num_frames)]
     outs = [o for o in [*outs, eng.flush()] if o is not None]
     streamed = torch.cat([o.local_rot for o in outs])
     torch.testing.assert_close(streamed, offline.local_rot, atol=1e-4, rtol=0)

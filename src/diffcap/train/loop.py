@@ -18,6 +18,7 @@ import torch
 from torch import Tensor, nn
 from torch.nn.functional import mse_loss
 
+from diffcap.body.skeleton import Skeleton
 from diffcap.diffusion.ddim import DdimSampler, Spacing
 from diffcap.errors import InputError, check_share
 from diffcap.models.checkpoint import checkpoint_dir, load_checkpoint, save_checkpoint
@@ -25,7 +26,7 @@ from diffcap.models.config import JOINT_DIM, ROT_DIM, ModelConfig
 from diffcap.models.two_stage import TwoStageModel, jdm_denoiser
 from diffcap.train.dataset import ShardDataset, WindowBatch
 from diffcap.train.engine import Engine, LoopConfig, LrSchedule, Method, Precision, Stage
-from diffcap.train.losses import alphas_cumprod, keep_mask, noised
+from diffcap.train.losses import alphas_cumprod, fk_loss, keep_mask, noised
 
 __all__ = ["DiffCapMethod", "TrainConfig", "Trainer"]
 
@@ -74,6 +75,12 @@ class TrainConfig:
     """Share of the training windows in which one of the five limb and head sensors (drawn at
     random) is missing for the whole window, its features zero as an invalid sensor's are (an
     augmentation: the JDM must then place that limb from the keypoints). 0: none."""
+    pdm_fk_weight: float = 0.0
+    """Weight of a joint-position term in the PDM's loss, added to the paper's rotation MSE: the
+    mean squared distance, in decimetres, between the joints of the predicted and of the true
+    rotations, both on the SMPL neutral skeleton (:func:`~diffcap.train.losses.fk_loss`). The
+    rotation MSE weighs a bone's twist like its direction; this term weighs where the joints
+    land. 0: the paper's loss alone."""
     trainable: str | None = None
     """Regex of the parameter names a fine-tune trains (``re.search`` on names such as
     ``jdm.kp_proj.weight``); every other weight stays as loaded (``requires_grad`` off, no
@@ -151,6 +158,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         for name in ("distill_truth", "first_step_share", "time_reverse", "imu_dropout"):
             check_share(name, getattr(self, name))
+        if not (isinstance(self.pdm_fk_weight, (int, float)) and 0.0 <= self.pdm_fk_weight < float("inf")):
+            raise ValueError(f"pdm_fk_weight must be a finite number >= 0, got {self.pdm_fk_weight!r}")
         if self.trainable is not None:
             try:
                 re.compile(self.trainable)
@@ -265,6 +274,7 @@ class DiffCapMethod(Method):
             freeze_except(model, cfg.trainable, {"jdm": cfg.jdm_steps, "pdm": cfg.pdm_steps})
         self.model = model
         self.abar = alphas_cumprod(model.config.sampler.num_train_timesteps, device)
+        self.fk_offsets = Skeleton.smpl_neutral().offsets.float().to(device)  # pdm_fk_weight's skeleton
         self.sampler = DdimSampler.from_config(model.config.sampler)
         return model
 
@@ -287,7 +297,16 @@ class DiffCapMethod(Method):
             joints_n = self._sampled_joints(imu_n, kp_n, keep, x_T)
         x0 = m.norm_rot6d(batch.rot6d_root)
         x_t, t = noised(x0, self.abar, generator, int(self.sampler.timesteps[0]), self.cfg.first_step_share)
-        return mse_loss(net(x_t, t, joints_n, imu_n), x0)
+        return self._pdm_loss(net(x_t, t, joints_n, imu_n), x0, batch)
+
+    def _pdm_loss(self, pred_n: Tensor, target_n: Tensor, batch: WindowBatch) -> Tensor:
+        """The PDM's loss of its normalised x0 prediction: the MSE to ``target_n``, plus
+        ``pdm_fk_weight`` times the joint-position error against the true rotations."""
+        loss = mse_loss(pred_n, target_n)
+        if self.cfg.pdm_fk_weight:
+            pred = self.model.denorm_rot6d(pred_n.float())
+            loss = loss + self.cfg.pdm_fk_weight * fk_loss(pred, batch.rot6d_root.float(), self.fk_offsets)
+        return loss
 
     def _sampled_joints(self, imu_n: Tensor, kp_n: Tensor, keep: Tensor, x_T: Tensor) -> Tensor:
         """The model's JDM joints from ``x_T``, sampled as inference will sample them: with the
@@ -320,7 +339,7 @@ class DiffCapMethod(Method):
             rot = ts.sample(lambda x, t: tm.pdm(x, t, joints_t, imu_t), x_rot.shape, x_T=x_rot)
             target = m.norm_rot6d(tm.denorm_rot6d(rot))
             target = torch.lerp(target, m.norm_rot6d(batch.rot6d_root), self.cfg.distill_truth)
-        return mse_loss(net(x_rot, t_one, joints_n, imu_n), target)
+        return self._pdm_loss(net(x_rot, t_one, joints_n, imu_n), target, batch)
 
     def save(self, path: Path) -> None:
         save_checkpoint(self.model, path, overwrite=True)

@@ -12,9 +12,11 @@ import torch
 from jaxtyping import Bool, Float, Int
 from torch import Tensor
 
+from diffcap.body.skeleton import forward_kinematics, global_to_local
 from diffcap.diffusion.schedule import cosine_schedule
+from diffcap.geometry import sixd_to_matrix
 
-__all__ = ["alphas_cumprod", "keep_mask", "noised"]
+__all__ = ["alphas_cumprod", "fk_loss", "keep_mask", "noised"]
 
 
 def alphas_cumprod(num_train_timesteps: int, device: torch.device) -> Float[Tensor, " levels"]:
@@ -45,3 +47,20 @@ def noised(
     noise = torch.randn(x0.shape, generator=generator).to(x0.device)
     a = abar[t].reshape(-1, 1, 1)
     return a.sqrt() * x0 + (1 - a).sqrt() * noise, t
+
+
+#: :func:`fk_loss` measures in decimetres, so that its size is near the normalised rotation MSE's.
+FK_LOSS_UNIT_M = 0.1
+
+
+def fk_loss(pred_rot6d: Float[Tensor, "*batch 24 6"], true_rot6d: Float[Tensor, "*batch 24 6"],
+            offsets_m: Float[Tensor, "24 3"]) -> Float[Tensor, ""]:
+    """Mean squared distance (decimetres squared) between the joints that two poses give on one
+    skeleton: ``pred_rot6d`` and ``true_rot6d`` are 6D global joint rotations in the pelvis frame
+    (the PDM's target, ``rot6d_root``), ``offsets_m`` the rest offsets (metres, parent frames)
+    both are built on. Joints, not rotations: a bone's twist about itself moves no joint."""
+    def joints(rot6d: Tensor) -> Tensor:
+        local = global_to_local(sixd_to_matrix(rot6d))
+        return forward_kinematics(local, offsets_m.to(rot6d.dtype))[1]
+
+    return ((joints(pred_rot6d) - joints(true_rot6d)) / FK_LOSS_UNIT_M).pow(2).sum(-1).mean()

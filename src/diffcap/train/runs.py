@@ -75,6 +75,7 @@ def train_run(cfg: TrainConfig, choice: MethodChoice) -> Path | None:
                         ("--first-step-share", cfg.first_step_share or None),
                         ("--distill", cfg.distill), ("--time-reverse", cfg.time_reverse or None),
                         ("--imu-dropout", cfg.imu_dropout or None), ("--trainable", cfg.trainable),
+                        ("--pdm-fk-weight", cfg.pdm_fk_weight or None),
                         ("--stage-minutes", cfg.stage_minutes or None),
                         ("--precision", None if cfg.precision == "fp32" else cfg.precision)):
         if value is not None:

@@ -1,0 +1,77 @@
+"""The PDM's joint-position term (``--pdm-fk-weight``): what it measures, and that training adds
+it to the paper's rotation MSE."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from tests.train.test_train import write_walk_shards
+
+from diffcap.body.skeleton import Skeleton
+from diffcap.geometry import axis_angle_to_matrix, matrix_to_6d
+from diffcap.indices import JOINT_INDEX as J
+from diffcap.train.loop import TrainConfig, Trainer
+from diffcap.train.losses import FK_LOSS_UNIT_M, fk_loss
+
+OFFSETS = Skeleton.smpl_neutral().offsets.float()
+
+
+def turned(joint: int, axis, deg: float) -> torch.Tensor:
+    """6D pelvis-frame global rotations (1, 24, 6): the T-pose with one joint's rotation turned."""
+    R = torch.eye(3).repeat(1, 24, 1, 1)
+    a = torch.tensor(axis, dtype=torch.float32)
+    R[0, joint] = axis_angle_to_matrix(a / a.norm() * math.radians(deg))
+    return matrix_to_6d(R)
+
+
+def test_joints_not_rotations_are_measured():
+    rest = turned(0, (0, 1, 0), 0)
+    assert fk_loss(rest, rest, OFFSETS) == 0
+    # The left forearm turned about its own length (elbow -> wrist): no joint moves.
+    along = OFFSETS[J["left_wrist"]].tolist()
+    assert fk_loss(turned(J["left_elbow"], along, 70), rest, OFFSETS) < 1e-10
+    # Turned 90 degrees about the vertical: the wrist moves sqrt(2) times the forearm's horizontal
+    # length and the hand, whose rotation is its own, moves with it; the mean over 24 joints in
+    # decimetres squared.
+    forearm = float(OFFSETS[J["left_wrist"]][[0, 2]].norm())
+    moved = 2 * (math.sqrt(2) * forearm / FK_LOSS_UNIT_M) ** 2 / 24
+    assert fk_loss(turned(J["left_elbow"], (0, 1, 0), 90), rest, OFFSETS) == pytest.approx(moved, rel=1e-5)
+    # Symmetric, and batched over any leading shape.
+    a = turned(J["right_knee"], (1, 0, 0), 40).expand(3, 5, 24, 6)
+    b = rest.expand(3, 5, 24, 6)
+    assert fk_loss(a, b, OFFSETS) == pytest.approx(float(fk_loss(b, a, OFFSETS)))
+    assert fk_loss(a, b, OFFSETS) == pytest.approx(float(fk_loss(a[:1, :1], b[:1, :1], OFFSETS)))
+
+
+def test_training_adds_the_term_to_the_pdm_loss_only(tmp_path):
+    write_walk_shards(tmp_path / "shards", range(1), seconds=1.5)
+    base = dict(shards=str(tmp_path / "shards"), preset="tiny", jdm_steps=1, pdm_steps=1, batch=8,
+                save_every=1000, device="cpu", threads=1)
+    losses = {}
+    for w in (0.0, 2.0):
+        trainer = Trainer(TrainConfig(out=str(tmp_path / f"w{w}"), **base, pdm_fk_weight=w))
+        method, batch = trainer.method, trainer.data.sample(8, torch.Generator().manual_seed(3))
+        m = method.model.eval()  # no dropout: the same pass twice
+        for stage, net in (("jdm", m.jdm), ("pdm", m.pdm)):
+            with torch.no_grad():
+                losses[w, stage] = float(method.loss(stage, net, batch, torch.Generator().manual_seed(4)))
+        if w:
+            # The term itself: the same draws, the prediction's joints against the truth's.
+            seen: dict[str, torch.Tensor] = {}
+
+            def kept(*a, _seen=seen, _real=m.pdm.forward):
+                return _seen.setdefault("x0", _real(*a))
+
+            m.pdm.forward = kept
+            with torch.no_grad():
+                total = method.loss("pdm", m.pdm, batch, torch.Generator().manual_seed(4))
+            pred = m.denorm_rot6d(seen["x0"])
+            term = fk_loss(pred, batch.rot6d_root, OFFSETS)
+            assert float(total) == pytest.approx(losses[0.0, "pdm"] + w * float(term), rel=1e-5)
+            assert term > 0
+    assert losses[0.0, "jdm"] == losses[2.0, "jdm"]
+    assert losses[2.0, "pdm"] > losses[0.0, "pdm"]
+    with pytest.raises(ValueError, match="pdm_fk_weight must be a finite number >= 0"):
+        TrainConfig(out="x", **base, pdm_fk_weight=-1.0)
