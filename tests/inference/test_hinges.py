@@ -101,9 +101,10 @@ def test_captures_hold_the_elbows_only_when_asked(model):
         CaptureConfig(hinges="yes")
 
 
-def test_a_stream_holds_the_elbows_as_offline_capture_does(model):
+@pytest.mark.parametrize("smooth", [0, 2])
+def test_a_stream_holds_the_elbows_as_offline_capture_does(model, smooth):
     rec = synthesize_recording(procedural_walk(seconds=157 / 60, seed=1), "occluded", seed=2)
-    settings = {"body": "recording", "hinges": True, "stride": 10}
+    settings = {"body": "recording", "hinges": True, "stride": 10, "smooth": smooth}
     offline = Pipeline(model, CaptureConfig(mode="window", **settings)).capture(rec)
     eng = Pipeline(model, CaptureConfig(mode="stream", **settings)).stream(
         rec.K, rec.cam_R, rec.cam_t, rec.fps, rest_offsets=rec.rest_offsets)

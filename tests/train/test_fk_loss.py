@@ -73,5 +73,21 @@ def test_training_adds_the_term_to_the_pdm_loss_only(tmp_path):
             assert term > 0
     assert losses[0.0, "jdm"] == losses[2.0, "jdm"]
     assert losses[2.0, "pdm"] > losses[0.0, "pdm"]
-    with pytest.raises(ValueError, match="pdm_fk_weight must be a finite number >= 0"):
-        TrainConfig(out="x", **base, pdm_fk_weight=-1.0)
+    for bad in (-1.0, float("nan"), float("inf"), True):
+        with pytest.raises(ValueError, match="pdm_fk_weight must be a finite number >= 0"):
+            TrainConfig(out="x", **base, pdm_fk_weight=bad)
+
+
+def test_the_term_is_float32_under_bf16_autocast(tmp_path):
+    """Nearly right poses differ by millimetres: in bfloat16 the term would be mostly rounding."""
+    write_walk_shards(tmp_path / "shards", range(1), seconds=1.5)
+    cfg = TrainConfig(shards=str(tmp_path / "shards"), out=str(tmp_path / "o"), preset="tiny", jdm_steps=1,
+                      pdm_steps=1, batch=8, device="cpu", threads=1, pdm_fk_weight=1.0)
+    trainer = Trainer(cfg)
+    method, batch = trainer.method, trainer.data.sample(8, torch.Generator().manual_seed(3))
+    target_n = method.model.norm_rot6d(batch.rot6d_root)
+    near = target_n + 0.01 * torch.randn(target_n.shape, generator=torch.Generator().manual_seed(5))
+    plain = method._pdm_loss(near, target_n, batch)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        under = method._pdm_loss(near, target_n, batch)
+    assert float(under) == pytest.approx(float(plain), rel=1e-5)

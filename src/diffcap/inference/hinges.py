@@ -40,7 +40,8 @@ def hold_elbow_hinges(local_rot: Float[Tensor, "*batch 24 3 3"]) -> Float[Tensor
     Per elbow, Q is the smallest rotation (in the upper arm's frame) taking the forearm's
     direction ``R_elbow @ d`` into the plane perpendicular to the flexion axis ``a``; the upper
     arm becomes ``R_shoulder @ Q^T`` and the elbow ``Q @ R_elbow``, so the forearm's world
-    orientation, and every joint below it, is unchanged; only the elbow's position moves.
+    orientation, and every joint's below it, is unchanged; the elbow moves, and the wrist and
+    the hand with it by the same shift.
     """
     out = local_rot.clone()
     for elbow, (shoulder, axis, along) in ELBOW_HINGES.items():

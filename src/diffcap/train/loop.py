@@ -9,6 +9,7 @@ lr 1e-4, batch 64 by default. The loop, logging, checkpoints, resume and ``torch
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -158,7 +159,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         for name in ("distill_truth", "first_step_share", "time_reverse", "imu_dropout"):
             check_share(name, getattr(self, name))
-        if not (isinstance(self.pdm_fk_weight, (int, float)) and 0.0 <= self.pdm_fk_weight < float("inf")):
+        w = self.pdm_fk_weight
+        if isinstance(w, bool) or not isinstance(w, (int, float)) or not (math.isfinite(w) and w >= 0.0):
             raise ValueError(f"pdm_fk_weight must be a finite number >= 0, got {self.pdm_fk_weight!r}")
         if self.trainable is not None:
             try:
@@ -304,8 +306,12 @@ class DiffCapMethod(Method):
         ``pdm_fk_weight`` times the joint-position error against the true rotations."""
         loss = mse_loss(pred_n, target_n)
         if self.cfg.pdm_fk_weight:
-            pred = self.model.denorm_rot6d(pred_n.float())
-            loss = loss + self.cfg.pdm_fk_weight * fk_loss(pred, batch.rot6d_root.float(), self.fk_offsets)
+            # In float32 even under bf16 autocast: the joints of nearly right poses differ by
+            # millimetres, below bfloat16's resolution of a chain of rotations.
+            with torch.autocast(pred_n.device.type, enabled=False):
+                pred = self.model.denorm_rot6d(pred_n.float())
+                term = fk_loss(pred, batch.rot6d_root.float(), self.fk_offsets)
+            loss = loss + self.cfg.pdm_fk_weight * term
         return loss
 
     def _sampled_joints(self, imu_n: Tensor, kp_n: Tensor, keep: Tensor, x_T: Tensor) -> Tensor:
