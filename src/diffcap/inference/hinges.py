@@ -5,9 +5,9 @@ An elbow is a hinge: the forearm bends about one axis fixed in the upper arm (ve
 T-pose frames, :data:`~diffcap.body.bone_frames.HINGES`) and twists about its own length (the
 forearm's roll is the forearm IMU's, it needs no elbow). The diffusion's pose gets the forearm's
 world orientation from its IMU within a few degrees, but the upper arm, which carries no sensor,
-comes out 15-25 degrees off and often bends the elbow sideways (the forearm's long axis about 6
-degrees out of the hinge plane, against 1-4 in the training rigs' truth: measured in session 29,
-``docs/refinement.md``). :func:`hold_elbow_hinges` turns each upper arm by the smallest rotation
+comes out 15-25 degrees off and often bends the elbow sideways (the forearm's long axis 5-7
+degrees out of the hinge plane, against 2-3 in the truth of development clips:
+``tools/hinge_probe.py``, docs/refinement.md "Session 29"). :func:`hold_elbow_hinges` turns each upper arm by the smallest rotation
 that puts the forearm back into the plane perpendicular to the flexion axis, and turns the elbow
 back by the same rotation, so the forearm and the hand keep their world orientation to the bit.
 
@@ -28,14 +28,22 @@ from diffcap.indices import JOINT_INDEX as J
 
 #: Elbow joint -> (its upper arm's joint, the flexion axis in the upper arm's T-pose frame,
 #: the forearm's T-pose direction in the forearm's frame).
-ELBOW_HINGES: dict[int, tuple[int, tuple[float, float, float], tuple[float, float, float]]] = {
+Hinge = dict[int, tuple[int, tuple[float, float, float], tuple[float, float, float]]]
+ELBOW_HINGES: Hinge = {
     lower: (upper, axis, LIMB_BONES[lower][1])
     for (upper, lower, _), axis in HINGES.items() if lower in (J["left_elbow"], J["right_elbow"])
 }
+#: The knees in the same form (shin straight down), for measuring only: holding them was worse.
+KNEE_HINGES: Hinge = {
+    lower: (upper, axis, LIMB_BONES[lower][1])
+    for (upper, lower, _), axis in HINGES.items() if lower in (J["left_knee"], J["right_knee"])
+}
 
 
-def hold_elbow_hinges(local_rot: Float[Tensor, "*batch 24 3 3"]) -> Float[Tensor, "*batch 24 3 3"]:
-    """SMPL-24 local rotations with each elbow bending only about its flexion axis (a new tensor).
+def hold_elbow_hinges(local_rot: Float[Tensor, "*batch 24 3 3"], hinges: Hinge = ELBOW_HINGES
+                      ) -> Float[Tensor, "*batch 24 3 3"]:
+    """SMPL-24 local rotations with each elbow (each joint of ``hinges``) bending only about its
+    flexion axis (a new tensor).
 
     Per elbow, Q is the smallest rotation (in the upper arm's frame) taking the forearm's
     direction ``R_elbow @ d`` into the plane perpendicular to the flexion axis ``a``; the upper
@@ -44,7 +52,7 @@ def hold_elbow_hinges(local_rot: Float[Tensor, "*batch 24 3 3"]) -> Float[Tensor
     the hand with it by the same shift.
     """
     out = local_rot.clone()
-    for elbow, (shoulder, axis, along) in ELBOW_HINGES.items():
+    for elbow, (shoulder, axis, along) in hinges.items():
         a = torch.tensor(axis, dtype=local_rot.dtype, device=local_rot.device)
         d = torch.tensor(along, dtype=local_rot.dtype, device=local_rot.device)
         R = local_rot[..., elbow, :, :]
