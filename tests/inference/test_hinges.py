@@ -115,3 +115,20 @@ def test_a_stream_holds_the_elbows_as_offline_capture_does(model, smooth):
     torch.testing.assert_close(streamed, offline.local_rot, atol=1e-4, rtol=0)
     torch.testing.assert_close(torch.cat([o.joints for o in outs]), offline.joints, atol=1e-4, rtol=0)
     assert off_hinge_deg(streamed).abs().max() < 1e-3
+
+
+def test_the_probe_measures_the_sideways_bend_and_knees_can_be_held_for_measuring():
+    from tests.tool_module import load_tool
+
+    from diffcap.inference.hinges import KNEE_HINGES
+
+    probe = load_tool("hinge_probe")
+    local = torch.eye(3).repeat(2, 24, 1, 1)
+    # Left knee flexed 50 degrees (about +X) with the shin swung 7 degrees outwards (about Z).
+    local[:, J["left_knee"]] = rot((1, 0, 0), 50).float() @ rot((0, 0, 1), 7).float()
+    local[:, J["right_elbow"]] = rot((0, 0, 1), -12).float()  # the right forearm tilted 12 degrees
+    assert probe.sideways_deg(local, J["left_knee"]).abs().tolist() == pytest.approx([7.0, 7.0], abs=1e-4)
+    assert probe.sideways_deg(local, J["right_elbow"]).abs().tolist() == pytest.approx([12.0, 12.0], abs=1e-4)
+    held = hold_elbow_hinges(local, KNEE_HINGES)
+    assert probe.sideways_deg(held, J["left_knee"]).abs().max() < 1e-4
+    torch.testing.assert_close(held[:, J["right_elbow"]], local[:, J["right_elbow"]])  # knees only
