@@ -7,9 +7,10 @@ forearm's roll is the forearm IMU's, it needs no elbow). The diffusion's pose ge
 world orientation from its IMU within a few degrees, but the upper arm, which carries no sensor,
 comes out 15-25 degrees off and often bends the elbow sideways (the forearm's long axis 5-7
 degrees out of the hinge plane, against 2-3 in the truth of development clips:
-``tools/hinge_probe.py``, docs/refinement.md "Session 29"). :func:`hold_elbow_hinges` turns each upper arm by the smallest rotation
-that puts the forearm back into the plane perpendicular to the flexion axis, and turns the elbow
-back by the same rotation, so the forearm and the hand keep their world orientation to the bit.
+``tools/hinge_probe.py``, docs/refinement.md "Session 29"). :func:`hold_elbow_hinges` turns each
+upper arm by the smallest rotation that puts the forearm back into the plane perpendicular to the
+flexion axis, and turns the elbow back by the same rotation, so the forearm and the hand keep
+their world orientation to the bit.
 
 Knees are left alone: every rig's knee carries a constant sideways bend of its own (3-6 degrees
 on Bandai-Namco's), and holding the knees to an exact hinge made development captures worse.
