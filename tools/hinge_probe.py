@@ -23,23 +23,16 @@ import torch
 
 from diffcap.body.skeleton import forward_kinematics, local_to_global
 from diffcap.eval.run import iter_synthesized
+from diffcap.geometry import geodesic_angle
 from diffcap.indices import JOINT_INDEX as J
-from diffcap.inference.hinges import ELBOW_HINGES, KNEE_HINGES, hold_elbow_hinges
+from diffcap.inference.hinges import ELBOW_HINGES, KNEE_HINGES, hold_elbow_hinges, sideways_bend_deg
 from diffcap.inference.pipeline import CaptureConfig, Pipeline
 
 HINGE_JOINTS = ELBOW_HINGES | KNEE_HINGES
 
 
-def sideways_deg(local: torch.Tensor, joint: int) -> torch.Tensor:
-    """(N,) how far (degrees) ``joint``'s bone leaves its hinge plane in its parent's frame."""
-    _, axis, along = HINGE_JOINTS[joint]
-    bone = local[:, joint] @ torch.tensor(along)
-    return torch.rad2deg(torch.asin((bone @ torch.tensor(axis)).clamp(-1, 1)))
-
-
 def angle_deg(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    cos = ((a.transpose(-1, -2) @ b).diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
-    return torch.rad2deg(torch.acos(cos.clamp(-1, 1)))
+    return torch.rad2deg(geodesic_angle(a, b))
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -59,8 +52,10 @@ def main(argv: list[str] | None = None) -> None:
         true_local = torch.from_numpy(rec.gt_local_rot).float()
         local = cap.local_rot.float()
         true_glob, glob = local_to_global(true_local), local_to_global(local)
-        for j, (upper, _, _) in HINGE_JOINTS.items():
-            t, c = sideways_deg(true_local, j).abs(), sideways_deg(local, j).abs()
+        bend_true = sideways_bend_deg(true_local, HINGE_JOINTS).abs()
+        bend = sideways_bend_deg(local, HINGE_JOINTS).abs()
+        for i, (j, (upper, _, _)) in enumerate(HINGE_JOINTS.items()):
+            t, c = bend_true[:, i], bend[:, i]
             stats[j].append((t.mean(), t.quantile(0.9), c.mean(), c.quantile(0.9),
                              angle_deg(true_glob[:, j], glob[:, j]).mean(),
                              angle_deg(true_glob[:, upper], glob[:, upper]).mean()))

@@ -132,8 +132,8 @@ def run_demo(out: str | Path = "demo_out", checkpoint: str | None = None, second
             dt = time.perf_counter() - t0
             report["keypoints"] = rec.meta.get("detector", {}).get("model", "recorded")
             report["body"] = pipe.offsets(rec.rest_offsets)[1]
-            if method == "diffcap":  # what the capture really used (smoothing, refinement, hinges...)
-                report.setdefault("capture", pipe.applied(body=report["body"]))
+            if method == "diffcap" and "capture" not in report:  # its settings (smoothing, hinges...)
+                report["capture"] = pipe.applied(body=report["body"])
             pj = root_aligned_joints(cap.local_rot, offsets)
             e = mpjpe_mm(pj, gt).numpy()
             pa = float(pa_mpjpe_mm(pj, gt).mean())

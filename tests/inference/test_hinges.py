@@ -8,7 +8,7 @@ from diffcap.data.procedural import procedural_walk
 from diffcap.data.synthesize import synthesize_recording
 from diffcap.geometry import axis_angle_to_matrix
 from diffcap.indices import JOINT_INDEX as J
-from diffcap.inference.hinges import ELBOW_HINGES, hold_elbow_hinges
+from diffcap.inference.hinges import ELBOW_HINGES, hold_elbow_hinges, sideways_bend_deg
 from diffcap.inference.pipeline import CaptureConfig, Pipeline
 
 ARM = {J[f"{s}_{b}"] for s in ("left", "right") for b in ("shoulder", "elbow")}
@@ -17,15 +17,6 @@ ARM = {J[f"{s}_{b}"] for s in ("left", "right") for b in ("shoulder", "elbow")}
 def rot(axis, deg):
     a = torch.tensor(axis, dtype=torch.float64)
     return axis_angle_to_matrix(a / a.norm() * math.radians(deg))
-
-
-def off_hinge_deg(local):
-    """Per elbow, how far (degrees) the forearm's direction leaves its hinge plane."""
-    out = []
-    for elbow, (_, axis, along) in ELBOW_HINGES.items():
-        forearm = local[..., elbow, :, :] @ torch.tensor(along, dtype=local.dtype)
-        out.append(torch.rad2deg(torch.asin((forearm @ torch.tensor(axis, dtype=local.dtype)).clamp(-1, 1))))
-    return torch.stack(out, -1)
 
 
 def random_pose(n, seed):
@@ -45,8 +36,8 @@ def test_a_sideways_bend_goes_to_the_upper_arm_and_a_hinge_pose_is_kept():
     # Left elbow flexed 60 degrees and the forearm tilted 10 degrees up out of the hinge plane.
     local[0, J["left_elbow"]] = rot((0, -1, 0), 60) @ rot((0, 0, 1), 10)
     held = hold_elbow_hinges(local)
-    assert off_hinge_deg(local)[0, 0] == pytest.approx(-10.0, abs=1e-9)  # up, against the -Y axis
-    assert off_hinge_deg(held)[0, 0] == pytest.approx(0.0, abs=1e-9)
+    assert sideways_bend_deg(local)[0, 0] == pytest.approx(-10.0, abs=1e-9)  # up, against the -Y axis
+    assert sideways_bend_deg(held)[0, 0] == pytest.approx(0.0, abs=1e-9)
     # The forearm's world orientation is the same.
     glob_before, _ = forward_kinematics(local, Skeleton.smpl_neutral().offsets.double())
     glob_after, _ = forward_kinematics(held, Skeleton.smpl_neutral().offsets.double())
@@ -78,8 +69,8 @@ def test_only_the_elbows_move_and_everything_below_keeps_its_world_orientation()
         for below in ("wrist", "hand"):
             torch.testing.assert_close(p1[:, J[f"{side}_{below}"]] - p0[:, J[f"{side}_{below}"]], shift,
                                        atol=1e-12, rtol=0)
-    assert off_hinge_deg(local).abs().mean() > 10
-    assert off_hinge_deg(held).abs().max() < 1e-6
+    assert sideways_bend_deg(local).abs().mean() > 10
+    assert sideways_bend_deg(held).abs().max() < 1e-6
     torch.testing.assert_close(hold_elbow_hinges(held), held, atol=1e-12, rtol=0)  # idempotent
     # Any batch shape, float32 too.
     batched = hold_elbow_hinges(local.float().reshape(5, 10, 24, 3, 3))
@@ -92,8 +83,8 @@ def test_captures_hold_the_elbows_only_when_asked(model):
     off = Pipeline(model, CaptureConfig(body="recording"))  # the default
     held, free = on.capture(rec), off.capture(rec)
     assert on.applied()["hinges"] is True and off.applied()["hinges"] is False
-    assert off_hinge_deg(held.local_rot).abs().max() < 1e-4
-    assert off_hinge_deg(free.local_rot).abs().mean() > 1  # an untrained model bends sideways
+    assert sideways_bend_deg(held.local_rot).abs().max() < 1e-4
+    assert sideways_bend_deg(free.local_rot).abs().mean() > 1  # an untrained model bends sideways
     torch.testing.assert_close(held.local_rot, hold_elbow_hinges(free.local_rot), atol=1e-6, rtol=0)
     _, joints = forward_kinematics(held.local_rot, held.offsets)
     torch.testing.assert_close(held.joints, joints + held.trans[:, None], atol=1e-6, rtol=0)
@@ -114,21 +105,19 @@ def test_a_stream_holds_the_elbows_as_offline_capture_does(model, smooth):
     streamed = torch.cat([o.local_rot for o in outs])
     torch.testing.assert_close(streamed, offline.local_rot, atol=1e-4, rtol=0)
     torch.testing.assert_close(torch.cat([o.joints for o in outs]), offline.joints, atol=1e-4, rtol=0)
-    assert off_hinge_deg(streamed).abs().max() < 1e-3
+    assert sideways_bend_deg(streamed).abs().max() < 1e-3
 
 
-def test_the_probe_measures_the_sideways_bend_and_knees_can_be_held_for_measuring():
-    from tests.tool_module import load_tool
-
+def test_the_sideways_bend_of_known_turns_and_knees_held_for_measuring():
     from diffcap.inference.hinges import KNEE_HINGES
 
-    probe = load_tool("hinge_probe")
     local = torch.eye(3).repeat(2, 24, 1, 1)
     # Left knee flexed 50 degrees (about +X) with the shin swung 7 degrees outwards (about Z).
     local[:, J["left_knee"]] = rot((1, 0, 0), 50).float() @ rot((0, 0, 1), 7).float()
     local[:, J["right_elbow"]] = rot((0, 0, 1), -12).float()  # the right forearm tilted 12 degrees
-    assert probe.sideways_deg(local, J["left_knee"]).abs().tolist() == pytest.approx([7.0, 7.0], abs=1e-4)
-    assert probe.sideways_deg(local, J["right_elbow"]).abs().tolist() == pytest.approx([12.0, 12.0], abs=1e-4)
+    knees, elbows = sideways_bend_deg(local, KNEE_HINGES), sideways_bend_deg(local)  # (2, left / right)
+    assert knees[:, 0].abs().tolist() == pytest.approx([7.0, 7.0], abs=1e-4)
+    assert elbows[:, 1].abs().tolist() == pytest.approx([12.0, 12.0], abs=1e-4)
     held = hold_elbow_hinges(local, KNEE_HINGES)
-    assert probe.sideways_deg(held, J["left_knee"]).abs().max() < 1e-4
+    assert sideways_bend_deg(held, KNEE_HINGES).abs().max() < 1e-4
     torch.testing.assert_close(held[:, J["right_elbow"]], local[:, J["right_elbow"]])  # knees only

@@ -27,18 +27,33 @@ from diffcap.body.bone_frames import HINGES, LIMB_BONES
 from diffcap.geometry import rotation_between
 from diffcap.indices import JOINT_INDEX as J
 
-#: Elbow joint -> (its upper arm's joint, the flexion axis in the upper arm's T-pose frame,
-#: the forearm's T-pose direction in the forearm's frame).
+#: Hinge joint -> (its upper bone's joint, the flexion axis in the upper bone's T-pose frame,
+#: the lower bone's T-pose direction in its own frame).
 Hinge = dict[int, tuple[int, tuple[float, float, float], tuple[float, float, float]]]
-ELBOW_HINGES: Hinge = {
-    lower: (upper, axis, LIMB_BONES[lower][1])
-    for (upper, lower, _), axis in HINGES.items() if lower in (J["left_elbow"], J["right_elbow"])
-}
+
+
+def _hinges_of(*lower_joints: str) -> Hinge:
+    """:data:`~diffcap.body.bone_frames.HINGES` of these lower joints, in :data:`Hinge` form."""
+    lows = {J[name] for name in lower_joints}
+    return {lower: (upper, axis, LIMB_BONES[lower][1])
+            for (upper, lower, _), axis in HINGES.items() if lower in lows}
+
+
+ELBOW_HINGES: Hinge = _hinges_of("left_elbow", "right_elbow")
 #: The knees in the same form (shin straight down), for measuring only: holding them was worse.
-KNEE_HINGES: Hinge = {
-    lower: (upper, axis, LIMB_BONES[lower][1])
-    for (upper, lower, _), axis in HINGES.items() if lower in (J["left_knee"], J["right_knee"])
-}
+KNEE_HINGES: Hinge = _hinges_of("left_knee", "right_knee")
+
+
+def sideways_bend_deg(local_rot: Float[Tensor, "*batch 24 3 3"], hinges: Hinge = ELBOW_HINGES
+                      ) -> Float[Tensor, "*batch hinges"]:
+    """How far (degrees, signed along the flexion axis) each hinge's lower bone leaves the plane
+    perpendicular to its flexion axis, in the upper bone's frame; 0 for a pure hinge. The last
+    axis follows ``hinges``' order."""
+    out = []
+    for joint, (_, axis, along) in hinges.items():
+        bone = local_rot[..., joint, :, :] @ local_rot.new_tensor(along)
+        out.append(torch.rad2deg(torch.asin((bone @ local_rot.new_tensor(axis)).clamp(-1, 1))))
+    return torch.stack(out, -1)
 
 
 def hold_elbow_hinges(local_rot: Float[Tensor, "*batch 24 3 3"], hinges: Hinge = ELBOW_HINGES
