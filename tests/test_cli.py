@@ -238,6 +238,25 @@ def test_eval_writes_the_metrics_json(tiny_ckpt, tmp_path):
     assert res["mpjpe_mm"] > 0 and res["pa_mpjpe_mm"] <= res["mpjpe_mm"]
 
 
+def test_eval_reports_the_error_on_the_captures_own_skeleton(tiny_ckpt, tmp_path):
+    """own_mpjpe_mm scores the joints the capture puts out (its rotations on the skeleton it
+    built); on the recorded bones that is the protocol's MPJPE, on an estimated body it is not."""
+    torch.set_num_threads(1)
+    inputs = tmp_path / "recs"
+    inputs.mkdir()
+    _recording(inputs, 50, "a")
+    res = {}
+    for body in ("recording", "estimate"):
+        out = tmp_path / f"{body}.json"
+        assert main(["eval", "--checkpoint", str(tiny_ckpt), "--inputs", str(inputs), "--body", body,
+                     "--json", str(out)]) == 0
+        res[body] = json.loads(out.read_text())
+    rec, est = res["recording"], res["estimate"]
+    assert rec["own_mpjpe_mm"] == pytest.approx(rec["mpjpe_mm"], rel=1e-4)
+    assert rec["per_sequence"][0]["own_pa_mpjpe_mm"] == pytest.approx(rec["pa_mpjpe_mm"], rel=1e-3)
+    assert est["bone_err_mm"] > 1 and abs(est["own_mpjpe_mm"] - est["mpjpe_mm"]) > 0.1
+
+
 def _choices(cmd: str, flag: str):
     sub = build_parser(cmd)._subparsers._group_actions[0].choices[cmd]
     return next(a for a in sub._actions if flag in a.option_strings or a.dest == flag).choices

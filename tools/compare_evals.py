@@ -2,7 +2,8 @@
 
 For every JSON name both folders hold (e.g. the outputs of ``tools/heldout.sh`` for the shipped
 model and for a candidate), prints the set's MPJPE (mm) for each, the paired per-clip
-difference (candidate - base: mean +- standard error), PA-MPJPE, jitter and root error, and
+difference (candidate - base: mean +- standard error), PA-MPJPE, jitter, root error (and the
+MPJPE of the capture's own skeleton where both runs have it), and
 whether the set passes: both runs scored the same clips (two or more), the paired mean is at
 most ``--se`` standard errors above zero and the set at most ``--max-worse`` worse. Ends with
 the mean over the sets of (candidate / base).
@@ -69,9 +70,11 @@ def main(argv: list[str] | None = None) -> int:
             failed.append(n)
         has_root = x.get("root_err_m") is not None and y.get("root_err_m") is not None
         root = f"root {x['root_err_m']:.3f} -> {y['root_err_m']:.3f} m" if has_root else ""
+        has_own = "own_mpjpe_mm" in x and "own_mpjpe_mm" in y  # since session 30
+        own = f"  own skeleton {x['own_mpjpe_mm']:.2f} -> {y['own_mpjpe_mm']:.2f}" if has_own else ""
         why = "" if same else " (the runs scored different clips)"
         print(f"{n[:-5]:28s} {bm:6.2f} -> {cm:6.2f} mm  paired {mean:+.2f} +- {se:.2f} ({clips} clips)  "
-              f"PA {pa}  jitter {jit}  {root}  {'passes' if ok else 'FAILS'}{why}")
+              f"PA {pa}  jitter {jit}  {root}{own}  {'passes' if ok else 'FAILS'}{why}")
     print(f"mean ratio (candidate / base) over {len(ratios)} sets: {statistics.fmean(ratios):.4f}; "
           + (f"failing: {', '.join(failed)}" if failed else "every set passes"))
     return 1 if failed else 0

@@ -81,6 +81,23 @@ def pose_metrics(
     return out
 
 
+def own_skeleton_metrics(pred_joints_world: torch.Tensor, gt_joints_world: torch.Tensor) -> dict[str, float]:
+    """Where the capture puts the joints, on the skeleton it built (not the paper's protocol).
+
+    ``pred_joints_world``: the capture's own joints (N, 24, 3), its rotations on the rest
+    skeleton it was built on (``Capture.joints``: estimated, measured or recorded bones);
+    ``gt_joints_world``: the true joints (N, 24, 3); both world frame, metres. Returns
+    ``own_mpjpe_mm`` (pelvis-aligned, the 22 joints of :data:`EVAL_JOINTS`) and
+    ``own_pa_mpjpe_mm`` (after a similarity Procrustes per frame: the size left out). The
+    protocol's ``mpjpe_mm`` puts the captured rotations on the subject's true bones instead, so
+    it sees neither the estimated bone lengths nor where the built skeleton points its bones
+    (a rig's convention the rotations are relative to): this is the error of the joints a user
+    of the capture gets. Translation is not in it (``root_err_m``).
+    """
+    return {"own_mpjpe_mm": float(mpjpe_mm(pred_joints_world, gt_joints_world).mean()),
+            "own_pa_mpjpe_mm": float(pa_mpjpe_mm(pred_joints_world, gt_joints_world).mean())}
+
+
 FOOT_JOINTS = (7, 8, 10, 11)  # SMPL ankles and feet
 
 
@@ -126,4 +143,6 @@ def metrics_summary(res: dict) -> str:
             f"root {res['root_err_m']:.3f} m (1 s drift {res['root_err_1s_m'] or float('nan'):.3f} m), "
             f"foot skate {res['foot_skate_mm']:.1f} mm/frame (truth {res['gt_foot_skate_mm']:.1f})"
             + (f", bones {res['bone_err_mm']:.0f} mm off (max {res['bone_err_max_mm']:.0f})"
-               if "bone_err_mm" in res else ""))
+               if "bone_err_mm" in res else "")
+            + (f", on its own skeleton MPJPE {res['own_mpjpe_mm']:.1f} mm (PA {res['own_pa_mpjpe_mm']:.1f})"
+               if "own_mpjpe_mm" in res else ""))

@@ -12,7 +12,7 @@ from diffcap.body.skeleton import forward_kinematics
 from diffcap.data.features import has_camera
 from diffcap.data.recording import Recording
 from diffcap.errors import InputError
-from diffcap.eval.metrics import pose_metrics, translation_metrics
+from diffcap.eval.metrics import own_skeleton_metrics, pose_metrics, translation_metrics
 from diffcap.inference.body_estimate import body_summary
 from diffcap.inference.pipeline import Pipeline
 
@@ -85,6 +85,7 @@ def evaluate(
         gt_trans = torch.from_numpy(rec.gt_trans).float()
         _, gt_joints = forward_kinematics(gt_local, offsets, gt_trans)
         m.update(translation_metrics(cap.trans, gt_trans, cap.joints, gt_joints, rec.fps))
+        m.update(own_skeleton_metrics(cap.joints, gt_joints))
         if cap.body is not None:
             m.update(body_estimate=body_summary(cap.body))
         bones = cap.offsets.norm(dim=-1)[1:] - offsets.norm(dim=-1)[1:]  # built on vs true (m)
@@ -105,7 +106,7 @@ def evaluate(
     out["body"] = sorted({s["body"] for s in per_seq})
     out["checkpoint"] = pipeline.name
     for k in ("mpjpe_mm", "pa_mpjpe_mm", "jdm_mpjpe_mm", "jitter", "gt_jitter", "root_err_m",
-              "foot_skate_mm", "gt_foot_skate_mm", "bone_err_mm"):
+              "foot_skate_mm", "gt_foot_skate_mm", "bone_err_mm", "own_mpjpe_mm", "own_pa_mpjpe_mm"):
         out[k] = sum(s[k] * s["frames"] for s in per_seq) / frames
     out["bone_err_max_mm"] = max(s["bone_err_max_mm"] for s in per_seq)
     out["joint_mpjpe_mm"] = {j: sum(s["joint_mpjpe_mm"][j] * s["frames"] for s in per_seq) / frames
