@@ -73,4 +73,5 @@ def test_own_skeleton_metrics_see_the_built_skeletons_size_and_directions():
     chord_mm = 1000 * 2 * float(true[w].norm()) * float(torch.sin(torch.tensor(0.25)))
     moved = [j for j in EVAL_JOINTS if j in (w, JOINT_INDEX["left_hand"])]
     assert moved == [w]  # the hand end is not scored
-    assert own_skeleton_metrics(bent, gt)["own_mpjpe_mm"] == pytest.approx(chord_mm / len(EVAL_JOINTS), rel=1e-3)
+    one_of_22 = chord_mm / len(EVAL_JOINTS)
+    assert own_skeleton_metrics(bent, gt)["own_mpjpe_mm"] == pytest.approx(one_of_22, rel=1e-3)
