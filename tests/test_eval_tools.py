@@ -4,6 +4,7 @@ tools/body_check.py's per-bone report."""
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -114,3 +115,36 @@ def test_body_checks_per_bone_report_separates_size_from_proportions():
     assert neck["within_2cm_size_exact"] == 0.5
     long = rows[20]  # 41.6 cm: 4.2 cm long in the first capture, exact in the second
     assert long["within_2cm"] == 0.5 and long["within_2cm_size_exact"] == 1.0
+
+
+def test_frame_conventions_reads_where_a_rig_puts_its_knees(tmp_path, monkeypatch, capsys):
+    """A T-pose rig standing still: every child on its T-pose axis and the standing thighs the
+    identity; the same rig with its left knee 5 cm in front of the hip and the ankle 5 cm
+    behind the knee (a rest whose thigh leans 7.3 degrees, within the frames' snap, so the
+    thigh and shin keep the pelvis frame): the knee offset reads 7.3 degrees forward in the
+    thigh's frame, the ankle 7.0 back in the shin's, and the rest, standing still, is still
+    the identity."""
+    import tests.bvh_factory as factory
+
+    from diffcap.io.bvh import write_bvh
+
+    tool = load_tool("frame_conventions")
+    plain, leaning = tmp_path / "plain", tmp_path / "leaning"
+    plain.mkdir()
+    leaning.mkdir()
+    write_bvh(factory.make_bvh(frames=60, max_angle_deg=0.0), plain / "still.bvh")
+    tree = [(n, p, (0, -39, 5) if n == "LowerLeg_L" else (0, -41, -5) if n == "Foot_L" else o)
+            for n, p, o in factory.BANDAI_TREE]  # Bandai's names: LowerLeg is the knee, Foot the ankle
+    monkeypatch.setattr(factory, "BANDAI_TREE", tree)
+    write_bvh(factory.make_bvh(frames=60, max_angle_deg=0.0), leaning / "still.bvh")
+    a, b = tool.rig_report(str(plain), 5), tool.rig_report(str(leaning), 5)
+    assert all(abs(x) < 0.01 for pair in a["offsets_deg"].values() for x in pair)
+    assert a["standing_clips"] == 1 and max(abs(x) for x in a["left_thigh_standing_deg"]) < 0.01
+    knee = math.degrees(math.atan2(5, 39))
+    assert b["offsets_deg"]["left_knee"][0] == pytest.approx(knee, abs=0.05)
+    assert b["offsets_deg"]["left_ankle"][0] == pytest.approx(-math.degrees(math.atan2(5, 41)), abs=0.05)
+    assert b["offsets_deg"]["right_knee"] == pytest.approx((0.0, 0.0), abs=0.01)
+    assert b["standing_clips"] == 1 and max(abs(x) for x in b["left_thigh_standing_deg"]) < 0.01
+    assert tool.main([f"plain={plain}", f"leaning={leaning}"]) == 0
+    out = capsys.readouterr().out
+    assert "plain: 1 clips" in out and "left_knee +7.3/" in out
