@@ -56,7 +56,8 @@ for f in sorted(pathlib.Path(sys.argv[1]).glob("*.json")):
     d = json.loads(f.read_text())
     print(f"{f.stem:28s} MPJPE {d['mpjpe_mm']:6.2f}  PA {d['pa_mpjpe_mm']:6.2f}  JDM {d['jdm_mpjpe_mm']:6.1f}  "
           f"jitter {d['jitter']:.2f} (truth {d['gt_jitter']:.2f})  root {d['root_err_m']:.3f} m  "
-          f"{d['sequences']} clips, {'/'.join(d['keypoints'])}, body {'/'.join(d['body'])}")
+          f"{d['sequences']} clips, {'/'.join(d['keypoints'])}, body {'/'.join(d['body'])}"
+          + (f"  own skeleton {d['own_mpjpe_mm']:6.2f}" if "own_mpjpe_mm" in d else ""))
 PY
 if [ -e "$OUT/failed.txt" ]; then
   echo "heldout.sh: failed (see $OUT/err.log): $(tr '\n' ' ' < "$OUT/failed.txt")" >&2; exit 1
