@@ -61,8 +61,9 @@ def test_own_skeleton_metrics_see_the_built_skeletons_size_and_directions():
     expected = 100 * float((gt - gt[:, :1])[:, list(EVAL_JOINTS)].norm(dim=-1).mean())  # 10 % of it, mm
     assert m["own_mpjpe_mm"] == pytest.approx(expected, rel=1e-4)
     assert m["own_pa_mpjpe_mm"] == pytest.approx(0.0, abs=1e-3)
-    assert own_skeleton_metrics(gt, gt) == {"own_mpjpe_mm": pytest.approx(0.0, abs=1e-4),
-                                             "own_pa_mpjpe_mm": pytest.approx(0.0, abs=1e-4)}
+    same = own_skeleton_metrics(gt, gt)
+    assert same["own_mpjpe_mm"] == pytest.approx(0.0, abs=1e-4)
+    assert same["own_pa_mpjpe_mm"] == pytest.approx(0.0, abs=1e-4)
     # the left wrist's offset (the forearm) turned 0.5 rad about its parent's Z: only the wrist
     # and its children move, the wrist by the chord of its bone
     turned = true.clone()
@@ -74,4 +75,7 @@ def test_own_skeleton_metrics_see_the_built_skeletons_size_and_directions():
     moved = [j for j in EVAL_JOINTS if j in (w, JOINT_INDEX["left_hand"])]
     assert moved == [w]  # the hand end is not scored
     one_of_22 = chord_mm / len(EVAL_JOINTS)
-    assert own_skeleton_metrics(bent, gt)["own_mpjpe_mm"] == pytest.approx(one_of_22, rel=1e-3)
+    turned_m = own_skeleton_metrics(bent, gt)
+    assert turned_m["own_mpjpe_mm"] == pytest.approx(one_of_22, rel=1e-3)
+    assert turned_m["own_joint_mpjpe_mm"]["left_wrist"] == pytest.approx(chord_mm, rel=1e-3)
+    assert sum(turned_m["own_joint_mpjpe_mm"].values()) == pytest.approx(chord_mm, rel=1e-3)  # no other joint

@@ -88,14 +88,18 @@ def own_skeleton_metrics(pred_joints_world: torch.Tensor, gt_joints_world: torch
     skeleton it was built on (``Capture.joints``: estimated, measured or recorded bones);
     ``gt_joints_world``: the true joints (N, 24, 3); both world frame, metres. Returns
     ``own_mpjpe_mm`` (pelvis-aligned, the 22 joints of :data:`EVAL_JOINTS`) and
-    ``own_pa_mpjpe_mm`` (after a similarity Procrustes per frame: the size left out). The
+    ``own_pa_mpjpe_mm`` (after a similarity Procrustes per frame: the size left out) and
+    ``own_joint_mpjpe_mm`` (each joint's, by name). It also counts where the built skeleton
+    puts a rig's convention joints (a rig's spine1, its foot joint) against where the subject's
+    rig put them; the limb joints (knees, ankles, elbows, wrists) are the anatomical ones. The
     protocol's ``mpjpe_mm`` puts the captured rotations on the subject's true bones instead, so
     it sees neither the estimated bone lengths nor where the built skeleton points its bones
     (a rig's convention the rotations are relative to): this is the error of the joints a user
     of the capture gets. Translation is not in it (``root_err_m``).
     """
     return {"own_mpjpe_mm": float(mpjpe_mm(pred_joints_world, gt_joints_world).mean()),
-            "own_pa_mpjpe_mm": float(pa_mpjpe_mm(pred_joints_world, gt_joints_world).mean())}
+            "own_pa_mpjpe_mm": float(pa_mpjpe_mm(pred_joints_world, gt_joints_world).mean()),
+            "own_joint_mpjpe_mm": joint_mpjpe_mm(pred_joints_world, gt_joints_world)}
 
 
 FOOT_JOINTS = (7, 8, 10, 11)  # SMPL ankles and feet

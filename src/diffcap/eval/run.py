@@ -109,8 +109,8 @@ def evaluate(
               "foot_skate_mm", "gt_foot_skate_mm", "bone_err_mm", "own_mpjpe_mm", "own_pa_mpjpe_mm"):
         out[k] = sum(s[k] * s["frames"] for s in per_seq) / frames
     out["bone_err_max_mm"] = max(s["bone_err_max_mm"] for s in per_seq)
-    out["joint_mpjpe_mm"] = {j: sum(s["joint_mpjpe_mm"][j] * s["frames"] for s in per_seq) / frames
-                             for j in per_seq[0]["joint_mpjpe_mm"]}
+    for key in ("joint_mpjpe_mm", "own_joint_mpjpe_mm"):
+        out[key] = {j: sum(s[key][j] * s["frames"] for s in per_seq) / frames for j in per_seq[0][key]}
     long = [s for s in per_seq if s["root_err_1s_m"] is not None]
     n_long = sum(s["frames"] for s in long)
     out["root_err_1s_m"] = sum(s["root_err_1s_m"] * s["frames"] for s in long) / n_long if long else None
