@@ -76,6 +76,8 @@ __all__ = [
 #: Methods that use no camera at all (not even its calibration).
 CAMERA_FREE = ("diffcap-no-camera", "imu-only")
 _DIFFCAP = ("diffcap", "diffcap-no-camera")
+DIFFCAP_METHODS = _DIFFCAP
+"""The methods that run DiffCap's two diffusion models (with and without the camera)."""
 
 #: One model, or models by method name (``diffcap-no-camera`` falls back to ``diffcap``'s).
 Models = nn.Module | Mapping[str, nn.Module]
@@ -255,12 +257,15 @@ def capture_method(
     refine: RefineConfig | None = None,
     offsets: Float[Tensor, "24 3"] | None = None,
     body: BodyEstimator | None = None,
+    imu_lock: bool = False,
 ) -> Capture:
     """Capture ``rec`` with any method of :data:`METHOD_NAMES` on the rest ``offsets`` (metres;
     SMPL neutral when not given), or with ``body`` on the bones it estimates from this capture's
     joint estimate (and the keypoints when it was given the camera); the root translation uses
     the camera for the methods that see it (:func:`~diffcap.inference.offline.root_tracker`);
-    ``refine`` (``diffcap`` only) fits the pose to the keypoints after sampling.
+    ``refine`` (``diffcap`` only) fits the pose to the keypoints after sampling; ``imu_lock``
+    (DiffCap's methods only) puts the forearms and shins where their IMUs say first
+    (:func:`~diffcap.inference.offline.sensed_bones_from_imus`).
     :class:`~diffcap.inference.pipeline.Pipeline` decides these settings; call it rather than this."""
     if refine is not None and method != "diffcap":
         raise ValueError(f"the keypoint refinement applies to diffcap, not {method}")
@@ -287,7 +292,7 @@ def capture_method(
                        refine_offsets=None if estimate is None else estimate.fit_offsets,
                        track_offsets=None if estimate is None else estimate.track_offsets,
                        tracker=tracker, kp2d=rec.kp2d,
-                       imu=imu, refine=refine,
+                       imu=imu, refine=refine, imu_lock=imu_lock and method in _DIFFCAP,
                        limb_fit=limb_fit_for(refine), unsure_mm=unsure_of(refine, disagreement))
     cap.body = estimate
     cap.disagreement_mm = disagreement

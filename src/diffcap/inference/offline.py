@@ -22,12 +22,14 @@ from time import perf_counter
 
 import numpy as np
 import torch
+from jaxtyping import Bool, Float
 
 from diffcap.body.skeleton import forward_kinematics, global_to_local
 from diffcap.data.features import Features, has_camera
 from diffcap.data.recording import Recording
 from diffcap.diffusion.ddim import DdimSampler
 from diffcap.geometry import sixd_to_matrix
+from diffcap.indices import IMU_JOINTS
 from diffcap.inference.body_estimate import BodyEstimate
 from diffcap.inference.cpu_load import OTHER_LOAD
 from diffcap.inference.fast import ThreadChooser
@@ -265,6 +267,35 @@ def unsure_of(refine: RefineConfig | None, disagreement: torch.Tensor | None,
     return torch.from_numpy(causal_median(disagreement.numpy(), refine.unsure_frames, history))
 
 
+def sensed_bones_from_imus(
+    glob_root: Float[torch.Tensor, "frames 24 3 3"],
+    root_ori: Float[torch.Tensor, "frames 3 3"],
+    imu_ori: Float[torch.Tensor, "frames 6 3 3"],
+    imu_valid: Bool[torch.Tensor, "frames 6"],
+) -> Float[torch.Tensor, "frames 24 3 3"]:
+    """The pose network's global rotations (root frame: ``glob_root``) with the forearms and
+    shins turned to where their IMUs say they are (``CaptureConfig.imu_lock``).
+
+    ``root_ori``: the pelvis's world orientation (the pelvis IMU's); ``imu_ori``: the six
+    sensors' world bone orientations (IMU order: left and right forearm, left and right lower
+    leg, head, pelvis), ``imu_valid`` which are usable. The world pose is ``root_ori`` times the
+    rotations relative to the network's own pelvis (``glob_root[:, 0]``, the identity when the
+    network is exact), so each sensed bone's becomes ``glob_root[:, 0] root_ori^T imu_ori`` on
+    the frames its sensor is valid: in the world, exactly the sensor's. Every other bone keeps
+    its global rotation, so a sensed bone's children keep theirs too (the hands and feet do not
+    turn with the correction; the head is left to the network: its rotation moves no joint
+    scored).
+    The PDM reads the same orientations but returns them 4-7 degrees off (development, no camera:
+    forearms 4-5, shins 5-7 against the truth; the sensors' own error is about 1-2)."""
+    out = glob_root.clone()
+    to_root = glob_root[:, 0] @ root_ori.to(glob_root.dtype).transpose(-1, -2)  # world -> network's root
+    rel = to_root[:, None] @ imu_ori[:, :4].to(glob_root.dtype)  # (frames, 4, 3, 3)
+    for s, j in enumerate(IMU_JOINTS[:4]):
+        ok = imu_valid[:, s].bool() & torch.isfinite(rel[:, s]).flatten(-2).all(-1)
+        out[ok, j] = rel[ok, s].to(out.dtype)
+    return out
+
+
 def assemble(
     joints_root: torch.Tensor,
     glob_root: torch.Tensor,
@@ -280,6 +311,7 @@ def assemble(
     unsure_mm: torch.Tensor | None = None,
     refine_offsets: torch.Tensor | None = None,
     track_offsets: torch.Tensor | None = None,
+    imu_lock: bool = False,
 ) -> Capture:
     """World pose from root-frame estimates; the root orientation is the pelvis IMU's and the
     root translation comes from ``tracker`` (:mod:`diffcap.inference.translation`, fed the
@@ -294,7 +326,11 @@ def assemble(
     offsets (metres, parent frames) the refinement and the limb fit work on when they are not
     ``offsets``: :attr:`~diffcap.inference.body_estimate.BodyEstimate.fit_offsets`;
     ``track_offsets`` those the root translation walks on when they are not ``offsets``:
-    :attr:`~diffcap.inference.body_estimate.BodyEstimate.track_offsets`)."""
+    :attr:`~diffcap.inference.body_estimate.BodyEstimate.track_offsets`; ``imu_lock``: the
+    forearms and shins first take their IMUs' orientations, :func:`sensed_bones_from_imus`)."""
+    if imu_lock and imu is not None:
+        ori, valid = torch.as_tensor(imu[0]), torch.as_tensor(imu[2])
+        glob_root = sensed_bones_from_imus(glob_root, root_ori, ori, valid)
     local = global_to_local(glob_root)
     local[:, 0] = root_ori
     if refine is not None and tracker is not None and tracker.use_camera and kp2d is not None:

@@ -45,7 +45,14 @@ from diffcap.inference.body_estimate import (
     rest_lengths,
 )
 from diffcap.inference.hinges import hold_elbow_hinges
-from diffcap.inference.methods import CAMERA_FREE, METHOD_NAMES, Models, capture_method, model_for
+from diffcap.inference.methods import (
+    CAMERA_FREE,
+    DIFFCAP_METHODS,
+    METHOD_NAMES,
+    Models,
+    capture_method,
+    model_for,
+)
 from diffcap.inference.offline import (
     Capture,
     NetworkThreads,
@@ -173,6 +180,12 @@ class CaptureConfig:
     on its own: :mod:`diffcap.inference.hinges`, docs/refinement.md "Elbows as hinges"). Off by
     default: 1.1 mm better on held-out Bandai-Namco clips, but 0.1-0.3 mm worse on other labs'
     rigs without the refinement."""
+    imu_lock: bool = True
+    """Put the forearms and shins where their IMUs say they are before the refinement, the
+    translation and the smoothing (the pose network returns them 4-7 degrees off the
+    orientations it is given; DiffCap methods only, each frame on its own:
+    :func:`~diffcap.inference.offline.sensed_bones_from_imus`, docs/refinement.md "Session 30").
+    ``--no-imu-lock``: the network's own."""
     refine: bool = True
     """Fit every frame's limb chains to its keypoints after sampling, with the settings the
     checkpoint was made with (``diffcap`` with a camera only; docs/refinement.md)."""
@@ -222,7 +235,7 @@ class CaptureConfig:
             raise ValueError(f"smooth must be at most 30 frames, got {self.smooth}")
         if self.guidance is not None:
             check_guidance(self.guidance)
-        for name in ("refine", "hinges"):
+        for name in ("refine", "hinges", "imu_lock"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         if self.path in ONNX_PATHS and self.mode != "stream":
@@ -410,6 +423,7 @@ class Pipeline:
             "body": body or cfg.body, "translation": cfg.translation,
             "translation_checkpoint": cfg.translation_checkpoint, "path": cfg.path, "seed": cfg.seed,
             "smooth": cfg.smooth, "hinges": self.holds_hinges, "body_proportions": cfg.body_proportions,
+            "imu_lock": cfg.imu_lock and cfg.method in DIFFCAP_METHODS,
             "body_gait": cfg.body_gait,
         }  # fmt: skip
 
@@ -433,7 +447,7 @@ class Pipeline:
                 mode=self.config.mode, seed=self.config.seed, sampler=self.sampler,
                 translation=self.config.translation,
                 translation_checkpoint=self.config.translation_checkpoint, refine=self.refine,
-                offsets=offsets, body=body,
+                offsets=offsets, body=body, imu_lock=self.config.imu_lock,
             )  # fmt: skip
             if self.config.smooth or self.holds_hinges:
                 with between_network_calls():

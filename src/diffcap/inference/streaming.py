@@ -270,7 +270,7 @@ class StreamingEngine:
         cap = assemble(joints, rot, root, self.offsets, self.fps, tracker=self.tracker, kp2d=kp, imu=imu,
                        refine=self.refine, kp2d_history=hist, limb_fit=self.limb_fit, unsure_mm=unsure,
                        refine_offsets=None if est is None else est.fit_offsets,
-                       track_offsets=None if est is None else est.track_offsets)
+                       track_offsets=None if est is None else est.track_offsets, imu_lock=self.cfg.imu_lock)
         return self._smoothed(self.smoother.push(cap.local_rot, cap.trans, cap.jdm_joints, apart))
 
     def _smoothed(self, out: tuple[torch.Tensor, ...] | None) -> Capture | None:

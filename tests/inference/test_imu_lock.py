@@ -1,0 +1,73 @@
+"""The forearms and shins where their IMUs say (CaptureConfig.imu_lock, offline.sensed_bones_from_imus)."""
+
+import pytest
+import torch
+
+from diffcap.body.skeleton import forward_kinematics, local_to_global
+from diffcap.data.procedural import procedural_walk
+from diffcap.data.synthesize import synthesize_recording
+from diffcap.geometry import axis_angle_to_matrix, geodesic_angle
+from diffcap.indices import IMU_JOINTS
+from diffcap.inference.offline import sensed_bones_from_imus
+from diffcap.inference.pipeline import CaptureConfig, Pipeline
+
+SENSED = IMU_JOINTS[:4]  # left / right forearm (elbow joints), left / right shin (knee joints)
+
+
+def turns(shape, seed, scale=0.6):
+    g = torch.Generator().manual_seed(seed)
+    return axis_angle_to_matrix(torch.randn(*shape, 3, generator=g, dtype=torch.float64) * scale)
+
+
+def test_the_sensed_bones_take_their_sensors_world_orientation_and_nothing_else_moves():
+    n = 30
+    glob_root, root_ori, imu = turns((n, 24), 1), turns((n,), 2), turns((n, 6), 3)
+    valid = torch.ones(n, 6, dtype=torch.bool)
+    valid[5:9, 2] = False  # the left shin's sensor drops out for four frames
+    imu[12, 1] = float("nan")  # and the right forearm's reports NaN once
+    out = sensed_bones_from_imus(glob_root, root_ori, imu, valid)
+    world = root_ori[:, None] @ out[:, :1].transpose(-1, -2) @ out  # as assemble builds it
+    for s, j in enumerate(SENSED):
+        ok = valid[:, s] & torch.isfinite(imu[:, s]).flatten(-2).all(-1)
+        torch.testing.assert_close(world[ok, j], imu[ok, s], atol=1e-12, rtol=0)
+        torch.testing.assert_close(out[~ok, j], glob_root[~ok, j], atol=0, rtol=0)  # kept where unsure
+    others = [j for j in range(24) if j not in SENSED]
+    torch.testing.assert_close(out[:, others], glob_root[:, others], atol=0, rtol=0)  # hands, feet, head too
+    assert torch.isfinite(out).all()
+    assert int((~torch.isclose(out, glob_root).flatten(-2).all(-1)).sum()) == 4 * n - 4 - 1
+
+
+def test_a_capture_puts_forearms_and_shins_on_their_imus_unless_asked_not_to(model):
+    rec = synthesize_recording(procedural_walk(seconds=2.0, seed=1), "clean", seed=2)
+    on = Pipeline(model, CaptureConfig(body="recording", refine=False, smooth=0))  # the default: on
+    off = Pipeline(model, CaptureConfig(body="recording", refine=False, smooth=0, imu_lock=False))
+    locked, free = on.capture(rec), off.capture(rec)
+    assert on.applied()["imu_lock"] is True and off.applied()["imu_lock"] is False
+    imu = torch.from_numpy(rec.imu_ori).double()
+    for cap, tight in ((locked, True), (free, False)):
+        glob = local_to_global(cap.local_rot.double())
+        err = torch.rad2deg(geodesic_angle(glob[:, list(SENSED)], imu[:, :4]))  # degrees
+        # float32 chains; an untrained network is far off
+        assert (err.max() < 0.1) if tight else (err.mean() > 5)
+        _, joints = forward_kinematics(cap.local_rot, cap.offsets)
+        torch.testing.assert_close(cap.joints, joints + cap.trans[:, None], atol=1e-5, rtol=0)
+    # the parents of the sensed bones (upper arms, thighs) and the root are the network's own
+    for j in (0, 16, 17, 1, 2):
+        torch.testing.assert_close(local_to_global(locked.local_rot)[:, j],
+                                   local_to_global(free.local_rot)[:, j], atol=1e-6, rtol=0)
+    with pytest.raises(ValueError, match="imu_lock must be True or False"):
+        CaptureConfig(imu_lock=1)
+
+
+@pytest.mark.parametrize("smooth", [0, 2])
+def test_a_stream_locks_as_offline_capture_does(model, smooth):
+    rec = synthesize_recording(procedural_walk(seconds=157 / 60, seed=1), "occluded", seed=2)
+    settings = {"body": "recording", "stride": 10, "smooth": smooth}  # imu_lock on: the default
+    offline = Pipeline(model, CaptureConfig(mode="window", **settings)).capture(rec)
+    eng = Pipeline(model, CaptureConfig(mode="stream", **settings)).stream(
+        rec.K, rec.cam_R, rec.cam_t, rec.fps, rest_offsets=rec.rest_offsets)
+    outs = [eng.push(rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t], rec.kp2d[t])
+            for t in range(rec.num_frames)]
+    outs = [o for o in [*outs, eng.flush()] if o is not None]
+    torch.testing.assert_close(torch.cat([o.local_rot for o in outs]), offline.local_rot, atol=1e-4, rtol=0)
+    torch.testing.assert_close(torch.cat([o.joints for o in outs]), offline.joints, atol=1e-4, rtol=0)
