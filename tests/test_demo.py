@@ -46,7 +46,8 @@ def test_demo_writes_report_animation_and_plot(tmp_path):
     saved = json.loads((tmp_path / "out" / "report.json").read_text())
     assert saved["results"] == report["results"]
     assert {"checkpoint", "motion", "frames", "fps", "keypoints", "body", "files", "capture"} <= set(saved)
-    assert saved["capture"]["method"] == "diffcap" and saved["capture"]["hinges"] is False  # the default
+    assert saved["capture"]["method"] == "diffcap" and saved["capture"]["hinges"] is True  # the default
+    assert saved["capture"]["imu_lock"] is True
     assert saved["motion"] == DEMO_CLIP and saved["frames"] == 120
     assert saved["source"]["citation"] == CITATION and saved["source"]["clip"] in DEMO_CLIP
     assert saved["source"]["retargeting"]["joint_map"] == "cmu_daz"

@@ -10,7 +10,8 @@ bone's frame) of the truth and of the capture; the world orientation error of th
 joints, pelvis-centred, the true bones) as captured, with the elbows held
 (:func:`~diffcap.inference.hinges.hold_elbow_hinges`) and with the knees held, and the elbow,
 wrist and knee errors of each. The capture is the shipped pipeline's (``clean``, IMU noise, body
-estimated, ``--hinges`` off), on the Recording with its truth stripped.
+estimated, ``--no-hinges``, the forearms on their IMUs as by default since session 30), on the
+Recording with its truth stripped.
 """
 
 from __future__ import annotations
@@ -44,7 +45,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--checkpoint", default=None)
     a = ap.parse_args(argv)
     torch.set_grad_enabled(False)
-    pipe = Pipeline.load(a.checkpoint, CaptureConfig(refine=not a.no_refine))
+    pipe = Pipeline.load(a.checkpoint, CaptureConfig(refine=not a.no_refine, hinges=False))
     stats = {j: [] for j in HINGE_JOINTS}
     errors = []  # per clip: (variants, 24) mm
     for stem, rec in itertools.islice(iter_synthesized(a.data, a.format, "clean", imu_noise=True), a.clips):

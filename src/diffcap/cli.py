@@ -140,7 +140,7 @@ def _demo(p):
     from diffcap.demo import DemoOptions, run_demo
     from diffcap.inference.pipeline import CaptureConfig
     add_options(p, DemoOptions)
-    _capture_options(p, only=("body", "refine", "hinges", "guidance", "seed", "smooth"))
+    _capture_options(p, only=("body", "refine", "hinges", "imu_lock", "guidance", "seed", "smooth"))
     return lambda a: run_demo(a.out, a.checkpoint, a.seconds, a.seed, config=from_args(CaptureConfig, a),
                               procedural=a.procedural)
 
@@ -206,7 +206,8 @@ def _serve(p):
                 allowed_origins=Opt(type=lambda t: tuple(o for o in t.split(",") if o), metavar="O1,O2"))
     _capture_options(p, only=("stride", "path", "seed", "threads", "guidance", "refine", "translation",
                               "translation_checkpoint", "body", "body_proportions", "body_gait", "steps",
-                              "jdm_ddim_steps", "guided_steps", "spacing", "jdm_spacing", "smooth", "hinges"),
+                              "jdm_ddim_steps", "guided_steps", "spacing", "jdm_spacing", "smooth", "hinges",
+                              "imu_lock"),
                      stride=Opt(default=10))
     return lambda a: serve(from_args(ServerConfig, a, capture=from_args(CaptureConfig, a, mode="stream")),
                            a.checkpoint)

@@ -77,10 +77,10 @@ def test_only_the_elbows_move_and_everything_below_keeps_its_world_orientation()
     torch.testing.assert_close(batched.reshape(50, 24, 3, 3), held.float(), atol=1e-5, rtol=0)
 
 
-def test_captures_hold_the_elbows_only_when_asked(model):
+def test_captures_hold_the_elbows_unless_asked_not_to(model):
     rec = synthesize_recording(procedural_walk(seconds=2.0, seed=1), "clean", seed=2)
-    on = Pipeline(model, CaptureConfig(body="recording", hinges=True))
-    off = Pipeline(model, CaptureConfig(body="recording"))  # the default
+    on = Pipeline(model, CaptureConfig(body="recording"))  # the default since session 30
+    off = Pipeline(model, CaptureConfig(body="recording", hinges=False))
     held, free = on.capture(rec), off.capture(rec)
     assert on.applied()["hinges"] is True and off.applied()["hinges"] is False
     assert sideways_bend_deg(held.local_rot).abs().max() < 1e-4

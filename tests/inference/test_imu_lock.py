@@ -39,9 +39,14 @@ def test_the_sensed_bones_take_their_sensors_world_orientation_and_nothing_else_
 
 def test_a_capture_puts_forearms_and_shins_on_their_imus_unless_asked_not_to(model):
     rec = synthesize_recording(procedural_walk(seconds=2.0, seed=1), "clean", seed=2)
-    on = Pipeline(model, CaptureConfig(body="recording", refine=False, smooth=0))  # the default: on
-    off = Pipeline(model, CaptureConfig(body="recording", refine=False, smooth=0, imu_lock=False))
+    plain = {"body": "recording", "refine": False, "smooth": 0, "hinges": False}
+    on = Pipeline(model, CaptureConfig(**plain))  # imu_lock: on by default
+    off = Pipeline(model, CaptureConfig(**plain, imu_lock=False))
     locked, free = on.capture(rec), off.capture(rec)
+    # the elbows held to their hinges (on by default) keep the forearms where the lock put them
+    hinged = Pipeline(model, CaptureConfig(body="recording", refine=False, smooth=0)).capture(rec)
+    torch.testing.assert_close(local_to_global(hinged.local_rot)[:, list(SENSED)],
+                               local_to_global(locked.local_rot)[:, list(SENSED)], atol=1e-5, rtol=0)
     assert on.applied()["imu_lock"] is True and off.applied()["imu_lock"] is False
     imu = torch.from_numpy(rec.imu_ori).double()
     for cap, tight in ((locked, True), (free, False)):

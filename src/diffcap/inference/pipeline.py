@@ -174,12 +174,12 @@ class CaptureConfig:
     """Half-width (frames) of the Gaussian smoothing of the output rotations (sigma: half of
     it; 0: off). Takes the per-window sampling noise out of the motion; a stream waits this many
     frames more (docs/refinement.md)."""
-    hinges: bool = False
+    hinges: bool = True
     """Hold each elbow to its hinge after sampling (the forearm where its IMU puts it, the upper
     arm turned so the elbow bends only about its flexion axis; DiffCap methods only, each frame
-    on its own: :mod:`diffcap.inference.hinges`, docs/refinement.md "Elbows as hinges"). Off by
-    default: 1.1 mm better on held-out Bandai-Namco clips, but 0.1-0.3 mm worse on other labs'
-    rigs without the refinement."""
+    on its own: :mod:`diffcap.inference.hinges`, docs/refinement.md "Elbows as hinges"). On by
+    default since session 30, on the IMU-locked forearms (``imu_lock``): held out, youthful 1.1 mm
+    better, every other set within 0.3 mm; ``--no-hinges``: the elbows as the network bends them."""
     imu_lock: bool = True
     """Put the forearms and shins where their IMUs say they are before the refinement, the
     translation and the smoothing (the pose network returns them 4-7 degrees off the
