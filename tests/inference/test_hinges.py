@@ -2,6 +2,7 @@ import math
 
 import pytest
 import torch
+from tests.inference.streamed import streamed_and_offline
 
 from diffcap.body.skeleton import Skeleton, forward_kinematics
 from diffcap.data.procedural import procedural_walk
@@ -95,16 +96,10 @@ def test_captures_hold_the_elbows_unless_asked_not_to(model):
 @pytest.mark.parametrize("smooth", [0, 2])
 def test_a_stream_holds_the_elbows_as_offline_capture_does(model, smooth):
     rec = synthesize_recording(procedural_walk(seconds=157 / 60, seed=1), "occluded", seed=2)
-    settings = {"body": "recording", "hinges": True, "stride": 10, "smooth": smooth}
-    offline = Pipeline(model, CaptureConfig(mode="window", **settings)).capture(rec)
-    eng = Pipeline(model, CaptureConfig(mode="stream", **settings)).stream(
-        rec.K, rec.cam_R, rec.cam_t, rec.fps, rest_offsets=rec.rest_offsets)
-    outs = [eng.push(rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t], rec.kp2d[t])
-            for t in range(rec.num_frames)]
-    outs = [o for o in [*outs, eng.flush()] if o is not None]
-    streamed = torch.cat([o.local_rot for o in outs])
+    streamed, joints, offline = streamed_and_offline(model, rec, body="recording", hinges=True, stride=10,
+                                                     smooth=smooth)
     torch.testing.assert_close(streamed, offline.local_rot, atol=1e-4, rtol=0)
-    torch.testing.assert_close(torch.cat([o.joints for o in outs]), offline.joints, atol=1e-4, rtol=0)
+    torch.testing.assert_close(joints, offline.joints, atol=1e-4, rtol=0)
     assert sideways_bend_deg(streamed).abs().max() < 1e-3
 
 

@@ -2,6 +2,7 @@
 
 import pytest
 import torch
+from tests.inference.streamed import streamed_and_offline
 
 from diffcap.body.skeleton import forward_kinematics, local_to_global
 from diffcap.data.procedural import procedural_walk
@@ -67,12 +68,8 @@ def test_a_capture_puts_forearms_and_shins_on_their_imus_unless_asked_not_to(mod
 @pytest.mark.parametrize("smooth", [0, 2])
 def test_a_stream_locks_as_offline_capture_does(model, smooth):
     rec = synthesize_recording(procedural_walk(seconds=157 / 60, seed=1), "occluded", seed=2)
-    settings = {"body": "recording", "stride": 10, "smooth": smooth}  # imu_lock on: the default
-    offline = Pipeline(model, CaptureConfig(mode="window", **settings)).capture(rec)
-    eng = Pipeline(model, CaptureConfig(mode="stream", **settings)).stream(
-        rec.K, rec.cam_R, rec.cam_t, rec.fps, rest_offsets=rec.rest_offsets)
-    outs = [eng.push(rec.imu_ori[t], rec.imu_acc[t], rec.imu_valid[t], rec.kp2d[t])
-            for t in range(rec.num_frames)]
-    outs = [o for o in [*outs, eng.flush()] if o is not None]
-    torch.testing.assert_close(torch.cat([o.local_rot for o in outs]), offline.local_rot, atol=1e-4, rtol=0)
-    torch.testing.assert_close(torch.cat([o.joints for o in outs]), offline.joints, atol=1e-4, rtol=0)
+    # imu_lock on: the default; without the hinges, so that the lock alone is what is compared
+    streamed, joints, offline = streamed_and_offline(model, rec, body="recording", stride=10, smooth=smooth,
+                                                     hinges=False)
+    torch.testing.assert_close(streamed, offline.local_rot, atol=1e-4, rtol=0)
+    torch.testing.assert_close(joints, offline.joints, atol=1e-4, rtol=0)
