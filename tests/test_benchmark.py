@@ -60,6 +60,8 @@ def test_quick_benchmark_writes_every_table_result_and_plot(tmp_path, capsys):
     assert set(refined) == {("methods", c) for c in conditions} | {("sigma", "noisy:0.1")}
     assert all(m["refine"] is not None for m in refined.values())
     assert runs[("methods", "diffcap", "clean", 5, 30)]["refine"] is None
+    # the paper's tables compare the networks' output: DiffCap's sensed-bone steps are left out
+    assert all(r["metrics"]["imu_lock"] is False and r["metrics"]["hinges"] is False for r in res["runs"])
     plain_clean = runs[("methods", "diffcap", "clean", 5, 30)]
     assert refined[("methods", "clean")]["mpjpe_mm"] != plain_clean["mpjpe_mm"]
     for m in ("diffcap", "diffcap-no-camera", "imu-only", "robustcap-style"):

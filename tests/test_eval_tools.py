@@ -145,6 +145,22 @@ def test_frame_conventions_reads_where_a_rig_puts_its_knees(tmp_path, monkeypatc
     assert b["offsets_deg"]["left_ankle"][0] == pytest.approx(-math.degrees(math.atan2(5, 41)), abs=0.05)
     assert b["offsets_deg"]["right_knee"] == pytest.approx((0.0, 0.0), abs=0.01)
     assert b["standing_clips"] == 1 and max(abs(x) for x in b["left_thigh_standing_deg"]) < 0.01
+    # the plain rig standing with its left hip turned 5 degrees about X (the hip axis) in every
+    # frame: the standing thigh reads that rotation, the right one the identity
+    monkeypatch.undo()  # the plain tree again
+    flexed = tmp_path / "flexed"
+    flexed.mkdir()
+    m = factory.make_bvh(frames=60, max_angle_deg=0.0)
+    col = 0
+    for joint in m.joints:
+        if joint.name == "UpperLeg_L":
+            m.channels[:, col + joint.channels.index("Xrotation")] = 5.0
+        col += len(joint.channels)
+    write_bvh(m, flexed / "still.bvh")
+    c = tool.rig_report(str(flexed), 5)
+    assert c["standing_clips"] == 1
+    assert c["left_thigh_standing_deg"] == pytest.approx([5.0, 0.0, 0.0], abs=0.01)
+    assert c["right_thigh_standing_deg"] == pytest.approx([0.0, 0.0, 0.0], abs=0.01)
     assert tool.main([f"plain={plain}", f"leaning={leaning}"]) == 0
     out = capsys.readouterr().out
     assert "plain: 1 clips" in out and "left_knee +7.3/" in out

@@ -50,11 +50,11 @@ def test_a_capture_puts_forearms_and_shins_on_their_imus_unless_asked_not_to(mod
                                local_to_global(locked.local_rot)[:, list(SENSED)], atol=1e-5, rtol=0)
     assert on.applied()["imu_lock"] is True and off.applied()["imu_lock"] is False
     imu = torch.from_numpy(rec.imu_ori).double()
-    for cap, tight in ((locked, True), (free, False)):
-        glob = local_to_global(cap.local_rot.double())
-        err = torch.rad2deg(geodesic_angle(glob[:, list(SENSED)], imu[:, :4]))  # degrees
-        # float32 chains; an untrained network is far off
-        assert (err.max() < 0.1) if tight else (err.mean() > 5)
+    torch.testing.assert_close(local_to_global(locked.local_rot.double())[:, list(SENSED)], imu[:, :4],
+                               atol=1e-5, rtol=0)  # float32 chains
+    err = torch.rad2deg(geodesic_angle(local_to_global(free.local_rot.double())[:, list(SENSED)], imu[:, :4]))
+    assert err.mean() > 5  # an untrained network is far off
+    for cap in (locked, free):
         _, joints = forward_kinematics(cap.local_rot, cap.offsets)
         torch.testing.assert_close(cap.joints, joints + cap.trans[:, None], atol=1e-5, rtol=0)
     # the parents of the sensed bones (upper arms, thighs) and the root are the network's own
@@ -73,3 +73,17 @@ def test_a_stream_locks_as_offline_capture_does(model, smooth):
                                                      hinges=False)
     torch.testing.assert_close(streamed, offline.local_rot, atol=1e-4, rtol=0)
     torch.testing.assert_close(joints, offline.joints, atol=1e-4, rtol=0)
+
+
+def test_baselines_are_not_locked():
+    """The comparison methods are the networks' output: imu_lock and hinges are DiffCap's."""
+    from diffcap.models.baselines.config import BaselineConfig
+    from diffcap.models.baselines.networks import build_baseline
+
+    torch.manual_seed(0)
+    baseline = build_baseline(BaselineConfig.from_preset("imu-only", "tiny")).eval()
+    rec = synthesize_recording(procedural_walk(seconds=2.0, seed=1), "clean", seed=2)
+    on, off = (Pipeline(baseline, CaptureConfig(method="imu-only", body="recording", imu_lock=lock))
+               for lock in (True, False))
+    assert on.applied()["imu_lock"] is False and on.applied()["hinges"] is False
+    torch.testing.assert_close(on.capture(rec).local_rot, off.capture(rec).local_rot, atol=0, rtol=0)

@@ -186,7 +186,12 @@ def run_benchmark(
         # The steps table samples K steps in both models, every JDM step guided, spaced as the
         # paper's; the other tables the checkpoint's own sampling (for DiffCap maybe fewer steps).
         k_rows = r.table == "steps" or (r.steps != 5 and has_sampler)
+        # The paper's tables compare the methods as the paper runs them: DiffCap's own
+        # post-processing of the sensed bones (imu_lock, hinges; the ablations and baselines have
+        # none) is left out, so every row is the networks' output (with the refinement where a row
+        # says so).
         capture = CaptureConfig(method=r.method, stride=r.stride, seed=seed, refine=r.refine,
+                                imu_lock=False, hinges=False,
                                 steps=r.steps if k_rows else None,
                                 spacing="official" if k_rows else None,
                                 guided_steps=r.steps if k_rows and r.method == "diffcap" else None)

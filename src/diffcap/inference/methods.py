@@ -65,6 +65,7 @@ from diffcap.models.two_stage import TwoStageModel
 
 __all__ = [
     "CAMERA_FREE",
+    "DIFFCAP_METHODS",
     "METHOD_NAMES",
     "Models",
     "capture_method",

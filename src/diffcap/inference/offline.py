@@ -278,7 +278,8 @@ def sensed_bones_from_imus(
 
     ``root_ori``: the pelvis's world orientation (the pelvis IMU's); ``imu_ori``: the six
     sensors' world bone orientations (IMU order: left and right forearm, left and right lower
-    leg, head, pelvis), ``imu_valid`` which are usable. The world pose is ``root_ori`` times the
+    leg, head, pelvis; rotations, as every intake checks them), ``imu_valid`` which are usable
+    (a non-finite reading is skipped too). The world pose is ``root_ori`` times the
     rotations relative to the network's own pelvis (``glob_root[:, 0]``, the identity when the
     network is exact), so each sensed bone's becomes ``glob_root[:, 0] root_ori^T imu_ori`` on
     the frames its sensor is valid: in the world, exactly the sensor's. Every other bone keeps
@@ -288,10 +289,11 @@ def sensed_bones_from_imus(
     The PDM reads the same orientations but returns them 4-7 degrees off (development, no camera:
     forearms 4-5, shins 5-7 against the truth; the sensors' own error is about 1-2)."""
     out = glob_root.clone()
-    to_root = glob_root[:, 0] @ root_ori.to(glob_root.dtype).transpose(-1, -2)  # world -> network's root
-    rel = to_root[:, None] @ imu_ori[:, :4].to(glob_root.dtype)  # (frames, 4, 3, 3)
+    to_root = glob_root[:, 0] @ root_ori.to(glob_root).transpose(-1, -2)  # world -> network's root
+    rel = to_root[:, None] @ imu_ori[:, :4].to(glob_root)  # (frames, 4, 3, 3)
+    valid = imu_valid.to(glob_root.device).bool()
     for s, j in enumerate(IMU_JOINTS[:4]):
-        ok = imu_valid[:, s].bool() & torch.isfinite(rel[:, s]).flatten(-2).all(-1)
+        ok = valid[:, s] & torch.isfinite(rel[:, s]).flatten(-2).all(-1)
         out[ok, j] = rel[ok, s].to(out.dtype)
     return out
 

@@ -175,11 +175,11 @@ class CaptureConfig:
     it; 0: off). Takes the per-window sampling noise out of the motion; a stream waits this many
     frames more (docs/refinement.md)."""
     hinges: bool = True
-    """Hold each elbow to its hinge after sampling (the forearm where its IMU puts it, the upper
-    arm turned so the elbow bends only about its flexion axis; DiffCap methods only, each frame
-    on its own: :mod:`diffcap.inference.hinges`, docs/refinement.md "Elbows as hinges"). On by
-    default since session 30, on the IMU-locked forearms (``imu_lock``): held out, youthful 1.1 mm
-    better, every other set within 0.3 mm; ``--no-hinges``: the elbows as the network bends them."""
+    """Hold each elbow to its hinge after sampling: the forearm keeps its world orientation (its
+    IMU's with ``imu_lock``), the upper arm is turned so the elbow bends only about its flexion
+    axis (DiffCap methods only, each frame on its own: :mod:`diffcap.inference.hinges`,
+    docs/refinement.md "Session 29" and "Session 30"). On by default since session 30, on the
+    IMU-locked forearms: held out, youthful 1.1 mm better, every other set within 0.3 mm."""
     imu_lock: bool = True
     """Put the forearms and shins where their IMUs say they are before the refinement, the
     translation and the smoothing (the pose network returns them 4-7 degrees off the
