@@ -244,3 +244,34 @@ def test_a_fine_tune_can_take_the_new_shards_statistics(trained, tmp_path):
     assert torch.equal(new.rot6d_std, stats.rot6d_std) and not torch.equal(old.rot6d_std, stats.rot6d_std)
     assert all(torch.equal(a, b) for a, b in zip(old.state_dict().values(), new.state_dict().values(),
                                                   strict=True))  # the same weights
+
+
+def test_jdm_first_step_share_trains_the_jdm_on_what_its_sampler_feeds_it_first(tmp_path, monkeypatch):
+    """``jdm_first_step_share``: that share of the JDM's windows is pure noise labelled with the
+    JDM sampler's first timestep (the official spacing names t < T - 1 for pure noise); the
+    PDM's draw is untouched."""
+    from diffcap.train.losses import as_first_step
+
+    g = torch.Generator().manual_seed(3)
+    x_t, t = torch.zeros(6, 4, 3), torch.arange(6)
+    x_all, t_all = as_first_step(x_t, t, 500, 1.0, g)
+    assert t_all.tolist() == [500] * 6 and x_all.std() > 0.5  # noise where the input was all zeros
+    x_none, t_none = as_first_step(x_t, t, 500, 0.0, g)
+    assert torch.equal(x_none, x_t) and torch.equal(t_none, t)
+    write_walk_shards(tmp_path / "shards", range(1), seconds=1.5)
+    seen = {"jdm": [], "pdm": []}
+    cfg = TrainConfig(out=str(tmp_path / "run"), shards=str(tmp_path / "shards"), preset="tiny", jdm_steps=3,
+                      pdm_steps=1, batch=8, save_every=1000, device="cpu", threads=1,
+                      jdm_first_step_share=1.0)
+    trainer = Trainer(cfg)
+    model = trainer.method.model
+    for stage, net in (("jdm", model.jdm), ("pdm", model.pdm)):
+        real = net.forward
+        monkeypatch.setattr(net, "forward", lambda x, t, *a, _r=real, _s=stage:
+                            seen[_s].append(t.tolist()) or _r(x, t, *a))
+    trainer.run()
+    first = int(trainer.method.sampler.jdm.timesteps[0])
+    assert first < 999  # the tiny preset samples with the official spacing
+    assert all(t == [first] * 8 for t in seen["jdm"][:3])  # the JDM's 3 training steps
+    with pytest.raises(ValueError, match="jdm_first_step_share must be in"):
+        TrainConfig(out="x", shards="s", jdm_first_step_share=-0.1)

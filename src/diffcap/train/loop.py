@@ -27,7 +27,7 @@ from diffcap.models.config import JOINT_DIM, ROT_DIM, ModelConfig
 from diffcap.models.two_stage import TwoStageModel, jdm_denoiser
 from diffcap.train.dataset import ShardDataset, WindowBatch
 from diffcap.train.engine import Engine, LoopConfig, LrSchedule, Method, Precision, Stage
-from diffcap.train.losses import alphas_cumprod, fk_loss, keep_mask, noised
+from diffcap.train.losses import alphas_cumprod, as_first_step, fk_loss, keep_mask, noised
 
 __all__ = ["DiffCapMethod", "TrainConfig", "Trainer"]
 
@@ -125,6 +125,12 @@ class TrainConfig:
     """Share of the PDM's training windows noised to its sampler's first (noisiest) timestep
     instead of a uniformly drawn one (0: the paper's uniform draw). For a PDM sampled in one
     step (``--steps 1 --spacing trailing``: t = 999) that level is all inference asks of it."""
+    jdm_first_step_share: float = 0.0
+    """Share of the JDM's training windows given as its sampler meets them first: pure noise,
+    labelled with the sampler's first timestep (the official spacing's 500 for two steps: there
+    the sampler starts from pure noise although it names t = 500, a level the uniform draw trains
+    on half-noised joints), instead of the uniform draw (0: the paper's). docs/data.md,
+    "The JDM's first step"."""
     ema: float = 0.0
     """Decay of the exponential moving average of the weights the checkpoints hold (e.g. 0.995;
     0: the raw weights). A stage that ends goes on as its average."""
@@ -157,7 +163,8 @@ class TrainConfig:
     sample + a * truth`` (0: the teacher's sample alone; 1: the truth, one pass at t = 999)."""
 
     def __post_init__(self) -> None:
-        for name in ("distill_truth", "first_step_share", "time_reverse", "imu_dropout"):
+        for name in ("distill_truth", "first_step_share", "jdm_first_step_share", "time_reverse",
+                     "imu_dropout"):
             check_share(name, getattr(self, name))
         w = self.pdm_fk_weight
         if isinstance(w, bool) or not isinstance(w, (int, float)) or not (math.isfinite(w) and w >= 0.0):
@@ -171,9 +178,11 @@ class TrainConfig:
             raise ValueError("distill_truth applies with distill only")
         if self.distill is not None:
             asked = [k for k in _SAMPLING if getattr(self, k) is not None]
-            if asked or self.first_step_share:
+            if self.first_step_share or self.jdm_first_step_share:
+                asked.append("first_step_share" if self.first_step_share else "jdm_first_step_share")
+            if asked:
                 raise ValueError("distill trains the one-pass sampler (steps 1, trailing, guidance 1);"
-                                 f" it takes no {', '.join(asked) or 'first_step_share'}")
+                                 f" it takes no {', '.join(asked)}")
             if self.pdm_steps < 1:  # the saved one-pass PDM would be the teacher's first x0 guess
                 raise ValueError("distill needs pdm_steps >= 1 (the PDM is always distilled)")
             own = {Path(self.out).resolve(), (Path(self.out) / "checkpoint").resolve()}
@@ -293,6 +302,9 @@ class DiffCapMethod(Method):
         if stage == "jdm":
             x0 = m.norm_joints(batch.joints_root)
             x_t, t = noised(x0, self.abar, generator)
+            if self.cfg.jdm_first_step_share > 0.0:
+                first = int(self.sampler.jdm.timesteps[0])
+                x_t, t = as_first_step(x_t, t, first, self.cfg.jdm_first_step_share, generator)
             return mse_loss(net(x_t, t, imu_n, kp_n, keep), x0)
         with torch.no_grad():  # the PDM learns from the JDM's own estimates
             x_T = torch.randn((*imu_n.shape[:2], JOINT_DIM), generator=generator).to(imu_n.device)

@@ -49,6 +49,19 @@ def noised(
     return a.sqrt() * x0 + (1 - a).sqrt() * noise, t
 
 
+def as_first_step(
+    x_t: Float[Tensor, "batch time dim"], t: Int[Tensor, " batch"], first_step: int, share: float,
+    generator: torch.Generator,
+) -> tuple[Float[Tensor, "batch time dim"], Int[Tensor, " batch"]]:
+    """With probability ``share`` per window, ``(x_t, t)`` replaced by what a DDIM sampler feeds
+    its network first: pure standard-normal noise labelled ``first_step`` (with the official
+    spacing that label is below T - 1 although the input holds no signal)."""
+    at_first = torch.rand(x_t.shape[0], generator=generator) < share
+    pure = torch.randn(x_t.shape, generator=generator).to(x_t)
+    at = at_first.to(x_t.device)
+    return torch.where(at[:, None, None], pure, x_t), torch.where(at, torch.full_like(t, first_step), t)
+
+
 #: :func:`fk_loss` measures in decimetres, so that its size is near the normalised rotation MSE's.
 FK_LOSS_UNIT_M = 0.1
 

@@ -73,6 +73,7 @@ def train_run(cfg: TrainConfig, choice: MethodChoice) -> Path | None:
                         ("--ema", cfg.ema or None),
                         ("--lr-schedule", None if cfg.lr_schedule == "constant" else cfg.lr_schedule),
                         ("--first-step-share", cfg.first_step_share or None),
+                        ("--jdm-first-step-share", cfg.jdm_first_step_share or None),
                         ("--distill", cfg.distill), ("--time-reverse", cfg.time_reverse or None),
                         ("--imu-dropout", cfg.imu_dropout or None), ("--trainable", cfg.trainable),
                         ("--pdm-fk-weight", cfg.pdm_fk_weight or None),
