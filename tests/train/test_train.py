@@ -160,6 +160,17 @@ def test_seed_decides_the_initial_weights(tmp_path):
     assert not all(torch.equal(a[k], c[k]) for k in a)
 
 
+def recorded_levels(trainer, monkeypatch) -> dict[str, list]:
+    """The timesteps each network of ``trainer``'s model is called with, per call, as it runs."""
+    seen = {"jdm": [], "pdm": []}
+    model = trainer.method.model
+    for stage, net in (("jdm", model.jdm), ("pdm", model.pdm)):
+        real = net.forward
+        monkeypatch.setattr(net, "forward", lambda x, t, *a, _r=real, _s=stage:
+                            seen[_s].append(t.tolist()) or _r(x, t, *a))
+    return seen
+
+
 def test_first_step_share_trains_the_pdm_at_its_samplers_first_level(tmp_path, monkeypatch):
     """``first_step_share``: that share of the PDM's windows is noised to the sampler's first
     timestep (here ``--steps 1 --spacing trailing``: t = 999, saved with the model), the rest
@@ -169,14 +180,8 @@ def test_first_step_share_trains_the_pdm_at_its_samplers_first_level(tmp_path, m
                 save_every=1000, device="cpu", threads=1)
 
     def levels(name, **over):
-        seen = {"jdm": [], "pdm": []}
-        cfg = TrainConfig(out=str(tmp_path / name), **base, **over)
-        trainer = Trainer(cfg)
-        model = trainer.method.model
-        for stage, net in (("jdm", model.jdm), ("pdm", model.pdm)):
-            real = net.forward
-            monkeypatch.setattr(net, "forward", lambda x, t, *a, _r=real, _s=stage:
-                                seen[_s].append(t.tolist()) or _r(x, t, *a))
+        trainer = Trainer(TrainConfig(out=str(tmp_path / name), **base, **over))
+        seen = recorded_levels(trainer, monkeypatch)
         trainer.run()
         return seen, load_checkpoint(tmp_path / name / "checkpoint").config.sampler
 
@@ -259,16 +264,11 @@ def test_jdm_first_step_share_trains_the_jdm_on_what_its_sampler_feeds_it_first(
     x_none, t_none = as_first_step(x_t, t, 500, 0.0, g)
     assert torch.equal(x_none, x_t) and torch.equal(t_none, t)
     write_walk_shards(tmp_path / "shards", range(1), seconds=1.5)
-    seen = {"jdm": [], "pdm": []}
     cfg = TrainConfig(out=str(tmp_path / "run"), shards=str(tmp_path / "shards"), preset="tiny", jdm_steps=3,
                       pdm_steps=1, batch=8, save_every=1000, device="cpu", threads=1,
                       jdm_first_step_share=1.0)
     trainer = Trainer(cfg)
-    model = trainer.method.model
-    for stage, net in (("jdm", model.jdm), ("pdm", model.pdm)):
-        real = net.forward
-        monkeypatch.setattr(net, "forward", lambda x, t, *a, _r=real, _s=stage:
-                            seen[_s].append(t.tolist()) or _r(x, t, *a))
+    seen = recorded_levels(trainer, monkeypatch)
     trainer.run()
     first = int(trainer.method.sampler.jdm.timesteps[0])
     assert first < 999  # the tiny preset samples with the official spacing
