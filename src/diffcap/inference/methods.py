@@ -76,9 +76,8 @@ __all__ = [
 
 #: Methods that use no camera at all (not even its calibration).
 CAMERA_FREE = ("diffcap-no-camera", "imu-only")
-_DIFFCAP = ("diffcap", "diffcap-no-camera")
-DIFFCAP_METHODS = _DIFFCAP
-"""The methods that run DiffCap's two diffusion models (with and without the camera)."""
+#: The methods that run DiffCap's two diffusion models (with and without the camera).
+DIFFCAP_METHODS = ("diffcap", "diffcap-no-camera")
 
 #: One model, or models by method name (``diffcap-no-camera`` falls back to ``diffcap``'s).
 Models = nn.Module | Mapping[str, nn.Module]
@@ -95,7 +94,7 @@ def model_for(method: str, models: Models) -> TwoStageModel | BaselineModel:
         model = models[key]
     else:
         model = models
-    if method in _DIFFCAP:
+    if method in DIFFCAP_METHODS:
         if not isinstance(model, TwoStageModel):
             raise ValueError(f"method {method!r} needs a DiffCap TwoStageModel, got {type(model).__name__}")
     elif not isinstance(model, BaselineModel) or model.method != method:
@@ -273,7 +272,7 @@ def capture_method(
     f = method_features(rec, method)
     if offsets is None and body is None:
         offsets = Skeleton.smpl_neutral().offsets
-    doubt = method in _DIFFCAP
+    doubt = method in DIFFCAP_METHODS
     joints_root, glob_root, *apart = predict(
         method, models, f, stride, seed, mode=mode, sampler=sampler, batch_windows=batch_windows,
         offsets=offsets,  # one-stage without: the neutral body's joints (the estimate reads those)
@@ -293,7 +292,7 @@ def capture_method(
                        refine_offsets=None if estimate is None else estimate.fit_offsets,
                        track_offsets=None if estimate is None else estimate.track_offsets,
                        tracker=tracker, kp2d=rec.kp2d,
-                       imu=imu, refine=refine, imu_lock=imu_lock and method in _DIFFCAP,
+                       imu=imu, refine=refine, imu_lock=imu_lock and method in DIFFCAP_METHODS,
                        limb_fit=limb_fit_for(refine), unsure_mm=unsure_of(refine, disagreement))
     cap.body = estimate
     cap.disagreement_mm = disagreement

@@ -284,8 +284,9 @@ def sensed_bones_from_imus(
     network is exact), so each sensed bone's becomes ``glob_root[:, 0] root_ori^T imu_ori`` on
     the frames its sensor is valid: in the world, exactly the sensor's. Every other bone keeps
     its global rotation, so a sensed bone's children keep theirs too (the hands and feet do not
-    turn with the correction; the head is left to the network: its rotation moves no joint
-    scored).
+    turn with the correction: turning them was within 0.1 mm on development). The head is left
+    to the network: locked too, the refinement, which reads it, did 0.7 mm worse on development
+    youthful.
     The PDM reads the same orientations but returns them 4-7 degrees off (development, no camera:
     forearms 4-5, shins 5-7 against the truth; the sensors' own error is about 1-2)."""
     out = glob_root.clone()
@@ -330,13 +331,12 @@ def assemble(
     ``track_offsets`` those the root translation walks on when they are not ``offsets``:
     :attr:`~diffcap.inference.body_estimate.BodyEstimate.track_offsets`; ``imu_lock``: the
     forearms and shins first take their IMUs' orientations, :func:`sensed_bones_from_imus`)."""
-    if imu_lock and imu is not None:
-        ori, valid = torch.as_tensor(imu[0]), torch.as_tensor(imu[2])
+    ori, valid = (None, None) if imu is None else (torch.as_tensor(imu[0]), torch.as_tensor(imu[2]))
+    if imu_lock and ori is not None:
         glob_root = sensed_bones_from_imus(glob_root, root_ori, ori, valid)
     local = global_to_local(glob_root)
     local[:, 0] = root_ori
     if refine is not None and tracker is not None and tracker.use_camera and kp2d is not None:
-        ori, valid = (None, None) if imu is None else (torch.as_tensor(imu[0]), torch.as_tensor(imu[2]))
         kp = keypoints_z1(kp2d, tracker.K_inv)
         past = (None if kp2d_history is None or len(kp2d_history) == 0
                 else keypoints_z1(kp2d_history, tracker.K_inv))

@@ -423,7 +423,7 @@ class Pipeline:
             "body": body or cfg.body, "translation": cfg.translation,
             "translation_checkpoint": cfg.translation_checkpoint, "path": cfg.path, "seed": cfg.seed,
             "smooth": cfg.smooth, "hinges": self.holds_hinges, "body_proportions": cfg.body_proportions,
-            "imu_lock": cfg.imu_lock and cfg.method in DIFFCAP_METHODS,
+            "imu_lock": self.locks_imus,
             "body_gait": cfg.body_gait,
         }  # fmt: skip
 
@@ -457,6 +457,12 @@ class Pipeline:
                         cap.local_rot = hold_elbow_hinges(cap.local_rot)
                     cap.joints = rebuilt_joints(cap.local_rot, cap.offsets, cap.trans)
         return cap
+
+    @property
+    def locks_imus(self) -> bool:
+        """Whether captures put the sensed bones on their IMUs (``imu_lock``, DiffCap methods only:
+        :func:`~diffcap.inference.methods.capture_method` applies it to those alone)."""
+        return self.config.imu_lock and self.config.method in DIFFCAP_METHODS
 
     @property
     def holds_hinges(self) -> bool:
