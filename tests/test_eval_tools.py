@@ -164,3 +164,65 @@ def test_frame_conventions_reads_where_a_rig_puts_its_knees(tmp_path, monkeypatc
     assert tool.main([f"plain={plain}", f"leaning={leaning}"]) == 0
     out = capsys.readouterr().out
     assert "plain: 1 clips" in out and "left_knee +7.3/" in out
+
+
+def test_rebase_probe_turns_frames_and_keeps_the_joints(tmp_path, monkeypatch):
+    """Re-basing a frame moves no joint; the direction rule puts a leaning rig's knee and ankle
+    on a straight rig's directions; the standing rule makes a rig that stands with its left hip
+    flexed 5 degrees read the straight rig's standing thigh (the identity)."""
+    import dataclasses
+
+    import tests.bvh_factory as factory
+    import torch
+
+    from diffcap.body.skeleton import forward_kinematics
+    from diffcap.errors import InputError
+    from diffcap.io.bvh import write_bvh
+    from diffcap.io.formats import load_sequences
+
+    tool = load_tool("rebase_probe")
+    plain, leaning, flexed = tmp_path / "plain.bvh", tmp_path / "leaning.bvh", tmp_path / "flexed.bvh"
+    write_bvh(factory.make_bvh(frames=60, max_angle_deg=20.0), plain)
+    write_bvh(factory.make_bvh(frames=60, max_angle_deg=0.0), tmp_path / "still.bvh")
+    m = factory.make_bvh(frames=60, max_angle_deg=0.0)
+    col = 0
+    for joint in m.joints:
+        if joint.name == "UpperLeg_L":
+            m.channels[:, col + joint.channels.index("Xrotation")] = 5.0
+        col += len(joint.channels)
+    write_bvh(m, flexed)
+    tree = [(n, p, (0, -39, 5) if n == "LowerLeg_L" else (0, -41, -5) if n == "Foot_L" else o)
+            for n, p, o in factory.BANDAI_TREE]
+    monkeypatch.setattr(factory, "BANDAI_TREE", tree)
+    write_bvh(factory.make_bvh(frames=60, max_angle_deg=20.0), leaning)
+    monkeypatch.undo()
+    files = (plain, leaning, flexed, tmp_path / "still.bvh")
+    seq = {p.stem: next(iter(load_sequences(p, "bvh")))[1] for p in files}
+
+    turn = tool.smallest_rotation(torch.tensor([0.0, 1, 0]), torch.tensor([0.0, 0, 1]))
+    assert torch.allclose(turn @ torch.tensor([0.0, 1, 0], dtype=torch.float64),
+                          torch.tensor([0.0, 0, 1], dtype=torch.float64), atol=1e-12)
+    assert tool.angle_deg(turn) == pytest.approx(90.0, abs=1e-6)
+    s = seq["leaning"]
+    moved = tool.rebase_frame(s, 4, turn)  # any turn: the joints stay
+    before = forward_kinematics(s.local_rot.double(), s.skeleton.offsets.double())[1]
+    after = forward_kinematics(moved.local_rot.double(), moved.skeleton.offsets.double())[1]
+    assert (before - after).abs().max() < 1e-6
+    assert not torch.allclose(moved.local_rot[:, 4], s.local_rot[:, 4])
+
+    rots = tool.direction_rotations([s], [seq["plain"]], [1, 4])
+    assert tool.angle_deg(rots[1]) == pytest.approx(math.degrees(math.atan2(5, 39)), abs=0.05)
+    straight = tool.apply(s, rots)
+    for c in (4, 7):
+        d = straight.skeleton.offsets[c].double()
+        assert torch.allclose(d / d.norm(), seq["plain"].skeleton.offsets[c].double()
+                              / seq["plain"].skeleton.offsets[c].double().norm(), atol=1e-5)
+
+    std = tool.standing_rotations([seq["flexed"]], [seq["still"]], [1])
+    assert tool.angle_deg(std[1]) == pytest.approx(5.0, abs=0.01)
+    calibrated = tool.apply(seq["flexed"], std)
+    assert tool.angle_deg(tool.standing_median([calibrated], 1)) == pytest.approx(0.0, abs=0.01)
+    f = seq["flexed"]
+    short = dataclasses.replace(f, local_rot=f.local_rot[:5], trans=f.trans[:5])
+    with pytest.raises(InputError, match="stands"):  # 5 frames: too short to calibrate on
+        tool.standing_rotations([short], [seq["still"]], [1])
