@@ -46,10 +46,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--given-height", action="store_true",
                    help="give each capture the subject's stature, as a user who measured it does "
                         "(--body height:M, M the stature of the clip's own skeleton: stature_of)")
+    p.add_argument("--landmark-bias", default=None, metavar="DETECTOR",
+                   help="the proportions allow for this detector model's median landmark offsets "
+                        "(CaptureConfig.body_landmark_bias, e.g. mediapipe-studio)")
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
     torch.set_num_threads(1)
-    cfg = CaptureConfig(body="estimate", refine=False, body_proportions=a.proportions, body_gait=a.gait)
+    cfg = CaptureConfig(body="estimate", refine=False, body_proportions=a.proportions, body_gait=a.gait,
+                        body_landmark_bias=a.landmark_bias)
     pipe = Pipeline.load(a.checkpoint, cfg)
     neutral = Skeleton.smpl_neutral().offsets.norm(dim=-1)[1:]
     rows = []

@@ -260,27 +260,38 @@ def test_a_capture_builds_on_the_checkpoints_rest_directions(model, rec):
     assert torch.allclose(neutral.offsets, NEUTRAL, atol=1e-6)  # --body neutral stays the SMPL body
 
 
-def proportions_case(scale, frames: int = 240):
+def proportions_case(scale, frames: int = 240, detector=None):
     """A walk with gestures by a subject whose bones are ``scale`` (24,) x the neutral body's,
-    seen by a camera 1.5 m high (exact keypoints of its limb joints), and the same motion on
-    the neutral body as the JDM's joints: (JDM joints in the root frame with identity root
-    orientations, i.e. world axes, metres; root orientations; pixel keypoints; camera)."""
+    seen by a camera 1.5 m high (exact keypoints of its limb joints; with ``detector``, a
+    DetectorModel, each landmark moved by its median offset in the body's heading frame, as
+    the synthesis places it), and the same motion on the neutral body as the JDM's joints: (JDM
+    joints in the root frame with identity root orientations, i.e. world axes, metres; root
+    orientations; pixel keypoints; camera)."""
+    from diffcap.sensors.detector import SIDE, heading_frames, landmark_medians
+
     seq = procedural_walk(seconds=frames / 60, seed=1)
     local = torch.as_tensor(seq.local_rot).float()
     jdm = forward_kinematics(local, NEUTRAL)[1]
     trans = torch.as_tensor(seq.trans).float()[:, None]
     subject = forward_kinematics(local, NEUTRAL * scale[:, None])[1] + trans
     subject[..., 1] -= subject[..., 1].min() - 0.05
+    landmarks = torch.zeros(frames, NUM_KPTS, 3)
+    for lm, j in LANDMARK_JOINTS.items():
+        landmarks[:, lm] = subject[:, j]
+    if detector is not None:  # the offsets in the heading frame of the landmarks themselves
+        side = torch.stack([SIDE, torch.ones(NUM_KPTS), torch.ones(NUM_KPTS)], -1)
+        own = landmark_medians(detector).float() * side
+        landmarks = landmarks + torch.einsum("pa,tab->tpb", own, heading_frames(landmarks))
     centre = subject[:, 0].mean(0)
     eye = centre + torch.tensor([0.0, 1.5 - float(centre[1]), 5.0])
     R = look_at_rotation(eye, centre)
     cam = Camera(intrinsics(1200.0, 1920, 1080), R, -R @ eye, 1920, 1080)
-    uv, depth = cam.project(subject.reshape(-1, 3))
-    assert (depth > 0).all()
-    uv = uv.reshape(frames, 24, 2)
+    uv, depth = cam.project(landmarks.reshape(-1, 3))
+    uv = uv.reshape(frames, NUM_KPTS, 2)
     kp = np.zeros((frames, NUM_KPTS, 3))
-    for lm, j in LANDMARK_JOINTS.items():
-        kp[:, lm, :2], kp[:, lm, 2] = uv[:, j].numpy(), 0.95
+    for lm in LANDMARK_JOINTS:
+        assert (depth.reshape(frames, NUM_KPTS)[:, lm] > 0).all()
+        kp[:, lm, :2], kp[:, lm, 2] = uv[:, lm].numpy(), 0.95
     return (jdm - jdm[:, :1])[:, 1:], torch.eye(3).expand(frames, 3, 3), kp, cam
 
 
@@ -310,6 +321,38 @@ def test_the_keypoints_measure_the_proportions(arms, legs):
     assert abs(arm_to_leg(got[True].offsets.norm(dim=-1)) - want) < 0.1 * abs(neutral - want)
     assert arm_to_leg(got[False].offsets.norm(dim=-1)) == pytest.approx(neutral, rel=1e-4)
     assert abs(want / neutral - 1) > 0.15  # the case is not one the neutral body passes
+
+
+def test_the_proportions_allow_for_the_detectors_landmark_offsets(monkeypatch):
+    """MediaPipe's knees and ankles sit 1.7-1.8 cm above the joints, its hips 0.45 cm, its
+    shoulders 1.25 cm below, its elbows 1.1 cm above (the detector model's medians, heading
+    frame): taken for the joints, they make the limbs' proportions wrong by up to 2 cm a bone.
+    Told the detector (``landmark_bias``), the proportions put each landmark that far from its
+    joint: every limb bone then comes out in the right proportion (the size aside). A detector
+    whose offsets are all zero gives what no offsets give."""
+    from diffcap.sensors import detector as det
+
+    limbs = [4, 5, 7, 8, 18, 19, 20, 21]
+    true = NEUTRAL.norm(dim=-1)[limbs].double().numpy()
+    joints_root, root, kp, cam = proportions_case(torch.ones(24), detector=det.MEDIAPIPE_STUDIO)
+
+    def shape_error(bias, keypoints=kp):  # worst limb bone off its share of the limbs (the size aside)
+        est = BodyEstimator(cam.K, cam.R, cam.t, BodyEstimateConfig(proportions=True, landmark_bias=bias))
+        est.update(joints_root, root, keypoints)
+        ratio = est.estimate().offsets.norm(dim=-1)[limbs].double().numpy() / true
+        return float(np.abs(ratio / ratio.mean() - 1).max()), est.estimate().offsets
+
+    plain, told = shape_error(None)[0], shape_error("mediapipe-studio")[0]
+    # Measured: 5.9 % as the joints (the forearms long, the upper arms short); told, exact to 1e-6
+    # (noiseless keypoints: the offsets are all there is)
+    assert plain > 0.04 and told < 1e-4
+    groups = ("shoulders", "elbows", "wrists", "hips", "knees", "ankles")
+    zero = replace(det.MEDIAPIPE_STUDIO, name="zero", **{
+        g: replace(getattr(det.MEDIAPIPE_STUDIO, g), bias_median=(0.0, 0.0, 0.0)) for g in groups})
+    monkeypatch.setitem(det.DETECTOR_MODELS, "zero", zero)
+    assert torch.allclose(shape_error("zero")[1], shape_error(None)[1], atol=1e-6)
+    with pytest.raises(InputError, match="unknown detector model"):
+        BodyEstimator(cam.K, cam.R, cam.t, BodyEstimateConfig(landmark_bias="openpose"))
 
 
 def test_the_proportions_outvote_a_wrong_wrist_and_keep_the_size_prior():

@@ -150,6 +150,12 @@ class BodyEstimateConfig:
     relative to it."""
     proportion_points: int = 8
     """Limb keypoints a frame needs to measure the proportions."""
+    landmark_bias: str | None = None
+    """A detector model's name (:data:`diffcap.sensors.detector.DETECTOR_MODELS`): the
+    proportions take each limb keypoint for its joint moved by that detector's median landmark
+    offset (heading frame: lateral to the landmark's side, up, forward; e.g. MediaPipe's knees
+    and ankles sit 1.7-1.8 cm above the joints, its shoulders 1.25 cm below), as a real detector
+    places them. None: the keypoints are taken for the joints themselves."""
     stature_m: float | None = None
     """A measured stature (metres, ``--body height:M``): the size is the one that gives the
     capture's skeleton (the estimated proportions, the rigs' torso) this stature
@@ -365,7 +371,9 @@ class BodyEstimator:
         self._slope_sum = 0.0
         self.camera_frames = 0
         self._S = np.zeros((len(_CHAIN), len(_CHAIN)))
+        self._g = np.zeros(len(_CHAIN))
         self.proportion_frames = 0
+        self._bias_h = None if self.cfg.landmark_bias is None else landmark_offsets(self.cfg.landmark_bias)
         self._cam = None
         if K is not None and cam_R is not None and cam_t is not None:
             R = np.asarray(cam_R, np.float64)
@@ -464,40 +472,52 @@ class BodyEstimator:
         A = projection_rows(torch.from_numpy(ray[..., :2] / ray[..., 2:])).numpy()  # (n, 12, 2, 3)
         M = np.concatenate([A, (A @ np.swapaxes(D, 1, 2)[:, None]) * _ON_CHAIN[None, :, None]], -1)
         rows = M.reshape(len(M), -1, M.shape[-1])  # (n, 24, 3 + bones): the residuals' rows
+        c = np.zeros(rows.shape[:2])  # (n, 24): the residuals' constant, the landmarks' offsets
+        if self._bias_h is not None:  # the offset in world, then camera axes, through the rows
+            off = np.einsum("pa,nab->npb", self._bias_h, heading_rows(j[frames])) @ R.T  # (n, 12, 3)
+            c = (A @ off[..., None])[..., 0].reshape(len(M), -1)
 
-        def normal(w: np.ndarray) -> np.ndarray:  # sum over rows of w M^T M, per frame (batched matmuls)
-            return np.swapaxes(rows * np.repeat(w, 2, axis=1)[..., None], 1, 2) @ rows
+        def normal(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            """Per frame, over the rows weighted by w: M^T W M and M^T W c (batched matmuls)."""
+            wr = rows * np.repeat(w, 2, axis=1)[..., None]
+            return np.swapaxes(wr, 1, 2) @ rows, np.einsum("nrk,nr->nk", wr, c)
 
         k2 = cfg.proportion_kernel_m**2
         scale = 1.0 / (cfg.proportion_sd_m**2 * cfg.proportion_corr_frames)
-        S = np.zeros_like(self._S)
+        S, g = np.zeros_like(self._S), np.zeros_like(self._g)
         for _ in range(2 if self.proportion_frames == 0 else 1):
-            L = self._proportions(self._blend()[_CHAIN], self._S + S)
+            L = self._proportions(self._blend()[_CHAIN], self._S + S, self._g + g)
             x = np.concatenate([np.zeros((len(M), 3)), np.broadcast_to(L, (len(M), len(L)))], -1)
             w = use.astype(np.float64)
             for _ in range(2):  # the frame's pelvis at these lengths, then the residuals' weights
-                N = normal(w)
-                rhs = (N[:, :3, 3:] @ L)[..., None]
+                N, h = normal(w)
+                rhs = (N[:, :3, 3:] @ L + h[:, :3])[..., None]
                 x[:, :3] = -np.linalg.solve(N[:, :3, :3] + 1e-12 * np.eye(3), rhs)[..., 0]
-                r2 = ((M @ x[:, None, :, None])[..., 0] ** 2).sum(-1)
-                w = use * (k2 / (k2 + r2)) ** 2
-            N = normal(w)
+                res = (M @ x[:, None, :, None])[..., 0] + c.reshape(len(M), -1, 2)
+                w = use * (k2 / (k2 + (res**2).sum(-1))) ** 2
+            N, h = normal(w)
             TT, TL, LL = N[:, :3, :3] + 1e-12 * np.eye(3), N[:, :3, 3:], N[:, 3:, 3:]
-            Sf = LL - np.swapaxes(TL, 1, 2) @ np.linalg.solve(TT, TL)
-            good = np.isfinite(Sf).all((1, 2))  # a keypoint far beyond any image overflows
-            S = scale * Sf[good].sum(0)
+            TTinv_TL = np.linalg.solve(TT, TL)
+            Sf = LL - np.swapaxes(TL, 1, 2) @ TTinv_TL
+            gf = h[:, 3:] - (np.swapaxes(TTinv_TL, 1, 2) @ h[:, :3, None])[..., 0]
+            # a keypoint far beyond any image overflows
+            good = np.isfinite(Sf).all((1, 2)) & np.isfinite(gf).all(1)
+            S, g = scale * Sf[good].sum(0), scale * gf[good].sum(0)
         self._S += S
+        self._g += g
         self.proportion_frames += int(good.sum())
 
-    def _proportions(self, prior: np.ndarray, S: np.ndarray) -> np.ndarray:
-        """The chain bones' lengths (metres) the keypoints' normal equations ``S`` and the prior
-        (each bone within ``proportion_prior`` of ``prior``) give, scaled back to the prior's
-        leg length: the keypoints fix proportions, not size, and the legs' length is what the
-        root translation's strides and the size prior stand on."""
+    def _proportions(self, prior: np.ndarray, S: np.ndarray, g: np.ndarray | None = None) -> np.ndarray:
+        """The chain bones' lengths (metres) the keypoints' normal equations ``S L + g = 0``
+        (``g`` None: the estimator's own) and the prior (each bone within ``proportion_prior``
+        of ``prior``) give, scaled back to the prior's leg length: the keypoints fix
+        proportions, not size, and the legs' length is what the root translation's strides and
+        the size prior stand on."""
         if not S.any():
             return prior
+        g = self._g if g is None else g
         P = np.diag((self.cfg.proportion_prior * prior) ** -2.0)
-        L = np.linalg.solve(S + P, P @ prior)
+        L = np.linalg.solve(S + P, P @ prior - g)
         return L * (prior[_LEGS].sum() / L[_LEGS].sum())
 
     def _blend(self, prior: np.ndarray | None = None) -> np.ndarray:
@@ -703,3 +723,25 @@ def body_summary(est: BodyEstimate) -> dict:
             "frames": est.frames, "camera_frames": est.camera_frames,
             "proportion_frames": est.proportion_frames,
             "gait_size": None if est.gait_size is None else round(est.gait_size, 4)}
+
+
+def landmark_offsets(detector: str) -> np.ndarray:
+    """(12, 3) metres: the named detector model's median offset of each limb landmark from its
+    joint, heading frame rows (left, up, forward), lateral already turned to the landmark's side."""
+    from diffcap.sensors.detector import DETECTOR_MODELS, SIDE, landmark_medians
+
+    if detector not in DETECTOR_MODELS:
+        raise InputError("landmark_bias",
+                         f"unknown detector model {detector!r} (known: {sorted(DETECTOR_MODELS)})")
+    med = landmark_medians(DETECTOR_MODELS[detector]).double().numpy()[LIMB_LANDMARKS]
+    return med * np.stack([SIDE.double().numpy()[LIMB_LANDMARKS], np.ones(12), np.ones(12)], -1)
+
+
+def heading_rows(world: np.ndarray) -> np.ndarray:
+    """(n, 3, 3): the body's left, up and forward directions (world, unit; rows) from the hips
+    and shoulders of ``world`` (n, 24, 3) joints, as the detector model's heading frame."""
+    left = (world[:, 1] - world[:, 2]) + (world[:, 16] - world[:, 17])
+    left = left * np.array([1.0, 0.0, 1.0]) + np.array([1e-9, 0.0, 0.0])
+    left /= np.linalg.norm(left, axis=-1, keepdims=True)
+    up = np.broadcast_to(np.array([0.0, 1.0, 0.0]), left.shape)
+    return np.stack([left, up, np.cross(left, up)], -2)

@@ -142,6 +142,10 @@ class CaptureConfig:
     root's image motion against the pelvis IMU, :mod:`diffcap.inference.gait_size`; walking and
     running only). Off by default: better bones over three stature scales on development and
     held-out youthful, but a worse root on held-out Bandai-1 (docs/body.md, "Session 27")."""
+    body_landmark_bias: str | None = None
+    """With ``body_proportions``: the detector model (:data:`diffcap.sensors.detector.DETECTOR_MODELS`)
+    whose median landmark-to-joint offsets the proportions allow for
+    (``BodyEstimateConfig.landmark_bias``); None: keypoints taken as the joints."""
     body_proportions: bool = True
     """With body "estimate" or "height:M" and a calibrated camera: also measure the proportions of the hips,
     legs, spine, collars and arms on the keypoints (:meth:`BodyEstimator._measure`): they are
@@ -507,7 +511,8 @@ class Pipeline:
         cam_t) or nothing. With a body file, that body fixed, the root walking on the estimate."""
         kind, stature = parse_body(self.config.body)
         cfg = BodyEstimateConfig(proportions=self.config.body_proportions, gait=self.config.body_gait,
-                                 stature_m=stature if kind == "height" else None)
+                                 stature_m=stature if kind == "height" else None,
+                                 landmark_bias=self.config.body_landmark_bias)
         own = BodyEstimator(*camera, config=cfg, directions=self.rest_directions, lengths=self.rest_lengths,
                             fps=fps)
         return own if self.fixed_body is None else FixedBody(self.fixed_body, own)

@@ -142,6 +142,9 @@ MEDIAPIPE_STUDIO = DetectorModel(
     description="MediaPipe Pose heavy, 1080p studio video at 4-6 m (REFERENCE table)",
 )
 
+#: Detector models by name (what ``BodyEstimateConfig.landmark_bias`` names).
+DETECTOR_MODELS: dict[str, DetectorModel] = {MEDIAPIPE_STUDIO.name: MEDIAPIPE_STUDIO}
+
 _I = MEDIAPIPE_INDEX
 _GROUPS: dict[str, tuple[str, ...]] = {
     "shoulders": ("left_shoulder", "right_shoulder"),
@@ -187,6 +190,12 @@ def _table(model: DetectorModel) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     sd = torch.tensor([e.sd for e in errs]) / 100
     corr = torch.tensor([e.corr_frames for e in errs])
     return median, spread, sd, corr
+
+
+def landmark_medians(model: DetectorModel) -> Float[Tensor, "33 3"]:
+    """Each landmark's median offset from its joint (metres, heading frame: lateral toward the
+    landmark's side, up, forward): what every sequence's constant bias is drawn around."""
+    return _table(model)[0]
 
 
 @dataclass(frozen=True, eq=False)
