@@ -226,3 +226,32 @@ def test_rebase_probe_turns_frames_and_keeps_the_joints(tmp_path, monkeypatch):
     short = dataclasses.replace(f, local_rot=f.local_rot[:5], trans=f.trans[:5])
     with pytest.raises(InputError, match="stands"):  # 5 frames: too short to calibrate on
         tool.standing_rotations([short], [seq["still"]], [1])
+
+
+def test_jdm_windows_reads_the_camera_only_through_the_token(tmp_path, capsys):
+    """The no-camera figure drops the keypoint token: moving every keypoint changes the
+    camera figure and leaves it; a set that matches no shard is one clear error."""
+    import dataclasses
+
+    import torch
+    from tests.train.test_train import write_walk_shards
+
+    from diffcap.models.checkpoint import load_checkpoint
+    from diffcap.models.shipped import SHIPPED as SHIPPED_MODEL
+    from diffcap.train.dataset import ShardDataset
+
+    tool = load_tool("jdm_windows")
+    write_walk_shards(tmp_path / "shards", range(2), seconds=2.0)
+    model = load_checkpoint(SHIPPED_MODEL).eval()
+    batch = ShardDataset(tmp_path / "shards").sample(4, torch.Generator().manual_seed(0))
+    x_T = torch.randn((4, batch.imu.shape[1], 69), generator=torch.Generator().manual_seed(1))
+    moved = dataclasses.replace(batch, kp=batch.kp + torch.tensor([40.0, -25.0, 0.0]))
+    cam, nocam = (tool.jdm_mpjpe_mm(model, batch, x_T, c) for c in (True, False))
+    assert 0 < cam < 1000 and 0 < nocam < 1000
+    assert tool.jdm_mpjpe_mm(model, moved, x_T, False) == pytest.approx(nocam, abs=1e-6)
+    assert tool.jdm_mpjpe_mm(model, moved, x_T, True) != pytest.approx(cam, abs=1e-3)
+    args = ["--shards", str(tmp_path / "shards"), "--windows", "8", "--threads", "1"]
+    assert tool.main([*args, "--set", "walks=walk", f"shipped={SHIPPED_MODEL}"]) == 0
+    assert "walks" in capsys.readouterr().out
+    assert tool.main([*args, "--set", "none=nomatch", f"shipped={SHIPPED_MODEL}"]) == 2
+    assert "no shards" in capsys.readouterr().err
