@@ -222,6 +222,28 @@ def test_rebase_probe_turns_frames_and_keeps_the_joints(tmp_path, monkeypatch):
     assert tool.angle_deg(std[1]) == pytest.approx(5.0, abs=0.01)
     calibrated = tool.apply(seq["flexed"], std)
     assert tool.angle_deg(tool.standing_median([calibrated], 1)) == pytest.approx(0.0, abs=0.01)
+    # parents and children together: the pelvis tilted, the left hip and knee turned, still
+    tilt = factory.make_bvh(frames=60, max_angle_deg=0.0)
+    col = 0
+    for joint in tilt.joints:
+        for name, axis, deg in (("Hips", "Xrotation", 3.0), ("UpperLeg_L", "Zrotation", 4.0),
+                                ("LowerLeg_L", "Xrotation", -3.0)):
+            if joint.name == name:
+                tilt.channels[:, col + joint.channels.index(axis)] = deg
+        col += len(joint.channels)
+    write_bvh(tilt, tmp_path / "tilt.bvh")
+    t = next(iter(load_sequences(tmp_path / "tilt.bvh", "bvh")))[1]
+    rots = tool.standing_rotations([t], [seq["still"]], [0, 1, 4])
+    assert tool.angle_deg(rots[0]) == pytest.approx(3.0, abs=0.05)
+    done = tool.apply(t, rots)
+    want_up = tool.standing_median([seq["still"]], 0)
+    assert torch.allclose(tool.standing_median([done], 0), want_up, atol=1e-6)
+    for j in (1, 4):
+        want = tool.standing_median([seq["still"]], j)
+        assert torch.allclose(tool.standing_median([done], j), want, atol=1e-6)
+    p0 = forward_kinematics(t.local_rot.double(), t.skeleton.offsets.double())[1]
+    p1 = forward_kinematics(done.local_rot.double(), done.skeleton.offsets.double())[1]
+    assert (p0 - p1).abs().max() < 1e-6
     f = seq["flexed"]
     short = dataclasses.replace(f, local_rot=f.local_rot[:5], trans=f.trans[:5])
     with pytest.raises(InputError, match="stands"):  # 5 frames: too short to calibrate on

@@ -22,23 +22,22 @@ import torch
 
 from diffcap.diffusion.ddim import DdimSampler
 from diffcap.errors import InputError
+from diffcap.inference.offline import sample_jdm
 from diffcap.models.checkpoint import load_checkpoint
 from diffcap.models.config import JOINT_DIM
-from diffcap.models.two_stage import TwoStageModel, jdm_denoiser
+from diffcap.models.two_stage import TwoStageModel
 from diffcap.train.dataset import ShardDataset, WindowBatch
 
 
 def jdm_mpjpe_mm(model: TwoStageModel, batch: WindowBatch, x_T: torch.Tensor, camera: bool) -> float:
     """The JDM's sampled joints against ``batch``'s truth, MPJPE mm (root frame): with the
-    keypoint token and the checkpoint's guidance, or (``camera`` False) with it dropped."""
-    s = DdimSampler.from_config(model.config.sampler).jdm
+    keypoint token and the checkpoint's guidance, or (``camera`` False) with it dropped; the
+    capture's own sampling call (:func:`diffcap.inference.offline.sample_jdm`)."""
+    sampler = DdimSampler.from_config(model.config.sampler)
     imu_n, kp_n = model.norm_imu(batch.imu), model.norm_kp(batch.kp)
-    keep = torch.full((imu_n.shape[0],), camera)
-    fn = jdm_denoiser(model, imu_n, kp_n, model.jdm.encode_keypoints(kp_n, keep),
-                      s.guidance if camera else 1.0, s.guided_at)
     with torch.no_grad():
-        joints = model.denorm_joints(s.sample(fn, x_T.shape, x_T=x_T)).reshape(batch.joints_root.shape)
-    return float((joints - batch.joints_root).norm(dim=-1).mean() * 1000.0)
+        joints = model.denorm_joints(sample_jdm(model, sampler, imu_n, kp_n, camera, x_T).float())
+    return float((joints.reshape(batch.joints_root.shape) - batch.joints_root).norm(dim=-1).mean() * 1000.0)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -47,7 +46,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--shards", required=True, help="a folder of diffcap preprocess shards")
     ap.add_argument("--set", action="append", required=True, metavar="NAME=REGEX",
                     help="shards whose name matches REGEX (repeatable)")
-    ap.add_argument("--windows", type=int, default=512, help="windows per set (in batches of 128)")
+    ap.add_argument("--windows", type=int, default=512,
+                    help="windows per set (batches of up to 128; rounded up to whole batches)")
     ap.add_argument("--seed", type=int, default=5)
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args(argv)
@@ -56,6 +56,10 @@ def main(argv: list[str] | None = None) -> int:
         pairs = [(spec.partition("=")[0], spec.partition("=")[2]) for spec in args.checkpoints + args.set]
         if any(not name or not value for name, value in pairs):
             raise InputError("arguments", "expected NAME=VALUE pairs")
+        for group in (pairs[:len(args.checkpoints)], pairs[len(args.checkpoints):]):
+            names = [name for name, _ in group]
+            if len(set(names)) != len(names):
+                raise InputError("arguments", f"a name given twice: {names}")
         models = {name: load_checkpoint(path).eval() for name, path in pairs[:len(args.checkpoints)]}
         sets = {name: ShardDataset(args.shards, include=regex, exclude=r"_mirror$")
                 for name, regex in pairs[len(args.checkpoints):]}
@@ -67,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     for set_name, data in sets.items():
         g = torch.Generator().manual_seed(args.seed)
         draws = []
-        for _ in range(max(1, args.windows // batch)):
+        for _ in range(max(1, -(-args.windows // batch))):
             b = data.sample(batch, g)
             draws.append((b, torch.randn((batch, b.imu.shape[1], JOINT_DIM), generator=g)))
         for name, model in models.items():

@@ -3,17 +3,20 @@ every clip of a folder (the physical joints stay where they are), synthesize its
 re-based frames, capture and score as ``diffcap eval`` does (docs/data.md, "Re-based bone
 frames, measured"):
 
-    python tools/rebase_probe.py DATA OUT.json --rule direction --bones 4,5,7,8 [--method M]
-    python tools/rebase_probe.py DATA OUT.json --rule standing --bones 0,1,2,4,5 --calib FOLDER
+    python tools/rebase_probe.py DATA OUT.json --rule direction --bones 4,5 --reference WORK/data/bn2 \
+        [--method M]
+    python tools/rebase_probe.py DATA OUT.json --rule standing --bones 0,1,2,4,5 --reference WORK/data/bn2 \
+        [--calib FOLDER]
 
 A bone frame turned by a constant ``R`` (``G' = G R``) takes its children with it (their local
 rotations ``R^T L`` and offsets ``R^T o``), so forward kinematics and the truth's joints do not
 change; what changes is what the rotations, and the virtual IMUs riding these frames, read.
 
 - ``direction``: each bone's frame turned, by the smallest rotation (the twist kept), so that
-  its child's offset points where the reference rig's does (``--reference``, default: a sample
-  of Bandai-Namco 2's training clips; the rig 85 % of the shards come from). Bones: the limb
-  parents 1, 2 (thighs), 4, 5 (shins), 16, 17 (upper arms), 18, 19 (forearms).
+  its child's offset points where the reference rig's does (``--reference``: e.g. Bandai-Namco
+  2's training clips, the rig 85 % of the shards come from; every ``--reference-step``-th clip
+  whose name lacks ``--exclude``). Bones: the limb parents 1, 2 (thighs), 4, 5 (shins), 16, 17
+  (upper arms), 18, 19 (forearms).
 - ``standing``: each bone's frame re-based so that the standing frames of ``--calib``'s clips
   (the rig's, not necessarily the scored ones) read the reference clips' standing medians: the
   local rotation, and for the pelvis (0) its tilt only (the heading is the clip's).

@@ -267,7 +267,7 @@ def proportions_case(scale, frames: int = 240, detector=None):
     the synthesis places it), and the same motion on the neutral body as the JDM's joints: (JDM
     joints in the root frame with identity root orientations, i.e. world axes, metres; root
     orientations; pixel keypoints; camera)."""
-    from diffcap.sensors.detector import SIDE, heading_frames, landmark_medians
+    from diffcap.sensors.detector import detector_errors, draw_detector, landmark_medians
 
     seq = procedural_walk(seconds=frames / 60, seed=1)
     local = torch.as_tensor(seq.local_rot).float()
@@ -278,14 +278,15 @@ def proportions_case(scale, frames: int = 240, detector=None):
     landmarks = torch.zeros(frames, NUM_KPTS, 3)
     for lm, j in LANDMARK_JOINTS.items():
         landmarks[:, lm] = subject[:, j]
-    if detector is not None:  # the offsets in the heading frame of the landmarks themselves
-        side = torch.stack([SIDE, torch.ones(NUM_KPTS), torch.ones(NUM_KPTS)], -1)
-        own = landmark_medians(detector).float() * side
-        landmarks = landmarks + torch.einsum("pa,tab->tpb", own, heading_frames(landmarks))
     centre = subject[:, 0].mean(0)
     eye = centre + torch.tensor([0.0, 1.5 - float(centre[1]), 5.0])
     R = look_at_rotation(eye, centre)
     cam = Camera(intrinsics(1200.0, 1920, 1080), R, -R @ eye, 1920, 1080)
+    if detector is not None:  # the synthesis' own errors, each bias at its median, nothing else
+        draw = draw_detector(detector, frames, 60.0, torch.Generator().manual_seed(0))
+        draw = replace(draw, bias=landmark_medians(detector), drift=torch.zeros_like(draw.drift),
+                       gross=torch.zeros_like(draw.gross))
+        landmarks = landmarks + detector_errors(draw, landmarks, cam).float()
     uv, depth = cam.project(landmarks.reshape(-1, 3))
     uv = uv.reshape(frames, NUM_KPTS, 2)
     kp = np.zeros((frames, NUM_KPTS, 3))

@@ -63,6 +63,7 @@ from diffcap.body.skeleton import Skeleton
 from diffcap.errors import InputError
 from diffcap.indices import PARENTS, PELVIS_IMU
 from diffcap.inference.gait_size import LIMB_JOINTS, LIMB_LANDMARKS, GaitCue, gait_scale
+from diffcap.sensors.detector import heading_from
 from diffcap.sensors.imu import ImuSites
 from diffcap.sensors.keypoint_geometry import projection_rows
 
@@ -450,11 +451,15 @@ class BodyEstimator:
         joints (metres, pelvis at 0), ``kp`` (n, 33, 3) pixels + confidence.
 
         Each frame's limb landmark ``i`` sits on the camera ray of its keypoint ``u_i`` (Z = 1
-        plane): ``X_i = T + sum_k L_k d_k`` over the bones k between the pelvis and joint i, with
-        ``d_k`` the bone's camera-frame direction in the JDM's pose, ``T`` the frame's camera-frame
-        pelvis and ``L_k`` the bone lengths shared by every frame. The algebraic residual
-        ``(X_i)_xy - u_i (X_i)_z`` (metres at the point's depth) is linear in (T, L); T is
-        eliminated per frame (Schur complement), leaving normal equations in L alone. They fix
+        plane): ``X_i = T + sum_k L_k d_k + o_i`` over the bones k between the pelvis and joint
+        i, with ``d_k`` the bone's camera-frame direction in the JDM's pose, ``T`` the frame's
+        camera-frame pelvis, ``L_k`` the bone lengths shared by every frame and ``o_i`` the
+        landmark's offset from its joint (``landmark_bias``: the detector's median, heading
+        frame of the JDM's pose turned to camera axes, metres; else 0). The algebraic residual
+        ``(X_i)_xy - u_i (X_i)_z`` (metres at the point's depth) is affine in (T, L); T is
+        eliminated per frame (Schur complement), leaving normal equations ``S L + g = 0`` in L
+        alone (``g`` = 0 without offsets). The offsets are metres while the size is the
+        prior's until the cues set it: a size off by e leaves about e times the offsets. They fix
         the proportions, not the size (a body s times larger s times farther looks the same):
         the size stays the camera cue's and the prior's. Geman-McClure weights at the estimate
         so far (offline, where one call brings every frame, two passes)."""
@@ -474,7 +479,8 @@ class BodyEstimator:
         rows = M.reshape(len(M), -1, M.shape[-1])  # (n, 24, 3 + bones): the residuals' rows
         c = np.zeros(rows.shape[:2])  # (n, 24): the residuals' constant, the landmarks' offsets
         if self._bias_h is not None:  # the offset in world, then camera axes, through the rows
-            off = np.einsum("pa,nab->npb", self._bias_h, heading_rows(j[frames])) @ R.T  # (n, 12, 3)
+            heading = heading_from(*torch.from_numpy(j[frames][:, [1, 2, 16, 17]]).unbind(1)).numpy()
+            off = np.einsum("pa,nab->npb", self._bias_h, heading) @ R.T  # (n, 12, 3) camera axes
             c = (A @ off[..., None])[..., 0].reshape(len(M), -1)
 
         def normal(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -735,13 +741,3 @@ def landmark_offsets(detector: str) -> np.ndarray:
                          f"unknown detector model {detector!r} (known: {sorted(DETECTOR_MODELS)})")
     med = landmark_medians(DETECTOR_MODELS[detector]).double().numpy()[LIMB_LANDMARKS]
     return med * np.stack([SIDE.double().numpy()[LIMB_LANDMARKS], np.ones(12), np.ones(12)], -1)
-
-
-def heading_rows(world: np.ndarray) -> np.ndarray:
-    """(n, 3, 3): the body's left, up and forward directions (world, unit; rows) from the hips
-    and shoulders of ``world`` (n, 24, 3) joints, as the detector model's heading frame."""
-    left = (world[:, 1] - world[:, 2]) + (world[:, 16] - world[:, 17])
-    left = left * np.array([1.0, 0.0, 1.0]) + np.array([1e-9, 0.0, 0.0])
-    left /= np.linalg.norm(left, axis=-1, keepdims=True)
-    up = np.broadcast_to(np.array([0.0, 1.0, 0.0]), left.shape)
-    return np.stack([left, up, np.cross(left, up)], -2)

@@ -227,6 +227,10 @@ class CaptureConfig:
             if getattr(self, name) is not None:
                 one_of(name, ("official", "trailing"))
         parse_body(self.body)
+        if self.body_landmark_bias is not None:
+            from diffcap.sensors.detector import DETECTOR_MODELS
+
+            one_of("body_landmark_bias", tuple(DETECTOR_MODELS))
         for name, low in (("stride", 1), ("steps", 1), ("jdm_ddim_steps", 1), ("guided_steps", 0),
                           ("seed", None), ("threads", 0), ("smooth", 0)):
             v = getattr(self, name)

@@ -318,9 +318,15 @@ def draw_detector(model: DetectorModel, frames: int, fps: float, generator: torc
 def heading_frames(landmarks_world: Float[Tensor, "time 33 3"]) -> Float[Tensor, "time 3 3"]:
     """Rows: the body's left, up and forward directions (world, unit) from its hips and shoulders."""
     i = MEDIAPIPE_INDEX
-    left = (landmarks_world[:, i["left_hip"]] - landmarks_world[:, i["right_hip"]]) + (
-        landmarks_world[:, i["left_shoulder"]] - landmarks_world[:, i["right_shoulder"]]
-    )
+    return heading_from(*(landmarks_world[:, i[n]] for n in ("left_hip", "right_hip", "left_shoulder",
+                                                           "right_shoulder")))
+
+
+def heading_from(left_hip: Tensor, right_hip: Tensor, left_shoulder: Tensor,
+                 right_shoulder: Tensor) -> Float[Tensor, "time 3 3"]:
+    """Rows: the body's left, up and forward directions (world, Y up, unit) from its hips' and
+    shoulders' world positions (time, 3) each, metres: the detector model's heading frame."""
+    left = (left_hip - right_hip) + (left_shoulder - right_shoulder)
     left = left * torch.tensor([1.0, 0.0, 1.0], dtype=left.dtype)
     left = torch.nn.functional.normalize(left + torch.tensor([1e-9, 0.0, 0.0], dtype=left.dtype), dim=-1)
     up = torch.zeros_like(left)
