@@ -117,6 +117,19 @@ def test_body_checks_per_bone_report_separates_size_from_proportions():
     assert long["within_2cm"] == 0.5 and long["within_2cm_size_exact"] == 1.0
 
 
+def still_bvh(factory, turns: dict[tuple[str, str], float]):
+    """The factory's rig standing still, with these (joint, rotation channel) -> degrees set in
+    every frame."""
+    m = factory.make_bvh(frames=60, max_angle_deg=0.0)
+    col = 0
+    for joint in m.joints:
+        for (name, axis), deg in turns.items():
+            if joint.name == name:
+                m.channels[:, col + joint.channels.index(axis)] = deg
+        col += len(joint.channels)
+    return m
+
+
 def test_frame_conventions_reads_where_a_rig_puts_its_knees(tmp_path, monkeypatch, capsys):
     """A T-pose rig standing still: every child on its T-pose axis and the standing thighs the
     identity; the same rig with its left knee 5 cm in front of the hip and the ankle 5 cm
@@ -150,13 +163,7 @@ def test_frame_conventions_reads_where_a_rig_puts_its_knees(tmp_path, monkeypatc
     monkeypatch.undo()  # the plain tree again
     flexed = tmp_path / "flexed"
     flexed.mkdir()
-    m = factory.make_bvh(frames=60, max_angle_deg=0.0)
-    col = 0
-    for joint in m.joints:
-        if joint.name == "UpperLeg_L":
-            m.channels[:, col + joint.channels.index("Xrotation")] = 5.0
-        col += len(joint.channels)
-    write_bvh(m, flexed / "still.bvh")
+    write_bvh(still_bvh(factory, {("UpperLeg_L", "Xrotation"): 5.0}), flexed / "still.bvh")
     c = tool.rig_report(str(flexed), 5)
     assert c["standing_clips"] == 1
     assert c["left_thigh_standing_deg"] == pytest.approx([5.0, 0.0, 0.0], abs=0.01)
@@ -184,13 +191,7 @@ def test_rebase_probe_turns_frames_and_keeps_the_joints(tmp_path, monkeypatch):
     plain, leaning, flexed = tmp_path / "plain.bvh", tmp_path / "leaning.bvh", tmp_path / "flexed.bvh"
     write_bvh(factory.make_bvh(frames=60, max_angle_deg=20.0), plain)
     write_bvh(factory.make_bvh(frames=60, max_angle_deg=0.0), tmp_path / "still.bvh")
-    m = factory.make_bvh(frames=60, max_angle_deg=0.0)
-    col = 0
-    for joint in m.joints:
-        if joint.name == "UpperLeg_L":
-            m.channels[:, col + joint.channels.index("Xrotation")] = 5.0
-        col += len(joint.channels)
-    write_bvh(m, flexed)
+    write_bvh(still_bvh(factory, {("UpperLeg_L", "Xrotation"): 5.0}), flexed)
     tree = [(n, p, (0, -39, 5) if n == "LowerLeg_L" else (0, -41, -5) if n == "Foot_L" else o)
             for n, p, o in factory.BANDAI_TREE]
     monkeypatch.setattr(factory, "BANDAI_TREE", tree)
@@ -223,14 +224,8 @@ def test_rebase_probe_turns_frames_and_keeps_the_joints(tmp_path, monkeypatch):
     calibrated = tool.apply(seq["flexed"], std)
     assert tool.angle_deg(tool.standing_median([calibrated], 1)) == pytest.approx(0.0, abs=0.01)
     # parents and children together: the pelvis tilted, the left hip and knee turned, still
-    tilt = factory.make_bvh(frames=60, max_angle_deg=0.0)
-    col = 0
-    for joint in tilt.joints:
-        for name, axis, deg in (("Hips", "Xrotation", 3.0), ("UpperLeg_L", "Zrotation", 4.0),
-                                ("LowerLeg_L", "Xrotation", -3.0)):
-            if joint.name == name:
-                tilt.channels[:, col + joint.channels.index(axis)] = deg
-        col += len(joint.channels)
+    tilt = still_bvh(factory, {("Hips", "Xrotation"): 3.0, ("UpperLeg_L", "Zrotation"): 4.0,
+                               ("LowerLeg_L", "Xrotation"): -3.0})
     write_bvh(tilt, tmp_path / "tilt.bvh")
     t = next(iter(load_sequences(tmp_path / "tilt.bvh", "bvh")))[1]
     rots = tool.standing_rotations([t], [seq["still"]], [0, 1, 4])
