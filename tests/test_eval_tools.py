@@ -267,8 +267,20 @@ def test_jdm_windows_reads_the_camera_only_through_the_token(tmp_path, capsys):
     assert 0 < cam < 1000 and 0 < nocam < 1000
     assert tool.jdm_mpjpe_mm(model, moved, x_T, False) == pytest.approx(nocam, abs=1e-6)
     assert tool.jdm_mpjpe_mm(model, moved, x_T, True) != pytest.approx(cam, abs=1e-3)
+    # a known case of the direction error: the left ankle turned 10 degrees about the knee
+    from diffcap.geometry import axis_rotation
+
+    truth = batch.joints_root
+    turned = truth.clone()
+    knee, ankle = truth[..., 3, :], truth[..., 6, :]  # joints 4 and 7 (the pelvis is not in the 23)
+    turned[..., 6, :] = knee + (ankle - knee) @ axis_rotation("X", torch.tensor(0.1745329)).T
+    err = tool.bone_direction_deg(turned, truth)
+    assert float(err["shin"].min()) == pytest.approx(10.0, abs=0.01)
+    assert float(err["shin"].max()) == pytest.approx(10.0, abs=0.01)
+    assert all(float(err[b].max()) < 1e-3 for b in ("thigh", "upper arm", "forearm", "spine"))
     args = ["--shards", str(tmp_path / "shards"), "--windows", "8", "--threads", "1"]
-    assert tool.main([*args, "--set", "walks=walk", f"shipped={SHIPPED_MODEL}"]) == 0
-    assert "walks" in capsys.readouterr().out
+    assert tool.main([*args, "--directions", "--set", "walks=walk", f"shipped={SHIPPED_MODEL}"]) == 0
+    out = capsys.readouterr().out
+    assert "walks" in out and "bone directions" in out and "shin" in out
     assert tool.main([*args, "--set", "none=nomatch", f"shipped={SHIPPED_MODEL}"]) == 2
     assert "no shards" in capsys.readouterr().err

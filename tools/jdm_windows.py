@@ -28,16 +28,40 @@ from diffcap.models.config import JOINT_DIM
 from diffcap.models.two_stage import TwoStageModel
 from diffcap.train.dataset import ShardDataset, WindowBatch
 
+#: Bones whose direction ``--directions`` reports: (parent joint, child joint), SMPL-24 (left side).
+BONES = {"thigh": (1, 4), "shin": (4, 7), "upper arm": (16, 18), "forearm": (18, 20), "spine": (0, 9)}
 
-def jdm_mpjpe_mm(model: TwoStageModel, batch: WindowBatch, x_T: torch.Tensor, camera: bool) -> float:
-    """The JDM's sampled joints against ``batch``'s truth, MPJPE mm (root frame): with the
-    keypoint token and the checkpoint's guidance, or (``camera`` False) with it dropped; the
-    capture's own sampling call (:func:`diffcap.inference.offline.sample_jdm`)."""
+
+def jdm_joints(model: TwoStageModel, batch: WindowBatch, x_T: torch.Tensor, camera: bool) -> torch.Tensor:
+    """The JDM's sampled joints (B, N, 23, 3), metres, root frame: with the keypoint token and
+    the checkpoint's guidance, or (``camera`` False) with it dropped; the capture's own sampling
+    call (:func:`diffcap.inference.offline.sample_jdm`)."""
     sampler = DdimSampler.from_config(model.config.sampler)
     imu_n, kp_n = model.norm_imu(batch.imu), model.norm_kp(batch.kp)
     with torch.no_grad():
         joints = model.denorm_joints(sample_jdm(model, sampler, imu_n, kp_n, camera, x_T).float())
-    return float((joints.reshape(batch.joints_root.shape) - batch.joints_root).norm(dim=-1).mean() * 1000.0)
+    return joints.reshape(batch.joints_root.shape)
+
+
+def jdm_mpjpe_mm(model: TwoStageModel, batch: WindowBatch, x_T: torch.Tensor, camera: bool) -> float:
+    """The JDM's sampled joints against ``batch``'s truth, MPJPE mm (root frame)."""
+    return float((jdm_joints(model, batch, x_T, camera) - batch.joints_root).norm(dim=-1).mean() * 1000.0)
+
+
+def bone_direction_deg(joints: torch.Tensor, truth: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Per bone of :data:`BONES`, every frame's angle (degrees) between the bone's direction in
+    ``joints`` and in ``truth`` (both (..., 23, 3) root-frame joints 1-23, the pelvis at 0):
+    the pose apart from where a rig places its joints along the bones."""
+    def with_pelvis(j: torch.Tensor) -> torch.Tensor:
+        return torch.cat([torch.zeros_like(j[..., :1, :]), j], -2)
+
+    p, t = with_pelvis(joints), with_pelvis(truth)
+    out = {}
+    for name, (a, c) in BONES.items():
+        u = torch.nn.functional.normalize(p[..., c, :] - p[..., a, :], dim=-1)
+        v = torch.nn.functional.normalize(t[..., c, :] - t[..., a, :], dim=-1)
+        out[name] = torch.rad2deg(torch.atan2(torch.linalg.cross(u, v).norm(dim=-1), (u * v).sum(-1)))
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -50,6 +74,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="windows per set (batches of up to 128; rounded up to whole batches)")
     ap.add_argument("--seed", type=int, default=5)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--directions", action="store_true",
+                    help="also each bone's median direction error (degrees, no camera)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     try:
@@ -78,6 +104,11 @@ def main(argv: list[str] | None = None) -> int:
             cam, nocam = (sum(jdm_mpjpe_mm(model, b, x, c) for b, x in draws) / len(draws)
                           for c in (True, False))
             print(f"{set_name:14s} {name:12s} camera {cam:7.2f}   no camera {nocam:7.2f}", flush=True)
+            if args.directions:
+                per = [bone_direction_deg(jdm_joints(model, b, x, False), b.joints_root) for b, x in draws]
+                cells = "  ".join(f"{bone} {torch.cat([d[bone].flatten() for d in per]).median():.1f}"
+                                  for bone in BONES)
+                print(f"{'':14s} {'':12s} bone directions, no camera (median deg): {cells}", flush=True)
     return 0
 
 
