@@ -91,3 +91,37 @@ def test_the_term_is_float32_under_bf16_autocast(tmp_path):
     with torch.autocast("cpu", dtype=torch.bfloat16):
         under = method._pdm_loss(near, target_n, batch)
     assert float(under) == pytest.approx(float(plain), rel=1e-5)
+
+
+def test_canonical_joints_are_the_same_from_every_rig():
+    """The same rotations on two rigs of other joint geometry (hips 3 cm wider and lower, a
+    longer spine) and other size give the same canonical joints up to the size; identity
+    rotations give the canonical rest pose at the rig's size."""
+    from diffcap.body.skeleton import Skeleton, forward_kinematics
+    from diffcap.data.procedural import procedural_walk
+    from diffcap.geometry import matrix_to_6d
+    from diffcap.train.losses import canonical_joints
+
+    neutral = Skeleton.smpl_neutral().offsets.double()
+    walk = procedural_walk(seconds=1.0, seed=3)
+    local = torch.as_tensor(walk.local_rot).double()
+    local[:, 0] = torch.eye(3, dtype=local.dtype)  # the pelvis frame: root orientation identity
+    other = neutral.clone() * 1.2
+    other[1] += torch.tensor([0.03, -0.03, 0.0])
+    other[2] += torch.tensor([-0.03, -0.03, 0.0])
+    other[3] *= 1.3
+    glob, joints = {}, {}
+    for name, off in (("neutral", neutral), ("other", other)):
+        g, p = forward_kinematics(local, off)
+        glob[name], joints[name] = matrix_to_6d(g), p[:, 1:]
+    a = canonical_joints(glob["neutral"][None], joints["neutral"][None], neutral)[0]
+    b = canonical_joints(glob["other"][None], joints["other"][None], neutral)[0]
+    assert torch.allclose(a, joints["neutral"], atol=1e-6)  # the neutral rig is its own canonical
+    total = lambda off: off[1:].norm(dim=-1).sum()  # noqa: E731
+    scale = float(total(other) / total(neutral))
+    assert torch.allclose(b / scale, a, atol=1e-5)  # the same pose, only the size differs
+    assert (joints["other"] / scale - joints["neutral"]).norm(dim=-1).max() > 0.02  # the rigs do differ
+    still = matrix_to_6d(torch.eye(3, dtype=torch.float64).expand(1, 4, 24, 3, 3))
+    rest = canonical_joints(still, joints["other"][None, :4], neutral)
+    want = forward_kinematics(torch.eye(3, dtype=torch.float64).expand(4, 24, 3, 3), neutral)[1][:, 1:]
+    assert torch.allclose(rest[0], want * scale, atol=1e-6)

@@ -27,7 +27,7 @@ from diffcap.models.config import JOINT_DIM, ROT_DIM, ModelConfig
 from diffcap.models.two_stage import TwoStageModel, jdm_denoiser
 from diffcap.train.dataset import ShardDataset, WindowBatch
 from diffcap.train.engine import Engine, LoopConfig, LrSchedule, Method, Precision, Stage
-from diffcap.train.losses import alphas_cumprod, as_first_step, fk_loss, keep_mask, noised
+from diffcap.train.losses import alphas_cumprod, as_first_step, canonical_joints, fk_loss, keep_mask, noised
 
 __all__ = ["DiffCapMethod", "TrainConfig", "Trainer"]
 
@@ -104,6 +104,11 @@ class TrainConfig:
     model's."""
     jdm_spacing: Spacing | None = None
     """Set the JDM's own timestep spacing (saved likewise). None: keep the model's."""
+    jdm_target: Literal["rig", "canonical"] = "rig"
+    """The JDM's target joints: "rig", the shard's own (each rig's joint geometry: where it
+    places its hips, its spine); "canonical", the same rotations on the SMPL neutral skeleton at
+    the window's size (:func:`diffcap.train.losses.canonical_joints`), the same joints from
+    every rig (docs/data.md, "The JDM's first step": an unseen rig's hips came out 35 mm off)."""
     seed: int = 0
     """Seed of the initial weights, the data order and the diffusion noise."""
     save_every: int = 1000
@@ -174,6 +179,10 @@ class TrainConfig:
                 re.compile(self.trainable)
             except re.error as e:
                 raise ValueError(f"trainable {self.trainable!r} is not a regular expression ({e})") from None
+        if self.jdm_target not in ("rig", "canonical"):
+            raise ValueError(f"jdm_target must be 'rig' or 'canonical', got {self.jdm_target!r}")
+        if self.jdm_target != "rig" and self.distill is not None:
+            raise ValueError("jdm_target 'canonical' trains on the truth; distill trains on the teacher")
         if self.distill_truth and self.distill is None:
             raise ValueError("distill_truth applies with distill only")
         if self.distill is not None:
@@ -285,7 +294,8 @@ class DiffCapMethod(Method):
             freeze_except(model, cfg.trainable, {"jdm": cfg.jdm_steps, "pdm": cfg.pdm_steps})
         self.model = model
         self.abar = alphas_cumprod(model.config.sampler.num_train_timesteps, device)
-        self.fk_offsets = Skeleton.smpl_neutral().offsets.float().to(device)  # pdm_fk_weight's skeleton
+        # pdm_fk_weight's skeleton, and jdm_target "canonical"'s
+        self.fk_offsets = self.canonical_offsets = Skeleton.smpl_neutral().offsets.float().to(device)
         self.sampler = DdimSampler.from_config(model.config.sampler)
         return model
 
@@ -300,7 +310,10 @@ class DiffCapMethod(Method):
             return self._distill_loss(stage, net, batch, keep, generator)
         imu_n, kp_n = m.norm_imu(batch.imu), m.norm_kp(batch.kp)
         if stage == "jdm":
-            x0 = m.norm_joints(batch.joints_root)
+            target = batch.joints_root
+            if self.cfg.jdm_target == "canonical":
+                target = canonical_joints(batch.rot6d_root, batch.joints_root, self.canonical_offsets)
+            x0 = m.norm_joints(target)
             x_t, t = noised(x0, self.abar, generator)
             if self.cfg.jdm_first_step_share > 0.0:
                 first = int(self.sampler.jdm.timesteps[0])

@@ -77,3 +77,23 @@ def fk_loss(pred_rot6d: Float[Tensor, "*batch 24 6"], true_rot6d: Float[Tensor, 
         return forward_kinematics(local, offsets_m.to(rot6d.dtype))[1]
 
     return ((joints(pred_rot6d) - joints(true_rot6d)) / FK_LOSS_UNIT_M).pow(2).sum(-1).mean()
+
+
+def canonical_joints(rot6d_root: Float[Tensor, "*batch time 24 6"],
+                     joints_root: Float[Tensor, "*batch time 23 3"],
+                     offsets_m: Float[Tensor, "24 3"]) -> Float[Tensor, "*batch time 23 3"]:
+    """The window's pose on one canonical skeleton at the subject's size: joints 1-23 (metres,
+    pelvis frame, the pelvis at 0) of the global rotations ``rot6d_root`` on ``offsets_m`` (the
+    canonical rest offsets, parent frames) scaled by the window's size, the ratio of the bone
+    total of ``joints_root`` (the rig's own joints) to the canonical one. Every rig then gives
+    the same joints for the same rotations: where a rig places its joints (its hips, its
+    spine) leaves the target."""
+    from diffcap.indices import PARENTS
+
+    parents = torch.tensor(PARENTS[1:])
+    full = torch.cat([torch.zeros_like(joints_root[..., :1, :]), joints_root], -2)
+    rig_total = (full[..., 1:, :] - full[..., parents, :]).norm(dim=-1).sum(-1).mean(-1)  # (*batch,)
+    offsets = offsets_m.to(joints_root)
+    scale = (rig_total / offsets[1:].norm(dim=-1).sum())[..., None, None, None]  # (*batch, 1, 1, 1)
+    local = global_to_local(sixd_to_matrix(rot6d_root))
+    return forward_kinematics(local, offsets)[1][..., 1:, :] * scale
