@@ -311,8 +311,11 @@ class DiffCapMethod(Method):
         imu_n, kp_n = m.norm_imu(batch.imu), m.norm_kp(batch.kp)
         if stage == "jdm":
             target = batch.joints_root
-            if self.cfg.jdm_target == "canonical":
-                target = canonical_joints(batch.rot6d_root, batch.joints_root, self.canonical_offsets)
+            if self.cfg.jdm_target == "canonical":  # in float32 under bf16 autocast too (a chain of
+                # rotations in bfloat16 would put millimetres of rounding into the target)
+                with torch.autocast(batch.imu.device.type, enabled=False):
+                    target = canonical_joints(batch.rot6d_root.float(), batch.joints_root.float(),
+                                              self.canonical_offsets)
             x0 = m.norm_joints(target)
             x_t, t = noised(x0, self.abar, generator)
             if self.cfg.jdm_first_step_share > 0.0:
