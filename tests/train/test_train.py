@@ -275,3 +275,54 @@ def test_jdm_first_step_share_trains_the_jdm_on_what_its_sampler_feeds_it_first(
     assert all(t == [first] * 8 for t in seen["jdm"][:3])  # the JDM's 3 training steps
     with pytest.raises(ValueError, match="jdm_first_step_share must be in"):
         TrainConfig(out="x", shards="s", jdm_first_step_share=-0.1)
+
+
+def test_jdm_target_canonical_trains_the_jdm_on_the_neutral_skeletons_joints(tmp_path, monkeypatch):
+    """``jdm_target="canonical"``: the JDM's loss compares its x0 with the normalised joints of
+    the window's rotations on the neutral skeleton at the window's size, not the shard's own."""
+    import diffcap.train.loop as loop
+
+    write_walk_shards(tmp_path / "shards", range(1), seconds=1.5)
+    shard = tmp_path / "shards" / "walk_00.npz"
+    with np.load(shard) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["joints_root"] = arrays["joints_root"].copy()
+    # a rig whose left hip sits elsewhere
+    arrays["joints_root"][:, 0] += np.array([0.03, -0.03, 0.0], np.float32)
+    np.savez(shard, **arrays)
+    seen = []
+    real_mse = loop.mse_loss
+
+    def spy(pred, target):
+        seen.append(target.detach().clone())
+        return real_mse(pred, target)
+
+    monkeypatch.setattr(loop, "mse_loss", spy)
+    runs = {}
+    for target in ("rig", "canonical"):
+        seen.clear()
+        cfg = TrainConfig(out=str(tmp_path / target), shards=str(tmp_path / "shards"), preset="tiny",
+                          jdm_steps=1, pdm_steps=0, batch=4, save_every=1000, device="cpu", threads=1,
+                          jdm_target=target)
+        trainer = Trainer(cfg)
+        batches, loss = [], trainer.method.loss
+
+        def recorded(stage, net, batch, generator, loss=loss, batches=batches):
+            batches.append(batch)
+            return loss(stage, net, batch, generator)
+
+        monkeypatch.setattr(trainer.method, "loss", recorded)
+        trainer.run()
+        assert seen and torch.isfinite(seen[0]).all() and batches
+        runs[target] = (trainer, batches[0], seen[0])
+    from diffcap.train.losses import canonical_joints
+
+    trainer, batch, target_n = runs["canonical"]
+    m = trainer.model
+    want = canonical_joints(batch.rot6d_root, batch.joints_root, trainer.method.canonical_offsets)
+    assert not torch.allclose(want, batch.joints_root, atol=0.01)  # the rig's hip is not the neutral one
+    assert torch.allclose(m.norm_joints(want), target_n, atol=1e-4)  # what the JDM was asked for
+    rig_trainer, rig_batch, rig_target_n = runs["rig"]
+    assert torch.allclose(rig_trainer.model.norm_joints(rig_batch.joints_root), rig_target_n, atol=1e-4)
+    with pytest.raises(ValueError, match="jdm_target must be"):
+        TrainConfig(out="x", shards="s", jdm_target="mean")
