@@ -200,7 +200,10 @@ def test_rebase_probe_turns_frames_and_keeps_the_joints(tmp_path, monkeypatch):
     files = (plain, leaning, flexed, tmp_path / "still.bvh")
     seq = {p.stem: next(iter(load_sequences(p, "bvh")))[1] for p in files}
 
-    turn = tool.smallest_rotation(torch.tensor([0.0, 1, 0]), torch.tensor([0.0, 0, 1]))
+    from diffcap.geometry import rotation_between
+
+    turn = rotation_between(torch.tensor([0.0, 1, 0], dtype=torch.float64),
+                            torch.tensor([0.0, 0, 1], dtype=torch.float64))
     assert torch.allclose(turn @ torch.tensor([0.0, 1, 0], dtype=torch.float64),
                           torch.tensor([0.0, 0, 1], dtype=torch.float64), atol=1e-12)
     assert tool.angle_deg(turn) == pytest.approx(90.0, abs=1e-6)

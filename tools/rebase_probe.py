@@ -29,7 +29,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -41,6 +43,7 @@ from diffcap.body.rig_frames import rotation_median
 from diffcap.body.skeleton import Skeleton
 from diffcap.data.synthesize import sequence_seed, synthesize_recording
 from diffcap.errors import InputError
+from diffcap.geometry import geodesic_angle, rotation_between
 from diffcap.indices import PARENTS
 from diffcap.io.formats import list_sources, load_sequences
 from diffcap.sensors.imu import ImuNoiseModel
@@ -50,25 +53,9 @@ from frame_conventions import MIN_STANDING, standing_frames  # noqa: E402
 
 #: Each limb parent's one child (the joint whose offset the ``direction`` rule aligns).
 LIMB_CHILD = {1: 4, 2: 5, 4: 7, 5: 8, 16: 18, 17: 19, 18: 20, 19: 21}
+_normalize = functools.partial(torch.nn.functional.normalize, dim=-1)
 UP = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
 REFERENCE = "WORK/data/bn2 (every 40th non-youthful clip, 60 clips)"
-
-
-def _unit(v: torch.Tensor) -> torch.Tensor:
-    return v / v.norm().clamp_min(1e-12)
-
-
-def smallest_rotation(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """(3, 3) float64: the smallest rotation with ``R a = b`` (``a``, ``b`` unit 3-vectors)."""
-    a, b = _unit(a.double()), _unit(b.double())
-    v, c = torch.linalg.cross(a, b), float(a @ b)
-    s2 = float(v @ v)
-    if s2 < 1e-24:
-        if c > 0:
-            return torch.eye(3, dtype=torch.float64)
-        raise InputError("rebase", "opposite directions: the smallest rotation is not unique")
-    k = torch.tensor([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]], dtype=torch.float64)
-    return torch.eye(3, dtype=torch.float64) + k + k @ k * ((1.0 - c) / s2)
 
 
 def rebase_frame(seq: MotionSequence, joint: int, rot: torch.Tensor) -> MotionSequence:
@@ -89,7 +76,8 @@ def rebase_frame(seq: MotionSequence, joint: int, rot: torch.Tensor) -> MotionSe
 
 def mean_child_directions(seqs: list[MotionSequence], bones: list[int]) -> dict[int, torch.Tensor]:
     """Each bone's child offset direction (its frame), the unit mean over ``seqs``."""
-    return {b: _unit(sum(_unit(s.skeleton.offsets[LIMB_CHILD[b]].double()) for s in seqs)) for b in bones}
+    return {b: _normalize(sum(_normalize(s.skeleton.offsets[LIMB_CHILD[b]].double()) for s in seqs))
+            for b in bones}
 
 
 def standing_median(seqs: list[MotionSequence], joint: int) -> torch.Tensor | None:
@@ -102,10 +90,10 @@ def standing_median(seqs: list[MotionSequence], joint: int) -> torch.Tensor | No
         if int(ok.sum()) < MIN_STANDING:
             continue
         rot = s.local_rot[ok, joint].double()
-        vals.append(_unit((rot.transpose(-1, -2) @ UP).mean(0)) if joint == 0 else rotation_median(rot))
+        vals.append(_normalize((rot.transpose(-1, -2) @ UP).mean(0)) if joint == 0 else rotation_median(rot))
     if not vals:
         return None
-    return _unit(torch.stack(vals).mean(0)) if joint == 0 else rotation_median(torch.stack(vals))
+    return _normalize(torch.stack(vals).mean(0)) if joint == 0 else rotation_median(torch.stack(vals))
 
 
 def direction_rotations(rig: list[MotionSequence], ref: list[MotionSequence],
@@ -113,7 +101,7 @@ def direction_rotations(rig: list[MotionSequence], ref: list[MotionSequence],
     """The ``direction`` rule's rotation per bone: ``R d_ref = d_rig`` (so ``R^T`` takes the
     rig's child offset onto the reference direction)."""
     d_rig, d_ref = mean_child_directions(rig, bones), mean_child_directions(ref, bones)
-    return {b: smallest_rotation(d_ref[b], d_rig[b]) for b in bones}
+    return {b: rotation_between(d_ref[b], d_rig[b]) for b in bones}
 
 
 def standing_rotations(rig: list[MotionSequence], ref: list[MotionSequence],
@@ -125,14 +113,14 @@ def standing_rotations(rig: list[MotionSequence], ref: list[MotionSequence],
         cur, want = standing_median(rig, b), standing_median(ref, b)
         if cur is None or want is None:
             raise InputError("rebase", f"no clip stands long enough to calibrate joint {b}")
-        out[b] = smallest_rotation(want, cur) if b == 0 else cur.T @ want
+        out[b] = rotation_between(want, cur) if b == 0 else cur.T @ want
         rig = [rebase_frame(s, b, out[b]) for s in rig]
     return out
 
 
 def angle_deg(rot: torch.Tensor) -> float:
     """The angle of a rotation matrix, degrees."""
-    return float(torch.rad2deg(torch.arccos(((torch.trace(rot.double()) - 1) / 2).clamp(-1, 1))))
+    return math.degrees(float(geodesic_angle(torch.eye(3, dtype=rot.dtype), rot)))
 
 
 def _depth(j: int) -> int:

@@ -63,7 +63,7 @@ from diffcap.body.skeleton import Skeleton
 from diffcap.errors import InputError
 from diffcap.indices import PARENTS, PELVIS_IMU
 from diffcap.inference.gait_size import LIMB_JOINTS, LIMB_LANDMARKS, GaitCue, gait_scale
-from diffcap.sensors.detector import heading_from
+from diffcap.sensors.detector import DETECTOR_MODELS, SIDE, heading_from, landmark_medians
 from diffcap.sensors.imu import ImuSites
 from diffcap.sensors.keypoint_geometry import projection_rows
 
@@ -734,8 +734,6 @@ def body_summary(est: BodyEstimate) -> dict:
 def landmark_offsets(detector: str) -> np.ndarray:
     """(12, 3) metres: the named detector model's median offset of each limb landmark from its
     joint, heading frame rows (left, up, forward), lateral already turned to the landmark's side."""
-    from diffcap.sensors.detector import DETECTOR_MODELS, SIDE, landmark_medians
-
     if detector not in DETECTOR_MODELS:
         raise InputError("landmark_bias",
                          f"unknown detector model {detector!r} (known: {sorted(DETECTOR_MODELS)})")

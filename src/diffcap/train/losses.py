@@ -15,6 +15,7 @@ from torch import Tensor
 from diffcap.body.skeleton import forward_kinematics, global_to_local
 from diffcap.diffusion.schedule import cosine_schedule
 from diffcap.geometry import sixd_to_matrix
+from diffcap.indices import PARENTS
 
 __all__ = ["alphas_cumprod", "fk_loss", "keep_mask", "noised"]
 
@@ -72,11 +73,15 @@ def fk_loss(pred_rot6d: Float[Tensor, "*batch 24 6"], true_rot6d: Float[Tensor, 
     skeleton: ``pred_rot6d`` and ``true_rot6d`` are 6D global joint rotations in the pelvis frame
     (the PDM's target, ``rot6d_root``), ``offsets_m`` the rest offsets (metres, parent frames)
     both are built on. Joints, not rotations: a bone's twist about itself moves no joint."""
-    def joints(rot6d: Tensor) -> Tensor:
-        local = global_to_local(sixd_to_matrix(rot6d))
-        return forward_kinematics(local, offsets_m.to(rot6d.dtype))[1]
+    pred, true = (joints_of(r, offsets_m.to(r.dtype)) for r in (pred_rot6d, true_rot6d))
+    return ((pred - true) / FK_LOSS_UNIT_M).pow(2).sum(-1).mean()
 
-    return ((joints(pred_rot6d) - joints(true_rot6d)) / FK_LOSS_UNIT_M).pow(2).sum(-1).mean()
+
+def joints_of(rot6d_root: Float[Tensor, "*batch 24 6"],
+              offsets_m: Float[Tensor, "24 3"]) -> Float[Tensor, "*batch 24 3"]:
+    """The joints (metres, pelvis frame, the pelvis at 0) of 6D global rotations in the pelvis
+    frame (``rot6d_root``) on the rest offsets ``offsets_m`` (parent frames)."""
+    return forward_kinematics(global_to_local(sixd_to_matrix(rot6d_root)), offsets_m)[1]
 
 
 def canonical_joints(rot6d_root: Float[Tensor, "*batch time 24 6"],
@@ -88,12 +93,9 @@ def canonical_joints(rot6d_root: Float[Tensor, "*batch time 24 6"],
     total of ``joints_root`` (the rig's own joints) to the canonical one. Every rig then gives
     the same joints for the same rotations: where a rig places its joints (its hips, its
     spine) leaves the target."""
-    from diffcap.indices import PARENTS
-
     parents = torch.tensor(PARENTS[1:])
     full = torch.cat([torch.zeros_like(joints_root[..., :1, :]), joints_root], -2)
     rig_total = (full[..., 1:, :] - full[..., parents, :]).norm(dim=-1).sum(-1).mean(-1)  # (*batch,)
     offsets = offsets_m.to(joints_root)
     scale = (rig_total / offsets[1:].norm(dim=-1).sum())[..., None, None, None]  # (*batch, 1, 1, 1)
-    local = global_to_local(sixd_to_matrix(rot6d_root))
-    return forward_kinematics(local, offsets)[1][..., 1:, :] * scale
+    return joints_of(rot6d_root, offsets)[..., 1:, :] * scale
