@@ -1,15 +1,17 @@
 """How well does ``--body estimate`` measure a subject's bones? A benchmark command, not a test.
 
 For each clip of a dataset folder, and each stature scale of its skeleton (the motion's bones
-and root path multiplied by it), it synthesises a Recording under a capture condition, captures
+and root path multiplied by it), and with ``--shapes N`` each of N generated skeletons (the
+clip's rig with its limbs and torso re-proportioned, :func:`generated_offsets`), it
+synthesises a Recording under a capture condition, captures
 it with the body estimated (the capture never reads the Recording's skeleton; with
 ``--given-height`` the tool reads it to give the capture the stature a tape measure would,
 ``stature_of``) and compares the estimated bone lengths with the true ones; the neutral body's
 error is printed beside it.
 
     python tools/body_check.py --data DIR --format bvh --every 4 --scales 0.85,1,1.15 \\
-        --condition clean --imu-noise [--no-proportions] [--gait] [--given-height] [--checkpoint CKPT] \\
-        [--json OUT]
+        --condition clean --imu-noise [--shapes 3] [--no-proportions] [--gait] [--given-height] \\
+        [--checkpoint CKPT] [--json OUT]
 
 After the summary it prints every bone's mean signed error (estimate - truth, cm), its share
 within 2 cm, and that share had the size been exact (the estimate scaled to the true total of
@@ -49,6 +51,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--landmark-bias", default=None, metavar="DETECTOR",
                    help="the proportions allow for this detector model's median landmark offsets "
                         "(CaptureConfig.body_landmark_bias, e.g. mediapipe-studio)")
+    p.add_argument("--shapes", type=int, default=0, metavar="N",
+                   help="also N generated skeletons per clip and scale: the rig's limbs and torso "
+                        "re-proportioned by seeded draws (generated_offsets)")
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
     torch.set_num_threads(1)
@@ -57,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
     pipe = Pipeline.load(a.checkpoint, cfg)
     neutral = Skeleton.smpl_neutral().offsets.norm(dim=-1)[1:]
     rows = []
-    for stem, s, rec in scaled_recordings(a):
+    for stem, s, rec in scaled_recordings(a, shapes=a.shapes):
         true = torch.from_numpy(rec.rest_offsets).float().norm(dim=-1)[1:]
         run = pipe
         height = None
@@ -80,29 +85,47 @@ def main(argv: list[str] | None = None) -> int:
     if not rows:
         print("no clips", file=sys.stderr)
         return 1
+    groups = {"all": rows}
+    if a.shapes:  # the rigs as recorded, and the generated skeletons, each on its own too
+        groups["rigs"] = [r for r in rows if "#shape" not in r["name"]]
+        groups["generated"] = [r for r in rows if "#shape" in r["name"]]
+    summary = {}
+    for label, group in groups.items():
+        summary[label] = summarise(group, a.given_height, a.gait)
+        print(f"{label}: " if a.shapes else "", end="")
+        print_summary(summary[label])
+    if not a.shapes:
+        summary = summary["all"]
+    if a.json:
+        Path(a.json).write_text(json.dumps({"summary": summary, "rows": rows}, indent=1))
+    return 0
+
+
+def summarise(rows: list[dict], given_height: bool, gait: bool) -> dict:
+    """The captures' bone errors (cm) and sizes in one summary, with :func:`per_bone`."""
     e = np.array([r["err_cm"] for r in rows])
     n = np.array([r["neutral_err_cm"] for r in rows])
-    summary = {"clips": len(rows), "given_height": a.given_height, "gait": a.gait,
-               "mean_cm": float(e.mean()),
-               "max_cm": float(e.max()),
-               "within_2cm": float((e <= 2).mean()), "neutral_mean_cm": float(n.mean()),
-               "neutral_max_cm": float(n.max()), "neutral_within_2cm": float((n <= 2).mean()),
-               "size_abs_err": float(np.mean([abs(r["size"] - r["true_size"]) for r in rows])),
-               "with_camera_cue": float(np.mean([r["camera_size"] is not None for r in rows]))}
-    print(f"{len(rows)} captures: bone error mean {summary['mean_cm']:.2f} cm, max {summary['max_cm']:.1f}, "
+    return {"clips": len(rows), "given_height": given_height, "gait": gait,
+            "mean_cm": float(e.mean()), "max_cm": float(e.max()), "within_2cm": float((e <= 2).mean()),
+            "neutral_mean_cm": float(n.mean()), "neutral_max_cm": float(n.max()),
+            "neutral_within_2cm": float((n <= 2).mean()),
+            "size_abs_err": float(np.mean([abs(r["size"] - r["true_size"]) for r in rows])),
+            "with_camera_cue": float(np.mean([r["camera_size"] is not None for r in rows])),
+            "per_bone": per_bone(np.array([r["est_cm"] for r in rows]),
+                                 np.array([r["true_cm"] for r in rows]))}
+
+
+def print_summary(summary: dict) -> None:
+    print(f"{summary['clips']} captures: bone error mean {summary['mean_cm']:.2f} cm, "
+          f"max {summary['max_cm']:.1f}, "
           f"{100 * summary['within_2cm']:.0f} % of bones within 2 cm; size off by "
           f"{100 * summary['size_abs_err']:.1f} % on average, camera cue on "
           f"{100 * summary['with_camera_cue']:.0f} %"
           f" | neutral body: mean {summary['neutral_mean_cm']:.2f} cm, max {summary['neutral_max_cm']:.1f}, "
           f"{100 * summary['neutral_within_2cm']:.0f} % within 2 cm")
-    bones = per_bone(np.array([r["est_cm"] for r in rows]), np.array([r["true_cm"] for r in rows]))
-    summary["per_bone"] = bones
     print("bone (child joint): mean signed error cm, share within 2 cm (with the size exact)")
     print("  " + ", ".join(f"{b['bone']} {b['signed_cm']:+.1f} {100 * b['within_2cm']:.0f} % "
-                           f"({100 * b['within_2cm_size_exact']:.0f} %)" for b in bones))
-    if a.json:
-        Path(a.json).write_text(json.dumps({"summary": summary, "rows": rows}, indent=1))
-    return 0
+                           f"({100 * b['within_2cm_size_exact']:.0f} %)" for b in summary["per_bone"]))
 
 
 def add_clip_options(p: argparse.ArgumentParser) -> None:
@@ -118,19 +141,57 @@ def add_clip_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", default=None)
 
 
-def scaled_recordings(a: argparse.Namespace):
+def scaled_recordings(a: argparse.Namespace, shapes: int = 0):
     """(stem, scale, Recording) of every ``a.every``-th source of ``a.data`` (its first
     ``a.frames`` frames) at each stature scale of ``a.scales``: the motion's bones and root path
     times the scale, synthesised under ``a.condition`` (IMU noise with ``a.imu_noise``), each
-    clip's own seed whatever its scale."""
+    clip's own seed whatever its scale. With ``shapes`` N, after each scale's own rig N generated
+    skeletons of it (:func:`generated_offsets`, draw k seeded by the clip and k; the root path
+    times the legs' length ratio too), named ``STEM#shapeK``."""
     for path in list_sources(Path(a.data), a.format)[:: a.every]:
         for stem, seq in load_sequences(path, a.format, None, None, a.twist_reference):
             seq = seq.slice(0, min(len(seq), a.frames))
             for s in (float(x) for x in a.scales.split(",")):
-                sq = replace(seq, skeleton=replace(seq.skeleton, offsets=seq.skeleton.offsets * s),
-                             trans=seq.trans * s)
-                yield stem, s, synthesize_recording(sq, a.condition, seed=sequence_seed(stem, 0),
-                                                    imu_noise=ImuNoiseModel() if a.imu_noise else None)
+                for k in range(shapes + 1):
+                    offsets, legs = seq.skeleton.offsets * s, 1.0
+                    if k:
+                        offsets, legs = generated_offsets(offsets, sequence_seed(stem, k))
+                    sq = replace(seq, skeleton=replace(seq.skeleton, offsets=offsets),
+                                 trans=seq.trans * s * legs)
+                    name = stem if k == 0 else f"{stem}#shape{k}"
+                    yield name, s, synthesize_recording(sq, a.condition, seed=sequence_seed(stem, 0),
+                                                        imu_noise=ImuNoiseModel() if a.imu_noise else None)
+
+
+#: The bone groups :func:`generated_offsets` re-proportions (each bone named by its child joint,
+#: both sides alike) and the log-normal sd of each group's factor: limb lengths vary between
+#: adults by about 5-7 % at a given stature, the torso and the widths a little less.
+SHAPE_GROUPS: tuple[tuple[tuple[int, ...], float], ...] = (
+    ((4, 5), 0.06),  # thighs (hip -> knee)
+    ((7, 8), 0.06),  # shins (knee -> ankle)
+    ((18, 19), 0.07),  # upper arms (shoulder -> elbow)
+    ((20, 21), 0.07),  # forearms (elbow -> wrist)
+    ((3, 6, 9, 12, 15), 0.05),  # spine, neck, head
+    ((1, 2), 0.08),  # the hips' width
+    ((13, 14, 16, 17), 0.06),  # collars, shoulders' width
+)
+#: The most a group's factor may differ from 1 (the draw is clipped there).
+SHAPE_LIMIT = 0.15
+
+
+def generated_offsets(offsets: torch.Tensor, seed: int) -> tuple[torch.Tensor, float]:
+    """A generated skeleton: ``offsets`` (24, 3) metres, parent frames, each :data:`SHAPE_GROUPS`
+    group's bones times its own factor ``exp(N(0, sd))`` clipped to 1 ± :data:`SHAPE_LIMIT`
+    (seeded; feet and hands keep theirs), and the ratio of its legs' length (hip -> knee ->
+    ankle, both sides) to the rig's, which the root path takes on."""
+    g = torch.Generator().manual_seed(seed)
+    out = offsets.clone()
+    for joints, sd in SHAPE_GROUPS:
+        f = float((torch.randn((), generator=g) * sd).exp().clamp(1 - SHAPE_LIMIT, 1 + SHAPE_LIMIT))
+        out[list(joints)] *= f
+    legs = [4, 5, 7, 8]
+    ratio = float(out[legs].norm(dim=-1).sum() / offsets[legs].norm(dim=-1).sum().clamp(min=1e-9))
+    return out, ratio
 
 
 def per_bone(est_cm: np.ndarray, true_cm: np.ndarray) -> list[dict]:
