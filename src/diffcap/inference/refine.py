@@ -34,6 +34,8 @@ This step uses it directly, and only where it is trustworthy:
   image size (smooth human motion at 60 fps moves a landmark's second difference by well under
   1 % of the body's size, detector noise by several %). Its weight is multiplied by
   ``1 / (1 + (sigma / jitter_ref)²)``: clean keypoints keep their full weight, jittery ones fade.
+- **Feet** (``feet``, off unless asked): then each foot turned onto its heel and toe keypoints
+  (:mod:`diffcap.inference.feet`).
 - **Gating.** A frame is refined only with at least ``min_points`` limb keypoints of confidence
   ≥ ``min_conf``; other frames (out of view, occluded, no camera) are returned unchanged.
 
@@ -53,6 +55,7 @@ from torch import Tensor
 
 from diffcap.geometry.rotations import axis_angle_to_matrix_direct, matrix_to_axis_angle_direct
 from diffcap.indices import LANDMARK_JOINTS, NON_PELVIS_IMU_JOINTS, PARENTS
+from diffcap.inference.feet import fit_feet
 from diffcap.sensors.keypoint_geometry import keypoint_jitter, projection_rows, solve_root
 
 #: Joints whose local rotation may be corrected: the chains from the pelvis to the 12 limb
@@ -141,6 +144,17 @@ class RefineConfig:
     jitter_ref: float = 0.005
     """Landmark jitter (standard deviation, fraction of the body's image size) at which a
     keypoint's weight is halved."""
+    feet: bool = False
+    """After the per-frame fit, turn each foot (its ankle's local rotation) onto its heel and toe
+    keypoints, relative to its ankle keypoint (:mod:`diffcap.inference.feet`; the frames the
+    per-frame fit refined)."""
+    feet_prior: float = 0.01
+    """With ``feet``: weight of |phi|² of the foot's correction (m² per rad²)."""
+    feet_kernel_m: float = 0.02
+    """With ``feet``: Geman-McClure scale of the heel and toe residuals (metres at the point's depth)."""
+    feet_gate_m: float = 0.15
+    """With ``feet``: a foot is fitted only where its ankle keypoint lies within this distance
+    (metres at its depth) of the pose's ankle (a swapped or wrong person's legs are not)."""
     limb_fit: bool = False
     """Before the per-frame fit, correct each upper arm by a static rotation, fitted with the
     arm's two lengths and a shift of its shoulder to all frames' shoulder, elbow and wrist
@@ -178,7 +192,7 @@ class RefineConfig:
                 raise ValueError(f"refine {name} must be an integer >= 1, got {getattr(self, name)!r}")
         positive = ("max_step", "kernel_m", "kernel_max_m", "jitter_ref", "limb_kernel_m", "limb_prior",
                     "limb_length_prior", "limb_shift_prior", "limb_noise_m", "limb_corr_frames",
-                    "limb_torso_prior")
+                    "limb_torso_prior", "feet_prior", "feet_kernel_m", "feet_gate_m")
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"refine {name} must be > 0, got {getattr(self, name)!r}")
@@ -403,6 +417,9 @@ def refine_pose(
         out.index_copy_(1, _FREE_T, free.to(out.dtype))
     else:
         out[sel[:, None], _FREE_T] = free.to(out.dtype)
+    if cfg.feet:
+        out[sel] = fit_feet(out[sel], offsets, cam_R, kp_z1[sel], cfg.feet_prior, cfg.feet_kernel_m,
+                            cfg.feet_gate_m, cfg.min_conf, max_step=cfg.max_step)
     return out
 
 

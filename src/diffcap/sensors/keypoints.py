@@ -62,6 +62,20 @@ def _fixed_table() -> tuple[list[int], list[int], Float[Tensor, "points 3"]]:
     return ids, bones, torch.tensor(offs)
 
 
+
+def _foot_points() -> dict[int, Float[Tensor, " 3"]]:
+    """The feet's landmarks (heel 29/30 in the ankle's frame, toe tip 31/32 in the foot joint's)
+    and their neutral-body offsets (metres), each side's own (the table mirrored)."""
+    ids, _, offs = _fixed_table()
+    return {lm: offs[ids.index(lm)] for lm in FOOT_LANDMARKS}
+
+
+#: Landmark -> its offset (metres, neutral body; scale with :func:`~diffcap.sensors._body.body_scale`)
+#: in its bone's frame, for the four foot landmarks: the heels in the ankles' frames, the toe tips
+#: in the foot joints' (the points the synthesis draws; :mod:`diffcap.inference.feet` fits them).
+FOOT_POINTS: dict[int, Float[Tensor, " 3"]] = _foot_points()
+
+
 def landmarks_from_body(
     global_rot: Float[Tensor, "time joints 3 3"],
     joints: Float[Tensor, "time joints 3"],
