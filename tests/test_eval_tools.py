@@ -316,3 +316,23 @@ def test_body_checks_generated_skeletons_reproportion_whole_groups_alike_on_both
     # directions are kept: only lengths change
     cos = (out * rig).sum(-1)[1:] / (lengths[1:] * rig.norm(dim=-1)[1:])
     assert torch.allclose(cos, torch.ones(23), atol=1e-6)
+
+
+def test_body_checks_follow_slope_reads_how_much_of_a_generated_change_the_estimate_takes():
+    """Rows of a rig and two generated skeletons whose thighs are 10 % / 5 % longer: an estimate
+    that takes half of each change (in log) follows 0.5; one that ignores it, 0."""
+    tool = load_tool("body_check")
+    true = np.linspace(8.0, 45.0, 23)
+
+    def row(name, thigh, est_thigh):
+        t, e = true.copy(), true.copy() * 1.02
+        t[[3, 4]] *= thigh  # bones 4, 5 (the knees): the thighs
+        e[[3, 4]] *= est_thigh
+        return {"name": name, "scale": 1.0, "true_cm": t.tolist(), "est_cm": e.tolist()}
+
+    half = tool.follow_slopes([row("c", 1.0, 1.0), row("c#shape1", 1.10, 1.10**0.5),
+                               row("c#shape2", 1.05, 1.05**0.5)])
+    assert half["thighs"] == pytest.approx(0.5, abs=1e-9)
+    assert math.isnan(half["shins"])  # no change drawn there: nothing to follow
+    none = tool.follow_slopes([row("c", 1.0, 1.0), row("c#shape1", 1.10, 1.0)])
+    assert none["thighs"] == pytest.approx(0.0, abs=1e-9)

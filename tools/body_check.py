@@ -94,7 +94,12 @@ def main(argv: list[str] | None = None) -> int:
         summary[label] = summarise(group, a.given_height, a.gait)
         print(f"{label}: " if a.shapes else "", end="")
         print_summary(summary[label])
-    if not a.shapes:
+    if a.shapes:
+        summary["follows"] = follow_slopes(rows)
+        print("how much of a generated re-proportioning the estimate follows (slope of log estimate "
+              "ratio on log true ratio, 1 = all, 0 = none): "
+              + ", ".join(f"{g} {v:.2f}" for g, v in summary["follows"].items()))
+    else:
         summary = summary["all"]
     if a.json:
         Path(a.json).write_text(json.dumps({"summary": summary, "rows": rows}, indent=1))
@@ -177,6 +182,34 @@ SHAPE_GROUPS: tuple[tuple[tuple[int, ...], float], ...] = (
 )
 #: The most a group's factor may differ from 1 (the draw is clipped there).
 SHAPE_LIMIT = 0.15
+
+
+#: The groups :func:`follow_slopes` reports, by name (each bone named by its child joint).
+FOLLOW_GROUPS: dict[str, tuple[int, ...]] = {
+    "thighs": (4, 5), "shins": (7, 8), "upper arms": (18, 19), "forearms": (20, 21),
+    "spine, neck, head": (3, 6, 9, 12, 15), "hips' width": (1, 2), "collars, shoulders": (13, 14, 16, 17),
+}
+
+
+def follow_slopes(rows: list[dict]) -> dict[str, float]:
+    """Per :data:`FOLLOW_GROUPS` group, how much of the generated skeletons' change the estimate
+    follows: the least-squares slope through 0 of log(estimate_k / estimate_rig) on log(true_k /
+    true_rig) (each the group's summed bone length, cm) over every generated capture ``k`` and the
+    capture of its clip's rig at the same scale (rows named ``STEM#shapeK`` and ``STEM``)."""
+    rig = {(r["name"], r["scale"]): r for r in rows if "#shape" not in r["name"]}
+    out = {}
+    for group, joints in FOLLOW_GROUPS.items():
+        idx = [j - 1 for j in joints]
+        x, y = [], []
+        for r in rows:
+            b = rig.get((r["name"].split("#shape")[0], r["scale"])) if "#shape" in r["name"] else None
+            if b is None:
+                continue
+            x.append(np.log(np.sum(np.asarray(r["true_cm"])[idx]) / np.sum(np.asarray(b["true_cm"])[idx])))
+            y.append(np.log(np.sum(np.asarray(r["est_cm"])[idx]) / np.sum(np.asarray(b["est_cm"])[idx])))
+        x, y = np.asarray(x), np.asarray(y)
+        out[group] = float((x * y).sum() / (x * x).sum()) if len(x) and (x * x).sum() > 0 else float("nan")
+    return out
 
 
 def generated_offsets(offsets: torch.Tensor, seed: int) -> tuple[torch.Tensor, float]:
