@@ -466,3 +466,62 @@ def test_a_failed_cholesky_factorisation_falls_back_to_a_general_solve(rec, monk
     monkeypatch.setattr(torch.linalg, "cholesky_ex", failing)
     slow = refine_pose(*args)
     assert not torch.equal(slow, start) and (slow - fast).abs().max() < 1e-4
+
+
+def _one_arm_off(truth: torch.Tensor, deg: float) -> torch.Tensor:
+    """The truth with the left upper arm turned by ``deg`` about the body's forward axis and the
+    forearm keeping its world orientation (as the IMU lock leaves it): the elbow and wrist
+    displaced together, the forearm's sensor still right."""
+    from diffcap.body.skeleton import local_to_global
+
+    out = truth.clone()
+    turn = axis_angle_to_matrix(torch.tensor([0.0, 0.0, float(np.deg2rad(deg))])).expand(len(truth), 3, 3)
+    out[:, 16] = truth[:, 16] @ turn
+    g_true, g_out = local_to_global(truth), local_to_global(out)
+    out[:, 18] = g_out[:, 16].transpose(-1, -2) @ g_true[:, 18]  # the forearm's world orientation kept
+    return out
+
+
+def test_a_limb_the_camera_shows_displaced_with_its_sensor_confirmed_takes_its_own_kernel():
+    """One arm 25 degrees off, the rest of the body exact: the frame's median residual is small,
+    so the frame's kernel stays narrow and the arm's keypoints (about 6 cm off across the image)
+    barely pull; with kernel_limb_adapt the arm takes a scale of its own and comes back across
+    the image (its error along the line of sight no camera sees). With its keypoints moved onto
+    the other arm's, its forearm's direction no longer agrees: it keeps the frame's kernel."""
+    rec = synthesize_recording(procedural_walk(seconds=1.0, seed=5), "oracle", seed=3)
+    truth = _world_local(rec)
+    offsets, R, kp, ori, valid = _inputs(rec)
+    start = _one_arm_off(truth, 25.0)
+    cfg = RefineConfig(iters=3, kernel_adapt=0.6, kernel_max_m=0.08, kernel_agree_deg=15.0, imu=0.006,
+                       prior=0.01)
+    arm = [18, 20]  # left elbow, wrist
+
+    def arm_err_image(local):
+        """Mean error of the arm's joints across the image (camera x, y), metres."""
+        diff = (forward_kinematics(local, offsets)[1] - forward_kinematics(truth, offsets)[1]) @ R.T
+        return float(diff[:, arm, :2].norm(dim=-1).mean())
+
+    plain = refine_pose(start, offsets, R, kp, ori, valid, cfg)
+    limb = refine_pose(start, offsets, R, kp, ori, valid, replace(cfg, kernel_limb_adapt=1.0,
+                                                                  kernel_limb_max_m=0.15))
+    before = arm_err_image(start)
+    assert before > 0.05 and arm_err_image(plain) > 0.7 * before
+    assert arm_err_image(limb) < 0.25 * arm_err_image(plain), (arm_err_image(plain), arm_err_image(limb))
+    # the left arm's elbow and wrist keypoints turned 90 degrees about the shoulder's in the
+    # image: its forearm points elsewhere than its sensor says, so no kernel of its own
+    from diffcap.indices import MEDIAPIPE_INDEX as M
+    wrong = kp.clone()
+    sh = kp[:, M["left_shoulder"], :2]
+    for name in ("left_elbow", "left_wrist"):
+        d = kp[:, M[name], :2] - sh
+        wrong[:, M[name], :2] = sh + torch.stack([-d[:, 1], d[:, 0]], -1)
+    from diffcap.inference.refine import _LANDMARKS_T, segment_angles
+
+    def agreeing(points):  # (frames, 4): each sensed segment within 15 degrees of its keypoints
+        uv = points.index_select(1, _LANDMARKS_T)[..., :2]
+        return segment_angles(uv, torch.ones(uv.shape[:2]), ori[:, :5], valid[:, :5], offsets, R) <= 15.0
+
+    assert bool(agreeing(kp)[:, 0].all()) and not bool(agreeing(wrong)[:, 0].any())
+    off = replace(cfg, kernel_limb_adapt=1.0, kernel_limb_max_m=0.15)
+    assert arm_err_image(refine_pose(start, offsets, R, wrong, ori, valid, off)) == pytest.approx(
+        arm_err_image(refine_pose(start, offsets, R, wrong, ori, valid, cfg)), abs=1e-3)

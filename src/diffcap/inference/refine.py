@@ -94,6 +94,17 @@ class RefineConfig:
     more than half of the limbs counted and at least two (a wrong person's or a swapped
     detection's limbs point elsewhere); other frames, and every frame without IMU
     orientations, keep ``kernel_m`` (and, with ``unsure_mm``, ``kernel_shape``). 0: no check."""
+    kernel_limb_adapt: float = 0.0
+    """0: a frame's keypoints share its kernel scale. Above 0: each arm's and leg's elbow and wrist
+    (knee and ankle) keypoints get at least this multiple of their own mean residual as their
+    scale (clamped to [``kernel_m``, ``kernel_limb_max_m``]) where the limb's sensed segment
+    (forearm, lower leg) as the keypoints draw it agrees with its IMU within
+    ``kernel_agree_deg`` (or 15° where that is 0) and the legs do not fit better swapped: a limb
+    the camera shows displaced, its sensor's direction confirmed, while the rest of the body
+    sits on its keypoints (the frame's median residual small: an unseen gesture with one arm,
+    an unseen leg motion). Per frame, so a stream refines as offline capture does."""
+    kernel_limb_max_m: float = 0.08
+    """With ``kernel_limb_adapt``: the largest per-limb scale (metres at the keypoint's depth)."""
     kernel_shape: str = "geman-mcclure"
     """The robust kernel of the keypoint residual ``r`` at scale ``k``: ``"geman-mcclure"``
     (IRLS weight ``k⁴ / (k² + r²)²``: a keypoint far off pulls with almost no force) or
@@ -192,7 +203,7 @@ class RefineConfig:
                 raise ValueError(f"refine {name} must be an integer >= 1, got {getattr(self, name)!r}")
         positive = ("max_step", "kernel_m", "kernel_max_m", "jitter_ref", "limb_kernel_m", "limb_prior",
                     "limb_length_prior", "limb_shift_prior", "limb_noise_m", "limb_corr_frames",
-                    "limb_torso_prior", "feet_prior", "feet_kernel_m", "feet_gate_m")
+                    "limb_torso_prior", "feet_prior", "feet_kernel_m", "feet_gate_m", "kernel_limb_max_m")
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"refine {name} must be > 0, got {getattr(self, name)!r}")
@@ -202,7 +213,8 @@ class RefineConfig:
         for name in ("kernel_shape", "unsure_shape"):
             if getattr(self, name) not in KERNEL_SHAPES:
                 raise ValueError(f"refine {name} must be one of {KERNEL_SHAPES}, got {getattr(self, name)!r}")
-        for name in ("prior", "imu", "kernel_adapt", "kernel_agree_deg", "unsure_mm", "unsure_prior_power",
+        for name in ("prior", "imu", "kernel_adapt", "kernel_limb_adapt", "kernel_agree_deg", "unsure_mm",
+                     "unsure_prior_power",
                      "unsure_kernel_m", "unsure_kernel_from_mm"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"refine {name} must be >= 0, got {getattr(self, name)!r}")
@@ -389,6 +401,10 @@ def refine_pose(
     if cfg.kernel_agree_deg > 0 and (cfg.kernel_adapt > 0 or gate):
         agree = (torch.zeros(uv.shape[0], dtype=torch.bool) if imu_R is None else
                  camera_agrees(uv, w, imu_R, imu_ok, offsets.float(), cam_R.float(), cfg.kernel_agree_deg))
+    limbs = None  # per frame and limb: the sensed segment agrees with its keypoints (kernel_limb_adapt)
+    if cfg.kernel_limb_adapt > 0 and imu_R is not None:
+        deg = segment_angles(uv, w, imu_R, imu_ok, offsets.float(), cam_R.float())
+        limbs = deg <= (cfg.kernel_agree_deg if cfg.kernel_agree_deg > 0 else LIMB_AGREE_DEG)
     shape = None  # per frame: Cauchy (True) or Geman-McClure (False), where the frames differ
     loose = None  # per frame: the prior's factor (unsure_prior_power)
     floor = None  # per frame: the smallest kernel scale, m (unsure_kernel_m)
@@ -411,7 +427,7 @@ def refine_pose(
                                 1.0).float()
     with torch.inference_mode():
         free = _gauss_newton(base, offsets.float(), cam_R.float(), uv, w, imu_R, imu_ok, cfg, agree, shape,
-                             loose, floor)
+                             loose, floor, limbs)
     out = local_rot.clone()
     if every:
         out.index_copy_(1, _FREE_T, free.to(out.dtype))
@@ -429,6 +445,31 @@ def refine_pose(
 _SEGMENTS = ((0, 2, 4, 20), (1, 3, 5, 21), (2, 8, 10, 7), (3, 9, 11, 8))
 
 
+#: The angle (degrees) within which a limb's sensed segment counts as agreeing with its
+#: keypoints for ``kernel_limb_adapt`` where ``kernel_agree_deg`` is 0.
+LIMB_AGREE_DEG = 15.0
+
+
+def segment_angles(uv: Tensor, w: Tensor, imu_R: Tensor, imu_ok: Tensor | None, offsets: Tensor,
+                   cam_R: Tensor) -> Tensor:
+    """(n, 4) degrees: for each forearm and lower leg (:data:`_SEGMENTS` order: left and right
+    forearm, left and right lower leg) the angle between its keypoints' image direction and its
+    sensed bone's, NaN where not counted (:func:`camera_agrees` gives the inputs and the rule)."""
+    angles = []
+    for sensor, a, b, child in _SEGMENTS:
+        d = (imu_R[:, sensor] @ offsets[child]) @ cam_R.T  # (n, 3) camera axes
+        d = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+        img = d[:, :2] - uv[:, a] * d[:, 2:]
+        kp = uv[:, b] - uv[:, a]
+        cos = (img * kp).sum(-1) / (img.norm(dim=-1) * kp.norm(dim=-1)).clamp_min(1e-12)
+        ok = (w[:, a] > 0) & (w[:, b] > 0) & (img.norm(dim=-1) >= 0.3) & (kp.norm(dim=-1) > 0)
+        if imu_ok is not None:
+            ok = ok & (imu_ok[:, sensor] > 0)
+        deg = torch.rad2deg(torch.acos(cos.clamp(-1.0, 1.0)))
+        angles.append(torch.where(ok, deg, torch.full_like(deg, float("nan"))))
+    return torch.stack(angles, 1)
+
+
 def camera_agrees(uv: Tensor, w: Tensor, imu_R: Tensor, imu_ok: Tensor | None, offsets: Tensor,
                   cam_R: Tensor, max_deg: float) -> Tensor:
     """(n,) bool: frames where the keypoints draw the IMU-sensed limbs as their sensors measure them.
@@ -442,19 +483,7 @@ def camera_agrees(uv: Tensor, w: Tensor, imu_R: Tensor, imu_ok: Tensor | None, o
     ``d_xy - uv d_z`` on the image (segments nearly along the line of sight, ``|.| < 0.3``:
     within about 17° of it near the image centre, are left out). True where more than half of
     the counted segments, and at least two, are within ``max_deg``."""
-    angles = []
-    for sensor, a, b, child in _SEGMENTS:
-        d = (imu_R[:, sensor] @ offsets[child]) @ cam_R.T  # (n, 3) camera axes
-        d = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-9)
-        img = d[:, :2] - uv[:, a] * d[:, 2:]
-        kp = uv[:, b] - uv[:, a]
-        cos = (img * kp).sum(-1) / (img.norm(dim=-1) * kp.norm(dim=-1)).clamp_min(1e-12)
-        ok = (w[:, a] > 0) & (w[:, b] > 0) & (img.norm(dim=-1) >= 0.3) & (kp.norm(dim=-1) > 0)
-        if imu_ok is not None:
-            ok = ok & (imu_ok[:, sensor] > 0)
-        deg = torch.rad2deg(torch.acos(cos.clamp(-1.0, 1.0)))
-        angles.append(torch.where(ok, deg, torch.full_like(deg, float("nan"))))
-    a = torch.stack(angles, 1)
+    a = segment_angles(uv, w, imu_R, imu_ok, offsets, cam_R)
     counted = torch.isfinite(a).sum(1)
     agreeing = (a <= max_deg).sum(1)  # NaN compares False
     return (agreeing >= 2) & (2 * agreeing > counted)
@@ -495,6 +524,26 @@ def _adaptive_k2(omega: Tensor, w: Tensor, cfg: RefineConfig, agree: Tensor | No
     return k.clamp(cfg.kernel_m, cfg.kernel_max_m).square()[:, None, None]
 
 
+def _limb_k2(omega: Tensor, w: Tensor, k2: Tensor, limbs: Tensor, swapped: Tensor,
+             cfg: RefineConfig) -> Tensor:
+    """(n, 12, 1) squared kernel scales (m²): each frame's ``k2`` (a number or (n, 1, 1)), raised
+    for the elbow and wrist (knee and ankle) keypoints of a limb whose segment agrees (``limbs``
+    (n, 4), :func:`segment_angles` order) to ``kernel_limb_adapt`` times their mean residual
+    norm (``omega`` (n, 12) squared, metres at depth; both keypoints weighted, ``w``), clamped to
+    [``kernel_m``, ``kernel_limb_max_m``]; the legs not where ``swapped`` (n,)."""
+    n = omega.shape[0]
+    k = torch.as_tensor(k2).expand(n, 1, 1).sqrt().expand(n, omega.shape[1], 1).clone()
+    e = omega.clamp_min(0.0).sqrt()
+    for s, (_, a, b, _) in enumerate(_SEGMENTS):
+        seen = limbs[:, s] & (w[:, a] > 0) & (w[:, b] > 0)
+        if s >= 2:
+            seen = seen & ~swapped
+        own = (cfg.kernel_limb_adapt * 0.5 * (e[:, a] + e[:, b])).clamp(cfg.kernel_m, cfg.kernel_limb_max_m)
+        for i in (a, b):
+            k[:, i, 0] = torch.where(seen, torch.maximum(k[:, i, 0], own), k[:, i, 0])
+    return k.square()
+
+
 def _kernel_numerator(w: Tensor, k2, cauchy: bool, cauchy_at: Tensor | None = None) -> Tensor:
     """(n, 12, 1) the IRLS weight's numerator per keypoint: ``w k²`` (Cauchy) or ``w k⁴``
     (Geman-McClure), ``k2`` the squared scale (m²; a number, or (n, 1, 1) per frame);
@@ -512,7 +561,8 @@ def _corrected(base: Tensor, phi: Tensor) -> Tensor:
 
 def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig,
                   agree: Tensor | None = None, cauchy_at: Tensor | None = None,
-                  loose_at: Tensor | None = None, floor_k: Tensor | None = None) -> Tensor:
+                  loose_at: Tensor | None = None, floor_k: Tensor | None = None,
+                  limbs: Tensor | None = None) -> Tensor:
     """The free joints' refined local rotations (n, F, 3, 3): ``base``'s right-multiplied by
     exp(phi), the corrections phi (n, F, 3) minimising, per frame,
     Σ w ρ(|e|²) + imu Σ ‖R_bone − R_imu‖²_F + prior |phi|², ρ(s) = k² s / (s + k²) (Geman-McClure)
@@ -540,7 +590,9 @@ def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig,
     then not read), except the frames whose leg keypoints fit the pose better swapped left for
     right (:func:`legs_swapped`): those get Geman-McClure, whichever shape chose Cauchy.
     ``loose_at`` (n,): each frame's factor on ``cfg.prior`` (1 where its legs fit better
-    swapped); ``floor_k`` (n,): each Cauchy frame's smallest kernel scale (m)."""
+    swapped); ``floor_k`` (n,): each Cauchy frame's smallest kernel scale (m); ``limbs`` (n, 4):
+    the limbs whose sensed segment agrees with their keypoints, which take their own scale
+    (``kernel_limb_adapt``, :func:`_limb_k2`)."""
     n, F = base.shape[0], len(FREE_JOINTS)
     nj, nl, ns = len(_ORDER), len(_LM_JOINTS), len(NON_PELVIS_IMU_JOINTS)
     nk, dim = 2 * nl, 3 * F + 3
@@ -621,7 +673,9 @@ def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig,
         if not it and cauchy_at is not None and floor_k is not None:  # not where the legs look swapped
             low = torch.where(cauchy_at[:, 0, 0], floor_k, 0.0).square()[:, None, None]
             k2 = torch.maximum(torch.as_tensor(k2), low)
-        if not it and (cauchy_at is not None or cfg.kernel_adapt > 0):
+        if not it and limbs is not None:
+            k2 = _limb_k2(omega[..., 0], w, k2, limbs, legs_swapped(P, uv, w, omega[..., 0]), cfg)
+        if not it and (cauchy_at is not None or cfg.kernel_adapt > 0 or limbs is not None):
             wk = _kernel_numerator(w, k2, cauchy, cauchy_at)
         omega.add_(k2)
         if cauchy_at is not None:
