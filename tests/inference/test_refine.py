@@ -507,6 +507,13 @@ def test_a_limb_the_camera_shows_displaced_with_its_sensor_confirmed_takes_its_o
     before = arm_err_image(start)
     assert before > 0.05 and arm_err_image(plain) > 0.7 * before
     assert arm_err_image(limb) < 0.25 * arm_err_image(plain), (arm_err_image(plain), arm_err_image(limb))
+    # only a displacement beyond kernel_limb_from_m: most frames' arm is beyond 5 cm, none 30 cm
+    above = refine_pose(start, offsets, R, kp, ori, valid, replace(cfg, kernel_limb_adapt=1.0,
+                        kernel_limb_max_m=0.15, kernel_limb_from_m=0.05))
+    assert arm_err_image(limb) < arm_err_image(above) < 0.5 * arm_err_image(plain)
+    far = refine_pose(start, offsets, R, kp, ori, valid, replace(cfg, kernel_limb_adapt=1.0,
+                      kernel_limb_max_m=0.15, kernel_limb_from_m=0.3))
+    assert torch.equal(far, plain)
     # the left arm's elbow and wrist keypoints turned 90 degrees about the shoulder's in the
     # image: its forearm points elsewhere than its sensor says, so no kernel of its own
     from diffcap.indices import MEDIAPIPE_INDEX as M

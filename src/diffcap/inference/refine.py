@@ -105,6 +105,10 @@ class RefineConfig:
     an unseen leg motion). Per frame, so a stream refines as offline capture does."""
     kernel_limb_max_m: float = 0.08
     """With ``kernel_limb_adapt``: the largest per-limb scale (metres at the keypoint's depth)."""
+    kernel_limb_from_m: float = 0.0
+    """With ``kernel_limb_adapt``: only a limb whose keypoints' mean residual is above this
+    (metres at depth) takes its own scale: a displacement beyond the detector's own error (2-3
+    cm of drift) rather than the drift itself. 0: every agreeing limb."""
     kernel_shape: str = "geman-mcclure"
     """The robust kernel of the keypoint residual ``r`` at scale ``k``: ``"geman-mcclure"``
     (IRLS weight ``k⁴ / (k² + r²)²``: a keypoint far off pulls with almost no force) or
@@ -213,8 +217,8 @@ class RefineConfig:
         for name in ("kernel_shape", "unsure_shape"):
             if getattr(self, name) not in KERNEL_SHAPES:
                 raise ValueError(f"refine {name} must be one of {KERNEL_SHAPES}, got {getattr(self, name)!r}")
-        for name in ("prior", "imu", "kernel_adapt", "kernel_limb_adapt", "kernel_agree_deg", "unsure_mm",
-                     "unsure_prior_power",
+        for name in ("prior", "imu", "kernel_adapt", "kernel_limb_adapt", "kernel_limb_from_m",
+                     "kernel_agree_deg", "unsure_mm", "unsure_prior_power",
                      "unsure_kernel_m", "unsure_kernel_from_mm"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"refine {name} must be >= 0, got {getattr(self, name)!r}")
@@ -530,15 +534,17 @@ def _limb_k2(omega: Tensor, w: Tensor, k2: Tensor, limbs: Tensor, swapped: Tenso
     for the elbow and wrist (knee and ankle) keypoints of a limb whose segment agrees (``limbs``
     (n, 4), :func:`segment_angles` order) to ``kernel_limb_adapt`` times their mean residual
     norm (``omega`` (n, 12) squared, metres at depth; both keypoints weighted, ``w``), clamped to
-    [``kernel_m``, ``kernel_limb_max_m``]; the legs not where ``swapped`` (n,)."""
+    [``kernel_m``, ``kernel_limb_max_m``], where that mean is above ``kernel_limb_from_m``; the
+    legs not where ``swapped`` (n,)."""
     n = omega.shape[0]
     k = torch.as_tensor(k2).expand(n, 1, 1).sqrt().expand(n, omega.shape[1], 1).clone()
     e = omega.clamp_min(0.0).sqrt()
     for s, (_, a, b, _) in enumerate(_SEGMENTS):
-        seen = limbs[:, s] & (w[:, a] > 0) & (w[:, b] > 0)
+        mean = 0.5 * (e[:, a] + e[:, b])
+        seen = limbs[:, s] & (w[:, a] > 0) & (w[:, b] > 0) & (mean > cfg.kernel_limb_from_m)
         if s >= 2:
             seen = seen & ~swapped
-        own = (cfg.kernel_limb_adapt * 0.5 * (e[:, a] + e[:, b])).clamp(cfg.kernel_m, cfg.kernel_limb_max_m)
+        own = (cfg.kernel_limb_adapt * mean).clamp(cfg.kernel_m, cfg.kernel_limb_max_m)
         for i in (a, b):
             k[:, i, 0] = torch.where(seen, torch.maximum(k[:, i, 0], own), k[:, i, 0])
     return k.square()
