@@ -99,10 +99,12 @@ class RefineConfig:
     (knee and ankle) keypoints get at least this multiple of their own mean residual as their
     scale (clamped to [``kernel_m``, ``kernel_limb_max_m``]) where the limb's sensed segment
     (forearm, lower leg) as the keypoints draw it agrees with its IMU within
-    ``kernel_agree_deg`` (or 15° where that is 0) and the legs do not fit better swapped: a limb
-    the camera shows displaced, its sensor's direction confirmed, while the rest of the body
-    sits on its keypoints (the frame's median residual small: an unseen gesture with one arm,
-    an unseen leg motion). Per frame, so a stream refines as offline capture does."""
+    ``kernel_agree_deg`` (or 15° where that is 0), the frame's segments agree as a body
+    (:func:`camera_agrees`' rule: another person's limbs seldom do) and the legs do not fit
+    better swapped: a limb the camera shows displaced, its sensor's direction confirmed, while
+    the rest of the body sits on its keypoints (the frame's median residual small: an unseen
+    gesture with one arm, an unseen leg motion). Per frame, so a stream refines as offline
+    capture does."""
     kernel_limb_max_m: float = 0.08
     """With ``kernel_limb_adapt``: the largest per-limb scale (metres at the keypoint's depth)."""
     kernel_limb_from_m: float = 0.0
@@ -409,6 +411,7 @@ def refine_pose(
     if cfg.kernel_limb_adapt > 0 and imu_R is not None:
         deg = segment_angles(uv, w, imu_R, imu_ok, offsets.float(), cam_R.float())
         limbs = deg <= (cfg.kernel_agree_deg if cfg.kernel_agree_deg > 0 else LIMB_AGREE_DEG)
+        limbs &= _body_agrees(deg, limbs)[:, None]  # another person's limbs seldom agree as a body
     shape = None  # per frame: Cauchy (True) or Geman-McClure (False), where the frames differ
     loose = None  # per frame: the prior's factor (unsure_prior_power)
     floor = None  # per frame: the smallest kernel scale, m (unsure_kernel_m)
@@ -488,8 +491,14 @@ def camera_agrees(uv: Tensor, w: Tensor, imu_R: Tensor, imu_ok: Tensor | None, o
     within about 17° of it near the image centre, are left out). True where more than half of
     the counted segments, and at least two, are within ``max_deg``."""
     a = segment_angles(uv, w, imu_R, imu_ok, offsets, cam_R)
-    counted = torch.isfinite(a).sum(1)
-    agreeing = (a <= max_deg).sum(1)  # NaN compares False
+    return _body_agrees(a, a <= max_deg)  # NaN compares False
+
+
+def _body_agrees(angles: Tensor, within: Tensor) -> Tensor:
+    """(n,) bool: at least two of the frame's counted segments (``angles`` (n, 4) finite) are
+    ``within`` (n, 4) their angle, and more than half of those counted."""
+    counted = torch.isfinite(angles).sum(1)
+    agreeing = within.sum(1)
     return (agreeing >= 2) & (2 * agreeing > counted)
 
 
