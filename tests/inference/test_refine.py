@@ -389,9 +389,9 @@ def test_drifting_biased_keypoints_never_make_it_worse_where_the_ungated_fit_doe
     offsets, R, kp, ori, valid = _inputs(rec)
     header = json.loads((resolve_checkpoint(None) / "config.json").read_text())
     shipped = RefineConfig(**header["capture"]["refine"])
-    ungated = replace(shipped, kernel_m=1.0, kernel_adapt=0.0, jitter_ref=1e3)
+    ungated = replace(shipped, kernel_m=1.0, kernel_adapt=0.0, kernel_limb_adapt=0.0, jitter_ref=1e3)
     oracle_tuned = RefineConfig(kernel_m=0.02, prior=0.005, jitter_ref=0.005)
-    fixed = replace(shipped, kernel_adapt=0.0)  # the shipped settings of sessions 12-20
+    fixed = replace(shipped, kernel_adapt=0.0, kernel_limb_adapt=0.0)  # the settings of sessions 12-20
     for seed in range(3):
         start = _perturbed(truth, 2.0, seed=seed)
         none = _err_m(start, truth, offsets)
@@ -399,8 +399,9 @@ def test_drifting_biased_keypoints_never_make_it_worse_where_the_ungated_fit_doe
         fit = {name: _err_m(refine_pose(start, offsets, R, kp, ori, valid, cfg), truth, offsets)
                for name, cfg in cfgs}
         assert fit["ungated"] > 2 * none and fit["oracle-tuned"] > none, (seed, none, fit)
-        # the shipped kernel widens a little with the detector's drift (session 21) and gains
-        # less here than the fixed 2 cm one, but never makes it worse
+        # the shipped kernel widens a little with the detector's drift (session 21; and a limb's
+        # own beyond 7 cm, session 32) and gains less here than the fixed 2 cm one, but never
+        # makes it worse
         assert fit["shipped"] < 0.95 * none and fit["fixed"] < 0.8 * none, (seed, none, fit)
 
 
@@ -514,6 +515,8 @@ def test_a_limb_the_camera_shows_displaced_with_its_sensor_confirmed_takes_its_o
     far = refine_pose(start, offsets, R, kp, ori, valid, replace(cfg, kernel_limb_adapt=1.0,
                       kernel_limb_max_m=0.15, kernel_limb_from_m=0.3))
     assert torch.equal(far, plain)
+    with pytest.raises(ValueError, match="kernel_limb_max_m"):
+        RefineConfig(kernel_limb_adapt=1.0, kernel_m=0.2, kernel_limb_max_m=0.15)
     # the left arm's elbow and wrist keypoints turned 90 degrees about the shoulder's in the
     # image: its forearm points elsewhere than its sensor says, so no kernel of its own
     from diffcap.indices import MEDIAPIPE_INDEX as M

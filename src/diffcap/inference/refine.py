@@ -216,6 +216,9 @@ class RefineConfig:
         if self.kernel_adapt > 0 and self.kernel_max_m < self.kernel_m:
             raise ValueError(f"refine kernel_max_m ({self.kernel_max_m}) must be >= kernel_m "
                              f"({self.kernel_m})")
+        if self.kernel_limb_adapt > 0 and self.kernel_limb_max_m < self.kernel_m:
+            raise ValueError(f"refine kernel_limb_max_m ({self.kernel_limb_max_m}) must be >= kernel_m "
+                             f"({self.kernel_m})")
         for name in ("kernel_shape", "unsure_shape"):
             if getattr(self, name) not in KERNEL_SHAPES:
                 raise ValueError(f"refine {name} must be one of {KERNEL_SHAPES}, got {getattr(self, name)!r}")
