@@ -56,6 +56,8 @@ def main(argv: list[str] | None = None) -> int:
                         "re-proportioned by seeded draws (generated_offsets)")
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
+    if a.shapes < 0:
+        p.error(f"--shapes must be 0 or more, got {a.shapes}")
     torch.set_num_threads(1)
     cfg = CaptureConfig(body="estimate", refine=False, body_proportions=a.proportions, body_gait=a.gait,
                         body_landmark_bias=a.landmark_bias)
@@ -79,7 +81,9 @@ def main(argv: list[str] | None = None) -> int:
                      "err_cm": err.tolist(), "neutral_err_cm": nerr.tolist(),
                      "true_cm": (true * 100).tolist(), "est_cm": (est * 100).tolist()})
         cam = "-" if cap.body.camera_size is None else f"{cap.body.camera_size:.3f}"
-        print(f"{stem[:40]:40s} x{s:.2f} size true {size_true:.3f} est {cap.body.size:.3f} "
+        base, _, shape = stem.partition("#")
+        label = base[:40] + (f"#{shape}" if shape else "")
+        print(f"{label:48s} x{s:.2f} size true {size_true:.3f} est {cap.body.size:.3f} "
               f"(camera {cam}, {cap.body.camera_frames} frames)  bones mean {err.mean():.1f} "
               f"max {err.max():.1f} cm  [neutral {nerr.mean():.1f} / {nerr.max():.1f}]", flush=True)
     if not rows:

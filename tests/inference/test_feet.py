@@ -69,13 +69,26 @@ def test_a_turned_foot_comes_back_onto_its_heel_and_toe(rec):
 
 
 def test_gated_feet_stay_as_the_diffusion_had_them(rec):
+    """Each gate on its own: a toe not confident leaves its foot and fits the other; an ankle
+    keypoint some 30 cm from the pose's ankle (0.06 on the Z = 1 plane at about 4 m) likewise."""
     truth, offsets, R, kp = _inputs(rec)
     start = _turned_feet(truth, 20.0)
-    far = kp.clone()
-    far[:, MEDIAPIPE_INDEX["left_ankle"], 0] += 0.3  # the left ankle keypoint ~1 m off at 3 m
-    far[:, MEDIAPIPE_INDEX["right_foot_index"], 2] = 0.2  # the right toe not confident
-    out = fit_feet(start, offsets, R, far, prior=1e-7, kernel_m=0.05, gate_m=0.15, min_conf=0.5, iters=8)
-    assert torch.equal(out, start)
+    fit = lambda points: fit_feet(start, offsets, R, points, prior=1e-4, kernel_m=0.05,  # noqa: E731
+                                  gate_m=0.15, min_conf=0.5, iters=8)
+    free = fit(kp)
+    for side, name, change in ((1, "right_foot_index", (2, 0.2)), (0, "left_ankle", (0, None))):
+        points = kp.clone()
+        col, value = change
+        if value is None:
+            points[:, MEDIAPIPE_INDEX[name], col] += 0.06
+        else:
+            points[:, MEDIAPIPE_INDEX[name], col] = value
+        out = fit(points)
+        gated, other = ANKLES[side], ANKLES[1 - side]
+        assert torch.equal(out[:, gated], start[:, gated]), name
+        # the other foot still fitted as before (the root's solve is robust to the one far point)
+        assert float(geodesic_angle(out[:, other], free[:, other]).max()) < np.deg2rad(1.0), name
+        assert float(_foot_deg(out, truth)[:, 1 - side].mean()) < 0.4 * 20.0, name
 
 
 def test_the_prior_holds_a_foot_the_camera_barely_moves(rec):
@@ -97,3 +110,5 @@ def test_the_refinement_fits_the_feet_only_when_asked(rec):
     assert float(_foot_deg(feet, truth).mean()) < 0.5 * float(_foot_deg(plain, truth).mean())
     with pytest.raises(ValueError, match="feet_prior"):
         RefineConfig(feet_prior=0.0)
+    with pytest.raises(ValueError, match="feet must be true or false"):
+        RefineConfig(feet="false")

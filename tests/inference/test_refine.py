@@ -535,3 +535,27 @@ def test_a_limb_the_camera_shows_displaced_with_its_sensor_confirmed_takes_its_o
     off = replace(cfg, kernel_limb_adapt=1.0, kernel_limb_max_m=0.15)
     assert arm_err_image(refine_pose(start, offsets, R, wrong, ori, valid, off)) == pytest.approx(
         arm_err_image(refine_pose(start, offsets, R, wrong, ori, valid, cfg)), abs=1e-3)
+
+
+def test_the_limb_scales_rise_only_for_agreeing_limbs_beyond_the_threshold_and_unswapped_legs():
+    """_limb_k2 on hand-made residuals (metres at depth), a frame kernel of 2 cm given as a number:
+    the left arm (7.5 cm off, agreeing) takes 7.5 cm, the right arm (10 cm, disagreeing) keeps 2
+    cm, the left leg (5 cm, below the 7 cm threshold) keeps 2 cm, the right leg (12 cm, capped at
+    8 cm) only where the legs are not swapped; the shoulders and hips never change."""
+    from diffcap.inference.refine import _SEGMENTS, _limb_k2
+
+    cfg = RefineConfig(kernel_m=0.02, kernel_limb_adapt=1.0, kernel_limb_max_m=0.08, kernel_limb_from_m=0.07)
+    e = torch.full((2, 12), 0.01)
+    for (_, a, b, _), r in zip(_SEGMENTS, (0.075, 0.10, 0.05, 0.12), strict=True):
+        e[:, [a, b]] = r
+    limbs = torch.tensor([[True, False, True, True]] * 2)
+    swapped = torch.tensor([False, True])
+    k = _limb_k2(e.square(), torch.ones(2, 12), 0.02**2, limbs, swapped, cfg).sqrt()[..., 0]
+    assert k.shape == (2, 12)
+    (_, la, lb, _), (_, ra, rb, _), (_, lla, llb, _), (_, rla, rlb, _) = _SEGMENTS
+    assert torch.allclose(k[:, [la, lb]], torch.tensor(0.075))
+    assert torch.allclose(k[:, [ra, rb]], torch.tensor(0.02))
+    assert torch.allclose(k[:, [lla, llb]], torch.tensor(0.02))
+    assert torch.allclose(k[0, [rla, rlb]], torch.tensor(0.08))  # capped
+    assert torch.allclose(k[1, [rla, rlb]], torch.tensor(0.02))  # swapped legs keep the frame's
+    assert torch.allclose(k[:, [0, 1, 6, 7]], torch.tensor(0.02))  # shoulders, hips

@@ -57,6 +57,22 @@ def _skew(v: Tensor) -> Tensor:
                         torch.stack([-y, x, o], -1)], -2)
 
 
+def _robust_root(X: Tensor, uv: Tensor, conf: Tensor, min_conf: float, kernel_m: float,
+                 iters: int = 3) -> Tensor:
+    """(n, 3) camera-frame root (metres) of the limb joints ``X`` (n, 12, 3, camera axes, pelvis
+    at 0) on their keypoints ``uv`` (n, 12, 2, Z = 1 plane) of confidence ``conf``: the
+    closed-form solve, re-weighted ``iters`` times by Geman-McClure at ``kernel_m``, so that one
+    keypoint far off (a swapped ankle) does not move it, nor the other foot's fit with it."""
+    w0 = torch.where(conf >= min_conf, conf, torch.zeros(()))
+    w, k2 = w0, kernel_m**2
+    for _ in range(iters):
+        t = solve_root(X, uv, w)
+        P = X + t[:, None]
+        r2 = ((P[..., :2] - uv * P[..., 2:]) ** 2).sum(-1)
+        w = w0 * (k2 / (k2 + r2)) ** 2
+    return solve_root(X, uv, w)
+
+
 def fit_feet(
     local_rot: Float[Tensor, "frames 24 3 3"],
     offsets: Float[Tensor, "24 3"],
@@ -74,7 +90,8 @@ def fit_feet(
     ``local_rot`` local rotations, the root the pelvis's WORLD orientation; ``offsets`` the rest
     offsets the pose is built on (metres, parent frames); ``cam_R`` world -> camera; ``kp_z1``
     the 33 keypoints on the camera's Z = 1 plane with confidence. The root's camera-frame
-    position is the closed-form solve on the 12 limb keypoints (as the refinement's start).
+    position is the closed-form solve on the 12 limb keypoints (as the refinement's start),
+    robustly re-weighted (:func:`_robust_root`).
     ``prior``, ``kernel_m``, ``gate_m``, ``min_conf``: the module's terms; ``iters``
     Gauss-Newton steps, each joint's step at most ``max_step`` radians."""
     out = local_rot.clone()
@@ -90,8 +107,7 @@ def fit_feet(
     R = cam_R.float()
     Gc = R @ glob  # (n, 24, 3, 3) camera axes
     Xc = joints @ R.T
-    w_limb = torch.where(conf[:, list(_LIMB_LM)] >= min_conf, conf[:, list(_LIMB_LM)], torch.zeros(()))
-    t = solve_root(Xc[:, list(_LIMB_J)], uv[:, list(_LIMB_LM)], w_limb)  # (n, 3) camera axes
+    t = _robust_root(Xc[:, list(_LIMB_J)], uv[:, list(_LIMB_LM)], conf[:, list(_LIMB_LM)], min_conf, gate_m)
     scale = body_scale(offs)
     k2 = kernel_m**2
     eye = torch.eye(3)

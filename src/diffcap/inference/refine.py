@@ -102,8 +102,10 @@ class RefineConfig:
     ``kernel_agree_deg`` (or 15° where that is 0), the frame's segments agree as a body
     (:func:`camera_agrees`' rule: another person's limbs seldom do) and the legs do not fit
     better swapped: a limb the camera shows displaced, its sensor's direction confirmed, while
-    the rest of the body sits on its keypoints (the frame's median residual small: an unseen
-    gesture with one arm, an unseen leg motion). Per frame, so a stream refines as offline
+    the rest of the body sits on its keypoints (the case it is for, not a further check: the
+    frame's median residual small, an unseen gesture with one arm, an unseen leg motion). A
+    clock offset between camera and IMUs also displaces a fast limb's keypoints along its own
+    direction, and such a limb takes its scale too. Per frame, so a stream refines as offline
     capture does."""
     kernel_limb_max_m: float = 0.08
     """With ``kernel_limb_adapt``: the largest per-limb scale (metres at the keypoint's depth)."""
@@ -165,9 +167,10 @@ class RefineConfig:
     """After the per-frame fit, turn each foot (its ankle's local rotation) onto its heel and toe
     keypoints, relative to its ankle keypoint (:mod:`diffcap.inference.feet`; the frames the
     per-frame fit refined)."""
-    feet_prior: float = 0.01
-    """With ``feet``: weight of |phi|² of the foot's correction (m² per rad²)."""
-    feet_kernel_m: float = 0.02
+    feet_prior: float = 0.003
+    """With ``feet``: weight of |phi|² of the foot's correction (m² per rad²; the larger of the
+    two measured, docs/refinement.md "Session 32")."""
+    feet_kernel_m: float = 0.03
     """With ``feet``: Geman-McClure scale of the heel and toe residuals (metres at the point's depth)."""
     feet_gate_m: float = 0.15
     """With ``feet``: a foot is fitted only where its ankle keypoint lies within this distance
@@ -201,6 +204,8 @@ class RefineConfig:
     they scale with the residuals' variance over its square (a detector's noise is 2-3 cm)."""
 
     def __post_init__(self) -> None:
+        if not isinstance(self.feet, bool):
+            raise ValueError(f"refine feet must be true or false, got {self.feet!r}")
         for name in ("iters", "min_points"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 0:
                 raise ValueError(f"refine {name} must be a non-negative integer, got {getattr(self, name)!r}")
