@@ -411,13 +411,16 @@ def refine_pose(
             ok = ok & torch.as_tensor(imu_valid)[sel][:, : len(NON_PELVIS_IMU_JOINTS)].bool()
         imu_ok = ok.float()
     gate = cfg.unsure_mm > 0 and unsure_mm is not None and cfg.unsure_shape != cfg.kernel_shape
+    need_agree = cfg.kernel_agree_deg > 0 and (cfg.kernel_adapt > 0 or gate)
+    need_limbs = cfg.kernel_limb_adapt > 0 and imu_R is not None
+    deg = (segment_angles(uv, w, imu_R, imu_ok, offsets.float(), cam_R.float())
+           if imu_R is not None and (need_agree or need_limbs) else None)  # once for both
     agree = None
-    if cfg.kernel_agree_deg > 0 and (cfg.kernel_adapt > 0 or gate):
-        agree = (torch.zeros(uv.shape[0], dtype=torch.bool) if imu_R is None else
-                 camera_agrees(uv, w, imu_R, imu_ok, offsets.float(), cam_R.float(), cfg.kernel_agree_deg))
+    if need_agree:  # camera_agrees, on the angles already measured
+        agree = (torch.zeros(uv.shape[0], dtype=torch.bool) if deg is None
+                 else _body_agrees(deg, deg <= cfg.kernel_agree_deg))
     limbs = None  # per frame and limb: the sensed segment agrees with its keypoints (kernel_limb_adapt)
-    if cfg.kernel_limb_adapt > 0 and imu_R is not None:
-        deg = segment_angles(uv, w, imu_R, imu_ok, offsets.float(), cam_R.float())
+    if need_limbs:
         limbs = deg <= (cfg.kernel_agree_deg if cfg.kernel_agree_deg > 0 else LIMB_AGREE_DEG)
         limbs &= _body_agrees(deg, limbs)[:, None]  # another person's limbs seldom agree as a body
     shape = None  # per frame: Cauchy (True) or Geman-McClure (False), where the frames differ
@@ -545,6 +548,11 @@ def _adaptive_k2(omega: Tensor, w: Tensor, cfg: RefineConfig, agree: Tensor | No
     return k.clamp(cfg.kernel_m, cfg.kernel_max_m).square()[:, None, None]
 
 
+#: The parent and child landmark (positions in the 12 limb keypoints) of each :data:`_SEGMENTS` limb.
+_SEG_A = torch.tensor([a for _, a, _, _ in _SEGMENTS])
+_SEG_B = torch.tensor([b for _, _, b, _ in _SEGMENTS])
+
+
 def _limb_k2(omega: Tensor, w: Tensor, k2: Tensor, limbs: Tensor, swapped: Tensor,
              cfg: RefineConfig) -> Tensor:
     """(n, 12, 1) squared kernel scales (m²): each frame's ``k2`` (a number or (n, 1, 1)), raised
@@ -554,16 +562,16 @@ def _limb_k2(omega: Tensor, w: Tensor, k2: Tensor, limbs: Tensor, swapped: Tenso
     [``kernel_m``, ``kernel_limb_max_m``], where that mean is above ``kernel_limb_from_m``; the
     legs not where ``swapped`` (n,)."""
     n = omega.shape[0]
-    k = torch.as_tensor(k2).expand(n, 1, 1).sqrt().expand(n, omega.shape[1], 1).clone()
+    frame_k = torch.as_tensor(k2, dtype=omega.dtype).reshape(-1, 1).expand(n, 1).sqrt()
+    k = frame_k.expand(n, omega.shape[1]).clone()
     e = omega.clamp_min(0.0).sqrt()
-    for s, (_, a, b, _) in enumerate(_SEGMENTS):
-        mean = 0.5 * (e[:, a] + e[:, b])
-        seen = limbs[:, s] & (w[:, a] > 0) & (w[:, b] > 0) & (mean > cfg.kernel_limb_from_m)
-        if s >= 2:
-            seen = seen & ~swapped
-        own = (cfg.kernel_limb_adapt * mean).clamp(cfg.kernel_m, cfg.kernel_limb_max_m)
-        for i in (a, b):
-            k[:, i, 0] = torch.where(seen, torch.maximum(k[:, i, 0], own), k[:, i, 0])
+    mean = 0.5 * (e[:, _SEG_A] + e[:, _SEG_B])  # (n, 4)
+    seen = limbs & (w[:, _SEG_A] > 0) & (w[:, _SEG_B] > 0) & (mean > cfg.kernel_limb_from_m)
+    seen[:, 2:] &= ~swapped[:, None]  # the legs, not where they fit better swapped
+    own = (cfg.kernel_limb_adapt * mean).clamp(cfg.kernel_m, cfg.kernel_limb_max_m)
+    for idx in (_SEG_A, _SEG_B):
+        k[:, idx] = torch.where(seen, torch.maximum(k[:, idx], own), k[:, idx])
+    k = k[..., None]
     return k.square()
 
 
