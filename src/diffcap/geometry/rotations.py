@@ -33,6 +33,7 @@ __all__ = [
     "rotation_between",
     "geodesic_angle",
     "procrustes_align",
+    "skew",
 ]
 
 
@@ -249,3 +250,11 @@ def procrustes_align(
     """Similarity-align ``pred`` to ``target`` (rotation, translation, scale), as PA-MPJPE does."""
     R, t, s = roma.rigid_points_registration(pred, target, compute_scaling=True)
     return s[..., None, None] * (pred @ R.transpose(-1, -2)) + t[..., None, :]
+
+
+def skew(v: Tensor) -> Tensor:
+    """[v]x (..., 3, 3) of vectors v (..., 3): the cross-product matrix, ``[v]x w = v × w``."""
+    z = torch.zeros_like(v[..., 0])
+    return torch.stack([torch.stack([z, -v[..., 2], v[..., 1]], -1),
+                        torch.stack([v[..., 2], z, -v[..., 0]], -1),
+                        torch.stack([-v[..., 1], v[..., 0], z], -1)], -2)  # fmt: skip

@@ -33,7 +33,7 @@ from jaxtyping import Float
 from torch import Tensor
 
 from diffcap.body.skeleton import forward_kinematics
-from diffcap.geometry.rotations import axis_angle_to_matrix_direct
+from diffcap.geometry.rotations import axis_angle_to_matrix_direct, skew
 from diffcap.indices import LANDMARK_JOINTS, MEDIAPIPE_INDEX, PARENTS
 from diffcap.sensors._body import body_scale
 from diffcap.sensors.keypoint_geometry import projection_rows, solve_root
@@ -47,14 +47,6 @@ FEET: tuple[tuple[int, int, int, int, int], ...] = tuple(
 )
 _LIMB_LM = tuple(sorted(LANDMARK_JOINTS))
 _LIMB_J = tuple(LANDMARK_JOINTS[i] for i in _LIMB_LM)
-
-
-def _skew(v: Tensor) -> Tensor:
-    """(..., 3, 3) the cross-product matrix of ``v`` (..., 3): ``[v]x w = v × w``."""
-    x, y, z = v.unbind(-1)
-    o = torch.zeros_like(x)
-    return torch.stack([torch.stack([o, -z, y], -1), torch.stack([z, o, -x], -1),
-                        torch.stack([-y, x, o], -1)], -2)
 
 
 def _robust_root(X: Tensor, uv: Tensor, conf: Tensor, min_conf: float, kernel_m: float,
@@ -134,7 +126,7 @@ def fit_feet(
             e = P[..., :2] - target * P[..., 2:]  # (m, 2, 2) metres at depth
             r2 = (e * e).sum(-1)
             irls = w * k2 * k2 / (k2 + r2) ** 2  # Geman-McClure
-            Jp = -(G[:, None] @ _skew(v))  # (m, 2, 3, 3) d P / d phi
+            Jp = -(G[:, None] @ skew(v))  # (m, 2, 3, 3) d P / d phi
             J = rows @ Jp  # (m, 2, 2, 3)
             H = (irls[..., None, None] * J.transpose(-1, -2) @ J).sum(1) + prior * eye
             g = (irls[..., None] * (J.transpose(-1, -2) @ e[..., None])[..., 0]).sum(1) + prior * phi

@@ -62,7 +62,7 @@ from jaxtyping import Float
 from torch import Tensor
 
 from diffcap.body.skeleton import forward_kinematics
-from diffcap.geometry.rotations import axis_angle_to_matrix_direct
+from diffcap.geometry.rotations import axis_angle_to_matrix_direct, skew
 from diffcap.indices import LANDMARK_JOINTS, PARENTS
 from diffcap.sensors.keypoint_geometry import projection_rows, solve_root
 
@@ -81,14 +81,6 @@ _MIN_FRAMES = 30  # frames that saw an arm's elbow before it is corrected
 _ITERS = 3  # Gauss-Newton passes over each update's frames
 _BATCH = 30  # frames per fit in a stream
 _DIM = 8  # unknowns per arm: psi (3), two lengths, the shoulder's shift (3)
-
-
-def _skew(v: Tensor) -> Tensor:
-    """[v]x (..., 3, 3) of vectors v (..., 3)."""
-    z = torch.zeros_like(v[..., 0])
-    return torch.stack([torch.stack([z, -v[..., 2], v[..., 1]], -1),
-                        torch.stack([v[..., 2], z, -v[..., 0]], -1),
-                        torch.stack([-v[..., 1], v[..., 0], z], -1)], -2)  # fmt: skip
 
 
 def _point_equations(
@@ -285,7 +277,7 @@ class LimbFit:
                     along = (G @ (oc / oc.norm()))[..., None]
                     shift = R @ glob[:, PARENTS[j]]  # d X / d d_shoulder of every arm point
                     m_j = torch.cat([torch.zeros(len(G), 3, 5), shift], -1)
-                    m_c = torch.cat([-G @ _skew(oc), along, torch.zeros(len(G), 3, 1), shift], -1)
+                    m_c = torch.cat([-G @ skew(oc), along, torch.zeros(len(G), 3, 1), shift], -1)
                     m_d = m_c.clone()
                     m_d[..., 4] = R @ glob[:, c] @ (od / od.norm())
                     for i, m in ((j, m_j), (c, m_c), (d, m_d)):
@@ -314,7 +306,7 @@ class LimbFit:
         for i in _TORSO_POINTS:
             # d X / d lean of a shoulder: the upper body turned about spine1 (world axes, the
             # lean in the pelvis frame), then camera axes: (n, 3, 3)
-            m = R @ -_skew(joints[:, i] - joints[:, _SPINE1]) @ glob[:, 0]
+            m = R @ -skew(joints[:, i] - joints[:, _SPINE1]) @ glob[:, 0]
             Hi, gi, e2, w2 = _point_equations(kp[:, _JOINT_LANDMARK[i], :2], X[:, i], t, m, w_kp[i],
                                               self._k2, lean)
             H += Hi

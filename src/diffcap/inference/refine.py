@@ -571,8 +571,7 @@ def _limb_k2(omega: Tensor, w: Tensor, k2: Tensor, limbs: Tensor, swapped: Tenso
     own = (cfg.kernel_limb_adapt * mean).clamp(cfg.kernel_m, cfg.kernel_limb_max_m)
     for idx in (_SEG_A, _SEG_B):
         k[:, idx] = torch.where(seen, torch.maximum(k[:, idx], own), k[:, idx])
-    k = k[..., None]
-    return k.square()
+    return k.square()[..., None]
 
 
 def _kernel_numerator(w: Tensor, k2, cauchy: bool, cauchy_at: Tensor | None = None) -> Tensor:
@@ -692,8 +691,9 @@ def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig,
         torch.add(X, t[:, None], out=P)
         torch.addcmul(P[..., :2], uv, P[..., 2:], value=-1.0, out=Ek)  # e = P_xy - uv P_z
         torch.linalg.vecdot(Ek, Ek, out=omega[..., 0])
-        if not it and (cauchy_at is not None or loose_at is not None):
+        if not it and (cauchy_at is not None or loose_at is not None or limbs is not None):
             swapped = legs_swapped(P, uv, w, omega[..., 0])  # such a frame stays narrow and firm
+        if not it and (cauchy_at is not None or loose_at is not None):
             if cauchy_at is not None:
                 cauchy_at = cauchy_at & ~swapped[:, None, None]
                 power = torch.where(cauchy_at, 1.0, 2.0)
@@ -705,7 +705,7 @@ def _gauss_newton(base, offs, R, uv, w, imu_R, imu_ok, cfg: RefineConfig,
             low = torch.where(cauchy_at[:, 0, 0], floor_k, 0.0).square()[:, None, None]
             k2 = torch.maximum(torch.as_tensor(k2), low)
         if not it and limbs is not None:
-            k2 = _limb_k2(omega[..., 0], w, k2, limbs, legs_swapped(P, uv, w, omega[..., 0]), cfg)
+            k2 = _limb_k2(omega[..., 0], w, k2, limbs, swapped, cfg)
         if not it and (cauchy_at is not None or cfg.kernel_adapt > 0 or limbs is not None):
             wk = _kernel_numerator(w, k2, cauchy, cauchy_at)
         omega.add_(k2)
