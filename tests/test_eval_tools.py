@@ -304,7 +304,7 @@ def test_body_checks_generated_skeletons_reproportion_whole_groups_alike_on_both
     other, _ = tool.generated_offsets(rig, 6)
     assert torch.equal(out, again) and not torch.equal(out, other)
     ratio = out.norm(dim=-1)[1:] / rig.norm(dim=-1)[1:]  # per bone, joint 1..23
-    for joints, _ in tool.SHAPE_GROUPS:
+    for joints, _ in tool.SHAPE_GROUPS.values():
         f = ratio[[j - 1 for j in joints]]
         assert torch.allclose(f, f[0].expand_as(f), atol=1e-6)
         assert abs(float(f[0]) - 1) <= tool.SHAPE_LIMIT + 1e-6

@@ -172,37 +172,31 @@ def scaled_recordings(a: argparse.Namespace, shapes: int = 0):
                                                         imu_noise=ImuNoiseModel() if a.imu_noise else None)
 
 
-#: The bone groups :func:`generated_offsets` re-proportions (each bone named by its child joint,
-#: both sides alike) and the log-normal sd of each group's factor: limb lengths vary between
-#: adults by about 5-7 % at a given stature, the torso and the widths a little less.
-SHAPE_GROUPS: tuple[tuple[tuple[int, ...], float], ...] = (
-    ((4, 5), 0.06),  # thighs (hip -> knee)
-    ((7, 8), 0.06),  # shins (knee -> ankle)
-    ((18, 19), 0.07),  # upper arms (shoulder -> elbow)
-    ((20, 21), 0.07),  # forearms (elbow -> wrist)
-    ((3, 6, 9, 12, 15), 0.05),  # spine, neck, head
-    ((1, 2), 0.08),  # the hips' width
-    ((13, 14, 16, 17), 0.06),  # collars, shoulders' width
-)
+#: The bone groups :func:`generated_offsets` re-proportions and :func:`follow_slopes` reports, by
+#: name: each group's bones (named by their child joints, both sides alike) and the log-normal sd
+#: of its factor: limb lengths vary between adults by about 5-7 % at a given stature, the torso
+#: and the widths a little less.
+SHAPE_GROUPS: dict[str, tuple[tuple[int, ...], float]] = {
+    "thighs": ((4, 5), 0.06),  # hip -> knee
+    "shins": ((7, 8), 0.06),  # knee -> ankle
+    "upper arms": ((18, 19), 0.07),  # shoulder -> elbow
+    "forearms": ((20, 21), 0.07),  # elbow -> wrist
+    "spine, neck, head": ((3, 6, 9, 12, 15), 0.05),
+    "hips' width": ((1, 2), 0.08),
+    "collars, shoulders": ((13, 14, 16, 17), 0.06),
+}
 #: The most a group's factor may differ from 1 (the draw is clipped there).
 SHAPE_LIMIT = 0.15
 
 
-#: The groups :func:`follow_slopes` reports, by name (each bone named by its child joint).
-FOLLOW_GROUPS: dict[str, tuple[int, ...]] = {
-    "thighs": (4, 5), "shins": (7, 8), "upper arms": (18, 19), "forearms": (20, 21),
-    "spine, neck, head": (3, 6, 9, 12, 15), "hips' width": (1, 2), "collars, shoulders": (13, 14, 16, 17),
-}
-
-
 def follow_slopes(rows: list[dict]) -> dict[str, float]:
-    """Per :data:`FOLLOW_GROUPS` group, how much of the generated skeletons' change the estimate
+    """Per :data:`SHAPE_GROUPS` group, how much of the generated skeletons' change the estimate
     follows: the least-squares slope through 0 of log(estimate_k / estimate_rig) on log(true_k /
     true_rig) (each the group's summed bone length, cm) over every generated capture ``k`` and the
     capture of its clip's rig at the same scale (rows named ``STEM#shapeK`` and ``STEM``)."""
     rig = {(r["name"], r["scale"]): r for r in rows if "#shape" not in r["name"]}
     out = {}
-    for group, joints in FOLLOW_GROUPS.items():
+    for group, (joints, _) in SHAPE_GROUPS.items():
         idx = [j - 1 for j in joints]
         x, y = [], []
         for r in rows:
@@ -223,7 +217,7 @@ def generated_offsets(offsets: torch.Tensor, seed: int) -> tuple[torch.Tensor, f
     ankle, both sides) to the rig's, which the root path takes on."""
     g = torch.Generator().manual_seed(seed)
     out = offsets.clone()
-    for joints, sd in SHAPE_GROUPS:
+    for joints, sd in SHAPE_GROUPS.values():
         f = float((torch.randn((), generator=g) * sd).exp().clamp(1 - SHAPE_LIMIT, 1 + SHAPE_LIMIT))
         out[list(joints)] *= f
     legs = [4, 5, 7, 8]
