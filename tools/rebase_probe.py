@@ -109,7 +109,7 @@ def standing_rotations(rig: list[MotionSequence], ref: list[MotionSequence],
     """The ``standing`` rule's rotation per bone, parents first (each re-base changes its
     children's local rotations): the rig's standing median re-based onto the reference's."""
     out = {}
-    for b in sorted(bones, key=_depth):
+    for b in sorted(bones):  # SMPL-24 indices run parents before children
         cur, want = standing_median(rig, b), standing_median(ref, b)
         if cur is None or want is None:
             raise InputError("rebase", f"no clip stands long enough to calibrate joint {b}")
@@ -123,12 +123,8 @@ def angle_deg(rot: torch.Tensor) -> float:
     return math.degrees(float(geodesic_angle(torch.eye(3, dtype=rot.dtype), rot)))
 
 
-def _depth(j: int) -> int:
-    return 0 if PARENTS[j] < 0 else 1 + _depth(PARENTS[j])
-
-
 def apply(seq: MotionSequence, rots: dict[int, torch.Tensor]) -> MotionSequence:
-    for b in sorted(rots, key=_depth):
+    for b in sorted(rots):  # SMPL-24 indices run parents before children; other bones' re-bases commute
         seq = rebase_frame(seq, b, rots[b])
     return seq
 
