@@ -65,6 +65,7 @@ from diffcap.inference.sliding import LIVE_STRIDE, OFFLINE_STRIDE, check_stride
 from diffcap.inference.smoothing import SMOOTH_FRAMES, rebuilt_joints, smooth_rotations
 from diffcap.inference.translation import TRANSLATION_MODES, load_translation
 from diffcap.models.two_stage import TwoStageModel
+from diffcap.sensors.detector import DETECTOR_MODELS
 
 Method = Literal[METHOD_NAMES]  # type: ignore[valid-type]
 Mode = Literal["sequence", "window", "stream"]
@@ -228,8 +229,6 @@ class CaptureConfig:
                 one_of(name, ("official", "trailing"))
         parse_body(self.body)
         if self.body_landmark_bias is not None:
-            from diffcap.sensors.detector import DETECTOR_MODELS
-
             one_of("body_landmark_bias", tuple(DETECTOR_MODELS))
         for name, low in (("stride", 1), ("steps", 1), ("jdm_ddim_steps", 1), ("guided_steps", 0),
                           ("seed", None), ("threads", 0), ("smooth", 0)):
