@@ -24,6 +24,7 @@ class WindowBatch:
     kp: torch.Tensor  # (B, N, 33, 3)
     joints_root: torch.Tensor  # (B, N, 23, 3) metres, pelvis frame
     rot6d_root: torch.Tensor  # (B, N, 24, 6)
+    anchored: torch.Tensor | None = None  # (B,) bool: the window's shard matches ``anchor`` (None: no anchor)
 
 
 @contextlib.contextmanager
@@ -67,12 +68,15 @@ class ShardDataset:
     ``imu_dropout`` is the share of windows in which one of the five non-pelvis sensors, drawn
     at random, is missing for the whole window: its 9 orientation and 3 acceleration features
     zero, exactly what :func:`~diffcap.sensors.normalize.normalize_imu` gives an invalid sensor.
+    ``anchor`` (a regular expression on shard names; "" matches every shard) marks the windows
+    :meth:`sample` reports as ``anchored`` (``TrainConfig.anchor``); None: no window is marked
+    and ``anchored`` is None.
     """
 
     def __init__(self, folder: str | Path, window: int = 60, exclude: str | None = None,
                  include: str | None = None, conditions: tuple[str, ...] | None = None,
                  oversample: str | None = None, oversample_times: int = 1, reverse: float = 0.0,
-                 imu_dropout: float = 0.0):
+                 imu_dropout: float = 0.0, anchor: str | None = None):
         folder = Path(folder)
         self.reverse = check_share("reverse", reverse)
         self.imu_dropout = check_share("imu_dropout", imu_dropout)
@@ -87,7 +91,7 @@ class ShardDataset:
             files = [f for f in files if re.search(include, f.stem)]
         if not files:
             raise InputError(folder, "no shards (*.npz) left to train on")
-        imu, kp, joints, rot, starts = [], [], [], [], []
+        imu, kp, joints, rot, starts, marked = [], [], [], [], [], []
         offset = 0
         self.names: list[str] = []
         self.rigs: list[RigSample] = []
@@ -99,6 +103,7 @@ class ShardDataset:
             except (OSError, ValueError, AttributeError, EOFError, zipfile.BadZipFile) as e:
                 raise InputError(f, f"not a readable shard ({type(e).__name__}: {e})"[:300]) from None
             reps = oversample_times if oversample and re.search(oversample, f.stem) else 1
+            mark = anchor is not None and re.search(anchor, f.stem) is not None
             with z, _shard_errors(f):
                 n = z["joints_root"].shape[0]
                 if n < window:
@@ -123,6 +128,7 @@ class ShardDataset:
                     joints.append(parts["joints_root"])
                     rot.append(parts["rot6d_root"])
                     starts.append(np.tile(np.arange(offset, offset + n - window + 1), reps))
+                    marked.append(np.full(n, mark))
                     offset += n
                 if variants:
                     self.names.append(meta["name"])
@@ -140,6 +146,8 @@ class ShardDataset:
         self.joints = torch.from_numpy(np.concatenate(joints)).float()
         self.rot6d = torch.from_numpy(np.concatenate(rot)).float()
         self.starts = torch.from_numpy(np.concatenate(starts))
+        self.anchored = torch.from_numpy(np.concatenate(marked)) if anchor is not None else None
+        """Per frame: its shard matches ``anchor`` (None: no anchor)."""
 
     @property
     def frames(self) -> int:
@@ -156,7 +164,8 @@ class ShardDataset:
             lost = torch.rand(batch, generator=generator) < self.imu_dropout
             which = torch.randint(len(_LIMB_SENSORS), (batch,), generator=generator)
             imu[lost] = imu[lost] * _KEEP[which[lost]][:, None]
-        return WindowBatch(imu, self.kp[idx], self.joints[idx], self.rot6d[idx])
+        anchored = None if self.anchored is None else self.anchored[idx[:, 0]]
+        return WindowBatch(imu, self.kp[idx], self.joints[idx], self.rot6d[idx], anchored)
 
     def rest_directions(self, exclude: str | None = None) -> dict | None:
         """The ``capture`` block entries of the training rigs' rest directions and mean bone

@@ -309,7 +309,8 @@ class Engine:
 
     def _batch(self) -> WindowBatch:
         b = self.data.sample(self.loop_config.batch, self.gen)
-        return WindowBatch(*(x.to(self.device) for x in (b.imu, b.kp, b.joints_root, b.rot6d_root)))
+        return WindowBatch(*(x.to(self.device) for x in (b.imu, b.kp, b.joints_root, b.rot6d_root)),
+                           anchored=None if b.anchored is None else b.anchored.to(self.device))
 
     def run(self) -> dict[str, list[float]]:
         """Train every stage to its end; the logged mean losses, per stage."""

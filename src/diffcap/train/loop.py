@@ -167,9 +167,23 @@ class TrainConfig:
     """With ``distill``: the share of the truth in the student's target, ``(1 - a) * teacher's
     sample + a * truth`` (0: the teacher's sample alone; 1: the truth, one pass at t = 999)."""
 
+    anchor: str | None = None
+    """Anchor checkpoint (e.g. the model a fine-tune starts from): on the windows of
+    ``anchor_windows`` the target of the diffusion loss becomes ``(1 - a) * truth + a * the
+    anchor's own x0 prediction`` from the same noised input (``a``: ``anchor_share``), so the
+    fine-tune keeps the anchor's function where it already fits (learning without forgetting,
+    Li & Hoiem 2016, at the denoiser) and learns the truth elsewhere. The run's model must be
+    normalised as the anchor is (start from it with ``init_stats`` "checkpoint"). None: the
+    paper's loss."""
+    anchor_share: float = 1.0
+    """With ``anchor``: the anchor's share in the anchored windows' target (1: the anchor alone)."""
+    anchor_windows: str | None = None
+    """With ``anchor``: regex of the shard names whose windows are anchored (e.g. the source the
+    anchor has memorised, ``'^dataset-2'``); None: every window."""
+
     def __post_init__(self) -> None:
         for name in ("distill_truth", "first_step_share", "jdm_first_step_share", "time_reverse",
-                     "imu_dropout"):
+                     "imu_dropout", "anchor_share"):
             check_share(name, getattr(self, name))
         w = self.pdm_fk_weight
         if isinstance(w, bool) or not isinstance(w, (int, float)) or not (math.isfinite(w) and w >= 0.0):
@@ -185,6 +199,18 @@ class TrainConfig:
             raise ValueError("jdm_target 'canonical' trains on the truth; distill trains on the teacher")
         if self.distill_truth and self.distill is None:
             raise ValueError("distill_truth applies with distill only")
+        if self.anchor is None and self.anchor_windows is not None:
+            raise ValueError("anchor_windows applies with anchor only")
+        if self.anchor is not None:
+            if self.distill is not None:
+                raise ValueError("anchor and distill are two targets for the same windows: give one")
+            if self.jdm_target != "rig" and self.jdm_steps:
+                raise ValueError("an anchor predicts the rig's joints; jdm_target 'canonical' asks for others")
+            if self.anchor_windows is not None:
+                try:
+                    re.compile(self.anchor_windows)
+                except re.error as e:
+                    raise ValueError(f"anchor_windows {self.anchor_windows!r} is not a regular expression ({e})") from None
         if self.distill is not None:
             asked = [k for k in _SAMPLING if getattr(self, k) is not None]
             if self.first_step_share or self.jdm_first_step_share:
@@ -235,7 +261,8 @@ class DiffCapMethod(Method):
         c = self.cfg
         return ShardDataset(c.shards, exclude=c.exclude, conditions=c.conditions,
                             oversample=c.oversample, oversample_times=c.oversample_times,
-                            reverse=c.time_reverse, imu_dropout=c.imu_dropout)
+                            reverse=c.time_reverse, imu_dropout=c.imu_dropout,
+                            anchor=(c.anchor_windows or "") if c.anchor is not None else None)
 
     def build(self, data: ShardDataset, device: torch.device, resume: Path | None) -> TwoStageModel:
         cfg = self.cfg
@@ -245,6 +272,9 @@ class DiffCapMethod(Method):
             if self.teacher.config.sampler.eta != 0.0:  # a target must be a function of the noise
                 raise InputError(cfg.distill, "a teacher to distil must sample deterministically (eta 0)")
             self.teacher_sampler = DdimSampler.from_config(self.teacher.config.sampler)
+        self.anchor = None
+        if cfg.anchor is not None:
+            self.anchor = load_checkpoint(checkpoint_dir(cfg.anchor), device).eval().requires_grad_(False)
         init = cfg.init or cfg.distill
         if resume is not None:
             model = load_checkpoint(resume, device)
@@ -292,6 +322,9 @@ class DiffCapMethod(Method):
             model.config = replace(mc, sampler=replace(mc.sampler, **sampling))
         if cfg.trainable is not None:
             freeze_except(model, cfg.trainable, {"jdm": cfg.jdm_steps, "pdm": cfg.pdm_steps})
+        if self.anchor is not None and not _same_stats(model, self.anchor):
+            raise InputError(cfg.anchor, "the anchor normalises its inputs and outputs otherwise than this run's "
+                             "model: start from the anchor (init) with init_stats 'checkpoint'")
         self.model = model
         self.abar = alphas_cumprod(model.config.sampler.num_train_timesteps, device)
         # pdm_fk_weight's skeleton, and jdm_target "canonical"'s
@@ -321,13 +354,29 @@ class DiffCapMethod(Method):
             if self.cfg.jdm_first_step_share > 0.0:
                 first = int(self.sampler.jdm.timesteps[0])
                 x_t, t = as_first_step(x_t, t, first, self.cfg.jdm_first_step_share, generator)
+            if self.anchor is not None:
+                x0 = self._anchored(x0, batch, lambda: self.anchor.jdm(x_t, t, imu_n, kp_n, keep))
             return mse_loss(net(x_t, t, imu_n, kp_n, keep), x0)
         with torch.no_grad():  # the PDM learns from the JDM's own estimates
             x_T = torch.randn((*imu_n.shape[:2], JOINT_DIM), generator=generator).to(imu_n.device)
             joints_n = self._sampled_joints(imu_n, kp_n, keep, x_T)
         x0 = m.norm_rot6d(batch.rot6d_root)
         x_t, t = noised(x0, self.abar, generator, int(self.sampler.timesteps[0]), self.cfg.first_step_share)
-        return self._pdm_loss(net(x_t, t, joints_n, imu_n), x0, batch)
+        target = x0
+        if self.anchor is not None:
+            target = self._anchored(x0, batch, lambda: self.anchor.pdm(x_t, t, joints_n, imu_n))
+        return self._pdm_loss(net(x_t, t, joints_n, imu_n), target, batch)
+
+    def _anchored(self, x0: Tensor, batch: WindowBatch, anchor_x0) -> Tensor:
+        """The target ``x0`` (normalised) with the anchored windows' moved toward the anchor's
+        prediction ``anchor_x0()`` (called without gradients, only when a window is anchored)."""
+        on = batch.anchored
+        if on is None or not bool(on.any()):
+            return x0
+        with torch.no_grad():
+            pred = anchor_x0().to(x0.dtype)
+        mixed = torch.lerp(x0, pred, self.cfg.anchor_share)
+        return torch.where(on.to(x0.device)[:, None, None], mixed, x0)
 
     def _pdm_loss(self, pred_n: Tensor, target_n: Tensor, batch: WindowBatch) -> Tensor:
         """The PDM's loss of its normalised x0 prediction: the MSE to ``target_n``, plus
@@ -387,6 +436,14 @@ class Trainer(Engine):
         super().__init__(cfg.loop(), DiffCapMethod(cfg), asdict(cfg), data=data, resume=cfg.resume)
 
 
+_STATS = ("imu_mean", "imu_std", "kp_mean", "kp_std", "joints_mean", "joints_std", "rot6d_mean", "rot6d_std")
+
+
+def _same_stats(a: TwoStageModel, b: TwoStageModel, keys: tuple[str, ...] = _STATS) -> bool:
+    """Whether two models normalise these inputs and outputs alike (the statistics buffers)."""
+    return all(torch.equal(getattr(a, k), getattr(b, k).to(getattr(a, k).device)) for k in keys)
+
+
 def _same_jdm(a: TwoStageModel, b: TwoStageModel) -> bool:
     """Whether two models' JDMs sample alike: the same weights and the same normalisation of
     their inputs and output (IMU, keypoints, joints: the statistics are buffers outside the
@@ -394,5 +451,4 @@ def _same_jdm(a: TwoStageModel, b: TwoStageModel) -> bool:
     sa, sb = a.jdm.state_dict(), b.jdm.state_dict()
     if sa.keys() != sb.keys() or not all(torch.equal(sa[k], sb[k].to(sa[k].device)) for k in sa):
         return False
-    stats = ("imu_mean", "imu_std", "kp_mean", "kp_std", "joints_mean", "joints_std")
-    return all(torch.equal(getattr(a, k), getattr(b, k).to(getattr(a, k).device)) for k in stats)
+    return _same_stats(a, b, _STATS[:6])

@@ -75,7 +75,7 @@ def train_run(cfg: TrainConfig, choice: MethodChoice) -> Path | None:
                         ("--first-step-share", cfg.first_step_share or None),
                         ("--jdm-first-step-share", cfg.jdm_first_step_share or None),
                         ("--jdm-target", None if cfg.jdm_target == "rig" else cfg.jdm_target),
-                        ("--distill", cfg.distill), ("--time-reverse", cfg.time_reverse or None),
+                        ("--distill", cfg.distill), ("--anchor", cfg.anchor), ("--time-reverse", cfg.time_reverse or None),
                         ("--imu-dropout", cfg.imu_dropout or None), ("--trainable", cfg.trainable),
                         ("--pdm-fk-weight", cfg.pdm_fk_weight or None),
                         ("--stage-minutes", cfg.stage_minutes or None),
