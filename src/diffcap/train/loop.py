@@ -205,12 +205,14 @@ class TrainConfig:
             if self.distill is not None:
                 raise ValueError("anchor and distill are two targets for the same windows: give one")
             if self.jdm_target != "rig" and self.jdm_steps:
-                raise ValueError("an anchor predicts the rig's joints; jdm_target 'canonical' asks for others")
+                raise ValueError("an anchor predicts the rig's joints; jdm_target 'canonical' "
+                                 "asks for others")
             if self.anchor_windows is not None:
                 try:
                     re.compile(self.anchor_windows)
                 except re.error as e:
-                    raise ValueError(f"anchor_windows {self.anchor_windows!r} is not a regular expression ({e})") from None
+                    raise ValueError(f"anchor_windows {self.anchor_windows!r} is not a regular "
+                                     f"expression ({e})") from None
         if self.distill is not None:
             asked = [k for k in _SAMPLING if getattr(self, k) is not None]
             if self.first_step_share or self.jdm_first_step_share:
@@ -323,8 +325,8 @@ class DiffCapMethod(Method):
         if cfg.trainable is not None:
             freeze_except(model, cfg.trainable, {"jdm": cfg.jdm_steps, "pdm": cfg.pdm_steps})
         if self.anchor is not None and not _same_stats(model, self.anchor):
-            raise InputError(cfg.anchor, "the anchor normalises its inputs and outputs otherwise than this run's "
-                             "model: start from the anchor (init) with init_stats 'checkpoint'")
+            raise InputError(cfg.anchor, "the anchor normalises its inputs and outputs otherwise than "
+                             "this run's model: start from the anchor (init) with init_stats 'checkpoint'")
         self.model = model
         self.abar = alphas_cumprod(model.config.sampler.num_train_timesteps, device)
         # pdm_fk_weight's skeleton, and jdm_target "canonical"'s
