@@ -199,14 +199,18 @@ class TrainConfig:
             raise ValueError("jdm_target 'canonical' trains on the truth; distill trains on the teacher")
         if self.distill_truth and self.distill is None:
             raise ValueError("distill_truth applies with distill only")
-        if self.anchor is None and self.anchor_windows is not None:
-            raise ValueError("anchor_windows applies with anchor only")
+        if self.anchor is None and (self.anchor_windows is not None or self.anchor_share != 1.0):
+            raise ValueError("anchor_windows and anchor_share apply with anchor only")
         if self.anchor is not None:
             if self.distill is not None:
                 raise ValueError("anchor and distill are two targets for the same windows: give one")
-            if self.jdm_target != "rig" and self.jdm_steps:
+            if self.jdm_target != "rig" and self.jdm_steps:  # (an anchor's own target is not recorded:
+                # the JDMs trained here predict the rig's joints unless a run asked otherwise)
                 raise ValueError("an anchor predicts the rig's joints; jdm_target 'canonical' "
                                  "asks for others")
+            if self.pdm_fk_weight and self.pdm_steps:
+                raise ValueError("pdm_fk_weight measures against the truth, which an anchored window "
+                                 "does not train on: give one")
             if self.anchor_windows is not None:
                 try:
                     re.compile(self.anchor_windows)
@@ -324,9 +328,15 @@ class DiffCapMethod(Method):
             model.config = replace(mc, sampler=replace(mc.sampler, **sampling))
         if cfg.trainable is not None:
             freeze_except(model, cfg.trainable, {"jdm": cfg.jdm_steps, "pdm": cfg.pdm_steps})
-        if self.anchor is not None and not _same_stats(model, self.anchor):
-            raise InputError(cfg.anchor, "the anchor normalises its inputs and outputs otherwise than "
-                             "this run's model: start from the anchor (init) with init_stats 'checkpoint'")
+        if self.anchor is not None:
+            levels = (m.config.sampler.num_train_timesteps for m in (model, self.anchor))
+            if not _same_stats(model, self.anchor) or len(set(levels)) != 1:
+                raise InputError(cfg.anchor, "the anchor normalises its inputs and outputs (or numbers its "
+                                 "noise levels) otherwise than this run's model: start from the anchor "
+                                 "(init) with init_stats 'checkpoint'")
+            if data.anchored is None or not bool(data.anchored.any()):
+                raise InputError(cfg.anchor_windows or cfg.shards, "no training window is anchored: the "
+                                 "pattern names no shard (or the data was loaded without it)")
         self.model = model
         self.abar = alphas_cumprod(model.config.sampler.num_train_timesteps, device)
         # pdm_fk_weight's skeleton, and jdm_target "canonical"'s
