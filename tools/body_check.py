@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from diffcap.body.shapes import SHAPE_GROUPS, SHAPE_LIMIT, generated_offsets  # noqa: F401  (tests read them here)
 from diffcap.body.skeleton import Skeleton
 from diffcap.data.synthesize import sequence_seed, synthesize_recording
 from diffcap.indices import JOINT_NAMES
@@ -172,23 +173,6 @@ def scaled_recordings(a: argparse.Namespace, shapes: int = 0):
                                                         imu_noise=ImuNoiseModel() if a.imu_noise else None)
 
 
-#: The bone groups :func:`generated_offsets` re-proportions and :func:`follow_slopes` reports, by
-#: name: each group's bones (named by their child joints, both sides alike) and the log-normal sd
-#: of its factor: limb lengths vary between adults by about 5-7 % at a given stature, the torso
-#: and the widths a little less.
-SHAPE_GROUPS: dict[str, tuple[tuple[int, ...], float]] = {
-    "thighs": ((4, 5), 0.06),  # hip -> knee
-    "shins": ((7, 8), 0.06),  # knee -> ankle
-    "upper arms": ((18, 19), 0.07),  # shoulder -> elbow
-    "forearms": ((20, 21), 0.07),  # elbow -> wrist
-    "spine, neck, head": ((3, 6, 9, 12, 15), 0.05),
-    "hips' width": ((1, 2), 0.08),
-    "collars, shoulders": ((13, 14, 16, 17), 0.06),
-}
-#: The most a group's factor may differ from 1 (the draw is clipped there).
-SHAPE_LIMIT = 0.15
-
-
 def follow_slopes(rows: list[dict]) -> dict[str, float]:
     """Per :data:`SHAPE_GROUPS` group, how much of the generated skeletons' change the estimate
     follows: the least-squares slope through 0 of log(estimate_k / estimate_rig) on log(true_k /
@@ -208,21 +192,6 @@ def follow_slopes(rows: list[dict]) -> dict[str, float]:
         x, y = np.asarray(x), np.asarray(y)
         out[group] = float((x * y).sum() / (x * x).sum()) if len(x) and (x * x).sum() > 0 else float("nan")
     return out
-
-
-def generated_offsets(offsets: torch.Tensor, seed: int) -> tuple[torch.Tensor, float]:
-    """A generated skeleton: ``offsets`` (24, 3) metres, parent frames, each :data:`SHAPE_GROUPS`
-    group's bones times its own factor ``exp(N(0, sd))`` clipped to 1 ± :data:`SHAPE_LIMIT`
-    (seeded; feet and hands keep theirs), and the ratio of its legs' length (hip -> knee ->
-    ankle, both sides) to the rig's, which the root path takes on."""
-    g = torch.Generator().manual_seed(seed)
-    out = offsets.clone()
-    for joints, sd in SHAPE_GROUPS.values():
-        f = float((torch.randn((), generator=g) * sd).exp().clamp(1 - SHAPE_LIMIT, 1 + SHAPE_LIMIT))
-        out[list(joints)] *= f
-    legs = [4, 5, 7, 8]
-    ratio = float(out[legs].norm(dim=-1).sum() / offsets[legs].norm(dim=-1).sum().clamp(min=1e-9))
-    return out, ratio
 
 
 def per_bone(est_cm: np.ndarray, true_cm: np.ndarray) -> list[dict]:

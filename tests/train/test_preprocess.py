@@ -137,3 +137,34 @@ def test_mirror_writes_each_sequence_and_its_image(tmp_path):
         perm = [k - 1 for k in MIRROR_JOINTS[1:]]
         ja, jb = (z["joints_root"].reshape(len(z["joints_root"]), 23, 3) for z in (a, b))
         np.testing.assert_allclose(jb, ja[:, perm] * [-1, 1, 1], atol=1e-4)
+
+
+def test_shapes_write_each_sequence_and_its_image_on_generated_bodies(tmp_path):
+    """``shapes`` 1 with ``mirror``: four shards, the shape ones on their own (seeded) skeleton,
+    the same local rotations; their root-frame joints are those rotations on that skeleton."""
+    import torch
+
+    from diffcap.data.features import target_features
+
+    src = tmp_path / "take.bvh"
+    write_bvh(make_bvh(frames=90, seed=3), src)
+    out = tmp_path / "out"
+    cfg = PreprocessConfig(data=str(src), format="bvh", out=str(out), workers=1, mirror=True, shapes=1)
+    assert preprocess(cfg)["errors"] == 0
+    assert _shards(out) == ["take.npz", "take_mirror.npz", "take_mirror_shape1.npz", "take_shape1.npz"]
+    with np.load(out / "take.npz") as a, np.load(out / "take_shape1.npz") as b:
+        assert json.loads(str(b["meta"]))["name"] == "take_shape1"
+        np.testing.assert_allclose(b["gt_local_rot"], a["gt_local_rot"], atol=1e-6)
+        la, lb = (np.linalg.norm(z["rest_offsets"], axis=-1) for z in (a, b))
+        assert not np.allclose(la[1:22], lb[1:22], rtol=1e-3)  # another body
+        joints, _ = target_features(torch.from_numpy(b["gt_local_rot"]).float(),
+                                    torch.from_numpy(b["rest_offsets"]).float())
+        np.testing.assert_allclose(b["joints_root"], joints.numpy(), atol=1e-4)
+        assert not np.allclose(a["joints_root"], b["joints_root"], atol=1e-3)
+    again = tmp_path / "again"
+    preprocess(PreprocessConfig(data=str(src), format="bvh", out=str(again), workers=1, shapes=1))
+    with np.load(out / "take_shape1.npz") as b, np.load(again / "take_shape1.npz") as c:
+        np.testing.assert_array_equal(b["rest_offsets"], c["rest_offsets"])  # seeded by the stem and k
+    for bad in ({"shapes": -1}, {"shapes": 1.5}, {"shape_stature_sd": -0.1}, {"shape_stature_sd": True}):
+        with pytest.raises(ValueError, match="shape"):
+            PreprocessConfig(data="d", format="bvh", out="o", **bad)

@@ -29,6 +29,7 @@ import torch
 from tqdm import tqdm
 
 from diffcap.atomic import save_npz_atomic
+from diffcap.body.shapes import reshaped
 from diffcap.data.features import recording_features
 from diffcap.data.synthesize import sequence_seed, synthesize_recording
 from diffcap.errors import InputError
@@ -68,6 +69,21 @@ class PreprocessConfig:
     mirror: bool = False
     """Also write each sequence's left/right mirror image as ``<stem>_mirror.npz`` (its own
     cameras and conditions): augmentation, a new motion on the mirrored skeleton."""
+    shapes: int = 0
+    """Also write each sequence (and each mirror image) on this many generated bodies as
+    ``<stem>_shape<k>.npz``, k = 1..N: the rig's limbs and torso re-proportioned by seeded draws
+    (:func:`diffcap.body.shapes.reshaped`, seeded by the stem and k), the same local rotations,
+    its own cameras and conditions: more people than the sources hold (docs/data.md)."""
+    shape_stature_sd: float = 0.0
+    """With ``shapes``: the log-normal sd of each generated body's overall size too (0: the
+    rig's size; the proportions change either way)."""
+
+    def __post_init__(self) -> None:
+        if isinstance(self.shapes, bool) or not isinstance(self.shapes, int) or self.shapes < 0:
+            raise ValueError(f"shapes must be a whole number >= 0, got {self.shapes!r}")
+        sd = self.shape_stature_sd
+        if isinstance(sd, bool) or not isinstance(sd, (int, float)) or not 0.0 <= sd <= 0.5:
+            raise ValueError(f"shape_stature_sd must be a number in [0, 0.5], got {sd!r}")
 
 
 ARCHIVES = (".tar.xz", ".tar.gz", ".tgz", ".tar.bz2", ".tar", ".zip")
@@ -109,8 +125,9 @@ def process_file(cfg: PreprocessConfig, path: Path) -> tuple[str, int, str | Non
     frames = 0
     try:
         smpl = smpl_model(cfg.smpl)
-        for stem, seq in _with_mirrors(
-            load_sequences(path, cfg.format, smpl, cfg.joint_map, cfg.twist_reference), cfg.mirror
+        for stem, seq in _with_augments(
+            load_sequences(path, cfg.format, smpl, cfg.joint_map, cfg.twist_reference), cfg.mirror,
+            cfg.shapes, cfg.shape_stature_sd,
         ):
             dest = out / f"{stem}.npz"
             if dest.exists():
@@ -141,12 +158,16 @@ def process_file(cfg: PreprocessConfig, path: Path) -> tuple[str, int, str | Non
     return str(path), frames, None
 
 
-def _with_mirrors(sequences, mirror: bool):
-    """The (stem, sequence) pairs, each followed by its mirror image when ``mirror``."""
+def _with_augments(sequences, mirror: bool, shapes: int = 0, stature_sd: float = 0.0):
+    """The (stem, sequence) pairs, each followed by its mirror image when ``mirror``, and each of
+    those by ``shapes`` generated bodies of it (``<stem>_shape<k>``)."""
     for stem, seq in sequences:
-        yield stem, seq
-        if mirror:
-            yield f"{stem}_mirror", seq.mirrored()
+        pairs = [(stem, seq)] + ([(f"{stem}_mirror", None)] if mirror else [])
+        for name, s in pairs:
+            s = seq.mirrored() if s is None else s
+            yield name, s
+            for k in range(1, shapes + 1):
+                yield f"{name}_shape{k}", reshaped(s, sequence_seed(name, k), stature_sd)
 
 
 @functools.lru_cache(maxsize=2)
