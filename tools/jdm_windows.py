@@ -6,11 +6,11 @@ guidance, the same windows and the same noise for every checkpoint). A benchmark
         --set 'trained=^dataset-2_(?!.*youthful)' --set 'youthful=_youthful_' \\
         shipped=src/diffcap/assets/model r21=runs/lr1e5/checkpoint [--windows 512]
 
-Each ``--set NAME=REGEX`` picks shards by name (mirror images left out); per set and checkpoint
-it prints the JDM's MPJPE (mm, root frame, the 23 joints below the pelvis) with the camera
-(the keypoint token, the checkpoint's guidance) and without it (the token dropped). Training
-windows are the shards a run trained on, so the first set is the fit and the others the gap
-(docs/data.md, "The JDM's first step").
+Each ``--set NAME=REGEX`` picks shards by name (mirror images and their generated bodies left
+out); per set and checkpoint it prints the JDM's MPJPE (mm, root frame, the 23 joints below the
+pelvis) with the camera (the keypoint token, the checkpoint's guidance) and without it (the
+token dropped). Training windows are the shards a run trained on, so the first set is the fit
+and the others the gap (docs/data.md, "The JDM's first step").
 """
 
 from __future__ import annotations
@@ -87,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
             if len(set(names)) != len(names):
                 raise InputError("arguments", f"a name given twice: {names}")
         models = {name: load_checkpoint(path).eval() for name, path in pairs[:len(args.checkpoints)]}
-        sets = {name: ShardDataset(args.shards, include=regex, exclude=r"_mirror$")
+        sets = {name: ShardDataset(args.shards, include=regex, exclude=r"_mirror(_shape\d+)?$")
                 for name, regex in pairs[len(args.checkpoints):]}
     except InputError as e:
         print(f"jdm_windows: {e}", file=sys.stderr)

@@ -149,11 +149,18 @@ def test_shapes_write_each_sequence_and_its_image_on_generated_bodies(tmp_path):
     src = tmp_path / "take.bvh"
     write_bvh(make_bvh(frames=90, seed=3), src)
     out = tmp_path / "out"
-    cfg = PreprocessConfig(data=str(src), format="bvh", out=str(out), workers=1, mirror=True, shapes=1)
+    cfg = PreprocessConfig(data=str(src), format="bvh", out=str(out), workers=1, mirror=True, shapes=2)
     assert preprocess(cfg)["errors"] == 0
-    assert _shards(out) == ["take.npz", "take_mirror.npz", "take_mirror_shape1.npz", "take_shape1.npz"]
+    assert _shards(out) == ["take.npz", "take_mirror.npz", "take_mirror_shape1.npz", "take_mirror_shape2.npz",
+                            "take_shape1.npz", "take_shape2.npz"]
+    with np.load(out / "take_mirror.npz") as m, np.load(out / "take_mirror_shape1.npz") as ms:
+        # the image's own rotations on another body (not the original's)
+        np.testing.assert_allclose(ms["gt_local_rot"], m["gt_local_rot"], atol=1e-6)
+    with np.load(out / "take_shape1.npz") as b1, np.load(out / "take_shape2.npz") as b2:
+        assert not np.allclose(b1["rest_offsets"], b2["rest_offsets"])  # each k its own draw
     with np.load(out / "take.npz") as a, np.load(out / "take_shape1.npz") as b:
-        assert json.loads(str(b["meta"]))["name"] == "take_shape1"
+        meta = json.loads(str(b["meta"]))
+        assert meta["name"] == "take_shape1" and meta["reshaped"]["stature_sd"] == 0.0
         np.testing.assert_allclose(b["gt_local_rot"], a["gt_local_rot"], atol=1e-6)
         la, lb = (np.linalg.norm(z["rest_offsets"], axis=-1) for z in (a, b))
         assert not np.allclose(la[1:22], lb[1:22], rtol=1e-3)  # another body
@@ -165,6 +172,14 @@ def test_shapes_write_each_sequence_and_its_image_on_generated_bodies(tmp_path):
     preprocess(PreprocessConfig(data=str(src), format="bvh", out=str(again), workers=1, shapes=1))
     with np.load(out / "take_shape1.npz") as b, np.load(again / "take_shape1.npz") as c:
         np.testing.assert_array_equal(b["rest_offsets"], c["rest_offsets"])  # seeded by the stem and k
-    for bad in ({"shapes": -1}, {"shapes": 1.5}, {"shape_stature_sd": -0.1}, {"shape_stature_sd": True}):
+    tall = tmp_path / "tall"  # a stature draw on top: every bone of the same body times one factor
+    preprocess(PreprocessConfig(data=str(src), format="bvh", out=str(tall), workers=1, shapes=1,
+                                shape_stature_sd=0.1))
+    with np.load(out / "take_shape1.npz") as b, np.load(tall / "take_shape1.npz") as t:
+        f = np.linalg.norm(t["rest_offsets"], axis=-1)[1:] / np.linalg.norm(b["rest_offsets"], axis=-1)[1:]
+        np.testing.assert_allclose(f, f[0], rtol=1e-5)
+        assert abs(f[0] - 1) > 1e-4
+    for bad in ({"shapes": -1}, {"shapes": 1.5}, {"shape_stature_sd": -0.1}, {"shape_stature_sd": True},
+                {"shapes": 1, "shape_stature_sd": 0.3}, {"shape_stature_sd": 0.05}):
         with pytest.raises(ValueError, match="shape"):
             PreprocessConfig(data="d", format="bvh", out="o", **bad)

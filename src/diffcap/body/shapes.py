@@ -1,9 +1,9 @@
 """Generated bodies: a rig's skeleton with its limbs and torso re-proportioned by seeded draws.
 
 Motion capture comes from few people (ACCAD: three performers, two of them trained on), and a
-JDM trained on them learns their joint geometry: fine-tuned longer it fits its two ACCAD
-performers' own windows better (56 -> 48 mm) while the third, held out, does not move (108 ->
-111 mm; docs/data.md, "Anchored fine-tunes"). A motion written on another body is a new,
+JDM trained on them learns them: fine-tuned at a faster rate it fits its two ACCAD performers'
+own windows better (55.0 -> 48.3 mm) while the third, held out, gets worse (109.8 -> 110.9 mm;
+docs/data.md, "Anchored fine-tunes"). A motion written on another body is a new,
 physically consistent training example for free: the same local rotations on other bone
 lengths give other joint positions, other IMU accelerations and other keypoints. The same
 draws make the generated skeletons ``tools/body_check.py --shapes`` scores the body estimate on.

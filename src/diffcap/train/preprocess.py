@@ -82,8 +82,11 @@ class PreprocessConfig:
         if isinstance(self.shapes, bool) or not isinstance(self.shapes, int) or self.shapes < 0:
             raise ValueError(f"shapes must be a whole number >= 0, got {self.shapes!r}")
         sd = self.shape_stature_sd
-        if isinstance(sd, bool) or not isinstance(sd, (int, float)) or not 0.0 <= sd <= 0.5:
-            raise ValueError(f"shape_stature_sd must be a number in [0, 0.5], got {sd!r}")
+        if isinstance(sd, bool) or not isinstance(sd, (int, float)) or not 0.0 <= sd <= 0.1:
+            raise ValueError(f"shape_stature_sd must be a number in [0, 0.1] (the draw is clipped at "
+                             f"+-15 %), got {sd!r}")
+        if sd and not self.shapes:
+            raise ValueError("shape_stature_sd applies with shapes only")
 
 
 ARCHIVES = (".tar.xz", ".tar.gz", ".tgz", ".tar.bz2", ".tar", ".zip")
@@ -149,8 +152,10 @@ def process_file(cfg: PreprocessConfig, path: Path) -> tuple[str, int, str | Non
                     arrays["rot6d_root"] = f.rot6d_root.numpy()
                     arrays["gt_local_rot"] = rec.gt_local_rot
                     arrays["rest_offsets"] = rec.rest_offsets
-            arrays["meta"] = np.array(json.dumps({"source": str(path), "name": stem,
-                                                  "conditions": conds, "frames": len(seq)}))
+            meta = {"source": str(path), "name": stem, "conditions": conds, "frames": len(seq)}
+            if "reshaped" in seq.meta:  # the generated body's draw (diffcap.body.shapes.reshaped)
+                meta["reshaped"] = {"seed": seq.meta["reshaped"], "stature_sd": cfg.shape_stature_sd}
+            arrays["meta"] = np.array(json.dumps(meta))
             save_npz_atomic(dest, arrays, compressed=False)
             frames += len(seq) * cfg.variants
     except (InputError, ValueError, KeyError, OSError) as e:
@@ -160,13 +165,14 @@ def process_file(cfg: PreprocessConfig, path: Path) -> tuple[str, int, str | Non
 
 def _with_augments(sequences, mirror: bool, shapes: int = 0, stature_sd: float = 0.0):
     """The (stem, sequence) pairs, each followed by its mirror image when ``mirror``, and each of
-    those by ``shapes`` generated bodies of it (``<stem>_shape<k>``)."""
+    those by ``shapes`` generated bodies of it (``<stem>_shape<k>``). A real IMU recording's
+    sensors belong to its own body: it gets no generated ones."""
     for stem, seq in sequences:
         pairs = [(stem, seq)] + ([(f"{stem}_mirror", None)] if mirror else [])
         for name, s in pairs:
             s = seq.mirrored() if s is None else s
             yield name, s
-            for k in range(1, shapes + 1):
+            for k in range(1, (0 if s.meta.get("real_imu") is not None else shapes) + 1):
                 yield f"{name}_shape{k}", reshaped(s, sequence_seed(name, k), stature_sd)
 
 
