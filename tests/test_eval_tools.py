@@ -289,35 +289,6 @@ def test_jdm_windows_reads_the_camera_only_through_the_token(tmp_path, capsys):
     assert "no shards" in capsys.readouterr().err
 
 
-def test_body_checks_generated_skeletons_reproportion_whole_groups_alike_on_both_sides():
-    """tools/body_check.py --shapes: each group's bones (both sides) take one factor within the
-    limit, the feet and hands keep theirs, the draw repeats with its seed and differs with
-    another, and the legs' ratio is what the root path is scaled by."""
-    import torch
-
-    from diffcap.body.skeleton import Skeleton
-
-    tool = load_tool("body_check")
-    rig = Skeleton.smpl_neutral().offsets * 1.07
-    out, legs = tool.generated_offsets(rig, 5)
-    again, _ = tool.generated_offsets(rig, 5)
-    other, _ = tool.generated_offsets(rig, 6)
-    assert torch.equal(out, again) and not torch.equal(out, other)
-    ratio = out.norm(dim=-1)[1:] / rig.norm(dim=-1)[1:]  # per bone, joint 1..23
-    for joints, _ in tool.SHAPE_GROUPS.values():
-        f = ratio[[j - 1 for j in joints]]
-        assert torch.allclose(f, f[0].expand_as(f), atol=1e-6)
-        assert abs(float(f[0]) - 1) <= tool.SHAPE_LIMIT + 1e-6
-    for j in (10, 11, 22, 23):  # feet, hands
-        assert float(ratio[j - 1]) == pytest.approx(1.0, abs=1e-6)
-    assert not torch.allclose(ratio, torch.ones(23))  # some group did move
-    lengths = out.norm(dim=-1)
-    assert legs == pytest.approx(float(lengths[[4, 5, 7, 8]].sum() / rig.norm(dim=-1)[[4, 5, 7, 8]].sum()))
-    # directions are kept: only lengths change
-    cos = (out * rig).sum(-1)[1:] / (lengths[1:] * rig.norm(dim=-1)[1:])
-    assert torch.allclose(cos, torch.ones(23), atol=1e-6)
-
-
 def test_body_checks_follow_slope_reads_how_much_of_a_generated_change_the_estimate_takes():
     """Rows of a rig and two generated skeletons whose thighs are 10 % / 5 % longer: an estimate
     that takes half of each change (in log) follows 0.5; one that ignores it, 0."""

@@ -2,7 +2,7 @@
 
 For each clip of a dataset folder, and each stature scale of its skeleton (the motion's bones
 and root path multiplied by it), and with ``--shapes N`` each of N generated skeletons (the
-clip's rig with its limbs and torso re-proportioned, :func:`generated_offsets`), it
+clip's rig with its limbs and torso re-proportioned, :func:`diffcap.body.shapes.reshaped`), it
 synthesises a Recording under a capture condition, captures
 it with the body estimated (the capture never reads the Recording's skeleton; with
 ``--given-height`` the tool reads it to give the capture the stature a tape measure would,
@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from diffcap.body.shapes import SHAPE_GROUPS, SHAPE_LIMIT, generated_offsets  # noqa: F401  (tests read them here)
+from diffcap.body.shapes import SHAPE_GROUPS, reshaped
 from diffcap.body.skeleton import Skeleton
 from diffcap.data.synthesize import sequence_seed, synthesize_recording
 from diffcap.indices import JOINT_NAMES
@@ -54,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
                         "(CaptureConfig.body_landmark_bias, e.g. mediapipe-studio)")
     p.add_argument("--shapes", type=int, default=0, metavar="N",
                    help="also N generated skeletons per clip and scale: the rig's limbs and torso "
-                        "re-proportioned by seeded draws (generated_offsets)")
+                        "re-proportioned by seeded draws (diffcap.body.shapes.reshaped)")
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
     if a.shapes < 0:
@@ -156,18 +156,16 @@ def scaled_recordings(a: argparse.Namespace, shapes: int = 0):
     ``a.frames`` frames) at each stature scale of ``a.scales``: the motion's bones and root path
     times the scale, synthesised under ``a.condition`` (IMU noise with ``a.imu_noise``), each
     clip's own seed whatever its scale. With ``shapes`` N, after each scale's own rig N generated
-    skeletons of it (:func:`generated_offsets`, draw k seeded by the clip and k; the root path
-    times the legs' length ratio too), named ``STEM#shapeK``."""
+    skeletons of it (:func:`diffcap.body.shapes.reshaped`, draw k seeded by the clip and k; the
+    root path times the legs' length ratio too), named ``STEM#shapeK``."""
     for path in list_sources(Path(a.data), a.format)[:: a.every]:
         for stem, seq in load_sequences(path, a.format, None, None, a.twist_reference):
             seq = seq.slice(0, min(len(seq), a.frames))
             for s in (float(x) for x in a.scales.split(",")):
+                scaled = replace(seq, skeleton=replace(seq.skeleton, offsets=seq.skeleton.offsets * s),
+                                 trans=seq.trans * s)
                 for k in range(shapes + 1):
-                    offsets, legs = seq.skeleton.offsets * s, 1.0
-                    if k:
-                        offsets, legs = generated_offsets(offsets, sequence_seed(stem, k))
-                    sq = replace(seq, skeleton=replace(seq.skeleton, offsets=offsets),
-                                 trans=seq.trans * s * legs)
+                    sq = reshaped(scaled, sequence_seed(stem, k)) if k else scaled
                     name = stem if k == 0 else f"{stem}#shape{k}"
                     yield name, s, synthesize_recording(sq, a.condition, seed=sequence_seed(stem, 0),
                                                         imu_noise=ImuNoiseModel() if a.imu_noise else None)

@@ -274,13 +274,13 @@ class DiffCapMethod(Method):
         cfg = self.cfg
         self.teacher = self.teacher_sampler = None
         if cfg.distill is not None:
-            self.teacher = load_checkpoint(checkpoint_dir(cfg.distill), device).eval().requires_grad_(False)
+            self.teacher = _frozen(cfg.distill, device)
             if self.teacher.config.sampler.eta != 0.0:  # a target must be a function of the noise
                 raise InputError(cfg.distill, "a teacher to distil must sample deterministically (eta 0)")
             self.teacher_sampler = DdimSampler.from_config(self.teacher.config.sampler)
         self.anchor = None
         if cfg.anchor is not None:
-            self.anchor = load_checkpoint(checkpoint_dir(cfg.anchor), device).eval().requires_grad_(False)
+            self.anchor = _frozen(cfg.anchor, device)
         init = cfg.init or cfg.distill
         if resume is not None:
             model = load_checkpoint(resume, device)
@@ -448,7 +448,15 @@ class Trainer(Engine):
         super().__init__(cfg.loop(), DiffCapMethod(cfg), asdict(cfg), data=data, resume=cfg.resume)
 
 
+def _frozen(path: str, device: torch.device) -> TwoStageModel:
+    """A checkpoint that gives targets (a teacher, an anchor): in eval mode, no gradients."""
+    return load_checkpoint(checkpoint_dir(path), device).eval().requires_grad_(False)
+
+
+#: The normalisation buffers of a model's inputs and outputs (``Normalizer``); the JDM reads
+#: the first six (IMU, keypoints, joints).
 _STATS = ("imu_mean", "imu_std", "kp_mean", "kp_std", "joints_mean", "joints_std", "rot6d_mean", "rot6d_std")
+_JDM_STATS = _STATS[:6]
 
 
 def _same_stats(a: TwoStageModel, b: TwoStageModel, keys: tuple[str, ...] = _STATS) -> bool:
@@ -463,4 +471,4 @@ def _same_jdm(a: TwoStageModel, b: TwoStageModel) -> bool:
     sa, sb = a.jdm.state_dict(), b.jdm.state_dict()
     if sa.keys() != sb.keys() or not all(torch.equal(sa[k], sb[k].to(sa[k].device)) for k in sa):
         return False
-    return _same_stats(a, b, _STATS[:6])
+    return _same_stats(a, b, _JDM_STATS)

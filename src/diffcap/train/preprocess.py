@@ -164,16 +164,22 @@ def process_file(cfg: PreprocessConfig, path: Path) -> tuple[str, int, str | Non
 
 
 def _with_augments(sequences, mirror: bool, shapes: int = 0, stature_sd: float = 0.0):
-    """The (stem, sequence) pairs, each followed by its mirror image when ``mirror``, and each of
-    those by ``shapes`` generated bodies of it (``<stem>_shape<k>``). A real IMU recording's
-    sensors belong to its own body: it gets no generated ones."""
+    """The (stem, sequence) pairs, each followed by its generated bodies (:func:`_with_shapes`),
+    then its mirror image and the image's when ``mirror`` (the image made only once the
+    original's shards are written)."""
     for stem, seq in sequences:
-        pairs = [(stem, seq)] + ([(f"{stem}_mirror", None)] if mirror else [])
-        for name, s in pairs:
-            s = seq.mirrored() if s is None else s
-            yield name, s
-            for k in range(1, (0 if s.meta.get("real_imu") is not None else shapes) + 1):
-                yield f"{name}_shape{k}", reshaped(s, sequence_seed(name, k), stature_sd)
+        yield from _with_shapes(stem, seq, shapes, stature_sd)
+        if mirror:
+            yield from _with_shapes(f"{stem}_mirror", seq.mirrored(), shapes, stature_sd)
+
+
+def _with_shapes(name: str, seq, shapes: int, stature_sd: float):
+    """``(name, seq)`` and its ``shapes`` generated bodies ``<name>_shape<k>``, k = 1..N (none for
+    a real IMU recording: its sensors belong to its own body)."""
+    yield name, seq
+    if seq.meta.get("real_imu") is None:
+        for k in range(1, shapes + 1):
+            yield f"{name}_shape{k}", reshaped(seq, sequence_seed(name, k), stature_sd)
 
 
 @functools.lru_cache(maxsize=2)
