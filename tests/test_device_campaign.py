@@ -82,8 +82,11 @@ def test_a_campaign_travels_in_parts_trains_and_comes_back_whole(staged, tmp_pat
     assert all(dc.stash(p, repo) == [] for p in manifest["parts"][:-1])  # the first checks the imports
     out = tmp_path / "OUT"
     monkeypatch.setattr(dc, "PIECE_BYTES", 600 * 2**10)  # the checkpoint comes back in several pieces
-    summary = dc.train(5.0, TINY, repo=repo, out=out, workers=1, reserve_minutes=0.0)
+    summary = dc.train(5.0, TINY, repo=repo, out=out, workers=1, reserve_minutes=0.0, shape_sources=("toy",))
     assert len(summary["files"]["pieces"]) >= 2 and summary["finished"]
+    made = sorted(f.name for f in (repo / ".device" / "work" / "shards" / "all").glob("*.npz"))
+    bodies = ("", "_shape1")  # each clip and its mirror image also on a generated body
+    assert made == sorted(f"take_{i}{m}{b}.npz" for i in range(2) for m in ("", "_mirror") for b in bodies)
     sent = sorted(p.name for p in out.iterdir())
     assert len(sent) <= 8 and all((out / n).stat().st_size <= 16 * 2**20 for n in sent)  # what a call returns
     logs = [json.loads(line) for line in (out / "loss.jsonl").read_text().splitlines()]

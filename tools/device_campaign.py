@@ -7,9 +7,10 @@ archives in ``../shared/data``) therefore travels in parts, one call each, into 
 ignores (``.device/``, kept on the warm machine between calls); the last call rebuilds the
 archives, unpacks them, makes the shards with the current data path (``tools/campaign_data.sh``'s
 recipe: the ``mediapipe-studio`` detector model, ``--twist-reference rest``, 2 variants, mirror
-images) on every core, trains with a wall-clock budget per stage (``diffcap train
---stage-minutes``) and writes the checkpoint to ``$OUT`` in pieces under 16 MiB. Here, ``fetch``
-puts the pieces together again and checks them.
+images; the other labs' clips also on one generated body each, ``--shapes``) on every core,
+trains with a wall-clock budget per stage (``diffcap train --stage-minutes``) and writes the
+checkpoint to ``$OUT`` in pieces under 16 MiB. Here, ``fetch`` puts the pieces together again
+and checks them.
 
     python tools/device_campaign.py pack --data ../shared/data          # here: .device/, the calls
     python3 tools/device_campaign.py stash p1                           # there, each part's call
@@ -64,6 +65,11 @@ SOURCES = (  # (folder in the shared data, archive, short name): the training so
     ("cmu-daz-08-14", "cmu-daz-08-14.tar.xz", "cmudaz"),
 )
 EXCLUDE = "_youthful_|^Female1|^14_"
+SHAPE_SOURCES = ("cmu", "accad", "cmudaz")
+"""The sources whose clips also go on generated bodies (``--shapes``): the other labs, whose few
+subjects are what the model generalises from (session 33's R36: the held-out CMU-Daz subject
+4.3 mm better through the capture); not Bandai-Namco, whose many takes of few people the model
+already fits."""
 """The held-out and development clips of every campaign (tools/campaign_data.sh)."""
 TRAIN_DEFAULTS = [
     "--preset",
@@ -355,9 +361,13 @@ def train(
     work: Path | None = None,
     workers: int | None = None,
     reserve_minutes: float = 1.5,
+    shapes: int = 1,
+    shape_sources: tuple[str, ...] = SHAPE_SOURCES,
 ) -> dict:
     """The last call: data, shards, training within ``deadline_minutes`` of this call's start
-    (less ``reserve_minutes`` for loading the shards and writing), the checkpoint to ``out``."""
+    (less ``reserve_minutes`` for loading the shards and writing), the checkpoint to ``out``.
+    The sources named in ``shape_sources`` also go on ``shapes`` generated bodies each
+    (``diffcap preprocess --shapes``)."""
     t0 = time.monotonic()
     out = Path(out or os.environ.get("OUT") or repo / STAGING / "out")
     work = Path(work or repo / STAGING / "work")
@@ -400,6 +410,7 @@ def train(
                 "--twist-reference",
                 "rest",
                 "--mirror",
+                *(["--shapes", str(shapes)] if shapes and folder.name in shape_sources else []),
             ],
         )
     every = shards / "all"
@@ -508,6 +519,12 @@ def main(argv: list[str] | None = None) -> int:
         default=9.0,
         help="minutes from this call's start by which everything is written",
     )
+    a.add_argument(
+        "--shapes",
+        type=int,
+        default=1,
+        help=f"generated bodies per clip of {', '.join(SHAPE_SOURCES)} (preprocess --shapes; 0: none)",
+    )
     a = sub.add_parser("fetch", help="here: the checkpoint from the last call's files")
     a.add_argument("files_at")
     a.add_argument("dest")
@@ -522,7 +539,7 @@ def main(argv: list[str] | None = None) -> int:
         print("part", args.part, "ok" if not bad else "missing or damaged: " + ", ".join(bad))
         return 1 if bad else 0
     elif args.verb == "train":
-        print(json.dumps(train(args.deadline_minutes, extra), indent=1))
+        print(json.dumps(train(args.deadline_minutes, extra, shapes=args.shapes), indent=1))
     else:
         print(fetch(Path(args.files_at), Path(args.dest)))
     return 0
