@@ -85,6 +85,7 @@ def test_a_campaign_travels_in_parts_trains_and_comes_back_whole(staged, tmp_pat
     summary = dc.train(5.0, TINY, repo=repo, out=out, workers=1, reserve_minutes=0.0, shape_sources=("toy",))
     assert len(summary["files"]["pieces"]) >= 2 and summary["finished"]
     made = sorted(f.name for f in (repo / ".device" / "work" / "shards" / "all").glob("*.npz"))
+    assert set(dc.SHAPE_SOURCES) <= {short for *_, short in dc.SOURCES}  # names the campaign's sources
     bodies = ("", "_shape1")  # each clip and its mirror image also on a generated body
     assert made == sorted(f"take_{i}{m}{b}.npz" for i in range(2) for m in ("", "_mirror") for b in bodies)
     sent = sorted(p.name for p in out.iterdir())

@@ -7,7 +7,8 @@ archives in ``../shared/data``) therefore travels in parts, one call each, into 
 ignores (``.device/``, kept on the warm machine between calls); the last call rebuilds the
 archives, unpacks them, makes the shards with the current data path (``tools/campaign_data.sh``'s
 recipe: the ``mediapipe-studio`` detector model, ``--twist-reference rest``, 2 variants, mirror
-images; the other labs' clips also on one generated body each, ``--shapes``) on every core,
+images; beyond that recipe the other labs' clips and their mirror images also on ``--shapes``
+generated bodies each) on every core,
 trains with a wall-clock budget per stage (``diffcap train --stage-minutes``) and writes the
 checkpoint to ``$OUT`` in pieces under 16 MiB. Here, ``fetch`` puts the pieces together again
 and checks them.
@@ -65,12 +66,12 @@ SOURCES = (  # (folder in the shared data, archive, short name): the training so
     ("cmu-daz-08-14", "cmu-daz-08-14.tar.xz", "cmudaz"),
 )
 EXCLUDE = "_youthful_|^Female1|^14_"
-SHAPE_SOURCES = ("cmu", "accad", "cmudaz")
-"""The sources whose clips also go on generated bodies (``--shapes``): the other labs, whose few
-subjects are what the model generalises from (session 33's R36: the held-out CMU-Daz subject
-4.3 mm better through the capture); not Bandai-Namco, whose many takes of few people the model
-already fits."""
 """The held-out and development clips of every campaign (tools/campaign_data.sh)."""
+SHAPE_SOURCES = ("cmu", "accad", "cmudaz")
+"""The sources whose clips (and their mirror images) also go on generated bodies (``--shapes``):
+the other labs, whose few subjects are what the model generalises from (session 33's R36: the
+held-out CMU-Daz subject's JDM windows 98.72 -> 94.35 mm, A2 -> A3, bodies and mix together);
+not Bandai-Namco, whose many takes of few people the model already fits."""
 TRAIN_DEFAULTS = [
     "--preset",
     "small",
