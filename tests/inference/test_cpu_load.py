@@ -68,6 +68,14 @@ def test_the_meter_reads_only_the_cores_this_process_may_run_on():
     """Pinned to one core, a process spinning on the other is not load on ours."""
     old = os.sched_getaffinity(0)
     a, b = sorted(old)[:2]
+    # Another process computing anywhere (a training run beside the tests) is pushed onto core a
+    # when the child takes core b, and moves back after it: a reading no re-check can tell from
+    # the meter's fault. Such a machine cannot run this test.
+    anywhere = _background(OtherLoad(min_interval=0.2), "the meter reads only this process's cores",
+                           spare=0.7)
+    if anywhere > 0.3:
+        pytest.skip(f"the meter reads only this process's cores: other processes keep {anywhere:.2f} "
+                    "cores busy, and would move onto the test's core")
     os.sched_setaffinity(0, {a})
     try:  # the baseline on core a alone, before the child starts on core b
         base = _background(OtherLoad(min_interval=0.2), "the meter reads only this process's cores",
