@@ -8,10 +8,9 @@ ignores (``.device/``, kept on the warm machine between calls); the last call re
 archives, unpacks them, makes the shards with the current data path (``tools/campaign_data.sh``'s
 recipe: the ``mediapipe-studio`` detector model, ``--twist-reference rest``, 2 variants, mirror
 images; beyond that recipe the other labs' clips and their mirror images also on ``--shapes``
-generated bodies each) on every core,
-trains with a wall-clock budget per stage (``diffcap train --stage-minutes``) and writes the
-checkpoint to ``$OUT`` in pieces under 16 MiB. Here, ``fetch`` puts the pieces together again
-and checks them.
+generated bodies each) on every core, trains with a wall-clock budget per stage (``diffcap train
+--stage-minutes``) and writes the checkpoint to ``$OUT`` in pieces under 16 MiB. Here, ``fetch``
+puts the pieces together again and checks them.
 
     python tools/device_campaign.py pack --data ../shared/data          # here: .device/, the calls
     python3 tools/device_campaign.py stash p1                           # there, each part's call

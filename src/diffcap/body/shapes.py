@@ -35,6 +35,11 @@ SHAPE_LIMIT = 0.15
 _LEGS = [4, 5, 7, 8]  # hip -> knee -> ankle, both sides
 
 
+def _factor(g: torch.Generator, sd: float) -> float:
+    """One seeded size factor ``exp(N(0, sd))``, clipped to 1 ± :data:`SHAPE_LIMIT`."""
+    return float((torch.randn((), generator=g) * sd).exp().clamp(1 - SHAPE_LIMIT, 1 + SHAPE_LIMIT))
+
+
 def generated_offsets(offsets: Float[torch.Tensor, "24 3"], seed: int) -> tuple[torch.Tensor, float]:
     """A generated skeleton: ``offsets`` (24, 3) metres, parent frames, each :data:`SHAPE_GROUPS`
     group's bones times its own factor ``exp(N(0, sd))`` clipped to 1 ± :data:`SHAPE_LIMIT`
@@ -43,8 +48,7 @@ def generated_offsets(offsets: Float[torch.Tensor, "24 3"], seed: int) -> tuple[
     g = torch.Generator().manual_seed(seed)
     out = offsets.clone()
     for joints, sd in SHAPE_GROUPS.values():
-        f = float((torch.randn((), generator=g) * sd).exp().clamp(1 - SHAPE_LIMIT, 1 + SHAPE_LIMIT))
-        out[list(joints)] *= f
+        out[list(joints)] *= _factor(g, sd)
     ratio = float(out[_LEGS].norm(dim=-1).sum() / offsets[_LEGS].norm(dim=-1).sum().clamp(min=1e-9))
     return out, ratio
 
@@ -58,11 +62,7 @@ def reshaped(seq: MotionSequence, seed: int, stature_sd: float = 0.0) -> MotionS
     if seq.meta.get("real_imu") is not None:
         raise ValueError(f"{seq.name}: a real IMU recording cannot be put on another body")
     offsets, legs = generated_offsets(seq.skeleton.offsets, seed)
-    scale = 1.0
-    if stature_sd > 0.0:
-        g = torch.Generator().manual_seed(seed + 7919)
-        scale = float((torch.randn((), generator=g) * stature_sd).exp().clamp(1 - SHAPE_LIMIT,
-                                                                             1 + SHAPE_LIMIT))
+    scale = _factor(torch.Generator().manual_seed(seed + 7919), stature_sd) if stature_sd > 0.0 else 1.0
     return replace(seq, skeleton=replace(seq.skeleton, offsets=offsets * scale),
                    trans=seq.trans * (legs * scale), betas=None, name=f"{seq.name}_shape",
                    meta={**seq.meta, "reshaped": seed})
